@@ -1,0 +1,3 @@
+//! `activation` family tests (GPU vs CPU, gradient checks).
+
+mod common;

@@ -1,0 +1,3 @@
+//! `attention` family tests (GPU vs CPU, gradient checks).
+
+mod common;

@@ -1,0 +1,3 @@
+//! `gru` family tests (GPU vs CPU, gradient checks).
+
+mod common;

@@ -1,0 +1,236 @@
+//! `linear` family: GPU (both matmul variants) vs CPU, CPU fast path vs plain loops, and the
+//! finite-difference check of the CPU backward in f64.
+
+mod common;
+use ac2c_gpu::cpu;
+use ac2c_gpu::gpu::{self, linear::Variant};
+use common::*;
+
+/// (rows, in, out): K = 1, sizes off the 4/64 tiles, the actor's shapes, a 10⁵+ row batch.
+const SHAPES: &[(usize, usize, usize)] = &[
+    (1, 1, 1),
+    (3, 5, 7),
+    (67, 29, 33),
+    (130, 384, 128),
+    (641, 128, 128),
+    (5, 512, 3),
+    (100_003, 17, 512),
+];
+
+fn inputs(
+    seed: u64,
+    rows: usize,
+    din: usize,
+    dout: usize,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+    let mut r = rng(seed);
+    let x = uniform(&mut r, rows * din, -1.0, 1.0);
+    let w = uniform(&mut r, dout * din, -1.0, 1.0);
+    let b = uniform(&mut r, dout, -1.0, 1.0);
+    let dy = uniform(&mut r, rows * dout, -1.0, 1.0);
+    (x, w, b, dy)
+}
+
+#[test]
+fn linear_forward_matches_cpu() {
+    let Some(g) = gpu("linear_forward_matches_cpu") else {
+        return;
+    };
+    for (si, &(rows, din, dout)) in SHAPES.iter().enumerate() {
+        let (x, w, b, _) = inputs(si as u64, rows, din, dout);
+        let mut want = vec![0.0; rows * dout];
+        cpu::linear::forward(&x, &w, &b, &mut want, rows, din, dout);
+        for v in [Variant::Register, Variant::Shared] {
+            let (gx, gw, gb) = (g.upload(&x, "x"), g.upload(&w, "w"), g.upload(&b, "b"));
+            let gy = g.zeros(rows * dout, "y");
+            gpu::linear::forward_with(&g, v, &gx, &gw, &gb, &gy, rows, din, dout);
+            let got = g.read(&gy);
+            let err = assert_close(
+                &format!("linear_forward {v:?} {rows}x{din}->{dout}"),
+                &got,
+                &want,
+                &[("row", rows), ("out", dout)],
+                atol_for_sum(din),
+                RTOL,
+            );
+            eprintln!("  {v:?} {rows}x{din}->{dout}: max err {err:e}");
+        }
+    }
+}
+
+#[test]
+fn linear_backward_matches_cpu() {
+    let Some(g) = gpu("linear_backward_matches_cpu") else {
+        return;
+    };
+    for (si, &(rows, din, dout)) in SHAPES.iter().enumerate() {
+        let (x, w, _, dy) = inputs(100 + si as u64, rows, din, dout);
+        // Parameter gradients accumulate: start from non-zero values to check `+=`.
+        let mut r = rng(200 + si as u64);
+        let dw0 = uniform(&mut r, dout * din, -1.0, 1.0);
+        let db0 = uniform(&mut r, dout, -1.0, 1.0);
+        let (mut dx, mut dw, mut db) = (vec![0.0; rows * din], dw0.clone(), db0.clone());
+        cpu::linear::backward(
+            &x,
+            &w,
+            &dy,
+            Some(&mut dx),
+            &mut dw,
+            &mut db,
+            rows,
+            din,
+            dout,
+        );
+        for v in [Variant::Register, Variant::Shared] {
+            let (gx, gw, gdy) = (g.upload(&x, "x"), g.upload(&w, "w"), g.upload(&dy, "dy"));
+            let gdx = g.zeros(rows * din, "dx");
+            let (gdw, gdb) = (g.upload(&dw0, "dw"), g.upload(&db0, "db"));
+            gpu::linear::backward_with(
+                &g,
+                v,
+                &gx,
+                &gw,
+                &gdy,
+                Some(&gdx),
+                &gdw,
+                &gdb,
+                rows,
+                din,
+                dout,
+            );
+            let name = format!("{v:?} {rows}x{din}->{dout}");
+            assert_close(
+                &format!("linear dx {name}"),
+                &g.read(&gdx),
+                &dx,
+                &[("row", rows), ("in", din)],
+                atol_for_sum(dout),
+                RTOL,
+            );
+            assert_close(
+                &format!("linear dW {name}"),
+                &g.read(&gdw),
+                &dw,
+                &[("out", dout), ("in", din)],
+                atol_for_sum(rows),
+                RTOL,
+            );
+            assert_close(
+                &format!("linear db {name}"),
+                &g.read(&gdb),
+                &db,
+                &[("out", dout)],
+                atol_for_sum(rows),
+                RTOL,
+            );
+        }
+    }
+}
+
+#[test]
+fn linear_fast_path_matches_naive() {
+    for (si, &(rows, din, dout)) in SHAPES.iter().enumerate() {
+        if rows * din * dout > 50_000_000 {
+            continue; // the naive loops would dominate the test time; 641×128×128 covers threading
+        }
+        let (x, w, b, dy) = inputs(300 + si as u64, rows, din, dout);
+        let (mut y0, mut y1) = (vec![0.0; rows * dout], vec![0.0; rows * dout]);
+        cpu::linear::forward_naive(&x, &w, &b, &mut y0, rows, din, dout);
+        cpu::linear::forward(&x, &w, &b, &mut y1, rows, din, dout);
+        let dims = [("row", rows), ("out", dout)];
+        assert_close(
+            "linear forward fast vs naive",
+            &y1,
+            &y0,
+            &dims,
+            atol_for_sum(din),
+            RTOL,
+        );
+        let (mut dx0, mut dw0, mut db0) = (
+            vec![0.0; rows * din],
+            vec![0.5; dout * din],
+            vec![0.5; dout],
+        );
+        let (mut dx1, mut dw1, mut db1) = (dx0.clone(), dw0.clone(), db0.clone());
+        cpu::linear::backward_naive(
+            &x,
+            &w,
+            &dy,
+            Some(&mut dx0),
+            &mut dw0,
+            &mut db0,
+            rows,
+            din,
+            dout,
+        );
+        cpu::linear::backward(
+            &x,
+            &w,
+            &dy,
+            Some(&mut dx1),
+            &mut dw1,
+            &mut db1,
+            rows,
+            din,
+            dout,
+        );
+        assert_close(
+            "linear dx fast vs naive",
+            &dx1,
+            &dx0,
+            &[("row", rows), ("in", din)],
+            atol_for_sum(dout),
+            RTOL,
+        );
+        assert_close(
+            "linear dW fast vs naive",
+            &dw1,
+            &dw0,
+            &[("out", dout), ("in", din)],
+            atol_for_sum(rows),
+            RTOL,
+        );
+        assert_close(
+            "linear db fast vs naive",
+            &db1,
+            &db0,
+            &[("out", dout)],
+            atol_for_sum(rows),
+            RTOL,
+        );
+    }
+}
+
+#[test]
+fn linear_backward_gradcheck_f64() {
+    let (rows, din, dout) = (5, 7, 3);
+    let mut r = rng(7);
+    let x = uniform64(&mut r, rows * din, -1.0, 1.0);
+    let w = uniform64(&mut r, dout * din, -1.0, 1.0);
+    let b = uniform64(&mut r, dout, -1.0, 1.0);
+    let gy = uniform64(&mut r, rows * dout, -1.0, 1.0);
+    let loss = |x: &[f64], w: &[f64], b: &[f64]| {
+        let mut y = vec![0.0; rows * dout];
+        cpu::linear::forward_naive(x, w, b, &mut y, rows, din, dout);
+        dot(&y, &gy)
+    };
+    let (mut dx, mut dw, mut db) = (
+        vec![0.0; rows * din],
+        vec![0.0; dout * din],
+        vec![0.0; dout],
+    );
+    cpu::linear::backward_naive(
+        &x,
+        &w,
+        &gy,
+        Some(&mut dx),
+        &mut dw,
+        &mut db,
+        rows,
+        din,
+        dout,
+    );
+    grad_check("linear dx", &x, &dx, |v| loss(v, &w, &b), 1000);
+    grad_check("linear dW", &w, &dw, |v| loss(&x, v, &b), 1000);
+    grad_check("linear db", &b, &db, |v| loss(&x, &w, v), 1000);
+}

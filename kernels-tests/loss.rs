@@ -1,0 +1,3 @@
+//! `loss` family tests (GPU vs CPU, gradient checks).
+
+mod common;

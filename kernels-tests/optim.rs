@@ -1,0 +1,3 @@
+//! `optim` family tests (GPU vs CPU, gradient checks).
+
+mod common;

@@ -1,0 +1,3 @@
+//! `reduce` family tests (GPU vs CPU, gradient checks).
+
+mod common;

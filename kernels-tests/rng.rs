@@ -1,0 +1,3 @@
+//! `rng` family tests (GPU vs CPU, gradient checks).
+
+mod common;

@@ -1,0 +1,3 @@
+//! `softmax` family tests (GPU vs CPU, gradient checks).
+
+mod common;

@@ -1,0 +1,1 @@
+// activation kernels: not written yet.

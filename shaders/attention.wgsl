@@ -1,0 +1,1 @@
+// attention kernels: not written yet.

@@ -1,0 +1,1 @@
+// gru kernels: not written yet.

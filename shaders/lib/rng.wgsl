@@ -1,0 +1,1 @@
+// Counter-based RNG helpers shared by several shaders: not written yet.

@@ -1,0 +1,1 @@
+// loss kernels: not written yet.

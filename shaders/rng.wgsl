@@ -1,0 +1,1 @@
+// rng kernels: not written yet.

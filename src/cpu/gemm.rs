@@ -1,0 +1,119 @@
+//! The CPU matmul: `C[m, n] = beta·C + Σ_k A[m, k]·B[k, n]` with arbitrary strides, on both cores.
+//!
+//! Backed by the `gemm` crate (the GEMM candle uses): register-blocked micro-kernels for
+//! AVX-512/AVX2+FMA/NEON picked at run time, with a portable fallback, packing and rayon
+//! threading. Chosen by measurement over a hand-written micro-kernel (see the README's benchmark
+//! section). [`matmul_naive`] is the plain-loop reference the fast path is tested against.
+
+use super::Real;
+
+/// Strided matrix view: element (i, j) is at `i * rs + j * cs`.
+#[derive(Clone, Copy, Debug)]
+pub struct Strides {
+    pub rs: usize,
+    pub cs: usize,
+}
+
+/// Row-major with `cols` columns.
+pub const fn row_major(cols: usize) -> Strides {
+    Strides { rs: cols, cs: 1 }
+}
+/// The transpose of a row-major matrix with `cols` columns (viewed as [cols, rows]).
+pub const fn transposed(cols: usize) -> Strides {
+    Strides { rs: 1, cs: cols }
+}
+
+/// Plain loops: C[m, n] (row-major, n columns) = beta·C + A·B.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_naive<R: Real>(
+    a: &[R],
+    sa: Strides,
+    b: &[R],
+    sb: Strides,
+    c: &mut [R],
+    m: usize,
+    n: usize,
+    k: usize,
+    accumulate: bool,
+) {
+    for i in 0..m {
+        for j in 0..n {
+            let mut s = R::zero();
+            for kk in 0..k {
+                s = s + a[i * sa.rs + kk * sa.cs] * b[kk * sb.rs + j * sb.cs];
+            }
+            let dst = &mut c[i * n + j];
+            *dst = if accumulate { *dst + s } else { s };
+        }
+    }
+}
+
+fn check_extent(len: usize, s: Strides, rows: usize, cols: usize, what: &str) {
+    if rows == 0 || cols == 0 {
+        return;
+    }
+    let last = (rows - 1) * s.rs + (cols - 1) * s.cs;
+    assert!(
+        last < len,
+        "matmul: {what} needs {} elements, has {len}",
+        last + 1
+    );
+}
+
+/// Fast f32 path: same contract as [`matmul_naive`].
+#[allow(clippy::too_many_arguments)]
+pub fn matmul(
+    a: &[f32],
+    sa: Strides,
+    b: &[f32],
+    sb: Strides,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    accumulate: bool,
+) {
+    check_extent(a.len(), sa, m, k, "A");
+    check_extent(b.len(), sb, k, n, "B");
+    assert!(c.len() >= m * n, "matmul: C has {} < {m}×{n}", c.len());
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            c[..m * n].fill(0.0);
+        }
+        return;
+    }
+    // Small problems: threads cost more than they save.
+    let flops = 2 * m * n * k;
+    let par = if flops < 1 << 20 {
+        gemm::Parallelism::None
+    } else {
+        gemm::Parallelism::Rayon(rayon::current_num_threads())
+    };
+    // SAFETY: extents checked above; C does not alias A or B (distinct borrows).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.as_ptr(),
+            sa.cs as isize,
+            sa.rs as isize,
+            b.as_ptr(),
+            sb.cs as isize,
+            sb.rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}

@@ -1,0 +1,38 @@
+//! The native CPU backend: the reference that checks every WGSL kernel and the fallback that
+//! trains on machines with no GPU.
+//!
+//! Each kernel family is a module named like its shader (`cpu::linear` ↔ `shaders/linear.wgsl`)
+//! with, per kernel:
+//! - a plain-loop reference generic over [`Real`] (`*_naive` where a fast path exists, else the
+//!   kernel itself), instantiated at f64 by the finite-difference gradient checks;
+//! - the f32 function the backend runs, with the same name as the WGSL entry point, using both
+//!   cores (rayon) and, for the matmuls, a register-blocked SIMD GEMM.
+//!
+//! Conventions, as in the shaders: activation gradients are written (`=`), parameter gradients
+//! are accumulated (`+=`). Shapes use the letters of DESIGN §1 (E, N, B = E·N, K, D, O, U).
+
+pub mod activation;
+pub mod attention;
+pub mod gemm;
+pub mod gru;
+pub mod linear;
+pub mod loss;
+pub mod optim;
+pub mod reduce;
+pub mod rng;
+pub mod softmax;
+
+/// Scalar type of the reference kernels: f32 for the backend, f64 for gradient checks.
+pub trait Real:
+    num_traits::Float + std::iter::Sum + Send + Sync + std::fmt::Debug + Default + 'static
+{
+    /// Convert an f64 literal.
+    fn lit(v: f64) -> Self {
+        <Self as num_traits::NumCast>::from(v).expect("literal fits")
+    }
+}
+impl Real for f32 {}
+impl Real for f64 {}
+
+/// Rows per rayon task for row-parallel kernels: big enough to amortise scheduling.
+pub const ROW_CHUNK: usize = 256;

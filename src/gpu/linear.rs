@@ -1,0 +1,286 @@
+//! Launchers for `shaders/linear.wgsl`. Shapes: x [R, I], W [O, I] (PyTorch layout), b [O],
+//! y [R, O]. Activation gradients are written (`=`), parameter gradients accumulated (`+=`).
+
+use super::{grid_for, r, rw, Gpu, GpuBuf};
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    sam: u32,
+    sak: u32,
+    sbk: u32,
+    sbn: u32,
+    beta: f32,
+    has_bias: u32,
+    tiles_n: u32,
+}
+
+/// Which matmul variant a launch uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Variant {
+    /// Register-tiled, barrier-free (llvmpipe and other software adapters).
+    Register,
+    /// Shared-memory tiled (discrete and integrated GPUs).
+    Shared,
+}
+
+/// The variant the adapter type calls for.
+pub fn default_variant(g: &Gpu) -> Variant {
+    if g.prefers_shared_memory() {
+        Variant::Shared
+    } else {
+        Variant::Register
+    }
+}
+
+/// C[m, n] = beta·C + Σ_k A[m, k]·B[k, n] (+ bias[n]) with strided A and B.
+///
+/// Problems whose bindings exceed the adapter's `max_storage_buffer_binding_size` (llvmpipe:
+/// 128 MiB, e.g. 10⁵ rows × 512) are split into chunks along m and k of multiples of 64, so every
+/// view starts on a 256-byte boundary; k chunks after the first accumulate (bias added once).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul(
+    g: &Gpu,
+    variant: Variant,
+    a: &GpuBuf,
+    (sam, sak): (usize, usize),
+    b: &GpuBuf,
+    (sbk, sbn): (usize, usize),
+    bias: Option<&GpuBuf>,
+    c: &GpuBuf,
+    (m, n, k): (usize, usize, usize),
+    accumulate: bool,
+) {
+    assert!(c.len() >= m * n, "matmul: C holds {} < {m}×{n}", c.len());
+    if m == 0 || n == 0 {
+        return;
+    }
+    let limit = (g.limits().max_storage_buffer_binding_size / 4) as usize;
+    let extent = |s0: usize, s1: usize, d0: usize, d1: usize| {
+        (d0.max(1) - 1) * s0 + (d1.max(1) - 1) * s1 + 1
+    };
+    let fits = |mc: usize, kc: usize| {
+        extent(sam, sak, mc, kc) <= limit && extent(sbk, sbn, kc, n) <= limit && mc * n <= limit
+    };
+    let (mut mc, mut kc) = (m, k.max(1));
+    while !fits(mc, kc) {
+        assert!(
+            mc > 64 || kc > 64,
+            "matmul: a 64-row chunk of {m}×{n}×{k} exceeds the binding limit"
+        );
+        if mc >= kc {
+            mc = (mc / 2).next_multiple_of(64);
+        } else {
+            kc = (kc / 2).next_multiple_of(64);
+        }
+    }
+    let view = |buf: &GpuBuf, off: usize, ext: usize| buf.slice(off, ext.min(buf.len() - off));
+    for m0 in (0..m).step_by(mc) {
+        let mm = mc.min(m - m0);
+        let mut first = true;
+        let mut k0 = 0;
+        loop {
+            let kk = kc.min(k - k0.min(k));
+            let av = view(a, m0 * sam + k0 * sak, extent(sam, sak, mm, kk));
+            let bv = view(b, k0 * sbk, extent(sbk, sbn, kk, n));
+            let cv = c.slice(m0 * n, mm * n);
+            let acc = accumulate || !first;
+            dispatch_matmul(
+                g,
+                variant,
+                &av,
+                (sam, sak),
+                &bv,
+                (sbk, sbn),
+                bias.filter(|_| first),
+                &cv,
+                (mm, n, kk),
+                acc,
+            );
+            first = false;
+            k0 += kc;
+            if k0 >= k {
+                break;
+            }
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn dispatch_matmul(
+    g: &Gpu,
+    variant: Variant,
+    a: &GpuBuf,
+    (sam, sak): (usize, usize),
+    b: &GpuBuf,
+    (sbk, sbn): (usize, usize),
+    bias: Option<&GpuBuf>,
+    c: &GpuBuf,
+    (m, n, k): (usize, usize, usize),
+    accumulate: bool,
+) {
+    let tiles_n = n.div_ceil(4) as u32;
+    let p = Params {
+        m: m as u32,
+        n: n as u32,
+        k: k as u32,
+        sam: sam as u32,
+        sak: sak as u32,
+        sbk: sbk as u32,
+        sbn: sbn as u32,
+        beta: if accumulate { 1.0 } else { 0.0 },
+        has_bias: bias.is_some() as u32,
+        tiles_n,
+    };
+    let bias = bias.unwrap_or(a);
+    let bufs = [r(a), r(b), r(bias), rw(c)];
+    match variant {
+        Variant::Register => {
+            let tiles = m.div_ceil(4) * tiles_n as usize;
+            g.dispatch("linear", "matmul_reg", &[], &p, &bufs, grid_for(tiles, 64));
+        }
+        Variant::Shared => {
+            let wg = [n.div_ceil(64) as u32, m.div_ceil(64) as u32, 1];
+            assert!(
+                wg[1] <= g.limits().max_compute_workgroups_per_dimension,
+                "matmul_smem: m too large"
+            );
+            g.dispatch("linear", "matmul_smem", &[], &p, &bufs, wg);
+        }
+    }
+}
+
+/// y [R, O] = x [R, I] · Wᵀ + b.
+pub fn forward(
+    g: &Gpu,
+    x: &GpuBuf,
+    w: &GpuBuf,
+    b: &GpuBuf,
+    y: &GpuBuf,
+    rows: usize,
+    din: usize,
+    dout: usize,
+) {
+    forward_with(g, default_variant(g), x, w, b, y, rows, din, dout)
+}
+
+/// [`forward`] with an explicit variant (tests and benches run both).
+#[allow(clippy::too_many_arguments)]
+pub fn forward_with(
+    g: &Gpu,
+    v: Variant,
+    x: &GpuBuf,
+    w: &GpuBuf,
+    b: &GpuBuf,
+    y: &GpuBuf,
+    rows: usize,
+    din: usize,
+    dout: usize,
+) {
+    matmul(
+        g,
+        v,
+        x,
+        (din, 1),
+        w,
+        (1, din),
+        Some(b),
+        y,
+        (rows, dout, din),
+        false,
+    )
+}
+
+/// Backward of `y = x Wᵀ + b`:
+///   dx [R, I]  = dy · W          (written; skipped when `dx` is None, e.g. for the first layer)
+///   dW [O, I] += dyᵀ · x         (accumulated)
+///   db [O]    += Σ_r dy[r, :]    (accumulated)
+#[allow(clippy::too_many_arguments)]
+pub fn backward(
+    g: &Gpu,
+    x: &GpuBuf,
+    w: &GpuBuf,
+    dy: &GpuBuf,
+    dx: Option<&GpuBuf>,
+    dw: &GpuBuf,
+    db: &GpuBuf,
+    rows: usize,
+    din: usize,
+    dout: usize,
+) {
+    backward_with(g, default_variant(g), x, w, dy, dx, dw, db, rows, din, dout)
+}
+
+/// [`backward`] with an explicit variant.
+#[allow(clippy::too_many_arguments)]
+pub fn backward_with(
+    g: &Gpu,
+    v: Variant,
+    x: &GpuBuf,
+    w: &GpuBuf,
+    dy: &GpuBuf,
+    dx: Option<&GpuBuf>,
+    dw: &GpuBuf,
+    db: &GpuBuf,
+    rows: usize,
+    din: usize,
+    dout: usize,
+) {
+    if let Some(dx) = dx {
+        matmul(
+            g,
+            v,
+            dy,
+            (dout, 1),
+            w,
+            (din, 1),
+            None,
+            dx,
+            (rows, din, dout),
+            false,
+        );
+    }
+    matmul(
+        g,
+        v,
+        dy,
+        (1, dout),
+        x,
+        (din, 1),
+        None,
+        dw,
+        (dout, din, rows),
+        true,
+    );
+    let p = Params {
+        m: rows as u32,
+        n: dout as u32,
+        k: 0,
+        sam: 0,
+        sak: 0,
+        sbk: 0,
+        sbn: 0,
+        beta: 1.0,
+        has_bias: 0,
+        tiles_n: 0,
+    };
+    // Rows in chunks that fit one binding (multiples of 64 rows keep views aligned).
+    let limit = (g.limits().max_storage_buffer_binding_size / 4) as usize;
+    let chunk = ((limit / dout.max(1)) / 64 * 64).max(64);
+    for r0 in (0..rows).step_by(chunk) {
+        let rr = chunk.min(rows - r0);
+        let dyv = dy.slice(r0 * dout, rr * dout);
+        let p = Params { m: rr as u32, ..p };
+        g.dispatch(
+            "linear",
+            "linear_bias_backward",
+            &[],
+            &p,
+            &[r(&dyv), r(&dyv), r(&dyv), rw(db)],
+            grid_for(dout, 64),
+        );
+    }
+}
