@@ -40,7 +40,7 @@ fn linear_forward_matches_cpu() {
         let (x, w, b, _) = inputs(si as u64, rows, din, dout);
         let mut want = vec![0.0; rows * dout];
         cpu::linear::forward(&x, &w, &b, &mut want, rows, din, dout);
-        for v in [Variant::Register, Variant::Shared] {
+        for v in [Variant::Register4, Variant::Register, Variant::Shared] {
             let (gx, gw, gb) = (g.upload(&x, "x"), g.upload(&w, "w"), g.upload(&b, "b"));
             let gy = g.zeros(rows * dout, "y");
             gpu::linear::forward_with(&g, v, &gx, &gw, &gb, &gy, rows, din, dout);
@@ -81,7 +81,7 @@ fn linear_backward_matches_cpu() {
             din,
             dout,
         );
-        for v in [Variant::Register, Variant::Shared] {
+        for v in [Variant::Register4, Variant::Register, Variant::Shared] {
             let (gx, gw, gdy) = (g.upload(&x, "x"), g.upload(&w, "w"), g.upload(&dy, "dy"));
             let gdx = g.zeros(rows * din, "dx");
             let (gdw, gdb) = (g.upload(&dw0, "dw"), g.upload(&db0, "db"));

@@ -11,6 +11,9 @@
 // Two variants of the matmul:
 //   matmul_reg  — register tiling: each invocation owns a TM×TN tile of C (4×4) and walks k with
 //                 scalar loads; no barriers. Fast on llvmpipe (CI), where barriers are costly.
+//   matmul_reg4 — the same 4×4 register tile with vec4 loads (16 FMAs per 8 loads become 64):
+//                 for operands whose contiguous dimension and strides are multiples of 4; edge
+//                 tiles and the k tail fall back to guarded scalar loads.
 //   matmul_smem — shared-memory tiling: a 64×64 tile per workgroup of 16×16 invocations, 4×4
 //                 outputs each, 16-deep k slabs staged in workgroup memory. For discrete GPUs.
 // Both guard every load and store, so any M, N, K (including 1) are valid.
@@ -21,7 +24,9 @@ struct Params {
     sbk: u32, sbn: u32,     // B strides (k, n)
     beta: f32,              // 0: C is written; 1: C is accumulated into
     has_bias: u32,
-    tiles_n: u32,           // tiles along n (matmul_reg)
+    tiles_n: u32,           // tiles along n (matmul_reg, matmul_reg4)
+    a_kc: u32,              // matmul_reg4: 1 = A contiguous along k (sak = 1), 0 = along m (sam = 1)
+    b_kc: u32,              // matmul_reg4: 1 = B contiguous along k (sbk = 1), 0 = along n (sbn = 1)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -29,6 +34,9 @@ struct Params {
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
+// vec4 views of the same A and B buffers (matmul_reg4 only).
+@group(0) @binding(5) var<storage, read> a4: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> b4: array<vec4<f32>>;
 
 const TM: u32 = 4u;
 const TN: u32 = 4u;
@@ -70,6 +78,56 @@ fn matmul_reg(@builtin(global_invocation_id) gid: vec3<u32>,
                 acc[i][j] = fma(av[i], bv[j], acc[i][j]);
             }
         }
+    }
+    for (var i = 0u; i < TM; i += 1u) {
+        for (var j = 0u; j < TN; j += 1u) { store_c(m0 + i, n0 + j, acc[i][j]); }
+    }
+}
+
+@compute @workgroup_size(64)
+fn matmul_reg4(@builtin(global_invocation_id) gid: vec3<u32>,
+               @builtin(num_workgroups) nwg: vec3<u32>) {
+    let t = gid.x + gid.y * nwg.x * 64u;
+    let tiles_m = (p.m + TM - 1u) / TM;
+    if (t >= tiles_m * p.tiles_n) { return; }
+    let m0 = (t / p.tiles_n) * TM;
+    let n0 = (t % p.tiles_n) * TN;
+    // acc[i] holds C[m0 + i, n0 .. n0 + 4].
+    var acc: array<vec4<f32>, 4>;
+    var k0 = 0u;
+    if (m0 + TM <= p.m && n0 + TN <= p.n) {
+        for (; k0 + 4u <= p.k; k0 += 4u) {
+            // acol[kk] = A[m0 .. m0+4, k0+kk];  brow[kk] = B[k0+kk, n0 .. n0+4].
+            var acol: array<vec4<f32>, 4>;
+            var brow: array<vec4<f32>, 4>;
+            if (p.a_kc != 0u) {
+                let at = transpose(mat4x4<f32>(
+                    a4[(m0 * p.sam + k0) / 4u], a4[((m0 + 1u) * p.sam + k0) / 4u],
+                    a4[((m0 + 2u) * p.sam + k0) / 4u], a4[((m0 + 3u) * p.sam + k0) / 4u]));
+                acol[0] = at[0]; acol[1] = at[1]; acol[2] = at[2]; acol[3] = at[3];
+            } else {
+                for (var kk = 0u; kk < 4u; kk += 1u) { acol[kk] = a4[(m0 + (k0 + kk) * p.sak) / 4u]; }
+            }
+            if (p.b_kc != 0u) {
+                let bt = transpose(mat4x4<f32>(
+                    b4[(n0 * p.sbn + k0) / 4u], b4[((n0 + 1u) * p.sbn + k0) / 4u],
+                    b4[((n0 + 2u) * p.sbn + k0) / 4u], b4[((n0 + 3u) * p.sbn + k0) / 4u]));
+                brow[0] = bt[0]; brow[1] = bt[1]; brow[2] = bt[2]; brow[3] = bt[3];
+            } else {
+                for (var kk = 0u; kk < 4u; kk += 1u) { brow[kk] = b4[((k0 + kk) * p.sbk + n0) / 4u]; }
+            }
+            for (var kk = 0u; kk < 4u; kk += 1u) {
+                acc[0] = fma(vec4<f32>(acol[kk].x), brow[kk], acc[0]);
+                acc[1] = fma(vec4<f32>(acol[kk].y), brow[kk], acc[1]);
+                acc[2] = fma(vec4<f32>(acol[kk].z), brow[kk], acc[2]);
+                acc[3] = fma(vec4<f32>(acol[kk].w), brow[kk], acc[3]);
+            }
+        }
+    }
+    // Edge tiles and the k tail: guarded scalar loads.
+    for (var kk = k0; kk < p.k; kk += 1u) {
+        let bv = vec4<f32>(load_b(kk, n0), load_b(kk, n0 + 1u), load_b(kk, n0 + 2u), load_b(kk, n0 + 3u));
+        for (var i = 0u; i < TM; i += 1u) { acc[i] = fma(vec4<f32>(load_a(m0 + i, kk)), bv, acc[i]); }
     }
     for (var i = 0u; i < TM; i += 1u) {
         for (var j = 0u; j < TN; j += 1u) { store_c(m0 + i, n0 + j, acc[i][j]); }

@@ -5,6 +5,7 @@
 //! - [`cpu`]: the CPU reference kernels and fast paths (the fallback backend).
 //! - [`engine`]: what both backends share: the parameter layout and the device choice.
 
+pub mod bench;
 pub mod cpu;
 pub mod engine;
 pub mod gpu;

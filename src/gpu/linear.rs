@@ -16,12 +16,17 @@ struct Params {
     beta: f32,
     has_bias: u32,
     tiles_n: u32,
+    a_kc: u32,
+    b_kc: u32,
 }
 
 /// Which matmul variant a launch uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Variant {
-    /// Register-tiled, barrier-free (llvmpipe and other software adapters).
+    /// Register-tiled with vec4 loads where the operands allow it (contiguous dimension and
+    /// strides multiples of 4), else [`Variant::Register`]. Software adapters (llvmpipe).
+    Register4,
+    /// Register-tiled, scalar loads, barrier-free: any shape.
     Register,
     /// Shared-memory tiled (discrete and integrated GPUs).
     Shared,
@@ -32,7 +37,7 @@ pub fn default_variant(g: &Gpu) -> Variant {
     if g.prefers_shared_memory() {
         Variant::Shared
     } else {
-        Variant::Register
+        Variant::Register4
     }
 }
 
@@ -134,10 +139,29 @@ fn dispatch_matmul(
         beta: if accumulate { 1.0 } else { 0.0 },
         has_bias: bias.is_some() as u32,
         tiles_n,
+        a_kc: (sak == 1) as u32,
+        b_kc: (sbk == 1) as u32,
     };
     let bias = bias.unwrap_or(a);
     let bufs = [r(a), r(b), r(bias), rw(c)];
+    // vec4 loads need one unit stride per operand, the other stride a multiple of 4, and views
+    // starting on 16 bytes (chunk offsets are multiples of 64 rows, so they do).
+    let a_ok = (sak == 1 && sam % 4 == 0) || (sam == 1 && sak % 4 == 0);
+    let b_ok = (sbk == 1 && sbn % 4 == 0) || (sbn == 1 && sbk % 4 == 0);
+    let variant = match variant {
+        Variant::Register4
+            if !(a_ok && b_ok && a.byte_offset() % 16 == 0 && b.byte_offset() % 16 == 0) =>
+        {
+            Variant::Register
+        }
+        v => v,
+    };
     match variant {
+        Variant::Register4 => {
+            let tiles = m.div_ceil(4) * tiles_n as usize;
+            let bufs = [r(a), r(b), r(bias), rw(c), r(a), r(b)];
+            g.dispatch("linear", "matmul_reg4", &[], &p, &bufs, grid_for(tiles, 64));
+        }
         Variant::Register => {
             let tiles = m.div_ceil(4) * tiles_n as usize;
             g.dispatch("linear", "matmul_reg", &[], &p, &bufs, grid_for(tiles, 64));
@@ -266,6 +290,8 @@ pub fn backward_with(
         beta: 1.0,
         has_bias: 0,
         tiles_n: 0,
+        a_kc: 0,
+        b_kc: 0,
     };
     // Rows in chunks that fit one binding (multiples of 64 rows keep views aligned).
     let limit = (g.limits().max_storage_buffer_binding_size / 4) as usize;

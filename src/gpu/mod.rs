@@ -186,6 +186,10 @@ impl GpuBuf {
             len,
         }
     }
+    /// Byte offset of the view in its buffer.
+    pub fn byte_offset(&self) -> u64 {
+        self.offset
+    }
     fn bytes(&self) -> u64 {
         4 * self.len as u64
     }
@@ -707,12 +711,19 @@ impl Gpu {
             });
         }
         for (i, (b, _)) in bufs.iter().enumerate() {
+            // Round the bound range up to 16 bytes (whole vec4s) where the buffer allows; kernels
+            // bound-check against their params, never against arrayLength.
+            let size = b
+                .bytes()
+                .max(4)
+                .next_multiple_of(16)
+                .min(b.buffer.size() - b.offset);
             entries.push(wgpu::BindGroupEntry {
                 binding: 1 + i as u32,
                 resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                     buffer: &b.buffer,
                     offset: b.offset,
-                    size: std::num::NonZeroU64::new(b.bytes().max(4).next_multiple_of(4)),
+                    size: std::num::NonZeroU64::new(size),
                 }),
             });
         }
