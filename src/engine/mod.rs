@@ -4,6 +4,9 @@
 
 use anyhow::{bail, Result};
 
+mod cpu_buf;
+pub use cpu_buf::CpuBuf;
+
 /// Every tensor in a [`ParamLayout`] starts on a multiple of this many f32 words (256 bytes), the
 /// largest storage-buffer offset alignment wgpu adapters ask for, so a GPU view can bind it.
 pub const PARAM_ALIGN: usize = 64;

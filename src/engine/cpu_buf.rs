@@ -1,0 +1,108 @@
+//! Device buffers of the CPU backend: shared, reference-counted f32 storage with word views, the
+//! same model as a wgpu buffer. A kernel call borrows its inputs read-only and its outputs
+//! writable; [`CpuBuf::borrow_set`] checks that no writable view overlaps any other view of the
+//! same call (the rule wgpu enforces for bindings), which is what makes the borrows sound.
+
+use std::cell::UnsafeCell;
+use std::rc::Rc;
+
+/// A view of `len` 32-bit words at word offset `off` in shared storage. u32 data (indices,
+/// counts, actions) lives in the same storage, reinterpreted with `bytemuck`.
+#[derive(Clone)]
+pub struct CpuBuf {
+    data: Rc<[UnsafeCell<u32>]>,
+    off: usize,
+    len: usize,
+}
+
+impl std::fmt::Debug for CpuBuf {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "CpuBuf(off {}, len {})", self.off, self.len)
+    }
+}
+
+impl CpuBuf {
+    pub fn zeros(len: usize) -> Self {
+        Self::from_f32(&vec![0.0; len])
+    }
+
+    pub fn from_f32(v: &[f32]) -> Self {
+        CpuBuf { data: v.iter().map(|&x| UnsafeCell::new(x.to_bits())).collect(), off: 0, len: v.len() }
+    }
+
+    /// Words are stored as raw bits, so u32 data (and any NaN payload) round-trips exactly.
+    pub fn from_u32(v: &[u32]) -> Self {
+        CpuBuf { data: v.iter().map(|&x| UnsafeCell::new(x)).collect(), off: 0, len: v.len() }
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// A sub-view of `len` words starting `off` words in.
+    pub fn slice(&self, off: usize, len: usize) -> CpuBuf {
+        assert!(off + len <= self.len, "CpuBuf::slice {off}+{len} past the end ({})", self.len);
+        CpuBuf { data: self.data.clone(), off: self.off + off, len }
+    }
+
+    /// Pointer to the first word of the view. Writing through it is allowed (UnsafeCell).
+    fn ptr(&self) -> *mut f32 {
+        // SAFETY: off ≤ storage length (checked by `slice`), so the offset stays in bounds.
+        unsafe { (self.data.as_ptr() as *mut f32).add(self.off) }
+    }
+
+    fn overlaps(&self, o: &CpuBuf) -> bool {
+        Rc::ptr_eq(&self.data, &o.data) && self.off < o.off + o.len && o.off < self.off + self.len
+    }
+
+    /// Copy out as f32.
+    pub fn to_f32(&self) -> Vec<f32> {
+        Self::borrow_set(&[self], &[], |r, _| r[0].to_vec())
+    }
+
+    /// Copy out as u32.
+    pub fn to_u32(&self) -> Vec<u32> {
+        Self::borrow_set(&[self], &[], |r, _| bytemuck::cast_slice::<f32, u32>(r[0]).to_vec())
+    }
+
+    /// Borrow as u32 words (indices, counts) for the duration of `f`.
+    pub fn with_u32<R>(&self, f: impl FnOnce(&[u32]) -> R) -> R {
+        Self::borrow_set(&[self], &[], |r, _| f(bytemuck::cast_slice::<f32, u32>(r[0])))
+    }
+
+    /// Overwrite with host data of the same length.
+    pub fn write_f32(&self, v: &[f32]) {
+        assert_eq!(v.len(), self.len, "write: {} words into a view of {}", v.len(), self.len);
+        Self::borrow_set(&[], &[self], |_, w| w[0].copy_from_slice(v));
+    }
+
+    /// Borrow `reads` as `&[f32]` and `writes` as `&mut [f32]` for the duration of `f`, after
+    /// checking that every writable view is disjoint from every other view in the call.
+    pub fn borrow_set<R>(
+        reads: &[&CpuBuf],
+        writes: &[&CpuBuf],
+        f: impl FnOnce(&[&[f32]], &mut [&mut [f32]]) -> R,
+    ) -> R {
+        for (i, w) in writes.iter().enumerate() {
+            for (j, o) in writes.iter().enumerate() {
+                assert!(i == j || !w.overlaps(o), "CPU kernel: writable views {i} and {j} overlap");
+            }
+            for (j, o) in reads.iter().enumerate() {
+                assert!(!w.overlaps(o), "CPU kernel: writable view {i} overlaps input {j}");
+            }
+        }
+        // SAFETY: the views are in bounds (checked at construction) and no writable view overlaps
+        // any other view, so the shared and exclusive slices never alias. The backend is !Sync
+        // (Rc), and borrows end with `f`.
+        unsafe {
+            let r: Vec<&[f32]> = reads.iter().map(|b| std::slice::from_raw_parts(b.ptr(), b.len)).collect();
+            let mut w: Vec<&mut [f32]> =
+                writes.iter().map(|b| std::slice::from_raw_parts_mut(b.ptr(), b.len)).collect();
+            f(&r, &mut w)
+        }
+    }
+}
