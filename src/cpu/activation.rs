@@ -1,1 +1,244 @@
-//! CPU twin of `shaders/activation.wgsl`.
+//! CPU twin of `shaders/activation.wgsl` (`gpu::activation`): relu, leaky_relu (slope 0.01),
+//! tanh and sigmoid forward/backward on flat slices [n], and `concat`, `split`, `add`, `fill` on
+//! row-major [B, ·] tensors (B = E·N rows). Generic over [`Real`] (f64 for the gradient checks,
+//! f32 for the backend); long slices are split across both cores, each element computed by the
+//! same scalar formula, so the parallel result equals the plain loop.
+//!
+//! Activation gradients are written (`=`); `split` optionally accumulates (`+=`), `add` always does.
+
+use super::Real;
+use rayon::prelude::*;
+
+/// Elements per rayon task; shorter slices run on the calling thread.
+const CHUNK: usize = 1 << 14;
+
+/// Slope of leaky_relu on the negative side (DESIGN §2: attention scores).
+pub const LEAKY_SLOPE: f64 = 0.01;
+
+/// The four activations.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Act {
+    Relu,
+    LeakyRelu,
+    Tanh,
+    Sigmoid,
+}
+
+impl Act {
+    pub const ALL: [Act; 4] = [Act::Relu, Act::LeakyRelu, Act::Tanh, Act::Sigmoid];
+
+    /// The entry point / function name of the forward (`relu_forward`, ...).
+    pub fn forward_name(self) -> &'static str {
+        match self {
+            Act::Relu => "relu_forward",
+            Act::LeakyRelu => "leaky_relu_forward",
+            Act::Tanh => "tanh_forward",
+            Act::Sigmoid => "sigmoid_forward",
+        }
+    }
+
+    /// The entry point / function name of the backward (`relu_backward`, ...).
+    pub fn backward_name(self) -> &'static str {
+        match self {
+            Act::Relu => "relu_backward",
+            Act::LeakyRelu => "leaky_relu_backward",
+            Act::Tanh => "tanh_backward",
+            Act::Sigmoid => "sigmoid_backward",
+        }
+    }
+
+    /// y = f(x).
+    #[inline]
+    pub fn f<R: Real>(self, x: R) -> R {
+        let zero = R::zero();
+        match self {
+            Act::Relu => {
+                if x > zero {
+                    x
+                } else {
+                    zero
+                }
+            }
+            Act::LeakyRelu => {
+                if x > zero {
+                    x
+                } else {
+                    R::lit(LEAKY_SLOPE) * x
+                }
+            }
+            Act::Tanh => x.tanh(),
+            Act::Sigmoid => R::one() / (R::one() + (-x).exp()),
+        }
+    }
+
+    /// dx = dy · f'(x), expressed through the saved output y = f(x).
+    #[inline]
+    pub fn df<R: Real>(self, y: R, dy: R) -> R {
+        let zero = R::zero();
+        match self {
+            Act::Relu => {
+                if y > zero {
+                    dy
+                } else {
+                    zero
+                }
+            }
+            Act::LeakyRelu => {
+                if y > zero {
+                    dy
+                } else {
+                    R::lit(LEAKY_SLOPE) * dy
+                }
+            }
+            Act::Tanh => dy * (R::one() - y * y),
+            Act::Sigmoid => dy * y * (R::one() - y),
+        }
+    }
+}
+
+/// y [n] = act(x [n]) (written).
+pub fn forward<R: Real>(act: Act, x: &[R], y: &mut [R]) {
+    assert_eq!(
+        x.len(),
+        y.len(),
+        "{}: x and y lengths differ",
+        act.forward_name()
+    );
+    y.par_chunks_mut(CHUNK)
+        .zip(x.par_chunks(CHUNK))
+        .for_each(|(yb, xb)| {
+            for (o, &v) in yb.iter_mut().zip(xb) {
+                *o = act.f(v);
+            }
+        });
+}
+
+/// dx [n] = dy [n] · act'(from the saved output y [n]) (written).
+pub fn backward<R: Real>(act: Act, y: &[R], dy: &[R], dx: &mut [R]) {
+    let name = act.backward_name();
+    assert_eq!(y.len(), dx.len(), "{name}: y and dx lengths differ");
+    assert_eq!(dy.len(), dx.len(), "{name}: dy and dx lengths differ");
+    dx.par_chunks_mut(CHUNK)
+        .zip(y.par_chunks(CHUNK).zip(dy.par_chunks(CHUNK)))
+        .for_each(|(db, (yb, gb))| {
+            for ((o, &yv), &g) in db.iter_mut().zip(yb).zip(gb) {
+                *o = act.df(yv, g);
+            }
+        });
+}
+
+/// y [n] = max(x, 0).
+pub fn relu_forward<R: Real>(x: &[R], y: &mut [R]) {
+    forward(Act::Relu, x, y)
+}
+/// dx [n] = dy · [y > 0] (inverts `y = max(x, 0)`; written).
+pub fn relu_backward<R: Real>(y: &[R], dy: &[R], dx: &mut [R]) {
+    backward(Act::Relu, y, dy, dx)
+}
+/// y [n] = x > 0 ? x : 0.01·x.
+pub fn leaky_relu_forward<R: Real>(x: &[R], y: &mut [R]) {
+    forward(Act::LeakyRelu, x, y)
+}
+/// dx [n] = dy · (y > 0 ? 1 : 0.01) (inverts `y = x > 0 ? x : 0.01·x`; written).
+pub fn leaky_relu_backward<R: Real>(y: &[R], dy: &[R], dx: &mut [R]) {
+    backward(Act::LeakyRelu, y, dy, dx)
+}
+/// y [n] = tanh(x).
+pub fn tanh_forward<R: Real>(x: &[R], y: &mut [R]) {
+    forward(Act::Tanh, x, y)
+}
+/// dx [n] = dy · (1 − y²) (inverts `y = tanh(x)`; written).
+pub fn tanh_backward<R: Real>(y: &[R], dy: &[R], dx: &mut [R]) {
+    backward(Act::Tanh, y, dy, dx)
+}
+/// y [n] = 1 / (1 + e^−x).
+pub fn sigmoid_forward<R: Real>(x: &[R], y: &mut [R]) {
+    forward(Act::Sigmoid, x, y)
+}
+/// dx [n] = dy · y · (1 − y) (inverts `y = 1 / (1 + e^−x)`; written).
+pub fn sigmoid_backward<R: Real>(y: &[R], dy: &[R], dx: &mut [R]) {
+    backward(Act::Sigmoid, y, dy, dx)
+}
+
+/// dst [B, wide] columns [off, off + cols) = src [B, cols] (written; other columns untouched).
+pub fn concat<R: Real>(
+    src: &[R],
+    dst: &mut [R],
+    rows: usize,
+    cols: usize,
+    wide: usize,
+    off: usize,
+) {
+    assert!(
+        off + cols <= wide,
+        "concat: columns [{off}, {}) exceed width {wide}",
+        off + cols
+    );
+    assert!(
+        src.len() >= rows * cols && dst.len() >= rows * wide,
+        "concat: buffers too short"
+    );
+    if cols == 0 {
+        return;
+    }
+    for (d, s) in dst[..rows * wide]
+        .chunks_exact_mut(wide)
+        .zip(src.chunks_exact(cols))
+    {
+        d[off..off + cols].copy_from_slice(s);
+    }
+}
+
+/// dst [B, cols] = (or, with `accumulate`, +=) src [B, wide] columns [off, off + cols).
+pub fn split<R: Real>(
+    src: &[R],
+    dst: &mut [R],
+    rows: usize,
+    wide: usize,
+    off: usize,
+    cols: usize,
+    accumulate: bool,
+) {
+    assert!(
+        off + cols <= wide,
+        "split: columns [{off}, {}) exceed width {wide}",
+        off + cols
+    );
+    assert!(
+        src.len() >= rows * wide && dst.len() >= rows * cols,
+        "split: buffers too short"
+    );
+    if cols == 0 {
+        return;
+    }
+    for (d, s) in dst[..rows * cols]
+        .chunks_exact_mut(cols)
+        .zip(src.chunks_exact(wide))
+    {
+        let s = &s[off..off + cols];
+        if accumulate {
+            for (a, &b) in d.iter_mut().zip(s) {
+                *a = *a + b;
+            }
+        } else {
+            d.copy_from_slice(s);
+        }
+    }
+}
+
+/// y [n] += alpha · x [n].
+pub fn add<R: Real>(x: &[R], y: &mut [R], alpha: R) {
+    assert_eq!(x.len(), y.len(), "add: x and y lengths differ");
+    y.par_chunks_mut(CHUNK)
+        .zip(x.par_chunks(CHUNK))
+        .for_each(|(yb, xb)| {
+            for (o, &v) in yb.iter_mut().zip(xb) {
+                *o = *o + alpha * v;
+            }
+        });
+}
+
+/// y [n] = value.
+pub fn fill<R: Real>(y: &mut [R], value: R) {
+    y.par_chunks_mut(CHUNK).for_each(|b| b.fill(value));
+}
