@@ -112,6 +112,7 @@ fn uniform_fill_matches_cpu() {
 ///   relative on r and z: inside rtol.
 /// - cos on [−π, π): real implementations are within ~4e-7 absolute (NVIDIA's approximate
 ///   cos ~2^-21.4; lavapipe and libm ~1 ulp), so r·Δcos ≤ 2.3e-6: inside atol.
+///
 /// Measured on lavapipe: max |gpu − cpu| ≈ 7e-7 over 5 keys × 103k counters.
 #[test]
 fn gaussian_noise_matches_cpu() {

@@ -176,7 +176,8 @@ pub const EXP2_Q31: [u32; 16] = [
     2147460935, 2147438222, 2147392798, 2147301951, 2147120270, 2146756953, 2146030505, 2144578345,
     2141676973, 2135885998, 2124350982, 2101467502, 2056437387, 1969251188, 1805811301, 1518500250,
 ];
-/// f32(log2(e) · 2^16), exactly representable.
+/// f32(log2(e) · 2^16), written out exactly (the same literal as in the shader).
+#[allow(clippy::excessive_precision)]
 pub const LOG2E_Q16: f32 = 94548.4609375;
 /// Clamp of the weight exponent: 25 · 2^16 (weights below 2^-25 of the maximum are 0).
 pub const CAT_LIMIT: f32 = 1_638_400.0;
