@@ -36,8 +36,10 @@
 //! math library (libm here, the driver on the GPU): the two agree to ~1e-6 (see the test
 //! `gaussian_noise_matches_cpu`). The series branch of `neg_log1m` exists for that agreement:
 //! GPU logs are accurate near 1 only in absolute terms (WGSL: 2^-21), and Box–Muller divides
-//! that error by r, which is small exactly when u1 is. The normal at `ctr` consumes counters `2·ctr` and `2·ctr + 1`
-//! (wrapping), so a stream should not mix uniforms and normals over the same counters.
+//! that error by r, which is small exactly when u1 is.
+//!
+//! The normal at `ctr` consumes counters `2·ctr` and `2·ctr + 1` (wrapping), so a stream should
+//! not mix uniforms and normals over the same counters.
 
 /// PCG hash of one word (see the module docs).
 #[inline]
