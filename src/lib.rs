@@ -8,4 +8,5 @@
 pub mod bench;
 pub mod cpu;
 pub mod engine;
+pub mod env;
 pub mod gpu;

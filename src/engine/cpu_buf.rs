@@ -27,12 +27,20 @@ impl CpuBuf {
     }
 
     pub fn from_f32(v: &[f32]) -> Self {
-        CpuBuf { data: v.iter().map(|&x| UnsafeCell::new(x.to_bits())).collect(), off: 0, len: v.len() }
+        CpuBuf {
+            data: v.iter().map(|&x| UnsafeCell::new(x.to_bits())).collect(),
+            off: 0,
+            len: v.len(),
+        }
     }
 
     /// Words are stored as raw bits, so u32 data (and any NaN payload) round-trips exactly.
     pub fn from_u32(v: &[u32]) -> Self {
-        CpuBuf { data: v.iter().map(|&x| UnsafeCell::new(x)).collect(), off: 0, len: v.len() }
+        CpuBuf {
+            data: v.iter().map(|&x| UnsafeCell::new(x)).collect(),
+            off: 0,
+            len: v.len(),
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -45,8 +53,16 @@ impl CpuBuf {
 
     /// A sub-view of `len` words starting `off` words in.
     pub fn slice(&self, off: usize, len: usize) -> CpuBuf {
-        assert!(off + len <= self.len, "CpuBuf::slice {off}+{len} past the end ({})", self.len);
-        CpuBuf { data: self.data.clone(), off: self.off + off, len }
+        assert!(
+            off + len <= self.len,
+            "CpuBuf::slice {off}+{len} past the end ({})",
+            self.len
+        );
+        CpuBuf {
+            data: self.data.clone(),
+            off: self.off + off,
+            len,
+        }
     }
 
     /// Pointer to the first word of the view. Writing through it is allowed (UnsafeCell).
@@ -66,17 +82,27 @@ impl CpuBuf {
 
     /// Copy out as u32.
     pub fn to_u32(&self) -> Vec<u32> {
-        Self::borrow_set(&[self], &[], |r, _| bytemuck::cast_slice::<f32, u32>(r[0]).to_vec())
+        Self::borrow_set(&[self], &[], |r, _| {
+            bytemuck::cast_slice::<f32, u32>(r[0]).to_vec()
+        })
     }
 
     /// Borrow as u32 words (indices, counts) for the duration of `f`.
     pub fn with_u32<R>(&self, f: impl FnOnce(&[u32]) -> R) -> R {
-        Self::borrow_set(&[self], &[], |r, _| f(bytemuck::cast_slice::<f32, u32>(r[0])))
+        Self::borrow_set(&[self], &[], |r, _| {
+            f(bytemuck::cast_slice::<f32, u32>(r[0]))
+        })
     }
 
     /// Overwrite with host data of the same length.
     pub fn write_f32(&self, v: &[f32]) {
-        assert_eq!(v.len(), self.len, "write: {} words into a view of {}", v.len(), self.len);
+        assert_eq!(
+            v.len(),
+            self.len,
+            "write: {} words into a view of {}",
+            v.len(),
+            self.len
+        );
         Self::borrow_set(&[], &[self], |_, w| w[0].copy_from_slice(v));
     }
 
@@ -89,19 +115,30 @@ impl CpuBuf {
     ) -> R {
         for (i, w) in writes.iter().enumerate() {
             for (j, o) in writes.iter().enumerate() {
-                assert!(i == j || !w.overlaps(o), "CPU kernel: writable views {i} and {j} overlap");
+                assert!(
+                    i == j || !w.overlaps(o),
+                    "CPU kernel: writable views {i} and {j} overlap"
+                );
             }
             for (j, o) in reads.iter().enumerate() {
-                assert!(!w.overlaps(o), "CPU kernel: writable view {i} overlaps input {j}");
+                assert!(
+                    !w.overlaps(o),
+                    "CPU kernel: writable view {i} overlaps input {j}"
+                );
             }
         }
         // SAFETY: the views are in bounds (checked at construction) and no writable view overlaps
         // any other view, so the shared and exclusive slices never alias. The backend is !Sync
         // (Rc), and borrows end with `f`.
         unsafe {
-            let r: Vec<&[f32]> = reads.iter().map(|b| std::slice::from_raw_parts(b.ptr(), b.len)).collect();
-            let mut w: Vec<&mut [f32]> =
-                writes.iter().map(|b| std::slice::from_raw_parts_mut(b.ptr(), b.len)).collect();
+            let r: Vec<&[f32]> = reads
+                .iter()
+                .map(|b| std::slice::from_raw_parts(b.ptr(), b.len))
+                .collect();
+            let mut w: Vec<&mut [f32]> = writes
+                .iter()
+                .map(|b| std::slice::from_raw_parts_mut(b.ptr(), b.len))
+                .collect();
             f(&r, &mut w)
         }
     }

@@ -1,0 +1,1 @@
+//! Communication graph: not written yet.
