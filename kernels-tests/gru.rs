@@ -1,3 +1,810 @@
-//! `gru` family tests (GPU vs CPU, gradient checks).
+//! `gru` family tests: GPU vs CPU for the GRU forward (h' and every saved gate) and backward
+//! (every gradient, parameter gradients from non-zero starts), the CPU fast path vs the plain
+//! loops, a finite-difference check of the full backward in f64, and a 1×1×1 GRU against values
+//! computed by hand with PyTorch's GRUCell equations.
 
 mod common;
+use ac2c_gpu::cpu;
+use ac2c_gpu::gpu;
+use common::*;
+
+const ROWS: &[usize] = &[1, 3, 67, 641];
+const INS: &[usize] = &[29, 128];
+const HIDS: &[usize] = &[5, 128];
+
+/// Seeded inputs of one shape. Weights and biases are U(−1/√D, 1/√D) as PyTorch initialises a
+/// GRUCell; x, h, dh' and the starting parameter gradients are U(−1, 1).
+struct Case {
+    rows: usize,
+    din: usize,
+    d: usize,
+    x: Vec<f32>,
+    h: Vec<f32>,
+    w_ih: Vec<f32>,
+    w_hh: Vec<f32>,
+    b_ih: Vec<f32>,
+    b_hh: Vec<f32>,
+    dh_out: Vec<f32>,
+    dw_ih0: Vec<f32>,
+    dw_hh0: Vec<f32>,
+    db_ih0: Vec<f32>,
+    db_hh0: Vec<f32>,
+}
+
+impl Case {
+    fn new(seed: u64, rows: usize, din: usize, d: usize) -> Case {
+        let mut r = rng(seed);
+        let k = 1.0 / (d as f32).sqrt();
+        Case {
+            rows,
+            din,
+            d,
+            x: uniform(&mut r, rows * din, -1.0, 1.0),
+            h: uniform(&mut r, rows * d, -1.0, 1.0),
+            w_ih: uniform(&mut r, 3 * d * din, -k, k),
+            w_hh: uniform(&mut r, 3 * d * d, -k, k),
+            b_ih: uniform(&mut r, 3 * d, -k, k),
+            b_hh: uniform(&mut r, 3 * d, -k, k),
+            dh_out: uniform(&mut r, rows * d, -1.0, 1.0),
+            dw_ih0: uniform(&mut r, 3 * d * din, -1.0, 1.0),
+            dw_hh0: uniform(&mut r, 3 * d * d, -1.0, 1.0),
+            db_ih0: uniform(&mut r, 3 * d, -1.0, 1.0),
+            db_hh0: uniform(&mut r, 3 * d, -1.0, 1.0),
+        }
+    }
+
+    fn name(&self) -> String {
+        format!("B={} I={} D={}", self.rows, self.din, self.d)
+    }
+
+    /// CPU fast forward: (h', saved, scratch holding gi and gh).
+    fn cpu_forward(&self) -> (Vec<f32>, Vec<f32>, cpu::gru::Scratch) {
+        let (rows, d) = (self.rows, self.d);
+        let mut h_out = vec![0.0; rows * d];
+        let mut saved = vec![0.0; rows * 4 * d];
+        let mut s = cpu::gru::Scratch::new(rows, d);
+        cpu::gru::forward(
+            &self.x, &self.h, &self.w_ih, &self.w_hh, &self.b_ih, &self.b_hh, &mut h_out,
+            &mut saved, &mut s, rows, self.din, d,
+        );
+        (h_out, saved, s)
+    }
+}
+
+/// Gradients of one backward: dx, dh, dW_ih, dW_hh, db_ih, db_hh.
+struct Grads {
+    dx: Vec<f32>,
+    dh: Vec<f32>,
+    dw_ih: Vec<f32>,
+    dw_hh: Vec<f32>,
+    db_ih: Vec<f32>,
+    db_hh: Vec<f32>,
+}
+
+fn cpu_backward(c: &Case, saved: &[f32], with_dx: bool) -> (Grads, cpu::gru::Scratch) {
+    let (rows, din, d) = (c.rows, c.din, c.d);
+    let mut gr = Grads {
+        dx: vec![0.0; rows * din],
+        dh: vec![0.0; rows * d],
+        dw_ih: c.dw_ih0.clone(),
+        dw_hh: c.dw_hh0.clone(),
+        db_ih: c.db_ih0.clone(),
+        db_hh: c.db_hh0.clone(),
+    };
+    let mut s = cpu::gru::Scratch::new(rows, d);
+    cpu::gru::backward(
+        &c.x,
+        &c.h,
+        &c.w_ih,
+        &c.w_hh,
+        saved,
+        &c.dh_out,
+        if with_dx { Some(&mut gr.dx) } else { None },
+        &mut gr.dh,
+        &mut gr.dw_ih,
+        &mut gr.dw_hh,
+        &mut gr.db_ih,
+        &mut gr.db_hh,
+        &mut s,
+        rows,
+        din,
+        d,
+    );
+    (gr, s)
+}
+
+/// Compare every gradient. Tolerances: dx is a sum over 3D products, dh over 3D plus the direct
+/// term, parameter gradients sums over the B rows (plus the O(1) starting value).
+fn compare_grads(what: &str, c: &Case, got: &Grads, want: &Grads, with_dx: bool) {
+    let (rows, din, d) = (c.rows, c.din, c.d);
+    if with_dx {
+        assert_close(
+            &format!("{what} dx"),
+            &got.dx,
+            &want.dx,
+            &[("row", rows), ("in", din)],
+            atol_for_sum(3 * d),
+            RTOL,
+        );
+    }
+    assert_close(
+        &format!("{what} dh"),
+        &got.dh,
+        &want.dh,
+        &[("row", rows), ("ch", d)],
+        atol_for_sum(3 * d + 1),
+        RTOL,
+    );
+    assert_close(
+        &format!("{what} dW_ih"),
+        &got.dw_ih,
+        &want.dw_ih,
+        &[("gate", 3), ("ch", d), ("in", din)],
+        atol_for_sum(rows + 1),
+        RTOL,
+    );
+    assert_close(
+        &format!("{what} dW_hh"),
+        &got.dw_hh,
+        &want.dw_hh,
+        &[("gate", 3), ("ch", d), ("in", d)],
+        atol_for_sum(rows + 1),
+        RTOL,
+    );
+    assert_close(
+        &format!("{what} db_ih"),
+        &got.db_ih,
+        &want.db_ih,
+        &[("gate", 3), ("ch", d)],
+        atol_for_sum(rows + 1),
+        RTOL,
+    );
+    assert_close(
+        &format!("{what} db_hh"),
+        &got.db_hh,
+        &want.db_hh,
+        &[("gate", 3), ("ch", d)],
+        atol_for_sum(rows + 1),
+        RTOL,
+    );
+}
+
+/// Compare saved [B, 4D] gate by gate (r, z, n, gh_n), with a tolerance per gate.
+fn compare_saved(what: &str, got: &[f32], want: &[f32], rows: usize, d: usize, atols: [f32; 4]) {
+    for (gi, gate) in ["r", "z", "n", "gh_n"].iter().enumerate() {
+        let pick = |s: &[f32]| -> Vec<f32> {
+            s.chunks_exact(4 * d)
+                .flat_map(|row| row[gi * d..(gi + 1) * d].iter().copied())
+                .collect()
+        };
+        assert_close(
+            &format!("{what} saved {gate}"),
+            &pick(got),
+            &pick(want),
+            &[("row", rows), ("ch", d)],
+            atols[gi],
+            RTOL,
+        );
+    }
+}
+
+#[test]
+fn gru_forward_matches_cpu() {
+    let Some(g) = gpu("gru_forward_matches_cpu") else {
+        return;
+    };
+    let mut seed = 0;
+    for &rows in ROWS {
+        for &din in INS {
+            for &d in HIDS {
+                seed += 1;
+                let c = Case::new(seed, rows, din, d);
+                let (h_out, saved, s) = c.cpu_forward();
+                let gx = g.upload(&c.x, "x");
+                let gh = g.upload(&c.h, "h");
+                let (gwi, gwh) = (g.upload(&c.w_ih, "w_ih"), g.upload(&c.w_hh, "w_hh"));
+                let (gbi, gbh) = (g.upload(&c.b_ih, "b_ih"), g.upload(&c.b_hh, "b_hh"));
+                let gho = g.zeros(rows * d, "h_out");
+                let gsaved = g.zeros(rows * 4 * d, "saved");
+                let gs = gpu::gru::Scratch::new(&g, rows, d);
+                gpu::gru::forward(
+                    &g, &gx, &gh, &gwi, &gwh, &gbi, &gbh, &gho, &gsaved, &gs, rows, din, d,
+                );
+                let name = format!("gru_forward {}", c.name());
+                // gi: sums of I products; gh: of D products; the gates and h' see both.
+                let (ai, ah, ag) = (atol_for_sum(din), atol_for_sum(d), atol_for_sum(din + d));
+                let dims3 = [("row", rows), ("gate", 3), ("ch", d)];
+                assert_close(
+                    &format!("{name} gi"),
+                    &g.read(&gs.gi),
+                    &s.gi,
+                    &dims3,
+                    ai,
+                    RTOL,
+                );
+                assert_close(
+                    &format!("{name} gh"),
+                    &g.read(&gs.gh),
+                    &s.gh,
+                    &dims3,
+                    ah,
+                    RTOL,
+                );
+                compare_saved(&name, &g.read(&gsaved), &saved, rows, d, [ag, ag, ag, ah]);
+                let err = assert_close(
+                    &format!("{name} h'"),
+                    &g.read(&gho),
+                    &h_out,
+                    &[("row", rows), ("ch", d)],
+                    ag,
+                    RTOL,
+                );
+                eprintln!("  {name}: h' max err {err:e}");
+            }
+        }
+    }
+}
+
+#[test]
+fn gru_backward_matches_cpu() {
+    let Some(g) = gpu("gru_backward_matches_cpu") else {
+        return;
+    };
+    let mut seed = 100;
+    for &rows in ROWS {
+        for &din in INS {
+            for &d in HIDS {
+                seed += 1;
+                let c = Case::new(seed, rows, din, d);
+                // Both sides start from the same saved gates (the CPU's), so only the backward
+                // is compared here.
+                let (_, saved, _) = c.cpu_forward();
+                // Once per (I, D) also without dx, as for a first layer.
+                let with_dx = rows != 3;
+                let (want, s) = cpu_backward(&c, &saved, with_dx);
+                let gx = g.upload(&c.x, "x");
+                let gh = g.upload(&c.h, "h");
+                let (gwi, gwh) = (g.upload(&c.w_ih, "w_ih"), g.upload(&c.w_hh, "w_hh"));
+                let gsaved = g.upload(&saved, "saved");
+                let gdho = g.upload(&c.dh_out, "dh_out");
+                let gdx = g.zeros(rows * din, "dx");
+                // dh starts as garbage: it must be written, not accumulated.
+                let gdh = g.upload(&vec![7.0f32; rows * d], "dh");
+                let (gdwi, gdwh) = (g.upload(&c.dw_ih0, "dw_ih"), g.upload(&c.dw_hh0, "dw_hh"));
+                let (gdbi, gdbh) = (g.upload(&c.db_ih0, "db_ih"), g.upload(&c.db_hh0, "db_hh"));
+                let gs = gpu::gru::Scratch::new(&g, rows, d);
+                gpu::gru::backward(
+                    &g,
+                    &gx,
+                    &gh,
+                    &gwi,
+                    &gwh,
+                    &gsaved,
+                    &gdho,
+                    with_dx.then_some(&gdx),
+                    &gdh,
+                    &gdwi,
+                    &gdwh,
+                    &gdbi,
+                    &gdbh,
+                    &gs,
+                    rows,
+                    din,
+                    d,
+                );
+                let got = Grads {
+                    dx: g.read(&gdx),
+                    dh: g.read(&gdh),
+                    dw_ih: g.read(&gdwi),
+                    dw_hh: g.read(&gdwh),
+                    db_ih: g.read(&gdbi),
+                    db_hh: g.read(&gdbh),
+                };
+                let name = format!("gru_backward {}", c.name());
+                let dims3 = [("row", rows), ("gate", 3), ("ch", d)];
+                assert_close(
+                    &format!("{name} dgi"),
+                    &g.read(&gs.gi),
+                    &s.gi,
+                    &dims3,
+                    ATOL,
+                    RTOL,
+                );
+                assert_close(
+                    &format!("{name} dgh"),
+                    &g.read(&gs.gh),
+                    &s.gh,
+                    &dims3,
+                    ATOL,
+                    RTOL,
+                );
+                compare_grads(&name, &c, &got, &want, with_dx);
+                if !with_dx {
+                    assert!(got.dx.iter().all(|&v| v == 0.0), "{name}: dx None wrote dx");
+                }
+                eprintln!(
+                    "  {name}: ok (dx {})",
+                    if with_dx { "written" } else { "None" }
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn gru_fast_path_matches_naive() {
+    for (si, &(rows, din, d)) in [(1, 29, 5), (67, 29, 5), (641, 128, 128), (700, 3, 2)]
+        .iter()
+        .enumerate()
+    {
+        let c = Case::new(300 + si as u64, rows, din, d);
+        let name = c.name();
+        let dims = [("row", rows), ("ch", d)];
+
+        // The cell alone: the fast path runs the same row function as the plain loop, over
+        // ROW_CHUNK blocks in parallel, so it must agree bit for bit.
+        let mut r = rng(400 + si as u64);
+        let gi = uniform(&mut r, rows * 3 * d, -3.0, 3.0);
+        let gh = uniform(&mut r, rows * 3 * d, -3.0, 3.0);
+        let (mut ho0, mut sv0) = (vec![0.0; rows * d], vec![0.0; rows * 4 * d]);
+        let (mut ho1, mut sv1) = (vec![1.0; rows * d], vec![1.0; rows * 4 * d]);
+        cpu::gru::gru_cell_forward_naive(&gi, &gh, &c.h, &mut ho0, &mut sv0, rows, d);
+        cpu::gru::gru_cell_forward(&gi, &gh, &c.h, &mut ho1, &mut sv1, rows, d);
+        assert_close(&format!("cell h' {name}"), &ho1, &ho0, &dims, 0.0, 0.0);
+        compare_saved(&format!("cell {name}"), &sv1, &sv0, rows, d, [0.0; 4]);
+        let n3 = rows * 3 * d;
+        let (mut dgi0, mut dgh0, mut dh0) = (vec![0.0; n3], vec![0.0; n3], vec![0.0; rows * d]);
+        let (mut dgi1, mut dgh1, mut dh1) = (vec![1.0; n3], vec![1.0; n3], vec![1.0; rows * d]);
+        cpu::gru::gru_cell_backward_naive(
+            &sv0, &c.h, &c.dh_out, &mut dgi0, &mut dgh0, &mut dh0, rows, d,
+        );
+        cpu::gru::gru_cell_backward(
+            &sv0, &c.h, &c.dh_out, &mut dgi1, &mut dgh1, &mut dh1, rows, d,
+        );
+        let dims3 = [("row", rows), ("gate", 3), ("ch", d)];
+        assert_close(&format!("cell dgi {name}"), &dgi1, &dgi0, &dims3, 0.0, 0.0);
+        assert_close(&format!("cell dgh {name}"), &dgh1, &dgh0, &dims3, 0.0, 0.0);
+        assert_close(&format!("cell dh {name}"), &dh1, &dh0, &dims, 0.0, 0.0);
+
+        // The whole layer: GEMM + fused cell vs the naive linear loops + plain cell.
+        let (h_out, saved, _) = c.cpu_forward();
+        let (mut ho_n, mut sv_n) = (vec![0.0; rows * d], vec![0.0; rows * 4 * d]);
+        cpu::gru::forward_naive(
+            &c.x, &c.h, &c.w_ih, &c.w_hh, &c.b_ih, &c.b_hh, &mut ho_n, &mut sv_n, rows, din, d,
+        );
+        let ag = atol_for_sum(din + d);
+        assert_close(
+            &format!("forward h' {name}"),
+            &h_out,
+            &ho_n,
+            &dims,
+            ag,
+            RTOL,
+        );
+        let ah = atol_for_sum(d);
+        compare_saved(
+            &format!("forward {name}"),
+            &saved,
+            &sv_n,
+            rows,
+            d,
+            [ag, ag, ag, ah],
+        );
+        let (fast, _) = cpu_backward(&c, &sv_n, true);
+        let mut naive = Grads {
+            dx: vec![0.0; rows * din],
+            dh: vec![0.0; rows * d],
+            dw_ih: c.dw_ih0.clone(),
+            dw_hh: c.dw_hh0.clone(),
+            db_ih: c.db_ih0.clone(),
+            db_hh: c.db_hh0.clone(),
+        };
+        cpu::gru::backward_naive(
+            &c.x,
+            &c.h,
+            &c.w_ih,
+            &c.w_hh,
+            &sv_n,
+            &c.dh_out,
+            Some(&mut naive.dx),
+            &mut naive.dh,
+            &mut naive.dw_ih,
+            &mut naive.dw_hh,
+            &mut naive.db_ih,
+            &mut naive.db_hh,
+            rows,
+            din,
+            d,
+        );
+        compare_grads(&format!("fast vs naive {name}"), &c, &fast, &naive, true);
+    }
+}
+
+#[test]
+fn gru_backward_gradcheck_f64() {
+    let (rows, din, d) = (3, 4, 5);
+    let mut r = rng(7);
+    let x = uniform64(&mut r, rows * din, -1.0, 1.0);
+    let h = uniform64(&mut r, rows * d, -1.0, 1.0);
+    let w_ih = uniform64(&mut r, 3 * d * din, -1.0, 1.0);
+    let w_hh = uniform64(&mut r, 3 * d * d, -1.0, 1.0);
+    let b_ih = uniform64(&mut r, 3 * d, -1.0, 1.0);
+    let b_hh = uniform64(&mut r, 3 * d, -1.0, 1.0);
+    let gy = uniform64(&mut r, rows * d, -1.0, 1.0);
+    type P<'a> = (
+        &'a [f64],
+        &'a [f64],
+        &'a [f64],
+        &'a [f64],
+        &'a [f64],
+        &'a [f64],
+    );
+    let loss = |(x, h, w_ih, w_hh, b_ih, b_hh): P| {
+        let mut y = vec![0.0; rows * d];
+        let mut saved = vec![0.0; rows * 4 * d];
+        cpu::gru::forward_naive(
+            x, h, w_ih, w_hh, b_ih, b_hh, &mut y, &mut saved, rows, din, d,
+        );
+        dot(&y, &gy)
+    };
+    let mut y = vec![0.0; rows * d];
+    let mut saved = vec![0.0; rows * 4 * d];
+    cpu::gru::forward_naive(
+        &x, &h, &w_ih, &w_hh, &b_ih, &b_hh, &mut y, &mut saved, rows, din, d,
+    );
+    let (mut dx, mut dh) = (vec![0.0; rows * din], vec![0.0; rows * d]);
+    let (mut dw_ih, mut dw_hh) = (vec![0.0; 3 * d * din], vec![0.0; 3 * d * d]);
+    let (mut db_ih, mut db_hh) = (vec![0.0; 3 * d], vec![0.0; 3 * d]);
+    cpu::gru::backward_naive(
+        &x,
+        &h,
+        &w_ih,
+        &w_hh,
+        &saved,
+        &gy,
+        Some(&mut dx),
+        &mut dh,
+        &mut dw_ih,
+        &mut dw_hh,
+        &mut db_ih,
+        &mut db_hh,
+        rows,
+        din,
+        d,
+    );
+    let n = 10_000;
+    grad_check(
+        "gru dx",
+        &x,
+        &dx,
+        |v| loss((v, &h, &w_ih, &w_hh, &b_ih, &b_hh)),
+        n,
+    );
+    grad_check(
+        "gru dh",
+        &h,
+        &dh,
+        |v| loss((&x, v, &w_ih, &w_hh, &b_ih, &b_hh)),
+        n,
+    );
+    grad_check(
+        "gru dW_ih",
+        &w_ih,
+        &dw_ih,
+        |v| loss((&x, &h, v, &w_hh, &b_ih, &b_hh)),
+        n,
+    );
+    grad_check(
+        "gru dW_hh",
+        &w_hh,
+        &dw_hh,
+        |v| loss((&x, &h, &w_ih, v, &b_ih, &b_hh)),
+        n,
+    );
+    grad_check(
+        "gru db_ih",
+        &b_ih,
+        &db_ih,
+        |v| loss((&x, &h, &w_ih, &w_hh, v, &b_hh)),
+        n,
+    );
+    grad_check(
+        "gru db_hh",
+        &b_hh,
+        &db_hh,
+        |v| loss((&x, &h, &w_ih, &w_hh, &b_ih, v)),
+        n,
+    );
+}
+
+/// A 1×1×1 GRU (B = I = D = 1) with distinct weights per gate and b_hn ≠ 0, so that the gate
+/// order (r, z, n), the reset gate multiplying W_hn h + b_hn (not h), and h' = (1 − z) n + z h
+/// (not z n + (1 − z) h) are all pinned.
+mod hand {
+    pub const X: f64 = 0.5;
+    pub const H: f64 = -0.3;
+    pub const W_IH: [f64; 3] = [0.2, -0.4, 0.7];
+    pub const W_HH: [f64; 3] = [-0.6, 0.3, 0.9];
+    pub const B_IH: [f64; 3] = [0.1, -0.2, 0.05];
+    pub const B_HH: [f64; 3] = [0.3, 0.15, -0.25];
+
+    /// Worked on paper:
+    ///   r = σ(0.2·0.5 + 0.1 + (−0.6)(−0.3) + 0.3) = σ(0.68)       = 0.663738697
+    ///   z = σ(−0.4·0.5 − 0.2 + 0.3(−0.3) + 0.15) = σ(−0.34)       = 0.415809477
+    ///   gh_n = 0.9(−0.3) − 0.25                                   = −0.52
+    ///   n = tanh(0.7·0.5 + 0.05 + r·gh_n) = tanh(0.054855878)     = 0.054800920
+    ///   h' = (1 − z) n + z h                                      = −0.092728665
+    pub const R: f64 = 0.6637386974043527;
+    pub const Z: f64 = 0.4158094770645927;
+    pub const N: f64 = 0.05480091999539577;
+    pub const GH_N: f64 = -0.52;
+    pub const H_OUT: f64 = -0.09272866500992613;
+
+    /// ∂h'/∂(x, h, W_ih, W_hh, b_ih, b_hh) by the chain rule written out for one unit.
+    pub fn grads() -> (f64, f64, [f64; 3], [f64; 3], [f64; 3], [f64; 3]) {
+        let da_z = (H - N) * Z * (1.0 - Z);
+        let da_n = (1.0 - Z) * (1.0 - N * N);
+        let da_r = da_n * GH_N * R * (1.0 - R);
+        let dx = da_r * W_IH[0] + da_z * W_IH[1] + da_n * W_IH[2];
+        let dh = Z + da_r * W_HH[0] + da_z * W_HH[1] + da_n * R * W_HH[2];
+        let db_ih = [da_r, da_z, da_n];
+        let db_hh = [da_r, da_z, da_n * R];
+        let dw_ih = db_ih.map(|v| v * X);
+        let dw_hh = db_hh.map(|v| v * H);
+        (dx, dh, dw_ih, dw_hh, db_ih, db_hh)
+    }
+}
+
+#[test]
+fn gru_matches_hand_computed_1x1x1() {
+    use hand::*;
+    // The constants agree with the formulas they were worked from.
+    let sig = |v: f64| 1.0 / (1.0 + (-v).exp());
+    let r = sig(W_IH[0] * X + B_IH[0] + W_HH[0] * H + B_HH[0]);
+    let z = sig(W_IH[1] * X + B_IH[1] + W_HH[1] * H + B_HH[1]);
+    let n = (W_IH[2] * X + B_IH[2] + r * (W_HH[2] * H + B_HH[2])).tanh();
+    for (got, want) in [(r, R), (z, Z), (n, N), ((1.0 - z) * n + z * H, H_OUT)] {
+        assert!(
+            (got - want).abs() < 1e-15,
+            "hand constants: {got} vs {want}"
+        );
+    }
+    let (hx, hh, hwi, hwh, hbi, hbh) = grads();
+    let want_saved = [R, Z, N, GH_N];
+
+    // f64 reference.
+    let (mut y, mut saved) = ([0.0f64; 1], [0.0f64; 4]);
+    cpu::gru::forward_naive(
+        &[X],
+        &[H],
+        &W_IH,
+        &W_HH,
+        &B_IH,
+        &B_HH,
+        &mut y,
+        &mut saved,
+        1,
+        1,
+        1,
+    );
+    assert!((y[0] - H_OUT).abs() < 1e-15, "f64 h' {} vs {H_OUT}", y[0]);
+    for (g, w) in saved.iter().zip(want_saved) {
+        assert!(
+            (g - w).abs() < 1e-15,
+            "f64 saved {saved:?} vs {want_saved:?}"
+        );
+    }
+    let (mut dx, mut dh) = ([0.0f64; 1], [0.0f64; 1]);
+    let (mut dwi, mut dwh, mut dbi, mut dbh) = ([0.0f64; 3], [0.0f64; 3], [0.0f64; 3], [0.0f64; 3]);
+    cpu::gru::backward_naive(
+        &[X],
+        &[H],
+        &W_IH,
+        &W_HH,
+        &saved,
+        &[1.0],
+        Some(&mut dx),
+        &mut dh,
+        &mut dwi,
+        &mut dwh,
+        &mut dbi,
+        &mut dbh,
+        1,
+        1,
+        1,
+    );
+    let flat = |a: f64, b: f64, c: [f64; 3], d: [f64; 3], e: [f64; 3], f: [f64; 3]| {
+        let mut v = vec![a, b];
+        v.extend(c.into_iter().chain(d).chain(e).chain(f));
+        v
+    };
+    let want_g = flat(hx, hh, hwi, hwh, hbi, hbh);
+    let got_g = flat(dx[0], dh[0], dwi, dwh, dbi, dbh);
+    for (i, (g, w)) in got_g.iter().zip(&want_g).enumerate() {
+        assert!((g - w).abs() < 1e-14, "f64 grad {i}: {g} vs {w}");
+    }
+
+    // f32 fast CPU path and the GPU against the same values.
+    let f = |v: &[f64]| v.iter().map(|&a| a as f32).collect::<Vec<f32>>();
+    let want32 = f(&want_g);
+    let (x, h, wi, wh, bi, bh) = (f(&[X]), f(&[H]), f(&W_IH), f(&W_HH), f(&B_IH), f(&B_HH));
+    let (mut y32, mut s32) = (vec![0.0f32; 1], vec![0.0f32; 4]);
+    let mut sc = cpu::gru::Scratch::default();
+    cpu::gru::forward(
+        &x, &h, &wi, &wh, &bi, &bh, &mut y32, &mut s32, &mut sc, 1, 1, 1,
+    );
+    assert_close("cpu f32 h'", &y32, &f(&[H_OUT]), &[], ATOL, RTOL);
+    assert_close(
+        "cpu f32 saved",
+        &s32,
+        &f(&want_saved),
+        &[("gate", 4)],
+        ATOL,
+        RTOL,
+    );
+    let mut g32 = Grads {
+        dx: vec![0.0; 1],
+        dh: vec![0.0; 1],
+        dw_ih: vec![0.0; 3],
+        dw_hh: vec![0.0; 3],
+        db_ih: vec![0.0; 3],
+        db_hh: vec![0.0; 3],
+    };
+    cpu::gru::backward(
+        &x,
+        &h,
+        &wi,
+        &wh,
+        &s32,
+        &[1.0],
+        Some(&mut g32.dx),
+        &mut g32.dh,
+        &mut g32.dw_ih,
+        &mut g32.dw_hh,
+        &mut g32.db_ih,
+        &mut g32.db_hh,
+        &mut sc,
+        1,
+        1,
+        1,
+    );
+    let flat32 = |g: &Grads| -> Vec<f32> {
+        [&g.dx, &g.dh, &g.dw_ih, &g.dw_hh, &g.db_ih, &g.db_hh]
+            .into_iter()
+            .flatten()
+            .copied()
+            .collect()
+    };
+    assert_close("cpu f32 grads", &flat32(&g32), &want32, &[], ATOL, RTOL);
+
+    let Some(g) = gpu("gru_matches_hand_computed_1x1x1") else {
+        return;
+    };
+    let up = |v: &[f32], l: &str| g.upload(v, l);
+    let (gx, gh, gwi, gwh, gbi, gbh) = (
+        up(&x, "x"),
+        up(&h, "h"),
+        up(&wi, "w_ih"),
+        up(&wh, "w_hh"),
+        up(&bi, "b_ih"),
+        up(&bh, "b_hh"),
+    );
+    let (gy, gsaved) = (g.zeros(1, "h_out"), g.zeros(4, "saved"));
+    let gs = gpu::gru::Scratch::new(&g, 1, 1);
+    gpu::gru::forward(
+        &g, &gx, &gh, &gwi, &gwh, &gbi, &gbh, &gy, &gsaved, &gs, 1, 1, 1,
+    );
+    assert_close("gpu h'", &g.read(&gy), &f(&[H_OUT]), &[], ATOL, RTOL);
+    assert_close(
+        "gpu saved",
+        &g.read(&gsaved),
+        &f(&want_saved),
+        &[("gate", 4)],
+        ATOL,
+        RTOL,
+    );
+    let gdho = up(&[1.0], "dh_out");
+    let (gdx, gdh) = (g.zeros(1, "dx"), g.zeros(1, "dh"));
+    let (gdwi, gdwh, gdbi, gdbh) = (
+        g.zeros(3, "dwi"),
+        g.zeros(3, "dwh"),
+        g.zeros(3, "dbi"),
+        g.zeros(3, "dbh"),
+    );
+    gpu::gru::backward(
+        &g,
+        &gx,
+        &gh,
+        &gwi,
+        &gwh,
+        &gsaved,
+        &gdho,
+        Some(&gdx),
+        &gdh,
+        &gdwi,
+        &gdwh,
+        &gdbi,
+        &gdbh,
+        &gs,
+        1,
+        1,
+        1,
+    );
+    let got = Grads {
+        dx: g.read(&gdx),
+        dh: g.read(&gdh),
+        dw_ih: g.read(&gdwi),
+        dw_hh: g.read(&gdwh),
+        db_ih: g.read(&gdbi),
+        db_hh: g.read(&gdbh),
+    };
+    assert_close("gpu grads", &flat32(&got), &want32, &[], ATOL, RTOL);
+}
+
+/// The fused cell kernels at B = 70 007, D = 128: saved [B, 4D] is 143 MB, past llvmpipe's
+/// 128 MiB storage binding limit, so the cell launches split into row chunks. (The matmuls'
+/// own chunking is tested by the linear family; they are left out here to keep the target fast.)
+#[test]
+fn gru_cell_large_batch_matches_cpu() {
+    let Some(g) = gpu("gru_cell_large_batch_matches_cpu") else {
+        return;
+    };
+    let (rows, d) = (70_007, 128);
+    let limit = g.limits().max_storage_buffer_binding_size as usize / 4;
+    eprintln!(
+        "  saved: {} words, binding limit {limit} words",
+        rows * 4 * d
+    );
+    let mut r = rng(900);
+    let n3 = rows * 3 * d;
+    let gi = uniform(&mut r, n3, -3.0, 3.0);
+    let gh = uniform(&mut r, n3, -3.0, 3.0);
+    let h = uniform(&mut r, rows * d, -1.0, 1.0);
+    let dh_out = uniform(&mut r, rows * d, -1.0, 1.0);
+    let (mut h_out, mut saved) = (vec![0.0; rows * d], vec![0.0; rows * 4 * d]);
+    cpu::gru::gru_cell_forward(&gi, &gh, &h, &mut h_out, &mut saved, rows, d);
+    let (mut dgi, mut dgh, mut dh) = (vec![0.0; n3], vec![0.0; n3], vec![0.0; rows * d]);
+    cpu::gru::gru_cell_backward(&saved, &h, &dh_out, &mut dgi, &mut dgh, &mut dh, rows, d);
+
+    let (ggi, ggh, gh_) = (g.upload(&gi, "gi"), g.upload(&gh, "gh"), g.upload(&h, "h"));
+    let (gho, gsaved) = (g.zeros(rows * d, "h_out"), g.zeros(rows * 4 * d, "saved"));
+    gpu::gru::gru_cell_forward(&g, &ggi, &ggh, &gh_, &gho, &gsaved, rows, d);
+    let dims = [("row", rows), ("ch", d)];
+    let name = format!("gru cell B={rows} D={d}");
+    assert_close(
+        &format!("{name} h'"),
+        &g.read(&gho),
+        &h_out,
+        &dims,
+        ATOL,
+        RTOL,
+    );
+    compare_saved(&name, &g.read(&gsaved), &saved, rows, d, [ATOL; 4]);
+    // Backward from the CPU's saved gates.
+    let gsaved = g.upload(&saved, "saved");
+    let gdho = g.upload(&dh_out, "dh_out");
+    let (gdgi, gdgh, gdh) = (
+        g.zeros(n3, "dgi"),
+        g.zeros(n3, "dgh"),
+        g.zeros(rows * d, "dh"),
+    );
+    gpu::gru::gru_cell_backward(&g, &gsaved, &gh_, &gdho, &gdgi, &gdgh, &gdh, rows, d);
+    let dims3 = [("row", rows), ("gate", 3), ("ch", d)];
+    assert_close(
+        &format!("{name} dgi"),
+        &g.read(&gdgi),
+        &dgi,
+        &dims3,
+        ATOL,
+        RTOL,
+    );
+    assert_close(
+        &format!("{name} dgh"),
+        &g.read(&gdgh),
+        &dgh,
+        &dims3,
+        ATOL,
+        RTOL,
+    );
+    assert_close(&format!("{name} dh"), &g.read(&gdh), &dh, &dims, ATOL, RTOL);
+}

@@ -1,1 +1,359 @@
-//! CPU twin of `shaders/gru.wgsl`.
+//! GRU cell, PyTorch GRUCell equations (DESIGN §2). Twin of `shaders/gru.wgsl` (`gpu::gru`).
+//!
+//! Shapes: x [B, I], h [B, D], W_ih [3D, I], W_hh [3D, D], b_ih [3D], b_hh [3D] (gate blocks
+//! r | z | n, PyTorch layout), h' [B, D]:
+//!   gi = x W_ihᵀ + b_ih,  gh = h W_hhᵀ + b_hh                       [B, 3D]  (`cpu::linear`)
+//!   r = σ(gi_r + gh_r);  z = σ(gi_z + gh_z);  n = tanh(gi_n + r ⊙ gh_n);  h' = (1 − z) ⊙ n + z ⊙ h
+//! Saved for the backward: `saved` [B, 4D], each row r | z | n | gh_n (same layout as the GPU).
+//! Activation gradients (dx, dh) are written (`=`), parameter gradients accumulated (`+=`).
+//!
+//! The `_naive` functions are plain loops generic over [`Real`] (the f64 gradient check runs
+//! them); the f32 functions the backend runs use the GEMM and one fused row-parallel pass.
+
+use rayon::prelude::*;
+
+use super::{linear, Real, ROW_CHUNK};
+
+fn sigmoid<R: Real>(v: R) -> R {
+    R::one() / (R::one() + (-v).exp())
+}
+
+/// Scratch for the f32 path: gi and gh [B, 3D] in the forward, dgi and dgh in the backward.
+/// Grows on demand, so one `Scratch` kept across steps allocates only once.
+#[derive(Default)]
+pub struct Scratch {
+    pub gi: Vec<f32>,
+    pub gh: Vec<f32>,
+}
+
+impl Scratch {
+    /// Scratch for `rows` rows of hidden size `d`.
+    pub fn new(rows: usize, d: usize) -> Scratch {
+        Scratch {
+            gi: vec![0.0; rows * 3 * d],
+            gh: vec![0.0; rows * 3 * d],
+        }
+    }
+
+    fn views(&mut self, rows: usize, d: usize) -> (&mut [f32], &mut [f32]) {
+        let n = rows * 3 * d;
+        if self.gi.len() < n {
+            self.gi.resize(n, 0.0);
+        }
+        if self.gh.len() < n {
+            self.gh.resize(n, 0.0);
+        }
+        (&mut self.gi[..n], &mut self.gh[..n])
+    }
+}
+
+// ------------------------------------------------------------------------------ the cell
+
+/// One row of the cell forward: gi, gh [3D], h [D] → h_out [D], saved [4D] = r | z | n | gh_n.
+#[inline]
+fn cell_forward_row<R: Real>(gi: &[R], gh: &[R], h: &[R], h_out: &mut [R], saved: &mut [R]) {
+    let d = h.len();
+    let (sr, rest) = saved.split_at_mut(d);
+    let (sz, rest) = rest.split_at_mut(d);
+    let (sn, sg) = rest.split_at_mut(d);
+    for j in 0..d {
+        let gh_n = gh[2 * d + j];
+        let r = sigmoid(gi[j] + gh[j]);
+        let z = sigmoid(gi[d + j] + gh[d + j]);
+        let n = (gi[2 * d + j] + r * gh_n).tanh();
+        h_out[j] = (R::one() - z) * n + z * h[j];
+        sr[j] = r;
+        sz[j] = z;
+        sn[j] = n;
+        sg[j] = gh_n;
+    }
+}
+
+/// One row of the cell backward (forward lines inverted):
+///   h' = (1 − z) ⊙ n + z ⊙ h   →  dn = dh'(1 − z),  dz = dh'(h − n),  dh = dh' z
+///   n  = tanh(gi_n + r ⊙ gh_n) →  da_n = dn(1 − n²);  dgi_n = da_n;  dgh_n = da_n r;  dr = da_n gh_n
+///   z  = σ(gi_z + gh_z)        →  dgi_z = dgh_z = dz z(1 − z)
+///   r  = σ(gi_r + gh_r)        →  dgi_r = dgh_r = dr r(1 − r)
+#[inline]
+fn cell_backward_row<R: Real>(
+    saved: &[R],
+    h: &[R],
+    dh_out: &[R],
+    dgi: &mut [R],
+    dgh: &mut [R],
+    dh: &mut [R],
+) {
+    let d = h.len();
+    let one = R::one();
+    for j in 0..d {
+        let (r, z, n, gh_n) = (saved[j], saved[d + j], saved[2 * d + j], saved[3 * d + j]);
+        let dho = dh_out[j];
+        let dn = dho * (one - z);
+        let dz = dho * (h[j] - n);
+        let da_n = dn * (one - n * n);
+        let dr = da_n * gh_n;
+        let da_r = dr * r * (one - r);
+        let da_z = dz * z * (one - z);
+        dgi[j] = da_r;
+        dgi[d + j] = da_z;
+        dgi[2 * d + j] = da_n;
+        dgh[j] = da_r;
+        dgh[d + j] = da_z;
+        dgh[2 * d + j] = da_n * r;
+        dh[j] = dho * z;
+    }
+}
+
+/// Reference cell forward: gi [B, 3D], gh [B, 3D], h [B, D] → h_out [B, D],
+/// saved [B, 4D] = r | z | n | gh_n (both written). Plain loop over rows.
+#[allow(clippy::too_many_arguments)]
+pub fn gru_cell_forward_naive<R: Real>(
+    gi: &[R],
+    gh: &[R],
+    h: &[R],
+    h_out: &mut [R],
+    saved: &mut [R],
+    rows: usize,
+    d: usize,
+) {
+    for b in 0..rows {
+        cell_forward_row(
+            &gi[b * 3 * d..(b + 1) * 3 * d],
+            &gh[b * 3 * d..(b + 1) * 3 * d],
+            &h[b * d..(b + 1) * d],
+            &mut h_out[b * d..(b + 1) * d],
+            &mut saved[b * 4 * d..(b + 1) * 4 * d],
+        );
+    }
+}
+
+/// Reference cell backward: saved [B, 4D], h [B, D], dh_out [B, D] → dgi [B, 3D], dgh [B, 3D],
+/// dh [B, D] = dh' ⊙ z (the direct part only). All written.
+#[allow(clippy::too_many_arguments)]
+pub fn gru_cell_backward_naive<R: Real>(
+    saved: &[R],
+    h: &[R],
+    dh_out: &[R],
+    dgi: &mut [R],
+    dgh: &mut [R],
+    dh: &mut [R],
+    rows: usize,
+    d: usize,
+) {
+    for b in 0..rows {
+        cell_backward_row(
+            &saved[b * 4 * d..(b + 1) * 4 * d],
+            &h[b * d..(b + 1) * d],
+            &dh_out[b * d..(b + 1) * d],
+            &mut dgi[b * 3 * d..(b + 1) * 3 * d],
+            &mut dgh[b * 3 * d..(b + 1) * 3 * d],
+            &mut dh[b * d..(b + 1) * d],
+        );
+    }
+}
+
+/// Fast f32 cell forward, same contract as [`gru_cell_forward_naive`]: one fused pass, rows in
+/// parallel in blocks of [`ROW_CHUNK`].
+#[allow(clippy::too_many_arguments)]
+pub fn gru_cell_forward(
+    gi: &[f32],
+    gh: &[f32],
+    h: &[f32],
+    h_out: &mut [f32],
+    saved: &mut [f32],
+    rows: usize,
+    d: usize,
+) {
+    if rows == 0 || d == 0 {
+        return;
+    }
+    let c = ROW_CHUNK;
+    h_out[..rows * d]
+        .par_chunks_mut(c * d)
+        .zip(saved[..rows * 4 * d].par_chunks_mut(c * 4 * d))
+        .zip(gi[..rows * 3 * d].par_chunks(c * 3 * d))
+        .zip(gh[..rows * 3 * d].par_chunks(c * 3 * d))
+        .zip(h[..rows * d].par_chunks(c * d))
+        .for_each(|((((ho, sv), gi), gh), h)| {
+            for ((((ho, sv), gi), gh), h) in ho
+                .chunks_exact_mut(d)
+                .zip(sv.chunks_exact_mut(4 * d))
+                .zip(gi.chunks_exact(3 * d))
+                .zip(gh.chunks_exact(3 * d))
+                .zip(h.chunks_exact(d))
+            {
+                cell_forward_row(gi, gh, h, ho, sv);
+            }
+        });
+}
+
+/// Fast f32 cell backward, same contract as [`gru_cell_backward_naive`]: one fused pass, rows in
+/// parallel in blocks of [`ROW_CHUNK`].
+#[allow(clippy::too_many_arguments)]
+pub fn gru_cell_backward(
+    saved: &[f32],
+    h: &[f32],
+    dh_out: &[f32],
+    dgi: &mut [f32],
+    dgh: &mut [f32],
+    dh: &mut [f32],
+    rows: usize,
+    d: usize,
+) {
+    if rows == 0 || d == 0 {
+        return;
+    }
+    let c = ROW_CHUNK;
+    dgi[..rows * 3 * d]
+        .par_chunks_mut(c * 3 * d)
+        .zip(dgh[..rows * 3 * d].par_chunks_mut(c * 3 * d))
+        .zip(dh[..rows * d].par_chunks_mut(c * d))
+        .zip(saved[..rows * 4 * d].par_chunks(c * 4 * d))
+        .zip(h[..rows * d].par_chunks(c * d))
+        .zip(dh_out[..rows * d].par_chunks(c * d))
+        .for_each(|(((((dgi, dgh), dh), sv), h), dho)| {
+            for (((((dgi, dgh), dh), sv), h), dho) in dgi
+                .chunks_exact_mut(3 * d)
+                .zip(dgh.chunks_exact_mut(3 * d))
+                .zip(dh.chunks_exact_mut(d))
+                .zip(sv.chunks_exact(4 * d))
+                .zip(h.chunks_exact(d))
+                .zip(dho.chunks_exact(d))
+            {
+                cell_backward_row(sv, h, dho, dgi, dgh, dh);
+            }
+        });
+}
+
+// ------------------------------------------------------------------------------ the layer
+
+/// Reference GRU forward: h_out [B, D] = GRUCell(x [B, I], h [B, D]), saved [B, 4D] (written),
+/// composed from `linear::forward_naive` and [`gru_cell_forward_naive`].
+#[allow(clippy::too_many_arguments)]
+pub fn forward_naive<R: Real>(
+    x: &[R],
+    h: &[R],
+    w_ih: &[R],
+    w_hh: &[R],
+    b_ih: &[R],
+    b_hh: &[R],
+    h_out: &mut [R],
+    saved: &mut [R],
+    rows: usize,
+    din: usize,
+    d: usize,
+) {
+    let mut gi = vec![R::zero(); rows * 3 * d];
+    let mut gh = vec![R::zero(); rows * 3 * d];
+    linear::forward_naive(x, w_ih, b_ih, &mut gi, rows, din, 3 * d);
+    linear::forward_naive(h, w_hh, b_hh, &mut gh, rows, d, 3 * d);
+    gru_cell_forward_naive(&gi, &gh, h, h_out, saved, rows, d);
+}
+
+/// Reference GRU backward of [`forward_naive`], given dh_out = ∂L/∂h' [B, D]:
+///   dx [B, I]      = dgi · W_ih                      (written, when given)
+///   dh [B, D]      = dh' ⊙ z + dgh · W_hh            (written)
+///   dW_ih [3D, I] += dgiᵀ · x,   db_ih [3D] += Σ_b dgi  (accumulated)
+///   dW_hh [3D, D] += dghᵀ · h,   db_hh [3D] += Σ_b dgh  (accumulated)
+#[allow(clippy::too_many_arguments)]
+pub fn backward_naive<R: Real>(
+    x: &[R],
+    h: &[R],
+    w_ih: &[R],
+    w_hh: &[R],
+    saved: &[R],
+    dh_out: &[R],
+    dx: Option<&mut [R]>,
+    dh: &mut [R],
+    dw_ih: &mut [R],
+    dw_hh: &mut [R],
+    db_ih: &mut [R],
+    db_hh: &mut [R],
+    rows: usize,
+    din: usize,
+    d: usize,
+) {
+    let mut dgi = vec![R::zero(); rows * 3 * d];
+    let mut dgh = vec![R::zero(); rows * 3 * d];
+    let mut dh_gh = vec![R::zero(); rows * d];
+    gru_cell_backward_naive(saved, h, dh_out, &mut dgi, &mut dgh, dh, rows, d);
+    linear::backward_naive(x, w_ih, &dgi, dx, dw_ih, db_ih, rows, din, 3 * d);
+    linear::backward_naive(
+        h,
+        w_hh,
+        &dgh,
+        Some(&mut dh_gh),
+        dw_hh,
+        db_hh,
+        rows,
+        d,
+        3 * d,
+    );
+    for (a, b) in dh[..rows * d].iter_mut().zip(&dh_gh) {
+        *a = *a + *b;
+    }
+}
+
+/// Fast f32 GRU forward, same contract as [`forward_naive`]: two GEMMs into `scratch`, then the
+/// fused cell.
+#[allow(clippy::too_many_arguments)]
+pub fn forward(
+    x: &[f32],
+    h: &[f32],
+    w_ih: &[f32],
+    w_hh: &[f32],
+    b_ih: &[f32],
+    b_hh: &[f32],
+    h_out: &mut [f32],
+    saved: &mut [f32],
+    scratch: &mut Scratch,
+    rows: usize,
+    din: usize,
+    d: usize,
+) {
+    let (gi, gh) = scratch.views(rows, d);
+    linear::forward(x, w_ih, b_ih, gi, rows, din, 3 * d);
+    linear::forward(h, w_hh, b_hh, gh, rows, d, 3 * d);
+    gru_cell_forward(gi, gh, h, h_out, saved, rows, d);
+}
+
+/// Fast f32 GRU backward, same contract as [`backward_naive`]: the fused cell backward into
+/// `scratch` (dgi, dgh) and `dh` (direct term), then the linear backwards, with dgh · W_hh
+/// accumulated onto dh by the GEMM.
+#[allow(clippy::too_many_arguments)]
+pub fn backward(
+    x: &[f32],
+    h: &[f32],
+    w_ih: &[f32],
+    w_hh: &[f32],
+    saved: &[f32],
+    dh_out: &[f32],
+    dx: Option<&mut [f32]>,
+    dh: &mut [f32],
+    dw_ih: &mut [f32],
+    dw_hh: &mut [f32],
+    db_ih: &mut [f32],
+    db_hh: &mut [f32],
+    scratch: &mut Scratch,
+    rows: usize,
+    din: usize,
+    d: usize,
+) {
+    use super::gemm::{matmul, row_major};
+    let (dgi, dgh) = scratch.views(rows, d);
+    gru_cell_backward(saved, h, dh_out, dgi, dgh, dh, rows, d);
+    linear::backward(x, w_ih, dgi, dx, dw_ih, db_ih, rows, din, 3 * d);
+    linear::backward(h, w_hh, dgh, None, dw_hh, db_hh, rows, d, 3 * d);
+    // dh += dgh [B, 3D] · W_hh [3D, D] (the dx product of the linear family, accumulated).
+    matmul(
+        dgh,
+        row_major(3 * d),
+        w_hh,
+        row_major(d),
+        dh,
+        rows,
+        d,
+        3 * d,
+        true,
+    );
+}
