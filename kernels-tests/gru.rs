@@ -341,8 +341,9 @@ fn gru_fast_path_matches_naive() {
         let name = c.name();
         let dims = [("row", rows), ("ch", d)];
 
-        // The cell alone: the fast path runs the same row function as the plain loop, over
-        // ROW_CHUNK blocks in parallel, so it must agree bit for bit.
+        // The cell alone. Forward: the fast path swaps libm for the inline exp/σ/tanh (a few
+        // ulp, bounded in gru_fast_math_matches_f64), so the default tolerances apply. Backward:
+        // the same row function as the plain loop over ROW_CHUNK blocks, so bit for bit.
         let mut r = rng(400 + si as u64);
         let gi = uniform(&mut r, rows * 3 * d, -3.0, 3.0);
         let gh = uniform(&mut r, rows * 3 * d, -3.0, 3.0);
@@ -350,8 +351,8 @@ fn gru_fast_path_matches_naive() {
         let (mut ho1, mut sv1) = (vec![1.0; rows * d], vec![1.0; rows * 4 * d]);
         cpu::gru::gru_cell_forward_naive(&gi, &gh, &c.h, &mut ho0, &mut sv0, rows, d);
         cpu::gru::gru_cell_forward(&gi, &gh, &c.h, &mut ho1, &mut sv1, rows, d);
-        assert_close(&format!("cell h' {name}"), &ho1, &ho0, &dims, 0.0, 0.0);
-        compare_saved(&format!("cell {name}"), &sv1, &sv0, rows, d, [0.0; 4]);
+        assert_close(&format!("cell h' {name}"), &ho1, &ho0, &dims, ATOL, RTOL);
+        compare_saved(&format!("cell {name}"), &sv1, &sv0, rows, d, [ATOL; 4]);
         let n3 = rows * 3 * d;
         let (mut dgi0, mut dgh0, mut dh0) = (vec![0.0; n3], vec![0.0; n3], vec![0.0; rows * d]);
         let (mut dgi1, mut dgh1, mut dh1) = (vec![1.0; n3], vec![1.0; n3], vec![1.0; rows * d]);
@@ -418,6 +419,68 @@ fn gru_fast_path_matches_naive() {
         );
         compare_grads(&format!("fast vs naive {name}"), &c, &fast, &naive, true);
     }
+}
+
+/// The fast path's inline exp / σ / tanh against f64 on a dense sweep plus the edges: within a
+/// few ulp (relative), or 1e-7 absolute for σ where it underflows toward 0, NaN kept NaN.
+#[test]
+fn gru_fast_math_matches_f64() {
+    use cpu::gru::{exp_f32, sigmoid_f32, tanh_f32};
+    let ulp = f32::EPSILON as f64;
+    let mut xs: Vec<f32> = (0..=400_000).map(|i| -100.0 + i as f32 * 5e-4).collect();
+    xs.extend((0..=20_000).map(|i| -1e-3 + i as f32 * 1e-7));
+    xs.extend([
+        0.0,
+        -0.0,
+        0.625,
+        -0.625,
+        0.624_999_9,
+        1e-30,
+        -1e-30,
+        87.0,
+        -87.0,
+        88.0,
+    ]);
+    let mut worst = [0.0f64; 3];
+    for &x in &xs {
+        let xd = x as f64;
+        if (-87.0..=88.0).contains(&x) {
+            let (got, want) = (exp_f32(x) as f64, xd.exp());
+            let e = (got - want).abs() / want / ulp;
+            worst[0] = worst[0].max(e);
+            assert!(
+                e <= 3.0,
+                "exp_f32({x:e}) = {got:e}, want {want:e} ({e:.1} ulp)"
+            );
+        }
+        let (got, want) = (sigmoid_f32(x) as f64, 1.0 / (1.0 + (-xd).exp()));
+        let e = (got - want).abs();
+        if want >= 1e-30 {
+            worst[1] = worst[1].max(e / want / ulp);
+        }
+        assert!(
+            e <= 1e-7 * want.min(1.0) * 4.0 || (want < 1e-30 && e < 1e-30),
+            "sigmoid_f32({x:e}) = {got:e}, want {want:e}"
+        );
+        let (got, want) = (tanh_f32(x) as f64, xd.tanh());
+        let e = (got - want).abs() / want.abs().max(1e-38) / ulp;
+        worst[2] = worst[2].max(e);
+        assert!(
+            e <= 4.0,
+            "tanh_f32({x:e}) = {got:e}, want {want:e} ({e:.1} ulp)"
+        );
+    }
+    eprintln!(
+        "  worst error in ulp: exp {:.2}, sigmoid {:.2}, tanh {:.2}",
+        worst[0], worst[1], worst[2]
+    );
+    assert_eq!(tanh_f32(f32::INFINITY), 1.0);
+    assert_eq!(tanh_f32(f32::NEG_INFINITY), -1.0);
+    assert_eq!(sigmoid_f32(f32::INFINITY), 1.0);
+    assert!((0.0..1e-38).contains(&sigmoid_f32(f32::NEG_INFINITY)));
+    assert!(
+        exp_f32(f32::NAN).is_nan() && sigmoid_f32(f32::NAN).is_nan() && tanh_f32(f32::NAN).is_nan()
+    );
 }
 
 #[test]

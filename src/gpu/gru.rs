@@ -144,7 +144,7 @@ pub fn gru_cell_backward(
 
 /// GRU cell forward: h_out [B, D] = GRUCell(x [B, I], h [B, D]) (written), saved [B, 4D] =
 /// r | z | n | gh_n (written). Three dispatch groups: gi = x W_ihᵀ + b_ih, gh = h W_hhᵀ + b_hh
-/// (into `scratch`), then the fused cell.
+/// (into `scratch`), then the fused cell. `h_out` must not alias `h`.
 #[allow(clippy::too_many_arguments)]
 pub fn forward(
     g: &Gpu,
