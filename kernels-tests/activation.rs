@@ -329,3 +329,65 @@ fn fill_matches_cpu() {
         .collect();
     assert_eq!(got, want);
 }
+
+#[test]
+fn threshold_matches_cpu() {
+    let Some(g) = gpu("threshold_matches_cpu") else {
+        return;
+    };
+    for n in [1usize, 63, 65, 5127] {
+        let mut r = rng(900 + n as u64);
+        let mut p = uniform(&mut r, n, 0.0, 1.0);
+        p[0] = 0.3; // exactly at the threshold: not open (strict >)
+        let mut want = vec![9.0; n];
+        cpu::activation::threshold(&p, &mut want, 0.3);
+        assert_eq!(want[0], 0.0, "p == T must give z = 0");
+        let gp = g.upload(&p, "p");
+        let gz = g.upload(&vec![9.0f32; n], "z");
+        gpu::activation::threshold(&g, &gp, &gz, n, 0.3);
+        let got = g.read(&gz);
+        assert!(
+            got.iter().all(|&v| v == 0.0 || v == 1.0),
+            "threshold outputs must be 0 or 1"
+        );
+        assert_close("threshold", &got, &want, &[("i", n)], 0.0, 0.0);
+        let opened = want.iter().filter(|&&v| v == 1.0).count();
+        assert!(
+            n < 10 || (opened > 0 && opened < n),
+            "a random p in [0,1) should open some gates"
+        );
+    }
+}
+
+#[test]
+fn scale_rows_matches_cpu() {
+    let Some(g) = gpu("scale_rows_matches_cpu") else {
+        return;
+    };
+    for &(rows, cols) in &[(1usize, 1usize), (3, 5), (67, 128), (641, 7)] {
+        let mut r = rng(1000 + rows as u64);
+        let x = uniform(&mut r, rows * cols, -1.0, 1.0);
+        let s: Vec<f32> = (0..rows).map(|i| [0.0, 1.0, -0.5][i % 3]).collect();
+        let y0 = uniform(&mut r, rows * cols, -1.0, 1.0);
+        for acc in [false, true] {
+            let mut want = y0.clone();
+            cpu::activation::scale_rows(&x, &s, &mut want, rows, cols, acc);
+            // Against the formula, element by element.
+            for i in 0..rows * cols {
+                let f = x[i] * s[i / cols];
+                let expect = if acc { y0[i] + f } else { f };
+                assert_eq!(want[i], expect, "scale_rows CPU at {i}");
+            }
+            let (gx, gs, gy) = (g.upload(&x, "x"), g.upload(&s, "s"), g.upload(&y0, "y"));
+            gpu::activation::scale_rows(&g, &gx, &gs, &gy, rows, cols, acc);
+            assert_close(
+                "scale_rows",
+                &g.read(&gy),
+                &want,
+                &[("row", rows), ("col", cols)],
+                ATOL,
+                RTOL,
+            );
+        }
+    }
+}

@@ -16,6 +16,9 @@
 //           consumers sums their gradients);                      n = B·cols
 //   add     out = y [n] += alpha · a = x [n]
 //   fill    fill_out = y [n] = value   (binding 1: it has no inputs)
+//   threshold   out = z [n] = (a = p [n]) > value ? 1 : 0   (the controller's hard gate; no gradient)
+//   scale_rows  out = y [B, cols] = a = x [B, cols] ⊙ b = s [B] per row (written, or accumulated
+//               with `accumulate`); its backward is itself: dx = dy ⊙ s.   n = B·cols
 
 struct Params {
     n: u32,
@@ -161,4 +164,25 @@ fn fill(@builtin(global_invocation_id) gid: vec3<u32>,
     let i = flat_index(gid, nwg);
     if (i >= p.n) { return; }
     fill_out[i] = p.value;
+}
+
+@compute @workgroup_size(256)
+fn threshold(@builtin(global_invocation_id) gid: vec3<u32>,
+             @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = flat_index(gid, nwg);
+    if (i >= p.n) { return; }
+    out[i] = select(0.0, 1.0, a[i] > p.value);
+}
+
+@compute @workgroup_size(256)
+fn scale_rows(@builtin(global_invocation_id) gid: vec3<u32>,
+              @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = flat_index(gid, nwg);
+    if (i >= p.n) { return; }
+    let v = a[i] * b[i / p.cols];
+    if (p.accumulate != 0u) {
+        out[i] = out[i] + v;
+    } else {
+        out[i] = v;
+    }
 }

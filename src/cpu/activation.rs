@@ -242,3 +242,39 @@ pub fn add<R: Real>(x: &[R], y: &mut [R], alpha: R) {
 pub fn fill<R: Real>(y: &mut [R], value: R) {
     y.par_chunks_mut(CHUNK).for_each(|b| b.fill(value));
 }
+
+/// z [n] = p [n] > t ? 1 : 0 (the controller's hard gate; no gradient flows through it).
+pub fn threshold<R: Real>(p: &[R], z: &mut [R], t: R) {
+    assert_eq!(p.len(), z.len(), "threshold: lengths differ");
+    for (o, &v) in z.iter_mut().zip(p) {
+        *o = if v > t { R::one() } else { R::zero() };
+    }
+}
+
+/// y [B, cols] (=, or += with `accumulate`) x [B, cols] ⊙ s [B] per row. Linear in x, so the
+/// backward is the same call: dx = dy ⊙ s.
+pub fn scale_rows<R: Real>(
+    x: &[R],
+    s: &[R],
+    y: &mut [R],
+    rows: usize,
+    cols: usize,
+    accumulate: bool,
+) {
+    assert!(
+        x.len() >= rows * cols && y.len() >= rows * cols && s.len() >= rows,
+        "scale_rows: buffers too short"
+    );
+    if cols == 0 {
+        return;
+    }
+    for ((yr, xr), &f) in y[..rows * cols]
+        .chunks_exact_mut(cols)
+        .zip(x.chunks_exact(cols))
+        .zip(s)
+    {
+        for (o, &v) in yr.iter_mut().zip(xr) {
+            *o = if accumulate { *o + v * f } else { v * f };
+        }
+    }
+}

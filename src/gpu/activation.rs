@@ -243,3 +243,59 @@ pub fn fill(g: &Gpu, y: &GpuBuf, n: usize, value: f32) {
         g.dispatch("activation", "fill", &[], &p, &[rw(&v)], grid_for(len, WG));
     }
 }
+
+/// z [n] = p [n] > t ? 1 : 0 (the controller's hard gate z = 1[p > T]).
+pub fn threshold(g: &Gpu, p: &GpuBuf, z: &GpuBuf, n: usize, t: f32) {
+    elementwise(
+        g,
+        "threshold",
+        p,
+        p,
+        z,
+        n,
+        Params {
+            value: t,
+            ..Default::default()
+        },
+    );
+}
+
+/// y [B, cols] (=, or += with `accumulate`) x [B, cols] ⊙ s [B] (one factor per row). Rows are
+/// not chunked: B·cols must fit one binding.
+#[allow(clippy::too_many_arguments)]
+pub fn scale_rows(
+    g: &Gpu,
+    x: &GpuBuf,
+    s: &GpuBuf,
+    y: &GpuBuf,
+    rows: usize,
+    cols: usize,
+    accumulate: bool,
+) {
+    let n = rows * cols;
+    assert!(
+        x.len() >= n && y.len() >= n && s.len() >= rows,
+        "scale_rows: buffers too short"
+    );
+    assert!(
+        n <= binding_limit(g),
+        "scale_rows: {rows}×{cols} exceeds one binding"
+    );
+    if n == 0 {
+        return;
+    }
+    let p = Params {
+        n: n as u32,
+        cols: cols as u32,
+        accumulate: accumulate as u32,
+        ..Default::default()
+    };
+    g.dispatch(
+        "activation",
+        "scale_rows",
+        &[],
+        &p,
+        &[r(x), r(s), rw(y)],
+        grid_for(n, WG),
+    );
+}
