@@ -54,7 +54,8 @@ fn mse_forward_backward_matches_cpu() {
                 poison(&mut pred, &mask);
             }
             let m = masked.then_some(&mask[..]);
-            let scale = 1.0 / rows as f32;
+            // An O(1) scale (not 1/B) keeps the outputs O(1), so ATOL stays a tight bound.
+            let scale = 0.7;
             let (mut l, mut d) = (vec![0.0; rows], vec![0.0; rows]);
             cpu::loss::mse_forward(&pred, &target, m, &mut l, rows, scale);
             cpu::loss::mse_backward(&pred, &target, m, &mut d, rows, scale);
@@ -127,7 +128,7 @@ fn bce_forward_backward_matches_cpu() {
                 poison(&mut logit, &mask);
             }
             let (m, w) = (masked.then_some(&mask[..]), weighted.then_some(&weight[..]));
-            let scale = 0.5 / rows as f32;
+            let scale = 0.7;
             let (mut l, mut d) = (vec![0.0; rows], vec![0.0; rows]);
             cpu::loss::bce_forward(&logit, &label, w, m, &mut l, rows, scale);
             cpu::loss::bce_backward(&logit, &label, w, m, &mut d, rows, scale);
@@ -146,7 +147,7 @@ fn bce_forward_backward_matches_cpu() {
             let name = format!("B={rows} masked={masked} weighted={weighted}");
             let dims = [("row", rows)];
             // The shader has no log1p: log(1 + e) with e = exp(−|x|) < 2⁻²⁴ rounds to 0, an
-            // absolute error below e·scale ≤ 6e-8, inside ATOL.
+            // absolute error below e·scale·w < 2e-7, inside ATOL.
             assert_close(
                 &format!("bce l {name}"),
                 &g.read(&gl),
@@ -185,7 +186,7 @@ fn pg_forward_backward_matches_cpu() {
                     poison(&mut value, &mask);
                 }
                 let m = masked.then_some(&mask[..]);
-                let (scale, c_v) = (1.0 / rows as f32, 0.5);
+                let (scale, c_v) = (0.7, 0.5);
                 let mut l = vec![0.0; rows];
                 let (mut dl, mut dv) = (vec![0.0; rows * cols], vec![0.0; rows]);
                 cpu::loss::pg_forward(
@@ -208,7 +209,7 @@ fn pg_forward_backward_matches_cpu() {
                 gpu::loss::pg_forward(&g, &glp, &ga, &gr, &gv, gm, &gl, rows, cols, scale, c_v);
                 gpu::loss::pg_backward(&g, &ga, &gr, &gv, gm, &gdl, &gdv, rows, cols, scale, c_v);
                 let name = format!("B={rows} U={cols} masked={masked}");
-                // |l| terms are O(c_v·20²) = O(200)·scale: rtol covers them.
+                // |l| terms reach c_v·20² = 200: their f32 rounding is covered by RTOL.
                 assert_close(
                     &format!("pg l {name}"),
                     &g.read(&gl),
