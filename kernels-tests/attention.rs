@@ -1,3 +1,784 @@
-//! `attention` family tests (GPU vs CPU, gradient checks).
+//! `attention` family tests: GPU vs CPU (forward: out, scores, weights; backward: dq, dk, dv and
+//! the dscores intermediate) over random neighbour lists, the CPU fast path vs the plain loops,
+//! the layout of the saved buffers, a hand-worked case, exact masking, and the f64
+//! finite-difference check of the CPU backward.
 
 mod common;
+use ac2c_gpu::cpu::attention as cpu_attn;
+use ac2c_gpu::gpu::attention as gpu_attn;
+use common::*;
+use rand::rngs::StdRng;
+use rand::Rng;
+
+/// One problem: E envs of N agents, K = N − 1 slots (K = 0 for N = 1), width D.
+#[derive(Clone, Copy, Debug)]
+struct Case {
+    e: usize,
+    n: usize,
+    d: usize,
+    gated: bool,
+}
+
+impl Case {
+    fn b(&self) -> usize {
+        self.e * self.n
+    }
+    fn k(&self) -> usize {
+        self.n - 1
+    }
+    fn ks(&self) -> usize {
+        self.n
+    }
+}
+
+/// D ∈ {128, 5} × N ∈ {10, 1, 3, 20, 2} × E ∈ {7, 67} × gate/no gate. No B is a multiple of 64.
+fn cases() -> Vec<Case> {
+    let mut v = Vec::new();
+    for d in [128, 5] {
+        for n in [10, 1, 3, 20, 2] {
+            for e in [7, 67] {
+                for gated in [false, true] {
+                    v.push(Case { e, n, d, gated });
+                }
+            }
+        }
+    }
+    v
+}
+
+/// Neighbour lists of one env from a random graph over n agents: `adj[a][b]` says b ∈ N(a).
+/// Lists ascending, padding filled with garbage (huge values, u32::MAX, in-range agent ids).
+fn lists_from(
+    rng: &mut StdRng,
+    adj: &[Vec<bool>],
+    k: usize,
+    idx: &mut Vec<u32>,
+    count: &mut Vec<u32>,
+) {
+    let n = adj.len();
+    for (a, row) in adj.iter().enumerate() {
+        let list: Vec<u32> = (0..n)
+            .filter(|&b| b != a && row[b])
+            .map(|b| b as u32)
+            .collect();
+        assert!(list.len() <= k);
+        count.push(list.len() as u32);
+        for s in 0..k {
+            idx.push(if s < list.len() {
+                list[s]
+            } else {
+                match rng.random_range(0..3) {
+                    0 => rng.random::<u32>(),
+                    1 => u32::MAX,
+                    _ => rng.random_range(0..n as u32),
+                }
+            });
+        }
+    }
+}
+
+/// Random symmetric graphs, one per env: edge probability cycling over 0 (nobody has
+/// neighbours), 1 (full rows), 0.5 and 0.2; in the random envs one agent is isolated and
+/// another connected to everyone.
+fn symmetric_lists(rng: &mut StdRng, e: usize, n: usize) -> (Vec<u32>, Vec<u32>) {
+    let (mut idx, mut count) = (Vec::new(), Vec::new());
+    for env in 0..e {
+        let p = [0.0, 1.0, 0.5, 0.2][env % 4];
+        let mut adj = vec![vec![false; n]; n];
+        for a in 0..n {
+            for b in a + 1..n {
+                let on = rng.random_bool(p);
+                adj[a][b] = on;
+                adj[b][a] = on;
+            }
+        }
+        if n >= 3 && p > 0.0 && p < 1.0 {
+            let (iso, hub) = (env % n, (env + 1) % n);
+            for b in 0..n {
+                adj[iso][b] = false;
+                adj[b][iso] = false;
+            }
+            for b in 0..n {
+                if b != hub && b != iso {
+                    adj[hub][b] = true;
+                    adj[b][hub] = true;
+                }
+            }
+        }
+        lists_from(rng, &adj, n - 1, &mut idx, &mut count);
+    }
+    (idx, count)
+}
+
+#[derive(Clone)]
+struct Inputs {
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+    idx: Vec<u32>,
+    count: Vec<u32>,
+    gate: Option<Vec<f32>>,
+    dout: Vec<f32>,
+}
+
+fn inputs(seed: u64, c: Case) -> Inputs {
+    let mut r = rng(seed);
+    let bd = c.b() * c.d;
+    let q = uniform(&mut r, bd, -1.0, 1.0);
+    let k = uniform(&mut r, bd, -1.0, 1.0);
+    let v = uniform(&mut r, bd, -1.0, 1.0);
+    let dout = uniform(&mut r, bd, -1.0, 1.0);
+    let (idx, count) = symmetric_lists(&mut r, c.e, c.n);
+    let gate = c.gated.then(|| {
+        (0..c.b())
+            .map(|_| if r.random_bool(0.5) { 1.0 } else { 0.0 })
+            .collect()
+    });
+    Inputs {
+        q,
+        k,
+        v,
+        idx,
+        count,
+        gate,
+        dout,
+    }
+}
+
+struct Fwd {
+    out: Vec<f32>,
+    scores: Vec<f32>,
+    weights: Vec<f32>,
+}
+
+struct Bwd {
+    dq: Vec<f32>,
+    dk: Vec<f32>,
+    dv: Vec<f32>,
+    dscores: Vec<f32>,
+}
+
+fn cpu_forward(x: &Inputs, c: Case, naive: bool) -> Fwd {
+    let mut f = Fwd {
+        out: vec![f32::NAN; c.b() * c.d],
+        scores: vec![f32::NAN; c.b() * c.ks()],
+        weights: vec![f32::NAN; c.b() * c.ks()],
+    };
+    let run = if naive {
+        cpu_attn::forward_naive::<f32>
+    } else {
+        cpu_attn::forward
+    };
+    run(
+        &x.q,
+        &x.k,
+        &x.v,
+        &x.idx,
+        &x.count,
+        x.gate.as_deref(),
+        &mut f.out,
+        &mut f.scores,
+        &mut f.weights,
+        c.n,
+        c.k(),
+        c.d,
+    );
+    f
+}
+
+fn cpu_backward(x: &Inputs, f: &Fwd, c: Case, naive: bool) -> Bwd {
+    let bd = c.b() * c.d;
+    let mut b = Bwd {
+        dq: vec![f32::NAN; bd],
+        dk: vec![f32::NAN; bd],
+        dv: vec![f32::NAN; bd],
+        dscores: vec![f32::NAN; c.b() * c.ks()],
+    };
+    let run = if naive {
+        cpu_attn::backward_naive::<f32>
+    } else {
+        cpu_attn::backward
+    };
+    run(
+        &x.q,
+        &x.k,
+        &x.v,
+        &x.idx,
+        &x.count,
+        x.gate.as_deref(),
+        &f.out,
+        &f.scores,
+        &f.weights,
+        &x.dout,
+        &mut b.dq,
+        &mut b.dk,
+        &mut b.dv,
+        &mut b.dscores,
+        c.n,
+        c.k(),
+        c.d,
+    );
+    b
+}
+
+/// Output buffers are pre-filled with NaN so that an element the kernel forgets to write fails.
+fn nan_buf(g: &Gpu, len: usize, label: &str) -> ac2c_gpu::gpu::GpuBuf {
+    g.upload(&vec![f32::NAN; len], label)
+}
+
+fn gpu_forward(g: &Gpu, x: &Inputs, c: Case) -> Fwd {
+    let (q, k, v) = (
+        g.upload(&x.q, "q"),
+        g.upload(&x.k, "k"),
+        g.upload(&x.v, "v"),
+    );
+    let (idx, count) = (g.upload(&x.idx, "idx"), g.upload(&x.count, "count"));
+    let gate = x.gate.as_ref().map(|z| g.upload(z, "gate"));
+    let out = nan_buf(g, c.b() * c.d, "out");
+    let scores = nan_buf(g, c.b() * c.ks(), "scores");
+    let weights = nan_buf(g, c.b() * c.ks(), "weights");
+    gpu_attn::forward(
+        g,
+        &q,
+        &k,
+        &v,
+        &idx,
+        &count,
+        gate.as_ref(),
+        &out,
+        &scores,
+        &weights,
+        c.n,
+        c.k(),
+        c.d,
+    );
+    Fwd {
+        out: g.read(&out),
+        scores: g.read(&scores),
+        weights: g.read(&weights),
+    }
+}
+
+fn gpu_backward(g: &Gpu, x: &Inputs, f: &Fwd, c: Case) -> Bwd {
+    let (q, k, v) = (
+        g.upload(&x.q, "q"),
+        g.upload(&x.k, "k"),
+        g.upload(&x.v, "v"),
+    );
+    let (idx, count) = (g.upload(&x.idx, "idx"), g.upload(&x.count, "count"));
+    let gate = x.gate.as_ref().map(|z| g.upload(z, "gate"));
+    let (out, scores, weights) = (
+        g.upload(&f.out, "out"),
+        g.upload(&f.scores, "scores"),
+        g.upload(&f.weights, "weights"),
+    );
+    let dout = g.upload(&x.dout, "dout");
+    let bd = c.b() * c.d;
+    let (dq, dk, dv) = (
+        nan_buf(g, bd, "dq"),
+        nan_buf(g, bd, "dk"),
+        nan_buf(g, bd, "dv"),
+    );
+    let dscores = nan_buf(g, c.b() * c.ks(), "dscores");
+    gpu_attn::backward(
+        g,
+        &q,
+        &k,
+        &v,
+        &idx,
+        &count,
+        gate.as_ref(),
+        &out,
+        &scores,
+        &weights,
+        &dout,
+        &dq,
+        &dk,
+        &dv,
+        &dscores,
+        c.n,
+        c.k(),
+        c.d,
+    );
+    Bwd {
+        dq: g.read(&dq),
+        dk: g.read(&dk),
+        dv: g.read(&dv),
+        dscores: g.read(&dscores),
+    }
+}
+
+fn row_dims(c: Case) -> [(&'static str, usize); 3] {
+    [("env", c.e), ("agent", c.n), ("channel", c.d)]
+}
+fn slot_dims(c: Case) -> [(&'static str, usize); 3] {
+    [("env", c.e), ("agent", c.n), ("slot", c.ks())]
+}
+
+// Tolerances. Both sides sum in the same order (measured on lavapipe: scores and every backward
+// output bit-identical, out and weights within 2.4e-7 from exp/tanh ulps). A GPU compiler may
+// still contract a·b + c into an FMA, which changes the rounding of the D-term dot products that
+// every output is built from (O(1) terms, ≤ K + 1 = 20 slots): hence atol_for_sum(D).
+fn tol(c: Case) -> f32 {
+    atol_for_sum(c.d)
+}
+
+#[test]
+fn attention_forward_matches_cpu() {
+    let Some(g) = gpu("attention_forward_matches_cpu") else {
+        return;
+    };
+    for (ci, c) in cases().into_iter().enumerate() {
+        let x = inputs(ci as u64, c);
+        let want = cpu_forward(&x, c, false);
+        let got = gpu_forward(&g, &x, c);
+        let name = format!("{c:?}");
+        let t = tol(c);
+        let e0 = assert_close(
+            &format!("out {name}"),
+            &got.out,
+            &want.out,
+            &row_dims(c),
+            t,
+            RTOL,
+        );
+        let e1 = assert_close(
+            &format!("scores {name}"),
+            &got.scores,
+            &want.scores,
+            &slot_dims(c),
+            t,
+            RTOL,
+        );
+        let e2 = assert_close(
+            &format!("weights {name}"),
+            &got.weights,
+            &want.weights,
+            &slot_dims(c),
+            t,
+            RTOL,
+        );
+        eprintln!("  {name}: max err out {e0:e} scores {e1:e} weights {e2:e}");
+    }
+}
+
+#[test]
+fn attention_backward_matches_cpu() {
+    let Some(g) = gpu("attention_backward_matches_cpu") else {
+        return;
+    };
+    for (ci, c) in cases().into_iter().enumerate() {
+        let x = inputs(1000 + ci as u64, c);
+        let f = cpu_forward(&x, c, false);
+        let want = cpu_backward(&x, &f, c, false);
+        let got = gpu_backward(&g, &x, &f, c);
+        let name = format!("{c:?}");
+        let t = tol(c);
+        let dims = row_dims(c);
+        let e0 = assert_close(&format!("dq {name}"), &got.dq, &want.dq, &dims, t, RTOL);
+        let e1 = assert_close(&format!("dk {name}"), &got.dk, &want.dk, &dims, t, RTOL);
+        let e2 = assert_close(&format!("dv {name}"), &got.dv, &want.dv, &dims, t, RTOL);
+        let e3 = assert_close(
+            &format!("dscores {name}"),
+            &got.dscores,
+            &want.dscores,
+            &slot_dims(c),
+            t,
+            RTOL,
+        );
+        eprintln!("  {name}: max err dq {e0:e} dk {e1:e} dv {e2:e} dscores {e3:e}");
+    }
+}
+
+/// The rayon/4-accumulator path keeps the plain loops' summation order exactly, so it must
+/// agree with them bit for bit.
+#[test]
+fn attention_fast_path_matches_naive() {
+    for (ci, c) in cases().into_iter().enumerate() {
+        let x = inputs(2000 + ci as u64, c);
+        let (f0, f1) = (cpu_forward(&x, c, true), cpu_forward(&x, c, false));
+        let name = format!("{c:?}");
+        assert_close(
+            &format!("out {name}"),
+            &f1.out,
+            &f0.out,
+            &row_dims(c),
+            0.0,
+            0.0,
+        );
+        let sd = slot_dims(c);
+        assert_close(
+            &format!("scores {name}"),
+            &f1.scores,
+            &f0.scores,
+            &sd,
+            0.0,
+            0.0,
+        );
+        assert_close(
+            &format!("weights {name}"),
+            &f1.weights,
+            &f0.weights,
+            &sd,
+            0.0,
+            0.0,
+        );
+        let (b0, b1) = (
+            cpu_backward(&x, &f0, c, true),
+            cpu_backward(&x, &f0, c, false),
+        );
+        let rd = row_dims(c);
+        assert_close(&format!("dq {name}"), &b1.dq, &b0.dq, &rd, 0.0, 0.0);
+        assert_close(&format!("dk {name}"), &b1.dk, &b0.dk, &rd, 0.0, 0.0);
+        assert_close(&format!("dv {name}"), &b1.dv, &b0.dv, &rd, 0.0, 0.0);
+        assert_close(
+            &format!("dscores {name}"),
+            &b1.dscores,
+            &b0.dscores,
+            &sd,
+            0.0,
+            0.0,
+        );
+    }
+}
+
+/// What the saved buffers must look like: closed rows all zero (forward and backward), unused
+/// slots zero, weights summing to 1 on open rows, a row with no neighbours attending to itself
+/// with α = 1 and out = tanh(v_self).
+#[test]
+fn attention_saved_layout() {
+    let mut seen = [0usize; 3]; // closed rows, self-only rows, full rows
+    for (ci, c) in cases().into_iter().enumerate() {
+        let x = inputs(3000 + ci as u64, c);
+        let f = cpu_forward(&x, c, false);
+        let b = cpu_backward(&x, &f, c, false);
+        let (d, ks) = (c.d, c.ks());
+        for i in 0..c.b() {
+            let (w, e) = (
+                &f.weights[i * ks..(i + 1) * ks],
+                &f.scores[i * ks..(i + 1) * ks],
+            );
+            let ds = &b.dscores[i * ks..(i + 1) * ks];
+            let closed = x.gate.as_ref().is_some_and(|z| z[i] == 0.0);
+            if closed {
+                seen[0] += 1;
+                let all = [
+                    w,
+                    e,
+                    ds,
+                    &f.out[i * d..(i + 1) * d],
+                    &b.dq[i * d..(i + 1) * d],
+                ];
+                assert!(
+                    all.iter().all(|r| r.iter().all(|&v| v == 0.0)),
+                    "closed row {i} {c:?}"
+                );
+                continue;
+            }
+            let cnt = x.count[i] as usize;
+            for s in cnt + 1..ks {
+                assert!(
+                    w[s] == 0.0 && e[s] == 0.0 && ds[s] == 0.0,
+                    "unused slot {i},{s} {c:?}"
+                );
+            }
+            let sum: f32 = w.iter().sum();
+            assert!((sum - 1.0).abs() < 1e-5, "row {i}: Σα = {sum} {c:?}");
+            if cnt == 0 {
+                seen[1] += 1;
+                assert_eq!(w[0], 1.0, "self-only row {i} {c:?}");
+                for ch in 0..d {
+                    assert_eq!(f.out[i * d + ch], x.v[i * d + ch].tanh(), "row {i} {c:?}");
+                }
+            }
+            if cnt == c.k() && c.k() > 0 {
+                seen[2] += 1;
+            }
+        }
+    }
+    assert!(
+        seen.iter().all(|&s| s > 0),
+        "cases cover closed/self-only/full rows: {seen:?}"
+    );
+}
+
+/// N = 2, D = 2 (K = 1), worked by hand. Env 0: the two agents see each other; env 1: nobody
+/// has neighbours (self only). Agent 1 of env 0 has a negative score (leaky slope).
+#[test]
+fn attention_forward_hand_worked() {
+    let (n, k, d) = (2, 1, 2);
+    let q = [1.0, 0.0, 0.0, 1.0, 0.5, 0.5, -1.0, 2.0];
+    let kk = [1.0, 1.0, 2.0, -1.0, 1.0, -1.0, 0.5, 0.25];
+    let v = [0.5, -0.5, 1.0, 2.0, 0.25, 0.75, -0.125, 0.875]; // exact in f32
+    let idx = [1, 0, 7, 99]; // env 1: padding garbage
+    let count = [1, 1, 0, 0];
+    let r2 = 2f64.sqrt();
+    let lk = |x: f64| if x > 0.0 { x } else { 0.01 * x };
+    // env 0, row 0: S = {0, 1}; q0·k0 = 1, q0·k1 = 2.
+    let (e00, e01) = (lk(1.0 / r2), lk(2.0 / r2));
+    let a00 = e00.exp() / (e00.exp() + e01.exp());
+    let a01 = e01.exp() / (e00.exp() + e01.exp());
+    // row 1: S = {1, 0} (self first); q1·k1 = −1, q1·k0 = 1.
+    let (e11, e10) = (lk(-1.0 / r2), lk(1.0 / r2));
+    assert!(e11 < 0.0);
+    let a11 = e11.exp() / (e11.exp() + e10.exp());
+    let a10 = e10.exp() / (e11.exp() + e10.exp());
+    // env 1: rows 2, 3 attend to themselves; q2·k2 = 0, q3·k3 = −0.5 + 0.5 = 0.
+    let (e22, e33) = (lk(0.0), lk(0.0));
+    let want_scores = [e00, e01, e11, e10, e22, 0.0, e33, 0.0];
+    let want_weights = [a00, a01, a11, a10, 1.0, 0.0, 1.0, 0.0];
+    let want_out = [
+        (a00 * 0.5 + a01 * 1.0).tanh(),
+        (a00 * -0.5 + a01 * 2.0).tanh(),
+        (a11 * 1.0 + a10 * 0.5).tanh(),
+        (a11 * 2.0 + a10 * -0.5).tanh(),
+        0.25f64.tanh(),
+        0.75f64.tanh(),
+        (-0.125f64).tanh(),
+        0.875f64.tanh(),
+    ];
+    let to32 = |x: &[f64]| x.iter().map(|&v| v as f32).collect::<Vec<_>>();
+    let c = Case {
+        e: 2,
+        n,
+        d,
+        gated: false,
+    };
+    let x = Inputs {
+        q: q.to_vec(),
+        k: kk.to_vec(),
+        v: v.to_vec(),
+        idx: idx.to_vec(),
+        count: count.to_vec(),
+        gate: None,
+        dout: vec![0.0; 8],
+    };
+    let check = |who: &str, f: &Fwd, gated: bool| {
+        let mut wo = to32(&want_out);
+        if gated {
+            wo[2..4].fill(0.0); // z = [1, 0, 1, 1]: row 1 closed
+        }
+        let (mut ws, mut ww) = (to32(&want_scores), to32(&want_weights));
+        if gated {
+            ws[2..4].fill(0.0);
+            ww[2..4].fill(0.0);
+        }
+        assert_close(&format!("{who} out"), &f.out, &wo, &row_dims(c), ATOL, RTOL);
+        assert_close(
+            &format!("{who} scores"),
+            &f.scores,
+            &ws,
+            &slot_dims(c),
+            ATOL,
+            RTOL,
+        );
+        assert_close(
+            &format!("{who} weights"),
+            &f.weights,
+            &ww,
+            &slot_dims(c),
+            ATOL,
+            RTOL,
+        );
+    };
+    // f64 reference too (the gradient check's instantiation).
+    let mut f64s_out = vec![0.0f64; 8];
+    let (mut s64, mut w64) = (vec![0.0f64; 8], vec![0.0f64; 8]);
+    cpu_attn::forward_naive::<f64>(
+        &f64s(&x.q),
+        &f64s(&x.k),
+        &f64s(&x.v),
+        &x.idx,
+        &x.count,
+        None,
+        &mut f64s_out,
+        &mut s64,
+        &mut w64,
+        n,
+        k,
+        d,
+    );
+    for (got, want) in [
+        (&f64s_out, &want_out[..]),
+        (&s64, &want_scores[..]),
+        (&w64, &want_weights[..]),
+    ] {
+        for (a, b) in got.iter().zip(want) {
+            assert!((a - b).abs() < 1e-12, "f64 reference: {a} vs {b}");
+        }
+    }
+    check("cpu", &cpu_forward(&x, c, false), false);
+    check("cpu naive", &cpu_forward(&x, c, true), false);
+    let xg = Inputs {
+        gate: Some(vec![1.0, 0.0, 1.0, 1.0]),
+        ..x.clone()
+    };
+    let cg = Case { gated: true, ..c };
+    check("cpu gated", &cpu_forward(&xg, cg, false), true);
+    check("cpu naive gated", &cpu_forward(&xg, cg, true), true);
+    if let Some(g) = gpu("attention_forward_hand_worked") {
+        check("gpu", &gpu_forward(&g, &x, c), false);
+        check("gpu gated", &gpu_forward(&g, &xg, cg), true);
+    }
+}
+
+/// Rows whose set lacks agent b are bit-for-bit unchanged when b's k and v change, and nothing
+/// changes when the padding garbage changes; rows whose set holds b do change (so the test can
+/// fail). Checked on the CPU (fast and naive) and the GPU.
+#[test]
+fn attention_masking_is_exact() {
+    let c = Case {
+        e: 7,
+        n: 10,
+        d: 16,
+        gated: true,
+    };
+    let x = inputs(4242, c);
+    let (n, kk, d, ks) = (c.n, c.k(), c.d, c.ks());
+    // Perturb agent b = env % N of every env; re-roll all padding.
+    let mut y = x.clone();
+    let mut r = rng(99);
+    for env in 0..c.e {
+        let j = env * n + env % n;
+        for ch in 0..d {
+            y.k[j * d + ch] += 0.5;
+            y.v[j * d + ch] -= 0.75;
+        }
+    }
+    for i in 0..c.b() {
+        for s in x.count[i] as usize..kk {
+            y.idx[i * kk + s] = r.random();
+        }
+    }
+    let contains = |i: usize| {
+        let env = i / n;
+        let b = (env % n) as u32;
+        let a = (i % n) as u32;
+        let open = x.gate.as_ref().is_none_or(|z| z[i] != 0.0);
+        open && (a == b || x.idx[i * kk..i * kk + x.count[i] as usize].contains(&b))
+    };
+    let mut runs: Vec<(&str, Fwd, Fwd)> = vec![
+        ("cpu", cpu_forward(&x, c, false), cpu_forward(&y, c, false)),
+        (
+            "cpu naive",
+            cpu_forward(&x, c, true),
+            cpu_forward(&y, c, true),
+        ),
+    ];
+    if let Some(g) = gpu("attention_masking_is_exact") {
+        runs.push(("gpu", gpu_forward(&g, &x, c), gpu_forward(&g, &y, c)));
+    }
+    for (who, f0, f1) in &runs {
+        let (mut same, mut changed) = (0, 0);
+        for i in 0..c.b() {
+            let o = (i * d..(i + 1) * d, i * ks..(i + 1) * ks);
+            let eq = f0.out[o.0.clone()] == f1.out[o.0.clone()]
+                && f0.scores[o.1.clone()] == f1.scores[o.1.clone()]
+                && f0.weights[o.1.clone()] == f1.weights[o.1.clone()];
+            if contains(i) {
+                assert!(
+                    !eq,
+                    "{who}: row {i} holds the perturbed agent but did not change"
+                );
+                changed += 1;
+            } else {
+                assert!(
+                    eq,
+                    "{who}: row {i} changed although its set lacks the perturbed agent"
+                );
+                same += 1;
+            }
+        }
+        assert!(
+            same > 0 && changed > 0,
+            "{who}: {same} unchanged, {changed} changed"
+        );
+    }
+}
+
+/// Lists for the gradient check (N = 4, K = 3): env 0 a random symmetric graph, env 1 a
+/// hand-written asymmetric one, env 2 a random directed one.
+fn gradcheck_lists(r: &mut StdRng) -> (Vec<u32>, Vec<u32>) {
+    let n = 4;
+    let (mut idx, mut count) = (Vec::new(), Vec::new());
+    let mut sym = vec![vec![false; n]; n];
+    for a in 0..n {
+        for b in a + 1..n {
+            let on = r.random_bool(0.6);
+            sym[a][b] = on;
+            sym[b][a] = on;
+        }
+    }
+    lists_from(r, &sym, 3, &mut idx, &mut count);
+    // 0 → {1, 2}, 1 → {3}, 2 → {}, 3 → {0, 1, 2}
+    let asym = [
+        vec![false, true, true, false],
+        vec![false, false, false, true],
+        vec![false, false, false, false],
+        vec![true, true, true, false],
+    ];
+    lists_from(r, &asym, 3, &mut idx, &mut count);
+    let directed: Vec<Vec<bool>> = (0..n)
+        .map(|a| (0..n).map(|b| a != b && r.random_bool(0.5)).collect())
+        .collect();
+    lists_from(r, &directed, 3, &mut idx, &mut count);
+    (idx, count)
+}
+
+#[test]
+fn attention_backward_gradcheck_f64() {
+    let (e, n, kk, d) = (3, 4, 3, 3);
+    let b = e * n;
+    for gated in [false, true] {
+        let mut r = rng(77 + gated as u64);
+        let (idx, count) = gradcheck_lists(&mut r);
+        assert_eq!(&count[4..8], &[2, 1, 0, 3]);
+        let q = uniform64(&mut r, b * d, -1.5, 1.5);
+        let k = uniform64(&mut r, b * d, -1.5, 1.5);
+        let v = uniform64(&mut r, b * d, -1.5, 1.5);
+        let gy = uniform64(&mut r, b * d, -1.0, 1.0);
+        let gate: Option<Vec<f64>> =
+            gated.then(|| (0..b).map(|i| if i % 5 == 2 { 0.0 } else { 1.0 }).collect());
+        let z = gate.as_deref();
+        let fwd = |q: &[f64], k: &[f64], v: &[f64]| {
+            let mut out = vec![0.0; b * d];
+            let (mut s, mut w) = (vec![0.0; b * n], vec![0.0; b * n]);
+            cpu_attn::forward_naive(q, k, v, &idx, &count, z, &mut out, &mut s, &mut w, n, kk, d);
+            (out, s, w)
+        };
+        let (out, s, w) = fwd(&q, &k, &v);
+        let (mut dq, mut dk, mut dv) = (vec![0.0; b * d], vec![0.0; b * d], vec![0.0; b * d]);
+        let mut ds = vec![0.0; b * n];
+        cpu_attn::backward_naive(
+            &q, &k, &v, &idx, &count, z, &out, &s, &w, &gy, &mut dq, &mut dk, &mut dv, &mut ds, n,
+            kk, d,
+        );
+        let tag = if gated { " gated" } else { "" };
+        grad_check(
+            &format!("attention dq{tag}"),
+            &q,
+            &dq,
+            |x| dot(&fwd(x, &k, &v).0, &gy),
+            1000,
+        );
+        grad_check(
+            &format!("attention dk{tag}"),
+            &k,
+            &dk,
+            |x| dot(&fwd(&q, x, &v).0, &gy),
+            1000,
+        );
+        grad_check(
+            &format!("attention dv{tag}"),
+            &v,
+            &dv,
+            |x| dot(&fwd(&q, &k, x).0, &gy),
+            1000,
+        );
+        // Agent 2 of env 1 listens to nobody but is heard by 0 and 3: its dk must be non-zero.
+        assert!(
+            dk[6 * d..7 * d].iter().any(|&x| x != 0.0),
+            "dk of a listed-only agent"
+        );
+    }
+}

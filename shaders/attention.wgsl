@@ -1,1 +1,207 @@
-// attention kernels: not written yet.
+// Masked attention over padded neighbour lists (DESIGN §2 steps 3 and 5), forward and backward.
+//
+// Shapes (DESIGN §1): B = E·N rows, row i = env·N + agent; q, k, v, out, dout, dq, dk, dv [B, D];
+// idx [B, K] u32 (neighbour agent indices within the same env, ascending, the first count[i]
+// valid, the rest padding that is never read); count [B] u32; gate z [B] (0 or 1, optional);
+// scores, weights, dscores [B, K+1].
+//
+// For row i (env e, agent a) the attention set is S(i) = {a} ∪ {idx[i, s] : s < count[i]}, with
+// self in slot 0 and neighbour slot s in slot s+1:
+//   e_is = leaky_relu(q_i · k_js / √D, 0.01)       scores[i, s]
+//   α_is = softmax_s e_is                           weights[i, s]
+//   out_i = z_i · tanh(Σ_s α_is v_js)               (ungated: z_i = 1)
+// Slots past count[i] hold 0 in scores and weights. A row with z_i = 0 is skipped: out, scores and
+// weights are 0. Because z is 0 or 1, out_i is tanh(...) itself on every open row, so the
+// backward reads out as the saved tanh (no extra buffer).
+//
+// Summation orders (mirrored by cpu::attention): dot products over d ascending; softmax sums and
+// weighted sums over slots ascending; dk and dv gathered over source agents ascending, then their
+// slots ascending. One invocation per row, no barriers, no atomics (deterministic).
+
+struct Params {
+    rows: u32,        // B of this dispatch (a whole number of envs)
+    n_agents: u32,    // N
+    k_slots: u32,     // K
+    d: u32,           // D
+    has_gate: u32,    // 0: ungated (z ≡ 1)
+    inv_sqrt_d: f32,  // 1/√D
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> q: array<f32>;
+@group(0) @binding(2) var<storage, read> k: array<f32>;
+@group(0) @binding(3) var<storage, read> v: array<f32>;
+@group(0) @binding(4) var<storage, read> idx: array<u32>;
+@group(0) @binding(5) var<storage, read> count: array<u32>;
+@group(0) @binding(6) var<storage, read> gate: array<f32>;
+// Forward outputs; read (never written) by the backward entry points.
+@group(0) @binding(7) var<storage, read_write> out: array<f32>;
+@group(0) @binding(8) var<storage, read_write> scores: array<f32>;
+@group(0) @binding(9) var<storage, read_write> weights: array<f32>;
+// Backward only.
+@group(0) @binding(10) var<storage, read> dout: array<f32>;
+@group(0) @binding(11) var<storage, read_write> dscores: array<f32>;
+@group(0) @binding(12) var<storage, read_write> dq: array<f32>;
+@group(0) @binding(13) var<storage, read_write> dk: array<f32>;
+@group(0) @binding(14) var<storage, read_write> dv: array<f32>;
+
+const SLOPE: f32 = 0.01;
+
+fn row_index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return gid.x + gid.y * nwg.x * 64u;
+}
+
+fn is_open(i: u32) -> bool {
+    return p.has_gate == 0u || gate[i] != 0.0;
+}
+
+fn gate_of(i: u32) -> f32 {
+    if (p.has_gate == 0u) { return 1.0; }
+    return gate[i];
+}
+
+fn n_valid(i: u32) -> u32 {
+    return min(count[i], p.k_slots);
+}
+
+// Row (within this dispatch) of the agent in slot s of row i; `base` = first row of i's env.
+fn slot_row(i: u32, base: u32, s: u32) -> u32 {
+    if (s == 0u) { return i; }
+    return base + idx[i * p.k_slots + s - 1u];
+}
+
+// Σ_d q[ri, d] · k[rj, d], d ascending.
+fn dot_qk(ri: u32, rj: u32) -> f32 {
+    var acc = 0.0;
+    for (var d = 0u; d < p.d; d += 1u) { acc += q[ri * p.d + d] * k[rj * p.d + d]; }
+    return acc;
+}
+
+// tanh, clamped so that the driver's formula cannot overflow (tanh(±10) is ±1 in f32).
+fn tanh_safe(x: f32) -> f32 {
+    return tanh(clamp(x, -10.0, 10.0));
+}
+
+// Forward. One invocation per row i:
+//   scores[i, s] = e_is, weights[i, s] = α_is (0 past count[i]), out[i, :] = z_i · tanh(Σ α v).
+@compute @workgroup_size(64)
+fn attention_forward(@builtin(global_invocation_id) gid: vec3<u32>,
+                     @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = row_index(gid, nwg);
+    if (i >= p.rows) { return; }
+    let ks = p.k_slots + 1u;
+    let base = (i / p.n_agents) * p.n_agents;
+    if (!is_open(i)) {
+        for (var s = 0u; s < ks; s += 1u) {
+            scores[i * ks + s] = 0.0;
+            weights[i * ks + s] = 0.0;
+        }
+        for (var d = 0u; d < p.d; d += 1u) { out[i * p.d + d] = 0.0; }
+        return;
+    }
+    let c = n_valid(i);
+    var m = 0.0;
+    for (var s = 0u; s <= c; s += 1u) {
+        let raw = dot_qk(i, slot_row(i, base, s)) * p.inv_sqrt_d;
+        let e = select(SLOPE * raw, raw, raw > 0.0);
+        scores[i * ks + s] = e;
+        if (s == 0u || e > m) { m = e; }
+    }
+    var sum = 0.0;
+    for (var s = 0u; s <= c; s += 1u) {
+        let w = exp(scores[i * ks + s] - m);
+        weights[i * ks + s] = w;
+        sum += w;
+    }
+    for (var s = 0u; s <= c; s += 1u) { weights[i * ks + s] = weights[i * ks + s] / sum; }
+    for (var s = c + 1u; s < ks; s += 1u) {
+        scores[i * ks + s] = 0.0;
+        weights[i * ks + s] = 0.0;
+    }
+    let z = gate_of(i);
+    for (var d = 0u; d < p.d; d += 1u) {
+        var h = 0.0;
+        for (var s = 0u; s <= c; s += 1u) {
+            h += weights[i * ks + s] * v[slot_row(i, base, s) * p.d + d];
+        }
+        out[i * p.d + d] = z * tanh_safe(h);
+    }
+}
+
+// dh_i[d] = ∂L/∂(Σ_s α_is v_js)[d] = z_i · dout[i, d] · (1 − t_i[d]²), with t_i = out_i on open rows.
+fn dh(i: u32, d: u32) -> f32 {
+    let t = out[i * p.d + d];
+    return gate_of(i) * dout[i * p.d + d] * (1.0 - t * t);
+}
+
+// Backward, pass 1 (one invocation per row i), inverting
+//   out_i = z_i · tanh(Σ_s α_is v_js),  α_is = softmax_s e_is,  e_is = leaky_relu(q_i·k_js/√D):
+//   dα_is = dh_i · v_js;  de_is = α_is (dα_is − Σ_r α_ir dα_ir);  dscores[i, s] = de_is · leaky'(·)
+//   (the gradient w.r.t. q_i·k_js/√D, written; 0 past count[i] and on closed rows);
+//   dq_i = Σ_s (dscores[i, s] / √D) · k_js   (written).
+@compute @workgroup_size(64)
+fn attention_backward_query(@builtin(global_invocation_id) gid: vec3<u32>,
+                            @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = row_index(gid, nwg);
+    if (i >= p.rows) { return; }
+    let ks = p.k_slots + 1u;
+    let base = (i / p.n_agents) * p.n_agents;
+    if (!is_open(i)) {
+        for (var s = 0u; s < ks; s += 1u) { dscores[i * ks + s] = 0.0; }
+        for (var d = 0u; d < p.d; d += 1u) { dq[i * p.d + d] = 0.0; }
+        return;
+    }
+    let c = n_valid(i);
+    // dα into dscores, and Σ_r α_ir dα_ir.
+    var adot = 0.0;
+    for (var s = 0u; s <= c; s += 1u) {
+        let rj = slot_row(i, base, s);
+        var da = 0.0;
+        for (var d = 0u; d < p.d; d += 1u) { da += dh(i, d) * v[rj * p.d + d]; }
+        dscores[i * ks + s] = da;
+        adot += weights[i * ks + s] * da;
+    }
+    for (var s = 0u; s <= c; s += 1u) {
+        let de = weights[i * ks + s] * (dscores[i * ks + s] - adot);
+        dscores[i * ks + s] = select(SLOPE * de, de, scores[i * ks + s] > 0.0);
+    }
+    for (var s = c + 1u; s < ks; s += 1u) { dscores[i * ks + s] = 0.0; }
+    for (var d = 0u; d < p.d; d += 1u) {
+        var acc = 0.0;
+        for (var s = 0u; s <= c; s += 1u) {
+            acc += (dscores[i * ks + s] * p.inv_sqrt_d) * k[slot_row(i, base, s) * p.d + d];
+        }
+        dq[i * p.d + d] = acc;
+    }
+}
+
+// Backward, pass 2 (one invocation per row j, after pass 1), a deterministic gather over the
+// rows i of j's env whose sets contain j (source agents ascending, then slots ascending):
+//   dk_j = Σ_(i,s): js = j (dscores[i, s] / √D) · q_i   (written)
+//   dv_j = Σ_(i,s): js = j α_is · dh_i                  (written)
+@compute @workgroup_size(64)
+fn attention_backward_kv(@builtin(global_invocation_id) gid: vec3<u32>,
+                         @builtin(num_workgroups) nwg: vec3<u32>) {
+    let j = row_index(gid, nwg);
+    if (j >= p.rows) { return; }
+    let ks = p.k_slots + 1u;
+    let base = (j / p.n_agents) * p.n_agents;
+    for (var d = 0u; d < p.d; d += 1u) {
+        dk[j * p.d + d] = 0.0;
+        dv[j * p.d + d] = 0.0;
+    }
+    for (var a = 0u; a < p.n_agents; a += 1u) {
+        let i = base + a;
+        if (!is_open(i)) { continue; }
+        let c = n_valid(i);
+        for (var s = 0u; s <= c; s += 1u) {
+            if (slot_row(i, base, s) != j) { continue; }
+            let ck = dscores[i * ks + s] * p.inv_sqrt_d;
+            let cv = weights[i * ks + s];
+            for (var d = 0u; d < p.d; d += 1u) {
+                dk[j * p.d + d] += ck * q[i * p.d + d];
+                dv[j * p.d + d] += cv * dh(i, d);
+            }
+        }
+    }
+}

@@ -1,1 +1,577 @@
-//! CPU twin of `shaders/attention.wgsl`.
+//! Masked attention over padded neighbour lists (DESIGN §2 steps 3 and 5), forward and backward.
+//! Twin of `shaders/attention.wgsl` (`gpu::attention`).
+//!
+//! Shapes (DESIGN §1): B = E·N rows, row i = env·N + agent; q, k, v, out, dout, dq, dk, dv
+//! [B, D]; idx [B, K] (neighbour agent indices within the same env, ascending, the first
+//! count[i] valid, the rest padding that is never read); count [B]; gate z [B] (0 or 1,
+//! optional); scores, weights, dscores [B, K+1].
+//!
+//! For row i (env e, agent a), S(i) = {a} ∪ {idx[i, s] : s < count[i]}, self in slot 0 and
+//! neighbour slot s in slot s+1:
+//!   e_is = leaky_relu(q_i · k_js / √D, 0.01)   → scores[i, s]
+//!   α_is = softmax_s e_is                       → weights[i, s]
+//!   out_i = z_i · tanh(Σ_s α_is v_js)           (ungated: z ≡ 1)
+//! Slots past count[i] hold 0; a row with z_i = 0 is skipped (out, scores, weights all 0); a row
+//! with count 0 attends to itself only (α = 1). Because z is 0 or 1, out_i is the tanh itself on
+//! every open row, and the backward reads `out` as the saved tanh.
+//!
+//! All gradients here are activation gradients and are written (`=`), dk and dv included: they are
+//! gathered (every row whose set contains j contributes, summed over source agents ascending, then
+//! slots ascending), never accumulated into. Summation orders match the shader: dot products over
+//! d ascending, slot sums ascending.
+
+use rayon::prelude::*;
+
+use super::{Real, ROW_CHUNK};
+
+/// Negative slope of the leaky relu on the scores.
+pub const SLOPE: f64 = 0.01;
+
+/// Shapes of one call, checked once.
+#[derive(Clone, Copy, Debug)]
+struct Dims {
+    /// B
+    rows: usize,
+    /// N
+    n: usize,
+    /// K
+    k: usize,
+    /// D
+    d: usize,
+}
+
+impl Dims {
+    /// Slots per saved row: K + 1.
+    fn ks(&self) -> usize {
+        self.k + 1
+    }
+}
+
+/// Validate the shapes and the list contents that the kernels rely on (valid neighbour indices
+/// below N, gate values 0 or 1). Padding entries are not looked at.
+fn check<R: Real>(
+    what: &str,
+    q: &[R],
+    k: &[R],
+    v: &[R],
+    idx: &[u32],
+    count: &[u32],
+    gate: Option<&[R]>,
+    n: usize,
+    kk: usize,
+    d: usize,
+) -> Dims {
+    let rows = count.len();
+    assert!(
+        n > 0 && d > 0,
+        "{what}: N = {n} and D = {d} must be positive"
+    );
+    assert!(
+        rows % n == 0,
+        "{what}: B = {rows} rows is not a whole number of envs of N = {n}"
+    );
+    for (name, len) in [("q", q.len()), ("k", k.len()), ("v", v.len())] {
+        assert_eq!(
+            len,
+            rows * d,
+            "{what}: {name} has {len} values, B·D = {}",
+            rows * d
+        );
+    }
+    assert_eq!(
+        idx.len(),
+        rows * kk,
+        "{what}: idx is not [B, K] = [{rows}, {kk}]"
+    );
+    if let Some(z) = gate {
+        assert_eq!(z.len(), rows, "{what}: gate is not [B]");
+        assert!(
+            z.iter().all(|&x| x == R::zero() || x == R::one()),
+            "{what}: gate values must be 0 or 1"
+        );
+    }
+    for i in 0..rows {
+        let c = count[i] as usize;
+        assert!(c <= kk, "{what}: count[{i}] = {c} exceeds K = {kk}");
+        for s in 0..c {
+            let j = idx[i * kk + s] as usize;
+            assert!(
+                j < n,
+                "{what}: idx[{i}, {s}] = {j} is not an agent index (N = {n})"
+            );
+        }
+    }
+    Dims { rows, n, k: kk, d }
+}
+
+fn leaky<R: Real>(x: R) -> R {
+    if x > R::zero() {
+        x
+    } else {
+        R::lit(SLOPE) * x
+    }
+}
+
+/// Rows of the agents in S(i), slot order (self first).
+fn set_rows(i: usize, idx: &[u32], count: &[u32], dm: Dims, rows: &mut Vec<usize>) {
+    let base = (i / dm.n) * dm.n;
+    let c = (count[i] as usize).min(dm.k);
+    rows.clear();
+    rows.push(i);
+    rows.extend(
+        idx[i * dm.k..i * dm.k + c]
+            .iter()
+            .map(|&j| base + j as usize),
+    );
+}
+
+fn open<R: Real>(gate: Option<&[R]>, i: usize) -> bool {
+    gate.is_none_or(|z| z[i] != R::zero())
+}
+
+fn gate_of<R: Real>(gate: Option<&[R]>, i: usize) -> R {
+    gate.map_or(R::one(), |z| z[i])
+}
+
+/// Plain-loop reference of the forward (generic; f64 in the gradient check). Writes
+/// out [B, D], scores [B, K+1] (e), weights [B, K+1] (α); see the module doc.
+#[allow(clippy::too_many_arguments)]
+pub fn forward_naive<R: Real>(
+    q: &[R],
+    k: &[R],
+    v: &[R],
+    idx: &[u32],
+    count: &[u32],
+    gate: Option<&[R]>,
+    out: &mut [R],
+    scores: &mut [R],
+    weights: &mut [R],
+    n_agents: usize,
+    k_slots: usize,
+    d: usize,
+) {
+    let dm = check(
+        "attention::forward",
+        q,
+        k,
+        v,
+        idx,
+        count,
+        gate,
+        n_agents,
+        k_slots,
+        d,
+    );
+    let ks = dm.ks();
+    assert_eq!(
+        out.len(),
+        dm.rows * d,
+        "attention::forward: out is not [B, D]"
+    );
+    assert_eq!(
+        scores.len(),
+        dm.rows * ks,
+        "attention::forward: scores is not [B, K+1]"
+    );
+    assert_eq!(
+        weights.len(),
+        dm.rows * ks,
+        "attention::forward: weights is not [B, K+1]"
+    );
+    let inv = R::one() / R::lit(d as f64).sqrt();
+    let mut set = Vec::new();
+    for i in 0..dm.rows {
+        for s in 0..ks {
+            scores[i * ks + s] = R::zero();
+            weights[i * ks + s] = R::zero();
+        }
+        if !open(gate, i) {
+            for x in &mut out[i * d..(i + 1) * d] {
+                *x = R::zero();
+            }
+            continue;
+        }
+        set_rows(i, idx, count, dm, &mut set);
+        // e_is = leaky_relu(q_i · k_js / √D)
+        for (s, &j) in set.iter().enumerate() {
+            let mut dot = R::zero();
+            for c in 0..d {
+                dot = dot + q[i * d + c] * k[j * d + c];
+            }
+            scores[i * ks + s] = leaky(dot * inv);
+        }
+        // α_is = softmax_s e_is
+        let mut m = scores[i * ks];
+        for s in 1..set.len() {
+            m = m.max(scores[i * ks + s]);
+        }
+        let mut sum = R::zero();
+        for s in 0..set.len() {
+            let w = (scores[i * ks + s] - m).exp();
+            weights[i * ks + s] = w;
+            sum = sum + w;
+        }
+        for s in 0..set.len() {
+            weights[i * ks + s] = weights[i * ks + s] / sum;
+        }
+        // out_i = z_i · tanh(Σ_s α_is v_js)
+        let z = gate_of(gate, i);
+        for c in 0..d {
+            let mut h = R::zero();
+            for (s, &j) in set.iter().enumerate() {
+                h = h + weights[i * ks + s] * v[j * d + c];
+            }
+            out[i * d + c] = z * h.tanh();
+        }
+    }
+}
+
+/// Plain-loop reference of the backward (generic; f64 in the gradient check), inverting
+///   out_i = z_i · tanh(Σ_s α_is v_js),  α_is = softmax_s e_is,  e_is = leaky_relu(q_i·k_js/√D):
+///   dh_i = z_i · dout_i ⊙ (1 − out_i²);  dα_is = dh_i · v_js;
+///   dscores[i, s] = leaky'(·) · α_is (dα_is − Σ_r α_ir dα_ir)   (∂L/∂(q_i·k_js/√D))
+///   dq_i = Σ_s (dscores[i, s]/√D) k_js;  dk_j = Σ_(i,s): js=j (dscores[i, s]/√D) q_i;
+///   dv_j = Σ_(i,s): js=j α_is dh_i.
+/// dq, dk, dv [B, D] and dscores [B, K+1] are written (0 for closed rows / unused slots).
+#[allow(clippy::too_many_arguments)]
+pub fn backward_naive<R: Real>(
+    q: &[R],
+    k: &[R],
+    v: &[R],
+    idx: &[u32],
+    count: &[u32],
+    gate: Option<&[R]>,
+    out: &[R],
+    scores: &[R],
+    weights: &[R],
+    dout: &[R],
+    dq: &mut [R],
+    dk: &mut [R],
+    dv: &mut [R],
+    dscores: &mut [R],
+    n_agents: usize,
+    k_slots: usize,
+    d: usize,
+) {
+    let dm = check(
+        "attention::backward",
+        q,
+        k,
+        v,
+        idx,
+        count,
+        gate,
+        n_agents,
+        k_slots,
+        d,
+    );
+    let ks = dm.ks();
+    check_backward_lens(dm, out.len(), scores.len(), weights.len(), dout.len());
+    check_grad_lens(dm, dq.len(), dk.len(), dv.len(), dscores.len());
+    let inv = R::one() / R::lit(d as f64).sqrt();
+    for buf in [&mut *dq, &mut *dk, &mut *dv, &mut *dscores] {
+        buf.iter_mut().for_each(|x| *x = R::zero());
+    }
+    let mut set = Vec::new();
+    let mut dh = vec![R::zero(); d];
+    for i in 0..dm.rows {
+        if !open(gate, i) {
+            continue;
+        }
+        set_rows(i, idx, count, dm, &mut set);
+        let z = gate_of(gate, i);
+        for c in 0..d {
+            let t = out[i * d + c];
+            dh[c] = z * dout[i * d + c] * (R::one() - t * t);
+        }
+        let mut adot = R::zero();
+        for (s, &j) in set.iter().enumerate() {
+            let mut da = R::zero();
+            for c in 0..d {
+                da = da + dh[c] * v[j * d + c];
+            }
+            dscores[i * ks + s] = da;
+            adot = adot + weights[i * ks + s] * da;
+        }
+        for s in 0..set.len() {
+            let de = weights[i * ks + s] * (dscores[i * ks + s] - adot);
+            dscores[i * ks + s] = if scores[i * ks + s] > R::zero() {
+                de
+            } else {
+                R::lit(SLOPE) * de
+            };
+        }
+        for c in 0..d {
+            let mut acc = R::zero();
+            for (s, &j) in set.iter().enumerate() {
+                acc = acc + (dscores[i * ks + s] * inv) * k[j * d + c];
+            }
+            dq[i * d + c] = acc;
+        }
+        // Scatter in (i, s) ascending order: for each j the same order as the GPU's gather.
+        for (s, &j) in set.iter().enumerate() {
+            let ck = dscores[i * ks + s] * inv;
+            let cv = weights[i * ks + s];
+            for c in 0..d {
+                dk[j * d + c] = dk[j * d + c] + ck * q[i * d + c];
+                dv[j * d + c] = dv[j * d + c] + cv * dh[c];
+            }
+        }
+    }
+}
+
+fn check_backward_lens(dm: Dims, out: usize, scores: usize, weights: usize, dout: usize) {
+    let (bd, bk) = (dm.rows * dm.d, dm.rows * dm.ks());
+    assert_eq!(out, bd, "attention::backward: out is not [B, D]");
+    assert_eq!(dout, bd, "attention::backward: dout is not [B, D]");
+    assert_eq!(scores, bk, "attention::backward: scores is not [B, K+1]");
+    assert_eq!(weights, bk, "attention::backward: weights is not [B, K+1]");
+}
+
+fn check_grad_lens(dm: Dims, dq: usize, dk: usize, dv: usize, dscores: usize) {
+    let (bd, bk) = (dm.rows * dm.d, dm.rows * dm.ks());
+    assert_eq!(dq, bd, "attention::backward: dq is not [B, D]");
+    assert_eq!(dk, bd, "attention::backward: dk is not [B, D]");
+    assert_eq!(dv, bd, "attention::backward: dv is not [B, D]");
+    assert_eq!(dscores, bk, "attention::backward: dscores is not [B, K+1]");
+}
+
+/// Envs per rayon task: about [`ROW_CHUNK`] rows, whole envs (the gather stays in the task).
+fn envs_per_task(n: usize) -> usize {
+    (ROW_CHUNK / n).max(1)
+}
+
+/// acc[s] = Σ_c a[c] · b_s[c] for every row b_s in `bs`, c ascending (the shader's order). Four
+/// independent accumulators at a time keep the FMA pipes busy without reordering any sum.
+fn dots(a: &[f32], bs: &[&[f32]], acc: &mut [f32]) {
+    let d = a.len();
+    let mut s = 0;
+    while s + 4 <= bs.len() {
+        let (b0, b1, b2, b3) = (
+            &bs[s][..d],
+            &bs[s + 1][..d],
+            &bs[s + 2][..d],
+            &bs[s + 3][..d],
+        );
+        let (mut x0, mut x1, mut x2, mut x3) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+        for c in 0..d {
+            let ac = a[c];
+            x0 += ac * b0[c];
+            x1 += ac * b1[c];
+            x2 += ac * b2[c];
+            x3 += ac * b3[c];
+        }
+        acc[s..s + 4].copy_from_slice(&[x0, x1, x2, x3]);
+        s += 4;
+    }
+    for t in s..bs.len() {
+        let b = &bs[t][..d];
+        let mut x = 0.0f32;
+        for c in 0..d {
+            x += a[c] * b[c];
+        }
+        acc[t] = x;
+    }
+}
+
+/// Fast f32 forward (the CPU backend's), same contract and summation orders as
+/// [`forward_naive`]: envs in parallel, dot products four slots at a time, the weighted sum
+/// vectorised over D.
+#[allow(clippy::too_many_arguments)]
+pub fn forward(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    idx: &[u32],
+    count: &[u32],
+    gate: Option<&[f32]>,
+    out: &mut [f32],
+    scores: &mut [f32],
+    weights: &mut [f32],
+    n_agents: usize,
+    k_slots: usize,
+    d: usize,
+) {
+    let dm = check(
+        "attention::forward",
+        q,
+        k,
+        v,
+        idx,
+        count,
+        gate,
+        n_agents,
+        k_slots,
+        d,
+    );
+    let ks = dm.ks();
+    assert_eq!(
+        out.len(),
+        dm.rows * d,
+        "attention::forward: out is not [B, D]"
+    );
+    assert_eq!(
+        scores.len(),
+        dm.rows * ks,
+        "attention::forward: scores is not [B, K+1]"
+    );
+    assert_eq!(
+        weights.len(),
+        dm.rows * ks,
+        "attention::forward: weights is not [B, K+1]"
+    );
+    let inv = 1.0 / (d as f32).sqrt();
+    let tr = envs_per_task(dm.n) * dm.n;
+    out.par_chunks_mut(tr * d)
+        .zip(scores.par_chunks_mut(tr * ks))
+        .zip(weights.par_chunks_mut(tr * ks))
+        .enumerate()
+        .for_each(|(t, ((out, sc), wt))| {
+            let mut set = Vec::with_capacity(ks);
+            for (r, ((o, e), a)) in out
+                .chunks_exact_mut(d)
+                .zip(sc.chunks_exact_mut(ks))
+                .zip(wt.chunks_exact_mut(ks))
+                .enumerate()
+            {
+                let i = t * tr + r;
+                e.fill(0.0);
+                a.fill(0.0);
+                if !open(gate, i) {
+                    o.fill(0.0);
+                    continue;
+                }
+                set_rows(i, idx, count, dm, &mut set);
+                let n = set.len();
+                let krows: Vec<&[f32]> = set.iter().map(|&j| &k[j * d..(j + 1) * d]).collect();
+                dots(&q[i * d..(i + 1) * d], &krows, &mut e[..n]);
+                for x in &mut e[..n] {
+                    *x = leaky(*x * inv);
+                }
+                let m = e[1..n].iter().fold(e[0], |m, &x| m.max(x));
+                let mut sum = 0.0f32;
+                for (w, &x) in a[..n].iter_mut().zip(&e[..n]) {
+                    *w = (x - m).exp();
+                    sum += *w;
+                }
+                for w in &mut a[..n] {
+                    *w /= sum;
+                }
+                o.fill(0.0);
+                for (s, &j) in set.iter().enumerate() {
+                    let w = a[s];
+                    for (h, &x) in o.iter_mut().zip(&v[j * d..(j + 1) * d]) {
+                        *h += w * x;
+                    }
+                }
+                let z = gate_of(gate, i);
+                for h in o.iter_mut() {
+                    *h = z * h.tanh();
+                }
+            }
+        });
+}
+
+/// Fast f32 backward (the CPU backend's), same contract and summation orders as
+/// [`backward_naive`]. Envs in parallel; within an env, pass 1 (dscores, dq) for every row, then
+/// dk and dv scattered in (source agent, slot) ascending order, which is, for each j, the order
+/// of the shader's gather. dq, dk, dv [B, D] and dscores [B, K+1] are written.
+#[allow(clippy::too_many_arguments)]
+pub fn backward(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    idx: &[u32],
+    count: &[u32],
+    gate: Option<&[f32]>,
+    out: &[f32],
+    scores: &[f32],
+    weights: &[f32],
+    dout: &[f32],
+    dq: &mut [f32],
+    dk: &mut [f32],
+    dv: &mut [f32],
+    dscores: &mut [f32],
+    n_agents: usize,
+    k_slots: usize,
+    d: usize,
+) {
+    let dm = check(
+        "attention::backward",
+        q,
+        k,
+        v,
+        idx,
+        count,
+        gate,
+        n_agents,
+        k_slots,
+        d,
+    );
+    let ks = dm.ks();
+    check_backward_lens(dm, out.len(), scores.len(), weights.len(), dout.len());
+    check_grad_lens(dm, dq.len(), dk.len(), dv.len(), dscores.len());
+    let inv = 1.0 / (d as f32).sqrt();
+    let tr = envs_per_task(dm.n) * dm.n;
+    dq.par_chunks_mut(tr * d)
+        .zip(dk.par_chunks_mut(tr * d))
+        .zip(dv.par_chunks_mut(tr * d))
+        .zip(dscores.par_chunks_mut(tr * ks))
+        .enumerate()
+        .for_each(|(t, (((dq, dk), dv), ds))| {
+            let r0 = t * tr;
+            let mut set = Vec::with_capacity(ks);
+            let mut dh = vec![0.0f32; d];
+            let mut da = vec![0.0f32; ks];
+            dk.fill(0.0);
+            dv.fill(0.0);
+            for (r, (dqi, dsi)) in dq
+                .chunks_exact_mut(d)
+                .zip(ds.chunks_exact_mut(ks))
+                .enumerate()
+            {
+                let i = r0 + r;
+                dsi.fill(0.0);
+                dqi.fill(0.0);
+                if !open(gate, i) {
+                    continue;
+                }
+                set_rows(i, idx, count, dm, &mut set);
+                let n = set.len();
+                let z = gate_of(gate, i);
+                let (ti, gi) = (&out[i * d..(i + 1) * d], &dout[i * d..(i + 1) * d]);
+                for ((h, &t), &g) in dh.iter_mut().zip(ti).zip(gi) {
+                    *h = z * g * (1.0 - t * t);
+                }
+                let vrows: Vec<&[f32]> = set.iter().map(|&j| &v[j * d..(j + 1) * d]).collect();
+                dots(&dh, &vrows, &mut da[..n]);
+                let (w, e) = (&weights[i * ks..i * ks + n], &scores[i * ks..i * ks + n]);
+                let mut adot = 0.0f32;
+                for s in 0..n {
+                    adot += w[s] * da[s];
+                }
+                for s in 0..n {
+                    let de = w[s] * (da[s] - adot);
+                    dsi[s] = if e[s] > 0.0 { de } else { SLOPE as f32 * de };
+                }
+                for (s, &j) in set.iter().enumerate() {
+                    let c = dsi[s] * inv;
+                    for (g, &x) in dqi.iter_mut().zip(&k[j * d..(j + 1) * d]) {
+                        *g += c * x;
+                    }
+                }
+                // Scatter into this task's rows (j is in i's env, hence in this task).
+                let qi = &q[i * d..(i + 1) * d];
+                for (s, &j) in set.iter().enumerate() {
+                    let (ck, cv) = (dsi[s] * inv, w[s]);
+                    let jr = j - r0;
+                    for (g, &x) in dk[jr * d..(jr + 1) * d].iter_mut().zip(qi) {
+                        *g += ck * x;
+                    }
+                    for (g, &x) in dv[jr * d..(jr + 1) * d].iter_mut().zip(&dh) {
+                        *g += cv * x;
+                    }
+                }
+            }
+        });
+}
