@@ -10,3 +10,4 @@ pub mod cpu;
 pub mod engine;
 pub mod env;
 pub mod gpu;
+pub mod model;

@@ -131,6 +131,60 @@ pub trait Backend {
         din: usize,
         d: usize,
     );
+
+    // ------------------------------------------------------------------ gate
+    /// z [n] = p > t ? 1 : 0.
+    fn threshold(&self, p: &Self::Buf, z: &Self::Buf, n: usize, t: f32);
+    /// y [B, cols] (=, or +=) x ⊙ s [B] per row.
+    fn scale_rows(
+        &self,
+        x: &Self::Buf,
+        s: &Self::Buf,
+        y: &Self::Buf,
+        rows: usize,
+        cols: usize,
+        accumulate: bool,
+    );
+
+    // ------------------------------------------------------------------ attention
+    /// Masked attention over padded neighbour lists (see `cpu::attention`): q, k, v [B, D],
+    /// idx [B, K] u32, count [B] u32, gate [B] → out [B, D], scores, weights [B, K+1].
+    fn attention_forward(
+        &self,
+        q: &Self::Buf,
+        k: &Self::Buf,
+        v: &Self::Buf,
+        idx: &Self::Buf,
+        count: &Self::Buf,
+        gate: Option<&Self::Buf>,
+        out: &Self::Buf,
+        scores: &Self::Buf,
+        weights: &Self::Buf,
+        n_agents: usize,
+        k_slots: usize,
+        d: usize,
+    );
+    /// Backward of [`Backend::attention_forward`]: dq, dk, dv [B, D], dscores [B, K+1] written.
+    fn attention_backward(
+        &self,
+        q: &Self::Buf,
+        k: &Self::Buf,
+        v: &Self::Buf,
+        idx: &Self::Buf,
+        count: &Self::Buf,
+        gate: Option<&Self::Buf>,
+        out: &Self::Buf,
+        scores: &Self::Buf,
+        weights: &Self::Buf,
+        dout: &Self::Buf,
+        dq: &Self::Buf,
+        dk: &Self::Buf,
+        dv: &Self::Buf,
+        dscores: &Self::Buf,
+        n_agents: usize,
+        k_slots: usize,
+        d: usize,
+    );
 }
 
 /// The native CPU backend.
@@ -405,6 +459,117 @@ impl Backend for CpuBackend {
             ),
         }
     }
+
+    fn threshold(&self, p: &CpuBuf, z: &CpuBuf, n: usize, t: f32) {
+        cpu_call!([p], [z], |r, o| cpu::activation::threshold(
+            &r[0][..n],
+            &mut o[0][..n],
+            t
+        ))
+    }
+    fn scale_rows(
+        &self,
+        x: &CpuBuf,
+        s: &CpuBuf,
+        y: &CpuBuf,
+        rows: usize,
+        cols: usize,
+        accumulate: bool,
+    ) {
+        cpu_call!([x, s], [y], |r, o| cpu::activation::scale_rows(
+            r[0], r[1], o[0], rows, cols, accumulate
+        ))
+    }
+
+    fn attention_forward(
+        &self,
+        q: &CpuBuf,
+        k: &CpuBuf,
+        v: &CpuBuf,
+        idx: &CpuBuf,
+        count: &CpuBuf,
+        gate: Option<&CpuBuf>,
+        out: &CpuBuf,
+        scores: &CpuBuf,
+        weights: &CpuBuf,
+        n_agents: usize,
+        k_slots: usize,
+        d: usize,
+    ) {
+        let gate_buf = gate.cloned().unwrap_or_else(|| CpuBuf::zeros(0));
+        cpu_call!(
+            [q, k, v, idx, count, &gate_buf],
+            [out, scores, weights],
+            |r, o| {
+                let [out, scores, weights] = o else {
+                    unreachable!()
+                };
+                cpu::attention::forward(
+                    r[0],
+                    r[1],
+                    r[2],
+                    bytemuck::cast_slice(r[3]),
+                    bytemuck::cast_slice(r[4]),
+                    gate.map(|_| r[5]),
+                    out,
+                    scores,
+                    weights,
+                    n_agents,
+                    k_slots,
+                    d,
+                )
+            }
+        )
+    }
+
+    fn attention_backward(
+        &self,
+        q: &CpuBuf,
+        k: &CpuBuf,
+        v: &CpuBuf,
+        idx: &CpuBuf,
+        count: &CpuBuf,
+        gate: Option<&CpuBuf>,
+        out: &CpuBuf,
+        scores: &CpuBuf,
+        weights: &CpuBuf,
+        dout: &CpuBuf,
+        dq: &CpuBuf,
+        dk: &CpuBuf,
+        dv: &CpuBuf,
+        dscores: &CpuBuf,
+        n_agents: usize,
+        k_slots: usize,
+        d: usize,
+    ) {
+        let gate_buf = gate.cloned().unwrap_or_else(|| CpuBuf::zeros(0));
+        cpu_call!(
+            [q, k, v, idx, count, &gate_buf, out, scores, weights, dout],
+            [dq, dk, dv, dscores],
+            |r, o| {
+                let [dq, dk, dv, ds] = o else { unreachable!() };
+                cpu::attention::backward(
+                    r[0],
+                    r[1],
+                    r[2],
+                    bytemuck::cast_slice(r[3]),
+                    bytemuck::cast_slice(r[4]),
+                    gate.map(|_| r[5]),
+                    r[6],
+                    r[7],
+                    r[8],
+                    r[9],
+                    dq,
+                    dk,
+                    dv,
+                    ds,
+                    n_agents,
+                    k_slots,
+                    d,
+                )
+            }
+        )
+    }
 }
 
 /// The GPU backend: every method records dispatches into the context's encoder.
@@ -630,5 +795,66 @@ impl Backend for GpuBackend {
                 rows, din, d,
             )
         })
+    }
+
+    fn threshold(&self, p: &GpuBuf, z: &GpuBuf, n: usize, t: f32) {
+        gpu::activation::threshold(&self.gpu, p, z, n, t)
+    }
+    fn scale_rows(
+        &self,
+        x: &GpuBuf,
+        s: &GpuBuf,
+        y: &GpuBuf,
+        rows: usize,
+        cols: usize,
+        accumulate: bool,
+    ) {
+        gpu::activation::scale_rows(&self.gpu, x, s, y, rows, cols, accumulate)
+    }
+
+    fn attention_forward(
+        &self,
+        q: &GpuBuf,
+        k: &GpuBuf,
+        v: &GpuBuf,
+        idx: &GpuBuf,
+        count: &GpuBuf,
+        gate: Option<&GpuBuf>,
+        out: &GpuBuf,
+        scores: &GpuBuf,
+        weights: &GpuBuf,
+        n_agents: usize,
+        k_slots: usize,
+        d: usize,
+    ) {
+        gpu::attention::forward(
+            &self.gpu, q, k, v, idx, count, gate, out, scores, weights, n_agents, k_slots, d,
+        )
+    }
+
+    fn attention_backward(
+        &self,
+        q: &GpuBuf,
+        k: &GpuBuf,
+        v: &GpuBuf,
+        idx: &GpuBuf,
+        count: &GpuBuf,
+        gate: Option<&GpuBuf>,
+        out: &GpuBuf,
+        scores: &GpuBuf,
+        weights: &GpuBuf,
+        dout: &GpuBuf,
+        dq: &GpuBuf,
+        dk: &GpuBuf,
+        dv: &GpuBuf,
+        dscores: &GpuBuf,
+        n_agents: usize,
+        k_slots: usize,
+        d: usize,
+    ) {
+        gpu::attention::backward(
+            &self.gpu, q, k, v, idx, count, gate, out, scores, weights, dout, dq, dk, dv, dscores,
+            n_agents, k_slots, d,
+        )
     }
 }

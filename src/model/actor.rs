@@ -91,7 +91,10 @@ pub fn layout(prefix: &str, d: &ActorDims) -> ParamLayout {
 /// weight's in-features (for a bias, its layer's) and D for every GRU tensor.
 pub fn init_bound(prefix: &str, d: &ActorDims, name: &str) -> f32 {
     let (o, h) = (d.obs as f32, d.hidden as f32);
-    let local = name.strip_prefix(prefix).and_then(|s| s.strip_prefix('.')).unwrap_or(name);
+    let local = name
+        .strip_prefix(prefix)
+        .and_then(|s| s.strip_prefix('.'))
+        .unwrap_or(name);
     let fan_in = match local.split('.').next().unwrap_or("") {
         "encoder" => o,
         "gru" | "round1" | "round2" | "value" => h,
@@ -228,9 +231,17 @@ impl<B: Backend> Actor<B> {
     /// An actor whose parameters live in `flat` (laid out by [`layout`]`(prefix, dims)`).
     pub fn new(be: &B, prefix: &str, dims: ActorDims, flat: &B::Buf) -> Self {
         let layout = layout(prefix, &dims);
-        assert!(B::len(flat) >= layout.total(), "actor: parameter buffer too small");
+        assert!(
+            B::len(flat) >= layout.total(),
+            "actor: parameter buffer too small"
+        );
         let params = ActorTensors::views(prefix, &layout, |o, n| be.slice(flat, o, n));
-        Actor { dims, prefix: prefix.to_string(), layout, params }
+        Actor {
+            dims,
+            prefix: prefix.to_string(),
+            layout,
+            params,
+        }
     }
 
     /// Views of the gradient tensors in `grads` (same layout as the parameters).
@@ -248,7 +259,11 @@ impl<B: Backend> Actor<B> {
             enc: z(rows * d, "actor.enc"),
             c0: z(rows * d, "actor.c0"),
             gru_saved: z(rows * 4 * d, "actor.gru_saved"),
-            qkv1: [z(rows * d, "actor.q1"), z(rows * d, "actor.k1"), z(rows * d, "actor.v1")],
+            qkv1: [
+                z(rows * d, "actor.q1"),
+                z(rows * d, "actor.k1"),
+                z(rows * d, "actor.v1"),
+            ],
             c1: z(rows * d, "actor.c1"),
             scores1: z(rows * ks, "actor.scores1"),
             weights1: z(rows * ks, "actor.weights1"),
@@ -257,7 +272,11 @@ impl<B: Backend> Actor<B> {
             logit: z(rows, "actor.logit"),
             p: z(rows, "actor.p"),
             z: z(rows, "actor.z"),
-            qkv2: [z(rows * d, "actor.q2"), z(rows * d, "actor.k2"), z(rows * d, "actor.v2")],
+            qkv2: [
+                z(rows * d, "actor.q2"),
+                z(rows * d, "actor.k2"),
+                z(rows * d, "actor.v2"),
+            ],
             c2: z(rows * d, "actor.c2"),
             scores2: z(rows * ks, "actor.scores2"),
             weights2: z(rows * ks, "actor.weights2"),
@@ -277,8 +296,16 @@ impl<B: Backend> Actor<B> {
             d_hid: z(rows * d, "actor.d_hid"),
             d_pre: z(rows * d, "actor.d_pre"),
             d_cat012: z(rows * 3 * d, "actor.d_cat012"),
-            d_c: [z(rows * d, "actor.d_c0"), z(rows * d, "actor.d_c1"), z(rows * d, "actor.d_c2")],
-            d_qkv: [z(rows * d, "actor.dq"), z(rows * d, "actor.dk"), z(rows * d, "actor.dv")],
+            d_c: [
+                z(rows * d, "actor.d_c0"),
+                z(rows * d, "actor.d_c1"),
+                z(rows * d, "actor.d_c2"),
+            ],
+            d_qkv: [
+                z(rows * d, "actor.dq"),
+                z(rows * d, "actor.dk"),
+                z(rows * d, "actor.dv"),
+            ],
             d_scores: z(rows * ks, "actor.d_scores"),
             tmp: z(rows * d, "actor.tmp"),
             d_enc: z(rows * d, "actor.d_enc"),
@@ -287,10 +314,22 @@ impl<B: Backend> Actor<B> {
     }
 
     /// The forward of the module docs. `obs` [B, O], `h` [B, D]; writes every buffer of `a`.
-    pub fn forward(&self, be: &B, obs: &B::Buf, h: &B::Buf, lists: &Lists<B::Buf>, gate: Gate, a: &mut ActorActs<B>) {
+    pub fn forward(
+        &self,
+        be: &B,
+        obs: &B::Buf,
+        h: &B::Buf,
+        lists: &Lists<B::Buf>,
+        gate: Gate,
+        a: &mut ActorActs<B>,
+    ) {
         let (rows, d, o, u) = (a.rows, self.dims.hidden, self.dims.obs, self.dims.actions);
         let (n, k) = (self.dims.agents, self.dims.slots());
-        assert_eq!(rows % n.max(1), 0, "actor: rows {rows} is not a multiple of N = {n}");
+        assert_eq!(
+            rows % n.max(1),
+            0,
+            "actor: rows {rows} is not a multiple of N = {n}"
+        );
         let p = &self.params;
         a.gate = gate;
 
@@ -298,19 +337,60 @@ impl<B: Backend> Actor<B> {
         be.linear_forward(obs, &p.enc_w, Some(&p.enc_b), &a.pre, rows, o, d);
         be.act_forward(Act::Relu, &a.pre, &a.enc, rows * d);
         // 2. GRU: c0 = h'.
-        be.gru_forward(&a.enc, h, &p.gru_wih, &p.gru_whh, &p.gru_bih, &p.gru_bhh, &a.c0, &a.gru_saved, rows, d, d);
+        be.gru_forward(
+            &a.enc,
+            h,
+            &p.gru_wih,
+            &p.gru_whh,
+            &p.gru_bih,
+            &p.gru_bhh,
+            &a.c0,
+            &a.gru_saved,
+            rows,
+            d,
+            d,
+        );
         // 3. Round one over N1 ∪ self.
         for (w, t) in p.round1.iter().zip(&a.qkv1) {
             be.linear_forward(&a.c0, w, None, t, rows, d, d);
         }
         let [q1, k1, v1] = &a.qkv1;
-        be.attention_forward(q1, k1, v1, lists.n1_idx, lists.n1_count, None, &a.c1, &a.scores1, &a.weights1, n, k, d);
+        be.attention_forward(
+            q1,
+            k1,
+            v1,
+            lists.n1_idx,
+            lists.n1_count,
+            None,
+            &a.c1,
+            &a.scores1,
+            &a.weights1,
+            n,
+            k,
+            d,
+        );
         // 4. Controller: p = sigmoid(W_c2 relu(W_c1 [c0; c1] + b) + b), z.
         be.concat(&a.c0, &a.cat01, rows, d, 2 * d, 0);
         be.concat(&a.c1, &a.cat01, rows, d, 2 * d, d);
-        be.linear_forward(&a.cat01, &p.ctrl0_w, Some(&p.ctrl0_b), &a.pre, rows, 2 * d, d);
+        be.linear_forward(
+            &a.cat01,
+            &p.ctrl0_w,
+            Some(&p.ctrl0_b),
+            &a.pre,
+            rows,
+            2 * d,
+            d,
+        );
         be.act_forward(Act::Relu, &a.pre, &a.ctrl_h, rows * d);
-        be.linear_forward(&a.ctrl_h, &p.ctrl1_w, Some(&p.ctrl1_b), &a.logit, rows, d, 1);
+        be.linear_forward(
+            &a.ctrl_h,
+            &p.ctrl1_w,
+            Some(&p.ctrl1_b),
+            &a.logit,
+            rows,
+            d,
+            1,
+        );
         be.act_forward(Act::Sigmoid, &a.logit, &a.p, rows);
         match gate {
             Gate::Learned { threshold } => be.threshold(&a.p, &a.z, rows, threshold),
@@ -326,13 +406,34 @@ impl<B: Backend> Actor<B> {
             }
             let [q2, k2, v2] = &a.qkv2;
             let z = (gate != Gate::Open).then_some(&a.z);
-            be.attention_forward(q2, k2, v2, lists.n2_idx, lists.n2_count, z, &a.c2, &a.scores2, &a.weights2, n, k, d);
+            be.attention_forward(
+                q2,
+                k2,
+                v2,
+                lists.n2_idx,
+                lists.n2_count,
+                z,
+                &a.c2,
+                &a.scores2,
+                &a.weights2,
+                n,
+                k,
+                d,
+            );
         }
         // 6. Policy (and value) head on [c0; c1; c2].
         be.concat(&a.c0, &a.cat012, rows, d, 3 * d, 0);
         be.concat(&a.c1, &a.cat012, rows, d, 3 * d, d);
         be.concat(&a.c2, &a.cat012, rows, d, 3 * d, 2 * d);
-        be.linear_forward(&a.cat012, &p.pol0_w, Some(&p.pol0_b), &a.pre, rows, 3 * d, d);
+        be.linear_forward(
+            &a.cat012,
+            &p.pol0_w,
+            Some(&p.pol0_b),
+            &a.pre,
+            rows,
+            3 * d,
+            d,
+        );
         be.act_forward(Act::Relu, &a.pre, &a.hid, rows * d);
         be.linear_forward(&a.hid, &p.pol1_w, Some(&p.pol1_b), &a.y, rows, d, u);
         if let (Some((w, b)), Some(v)) = (&p.value, &a.value) {
@@ -363,13 +464,33 @@ impl<B: Backend> Actor<B> {
         let [dq, dk, dv] = &s.d_qkv;
 
         // 6. y = W_p2 hid + b_p2; value = W_v hid + b_v; hid = relu(W_p1 cat012 + b_p1).
-        be.linear_backward(&a.hid, &p.pol1_w, dy, Some(&s.d_hid), &g.pol1_w, Some(&g.pol1_b), rows, d, u);
+        be.linear_backward(
+            &a.hid,
+            &p.pol1_w,
+            dy,
+            Some(&s.d_hid),
+            &g.pol1_w,
+            Some(&g.pol1_b),
+            rows,
+            d,
+            u,
+        );
         if let (Some((w, _)), Some((gw, gb)), Some(dval)) = (&p.value, &g.value, dvalue) {
             be.linear_backward(&a.hid, w, dval, Some(&s.tmp), gw, Some(gb), rows, d, 1);
             be.add(&s.tmp, &s.d_hid, rows * d, 1.0);
         }
         be.act_backward(Act::Relu, &a.hid, &s.d_hid, &s.d_pre, rows * d);
-        be.linear_backward(&a.cat012, &p.pol0_w, &s.d_pre, Some(&s.d_cat012), &g.pol0_w, Some(&g.pol0_b), rows, 3 * d, d);
+        be.linear_backward(
+            &a.cat012,
+            &p.pol0_w,
+            &s.d_pre,
+            Some(&s.d_cat012),
+            &g.pol0_w,
+            Some(&g.pol0_b),
+            rows,
+            3 * d,
+            d,
+        );
         for (i, dc) in s.d_c.iter().enumerate() {
             be.split(&s.d_cat012, dc, rows, 3 * d, i * d, d, false);
         }
@@ -378,8 +499,23 @@ impl<B: Backend> Actor<B> {
             let [q2, k2, v2] = &a.qkv2;
             let z = (a.gate != Gate::Open).then_some(&a.z);
             be.attention_backward(
-                q2, k2, v2, lists.n2_idx, lists.n2_count, z, &a.c2, &a.scores2, &a.weights2, d_c2, dq, dk, dv,
-                &s.d_scores, n, k, d,
+                q2,
+                k2,
+                v2,
+                lists.n2_idx,
+                lists.n2_count,
+                z,
+                &a.c2,
+                &a.scores2,
+                &a.weights2,
+                d_c2,
+                dq,
+                dk,
+                dv,
+                &s.d_scores,
+                n,
+                k,
+                d,
             );
             for ((w, gw), dt) in p.round2.iter().zip(&g.round2).zip([dq, dk, dv]) {
                 be.linear_backward(&a.c1, w, dt, Some(&s.tmp), gw, None, rows, d, d);
@@ -389,8 +525,23 @@ impl<B: Backend> Actor<B> {
         // 3. c1 = tanh(att(Wq1 c0, Wk1 c0, Wv1 c0)): into d_c0.
         let [q1, k1, v1] = &a.qkv1;
         be.attention_backward(
-            q1, k1, v1, lists.n1_idx, lists.n1_count, None, &a.c1, &a.scores1, &a.weights1, d_c1, dq, dk, dv,
-            &s.d_scores, n, k, d,
+            q1,
+            k1,
+            v1,
+            lists.n1_idx,
+            lists.n1_count,
+            None,
+            &a.c1,
+            &a.scores1,
+            &a.weights1,
+            d_c1,
+            dq,
+            dk,
+            dv,
+            &s.d_scores,
+            n,
+            k,
+            d,
         );
         for ((w, gw), dt) in p.round1.iter().zip(&g.round1).zip([dq, dk, dv]) {
             be.linear_backward(&a.c0, w, dt, Some(&s.tmp), gw, None, rows, d, d);
@@ -413,17 +564,54 @@ impl<B: Backend> Actor<B> {
         );
         // 1. enc = relu(W_enc o + b_enc).
         be.act_backward(Act::Relu, &a.enc, &s.d_enc, &s.d_pre, rows * d);
-        be.linear_backward(obs, &p.enc_w, &s.d_pre, None, &g.enc_w, Some(&g.enc_b), rows, o, d);
+        be.linear_backward(
+            obs,
+            &p.enc_w,
+            &s.d_pre,
+            None,
+            &g.enc_w,
+            Some(&g.enc_b),
+            rows,
+            o,
+            d,
+        );
     }
 
     /// Backward of the controller's own loss: given ∂L/∂logit [B] (from the BCE on p), accumulate
     /// the gradients of W_c1, b_c1, W_c2, b_c2. Its input [c0; c1] is detached (DESIGN §2).
-    pub fn controller_backward(&self, be: &B, a: &ActorActs<B>, dlogit: &B::Buf, g: &ActorTensors<B::Buf>, s: &ActorGradScratch<B>) {
+    pub fn controller_backward(
+        &self,
+        be: &B,
+        a: &ActorActs<B>,
+        dlogit: &B::Buf,
+        g: &ActorTensors<B::Buf>,
+        s: &ActorGradScratch<B>,
+    ) {
         let (rows, d) = (a.rows, self.dims.hidden);
         let p = &self.params;
         // logit = W_c2 ctrl_h + b_c2; ctrl_h = relu(W_c1 cat01 + b_c1).
-        be.linear_backward(&a.ctrl_h, &p.ctrl1_w, dlogit, Some(&s.d_hid), &g.ctrl1_w, Some(&g.ctrl1_b), rows, d, 1);
+        be.linear_backward(
+            &a.ctrl_h,
+            &p.ctrl1_w,
+            dlogit,
+            Some(&s.d_hid),
+            &g.ctrl1_w,
+            Some(&g.ctrl1_b),
+            rows,
+            d,
+            1,
+        );
         be.act_backward(Act::Relu, &a.ctrl_h, &s.d_hid, &s.d_pre, rows * d);
-        be.linear_backward(&a.cat01, &p.ctrl0_w, &s.d_pre, None, &g.ctrl0_w, Some(&g.ctrl0_b), rows, 2 * d, d);
+        be.linear_backward(
+            &a.cat01,
+            &p.ctrl0_w,
+            &s.d_pre,
+            None,
+            &g.ctrl0_w,
+            Some(&g.ctrl0_b),
+            rows,
+            2 * d,
+            d,
+        );
     }
 }

@@ -9,7 +9,11 @@ use crate::engine::ParamLayout;
 pub const INIT_STREAM: u32 = 0x1A17;
 
 /// Fill a flat parameter buffer: every tensor uniform in ±`bound(name, shape)`, padding 0.
-pub fn init_uniform(layout: &ParamLayout, seed: u32, bound: impl Fn(&str, &[usize]) -> f32) -> Vec<f32> {
+pub fn init_uniform(
+    layout: &ParamLayout,
+    seed: u32,
+    bound: impl Fn(&str, &[usize]) -> f32,
+) -> Vec<f32> {
     let mut out = vec![0.0f32; layout.total()];
     for (t, e) in layout.entries().iter().enumerate() {
         let b = bound(&e.name, &e.shape);

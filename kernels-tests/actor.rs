@@ -1,0 +1,394 @@
+//! A small AC2C actor (DESIGN §2) composed from the engine's kernels: forward and backward on
+//! the GPU equal the CPU backend, every activation and every parameter gradient, for the three
+//! gate modes; and the gate really gates (closed rows have c2 = 0, their round two is skipped).
+
+mod common;
+use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
+use ac2c_gpu::model::actor::{self, Actor, ActorActs, ActorDims, Gate, Lists};
+use ac2c_gpu::model::init::init_uniform;
+use common::*;
+
+const E: usize = 7;
+
+/// Brute-force one- and two-hop lists (DESIGN §5) from random positions: idx [B, K] padded with
+/// u32::MAX, count [B].
+fn lists(n: usize, range: f32, seed: u64) -> [Vec<u32>; 4] {
+    let k = n - 1;
+    let mut r = rng(seed);
+    let pos = uniform(&mut r, E * n * 2, -1.0, 1.0);
+    let near = |e: usize, i: usize, j: usize| {
+        let (a, b) = (2 * (e * n + i), 2 * (e * n + j));
+        let (dx, dy) = (pos[a] - pos[b], pos[a + 1] - pos[b + 1]);
+        i != j && dx * dx + dy * dy <= range * range
+    };
+    let (mut i1, mut c1, mut i2, mut c2) = (
+        vec![u32::MAX; E * n * k],
+        vec![0; E * n],
+        vec![u32::MAX; E * n * k],
+        vec![0; E * n],
+    );
+    for e in 0..E {
+        for i in 0..n {
+            let row = e * n + i;
+            let n1: Vec<usize> = (0..n).filter(|&j| near(e, i, j)).collect();
+            let n2: Vec<usize> = (0..n)
+                .filter(|&j| j != i && !n1.contains(&j) && n1.iter().any(|&m| near(e, m, j)))
+                .collect();
+            for (s, &j) in n1.iter().enumerate() {
+                i1[row * k + s] = j as u32;
+            }
+            for (s, &j) in n2.iter().enumerate() {
+                i2[row * k + s] = j as u32;
+            }
+            c1[row] = n1.len() as u32;
+            c2[row] = n2.len() as u32;
+        }
+    }
+    [i1, c1, i2, c2]
+}
+
+struct Run<B: Backend> {
+    acts: ActorActs<B>,
+    grads: Vec<f32>,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run<B: Backend>(
+    be: &B,
+    dims: ActorDims,
+    params: &[f32],
+    obs: &[f32],
+    h: &[f32],
+    l: &[Vec<u32>; 4],
+    gate: Gate,
+    dy: &[f32],
+    dv: &[f32],
+    dlogit: &[f32],
+) -> Run<B> {
+    let rows = E * dims.agents;
+    let flat = be.upload(params, "params");
+    let a = Actor::new(be, "actor", dims, &flat);
+    let grads = be.zeros(params.len(), "grads");
+    let gv = a.grad_views(be, &grads);
+    let (obs, h) = (be.upload(obs, "obs"), be.upload(h, "h"));
+    let lb: Vec<B::Buf> = l.iter().map(|v| be.upload_u32(v, "list")).collect();
+    let lists = Lists {
+        n1_idx: &lb[0],
+        n1_count: &lb[1],
+        n2_idx: &lb[2],
+        n2_count: &lb[3],
+    };
+    let mut acts = a.alloc_acts(be, rows);
+    let s = a.alloc_grad_scratch(be, rows);
+    a.forward(be, &obs, &h, &lists, gate, &mut acts);
+    let (dy, dv, dl) = (
+        be.upload(dy, "dy"),
+        be.upload(dv, "dvalue"),
+        be.upload(dlogit, "dlogit"),
+    );
+    a.backward(
+        be,
+        &obs,
+        &h,
+        &lists,
+        &acts,
+        &dy,
+        dims.value_head.then_some(&dv),
+        &gv,
+        &s,
+    );
+    a.controller_backward(be, &acts, &dl, &gv, &s);
+    let grads = be.read(&grads);
+    Run { acts, grads }
+}
+
+fn named_acts<B: Backend>(be: &B, a: &ActorActs<B>) -> Vec<(&'static str, Vec<f32>)> {
+    let mut v = vec![
+        ("enc", be.read(&a.enc)),
+        ("c0", be.read(&a.c0)),
+        ("gru_saved", be.read(&a.gru_saved)),
+        ("q1", be.read(&a.qkv1[0])),
+        ("k1", be.read(&a.qkv1[1])),
+        ("v1", be.read(&a.qkv1[2])),
+        ("c1", be.read(&a.c1)),
+        ("scores1", be.read(&a.scores1)),
+        ("weights1", be.read(&a.weights1)),
+        ("ctrl_h", be.read(&a.ctrl_h)),
+        ("logit", be.read(&a.logit)),
+        ("p", be.read(&a.p)),
+        ("z", be.read(&a.z)),
+        ("c2", be.read(&a.c2)),
+        ("cat012", be.read(&a.cat012)),
+        ("hid", be.read(&a.hid)),
+        ("y", be.read(&a.y)),
+    ];
+    if a.gate != Gate::Closed {
+        v.push(("scores2", be.read(&a.scores2)));
+        v.push(("weights2", be.read(&a.weights2)));
+        v.push(("q2", be.read(&a.qkv2[0])));
+    }
+    if let Some(x) = &a.value {
+        v.push(("value", be.read(x)));
+    }
+    v
+}
+
+/// A threshold in the widest gap of the CPU's p values around their median, so that rounding
+/// differences between backends cannot flip a gate.
+fn threshold_in_gap(p: &[f32]) -> f32 {
+    let mut s = p.to_vec();
+    s.sort_by(|a, b| a.partial_cmp(b).expect("finite p"));
+    let (lo, hi) = (s.len() / 4, 3 * s.len() / 4);
+    let (mut best, mut t) = (0.0, s[s.len() / 2]);
+    for i in lo..hi {
+        if s[i + 1] - s[i] > best {
+            best = s[i + 1] - s[i];
+            t = 0.5 * (s[i] + s[i + 1]);
+        }
+    }
+    assert!(
+        best > 1e-4,
+        "p values too clustered to place a robust threshold"
+    );
+    t
+}
+
+fn check(dims: ActorDims, seed: u64) {
+    let Some(g) = gpu("actor_forward_backward_matches_cpu") else {
+        return;
+    };
+    let gpu_be = GpuBackend::new(g);
+    let cpu_be = CpuBackend::new();
+    let rows = E * dims.agents;
+    let layout = actor::layout("actor", &dims);
+    // PyTorch's init scaled ×3 so activations and gates are far from trivially small.
+    let params = init_uniform(&layout, seed as u32, |name, _| {
+        3.0 * actor::init_bound("actor", &dims, name)
+    });
+    let mut r = rng(seed);
+    let obs = uniform(&mut r, rows * dims.obs, -1.0, 1.0);
+    let h = uniform(&mut r, rows * dims.hidden, -1.0, 1.0);
+    let dy = uniform(&mut r, rows * dims.actions, -1.0, 1.0);
+    let dv = uniform(&mut r, rows, -1.0, 1.0);
+    let dl = uniform(&mut r, rows, -1.0, 1.0);
+    let l = lists(dims.agents, 0.8, seed + 1);
+    assert!(
+        l[1].contains(&0) && l[3].iter().any(|&c| c > 0),
+        "want isolated agents and two-hop links"
+    );
+
+    // The gate threshold from a first CPU pass.
+    let probe = run(
+        &cpu_be,
+        dims,
+        &params,
+        &obs,
+        &h,
+        &l,
+        Gate::Open,
+        &dy,
+        &dv,
+        &dl,
+    );
+    let t = threshold_in_gap(&cpu_be.read(&probe.acts.p));
+
+    for gate in [Gate::Learned { threshold: t }, Gate::Open, Gate::Closed] {
+        let c = run(&cpu_be, dims, &params, &obs, &h, &l, gate, &dy, &dv, &dl);
+        let gr = run(&gpu_be, dims, &params, &obs, &h, &l, gate, &dy, &dv, &dl);
+        // Activations at the engine's default f32 tolerance (measured max error ~1.5e-6 through
+        // all eight layers); parameter gradients are sums over the B rows: atol_for_sum(B).
+        let atol = ATOL;
+        for ((name, want), (_, got)) in named_acts(&cpu_be, &c.acts)
+            .into_iter()
+            .zip(named_acts(&gpu_be, &gr.acts))
+        {
+            let err = assert_close(&format!("{gate:?} {name}"), &got, &want, &[], atol, RTOL);
+            eprintln!("  {gate:?} {name}: max err {err:e}");
+        }
+        let z = cpu_be.read(&c.acts.z);
+        let c2 = cpu_be.read(&c.acts.c2);
+        let open = z.iter().filter(|&&v| v == 1.0).count();
+        match gate {
+            Gate::Learned { .. } => assert!(
+                open > 0 && open < rows,
+                "learned gate should open some rows, not all"
+            ),
+            Gate::Open => assert_eq!(open, rows),
+            Gate::Closed => assert_eq!(open, 0),
+        }
+        for (row, &zv) in z.iter().enumerate() {
+            if zv == 0.0 {
+                assert!(
+                    c2[row * dims.hidden..(row + 1) * dims.hidden]
+                        .iter()
+                        .all(|&v| v == 0.0),
+                    "closed row {row} has c2 ≠ 0"
+                );
+            }
+        }
+        for e in layout.entries() {
+            let (want, got) = (
+                &c.grads[e.offset..e.offset + e.len],
+                &gr.grads[e.offset..e.offset + e.len],
+            );
+            let err = assert_close(
+                &format!("{gate:?} grad {}", e.name),
+                got,
+                want,
+                &[],
+                atol_for_sum(rows),
+                RTOL,
+            );
+            eprintln!("  {gate:?} grad {}: max err {err:e}", e.name);
+            // Every parameter the gate mode reaches gets a non-zero gradient.
+            let reached = !(gate == Gate::Closed && e.name.contains("round2"));
+            if reached {
+                assert!(
+                    want.iter().any(|&v| v != 0.0),
+                    "{gate:?}: gradient of {} is all zero",
+                    e.name
+                );
+            } else {
+                assert!(
+                    want.iter().all(|&v| v == 0.0),
+                    "{gate:?}: closed gate but {} has a gradient",
+                    e.name
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn actor_forward_backward_matches_cpu() {
+    // DDPG-style actor (U = 2 forces), hidden size off the 4-wide tiles.
+    check(
+        ActorDims {
+            agents: 5,
+            obs: 13,
+            hidden: 30,
+            actions: 2,
+            value_head: false,
+        },
+        11,
+    );
+}
+
+#[test]
+fn actor_with_value_head_matches_cpu() {
+    // REINFORCE-style actor (gas/brake logits + value), the model's D = 128, vec4 matmul paths.
+    check(
+        ActorDims {
+            agents: 6,
+            obs: 29,
+            hidden: 128,
+            actions: 2,
+            value_head: true,
+        },
+        12,
+    );
+}
+
+/// Σ dy ⊙ y + Σ dv ⊙ value (the policy-path loss whose gradient `backward` computes) and
+/// Σ dl ⊙ logit (the controller's), for given parameters, on the CPU backend.
+fn losses(
+    dims: ActorDims,
+    params: &[f32],
+    obs: &[f32],
+    h: &[f32],
+    l: &[Vec<u32>; 4],
+    gate: Gate,
+    dy: &[f32],
+    dv: &[f32],
+    dl: &[f32],
+) -> (f64, f64) {
+    let be = CpuBackend::new();
+    let r = run(&be, dims, params, obs, h, l, gate, dy, dv, dl);
+    let dot32 = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| *x as f64 * *y as f64)
+            .sum::<f64>()
+    };
+    let mut lp = dot32(&be.read(&r.acts.y), dy);
+    if let Some(v) = &r.acts.value {
+        lp += dot32(&be.read(v), dv);
+    }
+    (lp, dot32(&be.read(&r.acts.logit), dl))
+}
+
+/// The composition is right, not only equal on both backends: for each parameter tensor, the
+/// directional derivative by central differences (f32 forwards) along two unit directions — the
+/// tensor's own gradient and a random one — matches ⟨gradient, direction⟩ from the hand-written
+/// backward to 2 % of ‖gradient‖ (the largest any unit direction can give). The f32 loss has
+/// noise ~1e-5 and ReLU kinks bound how small and how large ε can be; ε = 1e-3 sits between.
+#[test]
+fn actor_backward_is_the_gradient_of_forward() {
+    let dims = ActorDims {
+        agents: 4,
+        obs: 7,
+        hidden: 12,
+        actions: 2,
+        value_head: true,
+    };
+    let rows = E * dims.agents;
+    let layout = actor::layout("actor", &dims);
+    let params = init_uniform(&layout, 5, |name, _| {
+        2.0 * actor::init_bound("actor", &dims, name)
+    });
+    let mut r = rng(21);
+    let obs = uniform(&mut r, rows * dims.obs, -1.0, 1.0);
+    let h = uniform(&mut r, rows * dims.hidden, -1.0, 1.0);
+    let dy = uniform(&mut r, rows * dims.actions, -1.0, 1.0);
+    let dv = uniform(&mut r, rows, -1.0, 1.0);
+    let dl = uniform(&mut r, rows, -1.0, 1.0);
+    let l = lists(dims.agents, 0.9, 22);
+    let unit = |v: Vec<f64>| {
+        let n = v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-30);
+        v.into_iter().map(|x| x / n).collect::<Vec<f64>>()
+    };
+    for gate in [Gate::Open, Gate::Closed] {
+        let be = CpuBackend::new();
+        let grads = run(&be, dims, &params, &obs, &h, &l, gate, &dy, &dv, &dl).grads;
+        for e in layout.entries() {
+            if gate == Gate::Closed && e.name.contains("round2") {
+                continue;
+            }
+            let g: Vec<f64> = grads[e.offset..e.offset + e.len]
+                .iter()
+                .map(|&x| x as f64)
+                .collect();
+            let gnorm = g.iter().map(|x| x * x).sum::<f64>().sqrt();
+            let random: Vec<f64> = uniform(&mut r, e.len, -1.0, 1.0)
+                .iter()
+                .map(|&x| x as f64)
+                .collect();
+            for (what, dir) in [("gradient", unit(g.clone())), ("random", unit(random))] {
+                let eps = 1e-3;
+                let shifted = |sign: f64| {
+                    let mut p = params.clone();
+                    for (x, d) in p[e.offset..e.offset + e.len].iter_mut().zip(&dir) {
+                        *x = (*x as f64 + sign * eps * d) as f32;
+                    }
+                    losses(dims, &p, &obs, &h, &l, gate, &dy, &dv, &dl)
+                };
+                let (plus, minus) = (shifted(1.0), shifted(-1.0));
+                let pick = |v: (f64, f64)| {
+                    if e.name.contains("controller") {
+                        v.1
+                    } else {
+                        v.0
+                    }
+                };
+                let numeric = (pick(plus) - pick(minus)) / (2.0 * eps);
+                let analytic: f64 = g.iter().zip(&dir).map(|(a, b)| a * b).sum();
+                let err = (numeric - analytic).abs() / gnorm.max(1e-3);
+                assert!(
+                    err < 2e-2,
+                    "{gate:?} {} along the {what} direction: numeric {numeric:e} vs analytic {analytic:e} (‖g‖ {gnorm:e}, err {err:e})",
+                    e.name
+                );
+            }
+        }
+    }
+}
