@@ -12,6 +12,7 @@ use std::cell::RefCell;
 use super::CpuBuf;
 use crate::cpu;
 pub use crate::cpu::activation::Act;
+pub use crate::cpu::optim::AdamConfig;
 use crate::gpu::{self, Gpu, GpuBuf};
 
 /// The operations model code needs, on either backend.
@@ -185,6 +186,146 @@ pub trait Backend {
         k_slots: usize,
         d: usize,
     );
+
+    // ------------------------------------------------------------------ softmax, sampling, noise
+    /// y [B, U] = softmax(x) per row.
+    fn softmax_forward(&self, x: &Self::Buf, y: &Self::Buf, rows: usize, u: usize);
+    /// y [B, U] = log_softmax(x) per row.
+    fn log_softmax_forward(&self, x: &Self::Buf, y: &Self::Buf, rows: usize, u: usize);
+    /// dx = y ⊙ (dy − Σ dy ⊙ y) (written).
+    fn softmax_backward(
+        &self,
+        y: &Self::Buf,
+        dy: &Self::Buf,
+        dx: &Self::Buf,
+        rows: usize,
+        u: usize,
+    );
+    /// dx = dy − softmax · Σ dy (written), from the saved log-softmax y.
+    fn log_softmax_backward(
+        &self,
+        y: &Self::Buf,
+        dy: &Self::Buf,
+        dx: &Self::Buf,
+        rows: usize,
+        u: usize,
+    );
+    /// H [B] = −Σ p log p of softmax(x).
+    fn entropy_forward(&self, x: &Self::Buf, h: &Self::Buf, rows: usize, u: usize);
+    /// dx [B, U] = dH · ∂H/∂x (written).
+    fn entropy_backward(
+        &self,
+        x: &Self::Buf,
+        dh: &Self::Buf,
+        dx: &Self::Buf,
+        rows: usize,
+        u: usize,
+    );
+    /// actions [B] u32 ~ softmax(x) with the counter RNG (identical on both backends).
+    fn categorical_sample(
+        &self,
+        x: &Self::Buf,
+        actions: &Self::Buf,
+        rows: usize,
+        u: usize,
+        key: [u32; 4],
+        ctr: u32,
+    );
+    /// x [n] += sigma · N(0, 1) from the counter RNG.
+    fn gaussian_noise(&self, x: &Self::Buf, n: usize, key: [u32; 4], sigma: f32, ctr0: u32);
+
+    // ------------------------------------------------------------------ losses (per row)
+    /// loss [B] = scale · mask · (pred − target)².
+    fn mse_forward(
+        &self,
+        pred: &Self::Buf,
+        target: &Self::Buf,
+        mask: Option<&Self::Buf>,
+        loss: &Self::Buf,
+        rows: usize,
+        scale: f32,
+    );
+    /// dpred [B] = 2 · scale · mask · (pred − target) (written).
+    fn mse_backward(
+        &self,
+        pred: &Self::Buf,
+        target: &Self::Buf,
+        mask: Option<&Self::Buf>,
+        dpred: &Self::Buf,
+        rows: usize,
+        scale: f32,
+    );
+    /// loss [B] = scale · mask · weight · BCE-with-logits(logit, label).
+    fn bce_forward(
+        &self,
+        logit: &Self::Buf,
+        label: &Self::Buf,
+        weight: Option<&Self::Buf>,
+        mask: Option<&Self::Buf>,
+        loss: &Self::Buf,
+        rows: usize,
+        scale: f32,
+    );
+    /// dlogit [B] = scale · mask · weight · (σ(logit) − label) (written).
+    fn bce_backward(
+        &self,
+        logit: &Self::Buf,
+        label: &Self::Buf,
+        weight: Option<&Self::Buf>,
+        mask: Option<&Self::Buf>,
+        dlogit: &Self::Buf,
+        rows: usize,
+        scale: f32,
+    );
+    /// loss [B] = scale · mask · (−(G − b) · logp[a] + c_v (G − b)²), advantage detached.
+    fn pg_forward(
+        &self,
+        logp: &Self::Buf,
+        action: &Self::Buf,
+        ret: &Self::Buf,
+        value: &Self::Buf,
+        mask: Option<&Self::Buf>,
+        loss: &Self::Buf,
+        rows: usize,
+        cols: usize,
+        scale: f32,
+        c_v: f32,
+    );
+    /// dlogp [B, U], dvalue [B] of [`Backend::pg_forward`] (written).
+    fn pg_backward(
+        &self,
+        action: &Self::Buf,
+        ret: &Self::Buf,
+        value: &Self::Buf,
+        mask: Option<&Self::Buf>,
+        dlogp: &Self::Buf,
+        dvalue: &Self::Buf,
+        rows: usize,
+        cols: usize,
+        scale: f32,
+        c_v: f32,
+    );
+
+    // ------------------------------------------------------------------ reductions, optimizer
+    /// out [C] = Σ_r x [R, C] (deterministic blocked order).
+    fn sum_rows(&self, x: &Self::Buf, out: &Self::Buf, rows: usize, cols: usize);
+    /// out [1] = √Σ x² (stays on the device).
+    fn global_norm(&self, x: &Self::Buf, out: &Self::Buf, n: usize);
+    /// out [1] u32 = number of NaN / Inf entries of x [n].
+    fn count_nonfinite(&self, x: &Self::Buf, out: &Self::Buf, n: usize);
+    /// One Adam step over flat buffers, gradients clipped by the norm in `norm` [1].
+    fn adam_step(
+        &self,
+        param: &Self::Buf,
+        grad: &Self::Buf,
+        m: &Self::Buf,
+        v: &Self::Buf,
+        norm: &Self::Buf,
+        t: u32,
+        cfg: &AdamConfig,
+    );
+    /// target = (1 − τ) target + τ source.
+    fn polyak_update(&self, target: &Self::Buf, source: &Self::Buf, tau: f64);
 }
 
 /// The native CPU backend.
@@ -570,6 +711,240 @@ impl Backend for CpuBackend {
             }
         )
     }
+
+    fn softmax_forward(&self, x: &CpuBuf, y: &CpuBuf, rows: usize, u: usize) {
+        cpu_call!([x], [y], |r, o| cpu::softmax::softmax_forward(
+            r[0], o[0], rows, u
+        ))
+    }
+    fn log_softmax_forward(&self, x: &CpuBuf, y: &CpuBuf, rows: usize, u: usize) {
+        cpu_call!([x], [y], |r, o| cpu::softmax::log_softmax_forward(
+            r[0], o[0], rows, u
+        ))
+    }
+    fn softmax_backward(&self, y: &CpuBuf, dy: &CpuBuf, dx: &CpuBuf, rows: usize, u: usize) {
+        cpu_call!([y, dy], [dx], |r, o| cpu::softmax::softmax_backward(
+            r[0], r[1], o[0], rows, u
+        ))
+    }
+    fn log_softmax_backward(&self, y: &CpuBuf, dy: &CpuBuf, dx: &CpuBuf, rows: usize, u: usize) {
+        cpu_call!([y, dy], [dx], |r, o| cpu::softmax::log_softmax_backward(
+            r[0], r[1], o[0], rows, u
+        ))
+    }
+    fn entropy_forward(&self, x: &CpuBuf, h: &CpuBuf, rows: usize, u: usize) {
+        cpu_call!([x], [h], |r, o| cpu::softmax::entropy_forward(
+            r[0], o[0], rows, u
+        ))
+    }
+    fn entropy_backward(&self, x: &CpuBuf, dh: &CpuBuf, dx: &CpuBuf, rows: usize, u: usize) {
+        cpu_call!([x, dh], [dx], |r, o| cpu::softmax::entropy_backward(
+            r[0], r[1], o[0], rows, u
+        ))
+    }
+    fn categorical_sample(
+        &self,
+        x: &CpuBuf,
+        actions: &CpuBuf,
+        rows: usize,
+        u: usize,
+        key: [u32; 4],
+        ctr: u32,
+    ) {
+        cpu_call!([x], [actions], |r, o| {
+            cpu::softmax::categorical_sample(
+                r[0],
+                bytemuck::cast_slice_mut(o[0]),
+                rows,
+                u,
+                key,
+                ctr,
+            )
+        })
+    }
+    fn gaussian_noise(&self, x: &CpuBuf, n: usize, key: [u32; 4], sigma: f32, ctr0: u32) {
+        cpu_call!([], [x], |_r, o| cpu::rng::gaussian_noise(
+            &mut o[0][..n],
+            key,
+            sigma,
+            ctr0
+        ))
+    }
+
+    fn mse_forward(
+        &self,
+        pred: &CpuBuf,
+        target: &CpuBuf,
+        mask: Option<&CpuBuf>,
+        loss: &CpuBuf,
+        rows: usize,
+        scale: f32,
+    ) {
+        let m = opt(mask);
+        cpu_call!([pred, target, &m], [loss], |r, o| {
+            cpu::loss::mse_forward(r[0], r[1], mask.map(|_| r[2]), o[0], rows, scale)
+        })
+    }
+    fn mse_backward(
+        &self,
+        pred: &CpuBuf,
+        target: &CpuBuf,
+        mask: Option<&CpuBuf>,
+        dpred: &CpuBuf,
+        rows: usize,
+        scale: f32,
+    ) {
+        let m = opt(mask);
+        cpu_call!([pred, target, &m], [dpred], |r, o| {
+            cpu::loss::mse_backward(r[0], r[1], mask.map(|_| r[2]), o[0], rows, scale)
+        })
+    }
+    fn bce_forward(
+        &self,
+        logit: &CpuBuf,
+        label: &CpuBuf,
+        weight: Option<&CpuBuf>,
+        mask: Option<&CpuBuf>,
+        loss: &CpuBuf,
+        rows: usize,
+        scale: f32,
+    ) {
+        let (w, m) = (opt(weight), opt(mask));
+        cpu_call!([logit, label, &w, &m], [loss], |r, o| {
+            cpu::loss::bce_forward(
+                r[0],
+                r[1],
+                weight.map(|_| r[2]),
+                mask.map(|_| r[3]),
+                o[0],
+                rows,
+                scale,
+            )
+        })
+    }
+    fn bce_backward(
+        &self,
+        logit: &CpuBuf,
+        label: &CpuBuf,
+        weight: Option<&CpuBuf>,
+        mask: Option<&CpuBuf>,
+        dlogit: &CpuBuf,
+        rows: usize,
+        scale: f32,
+    ) {
+        let (w, m) = (opt(weight), opt(mask));
+        cpu_call!([logit, label, &w, &m], [dlogit], |r, o| {
+            cpu::loss::bce_backward(
+                r[0],
+                r[1],
+                weight.map(|_| r[2]),
+                mask.map(|_| r[3]),
+                o[0],
+                rows,
+                scale,
+            )
+        })
+    }
+    fn pg_forward(
+        &self,
+        logp: &CpuBuf,
+        action: &CpuBuf,
+        ret: &CpuBuf,
+        value: &CpuBuf,
+        mask: Option<&CpuBuf>,
+        loss: &CpuBuf,
+        rows: usize,
+        cols: usize,
+        scale: f32,
+        c_v: f32,
+    ) {
+        let m = opt(mask);
+        cpu_call!([logp, action, ret, value, &m], [loss], |r, o| {
+            let a = bytemuck::cast_slice(r[1]);
+            cpu::loss::pg_forward(
+                r[0],
+                a,
+                r[2],
+                r[3],
+                mask.map(|_| r[4]),
+                o[0],
+                rows,
+                cols,
+                scale,
+                c_v,
+            )
+        })
+    }
+    fn pg_backward(
+        &self,
+        action: &CpuBuf,
+        ret: &CpuBuf,
+        value: &CpuBuf,
+        mask: Option<&CpuBuf>,
+        dlogp: &CpuBuf,
+        dvalue: &CpuBuf,
+        rows: usize,
+        cols: usize,
+        scale: f32,
+        c_v: f32,
+    ) {
+        let m = opt(mask);
+        cpu_call!([action, ret, value, &m], [dlogp, dvalue], |r, o| {
+            let [dl, dv] = o else { unreachable!() };
+            let a = bytemuck::cast_slice(r[0]);
+            cpu::loss::pg_backward(
+                a,
+                r[1],
+                r[2],
+                mask.map(|_| r[3]),
+                dl,
+                dv,
+                rows,
+                cols,
+                scale,
+                c_v,
+            )
+        })
+    }
+
+    fn sum_rows(&self, x: &CpuBuf, out: &CpuBuf, rows: usize, cols: usize) {
+        cpu_call!([x], [out], |r, o| cpu::reduce::sum_rows(
+            r[0], o[0], rows, cols
+        ))
+    }
+    fn global_norm(&self, x: &CpuBuf, out: &CpuBuf, n: usize) {
+        cpu_call!([x], [out], |r, o| o[0][0] =
+            cpu::reduce::global_norm(r[0], n))
+    }
+    fn count_nonfinite(&self, x: &CpuBuf, out: &CpuBuf, n: usize) {
+        cpu_call!([x], [out], |r, o| o[0][0] =
+            f32::from_bits(cpu::reduce::count_nonfinite(r[0], n)))
+    }
+    fn adam_step(
+        &self,
+        param: &CpuBuf,
+        grad: &CpuBuf,
+        m: &CpuBuf,
+        v: &CpuBuf,
+        norm: &CpuBuf,
+        t: u32,
+        cfg: &AdamConfig,
+    ) {
+        cpu_call!([grad, norm], [param, m, v], |r, o| {
+            let [p, m, v] = o else { unreachable!() };
+            cpu::optim::adam_step(p, r[0], m, v, r[1][0], t, cfg)
+        })
+    }
+    fn polyak_update(&self, target: &CpuBuf, source: &CpuBuf, tau: f64) {
+        cpu_call!([source], [target], |r, o| cpu::optim::polyak_update(
+            o[0], r[0], tau
+        ))
+    }
+}
+
+/// An optional input as a view (an empty one when absent), so `cpu_call!` can borrow it.
+fn opt(b: Option<&CpuBuf>) -> CpuBuf {
+    b.cloned().unwrap_or_else(|| CpuBuf::zeros(0))
 }
 
 /// The GPU backend: every method records dispatches into the context's encoder.
@@ -856,5 +1231,144 @@ impl Backend for GpuBackend {
             &self.gpu, q, k, v, idx, count, gate, out, scores, weights, dout, dq, dk, dv, dscores,
             n_agents, k_slots, d,
         )
+    }
+
+    fn softmax_forward(&self, x: &GpuBuf, y: &GpuBuf, rows: usize, u: usize) {
+        gpu::softmax::softmax_forward(&self.gpu, x, y, rows, u)
+    }
+    fn log_softmax_forward(&self, x: &GpuBuf, y: &GpuBuf, rows: usize, u: usize) {
+        gpu::softmax::log_softmax_forward(&self.gpu, x, y, rows, u)
+    }
+    fn softmax_backward(&self, y: &GpuBuf, dy: &GpuBuf, dx: &GpuBuf, rows: usize, u: usize) {
+        gpu::softmax::softmax_backward(&self.gpu, y, dy, dx, rows, u)
+    }
+    fn log_softmax_backward(&self, y: &GpuBuf, dy: &GpuBuf, dx: &GpuBuf, rows: usize, u: usize) {
+        gpu::softmax::log_softmax_backward(&self.gpu, y, dy, dx, rows, u)
+    }
+    fn entropy_forward(&self, x: &GpuBuf, h: &GpuBuf, rows: usize, u: usize) {
+        gpu::softmax::entropy_forward(&self.gpu, x, h, rows, u)
+    }
+    fn entropy_backward(&self, x: &GpuBuf, dh: &GpuBuf, dx: &GpuBuf, rows: usize, u: usize) {
+        gpu::softmax::entropy_backward(&self.gpu, x, dh, dx, rows, u)
+    }
+    fn categorical_sample(
+        &self,
+        x: &GpuBuf,
+        actions: &GpuBuf,
+        rows: usize,
+        u: usize,
+        key: [u32; 4],
+        ctr: u32,
+    ) {
+        gpu::softmax::categorical_sample(&self.gpu, x, actions, rows, u, key, ctr)
+    }
+    fn gaussian_noise(&self, x: &GpuBuf, n: usize, key: [u32; 4], sigma: f32, ctr0: u32) {
+        gpu::rng::gaussian_noise(&self.gpu, x, n, key, sigma, ctr0)
+    }
+
+    fn mse_forward(
+        &self,
+        pred: &GpuBuf,
+        target: &GpuBuf,
+        mask: Option<&GpuBuf>,
+        loss: &GpuBuf,
+        rows: usize,
+        scale: f32,
+    ) {
+        gpu::loss::mse_forward(&self.gpu, pred, target, mask, loss, rows, scale)
+    }
+    fn mse_backward(
+        &self,
+        pred: &GpuBuf,
+        target: &GpuBuf,
+        mask: Option<&GpuBuf>,
+        dpred: &GpuBuf,
+        rows: usize,
+        scale: f32,
+    ) {
+        gpu::loss::mse_backward(&self.gpu, pred, target, mask, dpred, rows, scale)
+    }
+    fn bce_forward(
+        &self,
+        logit: &GpuBuf,
+        label: &GpuBuf,
+        weight: Option<&GpuBuf>,
+        mask: Option<&GpuBuf>,
+        loss: &GpuBuf,
+        rows: usize,
+        scale: f32,
+    ) {
+        gpu::loss::bce_forward(&self.gpu, logit, label, weight, mask, loss, rows, scale)
+    }
+    fn bce_backward(
+        &self,
+        logit: &GpuBuf,
+        label: &GpuBuf,
+        weight: Option<&GpuBuf>,
+        mask: Option<&GpuBuf>,
+        dlogit: &GpuBuf,
+        rows: usize,
+        scale: f32,
+    ) {
+        gpu::loss::bce_backward(&self.gpu, logit, label, weight, mask, dlogit, rows, scale)
+    }
+    fn pg_forward(
+        &self,
+        logp: &GpuBuf,
+        action: &GpuBuf,
+        ret: &GpuBuf,
+        value: &GpuBuf,
+        mask: Option<&GpuBuf>,
+        loss: &GpuBuf,
+        rows: usize,
+        cols: usize,
+        scale: f32,
+        c_v: f32,
+    ) {
+        gpu::loss::pg_forward(
+            &self.gpu, logp, action, ret, value, mask, loss, rows, cols, scale, c_v,
+        )
+    }
+    fn pg_backward(
+        &self,
+        action: &GpuBuf,
+        ret: &GpuBuf,
+        value: &GpuBuf,
+        mask: Option<&GpuBuf>,
+        dlogp: &GpuBuf,
+        dvalue: &GpuBuf,
+        rows: usize,
+        cols: usize,
+        scale: f32,
+        c_v: f32,
+    ) {
+        gpu::loss::pg_backward(
+            &self.gpu, action, ret, value, mask, dlogp, dvalue, rows, cols, scale, c_v,
+        )
+    }
+
+    fn sum_rows(&self, x: &GpuBuf, out: &GpuBuf, rows: usize, cols: usize) {
+        gpu::reduce::sum_rows(&self.gpu, x, out, rows, cols, None)
+    }
+    fn global_norm(&self, x: &GpuBuf, out: &GpuBuf, n: usize) {
+        gpu::reduce::global_norm(&self.gpu, x, out, n, None)
+    }
+    fn count_nonfinite(&self, x: &GpuBuf, out: &GpuBuf, n: usize) {
+        gpu::reduce::count_nonfinite(&self.gpu, x, out, n, None)
+    }
+    fn adam_step(
+        &self,
+        param: &GpuBuf,
+        grad: &GpuBuf,
+        m: &GpuBuf,
+        v: &GpuBuf,
+        norm: &GpuBuf,
+        t: u32,
+        cfg: &AdamConfig,
+    ) {
+        gpu::optim::adam_step(&self.gpu, param, grad, m, v, norm, t, cfg)
+    }
+    fn polyak_update(&self, target: &GpuBuf, source: &GpuBuf, tau: f64) {
+        gpu::optim::polyak_update(&self.gpu, target, source, tau)
     }
 }

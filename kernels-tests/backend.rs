@@ -1,0 +1,159 @@
+//! The Backend trait's wiring: every method not already exercised by the actor test, called
+//! through `CpuBackend` and `GpuBackend` on the same random inputs, gives the same result (an
+//! argument swapped in a trait impl would show here, not only deep inside training).
+
+mod common;
+use ac2c_gpu::engine::{AdamConfig, Backend, CpuBackend, GpuBackend};
+use common::*;
+
+fn cmp(what: &str, got: Vec<f32>, want: Vec<f32>, atol: f32) {
+    let err = assert_close(what, &got, &want, &[], atol, RTOL);
+    eprintln!("  {what}: max err {err:e}");
+}
+
+/// One scenario on a backend, returning every output as f32 words (u32 outputs as their value).
+fn scenario<B: Backend>(be: &B, rows: usize, u: usize) -> Vec<(&'static str, Vec<f32>)> {
+    let mut r = rng(rows as u64 * 31 + u as u64);
+    let x = be.upload(&uniform(&mut r, rows * u, -3.0, 3.0), "x");
+    let y = be.zeros(rows * u, "y");
+    let dy = be.upload(&uniform(&mut r, rows * u, -1.0, 1.0), "dy");
+    let dx = be.zeros(rows * u, "dx");
+    let per_row = be.upload(&uniform(&mut r, rows, -1.0, 1.0), "per_row");
+    let target = be.upload(&uniform(&mut r, rows, -1.0, 1.0), "target");
+    let label: Vec<f32> = (0..rows).map(|i| (i % 2) as f32).collect();
+    let label = be.upload(&label, "label");
+    let mask: Vec<f32> = (0..rows)
+        .map(|i| if i % 5 == 3 { 0.0 } else { 1.0 })
+        .collect();
+    let mask = be.upload(&mask, "mask");
+    let actions: Vec<u32> = (0..rows).map(|i| (i % u) as u32).collect();
+    let actions = be.upload_u32(&actions, "actions");
+    let out_b = be.zeros(rows, "out_b");
+    let out_b2 = be.zeros(rows, "out_b2");
+    let mut outs = Vec::new();
+    let f = |be: &B, b: &B::Buf| be.read(b);
+
+    be.softmax_forward(&x, &y, rows, u);
+    outs.push(("softmax_forward", f(be, &y)));
+    be.softmax_backward(&y, &dy, &dx, rows, u);
+    outs.push(("softmax_backward", f(be, &dx)));
+    be.log_softmax_forward(&x, &y, rows, u);
+    outs.push(("log_softmax_forward", f(be, &y)));
+    be.log_softmax_backward(&y, &dy, &dx, rows, u);
+    outs.push(("log_softmax_backward", f(be, &dx)));
+    be.entropy_forward(&x, &out_b, rows, u);
+    outs.push(("entropy_forward", f(be, &out_b)));
+    be.entropy_backward(&x, &per_row, &dx, rows, u);
+    outs.push(("entropy_backward", f(be, &dx)));
+    let sampled = be.zeros(rows, "sampled");
+    be.categorical_sample(&x, &sampled, rows, u, [7, 8, 9, 10], 3);
+    outs.push((
+        "categorical_sample",
+        be.read_u32(&sampled).iter().map(|&a| a as f32).collect(),
+    ));
+    let noisy = be.upload(&vec![0.5; rows * u], "noisy");
+    be.gaussian_noise(&noisy, rows * u, [1, 2, 3, 4], 0.3, 11);
+    outs.push(("gaussian_noise", f(be, &noisy)));
+
+    be.mse_forward(&per_row, &target, Some(&mask), &out_b, rows, 0.5);
+    outs.push(("mse_forward", f(be, &out_b)));
+    be.mse_backward(&per_row, &target, None, &out_b2, rows, 0.5);
+    outs.push(("mse_backward", f(be, &out_b2)));
+    be.bce_forward(
+        &per_row,
+        &label,
+        Some(&target),
+        Some(&mask),
+        &out_b,
+        rows,
+        0.7,
+    );
+    outs.push(("bce_forward", f(be, &out_b)));
+    be.bce_backward(&per_row, &label, None, Some(&mask), &out_b2, rows, 0.7);
+    outs.push(("bce_backward", f(be, &out_b2)));
+    be.log_softmax_forward(&x, &y, rows, u);
+    be.pg_forward(
+        &y,
+        &actions,
+        &target,
+        &per_row,
+        Some(&mask),
+        &out_b,
+        rows,
+        u,
+        0.9,
+        0.5,
+    );
+    outs.push(("pg_forward", f(be, &out_b)));
+    be.pg_backward(
+        &actions,
+        &target,
+        &per_row,
+        Some(&mask),
+        &dx,
+        &out_b2,
+        rows,
+        u,
+        0.9,
+        0.5,
+    );
+    outs.push(("pg_backward dlogp", f(be, &dx)));
+    outs.push(("pg_backward dvalue", f(be, &out_b2)));
+
+    let col = be.zeros(u, "col");
+    be.sum_rows(&x, &col, rows, u);
+    outs.push(("sum_rows", f(be, &col)));
+    let one = be.zeros(1, "one");
+    be.global_norm(&x, &one, rows * u);
+    outs.push(("global_norm", f(be, &one)));
+    let cnt = be.zeros(1, "count");
+    let bad = be.upload(&[1.0, f32::NAN, 2.0, f32::INFINITY, -0.0], "bad");
+    be.count_nonfinite(&bad, &cnt, 5);
+    outs.push((
+        "count_nonfinite",
+        be.read_u32(&cnt).iter().map(|&c| c as f32).collect(),
+    ));
+
+    let p = be.upload(&uniform(&mut r, rows * u, -1.0, 1.0), "p");
+    let (m, v) = (be.zeros(rows * u, "m"), be.zeros(rows * u, "v"));
+    let cfg = AdamConfig {
+        lr: 1e-2,
+        max_norm: Some(0.1),
+        ..AdamConfig::default()
+    };
+    for t in 1..=3 {
+        be.global_norm(&dy, &one, rows * u);
+        be.adam_step(&p, &dy, &m, &v, &one, t, &cfg);
+    }
+    outs.push(("adam_step p", f(be, &p)));
+    outs.push(("adam_step m", f(be, &m)));
+    outs.push(("adam_step v", f(be, &v)));
+    be.polyak_update(&p, &x, 0.01);
+    outs.push(("polyak_update", f(be, &p)));
+    be.scale_rows(&x, &per_row, &y, rows, u, false);
+    outs.push(("scale_rows", f(be, &y)));
+    be.copy(&x, &y);
+    outs.push(("copy", f(be, &y)));
+    outs
+}
+
+#[test]
+fn backend_trait_methods_match_between_backends() {
+    let Some(g) = gpu("backend_trait_methods_match_between_backends") else {
+        return;
+    };
+    let gb = GpuBackend::new(g);
+    let cb = CpuBackend::new();
+    for &(rows, u) in &[(1usize, 2usize), (67, 3), (641, 9)] {
+        let (want, got) = (scenario(&cb, rows, u), scenario(&gb, rows, u));
+        for ((name, w), (_, gv)) in want.into_iter().zip(got) {
+            // Sums over all rows (sum_rows, global_norm) differ by summation order.
+            let atol = if name == "sum_rows" || name == "global_norm" {
+                atol_for_sum(rows)
+            } else {
+                ATOL
+            };
+            cmp(&format!("{name} rows={rows} u={u}"), gv, w, atol);
+        }
+    }
+}
