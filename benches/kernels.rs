@@ -4,23 +4,24 @@
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 
-use ac2c_gpu::bench::{kernel_cases, Targets};
+use ac2c_gpu::bench::{kernel_cases, Targets, BENCH_ROWS};
+use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
 use ac2c_gpu::gpu::{AdapterPolicy, Gpu};
 
 fn kernels(c: &mut Criterion) {
-    let gpu = Gpu::open(AdapterPolicy::Any).ok();
-    if let Some(g) = &gpu {
-        eprintln!("GPU benches on {}", g.describe());
-    } else {
-        eprintln!("no GPU adapter: CPU benches only");
+    let gpu = Gpu::open(AdapterPolicy::Any).ok().map(GpuBackend::new);
+    match &gpu {
+        Some(g) => eprintln!("GPU benches on {}", g.describe()),
+        None => eprintln!("no GPU adapter: CPU benches only"),
     }
+    let cpu = CpuBackend::new();
     let targets = Targets {
-        cpu: true,
+        cpu: Some(&cpu),
         gpu: gpu.as_ref(),
     };
     let mut group = c.benchmark_group("kernels");
     group.sample_size(10);
-    for mut case in kernel_cases(&targets) {
+    for mut case in kernel_cases(&targets, &BENCH_ROWS) {
         let shape: Vec<String> = case.shape.iter().map(|(k, v)| format!("{k}{v}")).collect();
         let id = format!("{}/{}/{}", case.name, case.backend, shape.join("_"));
         if case.flops > 0.0 {

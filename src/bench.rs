@@ -7,8 +7,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::{json, Map, Value};
 
-use crate::cpu;
-use crate::gpu::{self, Gpu};
+use crate::engine::{Act, AdamConfig, Backend, CpuBackend, GpuBackend};
 
 /// Agent rows benchmarked: E = 64, 512, 4096 envs × N = 10 agents.
 pub const BENCH_ROWS: [usize; 3] = [640, 5_120, 40_960];
@@ -109,8 +108,8 @@ fn seeded(n: usize, seed: u64) -> Vec<f32> {
 
 /// Which backends to measure.
 pub struct Targets<'a> {
-    pub cpu: bool,
-    pub gpu: Option<&'a Gpu>,
+    pub cpu: Option<&'a CpuBackend>,
+    pub gpu: Option<&'a GpuBackend>,
 }
 
 /// One benchmark case: a closure that runs the kernel once (recording it, on the GPU) and a sync
@@ -140,109 +139,306 @@ impl Case<'_> {
     }
 }
 
-/// Every kernel case for the chosen backends at [`BENCH_ROWS`].
-pub fn kernel_cases<'a>(t: &Targets<'a>) -> Vec<Case<'a>> {
+/// Every kernel case for the chosen backends at [`BENCH_ROWS`] (or the rows given).
+pub fn kernel_cases<'a>(t: &Targets<'a>, rows: &[usize]) -> Vec<Case<'a>> {
     let mut cases = Vec::new();
-    for &rows in &BENCH_ROWS {
-        linear_cases(t, rows, &mut cases);
+    for &r in rows {
+        if let Some(be) = t.cpu {
+            cases_for(be, "cpu", r, &mut cases);
+        }
+        if let Some(be) = t.gpu {
+            cases_for(be, "gpu", r, &mut cases);
+        }
     }
     cases
 }
 
-fn linear_cases<'a>(t: &Targets<'a>, rows: usize, cases: &mut Vec<Case<'a>>) {
+/// N agents per env and D hidden in the kernel benches (the paper's CN/PP sizes).
+const N: usize = 10;
+const D: usize = 128;
+
+fn case<'a, B: Backend>(
+    be: &'a B,
+    backend: &'static str,
+    name: &'static str,
+    shape: Vec<(&'static str, usize)>,
+    (flops, bytes): (f64, f64),
+    run: impl FnMut(&B) + 'a,
+) -> Case<'a> {
+    let mut run = run;
+    Case {
+        name,
+        backend,
+        shape,
+        flops,
+        bytes,
+        run: Box::new(move || run(be)),
+        sync: Box::new(move || be.sync()),
+    }
+}
+
+/// Random neighbour lists for `rows` = E·N rows: every agent linked to a random subset.
+fn random_lists(rows: usize) -> (Vec<u32>, Vec<u32>) {
+    let k = N - 1;
+    let (mut idx, mut count) = (vec![u32::MAX; rows * k], vec![0u32; rows]);
+    for row in 0..rows {
+        let me = row % N;
+        let mut c = 0;
+        for j in 0..N {
+            if j != me && splitmix64((row * N + j) as u64) % 2 == 0 {
+                idx[row * k + c] = j as u32;
+                c += 1;
+            }
+        }
+        count[row] = c as u32;
+    }
+    (idx, count)
+}
+
+fn cases_for<'a, B: Backend>(
+    be: &'a B,
+    backend: &'static str,
+    rows: usize,
+    out: &mut Vec<Case<'a>>,
+) {
+    let up = |n: usize, seed: u64| be.upload(&seeded(n, seed), "bench input");
+    // Linear layers at the actor's shapes.
     for &(din, dout) in &[(128usize, 128usize), (384, 128)] {
-        let x = seeded(rows * din, 1);
-        let w = seeded(dout * din, 2);
-        let b = seeded(dout, 3);
-        let dy = seeded(rows * dout, 4);
+        let (x, w, b, dy) = (
+            up(rows * din, 1),
+            up(dout * din, 2),
+            up(dout, 3),
+            up(rows * dout, 4),
+        );
+        let (y, dx, dw, db) = (
+            be.zeros(rows * dout, "y"),
+            be.zeros(rows * din, "dx"),
+            be.zeros(dout * din, "dw"),
+            be.zeros(dout, "db"),
+        );
         let shape = vec![("rows", rows), ("in", din), ("out", dout)];
         let flops = 2.0 * (rows * din * dout) as f64;
         let bytes = 4.0 * (rows * din + dout * din + rows * dout) as f64;
-        if t.cpu {
-            let (xf, wf, bf) = (x.clone(), w.clone(), b.clone());
-            let mut y = vec![0.0f32; rows * dout];
-            cases.push(Case {
-                name: "linear_forward",
-                backend: "cpu",
-                shape: shape.clone(),
-                flops,
-                bytes,
-                run: Box::new(move || cpu::linear::forward(&xf, &wf, &bf, &mut y, rows, din, dout)),
-                sync: Box::new(|| {}),
-            });
-            let (xb, wb, dyb) = (x.clone(), w.clone(), dy.clone());
-            let (mut dx, mut dw, mut db) = (
-                vec![0.0f32; rows * din],
-                vec![0.0f32; dout * din],
-                vec![0.0f32; dout],
-            );
-            cases.push(Case {
-                name: "linear_backward",
-                backend: "cpu",
-                shape: shape.clone(),
-                flops: 2.0 * flops,
-                bytes: 2.0 * bytes,
-                run: Box::new(move || {
-                    cpu::linear::backward(
-                        &xb,
-                        &wb,
-                        &dyb,
-                        Some(&mut dx),
-                        &mut dw,
-                        &mut db,
-                        rows,
-                        din,
-                        dout,
-                    )
-                }),
-                sync: Box::new(|| {}),
-            });
-        }
-        if let Some(g) = t.gpu {
-            let (gx, gw, gb, gdy) = (
-                g.upload(&x, "x"),
-                g.upload(&w, "w"),
-                g.upload(&b, "b"),
-                g.upload(&dy, "dy"),
-            );
-            let gy = g.zeros(rows * dout, "y");
-            let (fx, fw) = (gx.clone(), gw.clone());
-            cases.push(Case {
-                name: "linear_forward",
-                backend: "gpu",
-                shape: shape.clone(),
-                flops,
-                bytes,
-                run: Box::new(move || gpu::linear::forward(g, &fx, &fw, &gb, &gy, rows, din, dout)),
-                sync: Box::new(move || g.wait()),
-            });
-            let (gdx, gdw, gdb) = (
-                g.zeros(rows * din, "dx"),
-                g.zeros(dout * din, "dw"),
-                g.zeros(dout, "db"),
-            );
-            cases.push(Case {
-                name: "linear_backward",
-                backend: "gpu",
-                shape: shape.clone(),
-                flops: 2.0 * flops,
-                bytes: 2.0 * bytes,
-                run: Box::new(move || {
-                    gpu::linear::backward(
-                        g,
-                        &gx,
-                        &gw,
-                        &gdy,
-                        Some(&gdx),
-                        &gdw,
-                        &gdb,
-                        rows,
-                        din,
-                        dout,
-                    )
-                }),
-                sync: Box::new(move || g.wait()),
-            });
-        }
+        let (x2, w2) = (x.clone(), w.clone());
+        out.push(case(
+            be,
+            backend,
+            "linear_forward",
+            shape.clone(),
+            (flops, bytes),
+            move |be| be.linear_forward(&x2, &w2, Some(&b), &y, rows, din, dout),
+        ));
+        out.push(case(
+            be,
+            backend,
+            "linear_backward",
+            shape,
+            (2.0 * flops, 2.0 * bytes),
+            move |be| be.linear_backward(&x, &w, &dy, Some(&dx), &dw, Some(&db), rows, din, dout),
+        ));
+    }
+    // GRU cell (I = D = 128): two matmuls + the fused gates.
+    {
+        let (x, h) = (up(rows * D, 5), up(rows * D, 6));
+        let (wih, whh, bih, bhh) = (
+            up(3 * D * D, 7),
+            up(3 * D * D, 8),
+            up(3 * D, 9),
+            up(3 * D, 10),
+        );
+        let (ho, saved, dho) = (
+            be.zeros(rows * D, "h_out"),
+            be.zeros(rows * 4 * D, "saved"),
+            up(rows * D, 11),
+        );
+        let (dx, dh) = (be.zeros(rows * D, "dx"), be.zeros(rows * D, "dh"));
+        let grads = [
+            be.zeros(3 * D * D, "dwih"),
+            be.zeros(3 * D * D, "dwhh"),
+            be.zeros(3 * D, "dbih"),
+            be.zeros(3 * D, "dbhh"),
+        ];
+        let shape = vec![("rows", rows), ("in", D), ("hidden", D)];
+        let flops = 2.0 * (rows * 2 * D * 3 * D) as f64;
+        let bytes = 4.0 * (rows * (2 * D + 4 * D + D)) as f64;
+        let (x2, h2, wih2, whh2, saved2) = (
+            x.clone(),
+            h.clone(),
+            wih.clone(),
+            whh.clone(),
+            saved.clone(),
+        );
+        out.push(case(
+            be,
+            backend,
+            "gru_forward",
+            shape.clone(),
+            (flops, bytes),
+            move |be| be.gru_forward(&x2, &h2, &wih2, &whh2, &bih, &bhh, &ho, &saved2, rows, D, D),
+        ));
+        out.push(case(
+            be,
+            backend,
+            "gru_backward",
+            shape,
+            (2.0 * flops, 2.0 * bytes),
+            move |be| {
+                let [a, b, c, d] = &grads;
+                be.gru_backward(
+                    &x,
+                    &h,
+                    &wih,
+                    &whh,
+                    &saved,
+                    &dho,
+                    Some(&dx),
+                    &dh,
+                    [a, b, c, d],
+                    rows,
+                    D,
+                    D,
+                )
+            },
+        ));
+    }
+    // Masked attention over random lists (N = 10, K = 9).
+    {
+        let (idx, count) = random_lists(rows);
+        let (idx, count) = (be.upload_u32(&idx, "idx"), be.upload_u32(&count, "count"));
+        let (q, k, v, dout) = (
+            up(rows * D, 12),
+            up(rows * D, 13),
+            up(rows * D, 14),
+            up(rows * D, 15),
+        );
+        let ks = N;
+        let (o, sc, wt) = (
+            be.zeros(rows * D, "out"),
+            be.zeros(rows * ks, "scores"),
+            be.zeros(rows * ks, "weights"),
+        );
+        let (dq, dk, dv, ds) = (
+            be.zeros(rows * D, "dq"),
+            be.zeros(rows * D, "dk"),
+            be.zeros(rows * D, "dv"),
+            be.zeros(rows * ks, "dscores"),
+        );
+        let shape = vec![("rows", rows), ("agents", N), ("hidden", D)];
+        let flops = 4.0 * (rows * ks * D) as f64;
+        let bytes = 4.0 * (4 * rows * D) as f64;
+        let c = (
+            q.clone(),
+            k.clone(),
+            v.clone(),
+            idx.clone(),
+            count.clone(),
+            o.clone(),
+            sc.clone(),
+            wt.clone(),
+        );
+        out.push(case(
+            be,
+            backend,
+            "attention_forward",
+            shape.clone(),
+            (flops, bytes),
+            move |be| {
+                let (q, k, v, idx, count, o, sc, wt) = &c;
+                be.attention_forward(q, k, v, idx, count, None, o, sc, wt, N, N - 1, D)
+            },
+        ));
+        out.push(case(
+            be,
+            backend,
+            "attention_backward",
+            shape,
+            (2.0 * flops, 2.0 * bytes),
+            move |be| {
+                be.attention_backward(
+                    &q,
+                    &k,
+                    &v,
+                    &idx,
+                    &count,
+                    None,
+                    &o,
+                    &sc,
+                    &wt,
+                    &dout,
+                    &dq,
+                    &dk,
+                    &dv,
+                    &ds,
+                    N,
+                    N - 1,
+                    D,
+                )
+            },
+        ));
+    }
+    // Elementwise and per-row kernels (memory-bound: reported in GB/s).
+    {
+        let n = rows * D;
+        let (x, y) = (up(n, 16), be.zeros(n, "y"));
+        out.push(case(
+            be,
+            backend,
+            "tanh_forward",
+            vec![("rows", rows), ("cols", D)],
+            (0.0, 8.0 * n as f64),
+            move |be| be.act_forward(Act::Tanh, &x, &y, n),
+        ));
+        let u = 5;
+        let (l, p, s) = (
+            up(rows * u, 17),
+            be.zeros(rows * u, "p"),
+            be.zeros(rows, "sampled"),
+        );
+        let l2 = l.clone();
+        out.push(case(
+            be,
+            backend,
+            "softmax_forward",
+            vec![("rows", rows), ("cols", u)],
+            (0.0, 8.0 * (rows * u) as f64),
+            move |be| be.softmax_forward(&l2, &p, rows, u),
+        ));
+        out.push(case(
+            be,
+            backend,
+            "categorical_sample",
+            vec![("rows", rows), ("cols", u)],
+            (0.0, 4.0 * (rows * u + rows) as f64),
+            move |be| be.categorical_sample(&l, &s, rows, u, [1, 2, 3, 4], 0),
+        ));
+    }
+    // The optimizer over an actor-sized parameter block (~250k parameters; independent of rows).
+    if rows == BENCH_ROWS[0] {
+        let n = 250_000;
+        let (p, g, m, v, norm) = (
+            up(n, 18),
+            up(n, 19),
+            be.zeros(n, "m"),
+            be.zeros(n, "v"),
+            be.zeros(1, "norm"),
+        );
+        let cfg = AdamConfig {
+            lr: 1e-4,
+            max_norm: Some(0.1),
+            ..AdamConfig::default()
+        };
+        let mut t = 0;
+        out.push(case(
+            be,
+            backend,
+            "adam_step",
+            vec![("params", n)],
+            (0.0, 4.0 * 7.0 * n as f64),
+            move |be| {
+                t += 1;
+                be.global_norm(&g, &norm, n);
+                be.adam_step(&p, &g, &m, &v, &norm, t, &cfg)
+            },
+        ));
     }
 }

@@ -6,7 +6,7 @@ use anyhow::Result;
 use clap::{Parser, Subcommand, ValueEnum};
 
 use ac2c_gpu::bench;
-use ac2c_gpu::engine::{self, DeviceChoice, Resolved};
+use ac2c_gpu::engine::{self, Backend, CpuBackend, DeviceChoice, GpuBackend, Resolved};
 use ac2c_gpu::gpu;
 
 #[derive(Parser)]
@@ -121,29 +121,30 @@ fn info() -> Result<()> {
 }
 
 fn bench_kernels(device: DeviceChoice, json: bool, min_time: f64) -> Result<()> {
-    let resolved = match device {
-        DeviceChoice::Cpu => Resolved::Cpu,
-        other => engine::resolve(other)?,
+    // `auto` and `cpu` measure the CPU backend; `auto` and `gpu` the GPU they resolve to.
+    let gpu = match device {
+        DeviceChoice::Cpu => None,
+        other => match engine::resolve(other)? {
+            Resolved::Gpu(g) => Some(GpuBackend::new(*g)),
+            Resolved::Cpu => None,
+        },
     };
-    let gpu = match &resolved {
-        Resolved::Gpu(g) => Some(g.as_ref()),
-        Resolved::Cpu => None,
-    };
+    let cpu = (device != DeviceChoice::Gpu).then(CpuBackend::new);
     let targets = bench::Targets {
-        cpu: device != DeviceChoice::Gpu,
-        gpu,
+        cpu: cpu.as_ref(),
+        gpu: gpu.as_ref(),
     };
     if !json {
-        println!(
-            "# kernels on {}",
-            if let Some(g) = gpu {
-                format!("cpu + gpu {}", g.describe())
-            } else {
-                resolved.name()
-            }
-        );
+        let mut on = Vec::new();
+        if let Some(c) = &cpu {
+            on.push(c.describe());
+        }
+        if let Some(g) = &gpu {
+            on.push(g.describe());
+        }
+        println!("# kernels on {}", on.join(" and "));
     }
-    for case in bench::kernel_cases(&targets) {
+    for case in bench::kernel_cases(&targets, &bench::BENCH_ROWS) {
         let r = case.measure(Duration::from_secs_f64(min_time));
         if json {
             println!("{}", r.to_json());

@@ -42,6 +42,8 @@ pub trait Backend {
     fn copy(&self, src: &Self::Buf, dst: &Self::Buf);
     /// Submit recorded work (no-op on the CPU).
     fn submit(&self);
+    /// Submit and wait until the device is idle (benchmarks; no-op on the CPU).
+    fn sync(&self);
 
     // ------------------------------------------------------------------ linear
     /// y [R, O] = x [R, I] · Wᵀ (+ b).
@@ -387,6 +389,7 @@ impl Backend for CpuBackend {
         cpu_call!([src], [dst], |r, w| w[0].copy_from_slice(r[0]))
     }
     fn submit(&self) {}
+    fn sync(&self) {}
 
     fn linear_forward(
         &self,
@@ -1017,6 +1020,9 @@ impl Backend for GpuBackend {
     }
     fn submit(&self) {
         self.gpu.submit()
+    }
+    fn sync(&self) {
+        self.gpu.wait()
     }
 
     fn linear_forward(
