@@ -391,3 +391,23 @@ fn scale_rows_matches_cpu() {
         }
     }
 }
+
+#[test]
+fn activation_fast_path_matches_reference() {
+    // The CPU backend's f32 forward (polynomial exp) against the libm reference, every act.
+    for act in [Act::Relu, Act::LeakyRelu, Act::Tanh, Act::Sigmoid] {
+        let x = inputs(77, 100_003);
+        let (mut want, mut got) = (vec![0.0; x.len()], vec![0.0; x.len()]);
+        cpu::activation::forward(act, &x, &mut want);
+        cpu::activation::forward_f32(act, &x, &mut got);
+        // ≤ 2 ulp of values in [−1, 1] (tanh, sigmoid): 2.4e-7 absolute.
+        assert_close(
+            &format!("{act:?} fast vs reference"),
+            &got,
+            &want,
+            &[("i", x.len())],
+            2.4e-7,
+            0.0,
+        );
+    }
+}

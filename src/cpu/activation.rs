@@ -278,3 +278,26 @@ pub fn scale_rows<R: Real>(
         }
     }
 }
+
+/// Fast f32 forward, the CPU backend's: tanh and sigmoid through the vectorisable polynomial
+/// `exp` of [`crate::cpu::gru`] (≤ 2 ulp; libm's scalar calls dominated the pass), relu and
+/// leaky relu exact. Same contract as [`forward`]; tested against it.
+pub fn forward_f32(act: Act, x: &[f32], y: &mut [f32]) {
+    use crate::cpu::gru::{sigmoid_f32, tanh_f32};
+    assert_eq!(
+        x.len(),
+        y.len(),
+        "{}: x and y lengths differ",
+        act.forward_name()
+    );
+    y.par_chunks_mut(CHUNK)
+        .zip(x.par_chunks(CHUNK))
+        .for_each(|(yb, xb)| match act {
+            Act::Tanh => yb.iter_mut().zip(xb).for_each(|(o, &v)| *o = tanh_f32(v)),
+            Act::Sigmoid => yb
+                .iter_mut()
+                .zip(xb)
+                .for_each(|(o, &v)| *o = sigmoid_f32(v)),
+            _ => yb.iter_mut().zip(xb).for_each(|(o, &v)| *o = act.f(v)),
+        });
+}
