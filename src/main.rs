@@ -64,6 +64,12 @@ enum BenchSuite {
         /// Minimum seconds of timing per measurement.
         #[arg(long, default_value_t = 0.5)]
         min_time: f64,
+        /// Agent rows to measure (comma-separated).
+        #[arg(long, value_delimiter = ',', default_values_t = bench::BENCH_ROWS)]
+        rows: Vec<usize>,
+        /// Only the kernels whose name contains this.
+        #[arg(long)]
+        only: Option<String>,
     },
 }
 
@@ -77,8 +83,10 @@ fn main() -> Result<()> {
                     device,
                     json,
                     min_time,
+                    rows,
+                    only,
                 },
-        } => bench_kernels(device.into(), json, min_time),
+        } => bench_kernels(device.into(), json, min_time, &rows, only.as_deref()),
     }
 }
 
@@ -120,7 +128,13 @@ fn info() -> Result<()> {
     Ok(())
 }
 
-fn bench_kernels(device: DeviceChoice, json: bool, min_time: f64) -> Result<()> {
+fn bench_kernels(
+    device: DeviceChoice,
+    json: bool,
+    min_time: f64,
+    rows: &[usize],
+    only: Option<&str>,
+) -> Result<()> {
     // `auto` and `cpu` measure the CPU backend; `auto` and `gpu` the GPU they resolve to.
     let gpu = match device {
         DeviceChoice::Cpu => None,
@@ -144,7 +158,10 @@ fn bench_kernels(device: DeviceChoice, json: bool, min_time: f64) -> Result<()> 
         }
         println!("# kernels on {}", on.join(" and "));
     }
-    for case in bench::kernel_cases(&targets, &bench::BENCH_ROWS) {
+    for case in bench::kernel_cases(&targets, rows) {
+        if only.is_some_and(|o| !case.name.contains(o)) {
+            continue;
+        }
         let r = case.measure(Duration::from_secs_f64(min_time));
         if json {
             println!("{}", r.to_json());
