@@ -11,6 +11,7 @@
 //! - Communication graph: [`graph`] builds the one-hop and two-hop lists from `pos` and `active`.
 
 pub mod graph;
+pub mod traffic_junction;
 
 /// Counters reserved per step within one (env, episode) stream.
 pub const CTR_PER_STEP: u32 = 1024;

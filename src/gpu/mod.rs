@@ -16,6 +16,7 @@ pub mod shaders;
 
 pub mod activation;
 pub mod attention;
+pub mod env_tj;
 pub mod gru;
 pub mod linear;
 pub mod loss;

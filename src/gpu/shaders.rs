@@ -23,6 +23,10 @@ pub const SHADERS: &[(&str, &[&str])] = &[
     ("loss", &[include_str!("../../shaders/loss.wgsl")]),
     ("reduce", &[include_str!("../../shaders/reduce.wgsl")]),
     ("optim", &[include_str!("../../shaders/optim.wgsl")]),
+    (
+        "env_tj",
+        &[LIB_RNG, include_str!("../../shaders/env_tj.wgsl")],
+    ),
 ];
 
 /// The full source of a registered shader.
