@@ -191,6 +191,71 @@ fn routes_match_ic3net() {
     }
 }
 
+/// FNV-1a (64-bit) of a string: the compact form of the larger IC3Net goldens below.
+fn fnv1a(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
+#[test]
+fn routes_match_ic3net_other_sizes() {
+    // FNV-1a of IC3Net's routes and vocabulary (same text format as the goldens above, routes
+    // joined by newlines, vocabulary by spaces) for the other grid sides, IC3Net's 14 and 18
+    // included. The first two rows re-hash the full goldens, to pin the format.
+    for (kind, dim, routes_hash, vocab_hash) in [
+        (
+            TjKind::Medium,
+            6,
+            0x9362a772050a5895u64,
+            0xb779436d76d7d14du64,
+        ),
+        (TjKind::Hard, 9, 0x575e41c150c31c1d, 0x78392e303883bb8c),
+        (TjKind::Medium, 4, 0x49794b956710e5f5, 0x1cdfb7d2de3fc0b9),
+        (TjKind::Medium, 8, 0x16de007507c15415, 0x4c7301123b28a66b),
+        (TjKind::Medium, 14, 0x3603f84344b04011, 0xd79026cbedad1309),
+        (TjKind::Hard, 12, 0x84b535013e936305, 0x27876a74e742ab3f),
+        (TjKind::Hard, 15, 0x2d5573d9364e621d, 0x0734e6d906496e97),
+        (TjKind::Hard, 18, 0x7189cc014a872bfd, 0x8daf2655a3516e83),
+    ] {
+        let lay = TjLayout::new(kind, dim);
+        let routes: Vec<String> = (0..lay.npath())
+            .map(|k| {
+                let cells: Vec<String> = lay
+                    .route(k)
+                    .iter()
+                    .map(|&c| {
+                        let (r, c) = lay.row_col(c);
+                        format!("{r},{c}")
+                    })
+                    .collect();
+                cells.join(" ")
+            })
+            .collect();
+        let vocab: Vec<String> = lay
+            .cell_vocab
+            .iter()
+            .map(|&v| {
+                if v == lay.base {
+                    "-1".into()
+                } else {
+                    v.to_string()
+                }
+            })
+            .collect();
+        assert_eq!(
+            fnv1a(&routes.join("\n")),
+            routes_hash,
+            "{kind:?} dim {dim}: routes"
+        );
+        assert_eq!(
+            fnv1a(&vocab.join(" ")),
+            vocab_hash,
+            "{kind:?} dim {dim}: vocabulary"
+        );
+    }
+}
+
 #[test]
 fn layout_sizes_match_design() {
     // DESIGN §6: medium 4 entries × 3 routes, O = 29; hard 8 × 7, O = 77.

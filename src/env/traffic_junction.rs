@@ -43,10 +43,27 @@
 //! draw is used, so episodes do not depend on the backend, the thread count or E.
 //!
 //! # Observation (IC3Net `vocab_type = bool`, vision 0), O = 2 + BASE + 3
-//! Per car: [0] last action / (2 − 1); [1] route id / (npath − 1); [2 + v] = 1 for the class v
-//! of its cell (its road number); [2 + BASE + 2] = the number of cars in its cell, itself
+//! Per car: `o[0]` last action / (2 − 1); `o[1]` route id / (npath − 1); `o[2 + v]` = 1 for the
+//! class v of its cell (its road number); `o[2 + BASE + 2]` = the number of cars in its cell, itself
 //! included (IC3Net's CAR_CLASS channel). All zeros for an empty slot. Medium 6×6: BASE = 24,
 //! O = 29; hard 9×9: BASE = 72, O = 77 (DESIGN §6).
+//!
+//! # Where this differs from IC3Net (`ic3net_envs/traffic_junction_env.py`)
+//! - Sizes follow DESIGN §6 (medium 6×6, 60 steps; hard 9×9, 80 steps, the smallest hard grid
+//!   IC3Net accepts). IC3Net's published runs use medium dim 14 with 40 steps and hard dim 18
+//!   with 80 steps; `dim` is a config key and the routes match IC3Net's for those sides too
+//!   (medium O = 61, hard O = 149 there).
+//! - `crash_penalty` defaults to −20 (DESIGN) instead of −10.
+//! - `p_arrive` is fixed per run (IC3Net ramps `add_rate` between `add_rate_min` and
+//!   `add_rate_max` over epochs); a trainer can change it with `set_p_arrive`.
+//! - An arrival happens when the uniform is `< p_arrive` (IC3Net: `<=`; on the 2^-24 grid the
+//!   probabilities agree to 2^-24, and p = 0 means no car at all).
+//! - A new car starts with last action 0 (gas). IC3Net leaves the slot's previous car's last
+//!   action in place on arrival (its reset value is 0, "GAS when awake").
+//! - An empty slot keeps no route id or progress (all fields 0); IC3Net keeps stale values
+//!   there but zeroes the observation and masks the reward, so nothing observable changes.
+//! - Any action other than 0 brakes (IC3Net checks `action <= naction`, so a 2 would slip
+//!   through and neither move nor set the last action).
 
 pub mod config;
 pub mod layout;
@@ -225,7 +242,9 @@ impl Cars<'_> {
 }
 
 /// Step one env (global index `e`): cars and `ev` [S] updated, `act` [N] read, `rew` [N],
-/// `pos` [N, 2] and `done` written. The order of events is in the module docs.
+/// `pos` [N, 2] and `done` written. The order of events is in the module docs. Index loops on
+/// purpose: this is the reference the WGSL `step` mirrors line for line.
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 fn step_env(
     ctx: &Ctx,
     e: u32,
@@ -494,7 +513,7 @@ impl TrafficJunction {
     }
 
     /// One step of every env: `actions` [E, N] read (0 gas, else brake; ignored for empty
-    /// slots), `reward` [E, N] and `done` [E] written; envs whose episode ended have reset.
+    /// slots), `reward` [E, N] and `done` `[E]` written; envs whose episode ended have reset.
     pub fn step(&mut self, actions: &[u32], reward: &mut [f32], done: &mut [u32]) {
         let (e_n, n) = (self.num_envs, self.num_agents());
         assert_eq!(

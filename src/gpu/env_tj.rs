@@ -167,7 +167,7 @@ impl TjGpu {
     }
 
     /// Record one step of every env: `actions` [E, N] u32 read (0 gas, else brake), `reward`
-    /// [E, N] f32 and `done` [E] u32 written, state updated, ended episodes reset.
+    /// [E, N] f32 and `done` `[E]` u32 written, state updated, ended episodes reset.
     pub fn step(&self, g: &Gpu, actions: &GpuBuf, reward: &GpuBuf, done: &GpuBuf) {
         let rows = self.num_envs * self.num_agents();
         assert!(actions.len() >= rows, "TjGpu::step: actions [E, N]");

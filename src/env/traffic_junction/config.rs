@@ -108,7 +108,7 @@ impl TjConfig {
     pub fn validate(&self) -> Result<()> {
         match self.kind {
             TjKind::Medium => {
-                if self.dim < 4 || self.dim % 2 != 0 || self.dim > DIM_LIMIT {
+                if self.dim < 4 || !self.dim.is_multiple_of(2) || self.dim > DIM_LIMIT {
                     bail!(
                         "env.dim = {}: tj_medium needs an even grid side in [4, {DIM_LIMIT}]",
                         self.dim
@@ -116,7 +116,7 @@ impl TjConfig {
                 }
             }
             TjKind::Hard => {
-                if self.dim < 9 || self.dim % 3 != 0 || self.dim > DIM_LIMIT {
+                if self.dim < 9 || !self.dim.is_multiple_of(3) || self.dim > DIM_LIMIT {
                     bail!(
                         "env.dim = {}: tj_hard needs a grid side that is a multiple of 3 in \
                          [9, {DIM_LIMIT}]",

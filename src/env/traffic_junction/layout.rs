@@ -65,6 +65,9 @@ enum Turn {
 
 const TURNS: [Turn; 3] = [Turn::Straight, Turn::Right, Turn::Left];
 
+/// An entry point: (row, col) and the heading of its lane.
+type Entry = (i32, i32, Heading);
+
 /// The static description of one grid (shared by every env of a batch and by both backends).
 #[derive(Clone, Debug)]
 pub struct TjLayout {
@@ -80,13 +83,13 @@ pub struct TjLayout {
     pub cell_vocab: Vec<u32>,
     /// Whether each cell [dim·dim] is a junction cell.
     pub junction: Vec<bool>,
-    /// Entry cells [n_entries] (cell index).
+    /// Entry cells `[n_entries]` (cell index).
     pub entry_cells: Vec<u32>,
     /// Offsets of each route's cells in `route_cells` [npath + 1].
     pub route_start: Vec<u32>,
     /// Cells of all routes, concatenated (cell index).
     pub route_cells: Vec<u32>,
-    /// Route id normalised as IC3Net does, id / (npath − 1) [npath].
+    /// Route id normalised as IC3Net does, id / (npath − 1), `[npath]`.
     pub route_norm: Vec<f32>,
 }
 
@@ -94,8 +97,7 @@ impl TjLayout {
     /// Build the grid and routes of a level at grid side `dim` (validated by the config).
     pub fn new(kind: TjKind, dim: u32) -> TjLayout {
         let d = dim as i32;
-        let (h_roads, v_roads, entries): (Vec<i32>, Vec<i32>, Vec<(i32, i32, Heading)>) = match kind
-        {
+        let (h_roads, v_roads, entries): (Vec<i32>, Vec<i32>, Vec<Entry>) = match kind {
             TjKind::Medium => {
                 let a = d / 2 - 1;
                 let entries = vec![
