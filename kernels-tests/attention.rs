@@ -5,7 +5,7 @@
 
 mod common;
 use ac2c_gpu::cpu::attention as cpu_attn;
-use ac2c_gpu::gpu::attention as gpu_attn;
+use ac2c_gpu::gpu::attention::{self as gpu_attn, Variant};
 use common::*;
 use rand::rngs::StdRng;
 use rand::Rng;
@@ -17,6 +17,8 @@ struct Case {
     n: usize,
     d: usize,
     gated: bool,
+    /// Lists from random directed graphs (j ∈ N(i) without i ∈ N(j)) instead of symmetric ones.
+    directed: bool,
 }
 
 impl Case {
@@ -31,14 +33,33 @@ impl Case {
     }
 }
 
-/// D ∈ {128, 5} × N ∈ {10, 1, 3, 20, 2} × E ∈ {7, 67} × gate/no gate. No B is a multiple of 64.
+/// D ∈ {128, 5} × N ∈ {10, 1, 3, 20, 2} × E ∈ {7, 67} × gate/no gate on symmetric graphs, plus
+/// directed graphs for N = 10 and (D = 5) N = 4 (a gather that confused "j lists i" with
+/// "i lists j" would pass on symmetric lists). No B is a multiple of 64.
 fn cases() -> Vec<Case> {
     let mut v = Vec::new();
     for d in [128, 5] {
-        for n in [10, 1, 3, 20, 2] {
+        for (n, directed) in [
+            (10, false),
+            (1, false),
+            (3, false),
+            (20, false),
+            (2, false),
+            (10, true),
+            (4, true),
+        ] {
+            if n == 4 && d != 5 {
+                continue; // one more shape is one more set of pipelines to compile on lavapipe
+            }
             for e in [7, 67] {
                 for gated in [false, true] {
-                    v.push(Case { e, n, d, gated });
+                    v.push(Case {
+                        e,
+                        n,
+                        d,
+                        gated,
+                        directed,
+                    });
                 }
             }
         }
@@ -77,10 +98,12 @@ fn lists_from(
     }
 }
 
-/// Random symmetric graphs, one per env: edge probability cycling over 0 (nobody has
+/// Random graphs, one per env: edge probability cycling over 0 (nobody has
 /// neighbours), 1 (full rows), 0.5 and 0.2; in the random envs one agent is isolated and
 /// another connected to everyone.
-fn symmetric_lists(rng: &mut StdRng, e: usize, n: usize) -> (Vec<u32>, Vec<u32>) {
+/// With `directed`, each edge direction is drawn on its own.
+#[allow(clippy::needless_range_loop)] // adjacency matrices read best indexed
+fn random_lists(rng: &mut StdRng, e: usize, n: usize, directed: bool) -> (Vec<u32>, Vec<u32>) {
     let (mut idx, mut count) = (Vec::new(), Vec::new());
     for env in 0..e {
         let p = [0.0, 1.0, 0.5, 0.2][env % 4];
@@ -89,7 +112,7 @@ fn symmetric_lists(rng: &mut StdRng, e: usize, n: usize) -> (Vec<u32>, Vec<u32>)
             for b in a + 1..n {
                 let on = rng.random_bool(p);
                 adj[a][b] = on;
-                adj[b][a] = on;
+                adj[b][a] = if directed { rng.random_bool(p) } else { on };
             }
         }
         if n >= 3 && p > 0.0 && p < 1.0 {
@@ -101,7 +124,7 @@ fn symmetric_lists(rng: &mut StdRng, e: usize, n: usize) -> (Vec<u32>, Vec<u32>)
             for b in 0..n {
                 if b != hub && b != iso {
                     adj[hub][b] = true;
-                    adj[b][hub] = true;
+                    adj[b][hub] = !directed || adj[b][hub];
                 }
             }
         }
@@ -128,7 +151,7 @@ fn inputs(seed: u64, c: Case) -> Inputs {
     let k = uniform(&mut r, bd, -1.0, 1.0);
     let v = uniform(&mut r, bd, -1.0, 1.0);
     let dout = uniform(&mut r, bd, -1.0, 1.0);
-    let (idx, count) = symmetric_lists(&mut r, c.e, c.n);
+    let (idx, count) = random_lists(&mut r, c.e, c.n, c.directed);
     let gate = c.gated.then(|| {
         (0..c.b())
             .map(|_| if r.random_bool(0.5) { 1.0 } else { 0.0 })
@@ -226,7 +249,7 @@ fn nan_buf(g: &Gpu, len: usize, label: &str) -> ac2c_gpu::gpu::GpuBuf {
     g.upload(&vec![f32::NAN; len], label)
 }
 
-fn gpu_forward(g: &Gpu, x: &Inputs, c: Case) -> Fwd {
+fn gpu_forward(g: &Gpu, var: Variant, x: &Inputs, c: Case) -> Fwd {
     let (q, k, v) = (
         g.upload(&x.q, "q"),
         g.upload(&x.k, "k"),
@@ -237,8 +260,9 @@ fn gpu_forward(g: &Gpu, x: &Inputs, c: Case) -> Fwd {
     let out = nan_buf(g, c.b() * c.d, "out");
     let scores = nan_buf(g, c.b() * c.ks(), "scores");
     let weights = nan_buf(g, c.b() * c.ks(), "weights");
-    gpu_attn::forward(
+    gpu_attn::forward_with(
         g,
+        var,
         &q,
         &k,
         &v,
@@ -259,7 +283,7 @@ fn gpu_forward(g: &Gpu, x: &Inputs, c: Case) -> Fwd {
     }
 }
 
-fn gpu_backward(g: &Gpu, x: &Inputs, f: &Fwd, c: Case) -> Bwd {
+fn gpu_backward(g: &Gpu, var: Variant, x: &Inputs, f: &Fwd, c: Case) -> Bwd {
     let (q, k, v) = (
         g.upload(&x.q, "q"),
         g.upload(&x.k, "k"),
@@ -280,8 +304,9 @@ fn gpu_backward(g: &Gpu, x: &Inputs, f: &Fwd, c: Case) -> Bwd {
         nan_buf(g, bd, "dv"),
     );
     let dscores = nan_buf(g, c.b() * c.ks(), "dscores");
-    gpu_attn::backward(
+    gpu_attn::backward_with(
         g,
+        var,
         &q,
         &k,
         &v,
@@ -323,42 +348,59 @@ fn tol(c: Case) -> f32 {
     atol_for_sum(c.d)
 }
 
+/// Both GPU layouts are checked everywhere.
+const VARIANTS: [Variant; 2] = [Variant::Row, Variant::Wide];
+
+/// Largest error per output over all cases, printed once per variant.
+fn report(test: &str, var: Variant, names: &[&str], worst: &[f32]) {
+    let parts: Vec<String> = names
+        .iter()
+        .zip(worst)
+        .map(|(n, e)| format!("{n} {e:e}"))
+        .collect();
+    eprintln!(
+        "  {test} {var:?}: max |gpu − cpu| over all cases: {}",
+        parts.join(", ")
+    );
+}
+
 #[test]
 fn attention_forward_matches_cpu() {
     let Some(g) = gpu("attention_forward_matches_cpu") else {
         return;
     };
-    for (ci, c) in cases().into_iter().enumerate() {
-        let x = inputs(ci as u64, c);
-        let want = cpu_forward(&x, c, false);
-        let got = gpu_forward(&g, &x, c);
-        let name = format!("{c:?}");
-        let t = tol(c);
-        let e0 = assert_close(
-            &format!("out {name}"),
-            &got.out,
-            &want.out,
-            &row_dims(c),
-            t,
-            RTOL,
-        );
-        let e1 = assert_close(
-            &format!("scores {name}"),
-            &got.scores,
-            &want.scores,
-            &slot_dims(c),
-            t,
-            RTOL,
-        );
-        let e2 = assert_close(
-            &format!("weights {name}"),
-            &got.weights,
-            &want.weights,
-            &slot_dims(c),
-            t,
-            RTOL,
-        );
-        eprintln!("  {name}: max err out {e0:e} scores {e1:e} weights {e2:e}");
+    for var in VARIANTS {
+        let mut worst = [0.0f32; 3];
+        for (ci, c) in cases().into_iter().enumerate() {
+            let x = inputs(ci as u64, c);
+            let want = cpu_forward(&x, c, false);
+            let got = gpu_forward(&g, var, &x, c);
+            let name = format!("{var:?} {c:?}");
+            let (t, rd, sd) = (tol(c), row_dims(c), slot_dims(c));
+            let errs = [
+                assert_close(&format!("out {name}"), &got.out, &want.out, &rd, t, RTOL),
+                assert_close(
+                    &format!("scores {name}"),
+                    &got.scores,
+                    &want.scores,
+                    &sd,
+                    t,
+                    RTOL,
+                ),
+                assert_close(
+                    &format!("weights {name}"),
+                    &got.weights,
+                    &want.weights,
+                    &sd,
+                    t,
+                    RTOL,
+                ),
+            ];
+            for (w, e) in worst.iter_mut().zip(errs) {
+                *w = w.max(e);
+            }
+        }
+        report("forward", var, &["out", "scores", "weights"], &worst);
     }
 }
 
@@ -367,31 +409,73 @@ fn attention_backward_matches_cpu() {
     let Some(g) = gpu("attention_backward_matches_cpu") else {
         return;
     };
-    for (ci, c) in cases().into_iter().enumerate() {
-        let x = inputs(1000 + ci as u64, c);
-        let f = cpu_forward(&x, c, false);
-        let want = cpu_backward(&x, &f, c, false);
-        let got = gpu_backward(&g, &x, &f, c);
-        let name = format!("{c:?}");
-        let t = tol(c);
-        let dims = row_dims(c);
-        let e0 = assert_close(&format!("dq {name}"), &got.dq, &want.dq, &dims, t, RTOL);
-        let e1 = assert_close(&format!("dk {name}"), &got.dk, &want.dk, &dims, t, RTOL);
-        let e2 = assert_close(&format!("dv {name}"), &got.dv, &want.dv, &dims, t, RTOL);
-        let e3 = assert_close(
-            &format!("dscores {name}"),
-            &got.dscores,
-            &want.dscores,
-            &slot_dims(c),
-            t,
-            RTOL,
-        );
-        eprintln!("  {name}: max err dq {e0:e} dk {e1:e} dv {e2:e} dscores {e3:e}");
+    for var in VARIANTS {
+        let mut worst = [0.0f32; 4];
+        for (ci, c) in cases().into_iter().enumerate() {
+            let x = inputs(1000 + ci as u64, c);
+            let f = cpu_forward(&x, c, false);
+            let want = cpu_backward(&x, &f, c, false);
+            let got = gpu_backward(&g, var, &x, &f, c);
+            let name = format!("{var:?} {c:?}");
+            let (t, rd, sd) = (tol(c), row_dims(c), slot_dims(c));
+            let errs = [
+                assert_close(&format!("dq {name}"), &got.dq, &want.dq, &rd, t, RTOL),
+                assert_close(&format!("dk {name}"), &got.dk, &want.dk, &rd, t, RTOL),
+                assert_close(&format!("dv {name}"), &got.dv, &want.dv, &rd, t, RTOL),
+                assert_close(
+                    &format!("dscores {name}"),
+                    &got.dscores,
+                    &want.dscores,
+                    &sd,
+                    t,
+                    RTOL,
+                ),
+            ];
+            for (w, e) in worst.iter_mut().zip(errs) {
+                *w = w.max(e);
+            }
+        }
+        report("backward", var, &["dq", "dk", "dv", "dscores"], &worst);
     }
 }
 
-/// The rayon/4-accumulator path keeps the plain loops' summation order exactly, so it must
-/// agree with them bit for bit.
+/// The CPU rejects lists the kernels do not support (the GPU trusts them): entries that are not
+/// strictly ascending (the shader's gather stops at the first entry past j) or name self.
+#[test]
+#[should_panic(expected = "not strictly ascending")]
+fn attention_rejects_unsorted_lists() {
+    let c = Case {
+        e: 1,
+        n: 3,
+        d: 2,
+        gated: false,
+        directed: false,
+    };
+    let mut x = inputs(5, c);
+    x.count = vec![2, 0, 0];
+    x.idx[..2].copy_from_slice(&[2, 1]);
+    cpu_forward(&x, c, false);
+}
+
+#[test]
+#[should_panic(expected = "not another agent")]
+fn attention_rejects_self_in_list() {
+    let c = Case {
+        e: 2,
+        n: 3,
+        d: 2,
+        gated: false,
+        directed: false,
+    };
+    let mut x = inputs(6, c);
+    x.count = vec![0, 0, 0, 0, 1, 0]; // env 1, agent 1 lists itself
+    x.idx[4 * 2] = 1;
+    cpu_forward(&x, c, false);
+}
+
+/// The rayon/4-accumulator path keeps the plain loops' summation order exactly, so it agrees with
+/// them bit for bit, except `out`, where the fast path's rational tanh is within 4.1e-7 of libm's
+/// (the tanh argument itself is bit-identical).
 #[test]
 fn attention_fast_path_matches_naive() {
     for (ci, c) in cases().into_iter().enumerate() {
@@ -403,7 +487,7 @@ fn attention_fast_path_matches_naive() {
             &f1.out,
             &f0.out,
             &row_dims(c),
-            0.0,
+            4.1e-7,
             0.0,
         );
         let sd = slot_dims(c);
@@ -440,6 +524,34 @@ fn attention_fast_path_matches_naive() {
             0.0,
         );
     }
+}
+
+/// `tanh_fast` against f64 tanh on a dense grid over [−20, 20] (and ±∞): within 4.1e-7, odd,
+/// saturating at ±1, exact at 0.
+#[test]
+fn attention_tanh_fast_is_accurate() {
+    let n = 400_000;
+    let mut worst = (0.0f64, 0.0f32);
+    for i in 0..=n {
+        let x = (-20.0 + 40.0 * i as f64 / n as f64) as f32;
+        let got = cpu_attn::tanh_fast(x);
+        let err = (got as f64 - (x as f64).tanh()).abs();
+        if err > worst.0 {
+            worst = (err, x);
+        }
+        assert_eq!(got, -cpu_attn::tanh_fast(-x), "odd at {x}");
+        assert!(got.abs() <= 1.0, "|tanh_fast({x})| = {got} > 1");
+    }
+    assert!(
+        worst.0 <= 4.1e-7,
+        "tanh_fast: max error {:e} at {}",
+        worst.0,
+        worst.1
+    );
+    assert_eq!(cpu_attn::tanh_fast(0.0), 0.0);
+    assert_eq!(cpu_attn::tanh_fast(f32::INFINITY), 1.0);
+    assert_eq!(cpu_attn::tanh_fast(f32::NEG_INFINITY), -1.0);
+    eprintln!("tanh_fast: max |err| {:e} at {}", worst.0, worst.1);
 }
 
 /// What the saved buffers must look like: closed rows all zero (forward and backward), unused
@@ -488,7 +600,8 @@ fn attention_saved_layout() {
                 seen[1] += 1;
                 assert_eq!(w[0], 1.0, "self-only row {i} {c:?}");
                 for ch in 0..d {
-                    assert_eq!(f.out[i * d + ch], x.v[i * d + ch].tanh(), "row {i} {c:?}");
+                    let want = cpu_attn::tanh_fast(x.v[i * d + ch]);
+                    assert_eq!(f.out[i * d + ch], want, "row {i} {c:?}");
                 }
             }
             if cnt == c.k() && c.k() > 0 {
@@ -543,6 +656,7 @@ fn attention_forward_hand_worked() {
         n,
         d,
         gated: false,
+        directed: false,
     };
     let x = Inputs {
         q: q.to_vec(),
@@ -617,8 +731,14 @@ fn attention_forward_hand_worked() {
     check("cpu gated", &cpu_forward(&xg, cg, false), true);
     check("cpu naive gated", &cpu_forward(&xg, cg, true), true);
     if let Some(g) = gpu("attention_forward_hand_worked") {
-        check("gpu", &gpu_forward(&g, &x, c), false);
-        check("gpu gated", &gpu_forward(&g, &xg, cg), true);
+        for var in VARIANTS {
+            check(&format!("gpu {var:?}"), &gpu_forward(&g, var, &x, c), false);
+            check(
+                &format!("gpu {var:?} gated"),
+                &gpu_forward(&g, var, &xg, cg),
+                true,
+            );
+        }
     }
 }
 
@@ -630,8 +750,9 @@ fn attention_masking_is_exact() {
     let c = Case {
         e: 7,
         n: 10,
-        d: 16,
+        d: 5,
         gated: true,
+        directed: true,
     };
     let x = inputs(4242, c);
     let (n, kk, d, ks) = (c.n, c.k(), c.d, c.ks());
@@ -657,16 +778,23 @@ fn attention_masking_is_exact() {
         let open = x.gate.as_ref().is_none_or(|z| z[i] != 0.0);
         open && (a == b || x.idx[i * kk..i * kk + x.count[i] as usize].contains(&b))
     };
-    let mut runs: Vec<(&str, Fwd, Fwd)> = vec![
-        ("cpu", cpu_forward(&x, c, false), cpu_forward(&y, c, false)),
+    let mut runs: Vec<(String, Fwd, Fwd)> = vec![
         (
-            "cpu naive",
+            "cpu".into(),
+            cpu_forward(&x, c, false),
+            cpu_forward(&y, c, false),
+        ),
+        (
+            "cpu naive".into(),
             cpu_forward(&x, c, true),
             cpu_forward(&y, c, true),
         ),
     ];
     if let Some(g) = gpu("attention_masking_is_exact") {
-        runs.push(("gpu", gpu_forward(&g, &x, c), gpu_forward(&g, &y, c)));
+        for var in VARIANTS {
+            let (f0, f1) = (gpu_forward(&g, var, &x, c), gpu_forward(&g, var, &y, c));
+            runs.push((format!("gpu {var:?}"), f0, f1));
+        }
     }
     for (who, f0, f1) in &runs {
         let (mut same, mut changed) = (0, 0);
@@ -698,6 +826,7 @@ fn attention_masking_is_exact() {
 
 /// Lists for the gradient check (N = 4, K = 3): env 0 a random symmetric graph, env 1 a
 /// hand-written asymmetric one, env 2 a random directed one.
+#[allow(clippy::needless_range_loop)]
 fn gradcheck_lists(r: &mut StdRng) -> (Vec<u32>, Vec<u32>) {
     let n = 4;
     let (mut idx, mut count) = (Vec::new(), Vec::new());

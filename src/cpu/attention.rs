@@ -2,9 +2,10 @@
 //! Twin of `shaders/attention.wgsl` (`gpu::attention`).
 //!
 //! Shapes (DESIGN §1): B = E·N rows, row i = env·N + agent; q, k, v, out, dout, dq, dk, dv
-//! [B, D]; idx [B, K] (neighbour agent indices within the same env, ascending, the first
-//! count[i] valid, the rest padding that is never read); count [B]; gate z [B] (0 or 1,
-//! optional); scores, weights, dscores [B, K+1].
+//! [B, D]; idx [B, K] (neighbour agent indices within the same env, strictly ascending, never
+//! self, the first count[i] valid, the rest padding that is never read); count [B]; gate z [B]
+//! (0 or 1, optional); scores, weights [B, K+1] (saved by the forward); dscores [B, K+1] (the
+//! backward's by-product: ∂L/∂(q_i·k_js/√D), written).
 //!
 //! For row i (env e, agent a), S(i) = {a} ∪ {idx[i, s] : s < count[i]}, self in slot 0 and
 //! neighbour slot s in slot s+1:
@@ -47,8 +48,10 @@ impl Dims {
     }
 }
 
-/// Validate the shapes and the list contents that the kernels rely on (valid neighbour indices
-/// below N, gate values 0 or 1). Padding entries are not looked at.
+/// Validate the shapes and the list contents that the kernels rely on: valid entries are other
+/// agents of the env (below N, not self), strictly ascending (the shader's dk/dv gather stops
+/// searching a list at the first entry past j), gate values 0 or 1. Padding is not looked at.
+#[allow(clippy::too_many_arguments)]
 fn check<R: Real>(
     what: &str,
     q: &[R],
@@ -67,7 +70,7 @@ fn check<R: Real>(
         "{what}: N = {n} and D = {d} must be positive"
     );
     assert!(
-        rows % n == 0,
+        rows.is_multiple_of(n),
         "{what}: B = {rows} rows is not a whole number of envs of N = {n}"
     );
     for (name, len) in [("q", q.len()), ("k", k.len()), ("v", v.len())] {
@@ -93,11 +96,15 @@ fn check<R: Real>(
     for i in 0..rows {
         let c = count[i] as usize;
         assert!(c <= kk, "{what}: count[{i}] = {c} exceeds K = {kk}");
-        for s in 0..c {
-            let j = idx[i * kk + s] as usize;
+        let list = &idx[i * kk..i * kk + c];
+        for (s, &j) in list.iter().enumerate() {
             assert!(
-                j < n,
-                "{what}: idx[{i}, {s}] = {j} is not an agent index (N = {n})"
+                (j as usize) < n && j as usize != i % n,
+                "{what}: idx[{i}, {s}] = {j} is not another agent of the env (N = {n})"
+            );
+            assert!(
+                s == 0 || list[s - 1] < j,
+                "{what}: row {i}: neighbour list {list:?} is not strictly ascending"
             );
         }
     }
@@ -374,9 +381,29 @@ fn dots(a: &[f32], bs: &[&[f32]], acc: &mut [f32]) {
     }
 }
 
+/// tanh for f32 as an odd rational function (numerator degree 13, denominator 6, the input
+/// clamped to ±7.905, where it is 1 to f32 precision), so that a row of D values vectorises; libm's
+/// `tanhf` is a scalar call that dominated the forward. |tanh_fast(x) − tanh(x)| ≤ 4.1e-7 for every
+/// x (measured over [−20, 20] against f64; `attention_tanh_fast_is_accurate`).
+#[inline]
+pub fn tanh_fast(x: f32) -> f32 {
+    let x = x.clamp(-7.905_311, 7.905_311);
+    let x2 = x * x;
+    let p = x2 * -2.760_768_5e-16 + 2.000_188e-13;
+    let p = x2 * p + -8.604_672e-11;
+    let p = x2 * p + 5.122_297e-8;
+    let p = x2 * p + 1.485_722_4e-5;
+    let p = x2 * p + 6.372_619_3e-4;
+    let p = x2 * p + 4.893_524_6e-3;
+    let q = x2 * 1.198_258_4e-6 + 1.185_347_1e-4;
+    let q = x2 * q + 2.268_434_6e-3;
+    let q = x2 * q + 4.893_525e-3;
+    x * p / q
+}
+
 /// Fast f32 forward (the CPU backend's), same contract and summation orders as
-/// [`forward_naive`]: envs in parallel, dot products four slots at a time, the weighted sum
-/// vectorised over D.
+/// [`forward_naive`]: envs in parallel, dot products four slots at a time, the weighted sum and
+/// [`tanh_fast`] vectorised over D. Only the tanh differs from the plain loops (≤ 4.1e-7).
 #[allow(clippy::too_many_arguments)]
 pub fn forward(
     q: &[f32],
@@ -428,6 +455,7 @@ pub fn forward(
         .enumerate()
         .for_each(|(t, ((out, sc), wt))| {
             let mut set = Vec::with_capacity(ks);
+            let mut krows: Vec<&[f32]> = Vec::with_capacity(ks);
             for (r, ((o, e), a)) in out
                 .chunks_exact_mut(d)
                 .zip(sc.chunks_exact_mut(ks))
@@ -443,7 +471,8 @@ pub fn forward(
                 }
                 set_rows(i, idx, count, dm, &mut set);
                 let n = set.len();
-                let krows: Vec<&[f32]> = set.iter().map(|&j| &k[j * d..(j + 1) * d]).collect();
+                krows.clear();
+                krows.extend(set.iter().map(|&j| &k[j * d..(j + 1) * d]));
                 dots(&q[i * d..(i + 1) * d], &krows, &mut e[..n]);
                 for x in &mut e[..n] {
                     *x = leaky(*x * inv);
@@ -466,7 +495,7 @@ pub fn forward(
                 }
                 let z = gate_of(gate, i);
                 for h in o.iter_mut() {
-                    *h = z * h.tanh();
+                    *h = z * tanh_fast(*h);
                 }
             }
         });
@@ -523,6 +552,7 @@ pub fn backward(
             let mut set = Vec::with_capacity(ks);
             let mut dh = vec![0.0f32; d];
             let mut da = vec![0.0f32; ks];
+            let mut vrows: Vec<&[f32]> = Vec::with_capacity(ks);
             dk.fill(0.0);
             dv.fill(0.0);
             for (r, (dqi, dsi)) in dq
@@ -543,7 +573,8 @@ pub fn backward(
                 for ((h, &t), &g) in dh.iter_mut().zip(ti).zip(gi) {
                     *h = z * g * (1.0 - t * t);
                 }
-                let vrows: Vec<&[f32]> = set.iter().map(|&j| &v[j * d..(j + 1) * d]).collect();
+                vrows.clear();
+                vrows.extend(set.iter().map(|&j| &v[j * d..(j + 1) * d]));
                 dots(&dh, &vrows, &mut da[..n]);
                 let (w, e) = (&weights[i * ks..i * ks + n], &scores[i * ks..i * ks + n]);
                 let mut adot = 0.0f32;
