@@ -12,6 +12,10 @@
 
 pub mod graph;
 
+pub mod coop_nav;
+pub mod mpe;
+pub mod predator_prey;
+
 /// Counters reserved per step within one (env, episode) stream.
 pub const CTR_PER_STEP: u32 = 1024;
 

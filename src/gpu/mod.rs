@@ -24,6 +24,9 @@ pub mod reduce;
 pub mod rng;
 pub mod softmax;
 
+pub mod env_graph;
+pub mod env_mpe;
+
 use std::cell::{Cell, RefCell};
 use std::collections::HashMap;
 use std::rc::Rc;
