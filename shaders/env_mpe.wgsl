@@ -111,11 +111,37 @@ fn body_size(b: u32) -> f32 {
     return select(p.size_b, p.size_a, b < p.n);
 }
 
+// mpe::exp_nonpos: e^x for x ≤ 0 from basic operations (constants by their bits, as in mpe.rs).
+fn exp_nonpos(x0: f32) -> f32 {
+    let x = max(x0, -80.0);
+    let n = floor(x * bitcast<f32>(0x3fb8aa3bu) + 0.5);
+    let r = (x - n * bitcast<f32>(0x3f317200u)) - n * bitcast<f32>(0x35bfbe8eu);
+    let q = 1.0 + r * (1.0 + r * (0.5 + r * (bitcast<f32>(0x3e2aaaabu)
+        + r * (bitcast<f32>(0x3d2aaaabu) + r * (bitcast<f32>(0x3c088889u)
+        + r * (bitcast<f32>(0x3ab60b61u) + r * bitcast<f32>(0x39500d01u)))))));
+    return q * bitcast<f32>(u32(i32(n) + 127) << 23u);
+}
+
+// mpe::log1p_unit: ln(1 + t) for t ∈ [0, 1] = 2·atanh(t / (2 + t)) by its series.
+fn log1p_unit(t: f32) -> f32 {
+    let s = t / (2.0 + t);
+    let w = s * s;
+    let q = 1.0 + w * (bitcast<f32>(0x3eaaaaabu) + w * (bitcast<f32>(0x3e4ccccdu)
+        + w * (bitcast<f32>(0x3e124925u) + w * (bitcast<f32>(0x3de38e39u)
+        + w * (bitcast<f32>(0x3dba2e8cu) + w * (bitcast<f32>(0x3d9d89d9u)
+        + w * (bitcast<f32>(0x3d888889u) + w * bitcast<f32>(0x3d70f0f1u))))))));
+    return (s + s) * q;
+}
+
+fn softplus(z: f32) -> f32 {
+    return max(z, 0.0) + log1p_unit(exp_nonpos(-abs(z)));
+}
+
 // mpe::contact_scale: force on a = s·(p_a − p_b).
 fn contact_scale(d2: f32, dmin: f32) -> f32 {
     let d = sqrt(d2);
     let z = (dmin - d) / p.margin;
-    let pen = p.margin * (max(z, 0.0) + log(1.0 + exp(-abs(z))));
+    let pen = p.margin * softplus(z);
     return p.contact_force * pen / max(d, 1e-30);
 }
 

@@ -10,13 +10,16 @@
 //! f_b   = action_b                                   (clipped to [−1,1]², × accel; prey: bot)
 //! for a < b, both colliding bodies:                   (MPE's pair order)
 //!     δ = p_a − p_b,  d = ‖δ‖,  d_min = size_a + size_b,  k = contact_margin
-//!     z = (d_min − d)/k,  pen = k·(max(z, 0) + ln(1 + exp(−|z|)))      (= k·softplus(z), stable)
+//!     z = (d_min − d)/k,  pen = k·softplus(z) = k·(max(z, 0) + ln(1 + exp(−|z|)))   (stable)
 //!     s = contact_force · pen / max(d, 1e-30);  f_a += s·δ;  f_b −= s·δ
 //! v ← v·(1 − damping) + f·(dt/mass);  p ← p + v·dt
 //! ```
-//! Pairs with d² ≥ (d_min + 17k)² are skipped: there z ≤ −17, exp(z) < 2^-24 and the f32 formula
-//! gives exactly 0 anyway (1 + exp(z) rounds to 1), so the skip changes nothing but speed.
-//! Coincident bodies (d = 0) exert no force (δ = 0).
+//! exp and ln(1 + ·) are evaluated by [`exp_nonpos`] and [`log1p_unit`] (basic operations only,
+//! identical on both backends) rather than by the math libraries, whose last bits differ between
+//! CPU and GPU: the stiff contact (force 100, margin 1e-3) would amplify such a difference by
+//! orders of magnitude within a few steps of sustained contact.
+//! Pairs with d² ≥ (d_min + 24k)² are skipped (z ≤ −24): their force would be below
+//! contact_force·k·e^−24 ≈ 4e-12. Coincident bodies (d = 0) exert no force (δ = 0).
 //!
 //! # Reward of agent i (after the physics step; "targets" = CN landmarks or PP prey)
 //! `dist_scale·(−Σ_t min_a ‖p_a − t‖ − collisions_i) + detection_i − near_penalty·near_i`, with
@@ -39,8 +42,8 @@ pub const MAX_N: usize = 32;
 pub const MAX_M: usize = 32;
 /// Envs per rayon task in the batched steps.
 pub(crate) const ENV_CHUNK: usize = 32;
-/// Pairs with z = (d_min − d)/k below −SKIP_Z are skipped (their force is exactly 0 in f32).
-pub(crate) const SKIP_Z: f32 = 17.0;
+/// Pairs with z = (d_min − d)/k below −SKIP_Z are skipped (their force would be < 4e-12).
+pub(crate) const SKIP_Z: f32 = 24.0;
 /// Most nearest agents / prey an observation may list (config keys `obs_*`).
 pub const MAX_OBS_K: usize = 8;
 /// Largest f32, the "no candidate yet" distance of the nearest-k search.
@@ -341,12 +344,73 @@ pub fn landmark_layout(seed: u32, m: usize, min_dist: f32) -> Result<Vec<f32>> {
 
 // ------------------------------------------------------------------ physics
 
+// Constants of `exp_nonpos` and `log1p_unit`, given by their bits so that Rust and WGSL use the
+// same f32 values (env_mpe.wgsl repeats these bit patterns).
+const LOG2E: f32 = f32::from_bits(0x3fb8_aa3b);
+/// ln 2 split Cody–Waite style: LN2_HI has 15 significant bits, so n·LN2_HI is exact for |n| < 512.
+const LN2_HI: f32 = f32::from_bits(0x3f31_7200);
+const LN2_LO: f32 = f32::from_bits(0x35bf_be8e);
+/// 1/k! for k = 3..=7 (1 and 1/2 are exact literals).
+const EXP_C: [f32; 5] = [
+    f32::from_bits(0x3e2a_aaab),
+    f32::from_bits(0x3d2a_aaab),
+    f32::from_bits(0x3c08_8889),
+    f32::from_bits(0x3ab6_0b61),
+    f32::from_bits(0x3950_0d01),
+];
+/// 1/k for k = 3, 5, ..., 17.
+const LOG_C: [f32; 8] = [
+    f32::from_bits(0x3eaa_aaab),
+    f32::from_bits(0x3e4c_cccd),
+    f32::from_bits(0x3e12_4925),
+    f32::from_bits(0x3de3_8e39),
+    f32::from_bits(0x3dba_2e8c),
+    f32::from_bits(0x3d9d_89d9),
+    f32::from_bits(0x3d88_8889),
+    f32::from_bits(0x3d70_f0f1),
+];
+
+/// e^x for x ≤ 0 (x clamped to ≥ −80), from +, −, ·, floor and an exponent-bit scale only, so
+/// that the CPU and WGSL give the same bits (library `exp`s differ in their last bits, and the
+/// stiff contact force amplifies that over a trajectory). n = ⌊x·log2 e + ½⌋,
+/// r = (x − n·LN2_HI) − n·LN2_LO ∈ [−0.35, 0.35], e^r by its degree-7 Taylor polynomial
+/// (truncation < 1e-8 relative), times 2^n. Accurate to a few ulps.
+#[inline]
+pub fn exp_nonpos(x: f32) -> f32 {
+    let x = x.max(-80.0);
+    let n = (x * LOG2E + 0.5).floor();
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let [c3, c4, c5, c6, c7] = EXP_C;
+    let q = 1.0 + r * (1.0 + r * (0.5 + r * (c3 + r * (c4 + r * (c5 + r * (c6 + r * c7))))));
+    q * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// ln(1 + t) for t ∈ [0, 1], as `exp_nonpos` from basic operations only:
+/// s = t/(2 + t) ∈ [0, 1/3], ln(1 + t) = 2·atanh(s) = 2s·(1 + s²/3 + s⁴/5 + … + s¹⁶/17)
+/// (truncation < 3e-10 relative). Accurate to a few ulps, also for tiny t.
+#[inline]
+pub fn log1p_unit(t: f32) -> f32 {
+    let s = t / (2.0 + t);
+    let w = s * s;
+    let [l3, l5, l7, l9, l11, l13, l15, l17] = LOG_C;
+    let q = 1.0
+        + w * (l3 + w * (l5 + w * (l7 + w * (l9 + w * (l11 + w * (l13 + w * (l15 + w * l17)))))));
+    (s + s) * q
+}
+
+/// softplus(z) = ln(1 + e^z) = max(z, 0) + ln(1 + e^−|z|) (stable for any z), from
+/// [`exp_nonpos`] and [`log1p_unit`].
+#[inline]
+pub fn softplus(z: f32) -> f32 {
+    z.max(0.0) + log1p_unit(exp_nonpos(-z.abs()))
+}
+
 /// Contact scale s of one pair (force on a is s·δ, δ = p_a − p_b), given d² and d_min.
 #[inline]
 pub(crate) fn contact_scale(c: &Consts, d2: f32, dmin: f32) -> f32 {
     let d = d2.sqrt();
     let z = (dmin - d) / c.margin;
-    let pen = c.margin * (z.max(0.0) + (1.0 + (-z.abs()).exp()).ln());
+    let pen = c.margin * softplus(z);
     c.contact_force * pen / d.max(1e-30)
 }
 
