@@ -25,6 +25,9 @@ pub mod reduce;
 pub mod rng;
 pub mod softmax;
 
+pub mod env_graph;
+pub mod env_mpe;
+
 use std::cell::{Cell, RefCell};
 use std::collections::HashMap;
 use std::rc::Rc;
