@@ -10,6 +10,7 @@
 //!   episode is the same on both backends and for any number of threads or envs.
 //! - Communication graph: [`graph`] builds the one-hop and two-hop lists from `pos` and `active`.
 
+pub mod batch;
 pub mod graph;
 pub mod traffic_junction;
 
