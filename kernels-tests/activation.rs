@@ -411,3 +411,49 @@ fn activation_fast_path_matches_reference() {
         );
     }
 }
+
+#[test]
+fn cast_u32_f32_matches_cpu() {
+    let Some(g) = gpu("cast_u32_f32_matches_cpu") else {
+        return;
+    };
+    for n in [1usize, 63, 257, 5127] {
+        let x: Vec<u32> = (0..n as u32).map(|i| (i * 2654435761) % 7).collect();
+        let mut want = vec![0.0f32; n];
+        cpu::activation::cast_u32_f32(&x, &mut want);
+        assert!(want.iter().zip(&x).all(|(&w, &v)| w == v as f32));
+        let gx = g.upload_u32(&x, "x");
+        let gy = g.upload(&vec![9.0f32; n], "y");
+        gpu::activation::cast_u32_f32(&g, &gx, &gy, n);
+        assert_close("cast_u32_f32", &g.read(&gy), &want, &[("i", n)], 0.0, 0.0);
+    }
+}
+
+#[test]
+fn argmax_rows_matches_cpu() {
+    let Some(g) = gpu("argmax_rows_matches_cpu") else {
+        return;
+    };
+    for (rows, cols) in [(1usize, 1usize), (65, 2), (300, 3), (1031, 7)] {
+        let mut r = rng(77 + rows as u64);
+        let mut x = uniform(&mut r, rows * cols, -1.0, 1.0);
+        // A tie in row 0 (cols ≥ 2) must pick the lower index.
+        if cols >= 2 {
+            x[0] = 0.5;
+            x[1] = 0.5;
+        }
+        let mut want = vec![u32::MAX; rows];
+        cpu::activation::argmax_rows(&x, &mut want, cols);
+        for (row, &a) in want.iter().enumerate() {
+            let v = &x[row * cols..(row + 1) * cols];
+            assert!(v.iter().all(|&y| y <= v[a as usize]), "row {row}: not the max");
+        }
+        if cols >= 2 {
+            assert_eq!(want[0], 0, "ties go to the lowest index");
+        }
+        let gx = g.upload(&x, "x");
+        let ga = g.upload_u32(&vec![u32::MAX; rows], "a");
+        gpu::activation::argmax_rows(&g, &gx, &ga, rows, cols);
+        assert_equal_u32("argmax_rows", &g.read_u32(&ga), &want, &[("row", rows)]);
+    }
+}

@@ -16,6 +16,8 @@
 //           consumers sums their gradients);                      n = B·cols
 //   add     out = y [n] += alpha · a = x [n]
 //   fill    fill_out = y [n] = value   (binding 1: it has no inputs)
+//   cast_u32_f32  out = y [n] = f32(bits of a = x [n] read as u32)  (masks from u32 flags)
+//   argmax_rows   out = a [B] u32 bits = argmax_j x [B, cols], ties to the lowest j   n = B
 //   threshold   out = z [n] = (a = p [n]) > value ? 1 : 0   (the controller's hard gate; no gradient)
 //   scale_rows  out = y [B, cols] = a = x [B, cols] ⊙ b = s [B] per row (written, or accumulated
 //               with `accumulate`); its backward is itself: dx = dy ⊙ s.   n = B·cols
@@ -185,4 +187,30 @@ fn scale_rows(@builtin(global_invocation_id) gid: vec3<u32>,
     } else {
         out[i] = v;
     }
+}
+
+@compute @workgroup_size(256)
+fn cast_u32_f32(@builtin(global_invocation_id) gid: vec3<u32>,
+                @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = flat_index(gid, nwg);
+    if (i >= p.n) { return; }
+    out[i] = f32(bitcast<u32>(a[i]));
+}
+
+@compute @workgroup_size(256)
+fn argmax_rows(@builtin(global_invocation_id) gid: vec3<u32>,
+               @builtin(num_workgroups) nwg: vec3<u32>) {
+    let row = flat_index(gid, nwg);
+    if (row >= p.n) { return; }
+    let base = row * p.cols;
+    var best = a[base];
+    var arg = 0u;
+    for (var j = 1u; j < p.cols; j = j + 1u) {
+        let v = a[base + j];
+        if (v > best) {
+            best = v;
+            arg = j;
+        }
+    }
+    out[row] = bitcast<f32>(arg);
 }

@@ -11,3 +11,4 @@ pub mod engine;
 pub mod env;
 pub mod gpu;
 pub mod model;
+pub mod train;

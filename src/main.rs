@@ -1,5 +1,6 @@
 //! The `ac2c-gpu` command line.
 
+use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Result;
@@ -8,6 +9,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use ac2c_gpu::bench;
 use ac2c_gpu::engine::{self, Backend, CpuBackend, DeviceChoice, GpuBackend, Resolved};
 use ac2c_gpu::gpu;
+use ac2c_gpu::train;
 
 #[derive(Parser)]
 #[command(
@@ -42,6 +44,54 @@ impl From<DeviceArg> for DeviceChoice {
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// Train AC2C (or an ablation) on a task: DDPG for CN/PP, REINFORCE for TJ.
+    Train {
+        /// The run configuration (configs/<env>.toml).
+        #[arg(long, required_unless_present = "resume")]
+        config: Option<PathBuf>,
+        /// Env copies stepped at once (overrides [train] envs).
+        #[arg(long)]
+        envs: Option<usize>,
+        #[arg(long, value_enum, default_value = "auto")]
+        device: DeviceArg,
+        /// Seed of envs, initialisation, noise and sampling (overrides [train] seed).
+        #[arg(long)]
+        seed: Option<u32>,
+        /// Stop after this many env-steps (overrides [train] total_env_steps).
+        #[arg(long)]
+        total_env_steps: Option<u64>,
+        /// The run folder (default runs/<config>-s<seed>-<time>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Continue the run in --out from its checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Evaluate a trained run: success rate, reward per agent-step, comm overhead, opening rate.
+    Eval {
+        /// The run folder (holds config.toml and checkpoint.safetensors).
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long, default_value_t = 20_000)]
+        episodes: usize,
+        /// Envs stepped at once (default: the run's).
+        #[arg(long)]
+        envs: Option<usize>,
+        /// Controller threshold T at evaluation (default: the run's).
+        #[arg(long)]
+        threshold: Option<f32>,
+        /// Env seed (default: the run's seed + 1000003).
+        #[arg(long)]
+        seed: Option<u32>,
+        #[arg(long, value_enum, default_value = "auto")]
+        device: DeviceArg,
+        /// One JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// List every GPU adapter with its limits and features, and say which backend `auto` picks.
     Info,
     /// Measure kernels on this machine.
@@ -76,6 +126,57 @@ enum BenchSuite {
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
+        Cmd::Train {
+            config,
+            envs,
+            device,
+            seed,
+            total_env_steps,
+            out,
+            resume,
+            quiet,
+        } => {
+            let args = train::TrainArgs {
+                config: config.unwrap_or_default(),
+                envs,
+                seed,
+                total_env_steps,
+                out,
+                resume,
+                progress: !quiet,
+            };
+            let dir = on_backend(device.into(), |be| train::train(be, &args), |be| train::train(be, &args))?;
+            println!("run folder: {}", dir.display());
+            Ok(())
+        }
+        Cmd::Eval {
+            run,
+            episodes,
+            envs,
+            threshold,
+            seed,
+            device,
+            json,
+        } => {
+            let args = train::eval::EvalArgs {
+                run,
+                episodes,
+                envs,
+                threshold,
+                seed,
+            };
+            let r = on_backend(
+                device.into(),
+                |be| train::eval::eval(be, &args),
+                |be| train::eval::eval(be, &args),
+            )?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                print!("{}", r.table());
+            }
+            Ok(())
+        }
         Cmd::Info => info(),
         Cmd::Bench {
             suite:
@@ -87,6 +188,26 @@ fn main() -> Result<()> {
                     only,
                 },
         } => bench_kernels(device.into(), json, min_time, &rows, only.as_deref()),
+    }
+}
+
+/// Run `cpu` or `gpu` on the backend `--device` resolves to (saying which on stderr).
+fn on_backend<T>(
+    device: DeviceChoice,
+    cpu: impl FnOnce(&CpuBackend) -> Result<T>,
+    gpu: impl FnOnce(&GpuBackend) -> Result<T>,
+) -> Result<T> {
+    match engine::resolve(device)? {
+        Resolved::Cpu => {
+            let be = CpuBackend::new();
+            eprintln!("device: {}", be.describe());
+            cpu(&be)
+        }
+        Resolved::Gpu(g) => {
+            let be = GpuBackend::new(*g);
+            eprintln!("device: {}", be.describe());
+            gpu(&be)
+        }
     }
 }
 

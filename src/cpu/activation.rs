@@ -243,6 +243,29 @@ pub fn fill<R: Real>(y: &mut [R], value: R) {
     y.par_chunks_mut(CHUNK).for_each(|b| b.fill(value));
 }
 
+/// y [n] = x [n] as f32 (u32 flags such as `active` to f32 masks).
+pub fn cast_u32_f32(x: &[u32], y: &mut [f32]) {
+    assert_eq!(x.len(), y.len(), "cast_u32_f32: lengths differ");
+    for (o, &v) in y.iter_mut().zip(x) {
+        *o = v as f32;
+    }
+}
+
+/// a [B] = argmax_j x [B, cols] per row, ties to the lowest j (the greedy discrete action).
+pub fn argmax_rows<R: Real>(x: &[R], a: &mut [u32], cols: usize) {
+    assert!(cols >= 1, "argmax_rows: cols must be ≥ 1");
+    assert_eq!(x.len(), a.len() * cols, "argmax_rows: x must be [B, cols]");
+    for (o, row) in a.iter_mut().zip(x.chunks_exact(cols)) {
+        let mut arg = 0;
+        for j in 1..cols {
+            if row[j] > row[arg] {
+                arg = j;
+            }
+        }
+        *o = arg as u32;
+    }
+}
+
 /// z [n] = p [n] > t ? 1 : 0 (the controller's hard gate; no gradient flows through it).
 pub fn threshold<R: Real>(p: &[R], z: &mut [R], t: R) {
     assert_eq!(p.len(), z.len(), "threshold: lengths differ");

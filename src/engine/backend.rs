@@ -138,6 +138,10 @@ pub trait Backend {
     // ------------------------------------------------------------------ gate
     /// z [n] = p > t ? 1 : 0.
     fn threshold(&self, p: &Self::Buf, z: &Self::Buf, n: usize, t: f32);
+    /// y [n] f32 = x [n] u32 as f32 (e.g. the `active` flags as a loss mask).
+    fn cast_u32_f32(&self, x: &Self::Buf, y: &Self::Buf, n: usize);
+    /// a [B] u32 = argmax_j x [B, cols], ties to the lowest j (greedy discrete actions).
+    fn argmax_rows(&self, x: &Self::Buf, a: &Self::Buf, rows: usize, cols: usize);
     /// y [B, cols] (=, or +=) x ⊙ s [B] per row.
     fn scale_rows(
         &self,
@@ -604,6 +608,19 @@ impl Backend for CpuBackend {
         }
     }
 
+    fn cast_u32_f32(&self, x: &CpuBuf, y: &CpuBuf, n: usize) {
+        cpu_call!([x], [y], |r, o| cpu::activation::cast_u32_f32(
+            &bytemuck::cast_slice::<f32, u32>(r[0])[..n],
+            &mut o[0][..n]
+        ))
+    }
+    fn argmax_rows(&self, x: &CpuBuf, a: &CpuBuf, rows: usize, cols: usize) {
+        cpu_call!([x], [a], |r, o| cpu::activation::argmax_rows(
+            &r[0][..rows * cols],
+            &mut bytemuck::cast_slice_mut::<f32, u32>(&mut o[0][..rows]),
+            cols
+        ))
+    }
     fn threshold(&self, p: &CpuBuf, z: &CpuBuf, n: usize, t: f32) {
         cpu_call!([p], [z], |r, o| cpu::activation::threshold(
             &r[0][..n],
@@ -1178,6 +1195,12 @@ impl Backend for GpuBackend {
         })
     }
 
+    fn cast_u32_f32(&self, x: &GpuBuf, y: &GpuBuf, n: usize) {
+        gpu::activation::cast_u32_f32(&self.gpu, x, y, n)
+    }
+    fn argmax_rows(&self, x: &GpuBuf, a: &GpuBuf, rows: usize, cols: usize) {
+        gpu::activation::argmax_rows(&self.gpu, x, a, rows, cols)
+    }
     fn threshold(&self, p: &GpuBuf, z: &GpuBuf, n: usize, t: f32) {
         gpu::activation::threshold(&self.gpu, p, z, n, t)
     }

@@ -244,6 +244,42 @@ pub fn fill(g: &Gpu, y: &GpuBuf, n: usize, value: f32) {
     }
 }
 
+/// y [n] f32 = x [n] u32 as f32 (masks from u32 flags).
+pub fn cast_u32_f32(g: &Gpu, x: &GpuBuf, y: &GpuBuf, n: usize) {
+    elementwise(g, "cast_u32_f32", x, x, y, n, Params::default());
+}
+
+/// a [B] u32 = argmax_j x [B, cols], ties to the lowest j. Rows are not chunked: B·cols must
+/// fit one binding.
+pub fn argmax_rows(g: &Gpu, x: &GpuBuf, a: &GpuBuf, rows: usize, cols: usize) {
+    assert!(cols >= 1, "argmax_rows: cols must be ≥ 1");
+    assert!(
+        x.len() >= rows * cols && a.len() >= rows,
+        "argmax_rows: buffers too short"
+    );
+    assert!(
+        rows * cols <= binding_limit(g),
+        "argmax_rows: B·cols exceeds one binding"
+    );
+    if rows == 0 {
+        return;
+    }
+    let p = Params {
+        n: rows as u32,
+        cols: cols as u32,
+        ..Default::default()
+    };
+    let (xv, av) = (x.slice(0, rows * cols), a.slice(0, rows));
+    g.dispatch(
+        "activation",
+        "argmax_rows",
+        &[],
+        &p,
+        &[r(&xv), r(&xv), rw(&av)],
+        grid_for(rows, WG),
+    );
+}
+
 /// z [n] = p [n] > t ? 1 : 0 (the controller's hard gate z = 1[p > T]).
 pub fn threshold(g: &Gpu, p: &GpuBuf, z: &GpuBuf, n: usize, t: f32) {
     elementwise(

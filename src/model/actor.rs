@@ -211,6 +211,38 @@ pub struct ActorGradScratch<B: Backend> {
     d_h: B::Buf,
 }
 
+impl<B: Backend> ActorGradScratch<B> {
+    /// ∂L/∂h [B, D] of the last backward (the previous step's c0 gradient, for BPTT).
+    pub fn d_h(&self) -> &B::Buf {
+        &self.d_h
+    }
+}
+
+/// How [`Actor::controller_labels`] turns a policy output into an action.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LabelAct {
+    /// a = tanh(y) (CN, PP forces).
+    Tanh,
+    /// a = softmax(y) (TJ action probabilities).
+    Softmax,
+}
+
+/// Scratch of [`Actor::controller_labels`]; `label` [B] is its output.
+pub struct LabelScratch<B: Backend> {
+    qkv: [B::Buf; 3],
+    c2_open: B::Buf,
+    c2_zero: B::Buf,
+    scores: B::Buf,
+    weights: B::Buf,
+    cat: B::Buf,
+    pre: B::Buf,
+    hid: B::Buf,
+    y: [B::Buf; 2],
+    a: [B::Buf; 2],
+    /// label [B] f32 (0 or 1).
+    pub label: B::Buf,
+}
+
 /// Neighbour lists of one step: idx [B, K] u32 and count [B] u32 for one and two hops.
 pub struct Lists<'a, T> {
     pub n1_idx: &'a T,
@@ -422,23 +454,97 @@ impl<B: Backend> Actor<B> {
             );
         }
         // 6. Policy (and value) head on [c0; c1; c2].
-        be.concat(&a.c0, &a.cat012, rows, d, 3 * d, 0);
-        be.concat(&a.c1, &a.cat012, rows, d, 3 * d, d);
-        be.concat(&a.c2, &a.cat012, rows, d, 3 * d, 2 * d);
-        be.linear_forward(
-            &a.cat012,
-            &p.pol0_w,
-            Some(&p.pol0_b),
-            &a.pre,
-            rows,
-            3 * d,
-            d,
-        );
-        be.act_forward(Act::Relu, &a.pre, &a.hid, rows * d);
-        be.linear_forward(&a.hid, &p.pol1_w, Some(&p.pol1_b), &a.y, rows, d, u);
+        self.head(be, rows, [&a.c0, &a.c1, &a.c2], &a.cat012, &a.pre, &a.hid, &a.y);
         if let (Some((w, b)), Some(v)) = (&p.value, &a.value) {
             be.linear_forward(&a.hid, w, Some(b), v, rows, d, 1);
         }
+    }
+
+    /// The policy head: y [B, U] = W_p2 relu(W_p1 [c0; c1; c2] + b_p1) + b_p2, through the
+    /// scratch cat [B, 3D], pre [B, D] and hid [B, D].
+    #[allow(clippy::too_many_arguments)]
+    fn head(
+        &self,
+        be: &B,
+        rows: usize,
+        c: [&B::Buf; 3],
+        cat: &B::Buf,
+        pre: &B::Buf,
+        hid: &B::Buf,
+        y: &B::Buf,
+    ) {
+        let (d, u) = (self.dims.hidden, self.dims.actions);
+        let p = &self.params;
+        for (i, ci) in c.iter().enumerate() {
+            be.concat(ci, cat, rows, d, 3 * d, i * d);
+        }
+        be.linear_forward(cat, &p.pol0_w, Some(&p.pol0_b), pre, rows, 3 * d, d);
+        be.act_forward(Act::Relu, pre, hid, rows * d);
+        be.linear_forward(hid, &p.pol1_w, Some(&p.pol1_b), y, rows, d, u);
+    }
+
+    /// Scratch for [`Actor::controller_labels`] over `rows` rows.
+    pub fn alloc_label_scratch(&self, be: &B, rows: usize) -> LabelScratch<B> {
+        let (d, ks, u) = (self.dims.hidden, self.dims.slots() + 1, self.dims.actions);
+        let z = |n: usize, l: &str| be.zeros(n, l);
+        LabelScratch {
+            qkv: [z(rows * d, "label.q"), z(rows * d, "label.k"), z(rows * d, "label.v")],
+            c2_open: z(rows * d, "label.c2_open"),
+            c2_zero: z(rows * d, "label.c2_zero"),
+            scores: z(rows * ks, "label.scores"),
+            weights: z(rows * ks, "label.weights"),
+            cat: z(rows * 3 * d, "label.cat"),
+            pre: z(rows * d, "label.pre"),
+            hid: z(rows * d, "label.hid"),
+            y: [z(rows * u, "label.y1"), z(rows * u, "label.y2")],
+            a: [z(rows * u, "label.a1"), z(rows * u, "label.a2")],
+            label: z(rows, "label"),
+        }
+    }
+
+    /// The controller's self-supervised labels (DESIGN §2, paper eq. 10–13) for the rows of the
+    /// forward `a`: a_I = act(policy(c0, c1, 0)), a_II = act(policy(c0, c1, c2)) with c2
+    /// computed for every agent (gate open), label = 1[‖a_I − a_II‖₂ > t] in `s.label`.
+    /// `act` maps the policy output to the action the agent takes: tanh (forces) or softmax.
+    pub fn controller_labels(
+        &self,
+        be: &B,
+        lists: &Lists<B::Buf>,
+        a: &ActorActs<B>,
+        act: LabelAct,
+        t: f32,
+        s: &LabelScratch<B>,
+    ) {
+        let (rows, d, u) = (a.rows, self.dims.hidden, self.dims.actions);
+        let (n, k) = (self.dims.agents, self.dims.slots());
+        let p = &self.params;
+        for (w, q) in p.round2.iter().zip(&s.qkv) {
+            be.linear_forward(&a.c1, w, None, q, rows, d, d);
+        }
+        let [q2, k2, v2] = &s.qkv;
+        be.attention_forward(
+            q2,
+            k2,
+            v2,
+            lists.n2_idx,
+            lists.n2_count,
+            None,
+            &s.c2_open,
+            &s.scores,
+            &s.weights,
+            n,
+            k,
+            d,
+        );
+        be.clear(&s.c2_zero);
+        for (c2, (y, ai)) in [&s.c2_zero, &s.c2_open].into_iter().zip(s.y.iter().zip(&s.a)) {
+            self.head(be, rows, [&a.c0, &a.c1, c2], &s.cat, &s.pre, &s.hid, y);
+            match act {
+                LabelAct::Tanh => be.act_forward(Act::Tanh, y, ai, rows * u),
+                LabelAct::Softmax => be.softmax_forward(y, ai, rows, u),
+            }
+        }
+        be.controller_label(&s.a[0], &s.a[1], &s.label, rows, u, t);
     }
 
     /// Backward of the policy path: given dy = ∂L/∂y [B, U] (and ∂L/∂value [B] when the value
@@ -454,6 +560,26 @@ impl<B: Backend> Actor<B> {
         a: &ActorActs<B>,
         dy: &B::Buf,
         dvalue: Option<&B::Buf>,
+        g: &ActorTensors<B::Buf>,
+        s: &ActorGradScratch<B>,
+    ) {
+        self.backward_through_time(be, obs, h, lists, a, dy, dvalue, None, g, s);
+    }
+
+    /// [`Actor::backward`] for backprop through time: `dc0_next` [B, D] (if given) is ∂L/∂c0
+    /// arriving from the next step (c0 is the next step's h), added before the GRU backward;
+    /// afterwards [`ActorGradScratch::d_h`] holds ∂L/∂h [B, D] for the previous step.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward_through_time(
+        &self,
+        be: &B,
+        obs: &B::Buf,
+        h: &B::Buf,
+        lists: &Lists<B::Buf>,
+        a: &ActorActs<B>,
+        dy: &B::Buf,
+        dvalue: Option<&B::Buf>,
+        dc0_next: Option<&B::Buf>,
         g: &ActorTensors<B::Buf>,
         s: &ActorGradScratch<B>,
     ) {
@@ -547,7 +673,10 @@ impl<B: Backend> Actor<B> {
             be.linear_backward(&a.c0, w, dt, Some(&s.tmp), gw, None, rows, d, d);
             be.add(&s.tmp, d_c0, rows * d, 1.0);
         }
-        // 2. c0 = GRUCell(enc, h). No backprop through time (DESIGN §4): d_h is dropped.
+        // 2. c0 = GRUCell(enc, h). d_h goes to the caller (BPTT) or is dropped (DDPG, DESIGN §4).
+        if let Some(dn) = dc0_next {
+            be.add(dn, d_c0, rows * d, 1.0);
+        }
         be.gru_backward(
             &a.enc,
             h,

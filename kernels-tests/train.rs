@@ -1,0 +1,155 @@
+//! Training end to end on the CPU backend: every config parses; each smoke config trains and its
+//! final policy beats its own starting policy on the same evaluation episodes; a run resumes from
+//! its checkpoint; a NaN in the parameters stops training with a message naming the tensor and
+//! keeps the checkpoint.
+
+use std::path::{Path, PathBuf};
+
+use ac2c_gpu::engine::CpuBackend;
+use ac2c_gpu::train::checkpoint::Checkpoint;
+use ac2c_gpu::train::config::RunConfig;
+use ac2c_gpu::train::eval::{eval, EvalArgs, EvalResult};
+use ac2c_gpu::train::metrics::read_jsonl;
+use ac2c_gpu::train::{checkpoint_path, train, TrainArgs};
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("ac2c-train-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn args(config: &str, out: &Path, steps: Option<u64>) -> TrainArgs {
+    TrainArgs {
+        config: repo(config),
+        out: Some(out.to_path_buf()),
+        total_env_steps: steps,
+        ..Default::default()
+    }
+}
+
+fn evaluate(run: &Path, episodes: usize) -> EvalResult {
+    let be = CpuBackend::new();
+    eval(
+        &be,
+        &EvalArgs {
+            run: run.to_path_buf(),
+            episodes,
+            envs: Some(64),
+            threshold: None,
+            seed: Some(4242),
+        },
+    )
+    .unwrap()
+}
+
+#[test]
+fn every_config_parses() {
+    for dir in ["configs", "configs/smoke"] {
+        for entry in std::fs::read_dir(repo(dir)).unwrap() {
+            let p = entry.unwrap().path();
+            if p.extension().is_some_and(|e| e == "toml") {
+                let c = RunConfig::from_file(&p).unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
+                // The resolved config round-trips through the run folder's config.toml.
+                assert_eq!(RunConfig::parse(&c.to_toml(), "resolved").unwrap(), c, "{}", p.display());
+            }
+        }
+    }
+}
+
+/// Train a smoke config, then evaluate it and its own initial policy on the same episodes.
+fn learns(config: &str, name: &str) -> (EvalResult, EvalResult) {
+    let be = CpuBackend::new();
+    let start = tmp(&format!("{name}-start"));
+    train(&be, &args(config, &start, Some(0))).unwrap();
+    let run = tmp(name);
+    let t0 = std::time::Instant::now();
+    train(&be, &args(config, &run, None)).unwrap();
+    println!("{name}: trained in {:.1} s", t0.elapsed().as_secs_f64());
+    let rows = read_jsonl(&run.join("metrics.jsonl")).unwrap();
+    assert!(!rows.is_empty(), "{name}: no metrics written");
+    let (before, after) = (evaluate(&start, 512), evaluate(&run, 512));
+    println!("{name}: before {before:?}\n{name}: after {after:?}");
+    let _ = std::fs::remove_dir_all(&start);
+    let _ = std::fs::remove_dir_all(&run);
+    (before, after)
+}
+
+/// A real improvement: the mean reward per agent-step rises by more than 3 standard errors of
+/// the difference over the 512 evaluation episodes.
+fn assert_reward_improves(name: &str, before: &EvalResult, after: &EvalResult) {
+    let se = ((before.reward_per_agent_step_std.powi(2) + after.reward_per_agent_step_std.powi(2))
+        / before.episodes as f64)
+        .sqrt();
+    assert!(
+        after.reward_per_agent_step > before.reward_per_agent_step + 3.0 * se,
+        "{name}: reward per agent-step {:.4} after training vs {:.4} before (3 s.e. = {:.4})",
+        after.reward_per_agent_step,
+        before.reward_per_agent_step,
+        3.0 * se
+    );
+}
+
+#[test]
+fn smoke_coop_nav_learns() {
+    let (before, after) = learns("configs/smoke/coop_nav.toml", "coop_nav");
+    assert_reward_improves("coop_nav", &before, &after);
+}
+
+#[test]
+fn smoke_tj_medium_learns() {
+    let (before, after) = learns("configs/smoke/tj_medium.toml", "tj_medium");
+    let (p0, p1) = (before.success_rate.unwrap(), after.success_rate.unwrap());
+    // Binomial standard error of the difference over the evaluation episodes.
+    let se = ((p0 * (1.0 - p0) + p1 * (1.0 - p1)) / before.episodes as f64).sqrt();
+    assert!(
+        p1 > p0 + 3.0 * se,
+        "tj_medium: success {:.3} after training vs {:.3} before (3 s.e. = {:.3})",
+        p1,
+        p0,
+        3.0 * se
+    );
+}
+
+#[test]
+fn resume_continues_the_run() {
+    let be = CpuBackend::new();
+    let run = tmp("resume");
+    train(&be, &args("configs/smoke/tj_medium.toml", &run, Some(64 * 12 * 4))).unwrap();
+    let ck = Checkpoint::read(&checkpoint_path(&run)).unwrap();
+    let state: serde_json::Value = serde_json::from_str(&ck.metadata["state"]).unwrap();
+    assert_eq!(state["updates"], 4);
+    // A second train into the same folder without --resume is refused (nothing is overwritten).
+    let err = train(&be, &args("configs/smoke/tj_medium.toml", &run, Some(10))).unwrap_err();
+    assert!(format!("{err:#}").contains("--resume"), "{err:#}");
+    let mut a = args("configs/smoke/tj_medium.toml", &run, Some(64 * 12 * 6));
+    a.resume = true;
+    train(&be, &a).unwrap();
+    let ck = Checkpoint::read(&checkpoint_path(&run)).unwrap();
+    let state: serde_json::Value = serde_json::from_str(&ck.metadata["state"]).unwrap();
+    assert_eq!(state["updates"], 6);
+    assert_eq!(state["env_steps"], 64 * 12 * 6);
+    let _ = std::fs::remove_dir_all(&run);
+}
+
+#[test]
+fn nan_stops_training_and_keeps_the_checkpoint() {
+    let be = CpuBackend::new();
+    let run = tmp("nan");
+    train(&be, &args("configs/smoke/tj_medium.toml", &run, Some(64 * 12))).unwrap();
+    // Poison one tensor of the checkpoint, then resume: the first check must stop the run.
+    let mut ck = Checkpoint::read(&checkpoint_path(&run)).unwrap();
+    let t = ck.tensors.iter_mut().find(|t| t.0 == "actor.gru.weight_hh").unwrap();
+    t.2[5] = f32::NAN;
+    ck.write_atomic(&checkpoint_path(&run)).unwrap();
+    let before = std::fs::read(checkpoint_path(&run)).unwrap();
+    let mut a = args("configs/smoke/tj_medium.toml", &run, Some(64 * 12 * 40));
+    a.resume = true;
+    let err = format!("{:#}", train(&be, &a).unwrap_err());
+    assert!(err.contains("NaN") && err.contains("actor.gru.weight_hh"), "{err}");
+    assert_eq!(std::fs::read(checkpoint_path(&run)).unwrap(), before, "checkpoint was overwritten");
+    let _ = std::fs::remove_dir_all(&run);
+}

@@ -1,0 +1,296 @@
+//! A run's configuration: the `[env]`, `[model]` and `[train]` tables of `configs/<env>.toml`.
+//! Every key has the paper's value (DESIGN §4) as its default, unknown keys and tables are
+//! errors naming the file and the key, and the resolved config (with command-line overrides) is
+//! written into the run folder as `config.toml` so a run can be repeated from it.
+
+use std::path::Path;
+
+use anyhow::{bail, ensure, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::env::batch::{ActionSpace, EnvConfig};
+
+/// Which communication the actor uses (DESIGN §2, §7 ablations).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// AC2C: round two over two-hop lists, opened by the learned controller (z = 1[p > T]).
+    Ac2c,
+    /// AC2C without controller: round two for every agent (z ≡ 1).
+    Ac2cNoController,
+    /// AC2C one round: round two never opened (z ≡ 0).
+    Ac2cOneRound,
+    /// No communication at all: both rounds see only the agent itself (the lists are empty).
+    NoComm,
+}
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Ac2c => "ac2c",
+            Method::Ac2cNoController => "ac2c_no_controller",
+            Method::Ac2cOneRound => "ac2c_one_round",
+            Method::NoComm => "no_comm",
+        }
+    }
+}
+
+/// `[model]`: the actor (and critic) shape.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// Communication method (see [`Method`]): "ac2c", "ac2c_no_controller", "ac2c_one_round",
+    /// "no_comm".
+    pub method: Method,
+    /// D, the hidden size of every layer and message (128 in the paper).
+    pub hidden: usize,
+    /// Controller threshold T: round two opens where p > T (paper: CN/PP 0.1–0.6, TJ 0.1–0.2).
+    pub threshold: f32,
+    /// The controller's label threshold T_label: label 1 where ‖a_I − a_II‖₂ > T_label.
+    /// Negative (the default) means "the same as `threshold`".
+    pub label_threshold: f32,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig {
+            method: Method::Ac2c,
+            hidden: 128,
+            threshold: 0.1,
+            label_threshold: -1.0,
+        }
+    }
+}
+
+impl ModelConfig {
+    /// T_label, resolved.
+    pub fn label_t(&self) -> f32 {
+        if self.label_threshold < 0.0 {
+            self.threshold
+        } else {
+            self.label_threshold
+        }
+    }
+}
+
+/// `[train]`: the algorithm's settings. DDPG keys apply to CN/PP, REINFORCE keys to TJ.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// E, the env copies stepped at once (`--envs` overrides).
+    pub envs: usize,
+    /// Seed of everything random: envs, initialisation, noise, sampling (`--seed` overrides).
+    pub seed: u32,
+    /// Stop after this many env-steps (E per step; `--total-env-steps` overrides). 0 writes the
+    /// initial checkpoint and stops (the untrained policy, for `eval`).
+    pub total_env_steps: u64,
+    /// Actor learning rate (Adam).
+    pub lr_actor: f64,
+    /// Critic learning rate (Adam, DDPG).
+    pub lr_critic: f64,
+    /// Global gradient-norm clip of each network's update.
+    pub grad_clip: f64,
+    /// Discount γ.
+    pub gamma: f32,
+    /// Write metrics every this many updates.
+    pub log_every: u64,
+    /// Write a checkpoint every this many updates (and at the end).
+    pub checkpoint_every: u64,
+
+    // ---- DDPG (CN, PP)
+    /// Replay capacity in env transitions (one env's step, all its agents).
+    pub replay_size: usize,
+    /// Env transitions per minibatch (B·N agent rows).
+    pub batch_size: usize,
+    /// Gradient updates per env step (of all E envs).
+    pub updates_per_step: usize,
+    /// Env transitions in the replay before the first update.
+    pub warmup_transitions: usize,
+    /// Polyak coefficient τ of the target networks.
+    pub tau: f64,
+    /// Apply the Polyak update every this many updates (DESIGN §4: 200).
+    pub target_update_period: u64,
+    /// Exploration noise σ (Gaussian, on the tanh action) at the start ...
+    pub noise_start: f32,
+    /// ... decayed linearly to this ...
+    pub noise_end: f32,
+    /// ... over this fraction of `total_env_steps`.
+    pub noise_decay_fraction: f64,
+
+    // ---- REINFORCE (TJ)
+    /// Envs per minibatch of the update (activations are recomputed per minibatch).
+    pub minibatch_envs: usize,
+    /// Truncation window of backprop through time, in steps (0: the whole episode).
+    pub bptt_window: usize,
+    /// Coefficient c_v of the value-baseline loss.
+    pub value_coef: f32,
+    /// Coefficient c_ent of the entropy bonus.
+    pub entropy_coef: f32,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            envs: 64,
+            seed: 1,
+            total_env_steps: 1_000_000,
+            lr_actor: 1e-4,
+            lr_critic: 1e-4,
+            grad_clip: 0.1,
+            gamma: 0.99,
+            log_every: 20,
+            checkpoint_every: 500,
+            replay_size: 100_000,
+            batch_size: 256,
+            updates_per_step: 1,
+            warmup_transitions: 1024,
+            tau: 0.01,
+            target_update_period: 200,
+            noise_start: 0.3,
+            noise_end: 0.05,
+            noise_decay_fraction: 0.5,
+            minibatch_envs: 128,
+            bptt_window: 0,
+            value_coef: 0.5,
+            entropy_coef: 0.01,
+        }
+    }
+}
+
+/// A whole run configuration.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunConfig {
+    pub env: EnvConfig,
+    pub model: ModelConfig,
+    pub train: TrainConfig,
+}
+
+/// Deserialize a table into `T`, errors naming the table, the key and the file.
+fn table<T: for<'de> Deserialize<'de> + Default>(
+    doc: &toml::Table,
+    name: &str,
+    file: &str,
+) -> Result<T> {
+    match doc.get(name) {
+        None => Ok(T::default()),
+        Some(toml::Value::Table(t)) => T::deserialize(toml::Value::Table(t.clone()))
+            .map_err(|e| anyhow::anyhow!("{file}: [{name}]: {}", e.message())),
+        Some(_) => bail!("{file}: `{name}` must be a table ([{name}])"),
+    }
+}
+
+impl RunConfig {
+    /// Parse a config file's text; `file` names it in errors.
+    pub fn parse(text: &str, file: &str) -> Result<RunConfig> {
+        let doc: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| anyhow::anyhow!("{file}: not valid TOML: {e}"))?;
+        for k in doc.keys() {
+            ensure!(
+                matches!(k.as_str(), "env" | "model" | "train"),
+                "{file}: unknown table or key `{k}` (expected [env], [model], [train])"
+            );
+        }
+        let env = match doc.get("env") {
+            Some(toml::Value::Table(t)) => {
+                EnvConfig::from_toml_table(t).with_context(|| format!("{file}: [env]"))?
+            }
+            _ => bail!("{file}: needs an [env] table with `kind`"),
+        };
+        let cfg = RunConfig {
+            env,
+            model: table(&doc, "model", file)?,
+            train: table(&doc, "train", file)?,
+        };
+        cfg.validate().with_context(|| file.to_string())?;
+        Ok(cfg)
+    }
+
+    pub fn from_file(path: &Path) -> Result<RunConfig> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading config {}", path.display()))?;
+        RunConfig::parse(&text, &path.display().to_string())
+    }
+
+    /// Range checks, naming the key.
+    pub fn validate(&self) -> Result<()> {
+        let t = &self.train;
+        let m = &self.model;
+        ensure!(m.hidden >= 1 && m.hidden <= 1024, "[model] hidden = {} must be in 1..=1024", m.hidden);
+        ensure!(m.threshold.is_finite() && (0.0..1.0).contains(&m.threshold), "[model] threshold = {} must be in [0, 1)", m.threshold);
+        ensure!(m.label_threshold.is_finite(), "[model] label_threshold must be finite");
+        ensure!(t.envs >= 1, "[train] envs must be ≥ 1");
+        
+        for (k, v) in [("lr_actor", t.lr_actor), ("lr_critic", t.lr_critic), ("grad_clip", t.grad_clip)] {
+            ensure!(v.is_finite() && v > 0.0, "[train] {k} = {v} must be > 0");
+        }
+        ensure!((0.0..=1.0).contains(&t.gamma), "[train] gamma = {} must be in [0, 1]", t.gamma);
+        ensure!(t.log_every >= 1, "[train] log_every must be ≥ 1");
+        ensure!(t.checkpoint_every >= 1, "[train] checkpoint_every must be ≥ 1");
+        ensure!((0.0..=1.0).contains(&t.tau), "[train] tau = {} must be in [0, 1]", t.tau);
+        ensure!(t.target_update_period >= 1, "[train] target_update_period must be ≥ 1");
+        ensure!(t.batch_size >= 1, "[train] batch_size must be ≥ 1");
+        ensure!(t.updates_per_step >= 1, "[train] updates_per_step must be ≥ 1");
+        ensure!(t.replay_size >= 1, "[train] replay_size must be ≥ 1");
+        ensure!(t.noise_start >= 0.0 && t.noise_end >= 0.0, "[train] noise_start and noise_end must be ≥ 0");
+        ensure!((0.0..=1.0).contains(&t.noise_decay_fraction), "[train] noise_decay_fraction must be in [0, 1]");
+        ensure!(t.minibatch_envs >= 1, "[train] minibatch_envs must be ≥ 1");
+        ensure!(t.value_coef >= 0.0 && t.entropy_coef >= 0.0, "[train] value_coef and entropy_coef must be ≥ 0");
+        Ok(())
+    }
+
+    /// The algorithm the env's action space implies.
+    pub fn algo(&self) -> &'static str {
+        match self.env.spec().actions {
+            ActionSpace::Continuous { .. } => "ddpg",
+            ActionSpace::Discrete { .. } => "reinforce",
+        }
+    }
+
+    /// The resolved config as TOML (written into the run folder; parses back to `self`).
+    pub fn to_toml(&self) -> String {
+        let mut doc = toml::Table::new();
+        let env = match &self.env {
+            EnvConfig::CoopNav(c) => toml::Value::try_from(c),
+            EnvConfig::PredatorPrey(c) => toml::Value::try_from(c),
+            EnvConfig::TrafficJunction(c) => toml::Value::try_from(c),
+        };
+        let mut env = env.expect("env config serialises to TOML");
+        if let toml::Value::Table(t) = &mut env {
+            t.insert("kind".into(), self.env.kind().into());
+        }
+        doc.insert("env".into(), env);
+        doc.insert("model".into(), toml::Value::try_from(&self.model).expect("model config"));
+        doc.insert("train".into(), toml::Value::try_from(&self.train).expect("train config"));
+        toml::to_string(&doc).expect("config serialises")
+    }
+
+    /// The resolved config as JSON (safetensors metadata, metrics headers).
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "env": self.env.to_json(),
+            "model": serde_json::to_value(&self.model).expect("model config"),
+            "train": serde_json::to_value(&self.train).expect("train config"),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trips_and_rejects_unknown_keys() {
+        let text = "[env]\nkind = \"coop_nav\"\n[train]\nenvs = 8\n";
+        let c = RunConfig::parse(text, "t.toml").unwrap();
+        assert_eq!(c.train.envs, 8);
+        let back = RunConfig::parse(&c.to_toml(), "back.toml").unwrap();
+        assert_eq!(back, c);
+        let err = RunConfig::parse("[env]\nkind = \"coop_nav\"\n[train]\nlr = 1.0\n", "bad.toml")
+            .unwrap_err();
+        let msg = format!("{err:#}");
+        assert!(msg.contains("bad.toml") && msg.contains("lr"), "{msg}");
+        let err = RunConfig::parse("[env]\nkind = \"coop_nav\"\n[trian]\n", "bad.toml").unwrap_err();
+        assert!(format!("{err:#}").contains("trian"));
+    }
+}

@@ -1,0 +1,394 @@
+//! DDPG with a centralized critic for Cooperative Navigation and Predator Prey (DESIGN §3–§4,
+//! the paper's algorithm 2): the AC2C actor acts in E envs with Gaussian exploration noise; every
+//! env transition (o, h, a, r, o', keep', h', lists at t and t + 1) goes into a replay buffer on
+//! the training device; each update samples env transitions (all N agents of an env together,
+//! so the critic sees the whole env), regresses Q on r + γ·keep'·Q'(o', μ'(o')), moves the actor
+//! along ∂Q/∂a, trains the controller on its self-supervised labels, and every
+//! `target_update_period` updates Polyak-averages the target networks. No backprop through time:
+//! h is stored with each transition.
+//!
+//! keep' (0 when the next observation starts a new episode) masks the bootstrap: the episode's
+//! time limit is treated as terminal, as the auto-reset makes o' the next episode's first state.
+
+use anyhow::Result;
+
+use crate::cpu::activation::Act;
+use crate::cpu::rng::rng_u32;
+use crate::engine::Backend;
+use crate::env::batch::{EnvBackend, EnvBatch};
+use crate::env::stream;
+use crate::model::actor::{self, Actor, ActorDims, Gate, LabelAct, Lists};
+use crate::model::critic::{self, Critic, CriticDims, FullLists};
+use crate::model::init::init_uniform;
+use crate::train::checkpoint::Checkpoint;
+use crate::train::config::Method;
+use crate::train::{check_finite, gate_of, EmptyLists, Net, RunCtx, RunState};
+
+/// RNG stream of minibatch sampling (key: seed, stream, update, 0).
+const SAMPLE_STREAM: u32 = 0x5A3E;
+
+/// Per-env-transition fields of the replay buffer: (name, words per env).
+struct Fields {
+    obs: usize,
+    h: usize,
+    act: usize,
+    n: usize,
+    nk: usize,
+}
+
+/// One set of per-env buffers [rows_env, width] for every replay field.
+struct Batch<B: Backend> {
+    obs: B::Buf,
+    h: B::Buf,
+    act: B::Buf,
+    rew: B::Buf,
+    lists: [B::Buf; 4],
+    obs2: B::Buf,
+    keep2: B::Buf,
+    h2: B::Buf,
+    lists2: [B::Buf; 4],
+}
+
+impl<B: Backend> Batch<B> {
+    fn new(be: &B, envs: usize, f: &Fields, label: &str) -> Self {
+        let z = |w: usize, what: &str| be.zeros((envs * w).max(1), &format!("{label}.{what}"));
+        Batch {
+            obs: z(f.obs, "obs"),
+            h: z(f.h, "h"),
+            act: z(f.act, "act"),
+            rew: z(f.n, "rew"),
+            lists: [z(f.nk, "n1_idx"), z(f.n, "n1_count"), z(f.nk, "n2_idx"), z(f.n, "n2_count")],
+            obs2: z(f.obs, "obs2"),
+            keep2: z(f.n, "keep2"),
+            h2: z(f.h, "h2"),
+            lists2: [z(f.nk, "n1_idx2"), z(f.n, "n1_count2"), z(f.nk, "n2_idx2"), z(f.n, "n2_count2")],
+        }
+    }
+
+    /// The fields with their widths, in one order (for copies and gathers).
+    fn fields<'a>(&'a self, f: &Fields) -> Vec<(&'a B::Buf, usize)> {
+        let l = |ls: &'a [B::Buf; 4]| {
+            [(&ls[0], f.nk), (&ls[1], f.n), (&ls[2], f.nk), (&ls[3], f.n)]
+        };
+        let mut v = vec![(&self.obs, f.obs), (&self.h, f.h), (&self.act, f.act), (&self.rew, f.n)];
+        v.extend(l(&self.lists));
+        v.extend([(&self.obs2, f.obs), (&self.keep2, f.n), (&self.h2, f.h)]);
+        v.extend(l(&self.lists2));
+        v
+    }
+}
+
+fn lists_of<B: Backend>(l: &[B::Buf; 4]) -> Lists<'_, B::Buf> {
+    Lists {
+        n1_idx: &l[0],
+        n1_count: &l[1],
+        n2_idx: &l[2],
+        n2_count: &l[3],
+    }
+}
+
+/// Train CN or PP with DDPG; returns when `total_env_steps` are done or Ctrl-C was pressed.
+pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -> Result<()> {
+    let cfg = ctx.cfg.clone();
+    let (tc, mc) = (&cfg.train, &cfg.model);
+    let spec = env.spec();
+    let (e, n, o, u, d) = (env.num_envs(), spec.agents, spec.obs, spec.actions.width(), mc.hidden);
+    let k = n.saturating_sub(1);
+    let rows = e * n;
+    let method = mc.method;
+    let gate = gate_of(method, mc.threshold);
+
+    // ---------------------------------------------------------------- networks
+    let adims = ActorDims { agents: n, obs: o, hidden: d, actions: u, value_head: false };
+    let cdims = CriticDims { agents: n, obs: o, actions: u, hidden: d };
+    let alay = actor::layout("actor", &adims);
+    let clay = critic::layout("critic", &cdims);
+    let a_init = init_uniform(&alay, tc.seed, |name, _| actor::init_bound("actor", &adims, name));
+    let c_init = init_uniform(&clay, tc.seed ^ 0x00C0_FFEE, |name, _| {
+        critic::init_bound("critic", &cdims, name)
+    });
+    let mut anet = Net::new(be, alay.clone(), &a_init, tc.lr_actor, tc.grad_clip, "actor");
+    let mut cnet = Net::new(be, clay.clone(), &c_init, tc.lr_critic, tc.grad_clip, "critic");
+    let a_targ = be.upload(&a_init, "target.actor");
+    let c_targ = be.upload(&c_init, "target.critic");
+    let mut st = RunState::default();
+    if let Some((ck, s)) = ctx.resume_from.take() {
+        let f = crate::train::checkpoint_path(&ctx.dir).display().to_string();
+        anet.load(be, &ck, &f, s.actor_t)?;
+        cnet.load(be, &ck, &f, s.critic_t)?;
+        be.write(&a_targ, &ck.read_flat("target.", &alay, &f)?);
+        be.write(&c_targ, &ck.read_flat("target.", &clay, &f)?);
+        st = s;
+        check_finite(
+            be,
+            "the resumed checkpoint",
+            &[("actor parameters", &anet.params, Some(&alay)), ("critic parameters", &cnet.params, Some(&clay))],
+        )?;
+    }
+    let actor = Actor::new(be, "actor", adims, &anet.params);
+    let critic = Critic::new(be, "critic", cdims, &cnet.params);
+    let t_actor = Actor::new(be, "actor", adims, &a_targ);
+    let t_critic = Critic::new(be, "critic", cdims, &c_targ);
+    let ag = actor.grad_views(be, &anet.grads);
+    let cg = critic.grad_views(be, &cnet.grads);
+
+    // ---------------------------------------------------------------- rollout buffers
+    let f = Fields { obs: n * o, h: n * d, act: n * u, n, nk: n * k };
+    let cur = Batch::new(be, e, &f, "step");
+    // keep of the first observe: 0 everywhere, and h starts at 0 anyway.
+    let keep = be.zeros(rows, "keep");
+    let reward = be.zeros(rows, "reward");
+    let done = be.zeros(e, "done");
+    let ones = be.upload(&vec![1.0; rows], "ones");
+    let mut roll = actor.alloc_acts(be, rows);
+    let empty_roll = EmptyLists::new(be, rows, k);
+    let rew_acc = be.zeros(rows, "reward_acc");
+
+    // ---------------------------------------------------------------- replay (slots of E envs)
+    let slots = (tc.replay_size / e).max(1);
+    let cap = slots * e;
+    let replay = Batch::new(be, cap, &f, "replay");
+    let mut filled = 0usize;
+    let mut next_slot = 0usize;
+
+    // ---------------------------------------------------------------- update buffers
+    let m = tc.batch_size;
+    let r = m * n;
+    let mb = Batch::new(be, m, &f, "mb");
+    let idx = be.zeros(m, "mb.idx");
+    let full = FullLists::new(be, m, n);
+    let empty_mb = EmptyLists::new(be, r, k);
+    let mut ua = actor.alloc_acts(be, r);
+    let mut ta = t_actor.alloc_acts(be, r);
+    let us = actor.alloc_grad_scratch(be, r);
+    let ls = actor.alloc_label_scratch(be, r);
+    let mut ca = critic.alloc_acts(be, r);
+    let mut tca = t_critic.alloc_acts(be, r);
+    let cs = critic.alloc_grad_scratch(be, r);
+    let t_act = be.zeros(r * u, "mb.target_act");
+    let pi_act = be.zeros(r * u, "mb.pi_act");
+    let y_td = be.zeros(r, "mb.y_td");
+    let tmp = be.zeros(r, "mb.tmp");
+    let dq = be.zeros(r, "mb.dq");
+    let d_act = be.zeros(r * u, "mb.d_act");
+    let dy = be.zeros(r * u, "mb.dy");
+    let dlogit = be.zeros(r, "mb.dlogit");
+    let loss = be.zeros(r, "mb.loss");
+    // Loss sums since the last log: [critic, actor (Σ Q), controller], each summed per update.
+    let loss_acc = be.zeros(3, "loss_acc");
+    let loss_one = be.zeros(1, "loss_one");
+    let scale = 1.0 / r as f32;
+
+    // ---------------------------------------------------------------- loop
+    env.observe(be, &cur.obs, &keep);
+    env.build_lists(be);
+    let mut updates_since_log = 0u64;
+    let mut steps_since_log = 0u64;
+    let mut t_log = std::time::Instant::now();
+    let total = tc.total_env_steps;
+    let decay_steps = (tc.noise_decay_fraction * total as f64).max(1.0);
+    while st.env_steps < total && !ctx.stopped() {
+        // ---- collect one step of every env
+        let frac = (st.env_steps as f64 / decay_steps).min(1.0) as f32;
+        let sigma = tc.noise_start + (tc.noise_end - tc.noise_start) * frac;
+        {
+            let env_lists = env.lists();
+            let lists = if method == Method::NoComm { empty_roll.lists() } else { env_lists };
+            actor.forward(be, &cur.obs, &cur.h, &lists, gate, &mut roll);
+        }
+        be.act_forward(Act::Tanh, &roll.y, &cur.act, rows * u);
+        let step_no = (st.env_steps / e as u64) as u32;
+        be.gaussian_noise(&cur.act, rows * u, [tc.seed, stream::POLICY, step_no, 0], sigma, 0);
+        match gate {
+            Gate::Learned { .. } => env.accumulate_cost(be, Some(&roll.z)),
+            Gate::Open => env.accumulate_cost(be, Some(&ones)),
+            Gate::Closed => env.accumulate_cost(be, None),
+        }
+        env.step(be, &cur.act, &reward, &done);
+        be.add(&reward, &rew_acc, rows, 1.0);
+        be.copy(&reward, &cur.rew);
+        {
+            let l = env.lists();
+            for (src, dst) in [l.n1_idx, l.n1_count, l.n2_idx, l.n2_count].into_iter().zip(&cur.lists) {
+                if k > 0 {
+                    be.copy(src, dst);
+                }
+            }
+        }
+        env.observe(be, &cur.obs2, &cur.keep2);
+        env.build_lists(be);
+        {
+            let l = env.lists();
+            for (src, dst) in [l.n1_idx, l.n1_count, l.n2_idx, l.n2_count].into_iter().zip(&cur.lists2) {
+                if k > 0 {
+                    be.copy(src, dst);
+                }
+            }
+        }
+        // h for the next step (and h' of this transition): the new state where the agent stays.
+        be.scale_rows(&roll.c0, &cur.keep2, &cur.h2, rows, d, false);
+        // ---- store the transition of every env in slot `next_slot`
+        let base = next_slot * e;
+        for ((src, w), (dst, _)) in cur.fields(&f).into_iter().zip(replay.fields(&f)) {
+            if w == 0 {
+                continue;
+            }
+            be.copy(src, &be.slice(dst, base * w, e * w));
+        }
+        next_slot = (next_slot + 1) % slots;
+        filled = (filled + e).min(cap);
+        // The next step starts from o', keep', h'.
+        be.copy(&cur.obs2, &cur.obs);
+        be.copy(&cur.h2, &cur.h);
+        st.env_steps += e as u64;
+        steps_since_log += e as u64;
+        ctx.bar.set_position(st.env_steps);
+
+        // ---- updates
+        if filled < tc.warmup_transitions.max(m.min(cap)) {
+            be.submit();
+            continue;
+        }
+        for _ in 0..tc.updates_per_step {
+            let key = [tc.seed, SAMPLE_STREAM, st.updates as u32, (st.updates >> 32) as u32];
+            let picks: Vec<u32> = (0..m as u32).map(|j| rng_u32(key, j) % filled as u32).collect();
+            be.write_u32(&idx, &picks);
+            for ((src, w), (dst, _)) in replay.fields(&f).into_iter().zip(mb.fields(&f)) {
+                if w == 0 {
+                    continue;
+                }
+                be.gather_rows(src, &idx, dst, m, w);
+            }
+            let (l_t, l_t2) = if method == Method::NoComm {
+                (empty_mb.lists(), empty_mb.lists())
+            } else {
+                (lists_of::<B>(&mb.lists), lists_of::<B>(&mb.lists2))
+            };
+            // Critic: Q(o, a, h) → r + γ keep' Q'(o', μ'(o'), h').
+            t_actor.forward(be, &mb.obs2, &mb.h2, &l_t2, gate, &mut ta);
+            be.act_forward(Act::Tanh, &ta.y, &t_act, r * u);
+            t_critic.forward(be, &mb.obs2, &t_act, &mb.h2, &full.lists(), &mut tca);
+            be.copy(&tca.q, &tmp);
+            be.mul(&mb.keep2, &tmp, r);
+            be.copy(&mb.rew, &y_td);
+            be.add(&tmp, &y_td, r, tc.gamma);
+            critic.forward(be, &mb.obs, &mb.act, &mb.h, &full.lists(), &mut ca);
+            be.mse_forward(&ca.q, &y_td, None, &loss, r, scale);
+            be.sum_rows(&loss, &loss_one, r, 1);
+            be.add(&loss_one, &be.slice(&loss_acc, 0, 1), 1, 1.0);
+            be.mse_backward(&ca.q, &y_td, None, &dq, r, scale);
+            critic.backward(be, &mb.obs, &mb.act, &mb.h, &full.lists(), &ca, &dq, None, &cg, &cs);
+            cnet.adam(be);
+            // Actor: maximise Q(o, tanh(μ(o)), h) (all agents' actions from the current policy).
+            actor.forward(be, &mb.obs, &mb.h, &l_t, gate, &mut ua);
+            be.act_forward(Act::Tanh, &ua.y, &pi_act, r * u);
+            critic.forward(be, &mb.obs, &pi_act, &mb.h, &full.lists(), &mut ca);
+            be.sum_rows(&ca.q, &loss_one, r, 1);
+            be.add(&loss_one, &be.slice(&loss_acc, 1, 1), 1, 1.0);
+            be.fill(&dq, r, -scale);
+            // The critic's parameter gradients of this pass are discarded (cleared below).
+            critic.backward(be, &mb.obs, &pi_act, &mb.h, &full.lists(), &ca, &dq, Some(&d_act), &cg, &cs);
+            be.act_backward(Act::Tanh, &pi_act, &d_act, &dy, r * u);
+            actor.backward(be, &mb.obs, &mb.h, &l_t, &ua, &dy, None, &ag, &us);
+            // Controller: BCE on its own labels, inputs detached.
+            if method == Method::Ac2c {
+                actor.controller_labels(be, &l_t, &ua, LabelAct::Tanh, mc.label_t(), &ls);
+                be.bce_forward(&ua.logit, &ls.label, None, None, &loss, r, scale);
+                be.sum_rows(&loss, &loss_one, r, 1);
+                be.add(&loss_one, &be.slice(&loss_acc, 2, 1), 1, 1.0);
+                be.bce_backward(&ua.logit, &ls.label, None, None, &dlogit, r, scale);
+                actor.controller_backward(be, &ua, &dlogit, &ag, &us);
+            }
+            anet.adam(be);
+            be.clear(&cnet.grads);
+            st.updates += 1;
+            updates_since_log += 1;
+            if st.updates % tc.target_update_period == 0 {
+                be.polyak_update(&a_targ, &anet.params, tc.tau);
+                be.polyak_update(&c_targ, &cnet.params, tc.tau);
+            }
+            be.submit();
+
+            // ---- log and checkpoint
+            let log_now = st.updates % tc.log_every == 0;
+            let ck_now = st.updates % tc.checkpoint_every == 0;
+            if log_now || ck_now {
+                check_finite(
+                    be,
+                    &format!("update {}", st.updates),
+                    &[
+                        ("actor parameters", &anet.params, Some(&alay)),
+                        ("critic parameters", &cnet.params, Some(&clay)),
+                        ("losses (critic, actor, controller)", &loss_acc, None),
+                    ],
+                )?;
+            }
+            if log_now {
+                let la = be.read(&loss_acc);
+                let ra = be.read(&rew_acc);
+                let cost = env.take_cost(be);
+                let stats = env.take_stats(be);
+                let c = cost.report(crate::env::graph::msg_bits(d), e);
+                let steps = (steps_since_log / e as u64).max(1) as f64;
+                let reward_per_agent_step = ra.iter().map(|&x| x as f64).sum::<f64>() / (steps * rows as f64);
+                let dt = t_log.elapsed().as_secs_f64();
+                let ul = updates_since_log.max(1) as f64;
+                let comm_total = match method {
+                    Method::NoComm => 0.0,
+                    Method::Ac2cOneRound => c.cost1,
+                    _ => c.total_ac2c,
+                };
+                ctx.log(vec![
+                    ("global_step", st.env_steps as f64),
+                    ("updates", st.updates as f64),
+                    ("charts/episode_reward", reward_per_agent_step),
+                    ("charts/episodes", stats.episodes as f64),
+                    ("charts/noise_sigma", sigma as f64),
+                    ("comm/overhead_1e5_bits", comm_total),
+                    ("comm/opening_rate", c.opening_rate),
+                    ("losses/critic", la[0] as f64 / ul),
+                    ("losses/actor", -(la[1] as f64) * scale as f64 / ul),
+                    ("losses/controller", la[2] as f64 / ul),
+                    ("perf/env_steps_per_s", steps_since_log as f64 / dt.max(1e-9)),
+                    ("perf/updates_per_s", updates_since_log as f64 / dt.max(1e-9)),
+                    ("perf/elapsed_s", ctx.start.elapsed().as_secs_f64()),
+                ])?;
+                be.clear(&loss_acc);
+                be.clear(&rew_acc);
+                updates_since_log = 0;
+                steps_since_log = 0;
+                t_log = std::time::Instant::now();
+            }
+            if ck_now {
+                save(be, ctx, &anet, &cnet, &a_targ, &c_targ, st)?;
+            }
+        }
+    }
+    check_finite(
+        be,
+        "end of training",
+        &[("actor parameters", &anet.params, Some(&alay)), ("critic parameters", &cnet.params, Some(&clay))],
+    )?;
+    save(be, ctx, &anet, &cnet, &a_targ, &c_targ, st)?;
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn save<B: Backend>(
+    be: &B,
+    ctx: &RunCtx,
+    anet: &Net<B>,
+    cnet: &Net<B>,
+    a_targ: &B::Buf,
+    c_targ: &B::Buf,
+    mut st: RunState,
+) -> Result<()> {
+    let mut ck = Checkpoint::default();
+    anet.save(be, &mut ck);
+    cnet.save(be, &mut ck);
+    ck.add_flat("target.", &anet.layout, &be.read(a_targ));
+    ck.add_flat("target.", &cnet.layout, &be.read(c_targ));
+    st.actor_t = anet.t;
+    st.critic_t = cnet.t;
+    ctx.save(ck, st)
+}

@@ -1,0 +1,182 @@
+//! `ac2c-gpu eval --run runs/NAME`: the trained actor acting greedily (tanh of the policy output
+//! for forces, argmax for TJ), the controller's gate as in execution (threshold from the config
+//! or `--threshold`), on fresh envs with a seed of their own. Reports TJ's success rate, reward
+//! per agent per step, communication overhead in 10⁵ bits per timestep and the opening rate,
+//! with mean ± std over episodes.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+
+use crate::cpu::activation::Act;
+use crate::engine::Backend;
+use crate::env::batch::{ActionSpace, EnvBackend, EnvBatch};
+use crate::model::actor::{self, Actor, ActorDims, Gate};
+use crate::train::checkpoint::Checkpoint;
+use crate::train::config::{Method, RunConfig};
+use crate::train::{checkpoint_path, gate_of, mean_std, EmptyLists};
+
+/// `ac2c-gpu eval` options.
+#[derive(Clone, Debug)]
+pub struct EvalArgs {
+    pub run: PathBuf,
+    pub episodes: usize,
+    /// Envs stepped at once (default: the run's, at most `episodes`).
+    pub envs: Option<usize>,
+    /// Override the controller threshold T.
+    pub threshold: Option<f32>,
+    /// Env seed (default: the run's seed + 1 000 003, so evaluation episodes are not training's).
+    pub seed: Option<u32>,
+}
+
+/// What `eval` measures (`--json` prints it as one object).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct EvalResult {
+    pub env: String,
+    pub method: String,
+    pub threshold: f32,
+    pub episodes: u64,
+    /// TJ: fraction of episodes without a collision (None for CN/PP).
+    pub success_rate: Option<f64>,
+    pub success_rate_std: Option<f64>,
+    /// Mean over episodes of (Σ reward) / (active agent-steps).
+    pub reward_per_agent_step: f64,
+    pub reward_per_agent_step_std: f64,
+    /// Messages per timestep per env in 10⁵ bits (the method's protocol: DESIGN §5).
+    pub comm_overhead_1e5_bits: f64,
+    pub opening_rate: f64,
+    pub device: String,
+}
+
+/// Load a run's config and its actor parameters.
+pub fn load_run(run: &Path) -> Result<(RunConfig, Checkpoint)> {
+    let cfg = RunConfig::from_file(&run.join("config.toml"))
+        .with_context(|| format!("{} is not a run folder (no valid config.toml)", run.display()))?;
+    let ck = Checkpoint::read(&checkpoint_path(run))?;
+    Ok((cfg, ck))
+}
+
+pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
+    let (cfg, ck) = load_run(&args.run)?;
+    let spec = cfg.env.spec();
+    let (n, o, u, d) = (spec.agents, spec.obs, spec.actions.width(), cfg.model.hidden);
+    let k = n.saturating_sub(1);
+    let discrete = matches!(spec.actions, ActionSpace::Discrete { .. });
+    let dims = ActorDims { agents: n, obs: o, hidden: d, actions: u, value_head: discrete };
+    let lay = actor::layout("actor", &dims);
+    let file = checkpoint_path(&args.run).display().to_string();
+    let params = be.upload(&ck.read_flat("", &lay, &file)?, "eval.actor");
+    let actor = Actor::new(be, "actor", dims, &params);
+    let threshold = args.threshold.unwrap_or(cfg.model.threshold);
+    let method = cfg.model.method;
+    let gate = gate_of(method, threshold);
+
+    let episodes = args.episodes.max(1);
+    let e = args.envs.unwrap_or(cfg.train.envs).clamp(1, episodes);
+    let seed = args.seed.unwrap_or(cfg.train.seed.wrapping_add(1_000_003));
+    let mut env: Box<dyn EnvBatch<B>> = be.make_env(&cfg.env, e, seed)?;
+    let rows = e * n;
+    let obs = be.zeros(rows * o, "eval.obs");
+    let keep = be.zeros(rows, "eval.keep");
+    let h = [be.zeros(rows * d, "eval.h0"), be.zeros(rows * d, "eval.h1")];
+    let act = be.zeros(rows * u.max(1), "eval.act");
+    let reward = be.zeros(rows, "eval.reward");
+    let done = be.zeros(e, "eval.done");
+    let ones = be.upload(&vec![1.0; rows], "ones");
+    let active_f = be.zeros(rows, "eval.active");
+    let rew_acc = be.zeros(rows, "eval.reward_acc");
+    let act_acc = be.zeros(rows, "eval.active_acc");
+    let empty = EmptyLists::new(be, rows, k);
+    let mut acts = actor.alloc_acts(be, rows);
+
+    let rounds = episodes.div_ceil(e);
+    let (mut per_ep_reward, mut successes, mut eps) = (Vec::new(), 0u64, 0u64);
+    for _ in 0..rounds {
+        be.clear(&rew_acc);
+        be.clear(&act_acc);
+        be.clear(&h[0]);
+        for t in 0..spec.episode_len as usize {
+            env.observe(be, &obs, &keep);
+            env.build_lists(be);
+            let (h_prev, h_t) = (&h[t % 2], &h[(t + 1) % 2]);
+            be.scale_rows(h_prev, &keep, h_t, rows, d, false);
+            {
+                let env_lists = env.lists();
+                let lists = if method == Method::NoComm { empty.lists() } else { env_lists };
+                actor.forward(be, &obs, h_t, &lists, gate, &mut acts);
+            }
+            be.copy(&acts.c0, h_t);
+            if discrete {
+                be.argmax_rows(&acts.y, &act, rows, u);
+            } else {
+                be.act_forward(Act::Tanh, &acts.y, &act, rows * u);
+            }
+            match gate {
+                Gate::Learned { .. } => env.accumulate_cost(be, Some(&acts.z)),
+                Gate::Open => env.accumulate_cost(be, Some(&ones)),
+                Gate::Closed => env.accumulate_cost(be, None),
+            }
+            be.cast_u32_f32(&env.active(), &active_f, rows);
+            be.add(&active_f, &act_acc, rows, 1.0);
+            env.step(be, &act, &reward, &done);
+            be.add(&reward, &rew_acc, rows, 1.0);
+            be.submit();
+        }
+        let (ra, aa) = (be.read(&rew_acc), be.read(&act_acc));
+        for env_i in 0..e {
+            let s = env_i * n..(env_i + 1) * n;
+            let r: f64 = ra[s.clone()].iter().map(|&x| x as f64).sum();
+            let a: f64 = aa[s].iter().map(|&x| x as f64).sum();
+            per_ep_reward.push(if a > 0.0 { r / a } else { 0.0 });
+        }
+        let st = env.take_stats(be);
+        successes += st.successes;
+        eps += st.episodes;
+    }
+    let cost = env.take_cost(be).report(crate::env::graph::msg_bits(d), e);
+    let (rm, rs) = mean_std(&per_ep_reward);
+    let (success_rate, success_rate_std) = if discrete {
+        let p = successes as f64 / eps.max(1) as f64;
+        (Some(p), Some((p * (1.0 - p)).sqrt()))
+    } else {
+        (None, None)
+    };
+    let comm = match method {
+        Method::NoComm => 0.0,
+        Method::Ac2cOneRound => cost.cost1,
+        _ => cost.total_ac2c,
+    };
+    Ok(EvalResult {
+        env: cfg.env.kind().into(),
+        method: method.name().into(),
+        threshold,
+        episodes: per_ep_reward.len() as u64,
+        success_rate,
+        success_rate_std,
+        reward_per_agent_step: rm,
+        reward_per_agent_step_std: rs,
+        comm_overhead_1e5_bits: comm,
+        opening_rate: cost.opening_rate,
+        device: be.describe(),
+    })
+}
+
+impl EvalResult {
+    /// The table `eval` prints.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "env {}  method {}  T = {}  episodes {}  ({})\n",
+            self.env, self.method, self.threshold, self.episodes, self.device
+        );
+        if let (Some(p), Some(sd)) = (self.success_rate, self.success_rate_std) {
+            s += &format!("  success rate            {:7.2} % ± {:.2}\n", 100.0 * p, 100.0 * sd);
+        }
+        s += &format!(
+            "  reward per agent-step   {:9.4} ± {:.4}\n",
+            self.reward_per_agent_step, self.reward_per_agent_step_std
+        );
+        s += &format!("  comm overhead (1e5 bits per step) {:.3}\n", self.comm_overhead_1e5_bits);
+        s += &format!("  opening rate            {:7.3}\n", self.opening_rate);
+        s
+    }
+}

@@ -1,0 +1,339 @@
+//! Training (DESIGN §4, §8): `ac2c-gpu train` and `ac2c-gpu eval`. One file per algorithm,
+//! read top to bottom (collect → update → log): [`ddpg`] for CN and PP (continuous forces, a
+//! centralized critic), [`reinforce`] for TJ (gas/brake, a value-head baseline). What they share
+//! lives here: a network's parameters with their Adam state ([`Net`]), the method's gate and
+//! lists, the run folder (config, metrics, checkpoints), the NaN guard and Ctrl-C.
+
+pub mod checkpoint;
+pub mod config;
+pub mod ddpg;
+pub mod eval;
+pub mod metrics;
+pub mod reinforce;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+
+use crate::engine::{AdamConfig, Backend, ParamLayout};
+use crate::env::batch::{EnvBackend, EnvBatch};
+use crate::model::actor::{Gate, Lists};
+use checkpoint::Checkpoint;
+use config::{Method, RunConfig};
+use metrics::{MetricsWriter, Row};
+
+/// One network's flat parameters, gradients and Adam moments (one layout, llm.c style).
+pub struct Net<B: Backend> {
+    pub layout: ParamLayout,
+    pub params: B::Buf,
+    pub grads: B::Buf,
+    pub m: B::Buf,
+    pub v: B::Buf,
+    /// √Σ grad² of the last [`Net::adam`] ([1], on the device).
+    pub norm: B::Buf,
+    /// Adam steps taken.
+    pub t: u32,
+    pub adam: AdamConfig,
+}
+
+impl<B: Backend> Net<B> {
+    pub fn new(be: &B, layout: ParamLayout, init: &[f32], lr: f64, clip: f64, label: &str) -> Self {
+        let n = layout.total();
+        assert_eq!(init.len(), n, "Net::new: init must match the layout");
+        Net {
+            params: be.upload(init, &format!("{label}.params")),
+            grads: be.zeros(n, &format!("{label}.grads")),
+            m: be.zeros(n, &format!("{label}.adam_m")),
+            v: be.zeros(n, &format!("{label}.adam_v")),
+            norm: be.zeros(1, &format!("{label}.grad_norm")),
+            t: 0,
+            adam: AdamConfig {
+                lr,
+                max_norm: Some(clip),
+                ..AdamConfig::default()
+            },
+            layout,
+        }
+    }
+
+    /// Clip by the global gradient norm, take one Adam step, zero the gradients.
+    pub fn adam(&mut self, be: &B) {
+        let n = self.layout.total();
+        be.global_norm(&self.grads, &self.norm, n);
+        self.t += 1;
+        be.adam_step(&self.params, &self.grads, &self.m, &self.v, &self.norm, self.t, &self.adam);
+        be.clear(&self.grads);
+    }
+
+    /// Parameters and Adam moments into a checkpoint (`{prefix}`, `optim.exp_avg.`,
+    /// `optim.exp_avg_sq.`).
+    pub fn save(&self, be: &B, ck: &mut Checkpoint) {
+        ck.add_flat("", &self.layout, &be.read(&self.params));
+        ck.add_flat("optim.exp_avg.", &self.layout, &be.read(&self.m));
+        ck.add_flat("optim.exp_avg_sq.", &self.layout, &be.read(&self.v));
+    }
+
+    /// Restore what [`Net::save`] wrote (`t` comes from the run state).
+    pub fn load(&mut self, be: &B, ck: &Checkpoint, file: &str, t: u32) -> Result<()> {
+        be.write(&self.params, &ck.read_flat("", &self.layout, file)?);
+        be.write(&self.m, &ck.read_flat("optim.exp_avg.", &self.layout, file)?);
+        be.write(&self.v, &ck.read_flat("optim.exp_avg_sq.", &self.layout, file)?);
+        self.t = t;
+        Ok(())
+    }
+}
+
+/// The round-two gate of a method (rollouts and updates use the same).
+pub fn gate_of(method: Method, threshold: f32) -> Gate {
+    match method {
+        Method::Ac2c => Gate::Learned { threshold },
+        Method::Ac2cNoController => Gate::Open,
+        Method::Ac2cOneRound | Method::NoComm => Gate::Closed,
+    }
+}
+
+/// Empty lists (every count 0) for the `no_comm` method: each agent attends to itself only.
+pub struct EmptyLists<B: Backend> {
+    pub(crate) idx: B::Buf,
+    pub(crate) count: B::Buf,
+}
+
+impl<B: Backend> EmptyLists<B> {
+    pub fn new(be: &B, rows: usize, k: usize) -> Self {
+        EmptyLists {
+            idx: be.upload_u32(&vec![u32::MAX; (rows * k).max(1)], "empty.idx"),
+            count: be.upload_u32(&vec![0; rows], "empty.count"),
+        }
+    }
+    pub fn lists(&self) -> Lists<'_, B::Buf> {
+        Lists {
+            n1_idx: &self.idx,
+            n1_count: &self.count,
+            n2_idx: &self.idx,
+            n2_count: &self.count,
+        }
+    }
+}
+
+/// Stop with a message naming the tensor if any of `bufs` (name, buffer, layout or None) holds a
+/// NaN or an Inf. Reads back one word per buffer (and, on failure, the offending buffer).
+pub fn check_finite<B: Backend>(
+    be: &B,
+    what: &str,
+    bufs: &[(&str, &B::Buf, Option<&ParamLayout>)],
+) -> Result<()> {
+    let count = be.zeros(bufs.len(), "nonfinite");
+    for (i, (_, b, _)) in bufs.iter().enumerate() {
+        be.count_nonfinite(b, &be.slice(&count, i, 1), B::len(b));
+    }
+    let counts = be.read_u32(&count);
+    for ((name, b, layout), &c) in bufs.iter().zip(&counts) {
+        if c == 0 {
+            continue;
+        }
+        let mut detail = String::new();
+        if let Some(l) = layout {
+            let host = be.read(b);
+            let bad: Vec<&str> = l
+                .entries()
+                .iter()
+                .filter(|e| host[e.offset..e.offset + e.len].iter().any(|x| !x.is_finite()))
+                .map(|e| e.name.as_str())
+                .collect();
+            detail = format!(" (tensors: {})", bad.join(", "));
+        }
+        bail!(
+            "{what}: {c} NaN/Inf values in `{name}`{detail}. Training stopped; the last good \
+             checkpoint is kept. Try a lower learning rate or grad_clip."
+        );
+    }
+    Ok(())
+}
+
+/// Command-line overrides of `ac2c-gpu train`.
+#[derive(Clone, Debug, Default)]
+pub struct TrainArgs {
+    pub config: PathBuf,
+    pub envs: Option<usize>,
+    pub seed: Option<u32>,
+    pub total_env_steps: Option<u64>,
+    pub out: Option<PathBuf>,
+    pub resume: bool,
+    /// Show the progress bar (off in tests).
+    pub progress: bool,
+}
+
+/// Counters saved with each checkpoint (metadata key `state`).
+#[derive(Clone, Copy, Debug, Default, serde::Serialize, serde::Deserialize, PartialEq, Eq)]
+pub struct RunState {
+    pub env_steps: u64,
+    pub updates: u64,
+    pub actor_t: u32,
+    pub critic_t: u32,
+}
+
+/// The run folder and everything an algorithm reports to.
+pub struct RunCtx {
+    pub cfg: RunConfig,
+    pub dir: PathBuf,
+    pub device: String,
+    pub metrics: MetricsWriter,
+    pub bar: indicatif::ProgressBar,
+    pub stop: Arc<AtomicBool>,
+    pub start: Instant,
+    /// Where a resumed run starts (None: a fresh run).
+    pub resume_from: Option<(Checkpoint, RunState)>,
+}
+
+/// The checkpoint file of a run folder.
+pub fn checkpoint_path(dir: &Path) -> PathBuf {
+    dir.join("checkpoint.safetensors")
+}
+
+impl RunCtx {
+    /// Write metrics (and update the progress bar's message).
+    pub fn log(&mut self, row: Row) -> Result<()> {
+        let get = |k: &str| row.iter().find(|(n, _)| *n == k).map(|(_, v)| *v);
+        let mut msg = String::new();
+        if let Some(v) = get("perf/env_steps_per_s") {
+            msg += &format!("{v:.0} env-steps/s");
+        }
+        if let Some(v) = get("charts/success_rate").filter(|v| v.is_finite()) {
+            msg += &format!("  success {:.1}%", 100.0 * v);
+        }
+        if let Some(v) = get("charts/episode_reward").filter(|v| v.is_finite()) {
+            msg += &format!("  reward {v:.3}");
+        }
+        if let Some(v) = get("comm/opening_rate") {
+            msg += &format!("  open {:.2}", v);
+        }
+        self.bar.set_message(msg);
+        self.metrics.write(&row)
+    }
+
+    /// Write the checkpoint atomically, with the config and the counters in its metadata.
+    pub fn save(&self, mut ck: Checkpoint, state: RunState) -> Result<()> {
+        ck.metadata.insert("config".into(), self.cfg.to_json().to_string());
+        ck.metadata.insert("state".into(), serde_json::to_string(&state)?);
+        ck.write_atomic(&checkpoint_path(&self.dir))
+    }
+
+    pub fn stopped(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+}
+
+/// Resolve the config and the run folder, then run the algorithm on `be`.
+pub fn train<B: EnvBackend>(be: &B, args: &TrainArgs) -> Result<PathBuf> {
+    let (cfg, dir, resume_from) = prepare_run(args)?;
+    let mut env: Box<dyn EnvBatch<B>> = be.make_env(&cfg.env, cfg.train.envs, cfg.train.seed)?;
+    let bar = if args.progress {
+        let b = indicatif::ProgressBar::new(cfg.train.total_env_steps);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] {human_pos}/{human_len} env-steps  {msg}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        b
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let s = stop.clone();
+        // A second handler in one process (tests) is an error we can ignore: Ctrl-C then
+        // simply kills the process, as without a handler.
+        let _ = ctrlc::set_handler(move || s.store(true, Ordering::Relaxed));
+    }
+    let append = resume_from.is_some();
+    let mut ctx = RunCtx {
+        metrics: MetricsWriter::open(&dir, append)?,
+        device: be.describe(),
+        cfg,
+        dir: dir.clone(),
+        bar,
+        stop,
+        start: Instant::now(),
+        resume_from,
+    };
+    match ctx.cfg.algo() {
+        "ddpg" => ddpg::run(be, env.as_mut(), &mut ctx)?,
+        _ => reinforce::run(be, env.as_mut(), &mut ctx)?,
+    }
+    ctx.bar.finish();
+    Ok(dir)
+}
+
+/// Parse the config, apply the overrides, make (or reopen) the run folder.
+fn prepare_run(args: &TrainArgs) -> Result<(RunConfig, PathBuf, Option<(Checkpoint, RunState)>)> {
+    if args.resume {
+        let dir = args
+            .out
+            .clone()
+            .context("--resume needs --out runs/NAME (the run folder to continue)")?;
+        let cfg_path = dir.join("config.toml");
+        let mut cfg = RunConfig::from_file(&cfg_path)?;
+        if let Some(t) = args.total_env_steps {
+            cfg.train.total_env_steps = t;
+        }
+        let ck_path = checkpoint_path(&dir);
+        let ck = Checkpoint::read(&ck_path)?;
+        let state: RunState = serde_json::from_str(
+            ck.metadata
+                .get("state")
+                .with_context(|| format!("{}: no `state` metadata", ck_path.display()))?,
+        )
+        .with_context(|| format!("{}: bad `state` metadata", ck_path.display()))?;
+        return Ok((cfg, dir, Some((ck, state))));
+    }
+    let mut cfg = RunConfig::from_file(&args.config)?;
+    if let Some(e) = args.envs {
+        cfg.train.envs = e;
+    }
+    if let Some(s) = args.seed {
+        cfg.train.seed = s;
+    }
+    if let Some(t) = args.total_env_steps {
+        cfg.train.total_env_steps = t;
+    }
+    cfg.validate()?;
+    let dir = match &args.out {
+        Some(d) => d.clone(),
+        None => {
+            let stem = args
+                .config
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "run".into());
+            let stamp = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0);
+            PathBuf::from("runs").join(format!("{stem}-s{}-{stamp}", cfg.train.seed))
+        }
+    };
+    if checkpoint_path(&dir).exists() {
+        bail!(
+            "{} already holds a run: pass --resume to continue it, or another --out",
+            dir.display()
+        );
+    }
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    checkpoint::write_file_atomic(&dir.join("config.toml"), cfg.to_toml().as_bytes())?;
+    Ok((cfg, dir, None))
+}
+
+/// Mean of `v` and its (population) standard deviation.
+pub fn mean_std(v: &[f64]) -> (f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let m = v.iter().sum::<f64>() / v.len() as f64;
+    let var = v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / v.len() as f64;
+    (m, var.sqrt())
+}

@@ -1,0 +1,320 @@
+//! REINFORCE with a value-head baseline for Traffic Junction (DESIGN §4): each iteration runs
+//! one whole episode in every env (episodes have a fixed length and all envs start together),
+//! storing the rollout compactly (obs, keep, active mask, actions, rewards, neighbour lists);
+//! returns G_t per car (cut where the slot's car changes: keep = 0); then, per minibatch of envs,
+//! the activations are recomputed window by window (`bptt_window` steps, backprop through the
+//! GRU inside a window, h carried detached across windows) and the loss
+//! −(G − b)·log π(a) + c_v (G − b)² − c_ent H(π) over active car-steps is backpropagated; the
+//! controller learns from its own labels; one Adam step per iteration.
+
+use anyhow::Result;
+
+use crate::engine::Backend;
+use crate::env::batch::{EnvBackend, EnvBatch};
+use crate::env::stream;
+use crate::model::actor::{self, Actor, ActorActs, ActorDims, Gate, LabelAct, Lists};
+use crate::model::init::init_uniform;
+use crate::train::checkpoint::Checkpoint;
+use crate::train::config::Method;
+use crate::train::{check_finite, gate_of, EmptyLists, Net, RunCtx, RunState};
+
+/// Train TJ with REINFORCE; returns when `total_env_steps` are done or Ctrl-C was pressed.
+pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -> Result<()> {
+    let cfg = ctx.cfg.clone();
+    let (tc, mc) = (&cfg.train, &cfg.model);
+    let spec = env.spec();
+    let (e, n, o, u, d) = (env.num_envs(), spec.agents, spec.obs, spec.actions.width(), mc.hidden);
+    let k = n.saturating_sub(1);
+    let rows = e * n;
+    let steps = spec.episode_len as usize;
+    let method = mc.method;
+    let gate = gate_of(method, mc.threshold);
+
+    let dims = ActorDims { agents: n, obs: o, hidden: d, actions: u, value_head: true };
+    let lay = actor::layout("actor", &dims);
+    let init = init_uniform(&lay, tc.seed, |name, _| actor::init_bound("actor", &dims, name));
+    let mut net = Net::new(be, lay.clone(), &init, tc.lr_actor, tc.grad_clip, "actor");
+    let mut st = RunState::default();
+    if let Some((ck, s)) = ctx.resume_from.take() {
+        let f = crate::train::checkpoint_path(&ctx.dir).display().to_string();
+        net.load(be, &ck, &f, s.actor_t)?;
+        st = s;
+        check_finite(be, "the resumed checkpoint", &[("actor parameters", &net.params, Some(&lay))])?;
+    }
+    let actor = Actor::new(be, "actor", dims, &net.params);
+    let g = actor.grad_views(be, &net.grads);
+
+    // ---------------------------------------------------------------- rollout storage [T, B, ..]
+    let z = |len: usize, l: &str| be.zeros(len.max(1), l);
+    let obs = z(steps * rows * o, "ro.obs");
+    let keep = z(steps * rows, "ro.keep");
+    let mask = z(steps * rows, "ro.mask");
+    let acts = z(steps * rows, "ro.actions");
+    let rew = z(steps * rows, "ro.reward");
+    let ret = z(steps * rows, "ro.return");
+    let lists_st: [B::Buf; 4] = [
+        z(steps * rows * k, "ro.n1_idx"),
+        z(steps * rows, "ro.n1_count"),
+        z(steps * rows * k, "ro.n2_idx"),
+        z(steps * rows, "ro.n2_count"),
+    ];
+    let done = be.zeros(e, "done");
+    let ones = be.upload(&vec![1.0; rows], "ones");
+    let h_roll = [z(rows * d, "ro.h0"), z(rows * d, "ro.h1")];
+    let mut roll = actor.alloc_acts(be, rows);
+    let empty_roll = EmptyLists::new(be, rows, k);
+
+    // ---------------------------------------------------------------- update buffers
+    let mbe = tc.minibatch_envs.min(e);
+    let rb = mbe * n;
+    let win = if tc.bptt_window == 0 { steps } else { tc.bptt_window.min(steps) };
+    let mut wa: Vec<ActorActs<B>> = (0..win).map(|_| actor.alloc_acts(be, rb)).collect();
+    let h_in: Vec<B::Buf> = (0..win).map(|_| z(rb * d, "up.h_in")).collect();
+    let h_carry = z(rb * d, "up.h_carry");
+    let dc0 = [z(rb * d, "up.dc0_a"), z(rb * d, "up.dc0_b")];
+    let gs = actor.alloc_grad_scratch(be, rb);
+    let ls = actor.alloc_label_scratch(be, rb);
+    let empty_mb = EmptyLists::new(be, rb, k);
+    let logp = z(rb * u, "up.logp");
+    let dlogp = z(rb * u, "up.dlogp");
+    let dy = z(rb * u, "up.dy");
+    let dy_ent = z(rb * u, "up.dy_ent");
+    let dvalue = z(rb, "up.dvalue");
+    let dh_ent = z(rb, "up.dh_ent");
+    let dlogit = z(rb, "up.dlogit");
+    let loss = z(rb, "up.loss");
+    let loss_one = be.zeros(1, "loss_one");
+    // [policy loss, entropy, controller loss] summed over the iteration.
+    let loss_acc = be.zeros(3, "loss_acc");
+    let rew_acc = be.zeros(1, "reward_acc");
+    let scale = 1.0 / (steps * rows) as f32;
+
+    let mut iters_since_log = 0u64;
+    let mut steps_since_log = 0u64;
+    let mut t_log = std::time::Instant::now();
+    while st.env_steps < tc.total_env_steps && !ctx.stopped() {
+        let iter = st.updates as u32;
+        // ---------------------------------------------------------------- collect one episode
+        be.clear(&h_roll[0]);
+        for t in 0..steps {
+            let at = |b: &B::Buf, w: usize| be.slice(b, t * rows * w, rows * w);
+            let (obs_t, keep_t) = (at(&obs, o), at(&keep, 1));
+            env.observe(be, &obs_t, &keep_t);
+            env.build_lists(be);
+            {
+                let l = env.lists();
+                if k > 0 {
+                    for (src, (dst, w)) in [l.n1_idx, l.n1_count, l.n2_idx, l.n2_count]
+                        .into_iter()
+                        .zip(lists_st.iter().zip([k, 1, k, 1]))
+                    {
+                        be.copy(src, &at(dst, w));
+                    }
+                }
+            }
+            be.cast_u32_f32(&env.active(), &at(&mask, 1), rows);
+            let (h_prev, h_t) = (&h_roll[t % 2], &h_roll[(t + 1) % 2]);
+            be.scale_rows(h_prev, &keep_t, h_t, rows, d, false);
+            {
+                let env_lists = env.lists();
+                let lists = if method == Method::NoComm { empty_roll.lists() } else { env_lists };
+                actor.forward(be, &obs_t, h_t, &lists, gate, &mut roll);
+            }
+            let act_t = at(&acts, 1);
+            let key = [tc.seed, stream::POLICY, iter, t as u32];
+            be.categorical_sample(&roll.y, &act_t, rows, u, key, 0);
+            match gate {
+                Gate::Learned { .. } => env.accumulate_cost(be, Some(&roll.z)),
+                Gate::Open => env.accumulate_cost(be, Some(&ones)),
+                Gate::Closed => env.accumulate_cost(be, None),
+            }
+            let rew_t = at(&rew, 1);
+            env.step(be, &act_t, &rew_t, &done);
+            be.sum_rows(&rew_t, &loss_one, rows, 1);
+            be.add(&loss_one, &rew_acc, 1, 1.0);
+            // c0 is the next step's h (before keep); it replaces h_t, which is no longer needed.
+            be.copy(&roll.c0, h_t);
+        }
+        be.discounted_returns(&rew, &keep, &ret, steps, rows, tc.gamma);
+        st.env_steps += (steps * e) as u64;
+        steps_since_log += (steps * e) as u64;
+        ctx.bar.set_position(st.env_steps);
+
+        // ---------------------------------------------------------------- update
+        for e0 in (0..e).step_by(mbe) {
+            let me = mbe.min(e - e0);
+            let r = me * n;
+            // Views of step t for this minibatch's rows (width w per row).
+            let view = |b: &B::Buf, t: usize, w: usize| be.slice(b, (t * rows + e0 * n) * w, r * w);
+            let sub = |b: &B::Buf, w: usize| be.slice(b, 0, r * w);
+            be.clear(&h_carry);
+            for w0 in (0..steps).step_by(win) {
+                let w1 = (w0 + win).min(steps);
+                // Forward the window, keeping every step's activations.
+                for t in w0..w1 {
+                    let j = t - w0;
+                    let prev = if j == 0 { sub(&h_carry, d) } else { sub(&wa[j - 1].c0, d) };
+                    be.scale_rows(&prev, &view(&keep, t, 1), &sub(&h_in[j], d), r, d, false);
+                    let l = window_lists::<B>(&lists_st, &empty_mb, method, t, rows, e0 * n, r, k, be);
+                    let a = &mut wa[j];
+                    if a.rows != r {
+                        *a = actor.alloc_acts(be, r);
+                    }
+                    actor.forward(be, &view(&obs, t, o), &sub(&h_in[j], d), &l.lists(), gate, a);
+                }
+                be.copy(&sub(&wa[w1 - w0 - 1].c0, d), &sub(&h_carry, d));
+                // Backward, last step first, carrying ∂L/∂c0 through h.
+                for t in (w0..w1).rev() {
+                    let j = t - w0;
+                    let a = &wa[j];
+                    let (mask_t, act_t, ret_t) = (view(&mask, t, 1), view(&acts, t, 1), view(&ret, t, 1));
+                    let value = a.value.as_ref().expect("value head");
+                    be.log_softmax_forward(&a.y, &sub(&logp, u), r, u);
+                    be.pg_forward(&sub(&logp, u), &act_t, &ret_t, value, Some(&mask_t), &sub(&loss, 1), r, u, scale, tc.value_coef);
+                    be.sum_rows(&sub(&loss, 1), &loss_one, r, 1);
+                    be.add(&loss_one, &be.slice(&loss_acc, 0, 1), 1, 1.0);
+                    be.pg_backward(&act_t, &ret_t, value, Some(&mask_t), &sub(&dlogp, u), &sub(&dvalue, 1), r, u, scale, tc.value_coef);
+                    be.log_softmax_backward(&sub(&logp, u), &sub(&dlogp, u), &sub(&dy, u), r, u);
+                    // Entropy bonus: L −= c_ent · H over active rows.
+                    be.entropy_forward(&a.y, &sub(&loss, 1), r, u);
+                    be.mul(&mask_t, &sub(&loss, 1), r);
+                    be.sum_rows(&sub(&loss, 1), &loss_one, r, 1);
+                    be.add(&loss_one, &be.slice(&loss_acc, 1, 1), 1, 1.0);
+                    be.fill(&sub(&dh_ent, 1), r, 0.0);
+                    be.add(&mask_t, &sub(&dh_ent, 1), r, -tc.entropy_coef * scale);
+                    be.entropy_backward(&a.y, &sub(&dh_ent, 1), &sub(&dy_ent, u), r, u);
+                    be.add(&sub(&dy_ent, u), &sub(&dy, u), r * u, 1.0);
+                    let l = window_lists::<B>(&lists_st, &empty_mb, method, t, rows, e0 * n, r, k, be);
+                    let next = (t + 1 < w1).then(|| sub(&dc0[(t + 1) % 2], d));
+                    actor.backward_through_time(
+                        be,
+                        &view(&obs, t, o),
+                        &sub(&h_in[j], d),
+                        &l.lists(),
+                        a,
+                        &sub(&dy, u),
+                        Some(&sub(&dvalue, 1)),
+                        next.as_ref(),
+                        &g,
+                        &gs,
+                    );
+                    // h_in(t) = keep_t ⊙ c0(t − 1): the gradient reaching c0(t − 1).
+                    be.scale_rows(&sub(gs.d_h(), d), &view(&keep, t, 1), &sub(&dc0[t % 2], d), r, d, false);
+                    if method == Method::Ac2c {
+                        actor.controller_labels(be, &l.lists(), a, LabelAct::Softmax, mc.label_t(), &ls);
+                        be.bce_forward(&a.logit, &sub(&ls.label, 1), None, Some(&mask_t), &sub(&loss, 1), r, scale);
+                        be.sum_rows(&sub(&loss, 1), &loss_one, r, 1);
+                        be.add(&loss_one, &be.slice(&loss_acc, 2, 1), 1, 1.0);
+                        be.bce_backward(&a.logit, &sub(&ls.label, 1), None, Some(&mask_t), &sub(&dlogit, 1), r, scale);
+                        actor.controller_backward(be, a, &sub(&dlogit, 1), &g, &gs);
+                    }
+                }
+            }
+        }
+        net.adam(be);
+        st.updates += 1;
+        iters_since_log += 1;
+        be.submit();
+
+        // ---------------------------------------------------------------- log, checkpoint
+        let log_now = st.updates % tc.log_every == 0;
+        let ck_now = st.updates % tc.checkpoint_every == 0;
+        if log_now || ck_now {
+            check_finite(
+                be,
+                &format!("update {}", st.updates),
+                &[
+                    ("actor parameters", &net.params, Some(&lay)),
+                    ("losses (policy, entropy, controller)", &loss_acc, None),
+                ],
+            )?;
+        }
+        if log_now {
+            let la = be.read(&loss_acc);
+            let ra = be.read(&rew_acc)[0] as f64;
+            let cost = env.take_cost(be);
+            let stats = env.take_stats(be);
+            let c = cost.report(crate::env::graph::msg_bits(d), e);
+            let dt = t_log.elapsed().as_secs_f64();
+            let it = iters_since_log.max(1) as f64;
+            let comm_total = match method {
+                Method::NoComm => 0.0,
+                Method::Ac2cOneRound => c.cost1,
+                _ => c.total_ac2c,
+            };
+            let success = if stats.episodes == 0 {
+                f64::NAN
+            } else {
+                stats.successes as f64 / stats.episodes as f64
+            };
+            ctx.log(vec![
+                ("global_step", st.env_steps as f64),
+                ("updates", st.updates as f64),
+                ("charts/success_rate", success),
+                ("charts/episodes", stats.episodes as f64),
+                ("charts/collisions_per_episode", stats.collisions as f64 / (stats.episodes.max(1)) as f64),
+                ("charts/episode_reward", ra / (cost.agents.max(1)) as f64),
+                ("comm/overhead_1e5_bits", comm_total),
+                ("comm/opening_rate", c.opening_rate),
+                ("losses/actor", la[0] as f64 / it),
+                ("losses/entropy", la[1] as f64 / it / (steps * rows) as f64),
+                ("losses/controller", la[2] as f64 / it),
+                ("perf/env_steps_per_s", steps_since_log as f64 / dt.max(1e-9)),
+                ("perf/elapsed_s", ctx.start.elapsed().as_secs_f64()),
+            ])?;
+            be.clear(&loss_acc);
+            be.clear(&rew_acc);
+            iters_since_log = 0;
+            steps_since_log = 0;
+            t_log = std::time::Instant::now();
+        }
+        if ck_now {
+            save(be, ctx, &net, st)?;
+        }
+    }
+    check_finite(be, "end of training", &[("actor parameters", &net.params, Some(&lay))])?;
+    save(be, ctx, &net, st)?;
+    Ok(())
+}
+
+/// The lists of step `t` for rows [row0, row0 + r) of the stored rollout (or empty ones).
+struct WindowLists<B: Backend>([B::Buf; 4]);
+
+impl<B: Backend> WindowLists<B> {
+    fn lists(&self) -> Lists<'_, B::Buf> {
+        let l = &self.0;
+        Lists {
+            n1_idx: &l[0],
+            n1_count: &l[1],
+            n2_idx: &l[2],
+            n2_count: &l[3],
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn window_lists<B: Backend>(
+    st: &[B::Buf; 4],
+    empty: &EmptyLists<B>,
+    method: Method,
+    t: usize,
+    rows: usize,
+    row0: usize,
+    r: usize,
+    k: usize,
+    be: &B,
+) -> WindowLists<B> {
+    if method == Method::NoComm || k == 0 {
+        let (i, c) = (be.slice(&empty.idx, 0, (r * k).max(1)), be.slice(&empty.count, 0, r));
+        return WindowLists([i.clone(), c.clone(), i, c]);
+    }
+    let v = |b: &B::Buf, w: usize| be.slice(b, (t * rows + row0) * w, r * w);
+    WindowLists([v(&st[0], k), v(&st[1], 1), v(&st[2], k), v(&st[3], 1)])
+}
+
+fn save<B: Backend>(be: &B, ctx: &RunCtx, net: &Net<B>, mut st: RunState) -> Result<()> {
+    let mut ck = Checkpoint::default();
+    net.save(be, &mut ck);
+    st.actor_t = net.t;
+    ctx.save(ck, st)
+}
