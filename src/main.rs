@@ -121,6 +121,23 @@ enum BenchSuite {
         #[arg(long)]
         only: Option<String>,
     },
+    /// Acting: env step + lists + the AC2C actor forward (gate as configured), agent-steps/s.
+    Rollout {
+        /// Run configurations to measure (default: CN, PP, TJ medium, TJ hard).
+        #[arg(long, value_delimiter = ',')]
+        config: Vec<PathBuf>,
+        /// Env counts E (comma-separated).
+        #[arg(long, value_delimiter = ',', default_values_t = [64usize, 512, 4096])]
+        envs: Vec<usize>,
+        /// Timed steps per measurement.
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        #[arg(long, value_enum, default_value = "auto")]
+        device: DeviceArg,
+        /// One JSON object per line instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn main() -> Result<()> {
@@ -188,6 +205,54 @@ fn main() -> Result<()> {
                     only,
                 },
         } => bench_kernels(device.into(), json, min_time, &rows, only.as_deref()),
+        Cmd::Bench {
+            suite:
+                BenchSuite::Rollout {
+                    config,
+                    envs,
+                    steps,
+                    device,
+                    json,
+                },
+        } => {
+            let configs = if config.is_empty() {
+                ["coop_nav", "predator_prey", "tj_medium", "tj_hard"]
+                    .iter()
+                    .map(|c| PathBuf::from(format!("configs/{c}.toml")))
+                    .collect()
+            } else {
+                config
+            };
+            let cfgs = configs
+                .iter()
+                .map(|c| train::config::RunConfig::from_file(c))
+                .collect::<Result<Vec<_>>>()?;
+            let run = |be: &dyn Fn(&train::config::RunConfig, usize) -> Result<train::bench::RolloutBench>| -> Result<()> {
+                if !json {
+                    println!("{:<14} {:>6} {:>14} {:>12} {:>7} {:>7} {:>6}", "env", "E", "agent-steps/s", "env-steps/s", "env %", "actor %", "open");
+                }
+                for c in &cfgs {
+                    for &e in &envs {
+                        let r = be(c, e)?;
+                        if json {
+                            println!("{}", serde_json::to_string(&r)?);
+                        } else {
+                            println!(
+                                "{:<14} {:>6} {:>14.0} {:>12.0} {:>7.1} {:>7.1} {:>6.2}",
+                                r.env, r.envs, r.agent_steps_per_s, r.env_steps_per_s,
+                                100.0 * r.share_env, 100.0 * r.share_actor, r.opening_rate
+                            );
+                        }
+                    }
+                }
+                Ok(())
+            };
+            on_backend(
+                device.into(),
+                |be| run(&|c, e| train::bench::rollout(be, c, e, steps)),
+                |be| run(&|c, e| train::bench::rollout(be, c, e, steps)),
+            )
+        }
     }
 }
 

@@ -4,6 +4,7 @@
 //! lives here: a network's parameters with their Adam state ([`Net`]), the method's gate and
 //! lists, the run folder (config, metrics, checkpoints), the NaN guard and Ctrl-C.
 
+pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod ddpg;

@@ -65,7 +65,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let empty_roll = EmptyLists::new(be, rows, k);
 
     // ---------------------------------------------------------------- update buffers
-    let mbe = tc.minibatch_envs.min(e);
+    // Minibatches of equal size: the largest divisor of E that is ≤ minibatch_envs.
+    let mbe = (1..=tc.minibatch_envs.min(e)).rev().find(|m| e % m == 0).unwrap_or(1);
     let rb = mbe * n;
     let win = if tc.bptt_window == 0 { steps } else { tc.bptt_window.min(steps) };
     let mut wa: Vec<ActorActs<B>> = (0..win).map(|_| actor.alloc_acts(be, rb)).collect();
@@ -142,8 +143,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
 
         // ---------------------------------------------------------------- update
         for e0 in (0..e).step_by(mbe) {
-            let me = mbe.min(e - e0);
-            let r = me * n;
+            let r = rb;
             // Views of step t for this minibatch's rows (width w per row).
             let view = |b: &B::Buf, t: usize, w: usize| be.slice(b, (t * rows + e0 * n) * w, r * w);
             let sub = |b: &B::Buf, w: usize| be.slice(b, 0, r * w);
@@ -157,9 +157,6 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     be.scale_rows(&prev, &view(&keep, t, 1), &sub(&h_in[j], d), r, d, false);
                     let l = window_lists::<B>(&lists_st, &empty_mb, method, t, rows, e0 * n, r, k, be);
                     let a = &mut wa[j];
-                    if a.rows != r {
-                        *a = actor.alloc_acts(be, r);
-                    }
                     actor.forward(be, &view(&obs, t, o), &sub(&h_in[j], d), &l.lists(), gate, a);
                 }
                 be.copy(&sub(&wa[w1 - w0 - 1].c0, d), &sub(&h_carry, d));

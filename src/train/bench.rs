@@ -1,0 +1,108 @@
+//! `ac2c-gpu bench rollout`: what acting costs. Per step of E envs: observe + neighbour lists +
+//! cost accounting + env step ("env") and the AC2C actor forward with the gate as configured
+//! ("actor": the controller really skips round two where z = 0), with random initial weights.
+//! Reported as agent-steps/s with the share of time in each phase; on the GPU each phase is
+//! closed by a sync so it can be timed (which costs a little throughput).
+
+use std::time::Instant;
+
+use crate::cpu::activation::Act;
+use crate::engine::Backend;
+use crate::env::batch::{ActionSpace, EnvBackend};
+use crate::model::actor::{self, Actor, ActorDims, Gate};
+use crate::model::init::init_uniform;
+use crate::train::config::RunConfig;
+use crate::train::gate_of;
+
+/// One measurement.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct RolloutBench {
+    pub suite: &'static str,
+    pub env: String,
+    pub method: String,
+    pub backend: String,
+    pub envs: usize,
+    pub agents: usize,
+    pub agent_steps_per_s: f64,
+    pub env_steps_per_s: f64,
+    /// Fraction of the time in env stepping (observe, lists, cost, step) and in the actor.
+    pub share_env: f64,
+    pub share_actor: f64,
+    /// Fraction of agent-steps with round two opened.
+    pub opening_rate: f64,
+}
+
+/// Measure `steps` steps (after 3 warm-up steps) of `cfg`'s task at E = `envs`.
+pub fn rollout<B: EnvBackend>(
+    be: &B,
+    cfg: &RunConfig,
+    envs: usize,
+    steps: usize,
+) -> anyhow::Result<RolloutBench> {
+    let spec = cfg.env.spec();
+    let (n, o, u, d) = (spec.agents, spec.obs, spec.actions.width(), cfg.model.hidden);
+    let discrete = matches!(spec.actions, ActionSpace::Discrete { .. });
+    let dims = ActorDims { agents: n, obs: o, hidden: d, actions: u, value_head: discrete };
+    let lay = actor::layout("actor", &dims);
+    let init = init_uniform(&lay, 7, |name, _| actor::init_bound("actor", &dims, name));
+    let params = be.upload(&init, "bench.actor");
+    let actor = Actor::new(be, "actor", dims, &params);
+    let gate = gate_of(cfg.model.method, cfg.model.threshold);
+    let mut env = be.make_env(&cfg.env, envs, 1)?;
+    let rows = envs * n;
+    let obs = be.zeros(rows * o, "bench.obs");
+    let keep = be.zeros(rows, "bench.keep");
+    let h = be.zeros(rows * d, "bench.h");
+    let act = be.zeros(rows * u, "bench.act");
+    let reward = be.zeros(rows, "bench.reward");
+    let done = be.zeros(envs, "bench.done");
+    let ones = be.upload(&vec![1.0; rows], "ones");
+    let mut acts = actor.alloc_acts(be, rows);
+    let (mut t_env, mut t_actor) = (0.0f64, 0.0f64);
+    for s in 0..steps + 3 {
+        if s == 3 {
+            t_env = 0.0;
+            t_actor = 0.0;
+            env.take_cost(be);
+        }
+        let t0 = Instant::now();
+        env.observe(be, &obs, &keep);
+        env.build_lists(be);
+        be.sync();
+        let t1 = Instant::now();
+        actor.forward(be, &obs, &h, &env.lists(), gate, &mut acts);
+        if discrete {
+            be.argmax_rows(&acts.y, &act, rows, u);
+        } else {
+            be.act_forward(Act::Tanh, &acts.y, &act, rows * u);
+        }
+        be.copy(&acts.c0, &h);
+        be.sync();
+        let t2 = Instant::now();
+        match gate {
+            Gate::Learned { .. } => env.accumulate_cost(be, Some(&acts.z)),
+            Gate::Open => env.accumulate_cost(be, Some(&ones)),
+            Gate::Closed => env.accumulate_cost(be, None),
+        }
+        env.step(be, &act, &reward, &done);
+        be.sync();
+        let t3 = Instant::now();
+        t_env += (t1 - t0 + (t3 - t2)).as_secs_f64();
+        t_actor += (t2 - t1).as_secs_f64();
+    }
+    let cost = env.take_cost(be).report(crate::env::graph::msg_bits(d), envs);
+    let total = t_env + t_actor;
+    Ok(RolloutBench {
+        suite: "rollout",
+        env: cfg.env.kind().into(),
+        method: cfg.model.method.name().into(),
+        backend: be.describe(),
+        envs,
+        agents: n,
+        agent_steps_per_s: (steps * rows) as f64 / total,
+        env_steps_per_s: (steps * envs) as f64 / total,
+        share_env: t_env / total,
+        share_actor: t_actor / total,
+        opening_rate: cost.opening_rate,
+    })
+}
