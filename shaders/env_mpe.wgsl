@@ -9,10 +9,13 @@
 //   coop_nav_observe  one invocation per row r = e·N + i: obs [E, N, O]
 //   pp_step           as coop_nav_step with the prey bot and prey bodies
 //   pp_observe        as coop_nav_observe for Predator Prey
+//   mpe_keep          one invocation per row r = e·N + i: keep [E, N] f32 (binding 8) = 1 where
+//                     the env's step counter ≠ 0 (the row holds the agent of the previous
+//                     observe), 0 at the start of an episode (MpeEnv::keep on the CPU)
 //
 // state [..] f32 holds pos [E, N, 2] at 0, vel [E, N, 2] at off_vel, prey_pos [E, M, 2] at
 // off_ppos and prey_vel [E, M, 2] at off_pvel (PP only). counters [E, 2] u32 = (step, episode).
-// All entry points share the bindings below; a launcher passes all seven.
+// All entry points share the bindings below; a launcher passes bindings 1..7 (mpe_keep also 8).
 
 struct Params {
     e: u32,
@@ -58,6 +61,7 @@ struct Params {
 @group(0) @binding(5) var<storage, read_write> reward: array<f32>;
 @group(0) @binding(6) var<storage, read_write> done: array<u32>;
 @group(0) @binding(7) var<storage, read_write> obs: array<f32>;
+@group(0) @binding(8) var<storage, read_write> keep_out: array<f32>;
 
 const WG: u32 = 64u;
 const MAXK: u32 = 8u;
@@ -423,4 +427,12 @@ fn pp_observe(@builtin(global_invocation_id) gid: vec3<u32>,
         obs[base + 2u * s] = pj.x - pi.x;
         obs[base + 2u * s + 1u] = pj.y - pi.y;
     }
+}
+
+@compute @workgroup_size(64)
+fn mpe_keep(@builtin(global_invocation_id) gid: vec3<u32>,
+            @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = env_index(gid, nwg);
+    if (r >= p.e * p.n) { return; }
+    keep_out[r] = select(0.0, 1.0, counters[2u * (r / p.n)] != 0u);
 }

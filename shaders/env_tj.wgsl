@@ -6,6 +6,9 @@
 //   step     one invocation per env e: cars [6, E, N] and envs [E, S] updated, actions [E, N]
 //            read, reward [E, N], done [E] and pos [E, N, 2] written (auto-reset included)
 //   observe  one invocation per row b = e·N + i: obs [E, N, O] written from cars
+//   keep     one invocation per row b: keep [E, N] f32 (binding 9) = 1 where a car occupies the
+//            slot and has been there since the previous observe (active and τ ≠ 0), 0 for an
+//            empty slot or a car that entered in the last step (TrafficJunction::keep on the CPU)
 //
 // tables (u32 words, host-built): cell_vocab [dim·dim] at 0, route_start [npath + 1],
 // route_cells, route_norm (f32 bits) [npath], time_pen (f32 bits) [episode_len + 1], at the
@@ -44,6 +47,7 @@ struct Params {
 @group(0) @binding(6) var<storage, read_write> done: array<u32>;
 @group(0) @binding(7) var<storage, read_write> pos: array<f32>;
 @group(0) @binding(8) var<storage, read_write> obs: array<f32>;
+@group(0) @binding(9) var<storage, read_write> keep_out: array<f32>;
 
 const WG: u32 = 64u;
 
@@ -226,4 +230,13 @@ fn observe(@builtin(global_invocation_id) gid: vec3<u32>,
     obs[o0 + 1u] = bitcast<f32>(tables[p.off_route_norm + cars[ci(ROUTE, row)]]);
     obs[o0 + 2u + tables[here]] = 1.0;
     obs[o0 + p.car_ch] = f32(count);
+}
+
+@compute @workgroup_size(64)
+fn keep(@builtin(global_invocation_id) gid: vec3<u32>,
+        @builtin(num_workgroups) nwg: vec3<u32>) {
+    let row = gid.x + gid.y * nwg.x * WG;
+    if (row >= p.num_envs * p.n) { return; }
+    let here = cars[ci(ACTIVE, row)] != 0u && cars[ci(TAU, row)] != 0u;
+    keep_out[row] = select(0.0, 1.0, here);
 }

@@ -11,6 +11,8 @@
 //! - Communication graph: [`graph`] builds the one-hop and two-hop lists from `pos` and `active`.
 
 pub mod batch;
+pub mod batch_cpu;
+pub mod batch_gpu;
 pub mod graph;
 pub mod traffic_junction;
 

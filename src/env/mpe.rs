@@ -80,6 +80,19 @@ pub trait MpeEnv {
     fn steps(&self) -> &[u32];
     /// Episode number of each env, [E] (0 after `new`, +1 at each auto-reset).
     fn episodes(&self) -> &[u32];
+    /// keep [E, N] f32 (written): 1 where the env's step counter is not 0, i.e. the row holds
+    /// the same agent as at the previous observe; 0 at the start of an episode (the first
+    /// observe and the one after a done). Mirrors `mpe_keep` in env_mpe.wgsl.
+    fn keep(&self, keep: &mut [f32]) {
+        let n = self.num_agents();
+        assert_eq!(keep.len(), self.num_envs() * n, "keep: keep must be [E, N]");
+        if n == 0 {
+            return;
+        }
+        for (k, &s) in keep.chunks_exact_mut(n).zip(self.steps()) {
+            k.fill(if s != 0 { 1.0 } else { 0.0 });
+        }
+    }
 }
 
 /// Derived constants of one env config (f32, rounded once on the host): what the CPU step uses

@@ -512,6 +512,21 @@ impl TrafficJunction {
             });
     }
 
+    /// keep [E, N] f32 (written): 1 where a car occupies the slot and was there at the previous
+    /// observe (active and τ ≠ 0: a car that entered in the last step has τ = 0), else 0 (empty
+    /// slots, new cars, and every slot of a fresh episode). Mirrors `keep` in env_tj.wgsl.
+    pub fn keep(&self, keep: &mut [f32]) {
+        assert_eq!(
+            keep.len(),
+            self.num_envs * self.num_agents(),
+            "TrafficJunction::keep: keep must be [E, N]"
+        );
+        let (a, t) = (self.plane(car::ACTIVE), self.plane(car::TAU));
+        for ((k, &a), &t) in keep.iter_mut().zip(a).zip(t) {
+            *k = if a != 0 && t != 0 { 1.0 } else { 0.0 };
+        }
+    }
+
     /// One step of every env: `actions` [E, N] read (0 gas, else brake; ignored for empty
     /// slots), `reward` [E, N] and `done` `[E]` written; envs whose episode ended have reset.
     pub fn step(&mut self, actions: &[u32], reward: &mut [f32], done: &mut [u32]) {

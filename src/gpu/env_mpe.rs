@@ -294,6 +294,34 @@ impl GpuMpe {
         );
     }
 
+    /// Record `mpe_keep`: keep [E, N] f32 (written) = 1 where the env's step counter is not 0
+    /// (the row holds the same agent as at the previous observe), else 0 (the CPU twin is
+    /// [`crate::env::mpe::MpeEnv::keep`]).
+    pub fn keep(&self, g: &Gpu, keep: &GpuBuf) {
+        let b = self.num_envs * self.n;
+        assert_eq!(keep.len(), b, "keep: keep must be [E, N]");
+        if b == 0 {
+            return;
+        }
+        g.dispatch(
+            "env_mpe",
+            "mpe_keep",
+            &[],
+            &self.params,
+            &[
+                r(&self.landmarks),
+                r(&self.landmarks),
+                rw(&self.state),
+                rw(&self.counters),
+                rw(&self.spare[0]),
+                rw(&self.spare[1]),
+                rw(&self.spare[2]),
+                rw(keep),
+            ],
+            grid_for(b, 64),
+        );
+    }
+
     /// Record one step of every env: actions [E, N, 2] f32 → reward [E, N], done [E] u32
     /// (written), with auto-reset (as [`crate::env::mpe::MpeEnv::step`]).
     pub fn step(&mut self, g: &Gpu, actions: &GpuBuf, reward: &GpuBuf, done: &GpuBuf) {

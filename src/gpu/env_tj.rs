@@ -51,7 +51,7 @@ pub struct TjGpu {
     envs: GpuBuf,
     pos: GpuBuf,
     /// Stand-ins for the bindings an entry point does not use (read_write views may not alias).
-    spare: [GpuBuf; 2],
+    spare: [GpuBuf; 3],
 }
 
 impl TjGpu {
@@ -116,7 +116,11 @@ impl TjGpu {
             cars: g.zeros(car::FIELDS * plane_stride(num_envs, n), "tj cars"),
             envs: g.zeros(num_envs * env_field::FIELDS, "tj envs"),
             pos: g.zeros(num_envs * n * 2, "tj pos"),
-            spare: [g.zeros(4, "tj spare 0"), g.zeros(4, "tj spare 1")],
+            spare: [
+                g.zeros(4, "tj spare 0"),
+                g.zeros(4, "tj spare 1"),
+                g.zeros(4, "tj spare 2"),
+            ],
             cfg: cfg.clone(),
             layout,
             num_envs,
@@ -219,6 +223,35 @@ impl TjGpu {
                 rw(&self.spare[1]),
                 rw(&self.pos),
                 rw(obs),
+            ],
+            grid_for(rows, WG),
+        );
+    }
+
+    /// Record `keep`: keep [E, N] f32 (written) = 1 where a car occupies the slot and was there
+    /// at the previous observe (active and τ ≠ 0), else 0 (the CPU twin is
+    /// [`crate::env::traffic_junction::TrafficJunction::keep`]).
+    pub fn keep(&self, g: &Gpu, keep: &GpuBuf) {
+        let rows = self.num_envs * self.num_agents();
+        assert_eq!(keep.len(), rows, "TjGpu::keep: keep [E, N]");
+        if rows == 0 {
+            return;
+        }
+        g.dispatch(
+            "env_tj",
+            "keep",
+            &[],
+            &self.params,
+            &[
+                r(&self.tables),
+                r(&self.tables),
+                rw(&self.cars),
+                rw(&self.envs),
+                rw(&self.spare[0]),
+                rw(&self.spare[1]),
+                rw(&self.pos),
+                rw(&self.spare[2]),
+                rw(keep),
             ],
             grid_for(rows, WG),
         );
