@@ -299,6 +299,37 @@ fn add_matches_cpu() {
     }
 }
 
+/// y ⊙= x with masks (exact 0/1) and general factors: one rounding per element on both sides,
+/// so the results are equal.
+#[test]
+fn mul_matches_cpu() {
+    let Some(g) = gpu("mul_matches_cpu") else {
+        return;
+    };
+    for &n in LENGTHS {
+        let mask: Vec<f32> = (0..n).map(|i| (i % 3 != 1) as u8 as f32).collect();
+        let x = uniform(&mut rng(400 + n as u64), n, -2.0, 2.0);
+        let y0 = uniform(&mut rng(500 + n as u64), n, -1.0, 1.0);
+        for (what, x) in [("mask", mask), ("factor", x)] {
+            let mut want = y0.clone();
+            cpu::activation::mul(&x, &mut want);
+            for i in 0..n.min(100) {
+                assert_eq!(want[i], y0[i] * x[i], "mul CPU at {i}");
+            }
+            let (gx, gy) = (g.upload(&x, "x"), g.upload(&y0, "y"));
+            gpu::activation::mul(&g, &gx, &gy, n);
+            assert_close(
+                &format!("mul {what} n={n}"),
+                &g.read(&gy),
+                &want,
+                &[("i", n)],
+                0.0,
+                0.0,
+            );
+        }
+    }
+}
+
 #[test]
 fn fill_matches_cpu() {
     let Some(g) = gpu("fill_matches_cpu") else {

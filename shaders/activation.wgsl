@@ -15,6 +15,7 @@
 //           written, or accumulated (dst +=) when `accumulate` ≠ 0 (a tensor with several
 //           consumers sums their gradients);                      n = B·cols
 //   add     out = y [n] += alpha · a = x [n]
+//   mul     out = y [n] *= a = x [n]   (masks)
 //   fill    fill_out = y [n] = value   (binding 1: it has no inputs)
 //   threshold   out = z [n] = (a = p [n]) > value ? 1 : 0   (the controller's hard gate; no gradient)
 //   scale_rows  out = y [B, cols] = a = x [B, cols] ⊙ b = s [B] per row (written, or accumulated
@@ -156,6 +157,14 @@ fn add(@builtin(global_invocation_id) gid: vec3<u32>,
     let i = flat_index(gid, nwg);
     if (i >= p.n) { return; }
     out[i] = out[i] + p.alpha * a[i];
+}
+
+@compute @workgroup_size(256)
+fn mul(@builtin(global_invocation_id) gid: vec3<u32>,
+       @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = flat_index(gid, nwg);
+    if (i >= p.n) { return; }
+    out[i] = out[i] * a[i];
 }
 
 @compute @workgroup_size(256)

@@ -1,7 +1,7 @@
 //! CPU twin of `shaders/activation.wgsl` (`gpu::activation`): relu, leaky_relu (slope 0.01),
-//! tanh and sigmoid forward/backward on flat slices [n], and `concat`, `split`, `add`, `fill` on
-//! row-major [B, ·] tensors (B = E·N rows). Generic over [`Real`] (f64 for the gradient checks,
-//! f32 for the backend); long slices are split across both cores, each element computed by the
+//! tanh and sigmoid forward/backward on flat slices [n], `concat`, `split`, `add`, `fill` on
+//! row-major [B, ·] tensors (B = E·N rows), and `mul` (y ⊙= x, masks). Generic over [`Real`]
+//! (f64 for the gradient checks, f32 for the backend); long slices are split across both cores, each element computed by the
 //! same scalar formula, so the parallel result equals the plain loop.
 //!
 //! Activation gradients are written (`=`); `split` optionally accumulates (`+=`), `add` always does.
@@ -234,6 +234,18 @@ pub fn add<R: Real>(x: &[R], y: &mut [R], alpha: R) {
         .for_each(|(yb, xb)| {
             for (o, &v) in yb.iter_mut().zip(xb) {
                 *o = *o + alpha * v;
+            }
+        });
+}
+
+/// y [n] *= x [n] elementwise (masks; written in place).
+pub fn mul<R: Real>(x: &[R], y: &mut [R]) {
+    assert_eq!(x.len(), y.len(), "mul: x and y lengths differ");
+    y.par_chunks_mut(CHUNK)
+        .zip(x.par_chunks(CHUNK))
+        .for_each(|(yb, xb)| {
+            for (o, &v) in yb.iter_mut().zip(xb) {
+                *o = *o * v;
             }
         });
 }

@@ -19,6 +19,7 @@ pub mod linear;
 pub mod loss;
 pub mod optim;
 pub mod reduce;
+pub mod rl;
 pub mod rng;
 pub mod softmax;
 

@@ -101,6 +101,19 @@ pub trait Backend {
     fn add(&self, x: &Self::Buf, y: &Self::Buf, n: usize, alpha: f32);
     /// y [n] = value.
     fn fill(&self, y: &Self::Buf, n: usize, value: f32);
+    /// y [n] *= x elementwise (masks).
+    fn mul(&self, x: &Self::Buf, y: &Self::Buf, n: usize);
+    /// dst [M, C] row m = src row idx[m] (idx [M] u32; src [S, C] with S ≥ max idx + 1, which the
+    /// CPU backend checks; the GPU leaves a row with an index ≥ S unwritten). 32-bit words, so
+    /// u32 data gathers too (replay-buffer minibatches).
+    fn gather_rows(
+        &self,
+        src: &Self::Buf,
+        idx: &Self::Buf,
+        dst: &Self::Buf,
+        rows: usize,
+        cols: usize,
+    );
 
     // ------------------------------------------------------------------ GRU
     /// h_out [B, D] = GRUCell(x [B, I], h [B, D]); saved [B, 4D] = r | z | n | gh_n.
@@ -138,6 +151,17 @@ pub trait Backend {
     // ------------------------------------------------------------------ gate
     /// z [n] = p > t ? 1 : 0.
     fn threshold(&self, p: &Self::Buf, z: &Self::Buf, n: usize, t: f32);
+    /// label [B] = 1 if ‖a1_r − a2_r‖₂ > t else 0, a1, a2 [B, U] (the controller's
+    /// self-supervised label, DESIGN §2); compared as Σ (a1 − a2)² > t² on both backends.
+    fn controller_label(
+        &self,
+        a1: &Self::Buf,
+        a2: &Self::Buf,
+        label: &Self::Buf,
+        rows: usize,
+        u: usize,
+        t: f32,
+    );
     /// y [B, cols] (=, or +=) x ⊙ s [B] per row.
     fn scale_rows(
         &self,
@@ -306,6 +330,19 @@ pub trait Backend {
         cols: usize,
         scale: f32,
         c_v: f32,
+    );
+
+    /// g [T, B] = discounted returns of r [T, B] (time-major): g[T−1] = r[T−1],
+    /// g[t] = r[t] + γ·cont[t+1]·g[t+1] (cont [T, B]: 1 where the row's agent at t+1 continues
+    /// the one at t).
+    fn discounted_returns(
+        &self,
+        r: &Self::Buf,
+        cont: &Self::Buf,
+        g: &Self::Buf,
+        steps: usize,
+        rows: usize,
+        gamma: f32,
     );
 
     // ------------------------------------------------------------------ reductions, optimizer
@@ -522,6 +559,24 @@ impl Backend for CpuBackend {
         ))
     }
 
+    fn mul(&self, x: &CpuBuf, y: &CpuBuf, n: usize) {
+        cpu_call!([x], [y], |r, o| cpu::activation::mul(
+            &r[0][..n],
+            &mut o[0][..n]
+        ))
+    }
+    fn gather_rows(&self, src: &CpuBuf, idx: &CpuBuf, dst: &CpuBuf, rows: usize, cols: usize) {
+        cpu_call!([src, idx], [dst], |r, o| {
+            let dst: &mut [u32] = bytemuck::cast_slice_mut(o[0]);
+            cpu::rl::gather_rows::<u32>(
+                bytemuck::cast_slice(r[0]),
+                bytemuck::cast_slice(r[1]),
+                dst,
+                rows,
+                cols,
+            )
+        })
+    }
     fn gru_forward(
         &self,
         x: &CpuBuf,
@@ -609,6 +664,19 @@ impl Backend for CpuBackend {
             &r[0][..n],
             &mut o[0][..n],
             t
+        ))
+    }
+    fn controller_label(
+        &self,
+        a1: &CpuBuf,
+        a2: &CpuBuf,
+        label: &CpuBuf,
+        rows: usize,
+        u: usize,
+        t: f32,
+    ) {
+        cpu_call!([a1, a2], [label], |r, o| cpu::rl::controller_label(
+            r[0], r[1], o[0], rows, u, t
         ))
     }
     fn scale_rows(
@@ -910,6 +978,20 @@ impl Backend for CpuBackend {
         })
     }
 
+    fn discounted_returns(
+        &self,
+        r: &CpuBuf,
+        cont: &CpuBuf,
+        g: &CpuBuf,
+        steps: usize,
+        rows: usize,
+        gamma: f32,
+    ) {
+        cpu_call!([r, cont], [g], |i, o| cpu::rl::discounted_returns(
+            i[0], i[1], o[0], steps, rows, gamma
+        ))
+    }
+
     fn sum_rows(&self, x: &CpuBuf, out: &CpuBuf, rows: usize, cols: usize) {
         cpu_call!([x], [out], |r, o| cpu::reduce::sum_rows(
             r[0], o[0], rows, cols
@@ -1133,6 +1215,12 @@ impl Backend for GpuBackend {
         gpu::activation::fill(&self.gpu, y, n, value)
     }
 
+    fn mul(&self, x: &GpuBuf, y: &GpuBuf, n: usize) {
+        gpu::activation::mul(&self.gpu, x, y, n)
+    }
+    fn gather_rows(&self, src: &GpuBuf, idx: &GpuBuf, dst: &GpuBuf, rows: usize, cols: usize) {
+        gpu::rl::gather_rows(&self.gpu, src, idx, dst, rows, cols)
+    }
     fn gru_forward(
         &self,
         x: &GpuBuf,
@@ -1180,6 +1268,17 @@ impl Backend for GpuBackend {
 
     fn threshold(&self, p: &GpuBuf, z: &GpuBuf, n: usize, t: f32) {
         gpu::activation::threshold(&self.gpu, p, z, n, t)
+    }
+    fn controller_label(
+        &self,
+        a1: &GpuBuf,
+        a2: &GpuBuf,
+        label: &GpuBuf,
+        rows: usize,
+        u: usize,
+        t: f32,
+    ) {
+        gpu::rl::controller_label(&self.gpu, a1, a2, label, rows, u, t)
     }
     fn scale_rows(
         &self,
@@ -1351,6 +1450,18 @@ impl Backend for GpuBackend {
         gpu::loss::pg_backward(
             &self.gpu, action, ret, value, mask, dlogp, dvalue, rows, cols, scale, c_v,
         )
+    }
+
+    fn discounted_returns(
+        &self,
+        r: &GpuBuf,
+        cont: &GpuBuf,
+        g: &GpuBuf,
+        steps: usize,
+        rows: usize,
+        gamma: f32,
+    ) {
+        gpu::rl::discounted_returns(&self.gpu, r, cont, g, steps, rows, gamma)
     }
 
     fn sum_rows(&self, x: &GpuBuf, out: &GpuBuf, rows: usize, cols: usize) {

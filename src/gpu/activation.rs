@@ -1,7 +1,8 @@
 //! Launchers for `shaders/activation.wgsl`: relu, leaky_relu (slope 0.01), tanh and sigmoid
 //! forward/backward on flat buffers [n], and the feature-axis plumbing `concat`, `split`, `add`,
-//! `fill` on row-major [B, ·] tensors. Activation gradients are written (`=`); `split` can
-//! accumulate (`+=`) for tensors with several consumers; `add` accumulates by definition.
+//! `fill` on row-major [B, ·] tensors, and `mul` (y ⊙= x, masks). Activation gradients are
+//! written (`=`); `split` can accumulate (`+=`) for tensors with several consumers; `add`
+//! accumulates by definition.
 
 use super::{grid_for, r, rw, Gpu, GpuBuf};
 pub use crate::cpu::activation::Act;
@@ -228,6 +229,11 @@ pub fn add(g: &Gpu, x: &GpuBuf, y: &GpuBuf, n: usize, alpha: f32) {
             ..Default::default()
         },
     );
+}
+
+/// y [n] *= x [n] elementwise (masks).
+pub fn mul(g: &Gpu, x: &GpuBuf, y: &GpuBuf, n: usize) {
+    elementwise(g, "mul", x, x, y, n, Params::default());
 }
 
 /// y [n] = value.

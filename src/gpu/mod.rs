@@ -22,6 +22,7 @@ pub mod linear;
 pub mod loss;
 pub mod optim;
 pub mod reduce;
+pub mod rl;
 pub mod rng;
 pub mod softmax;
 
