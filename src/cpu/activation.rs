@@ -1,8 +1,9 @@
 //! CPU twin of `shaders/activation.wgsl` (`gpu::activation`): relu, leaky_relu (slope 0.01),
 //! tanh and sigmoid forward/backward on flat slices [n], `concat`, `split`, `add`, `fill` on
 //! row-major [B, ·] tensors (B = E·N rows), and `mul` (y ⊙= x, masks). Generic over [`Real`]
-//! (f64 for the gradient checks, f32 for the backend); long slices are split across both cores, each element computed by the
-//! same scalar formula, so the parallel result equals the plain loop.
+//! (f64 for the gradient checks, f32 for the backend); long slices are split across both cores,
+//! each element computed by the same scalar formula, so the parallel result equals the plain
+//! loop.
 //!
 //! Activation gradients are written (`=`); `split` optionally accumulates (`+=`), `add` always does.
 
