@@ -15,6 +15,7 @@
 //           written, or accumulated (dst +=) when `accumulate` ≠ 0 (a tensor with several
 //           consumers sums their gradients);                      n = B·cols
 //   add     out = y [n] += alpha · a = x [n]
+//   mul     out = y [n] *= a = x [n]   (masks)
 //   fill    fill_out = y [n] = value   (binding 1: it has no inputs)
 //   cast_u32_f32  out = y [n] = f32(bits of a = x [n] read as u32)  (masks from u32 flags)
 //   argmax_rows   out = a [B] u32 bits = argmax_j x [B, cols], ties to the lowest j   n = B
@@ -158,6 +159,14 @@ fn add(@builtin(global_invocation_id) gid: vec3<u32>,
     let i = flat_index(gid, nwg);
     if (i >= p.n) { return; }
     out[i] = out[i] + p.alpha * a[i];
+}
+
+@compute @workgroup_size(256)
+fn mul(@builtin(global_invocation_id) gid: vec3<u32>,
+       @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = flat_index(gid, nwg);
+    if (i >= p.n) { return; }
+    out[i] = out[i] * a[i];
 }
 
 @compute @workgroup_size(256)

@@ -355,7 +355,7 @@ impl<B: Backend> Actor<B> {
         gate: Gate,
         a: &mut ActorActs<B>,
     ) {
-        let (rows, d, o, u) = (a.rows, self.dims.hidden, self.dims.obs, self.dims.actions);
+        let (rows, d, o) = (a.rows, self.dims.hidden, self.dims.obs);
         let (n, k) = (self.dims.agents, self.dims.slots());
         assert_eq!(
             rows % n.max(1),

@@ -7,7 +7,6 @@
 use std::time::Instant;
 
 use crate::cpu::activation::Act;
-use crate::engine::Backend;
 use crate::env::batch::{ActionSpace, EnvBackend};
 use crate::model::actor::{self, Actor, ActorDims, Gate};
 use crate::model::init::init_uniform;

@@ -18,7 +18,7 @@ use crate::engine::Backend;
 use crate::env::batch::{EnvBackend, EnvBatch};
 use crate::env::stream;
 use crate::model::actor::{self, Actor, ActorDims, Gate, LabelAct, Lists};
-use crate::model::critic::{self, Critic, CriticDims, FullLists};
+use crate::model::critic::{self, Critic, CriticDims};
 use crate::model::init::init_uniform;
 use crate::train::checkpoint::Checkpoint;
 use crate::train::config::Method;
@@ -156,7 +156,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let r = m * n;
     let mb = Batch::new(be, m, &f, "mb");
     let idx = be.zeros(m, "mb.idx");
-    let full = FullLists::new(be, m, n);
+    let full = critic::full_lists(be, m, n);
     let empty_mb = EmptyLists::new(be, r, k);
     let mut ua = actor.alloc_acts(be, r);
     let mut ta = t_actor.alloc_acts(be, r);
@@ -267,27 +267,27 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             // Critic: Q(o, a, h) → r + γ keep' Q'(o', μ'(o'), h').
             t_actor.forward(be, &mb.obs2, &mb.h2, &l_t2, gate, &mut ta);
             be.act_forward(Act::Tanh, &ta.y, &t_act, r * u);
-            t_critic.forward(be, &mb.obs2, &t_act, &mb.h2, &full.lists(), &mut tca);
+            t_critic.forward(be, &mb.obs2, &t_act, &mb.h2, &full, &mut tca);
             be.copy(&tca.q, &tmp);
             be.mul(&mb.keep2, &tmp, r);
             be.copy(&mb.rew, &y_td);
             be.add(&tmp, &y_td, r, tc.gamma);
-            critic.forward(be, &mb.obs, &mb.act, &mb.h, &full.lists(), &mut ca);
+            critic.forward(be, &mb.obs, &mb.act, &mb.h, &full, &mut ca);
             be.mse_forward(&ca.q, &y_td, None, &loss, r, scale);
             be.sum_rows(&loss, &loss_one, r, 1);
             be.add(&loss_one, &be.slice(&loss_acc, 0, 1), 1, 1.0);
             be.mse_backward(&ca.q, &y_td, None, &dq, r, scale);
-            critic.backward(be, &mb.obs, &mb.act, &mb.h, &full.lists(), &ca, &dq, None, &cg, &cs);
+            critic.backward(be, &full, &ca, &dq, &cg, &cs, None);
             cnet.adam(be);
             // Actor: maximise Q(o, tanh(μ(o)), h) (all agents' actions from the current policy).
             actor.forward(be, &mb.obs, &mb.h, &l_t, gate, &mut ua);
             be.act_forward(Act::Tanh, &ua.y, &pi_act, r * u);
-            critic.forward(be, &mb.obs, &pi_act, &mb.h, &full.lists(), &mut ca);
+            critic.forward(be, &mb.obs, &pi_act, &mb.h, &full, &mut ca);
             be.sum_rows(&ca.q, &loss_one, r, 1);
             be.add(&loss_one, &be.slice(&loss_acc, 1, 1), 1, 1.0);
             be.fill(&dq, r, -scale);
             // The critic's parameter gradients of this pass are discarded (cleared below).
-            critic.backward(be, &mb.obs, &pi_act, &mb.h, &full.lists(), &ca, &dq, Some(&d_act), &cg, &cs);
+            critic.backward(be, &full, &ca, &dq, &cg, &cs, Some(&d_act));
             be.act_backward(Act::Tanh, &pi_act, &d_act, &dy, r * u);
             actor.backward(be, &mb.obs, &mb.h, &l_t, &ua, &dy, None, &ag, &us);
             // Controller: BCE on its own labels, inputs detached.

@@ -9,7 +9,6 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 
 use crate::cpu::activation::Act;
-use crate::engine::Backend;
 use crate::env::batch::{ActionSpace, EnvBackend, EnvBatch};
 use crate::model::actor::{self, Actor, ActorDims, Gate};
 use crate::train::checkpoint::Checkpoint;
