@@ -412,6 +412,39 @@ fn cases_for<'a, B: Backend>(
             move |be| be.categorical_sample(&l, &s, rows, u, [1, 2, 3, 4], 0),
         ));
     }
+    // Replay minibatch gather (whole envs: rows / N env rows of N·O = 280 words, CN's O = 28,
+    // from a buffer 4× that size) and discounted returns over a TJ-length episode (T = 60).
+    {
+        let (envs, cols) = ((rows / N).max(1), N * 28);
+        let src_rows = 4 * envs;
+        let src = up(src_rows * cols, 20);
+        let idx: Vec<u32> = (0..envs)
+            .map(|m| (splitmix64(m as u64) % src_rows as u64) as u32)
+            .collect();
+        let (idx, dst) = (be.upload_u32(&idx, "idx"), be.zeros(envs * cols, "dst"));
+        out.push(case(
+            be,
+            backend,
+            "gather_rows",
+            vec![("rows", envs), ("cols", cols)],
+            (0.0, 8.0 * (envs * cols) as f64),
+            move |be| be.gather_rows(&src, &idx, &dst, envs, cols),
+        ));
+        let steps = 60;
+        let (r, cont, g) = (
+            up(steps * rows, 21),
+            be.upload(&vec![1.0; steps * rows], "cont"),
+            be.zeros(steps * rows, "g"),
+        );
+        out.push(case(
+            be,
+            backend,
+            "discounted_returns",
+            vec![("rows", rows), ("steps", steps)],
+            (0.0, 12.0 * (steps * rows) as f64),
+            move |be| be.discounted_returns(&r, &cont, &g, steps, rows, 0.99),
+        ));
+    }
     // The optimizer over an actor-sized parameter block (~250k parameters; independent of rows).
     if rows == BENCH_ROWS[0] {
         let n = 250_000;
