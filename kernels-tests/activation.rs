@@ -453,7 +453,7 @@ fn cast_u32_f32_matches_cpu() {
         let mut want = vec![0.0f32; n];
         cpu::activation::cast_u32_f32(&x, &mut want);
         assert!(want.iter().zip(&x).all(|(&w, &v)| w == v as f32));
-        let gx = g.upload_u32(&x, "x");
+        let gx = g.upload(&x, "x");
         let gy = g.upload(&vec![9.0f32; n], "y");
         gpu::activation::cast_u32_f32(&g, &gx, &gy, n);
         assert_close("cast_u32_f32", &g.read(&gy), &want, &[("i", n)], 0.0, 0.0);
@@ -477,13 +477,16 @@ fn argmax_rows_matches_cpu() {
         cpu::activation::argmax_rows(&x, &mut want, cols);
         for (row, &a) in want.iter().enumerate() {
             let v = &x[row * cols..(row + 1) * cols];
-            assert!(v.iter().all(|&y| y <= v[a as usize]), "row {row}: not the max");
+            assert!(
+                v.iter().all(|&y| y <= v[a as usize]),
+                "row {row}: not the max"
+            );
         }
         if cols >= 2 {
             assert_eq!(want[0], 0, "ties go to the lowest index");
         }
         let gx = g.upload(&x, "x");
-        let ga = g.upload_u32(&vec![u32::MAX; rows], "a");
+        let ga = g.upload(&vec![u32::MAX; rows], "a");
         gpu::activation::argmax_rows(&g, &gx, &ga, rows, cols);
         assert_equal_u32("argmax_rows", &g.read_u32(&ga), &want, &[("row", rows)]);
     }

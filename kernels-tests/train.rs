@@ -3,9 +3,10 @@
 //! its checkpoint; a NaN in the parameters stops training with a message naming the tensor and
 //! keeps the checkpoint.
 
+mod common;
 use std::path::{Path, PathBuf};
 
-use ac2c_gpu::engine::CpuBackend;
+use ac2c_gpu::engine::{CpuBackend, GpuBackend};
 use ac2c_gpu::train::checkpoint::Checkpoint;
 use ac2c_gpu::train::config::RunConfig;
 use ac2c_gpu::train::eval::{eval, EvalArgs, EvalResult};
@@ -41,6 +42,7 @@ fn evaluate(run: &Path, episodes: usize) -> EvalResult {
             envs: Some(64),
             threshold: None,
             seed: Some(4242),
+            random: false,
         },
     )
     .unwrap()
@@ -52,9 +54,15 @@ fn every_config_parses() {
         for entry in std::fs::read_dir(repo(dir)).unwrap() {
             let p = entry.unwrap().path();
             if p.extension().is_some_and(|e| e == "toml") {
-                let c = RunConfig::from_file(&p).unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
+                let c =
+                    RunConfig::from_file(&p).unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
                 // The resolved config round-trips through the run folder's config.toml.
-                assert_eq!(RunConfig::parse(&c.to_toml(), "resolved").unwrap(), c, "{}", p.display());
+                assert_eq!(
+                    RunConfig::parse(&c.to_toml(), "resolved").unwrap(),
+                    c,
+                    "{}",
+                    p.display()
+                );
             }
         }
     }
@@ -115,10 +123,131 @@ fn smoke_tj_medium_learns() {
 }
 
 #[test]
+fn smoke_predator_prey_learns() {
+    let (before, after) = learns("configs/smoke/predator_prey.toml", "predator_prey");
+    assert_reward_improves("predator_prey", &before, &after);
+}
+
+/// The first logged row of a short run of `config` on the CPU and on the GPU backend.
+fn first_rows_on_both(
+    config: &str,
+    name: &str,
+    steps: u64,
+) -> Option<[serde_json::Map<String, serde_json::Value>; 2]> {
+    let g = common::gpu(name)?;
+    let gpu = GpuBackend::new(g);
+    let cpu = CpuBackend::new();
+    let (rc, rg) = (tmp(&format!("{name}-cpu")), tmp(&format!("{name}-gpu")));
+    let text = std::fs::read_to_string(repo(config)).unwrap() + "";
+    // log_every = 1: the first update's metrics (rollout statistics and losses).
+    let text = text
+        .replace("log_every = 50", "log_every = 1")
+        .replace("log_every = 20", "log_every = 1");
+    let cfg_path = rc.with_extension("toml");
+    std::fs::write(&cfg_path, text).unwrap();
+    let a = |out: &Path| TrainArgs {
+        config: cfg_path.clone(),
+        out: Some(out.to_path_buf()),
+        total_env_steps: Some(steps),
+        ..Default::default()
+    };
+    train(&cpu, &a(&rc)).unwrap();
+    train(&gpu, &a(&rg)).unwrap();
+    let c = read_jsonl(&rc.join("metrics.jsonl")).unwrap().remove(0);
+    let g = read_jsonl(&rg.join("metrics.jsonl")).unwrap().remove(0);
+    let _ = std::fs::remove_dir_all(&rc);
+    let _ = std::fs::remove_dir_all(&rg);
+    let _ = std::fs::remove_file(&cfg_path);
+    Some([c, g])
+}
+
+fn assert_rows_close(
+    name: &str,
+    rows: &[serde_json::Map<String, serde_json::Value>; 2],
+    keys: &[&str],
+    rtol: f64,
+) {
+    for k in keys {
+        let (c, g) = (rows[0][*k].as_f64().unwrap(), rows[1][*k].as_f64().unwrap());
+        assert!(
+            (c - g).abs() <= 1e-6 + rtol * c.abs(),
+            "{name}: {k} = {c} on the CPU, {g} on the GPU"
+        );
+        println!("{name}: {k}: cpu {c}, gpu {g}");
+    }
+}
+
+/// The whole REINFORCE pipeline on the GPU (env, lists, actor, sampling, returns, losses, the
+/// controller's labels) gives the CPU's numbers: the rollout of the first iteration is the same
+/// episode (TJ is exact; the sampled actions match unless a logit lands within rounding of a
+/// draw's boundary), the losses agree to f32 rounding.
+#[test]
+fn reinforce_matches_between_backends() {
+    let Some(rows) = first_rows_on_both(
+        "configs/smoke/tj_medium.toml",
+        "reinforce_matches_between_backends",
+        64 * 12,
+    ) else {
+        return;
+    };
+    assert_rows_close(
+        "tj_medium",
+        &rows,
+        &[
+            "charts/success_rate",
+            "charts/episode_reward",
+            "comm/opening_rate",
+            "comm/overhead_1e5_bits",
+        ],
+        1e-6,
+    );
+    assert_rows_close(
+        "tj_medium",
+        &rows,
+        &["losses/actor", "losses/entropy", "losses/controller"],
+        1e-3,
+    );
+}
+
+/// DDPG on the GPU gives the CPU's numbers over the first update after warm-up: the same
+/// exploration noise (counter RNG), the same replay samples, losses equal to f32 rounding.
+#[test]
+fn ddpg_matches_between_backends() {
+    // Warm-up is 256 transitions = 16 steps of 16 envs; the 17th step makes the first update.
+    let Some(rows) = first_rows_on_both(
+        "configs/smoke/coop_nav.toml",
+        "ddpg_matches_between_backends",
+        16 * 17,
+    ) else {
+        return;
+    };
+    assert_rows_close(
+        "coop_nav",
+        &rows,
+        &[
+            "charts/episode_reward",
+            "comm/opening_rate",
+            "comm/overhead_1e5_bits",
+        ],
+        1e-4,
+    );
+    assert_rows_close(
+        "coop_nav",
+        &rows,
+        &["losses/critic", "losses/actor", "losses/controller"],
+        1e-3,
+    );
+}
+
+#[test]
 fn resume_continues_the_run() {
     let be = CpuBackend::new();
     let run = tmp("resume");
-    train(&be, &args("configs/smoke/tj_medium.toml", &run, Some(64 * 12 * 4))).unwrap();
+    train(
+        &be,
+        &args("configs/smoke/tj_medium.toml", &run, Some(64 * 12 * 4)),
+    )
+    .unwrap();
     let ck = Checkpoint::read(&checkpoint_path(&run)).unwrap();
     let state: serde_json::Value = serde_json::from_str(&ck.metadata["state"]).unwrap();
     assert_eq!(state["updates"], 4);
@@ -139,17 +268,32 @@ fn resume_continues_the_run() {
 fn nan_stops_training_and_keeps_the_checkpoint() {
     let be = CpuBackend::new();
     let run = tmp("nan");
-    train(&be, &args("configs/smoke/tj_medium.toml", &run, Some(64 * 12))).unwrap();
+    train(
+        &be,
+        &args("configs/smoke/tj_medium.toml", &run, Some(64 * 12)),
+    )
+    .unwrap();
     // Poison one tensor of the checkpoint, then resume: the first check must stop the run.
     let mut ck = Checkpoint::read(&checkpoint_path(&run)).unwrap();
-    let t = ck.tensors.iter_mut().find(|t| t.0 == "actor.gru.weight_hh").unwrap();
+    let t = ck
+        .tensors
+        .iter_mut()
+        .find(|t| t.0 == "actor.gru.weight_hh")
+        .unwrap();
     t.2[5] = f32::NAN;
     ck.write_atomic(&checkpoint_path(&run)).unwrap();
     let before = std::fs::read(checkpoint_path(&run)).unwrap();
     let mut a = args("configs/smoke/tj_medium.toml", &run, Some(64 * 12 * 40));
     a.resume = true;
     let err = format!("{:#}", train(&be, &a).unwrap_err());
-    assert!(err.contains("NaN") && err.contains("actor.gru.weight_hh"), "{err}");
-    assert_eq!(std::fs::read(checkpoint_path(&run)).unwrap(), before, "checkpoint was overwritten");
+    assert!(
+        err.contains("NaN") && err.contains("actor.gru.weight_hh"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(checkpoint_path(&run)).unwrap(),
+        before,
+        "checkpoint was overwritten"
+    );
     let _ = std::fs::remove_dir_all(&run);
 }

@@ -91,6 +91,9 @@ enum Cmd {
         /// One JSON object instead of a table.
         #[arg(long)]
         json: bool,
+        /// Act at random instead (TJ: gas/brake ½ each; CN/PP: N(0, 1) forces, clipped).
+        #[arg(long)]
+        random: bool,
     },
     /// List every GPU adapter with its limits and features, and say which backend `auto` picks.
     Info,
@@ -162,7 +165,11 @@ fn main() -> Result<()> {
                 resume,
                 progress: !quiet,
             };
-            let dir = on_backend(device.into(), |be| train::train(be, &args), |be| train::train(be, &args))?;
+            let dir = on_backend(
+                device.into(),
+                |be| train::train(be, &args),
+                |be| train::train(be, &args),
+            )?;
             println!("run folder: {}", dir.display());
             Ok(())
         }
@@ -174,6 +181,7 @@ fn main() -> Result<()> {
             seed,
             device,
             json,
+            random,
         } => {
             let args = train::eval::EvalArgs {
                 run,
@@ -181,6 +189,7 @@ fn main() -> Result<()> {
                 envs,
                 threshold,
                 seed,
+                random,
             };
             let r = on_backend(
                 device.into(),
@@ -227,9 +236,16 @@ fn main() -> Result<()> {
                 .iter()
                 .map(|c| train::config::RunConfig::from_file(c))
                 .collect::<Result<Vec<_>>>()?;
-            let run = |be: &dyn Fn(&train::config::RunConfig, usize) -> Result<train::bench::RolloutBench>| -> Result<()> {
+            let run = |be: &dyn Fn(
+                &train::config::RunConfig,
+                usize,
+            ) -> Result<train::bench::RolloutBench>|
+             -> Result<()> {
                 if !json {
-                    println!("{:<14} {:>6} {:>14} {:>12} {:>7} {:>7} {:>6}", "env", "E", "agent-steps/s", "env-steps/s", "env %", "actor %", "open");
+                    println!(
+                        "{:<14} {:>6} {:>14} {:>12} {:>7} {:>7} {:>6}",
+                        "env", "E", "agent-steps/s", "env-steps/s", "env %", "actor %", "open"
+                    );
                 }
                 for c in &cfgs {
                     for &e in &envs {
@@ -239,8 +255,13 @@ fn main() -> Result<()> {
                         } else {
                             println!(
                                 "{:<14} {:>6} {:>14.0} {:>12.0} {:>7.1} {:>7.1} {:>6.2}",
-                                r.env, r.envs, r.agent_steps_per_s, r.env_steps_per_s,
-                                100.0 * r.share_env, 100.0 * r.share_actor, r.opening_rate
+                                r.env,
+                                r.envs,
+                                r.agent_steps_per_s,
+                                r.env_steps_per_s,
+                                100.0 * r.share_env,
+                                100.0 * r.share_actor,
+                                r.opening_rate
                             );
                         }
                     }

@@ -454,7 +454,15 @@ impl<B: Backend> Actor<B> {
             );
         }
         // 6. Policy (and value) head on [c0; c1; c2].
-        self.head(be, rows, [&a.c0, &a.c1, &a.c2], &a.cat012, &a.pre, &a.hid, &a.y);
+        self.head(
+            be,
+            rows,
+            [&a.c0, &a.c1, &a.c2],
+            &a.cat012,
+            &a.pre,
+            &a.hid,
+            &a.y,
+        );
         if let (Some((w, b)), Some(v)) = (&p.value, &a.value) {
             be.linear_forward(&a.hid, w, Some(b), v, rows, d, 1);
         }
@@ -488,7 +496,11 @@ impl<B: Backend> Actor<B> {
         let (d, ks, u) = (self.dims.hidden, self.dims.slots() + 1, self.dims.actions);
         let z = |n: usize, l: &str| be.zeros(n, l);
         LabelScratch {
-            qkv: [z(rows * d, "label.q"), z(rows * d, "label.k"), z(rows * d, "label.v")],
+            qkv: [
+                z(rows * d, "label.q"),
+                z(rows * d, "label.k"),
+                z(rows * d, "label.v"),
+            ],
             c2_open: z(rows * d, "label.c2_open"),
             c2_zero: z(rows * d, "label.c2_zero"),
             scores: z(rows * ks, "label.scores"),
@@ -537,7 +549,10 @@ impl<B: Backend> Actor<B> {
             d,
         );
         be.clear(&s.c2_zero);
-        for (c2, (y, ai)) in [&s.c2_zero, &s.c2_open].into_iter().zip(s.y.iter().zip(&s.a)) {
+        for (c2, (y, ai)) in [&s.c2_zero, &s.c2_open]
+            .into_iter()
+            .zip(s.y.iter().zip(&s.a))
+        {
             self.head(be, rows, [&a.c0, &a.c1, c2], &s.cat, &s.pre, &s.hid, y);
             match act {
                 LabelAct::Tanh => be.act_forward(Act::Tanh, y, ai, rows * u),

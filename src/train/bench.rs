@@ -39,9 +39,20 @@ pub fn rollout<B: EnvBackend>(
     steps: usize,
 ) -> anyhow::Result<RolloutBench> {
     let spec = cfg.env.spec();
-    let (n, o, u, d) = (spec.agents, spec.obs, spec.actions.width(), cfg.model.hidden);
+    let (n, o, u, d) = (
+        spec.agents,
+        spec.obs,
+        spec.actions.width(),
+        cfg.model.hidden,
+    );
     let discrete = matches!(spec.actions, ActionSpace::Discrete { .. });
-    let dims = ActorDims { agents: n, obs: o, hidden: d, actions: u, value_head: discrete };
+    let dims = ActorDims {
+        agents: n,
+        obs: o,
+        hidden: d,
+        actions: u,
+        value_head: discrete,
+    };
     let lay = actor::layout("actor", &dims);
     let init = init_uniform(&lay, 7, |name, _| actor::init_bound("actor", &dims, name));
     let params = be.upload(&init, "bench.actor");
@@ -52,7 +63,7 @@ pub fn rollout<B: EnvBackend>(
     let obs = be.zeros(rows * o, "bench.obs");
     let keep = be.zeros(rows, "bench.keep");
     let h = be.zeros(rows * d, "bench.h");
-    let act = be.zeros(rows * u, "bench.act");
+    let act = be.zeros(if discrete { rows } else { rows * u }, "bench.act");
     let reward = be.zeros(rows, "bench.reward");
     let done = be.zeros(envs, "bench.done");
     let ones = be.upload(&vec![1.0; rows], "ones");
@@ -89,7 +100,9 @@ pub fn rollout<B: EnvBackend>(
         t_env += (t1 - t0 + (t3 - t2)).as_secs_f64();
         t_actor += (t2 - t1).as_secs_f64();
     }
-    let cost = env.take_cost(be).report(crate::env::graph::msg_bits(d), envs);
+    let cost = env
+        .take_cost(be)
+        .report(crate::env::graph::msg_bits(d), envs);
     let total = t_env + t_actor;
     Ok(RolloutBench {
         suite: "rollout",

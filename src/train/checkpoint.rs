@@ -27,7 +27,10 @@ pub struct Checkpoint {
 impl Checkpoint {
     /// Add every tensor of `flat` (laid out by `layout`) as `{prefix}{name}`.
     pub fn add_flat(&mut self, prefix: &str, layout: &ParamLayout, flat: &[f32]) {
-        assert!(flat.len() >= layout.total(), "checkpoint: flat buffer shorter than its layout");
+        assert!(
+            flat.len() >= layout.total(),
+            "checkpoint: flat buffer shorter than its layout"
+        );
         for e in layout.entries() {
             self.tensors.push((
                 format!("{prefix}{}", e.name),
@@ -44,7 +47,9 @@ impl Checkpoint {
         for e in layout.entries() {
             let name = format!("{prefix}{}", e.name);
             let Some((_, shape, data)) = self.tensors.iter().find(|(n, _, _)| *n == name) else {
-                bail!("{file}: no tensor `{name}` (was it written by another method or model size?)");
+                bail!(
+                    "{file}: no tensor `{name}` (was it written by another method or model size?)"
+                );
             };
             ensure!(
                 *shape == e.shape,
@@ -77,8 +82,8 @@ impl Checkpoint {
 
     /// Read a checkpoint (f32 tensors only) with its metadata.
     pub fn read(path: &Path) -> Result<Checkpoint> {
-        let bytes =
-            std::fs::read(path).with_context(|| format!("reading checkpoint {}", path.display()))?;
+        let bytes = std::fs::read(path)
+            .with_context(|| format!("reading checkpoint {}", path.display()))?;
         let (_, meta) = SafeTensors::read_metadata(&bytes)
             .map_err(|e| anyhow::anyhow!("{}: not a safetensors file: {e:?}", path.display()))?;
         let st = SafeTensors::deserialize(&bytes)
@@ -112,8 +117,8 @@ pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         None => "tmp".into(),
     });
     {
-        let mut f = std::fs::File::create(&tmp)
-            .with_context(|| format!("creating {}", tmp.display()))?;
+        let mut f =
+            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
         f.write_all(bytes)
             .with_context(|| format!("writing {}", tmp.display()))?;
         f.sync_all()
@@ -146,12 +151,18 @@ mod tests {
         assert_eq!(back.metadata.get("config").map(String::as_str), Some("{}"));
         let got = back.read_flat("", &l, "x").unwrap();
         for e in l.entries() {
-            assert_eq!(got[e.offset..e.offset + e.len], flat[e.offset..e.offset + e.len]);
+            assert_eq!(
+                got[e.offset..e.offset + e.len],
+                flat[e.offset..e.offset + e.len]
+            );
         }
         let mut l2 = ParamLayout::new();
         l2.add("m.a.weight", &[2, 3]);
         let err = back.read_flat("", &l2, "x").unwrap_err().to_string();
-        assert!(err.contains("m.a.weight") && err.contains("[3, 2]"), "{err}");
+        assert!(
+            err.contains("m.a.weight") && err.contains("[3, 2]"),
+            "{err}"
+        );
         let err = back.read_flat("target.", &l, "x").unwrap_err().to_string();
         assert!(err.contains("target.m.a.weight"), "{err}");
         std::fs::remove_dir_all(&dir).ok();

@@ -216,26 +216,67 @@ impl RunConfig {
     pub fn validate(&self) -> Result<()> {
         let t = &self.train;
         let m = &self.model;
-        ensure!(m.hidden >= 1 && m.hidden <= 1024, "[model] hidden = {} must be in 1..=1024", m.hidden);
-        ensure!(m.threshold.is_finite() && (0.0..1.0).contains(&m.threshold), "[model] threshold = {} must be in [0, 1)", m.threshold);
-        ensure!(m.label_threshold.is_finite(), "[model] label_threshold must be finite");
+        ensure!(
+            m.hidden >= 1 && m.hidden <= 1024,
+            "[model] hidden = {} must be in 1..=1024",
+            m.hidden
+        );
+        ensure!(
+            m.threshold.is_finite() && (0.0..1.0).contains(&m.threshold),
+            "[model] threshold = {} must be in [0, 1)",
+            m.threshold
+        );
+        ensure!(
+            m.label_threshold.is_finite(),
+            "[model] label_threshold must be finite"
+        );
         ensure!(t.envs >= 1, "[train] envs must be ≥ 1");
-        
-        for (k, v) in [("lr_actor", t.lr_actor), ("lr_critic", t.lr_critic), ("grad_clip", t.grad_clip)] {
+
+        for (k, v) in [
+            ("lr_actor", t.lr_actor),
+            ("lr_critic", t.lr_critic),
+            ("grad_clip", t.grad_clip),
+        ] {
             ensure!(v.is_finite() && v > 0.0, "[train] {k} = {v} must be > 0");
         }
-        ensure!((0.0..=1.0).contains(&t.gamma), "[train] gamma = {} must be in [0, 1]", t.gamma);
+        ensure!(
+            (0.0..=1.0).contains(&t.gamma),
+            "[train] gamma = {} must be in [0, 1]",
+            t.gamma
+        );
         ensure!(t.log_every >= 1, "[train] log_every must be ≥ 1");
-        ensure!(t.checkpoint_every >= 1, "[train] checkpoint_every must be ≥ 1");
-        ensure!((0.0..=1.0).contains(&t.tau), "[train] tau = {} must be in [0, 1]", t.tau);
-        ensure!(t.target_update_period >= 1, "[train] target_update_period must be ≥ 1");
+        ensure!(
+            t.checkpoint_every >= 1,
+            "[train] checkpoint_every must be ≥ 1"
+        );
+        ensure!(
+            (0.0..=1.0).contains(&t.tau),
+            "[train] tau = {} must be in [0, 1]",
+            t.tau
+        );
+        ensure!(
+            t.target_update_period >= 1,
+            "[train] target_update_period must be ≥ 1"
+        );
         ensure!(t.batch_size >= 1, "[train] batch_size must be ≥ 1");
-        ensure!(t.updates_per_step >= 1, "[train] updates_per_step must be ≥ 1");
+        ensure!(
+            t.updates_per_step >= 1,
+            "[train] updates_per_step must be ≥ 1"
+        );
         ensure!(t.replay_size >= 1, "[train] replay_size must be ≥ 1");
-        ensure!(t.noise_start >= 0.0 && t.noise_end >= 0.0, "[train] noise_start and noise_end must be ≥ 0");
-        ensure!((0.0..=1.0).contains(&t.noise_decay_fraction), "[train] noise_decay_fraction must be in [0, 1]");
+        ensure!(
+            t.noise_start >= 0.0 && t.noise_end >= 0.0,
+            "[train] noise_start and noise_end must be ≥ 0"
+        );
+        ensure!(
+            (0.0..=1.0).contains(&t.noise_decay_fraction),
+            "[train] noise_decay_fraction must be in [0, 1]"
+        );
         ensure!(t.minibatch_envs >= 1, "[train] minibatch_envs must be ≥ 1");
-        ensure!(t.value_coef >= 0.0 && t.entropy_coef >= 0.0, "[train] value_coef and entropy_coef must be ≥ 0");
+        ensure!(
+            t.value_coef >= 0.0 && t.entropy_coef >= 0.0,
+            "[train] value_coef and entropy_coef must be ≥ 0"
+        );
         Ok(())
     }
 
@@ -260,8 +301,14 @@ impl RunConfig {
             t.insert("kind".into(), self.env.kind().into());
         }
         doc.insert("env".into(), env);
-        doc.insert("model".into(), toml::Value::try_from(&self.model).expect("model config"));
-        doc.insert("train".into(), toml::Value::try_from(&self.train).expect("train config"));
+        doc.insert(
+            "model".into(),
+            toml::Value::try_from(&self.model).expect("model config"),
+        );
+        doc.insert(
+            "train".into(),
+            toml::Value::try_from(&self.train).expect("train config"),
+        );
         toml::to_string(&doc).expect("config serialises")
     }
 
@@ -286,11 +333,15 @@ mod tests {
         assert_eq!(c.train.envs, 8);
         let back = RunConfig::parse(&c.to_toml(), "back.toml").unwrap();
         assert_eq!(back, c);
-        let err = RunConfig::parse("[env]\nkind = \"coop_nav\"\n[train]\nlr = 1.0\n", "bad.toml")
-            .unwrap_err();
+        let err = RunConfig::parse(
+            "[env]\nkind = \"coop_nav\"\n[train]\nlr = 1.0\n",
+            "bad.toml",
+        )
+        .unwrap_err();
         let msg = format!("{err:#}");
         assert!(msg.contains("bad.toml") && msg.contains("lr"), "{msg}");
-        let err = RunConfig::parse("[env]\nkind = \"coop_nav\"\n[trian]\n", "bad.toml").unwrap_err();
+        let err =
+            RunConfig::parse("[env]\nkind = \"coop_nav\"\n[trian]\n", "bad.toml").unwrap_err();
         assert!(format!("{err:#}").contains("trian"));
     }
 }

@@ -57,20 +57,34 @@ impl<B: Backend> Batch<B> {
             h: z(f.h, "h"),
             act: z(f.act, "act"),
             rew: z(f.n, "rew"),
-            lists: [z(f.nk, "n1_idx"), z(f.n, "n1_count"), z(f.nk, "n2_idx"), z(f.n, "n2_count")],
+            lists: [
+                z(f.nk, "n1_idx"),
+                z(f.n, "n1_count"),
+                z(f.nk, "n2_idx"),
+                z(f.n, "n2_count"),
+            ],
             obs2: z(f.obs, "obs2"),
             keep2: z(f.n, "keep2"),
             h2: z(f.h, "h2"),
-            lists2: [z(f.nk, "n1_idx2"), z(f.n, "n1_count2"), z(f.nk, "n2_idx2"), z(f.n, "n2_count2")],
+            lists2: [
+                z(f.nk, "n1_idx2"),
+                z(f.n, "n1_count2"),
+                z(f.nk, "n2_idx2"),
+                z(f.n, "n2_count2"),
+            ],
         }
     }
 
     /// The fields with their widths, in one order (for copies and gathers).
     fn fields<'a>(&'a self, f: &Fields) -> Vec<(&'a B::Buf, usize)> {
-        let l = |ls: &'a [B::Buf; 4]| {
-            [(&ls[0], f.nk), (&ls[1], f.n), (&ls[2], f.nk), (&ls[3], f.n)]
-        };
-        let mut v = vec![(&self.obs, f.obs), (&self.h, f.h), (&self.act, f.act), (&self.rew, f.n)];
+        let l =
+            |ls: &'a [B::Buf; 4]| [(&ls[0], f.nk), (&ls[1], f.n), (&ls[2], f.nk), (&ls[3], f.n)];
+        let mut v = vec![
+            (&self.obs, f.obs),
+            (&self.h, f.h),
+            (&self.act, f.act),
+            (&self.rew, f.n),
+        ];
         v.extend(l(&self.lists));
         v.extend([(&self.obs2, f.obs), (&self.keep2, f.n), (&self.h2, f.h)]);
         v.extend(l(&self.lists2));
@@ -92,28 +106,63 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let cfg = ctx.cfg.clone();
     let (tc, mc) = (&cfg.train, &cfg.model);
     let spec = env.spec();
-    let (e, n, o, u, d) = (env.num_envs(), spec.agents, spec.obs, spec.actions.width(), mc.hidden);
+    let (e, n, o, u, d) = (
+        env.num_envs(),
+        spec.agents,
+        spec.obs,
+        spec.actions.width(),
+        mc.hidden,
+    );
     let k = n.saturating_sub(1);
     let rows = e * n;
     let method = mc.method;
     let gate = gate_of(method, mc.threshold);
 
     // ---------------------------------------------------------------- networks
-    let adims = ActorDims { agents: n, obs: o, hidden: d, actions: u, value_head: false };
-    let cdims = CriticDims { agents: n, obs: o, actions: u, hidden: d };
+    let adims = ActorDims {
+        agents: n,
+        obs: o,
+        hidden: d,
+        actions: u,
+        value_head: false,
+    };
+    let cdims = CriticDims {
+        agents: n,
+        obs: o,
+        actions: u,
+        hidden: d,
+    };
     let alay = actor::layout("actor", &adims);
     let clay = critic::layout("critic", &cdims);
-    let a_init = init_uniform(&alay, tc.seed, |name, _| actor::init_bound("actor", &adims, name));
+    let a_init = init_uniform(&alay, tc.seed, |name, _| {
+        actor::init_bound("actor", &adims, name)
+    });
     let c_init = init_uniform(&clay, tc.seed ^ 0x00C0_FFEE, |name, _| {
         critic::init_bound("critic", &cdims, name)
     });
-    let mut anet = Net::new(be, alay.clone(), &a_init, tc.lr_actor, tc.grad_clip, "actor");
-    let mut cnet = Net::new(be, clay.clone(), &c_init, tc.lr_critic, tc.grad_clip, "critic");
+    let mut anet = Net::new(
+        be,
+        alay.clone(),
+        &a_init,
+        tc.lr_actor,
+        tc.grad_clip,
+        "actor",
+    );
+    let mut cnet = Net::new(
+        be,
+        clay.clone(),
+        &c_init,
+        tc.lr_critic,
+        tc.grad_clip,
+        "critic",
+    );
     let a_targ = be.upload(&a_init, "target.actor");
     let c_targ = be.upload(&c_init, "target.critic");
     let mut st = RunState::default();
     if let Some((ck, s)) = ctx.resume_from.take() {
-        let f = crate::train::checkpoint_path(&ctx.dir).display().to_string();
+        let f = crate::train::checkpoint_path(&ctx.dir)
+            .display()
+            .to_string();
         anet.load(be, &ck, &f, s.actor_t)?;
         cnet.load(be, &ck, &f, s.critic_t)?;
         be.write(&a_targ, &ck.read_flat("target.", &alay, &f)?);
@@ -122,7 +171,10 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         check_finite(
             be,
             "the resumed checkpoint",
-            &[("actor parameters", &anet.params, Some(&alay)), ("critic parameters", &cnet.params, Some(&clay))],
+            &[
+                ("actor parameters", &anet.params, Some(&alay)),
+                ("critic parameters", &cnet.params, Some(&clay)),
+            ],
         )?;
     }
     let actor = Actor::new(be, "actor", adims, &anet.params);
@@ -133,7 +185,13 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let cg = critic.grad_views(be, &cnet.grads);
 
     // ---------------------------------------------------------------- rollout buffers
-    let f = Fields { obs: n * o, h: n * d, act: n * u, n, nk: n * k };
+    let f = Fields {
+        obs: n * o,
+        h: n * d,
+        act: n * u,
+        n,
+        nk: n * k,
+    };
     let cur = Batch::new(be, e, &f, "step");
     // keep of the first observe: 0 everywhere, and h starts at 0 anyway.
     let keep = be.zeros(rows, "keep");
@@ -193,12 +251,22 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         let sigma = tc.noise_start + (tc.noise_end - tc.noise_start) * frac;
         {
             let env_lists = env.lists();
-            let lists = if method == Method::NoComm { empty_roll.lists() } else { env_lists };
+            let lists = if method == Method::NoComm {
+                empty_roll.lists()
+            } else {
+                env_lists
+            };
             actor.forward(be, &cur.obs, &cur.h, &lists, gate, &mut roll);
         }
         be.act_forward(Act::Tanh, &roll.y, &cur.act, rows * u);
         let step_no = (st.env_steps / e as u64) as u32;
-        be.gaussian_noise(&cur.act, rows * u, [tc.seed, stream::POLICY, step_no, 0], sigma, 0);
+        be.gaussian_noise(
+            &cur.act,
+            rows * u,
+            [tc.seed, stream::POLICY, step_no, 0],
+            sigma,
+            0,
+        );
         match gate {
             Gate::Learned { .. } => env.accumulate_cost(be, Some(&roll.z)),
             Gate::Open => env.accumulate_cost(be, Some(&ones)),
@@ -209,7 +277,10 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         be.copy(&reward, &cur.rew);
         {
             let l = env.lists();
-            for (src, dst) in [l.n1_idx, l.n1_count, l.n2_idx, l.n2_count].into_iter().zip(&cur.lists) {
+            for (src, dst) in [l.n1_idx, l.n1_count, l.n2_idx, l.n2_count]
+                .into_iter()
+                .zip(&cur.lists)
+            {
                 if k > 0 {
                     be.copy(src, dst);
                 }
@@ -219,7 +290,10 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         env.build_lists(be);
         {
             let l = env.lists();
-            for (src, dst) in [l.n1_idx, l.n1_count, l.n2_idx, l.n2_count].into_iter().zip(&cur.lists2) {
+            for (src, dst) in [l.n1_idx, l.n1_count, l.n2_idx, l.n2_count]
+                .into_iter()
+                .zip(&cur.lists2)
+            {
                 if k > 0 {
                     be.copy(src, dst);
                 }
@@ -250,8 +324,15 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             continue;
         }
         for _ in 0..tc.updates_per_step {
-            let key = [tc.seed, SAMPLE_STREAM, st.updates as u32, (st.updates >> 32) as u32];
-            let picks: Vec<u32> = (0..m as u32).map(|j| rng_u32(key, j) % filled as u32).collect();
+            let key = [
+                tc.seed,
+                SAMPLE_STREAM,
+                st.updates as u32,
+                (st.updates >> 32) as u32,
+            ];
+            let picks: Vec<u32> = (0..m as u32)
+                .map(|j| rng_u32(key, j) % filled as u32)
+                .collect();
             be.write_u32(&idx, &picks);
             for ((src, w), (dst, _)) in replay.fields(&f).into_iter().zip(mb.fields(&f)) {
                 if w == 0 {
@@ -330,7 +411,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 let stats = env.take_stats(be);
                 let c = cost.report(crate::env::graph::msg_bits(d), e);
                 let steps = (steps_since_log / e as u64).max(1) as f64;
-                let reward_per_agent_step = ra.iter().map(|&x| x as f64).sum::<f64>() / (steps * rows as f64);
+                let reward_per_agent_step =
+                    ra.iter().map(|&x| x as f64).sum::<f64>() / (steps * rows as f64);
                 let dt = t_log.elapsed().as_secs_f64();
                 let ul = updates_since_log.max(1) as f64;
                 let comm_total = match method {
@@ -349,8 +431,14 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     ("losses/critic", la[0] as f64 / ul),
                     ("losses/actor", -(la[1] as f64) * scale as f64 / ul),
                     ("losses/controller", la[2] as f64 / ul),
-                    ("perf/env_steps_per_s", steps_since_log as f64 / dt.max(1e-9)),
-                    ("perf/updates_per_s", updates_since_log as f64 / dt.max(1e-9)),
+                    (
+                        "perf/env_steps_per_s",
+                        steps_since_log as f64 / dt.max(1e-9),
+                    ),
+                    (
+                        "perf/updates_per_s",
+                        updates_since_log as f64 / dt.max(1e-9),
+                    ),
                     ("perf/elapsed_s", ctx.start.elapsed().as_secs_f64()),
                 ])?;
                 be.clear(&loss_acc);
@@ -367,7 +455,10 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     check_finite(
         be,
         "end of training",
-        &[("actor parameters", &anet.params, Some(&alay)), ("critic parameters", &cnet.params, Some(&clay))],
+        &[
+            ("actor parameters", &anet.params, Some(&alay)),
+            ("critic parameters", &cnet.params, Some(&clay)),
+        ],
     )?;
     save(be, ctx, &anet, &cnet, &a_targ, &c_targ, st)?;
     Ok(())

@@ -26,6 +26,9 @@ pub struct EvalArgs {
     pub threshold: Option<f32>,
     /// Env seed (default: the run's seed + 1 000 003, so evaluation episodes are not training's).
     pub seed: Option<u32>,
+    /// Ignore the actor and act at random: TJ gas/brake with probability ½ each; CN/PP a force
+    /// N(0, 1) per axis, clipped to [−1, 1] by the env. No communication is counted.
+    pub random: bool,
 }
 
 /// What `eval` measures (`--json` prints it as one object).
@@ -49,8 +52,12 @@ pub struct EvalResult {
 
 /// Load a run's config and its actor parameters.
 pub fn load_run(run: &Path) -> Result<(RunConfig, Checkpoint)> {
-    let cfg = RunConfig::from_file(&run.join("config.toml"))
-        .with_context(|| format!("{} is not a run folder (no valid config.toml)", run.display()))?;
+    let cfg = RunConfig::from_file(&run.join("config.toml")).with_context(|| {
+        format!(
+            "{} is not a run folder (no valid config.toml)",
+            run.display()
+        )
+    })?;
     let ck = Checkpoint::read(&checkpoint_path(run))?;
     Ok((cfg, ck))
 }
@@ -58,10 +65,21 @@ pub fn load_run(run: &Path) -> Result<(RunConfig, Checkpoint)> {
 pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
     let (cfg, ck) = load_run(&args.run)?;
     let spec = cfg.env.spec();
-    let (n, o, u, d) = (spec.agents, spec.obs, spec.actions.width(), cfg.model.hidden);
+    let (n, o, u, d) = (
+        spec.agents,
+        spec.obs,
+        spec.actions.width(),
+        cfg.model.hidden,
+    );
     let k = n.saturating_sub(1);
     let discrete = matches!(spec.actions, ActionSpace::Discrete { .. });
-    let dims = ActorDims { agents: n, obs: o, hidden: d, actions: u, value_head: discrete };
+    let dims = ActorDims {
+        agents: n,
+        obs: o,
+        hidden: d,
+        actions: u,
+        value_head: discrete,
+    };
     let lay = actor::layout("actor", &dims);
     let file = checkpoint_path(&args.run).display().to_string();
     let params = be.upload(&ck.read_flat("", &lay, &file)?, "eval.actor");
@@ -78,7 +96,7 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
     let obs = be.zeros(rows * o, "eval.obs");
     let keep = be.zeros(rows, "eval.keep");
     let h = [be.zeros(rows * d, "eval.h0"), be.zeros(rows * d, "eval.h1")];
-    let act = be.zeros(rows * u.max(1), "eval.act");
+    let act = be.zeros(if discrete { rows } else { rows * u }, "eval.act");
     let reward = be.zeros(rows, "eval.reward");
     let done = be.zeros(e, "eval.done");
     let ones = be.upload(&vec![1.0; rows], "ones");
@@ -90,7 +108,8 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
 
     let rounds = episodes.div_ceil(e);
     let (mut per_ep_reward, mut successes, mut eps) = (Vec::new(), 0u64, 0u64);
-    for _ in 0..rounds {
+    let zeros = be.zeros(rows * u, "eval.zero_logits");
+    for round in 0..rounds {
         be.clear(&rew_acc);
         be.clear(&act_acc);
         be.clear(&h[0]);
@@ -101,16 +120,27 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
             be.scale_rows(h_prev, &keep, h_t, rows, d, false);
             {
                 let env_lists = env.lists();
-                let lists = if method == Method::NoComm { empty.lists() } else { env_lists };
+                let lists = if method == Method::NoComm {
+                    empty.lists()
+                } else {
+                    env_lists
+                };
                 actor.forward(be, &obs, h_t, &lists, gate, &mut acts);
             }
             be.copy(&acts.c0, h_t);
-            if discrete {
+            let key = [seed, crate::env::stream::POLICY, round as u32, t as u32];
+            if args.random && discrete {
+                be.categorical_sample(&zeros, &act, rows, u, key, 0);
+            } else if args.random {
+                be.clear(&act);
+                be.gaussian_noise(&act, rows * u, key, 1.0, 0);
+            } else if discrete {
                 be.argmax_rows(&acts.y, &act, rows, u);
             } else {
                 be.act_forward(Act::Tanh, &acts.y, &act, rows * u);
             }
             match gate {
+                _ if args.random => env.accumulate_cost(be, None),
                 Gate::Learned { .. } => env.accumulate_cost(be, Some(&acts.z)),
                 Gate::Open => env.accumulate_cost(be, Some(&ones)),
                 Gate::Closed => env.accumulate_cost(be, None),
@@ -141,13 +171,18 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
         (None, None)
     };
     let comm = match method {
+        _ if args.random => 0.0,
         Method::NoComm => 0.0,
         Method::Ac2cOneRound => cost.cost1,
         _ => cost.total_ac2c,
     };
     Ok(EvalResult {
         env: cfg.env.kind().into(),
-        method: method.name().into(),
+        method: if args.random {
+            "random".into()
+        } else {
+            method.name().into()
+        },
         threshold,
         episodes: per_ep_reward.len() as u64,
         success_rate,
@@ -168,13 +203,20 @@ impl EvalResult {
             self.env, self.method, self.threshold, self.episodes, self.device
         );
         if let (Some(p), Some(sd)) = (self.success_rate, self.success_rate_std) {
-            s += &format!("  success rate            {:7.2} % ± {:.2}\n", 100.0 * p, 100.0 * sd);
+            s += &format!(
+                "  success rate            {:7.2} % ± {:.2}\n",
+                100.0 * p,
+                100.0 * sd
+            );
         }
         s += &format!(
             "  reward per agent-step   {:9.4} ± {:.4}\n",
             self.reward_per_agent_step, self.reward_per_agent_step_std
         );
-        s += &format!("  comm overhead (1e5 bits per step) {:.3}\n", self.comm_overhead_1e5_bits);
+        s += &format!(
+            "  comm overhead (1e5 bits per step) {:.3}\n",
+            self.comm_overhead_1e5_bits
+        );
         s += &format!("  opening rate            {:7.3}\n", self.opening_rate);
         s
     }

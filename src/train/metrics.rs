@@ -32,7 +32,12 @@ impl MetricsWriter {
                 .with_context(|| format!("opening {}", p.display()))?;
             Ok(BufWriter::new(f))
         };
-        let csv_exists = append && dir.join("metrics.csv").metadata().map(|m| m.len() > 0).unwrap_or(false);
+        let csv_exists = append
+            && dir
+                .join("metrics.csv")
+                .metadata()
+                .map(|m| m.len() > 0)
+                .unwrap_or(false);
         let mut w = MetricsWriter {
             jsonl: open("metrics.jsonl")?,
             csv: open("metrics.csv")?,
@@ -73,7 +78,13 @@ impl MetricsWriter {
             .map(|c| {
                 row.iter()
                     .find(|(k, _)| k == c)
-                    .map(|(_, v)| if v.is_finite() { format!("{v}") } else { String::new() })
+                    .map(|(_, v)| {
+                        if v.is_finite() {
+                            format!("{v}")
+                        } else {
+                            String::new()
+                        }
+                    })
                     .unwrap_or_default()
             })
             .collect();
@@ -86,7 +97,8 @@ impl MetricsWriter {
 
 /// Read every row of a `metrics.jsonl` (for plots and tests): (name → value) maps in order.
 pub fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Map<String, serde_json::Value>>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     text.lines()
         .filter(|l| !l.trim().is_empty())
         .enumerate()

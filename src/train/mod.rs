@@ -65,7 +65,15 @@ impl<B: Backend> Net<B> {
         let n = self.layout.total();
         be.global_norm(&self.grads, &self.norm, n);
         self.t += 1;
-        be.adam_step(&self.params, &self.grads, &self.m, &self.v, &self.norm, self.t, &self.adam);
+        be.adam_step(
+            &self.params,
+            &self.grads,
+            &self.m,
+            &self.v,
+            &self.norm,
+            self.t,
+            &self.adam,
+        );
         be.clear(&self.grads);
     }
 
@@ -80,8 +88,14 @@ impl<B: Backend> Net<B> {
     /// Restore what [`Net::save`] wrote (`t` comes from the run state).
     pub fn load(&mut self, be: &B, ck: &Checkpoint, file: &str, t: u32) -> Result<()> {
         be.write(&self.params, &ck.read_flat("", &self.layout, file)?);
-        be.write(&self.m, &ck.read_flat("optim.exp_avg.", &self.layout, file)?);
-        be.write(&self.v, &ck.read_flat("optim.exp_avg_sq.", &self.layout, file)?);
+        be.write(
+            &self.m,
+            &ck.read_flat("optim.exp_avg.", &self.layout, file)?,
+        );
+        be.write(
+            &self.v,
+            &ck.read_flat("optim.exp_avg_sq.", &self.layout, file)?,
+        );
         self.t = t;
         Ok(())
     }
@@ -141,7 +155,11 @@ pub fn check_finite<B: Backend>(
             let bad: Vec<&str> = l
                 .entries()
                 .iter()
-                .filter(|e| host[e.offset..e.offset + e.len].iter().any(|x| !x.is_finite()))
+                .filter(|e| {
+                    host[e.offset..e.offset + e.len]
+                        .iter()
+                        .any(|x| !x.is_finite())
+                })
                 .map(|e| e.name.as_str())
                 .collect();
             detail = format!(" (tensors: {})", bad.join(", "));
@@ -217,8 +235,10 @@ impl RunCtx {
 
     /// Write the checkpoint atomically, with the config and the counters in its metadata.
     pub fn save(&self, mut ck: Checkpoint, state: RunState) -> Result<()> {
-        ck.metadata.insert("config".into(), self.cfg.to_json().to_string());
-        ck.metadata.insert("state".into(), serde_json::to_string(&state)?);
+        ck.metadata
+            .insert("config".into(), self.cfg.to_json().to_string());
+        ck.metadata
+            .insert("state".into(), serde_json::to_string(&state)?);
         ck.write_atomic(&checkpoint_path(&self.dir))
     }
 

@@ -23,23 +23,43 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let cfg = ctx.cfg.clone();
     let (tc, mc) = (&cfg.train, &cfg.model);
     let spec = env.spec();
-    let (e, n, o, u, d) = (env.num_envs(), spec.agents, spec.obs, spec.actions.width(), mc.hidden);
+    let (e, n, o, u, d) = (
+        env.num_envs(),
+        spec.agents,
+        spec.obs,
+        spec.actions.width(),
+        mc.hidden,
+    );
     let k = n.saturating_sub(1);
     let rows = e * n;
     let steps = spec.episode_len as usize;
     let method = mc.method;
     let gate = gate_of(method, mc.threshold);
 
-    let dims = ActorDims { agents: n, obs: o, hidden: d, actions: u, value_head: true };
+    let dims = ActorDims {
+        agents: n,
+        obs: o,
+        hidden: d,
+        actions: u,
+        value_head: true,
+    };
     let lay = actor::layout("actor", &dims);
-    let init = init_uniform(&lay, tc.seed, |name, _| actor::init_bound("actor", &dims, name));
+    let init = init_uniform(&lay, tc.seed, |name, _| {
+        actor::init_bound("actor", &dims, name)
+    });
     let mut net = Net::new(be, lay.clone(), &init, tc.lr_actor, tc.grad_clip, "actor");
     let mut st = RunState::default();
     if let Some((ck, s)) = ctx.resume_from.take() {
-        let f = crate::train::checkpoint_path(&ctx.dir).display().to_string();
+        let f = crate::train::checkpoint_path(&ctx.dir)
+            .display()
+            .to_string();
         net.load(be, &ck, &f, s.actor_t)?;
         st = s;
-        check_finite(be, "the resumed checkpoint", &[("actor parameters", &net.params, Some(&lay))])?;
+        check_finite(
+            be,
+            "the resumed checkpoint",
+            &[("actor parameters", &net.params, Some(&lay))],
+        )?;
     }
     let actor = Actor::new(be, "actor", dims, &net.params);
     let g = actor.grad_views(be, &net.grads);
@@ -66,9 +86,16 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
 
     // ---------------------------------------------------------------- update buffers
     // Minibatches of equal size: the largest divisor of E that is ≤ minibatch_envs.
-    let mbe = (1..=tc.minibatch_envs.min(e)).rev().find(|m| e % m == 0).unwrap_or(1);
+    let mbe = (1..=tc.minibatch_envs.min(e))
+        .rev()
+        .find(|m| e % m == 0)
+        .unwrap_or(1);
     let rb = mbe * n;
-    let win = if tc.bptt_window == 0 { steps } else { tc.bptt_window.min(steps) };
+    let win = if tc.bptt_window == 0 {
+        steps
+    } else {
+        tc.bptt_window.min(steps)
+    };
     let mut wa: Vec<ActorActs<B>> = (0..win).map(|_| actor.alloc_acts(be, rb)).collect();
     let h_in: Vec<B::Buf> = (0..win).map(|_| z(rb * d, "up.h_in")).collect();
     let h_carry = z(rb * d, "up.h_carry");
@@ -118,7 +145,11 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be.scale_rows(h_prev, &keep_t, h_t, rows, d, false);
             {
                 let env_lists = env.lists();
-                let lists = if method == Method::NoComm { empty_roll.lists() } else { env_lists };
+                let lists = if method == Method::NoComm {
+                    empty_roll.lists()
+                } else {
+                    env_lists
+                };
                 actor.forward(be, &obs_t, h_t, &lists, gate, &mut roll);
             }
             let act_t = at(&acts, 1);
@@ -153,24 +184,59 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 // Forward the window, keeping every step's activations.
                 for t in w0..w1 {
                     let j = t - w0;
-                    let prev = if j == 0 { sub(&h_carry, d) } else { sub(&wa[j - 1].c0, d) };
+                    let prev = if j == 0 {
+                        sub(&h_carry, d)
+                    } else {
+                        sub(&wa[j - 1].c0, d)
+                    };
                     be.scale_rows(&prev, &view(&keep, t, 1), &sub(&h_in[j], d), r, d, false);
-                    let l = window_lists::<B>(&lists_st, &empty_mb, method, t, rows, e0 * n, r, k, be);
+                    let l =
+                        window_lists::<B>(&lists_st, &empty_mb, method, t, rows, e0 * n, r, k, be);
                     let a = &mut wa[j];
-                    actor.forward(be, &view(&obs, t, o), &sub(&h_in[j], d), &l.lists(), gate, a);
+                    actor.forward(
+                        be,
+                        &view(&obs, t, o),
+                        &sub(&h_in[j], d),
+                        &l.lists(),
+                        gate,
+                        a,
+                    );
                 }
                 be.copy(&sub(&wa[w1 - w0 - 1].c0, d), &sub(&h_carry, d));
                 // Backward, last step first, carrying ∂L/∂c0 through h.
                 for t in (w0..w1).rev() {
                     let j = t - w0;
                     let a = &wa[j];
-                    let (mask_t, act_t, ret_t) = (view(&mask, t, 1), view(&acts, t, 1), view(&ret, t, 1));
+                    let (mask_t, act_t, ret_t) =
+                        (view(&mask, t, 1), view(&acts, t, 1), view(&ret, t, 1));
                     let value = a.value.as_ref().expect("value head");
                     be.log_softmax_forward(&a.y, &sub(&logp, u), r, u);
-                    be.pg_forward(&sub(&logp, u), &act_t, &ret_t, value, Some(&mask_t), &sub(&loss, 1), r, u, scale, tc.value_coef);
+                    be.pg_forward(
+                        &sub(&logp, u),
+                        &act_t,
+                        &ret_t,
+                        value,
+                        Some(&mask_t),
+                        &sub(&loss, 1),
+                        r,
+                        u,
+                        scale,
+                        tc.value_coef,
+                    );
                     be.sum_rows(&sub(&loss, 1), &loss_one, r, 1);
                     be.add(&loss_one, &be.slice(&loss_acc, 0, 1), 1, 1.0);
-                    be.pg_backward(&act_t, &ret_t, value, Some(&mask_t), &sub(&dlogp, u), &sub(&dvalue, 1), r, u, scale, tc.value_coef);
+                    be.pg_backward(
+                        &act_t,
+                        &ret_t,
+                        value,
+                        Some(&mask_t),
+                        &sub(&dlogp, u),
+                        &sub(&dvalue, 1),
+                        r,
+                        u,
+                        scale,
+                        tc.value_coef,
+                    );
                     be.log_softmax_backward(&sub(&logp, u), &sub(&dlogp, u), &sub(&dy, u), r, u);
                     // Entropy bonus: L −= c_ent · H over active rows.
                     be.entropy_forward(&a.y, &sub(&loss, 1), r, u);
@@ -181,7 +247,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     be.add(&mask_t, &sub(&dh_ent, 1), r, -tc.entropy_coef * scale);
                     be.entropy_backward(&a.y, &sub(&dh_ent, 1), &sub(&dy_ent, u), r, u);
                     be.add(&sub(&dy_ent, u), &sub(&dy, u), r * u, 1.0);
-                    let l = window_lists::<B>(&lists_st, &empty_mb, method, t, rows, e0 * n, r, k, be);
+                    let l =
+                        window_lists::<B>(&lists_st, &empty_mb, method, t, rows, e0 * n, r, k, be);
                     let next = (t + 1 < w1).then(|| sub(&dc0[(t + 1) % 2], d));
                     actor.backward_through_time(
                         be,
@@ -196,13 +263,43 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                         &gs,
                     );
                     // h_in(t) = keep_t ⊙ c0(t − 1): the gradient reaching c0(t − 1).
-                    be.scale_rows(&sub(gs.d_h(), d), &view(&keep, t, 1), &sub(&dc0[t % 2], d), r, d, false);
+                    be.scale_rows(
+                        &sub(gs.d_h(), d),
+                        &view(&keep, t, 1),
+                        &sub(&dc0[t % 2], d),
+                        r,
+                        d,
+                        false,
+                    );
                     if method == Method::Ac2c {
-                        actor.controller_labels(be, &l.lists(), a, LabelAct::Softmax, mc.label_t(), &ls);
-                        be.bce_forward(&a.logit, &sub(&ls.label, 1), None, Some(&mask_t), &sub(&loss, 1), r, scale);
+                        actor.controller_labels(
+                            be,
+                            &l.lists(),
+                            a,
+                            LabelAct::Softmax,
+                            mc.label_t(),
+                            &ls,
+                        );
+                        be.bce_forward(
+                            &a.logit,
+                            &sub(&ls.label, 1),
+                            None,
+                            Some(&mask_t),
+                            &sub(&loss, 1),
+                            r,
+                            scale,
+                        );
                         be.sum_rows(&sub(&loss, 1), &loss_one, r, 1);
                         be.add(&loss_one, &be.slice(&loss_acc, 2, 1), 1, 1.0);
-                        be.bce_backward(&a.logit, &sub(&ls.label, 1), None, Some(&mask_t), &sub(&dlogit, 1), r, scale);
+                        be.bce_backward(
+                            &a.logit,
+                            &sub(&ls.label, 1),
+                            None,
+                            Some(&mask_t),
+                            &sub(&dlogit, 1),
+                            r,
+                            scale,
+                        );
                         actor.controller_backward(be, a, &sub(&dlogit, 1), &g, &gs);
                     }
                 }
@@ -249,14 +346,20 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 ("updates", st.updates as f64),
                 ("charts/success_rate", success),
                 ("charts/episodes", stats.episodes as f64),
-                ("charts/collisions_per_episode", stats.collisions as f64 / (stats.episodes.max(1)) as f64),
+                (
+                    "charts/collisions_per_episode",
+                    stats.collisions as f64 / (stats.episodes.max(1)) as f64,
+                ),
                 ("charts/episode_reward", ra / (cost.agents.max(1)) as f64),
                 ("comm/overhead_1e5_bits", comm_total),
                 ("comm/opening_rate", c.opening_rate),
                 ("losses/actor", la[0] as f64 / it),
                 ("losses/entropy", la[1] as f64 / it / (steps * rows) as f64),
                 ("losses/controller", la[2] as f64 / it),
-                ("perf/env_steps_per_s", steps_since_log as f64 / dt.max(1e-9)),
+                (
+                    "perf/env_steps_per_s",
+                    steps_since_log as f64 / dt.max(1e-9),
+                ),
                 ("perf/elapsed_s", ctx.start.elapsed().as_secs_f64()),
             ])?;
             be.clear(&loss_acc);
@@ -269,7 +372,11 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             save(be, ctx, &net, st)?;
         }
     }
-    check_finite(be, "end of training", &[("actor parameters", &net.params, Some(&lay))])?;
+    check_finite(
+        be,
+        "end of training",
+        &[("actor parameters", &net.params, Some(&lay))],
+    )?;
     save(be, ctx, &net, st)?;
     Ok(())
 }
@@ -302,7 +409,10 @@ fn window_lists<B: Backend>(
     be: &B,
 ) -> WindowLists<B> {
     if method == Method::NoComm || k == 0 {
-        let (i, c) = (be.slice(&empty.idx, 0, (r * k).max(1)), be.slice(&empty.count, 0, r));
+        let (i, c) = (
+            be.slice(&empty.idx, 0, (r * k).max(1)),
+            be.slice(&empty.count, 0, r),
+        );
         return WindowLists([i.clone(), c.clone(), i, c]);
     }
     let v = |b: &B::Buf, w: usize| be.slice(b, (t * rows + row0) * w, r * w);
