@@ -449,7 +449,9 @@ fn cast_u32_f32_matches_cpu() {
         return;
     };
     for n in [1usize, 63, 257, 5127] {
-        let x: Vec<u32> = (0..n as u32).map(|i| (i * 2654435761) % 7).collect();
+        let x: Vec<u32> = (0..n as u32)
+            .map(|i| i.wrapping_mul(2654435761) % 7)
+            .collect();
         let mut want = vec![0.0f32; n];
         cpu::activation::cast_u32_f32(&x, &mut want);
         assert!(want.iter().zip(&x).all(|(&w, &v)| w == v as f32));
@@ -468,10 +470,10 @@ fn argmax_rows_matches_cpu() {
     for (rows, cols) in [(1usize, 1usize), (65, 2), (300, 3), (1031, 7)] {
         let mut r = rng(77 + rows as u64);
         let mut x = uniform(&mut r, rows * cols, -1.0, 1.0);
-        // A tie in row 0 (cols ≥ 2) must pick the lower index.
+        // A tie for the maximum in row 0 (cols ≥ 2) must pick the lower index.
         if cols >= 2 {
-            x[0] = 0.5;
-            x[1] = 0.5;
+            x[0] = 2.0;
+            x[1] = 2.0;
         }
         let mut want = vec![u32::MAX; rows];
         cpu::activation::argmax_rows(&x, &mut want, cols);

@@ -40,6 +40,10 @@ pub struct CoopNavConfig {
     pub obs_agents: usize,
     /// Minimum pairwise landmark distance of the run's layout. 0.22.
     pub landmark_min_dist: f32,
+    /// Seed of the landmark layout; unset (the default) uses the run's seed. `eval` sets it to
+    /// the training seed so evaluation episodes are new but the landmarks are the trained ones.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub layout_seed: Option<u32>,
     /// Communication range L (one-hop radius): 1.0; the paper sweeps 0.3, 0.5, 1.0, 1.5;
     /// 0 = nobody, inf = everybody.
     pub comm_range: f32,
@@ -93,6 +97,7 @@ impl Default for CoopNavConfig {
             detect_near_bonus: 1.0,
             detect_far: 0.2,
             detect_far_bonus: 0.5,
+            layout_seed: None,
         }
     }
 }
@@ -222,7 +227,8 @@ impl CoopNav {
     ) -> Result<Self> {
         cfg.validate()?;
         let c = cfg.consts();
-        let landmarks = landmark_layout(seed, c.m, cfg.landmark_min_dist)?;
+        let landmarks =
+            landmark_layout(cfg.layout_seed.unwrap_or(seed), c.m, cfg.landmark_min_dist)?;
         let b = num_envs * c.n;
         let mut env = CoopNav {
             cfg: cfg.clone(),

@@ -147,7 +147,7 @@ impl GpuMpe {
     pub fn coop_nav(g: &Gpu, cfg: &CoopNavConfig, num_envs: usize, seed: u32) -> Result<Self> {
         cfg.validate()?;
         let c = cfg.consts();
-        let lm = landmark_layout(seed, c.m, cfg.landmark_min_dist)?;
+        let lm = landmark_layout(cfg.layout_seed.unwrap_or(seed), c.m, cfg.landmark_min_dist)?;
         Ok(Self::build(
             g,
             MpeKind::CoopNav,

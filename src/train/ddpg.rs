@@ -22,7 +22,7 @@ use crate::model::critic::{self, Critic, CriticDims};
 use crate::model::init::init_uniform;
 use crate::train::checkpoint::Checkpoint;
 use crate::train::config::Method;
-use crate::train::{check_finite, gate_of, EmptyLists, Net, RunCtx, RunState};
+use crate::train::{check_finite, gate_of, EmptyLists, Net, RunCtx, RunState, ALIGN};
 
 /// RNG stream of minibatch sampling (key: seed, stream, update, 0).
 const SAMPLE_STREAM: u32 = 0x5A3E;
@@ -233,7 +233,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let dlogit = be.zeros(r, "mb.dlogit");
     let loss = be.zeros(r, "mb.loss");
     // Loss sums since the last log: [critic, actor (Σ Q), controller], each summed per update.
-    let loss_acc = be.zeros(3, "loss_acc");
+    let loss_acc = be.zeros(3 * ALIGN, "loss_acc");
     let loss_one = be.zeros(1, "loss_one");
     let scale = 1.0 / r as f32;
 
@@ -365,7 +365,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be.act_forward(Act::Tanh, &ua.y, &pi_act, r * u);
             critic.forward(be, &mb.obs, &pi_act, &mb.h, &full, &mut ca);
             be.sum_rows(&ca.q, &loss_one, r, 1);
-            be.add(&loss_one, &be.slice(&loss_acc, 1, 1), 1, 1.0);
+            be.add(&loss_one, &be.slice(&loss_acc, ALIGN, 1), 1, 1.0);
             be.fill(&dq, r, -scale);
             // The critic's parameter gradients of this pass are discarded (cleared below).
             critic.backward(be, &full, &ca, &dq, &cg, &cs, Some(&d_act));
@@ -376,7 +376,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 actor.controller_labels(be, &l_t, &ua, LabelAct::Tanh, mc.label_t(), &ls);
                 be.bce_forward(&ua.logit, &ls.label, None, None, &loss, r, scale);
                 be.sum_rows(&loss, &loss_one, r, 1);
-                be.add(&loss_one, &be.slice(&loss_acc, 2, 1), 1, 1.0);
+                be.add(&loss_one, &be.slice(&loss_acc, 2 * ALIGN, 1), 1, 1.0);
                 be.bce_backward(&ua.logit, &ls.label, None, None, &dlogit, r, scale);
                 actor.controller_backward(be, &ua, &dlogit, &ag, &us);
             }
@@ -405,7 +405,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 )?;
             }
             if log_now {
-                let la = be.read(&loss_acc);
+                let la: Vec<f32> = be.read(&loss_acc).into_iter().step_by(ALIGN).collect();
                 let ra = be.read(&rew_acc);
                 let cost = env.take_cost(be);
                 let stats = env.take_stats(be);

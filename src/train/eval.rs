@@ -91,7 +91,12 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
     let episodes = args.episodes.max(1);
     let e = args.envs.unwrap_or(cfg.train.envs).clamp(1, episodes);
     let seed = args.seed.unwrap_or(cfg.train.seed.wrapping_add(1_000_003));
-    let mut env: Box<dyn EnvBatch<B>> = be.make_env(&cfg.env, e, seed)?;
+    // New episodes, the trained task: CN keeps the training run's landmark layout.
+    let mut env_cfg = cfg.env.clone();
+    if let crate::env::batch::EnvConfig::CoopNav(c) = &mut env_cfg {
+        c.layout_seed.get_or_insert(cfg.train.seed);
+    }
+    let mut env: Box<dyn EnvBatch<B>> = be.make_env(&env_cfg, e, seed)?;
     let rows = e * n;
     let obs = be.zeros(rows * o, "eval.obs");
     let keep = be.zeros(rows, "eval.keep");

@@ -26,6 +26,10 @@ use checkpoint::Checkpoint;
 use config::{Method, RunConfig};
 use metrics::{MetricsWriter, Row};
 
+/// Words between device scalars that get their own views (256 bytes: every adapter's storage
+/// offset alignment).
+pub const ALIGN: usize = crate::engine::PARAM_ALIGN;
+
 /// One network's flat parameters, gradients and Adam moments (one layout, llm.c style).
 pub struct Net<B: Backend> {
     pub layout: ParamLayout,
@@ -140,15 +144,18 @@ pub fn check_finite<B: Backend>(
     what: &str,
     bufs: &[(&str, &B::Buf, Option<&ParamLayout>)],
 ) -> Result<()> {
-    let count = be.zeros(bufs.len(), "nonfinite");
+    // One 256-byte-aligned word per buffer (GPU views must start on the offset alignment).
+    let count = be.zeros(bufs.len() * ALIGN, "nonfinite");
     for (i, (_, b, _)) in bufs.iter().enumerate() {
-        be.count_nonfinite(b, &be.slice(&count, i, 1), B::len(b));
+        be.count_nonfinite(b, &be.slice(&count, i * ALIGN, 1), B::len(b));
     }
     let counts = be.read_u32(&count);
-    for ((name, b, layout), &c) in bufs.iter().zip(&counts) {
+    for (i, (name, b, layout)) in bufs.iter().enumerate() {
+        let c = counts[i * ALIGN];
         if c == 0 {
             continue;
         }
+        let c = c as u64;
         let mut detail = String::new();
         if let Some(l) = layout {
             let host = be.read(b);

@@ -16,7 +16,7 @@ use crate::model::actor::{self, Actor, ActorActs, ActorDims, Gate, LabelAct, Lis
 use crate::model::init::init_uniform;
 use crate::train::checkpoint::Checkpoint;
 use crate::train::config::Method;
-use crate::train::{check_finite, gate_of, EmptyLists, Net, RunCtx, RunState};
+use crate::train::{check_finite, gate_of, EmptyLists, Net, RunCtx, RunState, ALIGN};
 
 /// Train TJ with REINFORCE; returns when `total_env_steps` are done or Ctrl-C was pressed.
 pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -> Result<()> {
@@ -65,18 +65,21 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let g = actor.grad_views(be, &net.grads);
 
     // ---------------------------------------------------------------- rollout storage [T, B, ..]
+    // Step t of a [T, B, w] tensor starts at t·plane(w) words: planes are padded to 256 bytes so
+    // every step's view can be bound on the GPU (storage offset alignment).
+    let plane = |w: usize| (rows * w).next_multiple_of(ALIGN);
     let z = |len: usize, l: &str| be.zeros(len.max(1), l);
-    let obs = z(steps * rows * o, "ro.obs");
-    let keep = z(steps * rows, "ro.keep");
-    let mask = z(steps * rows, "ro.mask");
-    let acts = z(steps * rows, "ro.actions");
-    let rew = z(steps * rows, "ro.reward");
-    let ret = z(steps * rows, "ro.return");
+    let obs = z(steps * plane(o), "ro.obs");
+    let keep = z(steps * plane(1), "ro.keep");
+    let mask = z(steps * plane(1), "ro.mask");
+    let acts = z(steps * plane(1), "ro.actions");
+    let rew = z(steps * plane(1), "ro.reward");
+    let ret = z(steps * plane(1), "ro.return");
     let lists_st: [B::Buf; 4] = [
-        z(steps * rows * k, "ro.n1_idx"),
-        z(steps * rows, "ro.n1_count"),
-        z(steps * rows * k, "ro.n2_idx"),
-        z(steps * rows, "ro.n2_count"),
+        z(steps * plane(k), "ro.n1_idx"),
+        z(steps * plane(1), "ro.n1_count"),
+        z(steps * plane(k), "ro.n2_idx"),
+        z(steps * plane(1), "ro.n2_count"),
     ];
     let done = be.zeros(e, "done");
     let ones = be.upload(&vec![1.0; rows], "ones");
@@ -97,6 +100,23 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         tc.bptt_window.min(steps)
     };
     let mut wa: Vec<ActorActs<B>> = (0..win).map(|_| actor.alloc_acts(be, rb)).collect();
+    // Each window step's slice of the rollout, copied to buffers of its own (copies need only
+    // 4-byte alignment; a minibatch's rows may start anywhere in a plane).
+    let mbs: Vec<MbStep<B>> = (0..win)
+        .map(|_| MbStep {
+            obs: z(rb * o, "up.obs"),
+            keep: z(rb, "up.keep"),
+            mask: z(rb, "up.mask"),
+            act: z(rb, "up.act"),
+            ret: z(rb, "up.ret"),
+            lists: [
+                z(rb * k, "up.n1_idx"),
+                z(rb, "up.n1_count"),
+                z(rb * k, "up.n2_idx"),
+                z(rb, "up.n2_count"),
+            ],
+        })
+        .collect();
     let h_in: Vec<B::Buf> = (0..win).map(|_| z(rb * d, "up.h_in")).collect();
     let h_carry = z(rb * d, "up.h_carry");
     let dc0 = [z(rb * d, "up.dc0_a"), z(rb * d, "up.dc0_b")];
@@ -113,7 +133,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let loss = z(rb, "up.loss");
     let loss_one = be.zeros(1, "loss_one");
     // [policy loss, entropy, controller loss] summed over the iteration.
-    let loss_acc = be.zeros(3, "loss_acc");
+    let loss_acc = be.zeros(3 * ALIGN, "loss_acc");
     let rew_acc = be.zeros(1, "reward_acc");
     let scale = 1.0 / (steps * rows) as f32;
 
@@ -125,7 +145,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         // ---------------------------------------------------------------- collect one episode
         be.clear(&h_roll[0]);
         for t in 0..steps {
-            let at = |b: &B::Buf, w: usize| be.slice(b, t * rows * w, rows * w);
+            let at = |b: &B::Buf, w: usize| be.slice(b, t * plane(w), rows * w);
             let (obs_t, keep_t) = (at(&obs, o), at(&keep, 1));
             env.observe(be, &obs_t, &keep_t);
             env.build_lists(be);
@@ -167,7 +187,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             // c0 is the next step's h (before keep); it replaces h_t, which is no longer needed.
             be.copy(&roll.c0, h_t);
         }
-        be.discounted_returns(&rew, &keep, &ret, steps, rows, tc.gamma);
+        // Over [T, plane(1)]: the padding rows have zero reward and keep, so zero returns.
+        be.discounted_returns(&rew, &keep, &ret, steps, plane(1), tc.gamma);
         st.env_steps += (steps * e) as u64;
         steps_since_log += (steps * e) as u64;
         ctx.bar.set_position(st.env_steps);
@@ -176,7 +197,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         for e0 in (0..e).step_by(mbe) {
             let r = rb;
             // Views of step t for this minibatch's rows (width w per row).
-            let view = |b: &B::Buf, t: usize, w: usize| be.slice(b, (t * rows + e0 * n) * w, r * w);
+            let view =
+                |b: &B::Buf, t: usize, w: usize| be.slice(b, t * plane(w) + e0 * n * w, r * w);
             let sub = |b: &B::Buf, w: usize| be.slice(b, 0, r * w);
             be.clear(&h_carry);
             for w0 in (0..steps).step_by(win) {
@@ -184,39 +206,46 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 // Forward the window, keeping every step's activations.
                 for t in w0..w1 {
                     let j = t - w0;
+                    let m = &mbs[j];
+                    for (src, dst, w) in [
+                        (&obs, &m.obs, o),
+                        (&keep, &m.keep, 1),
+                        (&mask, &m.mask, 1),
+                        (&acts, &m.act, 1),
+                        (&ret, &m.ret, 1),
+                    ] {
+                        be.copy(&view(src, t, w), dst);
+                    }
+                    if k > 0 {
+                        for ((src, dst), w) in lists_st.iter().zip(&m.lists).zip([k, 1, k, 1]) {
+                            be.copy(&view(src, t, w), dst);
+                        }
+                    }
                     let prev = if j == 0 {
                         sub(&h_carry, d)
                     } else {
                         sub(&wa[j - 1].c0, d)
                     };
-                    be.scale_rows(&prev, &view(&keep, t, 1), &sub(&h_in[j], d), r, d, false);
-                    let l =
-                        window_lists::<B>(&lists_st, &empty_mb, method, t, rows, e0 * n, r, k, be);
+                    be.scale_rows(&prev, &m.keep, &sub(&h_in[j], d), r, d, false);
+                    let l = window_lists(m, &empty_mb, method, k);
                     let a = &mut wa[j];
-                    actor.forward(
-                        be,
-                        &view(&obs, t, o),
-                        &sub(&h_in[j], d),
-                        &l.lists(),
-                        gate,
-                        a,
-                    );
+                    actor.forward(be, &m.obs, &sub(&h_in[j], d), &l, gate, a);
                 }
                 be.copy(&sub(&wa[w1 - w0 - 1].c0, d), &sub(&h_carry, d));
                 // Backward, last step first, carrying ∂L/∂c0 through h.
                 for t in (w0..w1).rev() {
                     let j = t - w0;
                     let a = &wa[j];
-                    let (mask_t, act_t, ret_t) =
-                        (view(&mask, t, 1), view(&acts, t, 1), view(&ret, t, 1));
+                    let m = &mbs[j];
+                    let (mask_t, act_t, ret_t) = (&m.mask, &m.act, &m.ret);
                     let value = a.value.as_ref().expect("value head");
                     be.log_softmax_forward(&a.y, &sub(&logp, u), r, u);
                     be.pg_forward(
                         &sub(&logp, u),
-                        &act_t,
-                        &ret_t,
+                        act_t,
+                        ret_t,
                         value,
-                        Some(&mask_t),
+                        Some(mask_t),
                         &sub(&loss, 1),
                         r,
                         u,
@@ -226,10 +255,10 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     be.sum_rows(&sub(&loss, 1), &loss_one, r, 1);
                     be.add(&loss_one, &be.slice(&loss_acc, 0, 1), 1, 1.0);
                     be.pg_backward(
-                        &act_t,
-                        &ret_t,
+                        act_t,
+                        ret_t,
                         value,
-                        Some(&mask_t),
+                        Some(mask_t),
                         &sub(&dlogp, u),
                         &sub(&dvalue, 1),
                         r,
@@ -240,21 +269,20 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     be.log_softmax_backward(&sub(&logp, u), &sub(&dlogp, u), &sub(&dy, u), r, u);
                     // Entropy bonus: L −= c_ent · H over active rows.
                     be.entropy_forward(&a.y, &sub(&loss, 1), r, u);
-                    be.mul(&mask_t, &sub(&loss, 1), r);
+                    be.mul(mask_t, &sub(&loss, 1), r);
                     be.sum_rows(&sub(&loss, 1), &loss_one, r, 1);
-                    be.add(&loss_one, &be.slice(&loss_acc, 1, 1), 1, 1.0);
+                    be.add(&loss_one, &be.slice(&loss_acc, ALIGN, 1), 1, 1.0);
                     be.fill(&sub(&dh_ent, 1), r, 0.0);
-                    be.add(&mask_t, &sub(&dh_ent, 1), r, -tc.entropy_coef * scale);
+                    be.add(mask_t, &sub(&dh_ent, 1), r, -tc.entropy_coef * scale);
                     be.entropy_backward(&a.y, &sub(&dh_ent, 1), &sub(&dy_ent, u), r, u);
                     be.add(&sub(&dy_ent, u), &sub(&dy, u), r * u, 1.0);
-                    let l =
-                        window_lists::<B>(&lists_st, &empty_mb, method, t, rows, e0 * n, r, k, be);
+                    let l = window_lists(m, &empty_mb, method, k);
                     let next = (t + 1 < w1).then(|| sub(&dc0[(t + 1) % 2], d));
                     actor.backward_through_time(
                         be,
-                        &view(&obs, t, o),
+                        &m.obs,
                         &sub(&h_in[j], d),
-                        &l.lists(),
+                        &l,
                         a,
                         &sub(&dy, u),
                         Some(&sub(&dvalue, 1)),
@@ -265,37 +293,30 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     // h_in(t) = keep_t ⊙ c0(t − 1): the gradient reaching c0(t − 1).
                     be.scale_rows(
                         &sub(gs.d_h(), d),
-                        &view(&keep, t, 1),
+                        &m.keep,
                         &sub(&dc0[t % 2], d),
                         r,
                         d,
                         false,
                     );
                     if method == Method::Ac2c {
-                        actor.controller_labels(
-                            be,
-                            &l.lists(),
-                            a,
-                            LabelAct::Softmax,
-                            mc.label_t(),
-                            &ls,
-                        );
+                        actor.controller_labels(be, &l, a, LabelAct::Softmax, mc.label_t(), &ls);
                         be.bce_forward(
                             &a.logit,
                             &sub(&ls.label, 1),
                             None,
-                            Some(&mask_t),
+                            Some(mask_t),
                             &sub(&loss, 1),
                             r,
                             scale,
                         );
                         be.sum_rows(&sub(&loss, 1), &loss_one, r, 1);
-                        be.add(&loss_one, &be.slice(&loss_acc, 2, 1), 1, 1.0);
+                        be.add(&loss_one, &be.slice(&loss_acc, 2 * ALIGN, 1), 1, 1.0);
                         be.bce_backward(
                             &a.logit,
                             &sub(&ls.label, 1),
                             None,
-                            Some(&mask_t),
+                            Some(mask_t),
                             &sub(&dlogit, 1),
                             r,
                             scale,
@@ -324,7 +345,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             )?;
         }
         if log_now {
-            let la = be.read(&loss_acc);
+            let la: Vec<f32> = be.read(&loss_acc).into_iter().step_by(ALIGN).collect();
             let ra = be.read(&rew_acc)[0] as f64;
             let cost = env.take_cost(be);
             let stats = env.take_stats(be);
@@ -381,42 +402,32 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     Ok(())
 }
 
-/// The lists of step `t` for rows [row0, row0 + r) of the stored rollout (or empty ones).
-struct WindowLists<B: Backend>([B::Buf; 4]);
-
-impl<B: Backend> WindowLists<B> {
-    fn lists(&self) -> Lists<'_, B::Buf> {
-        let l = &self.0;
-        Lists {
-            n1_idx: &l[0],
-            n1_count: &l[1],
-            n2_idx: &l[2],
-            n2_count: &l[3],
-        }
-    }
+/// One window step's slice of the rollout for one minibatch of envs.
+struct MbStep<B: Backend> {
+    obs: B::Buf,
+    keep: B::Buf,
+    mask: B::Buf,
+    act: B::Buf,
+    ret: B::Buf,
+    lists: [B::Buf; 4],
 }
 
-#[allow(clippy::too_many_arguments)]
-fn window_lists<B: Backend>(
-    st: &[B::Buf; 4],
-    empty: &EmptyLists<B>,
+/// The lists the actor sees at a window step: the stored ones, or empty ones for `no_comm`.
+fn window_lists<'a, B: Backend>(
+    m: &'a MbStep<B>,
+    empty: &'a EmptyLists<B>,
     method: Method,
-    t: usize,
-    rows: usize,
-    row0: usize,
-    r: usize,
     k: usize,
-    be: &B,
-) -> WindowLists<B> {
+) -> Lists<'a, B::Buf> {
     if method == Method::NoComm || k == 0 {
-        let (i, c) = (
-            be.slice(&empty.idx, 0, (r * k).max(1)),
-            be.slice(&empty.count, 0, r),
-        );
-        return WindowLists([i.clone(), c.clone(), i, c]);
+        return empty.lists();
     }
-    let v = |b: &B::Buf, w: usize| be.slice(b, (t * rows + row0) * w, r * w);
-    WindowLists([v(&st[0], k), v(&st[1], 1), v(&st[2], k), v(&st[3], 1)])
+    Lists {
+        n1_idx: &m.lists[0],
+        n1_count: &m.lists[1],
+        n2_idx: &m.lists[2],
+        n2_count: &m.lists[3],
+    }
 }
 
 fn save<B: Backend>(be: &B, ctx: &RunCtx, net: &Net<B>, mut st: RunState) -> Result<()> {
