@@ -158,7 +158,11 @@ impl EnvBatch<CpuBackend> for CpuEnvBatch {
 
     fn observe(&mut self, _be: &CpuBackend, obs: &CpuBuf, keep: &CpuBuf) {
         let b = self.num_envs * self.spec.agents;
-        assert_eq!(obs.len(), b * self.spec.obs, "observe: obs must be [E, N, O]");
+        assert_eq!(
+            obs.len(),
+            b * self.spec.obs,
+            "observe: obs must be [E, N, O]"
+        );
         assert_eq!(keep.len(), b, "observe: keep must be [E, N]");
         let task = &self.task;
         CpuBuf::borrow_set(&[], &[obs, keep], |_, w| {
@@ -246,7 +250,11 @@ impl EnvBatch<CpuBackend> for CpuEnvBatch {
             Task::Tj(_) => 1,
             _ => self.spec.actions.width(),
         };
-        assert_eq!(actions.len(), e * n * u, "step: actions have the wrong length");
+        assert_eq!(
+            actions.len(),
+            e * n * u,
+            "step: actions have the wrong length"
+        );
         assert_eq!(reward.len(), e * n, "step: reward must be [E, N]");
         assert_eq!(done.len(), e, "step: done must be [E]");
         let task = &mut self.task;

@@ -130,7 +130,11 @@ impl EnvBatch<GpuBackend> for GpuEnvBatch {
 
     fn observe(&mut self, be: &GpuBackend, obs: &GpuBuf, keep: &GpuBuf) {
         let b = self.num_envs * self.spec.agents;
-        assert_eq!(obs.len(), b * self.spec.obs, "observe: obs must be [E, N, O]");
+        assert_eq!(
+            obs.len(),
+            b * self.spec.obs,
+            "observe: obs must be [E, N, O]"
+        );
         assert_eq!(keep.len(), b, "observe: keep must be [E, N]");
         let g = &be.gpu;
         match &self.task {
