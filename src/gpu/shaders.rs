@@ -23,15 +23,9 @@ pub const SHADERS: &[(&str, &[&str])] = &[
     ("loss", &[include_str!("../../shaders/loss.wgsl")]),
     ("reduce", &[include_str!("../../shaders/reduce.wgsl")]),
     ("optim", &[include_str!("../../shaders/optim.wgsl")]),
-    (
-        "env_tj",
-        &[LIB_RNG, include_str!("../../shaders/env_tj.wgsl")],
-    ),
+    ("env_tj", &[LIB_RNG, include_str!("../../shaders/env_tj.wgsl")]),
     ("env_graph", &[include_str!("../../shaders/env_graph.wgsl")]),
-    (
-        "env_mpe",
-        &[LIB_RNG, include_str!("../../shaders/env_mpe.wgsl")],
-    ),
+    ("env_mpe", &[LIB_RNG, include_str!("../../shaders/env_mpe.wgsl")]),
 ];
 
 /// The full source of a registered shader.
