@@ -935,40 +935,61 @@ fn time_env<E: MpeEnv>(what: &str, env: &mut E, steps: usize) {
     let mut lists = NeighbourLists::new(e, n);
     let range = env.comm_range();
     let mut run = |env: &mut E, steps: usize| {
+        let mut phase = [0.0f64; 3];
         for t in 0..steps {
+            let t0 = std::time::Instant::now();
             env.observe(&mut obs);
+            let t1 = std::time::Instant::now();
             lists.build(env.pos(), env.active(), range);
+            let t2 = std::time::Instant::now();
             env.step(&acts[t % acts.len()], &mut rew, &mut done);
+            let t3 = std::time::Instant::now();
+            phase[0] += (t1 - t0).as_secs_f64();
+            phase[1] += (t2 - t1).as_secs_f64();
+            phase[2] += (t3 - t2).as_secs_f64();
         }
+        phase
     };
     run(env, 20);
     let t0 = std::time::Instant::now();
-    run(env, steps);
+    let phase = run(env, steps);
     let dt = t0.elapsed().as_secs_f64();
     let sps = (steps * e) as f64 / dt;
     println!(
         "{what}: E = {e}, {steps} steps (observe + one/two-hop lists + step): {sps:.0} env-steps/s, \
-         {:.0} agent-steps/s, on {} threads",
+         {:.0} agent-steps/s, on {} threads; time split observe {:.0}% lists {:.0}% step {:.0}%",
         sps * n as f64,
-        rayon::current_num_threads()
+        rayon::current_num_threads(),
+        100.0 * phase[0] / dt,
+        100.0 * phase[1] / dt,
+        100.0 * phase[2] / dt,
     );
 }
 
 /// `cargo test --release --test env_mpe -- --ignored env_speed --nocapture`
+/// (`ENV_SPEED_E=4096` limits the env counts, `ENV_SPEED_ONLY=coop_nav|predator_prey` the envs).
 #[test]
 #[ignore]
 fn env_speed() {
-    for e in [64, 512, 4096] {
+    let es: Vec<usize> = std::env::var("ENV_SPEED_E")
+        .unwrap_or_else(|_| "64,512,4096".into())
+        .split(',')
+        .map(|x| {
+            x.trim()
+                .parse()
+                .expect("ENV_SPEED_E: comma-separated env counts")
+        })
+        .collect();
+    let only = std::env::var("ENV_SPEED_ONLY").unwrap_or_default();
+    for e in es {
         let steps = (2_000_000 / e).clamp(200, 2000);
-        time_env(
-            &format!("coop_nav"),
-            &mut CoopNav::new(&CoopNavConfig::default(), e, 1).unwrap(),
-            steps,
-        );
-        time_env(
-            &format!("predator_prey"),
-            &mut PredatorPrey::new(&PredatorPreyConfig::default(), e, 1).unwrap(),
-            steps,
-        );
+        if only.is_empty() || only == "coop_nav" {
+            let mut env = CoopNav::new(&CoopNavConfig::default(), e, 1).unwrap();
+            time_env("coop_nav", &mut env, steps);
+        }
+        if only.is_empty() || only == "predator_prey" {
+            let mut env = PredatorPrey::new(&PredatorPreyConfig::default(), e, 1).unwrap();
+            time_env("predator_prey", &mut env, steps);
+        }
     }
 }

@@ -354,21 +354,7 @@ fn observe_one(c: &Consts, landmarks: &[f32], pos: &[f32], vel: &[f32], obs: &mu
             ob[4 + 2 * l] = landmarks[2 * l] - p[i][0];
             ob[5 + 2 * l] = landmarks[2 * l + 1] - p[i][1];
         }
-        let mut near = Nearest::new();
-        for j in 0..n {
-            if j == i {
-                continue;
-            }
-            let dx = p[j][0] - p[i][0];
-            let dy = p[j][1] - p[i][1];
-            near.offer(c.obs_a, dx * dx + dy * dy, j as u32);
-        }
-        let base = 4 + 2 * m;
-        for s in 0..c.obs_a {
-            let j = near.idx[s] as usize;
-            ob[base + 2 * s] = p[j][0] - p[i][0];
-            ob[base + 2 * s + 1] = p[j][1] - p[i][1];
-        }
+        nearest_rel(c.obs_a, p[i], &p[..n], i, &mut ob[4 + 2 * m..]);
     }
 }
 

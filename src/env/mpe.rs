@@ -29,7 +29,7 @@
 //! a squared radius rounded to f32 once on the host (both backends).
 //!
 //! # Nearest-k
-//! Nearest first by squared distance, ties to the lower index (a stable insertion).
+//! The k nearest by squared distance `dx·dx + dy·dy`, nearest first, ties to the lower index.
 
 use anyhow::{bail, ensure, Result};
 
@@ -518,36 +518,57 @@ pub(crate) fn rewards(c: &Consts, p: &[[f32; 2]], t: &[[f32; 2]], out: &mut [f32
     }
 }
 
-/// Nearest-k state: squared distances and indices, ascending, ties to the earlier candidate.
-pub(crate) struct Nearest {
-    pub d2: [f32; MAX_OBS_K],
-    pub idx: [u32; MAX_OBS_K],
+/// Offer candidate (d2, j) to the sorted K nearest (bd, bi): the candidate bubbles down and
+/// swaps into each slot it is strictly nearer than, so equal distances keep the earlier candidate
+/// (candidates come in ascending index order). Branch-free (selects only); the WGSL insertion
+/// `near_offer` yields the same K (both are the K smallest by (d2, index)).
+#[inline(always)]
+pub(crate) fn offer<const K: usize>(bd: &mut [f32; K], bi: &mut [u32; K], d2: f32, j: u32) {
+    let (mut cd, mut cj) = (d2, j);
+    for s in 0..K {
+        let lt = cd < bd[s];
+        let (od, oj) = (bd[s], bi[s]);
+        bd[s] = if lt { cd } else { od };
+        bi[s] = if lt { cj } else { oj };
+        cd = if lt { od } else { cd };
+        cj = if lt { oj } else { cj };
+    }
 }
 
-impl Nearest {
-    #[inline]
-    pub fn new() -> Self {
-        Nearest {
-            d2: [FAR; MAX_OBS_K],
-            idx: [0; MAX_OBS_K],
+/// out[2s..2s+2] = q_j − p for the K nearest candidates j of `cands` to `p` (skipping index
+/// `skip`, e.g. the agent itself; pass usize::MAX for none), nearest first.
+#[inline(always)]
+fn nearest_rel_k<const K: usize>(p: [f32; 2], cands: &[[f32; 2]], skip: usize, out: &mut [f32]) {
+    let mut bd = [FAR; K];
+    let mut bi = [0u32; K];
+    for (j, q) in cands.iter().enumerate() {
+        if j == skip {
+            continue;
         }
+        let dx = q[0] - p[0];
+        let dy = q[1] - p[1];
+        offer(&mut bd, &mut bi, dx * dx + dy * dy, j as u32);
     }
+    for (o, &j) in out.chunks_exact_mut(2).zip(&bi) {
+        let q = cands[j as usize];
+        o[0] = q[0] - p[0];
+        o[1] = q[1] - p[1];
+    }
+}
 
-    /// Offer candidate `idx` at squared distance `d2`, keeping the `1 ≤ k ≤ MAX_OBS_K` nearest
-    /// (candidates must come in ascending index order).
-    #[inline]
-    pub fn offer(&mut self, k: usize, d2: f32, idx: u32) {
-        if !(d2 < self.d2[k - 1]) {
-            return;
-        }
-        let mut s = k - 1;
-        while s > 0 && d2 < self.d2[s - 1] {
-            self.d2[s] = self.d2[s - 1];
-            self.idx[s] = self.idx[s - 1];
-            s -= 1;
-        }
-        self.d2[s] = d2;
-        self.idx[s] = idx;
+/// [`nearest_rel_k`] for a runtime k ∈ 1..=MAX_OBS_K (monomorphised per k); out [2k].
+#[inline]
+pub(crate) fn nearest_rel(k: usize, p: [f32; 2], cands: &[[f32; 2]], skip: usize, out: &mut [f32]) {
+    let out = &mut out[..2 * k];
+    match k {
+        1 => nearest_rel_k::<1>(p, cands, skip, out),
+        2 => nearest_rel_k::<2>(p, cands, skip, out),
+        3 => nearest_rel_k::<3>(p, cands, skip, out),
+        4 => nearest_rel_k::<4>(p, cands, skip, out),
+        5 => nearest_rel_k::<5>(p, cands, skip, out),
+        6 => nearest_rel_k::<6>(p, cands, skip, out),
+        7 => nearest_rel_k::<7>(p, cands, skip, out),
+        _ => nearest_rel_k::<8>(p, cands, skip, out),
     }
 }
 

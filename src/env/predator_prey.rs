@@ -325,13 +325,14 @@ impl PredatorPrey {
 /// (module docs).
 #[inline]
 pub(crate) fn prey_action(c: &Consts, pq: [f32; 2], p: &[[f32; 2]]) -> [f32; 2] {
-    let mut near = Nearest::new();
+    let mut bd = [FAR; 1];
+    let mut bi = [0u32; 1];
     for (a, pa) in p.iter().enumerate() {
         let dx = pq[0] - pa[0];
         let dy = pq[1] - pa[1];
-        near.offer(1, dx * dx + dy * dy, a as u32);
+        offer(&mut bd, &mut bi, dx * dx + dy * dy, a as u32);
     }
-    let pa = p[near.idx[0] as usize];
+    let pa = p[bi[0] as usize];
     let (dx, dy) = (pq[0] - pa[0], pq[1] - pa[1]);
     let sx = if dx >= 0.0 { 1.0 } else { -1.0 };
     let sy = if dy >= 0.0 { 1.0 } else { -1.0 };
@@ -345,7 +346,7 @@ pub(crate) fn prey_action(c: &Consts, pq: [f32; 2], p: &[[f32; 2]]) -> [f32; 2] 
             u[x] = 1.0;
         }
     }
-    if near.d2[0] <= c.caught2 {
+    if bd[0] <= c.caught2 {
         u = [0.0, 0.0];
     }
     u
@@ -420,32 +421,8 @@ fn observe_one(c: &Consts, pos: &[f32], vel: &[f32], prey_pos: &[f32], obs: &mut
         ob[1] = p[i][1];
         ob[2] = vel[2 * i];
         ob[3] = vel[2 * i + 1];
-        let mut near = Nearest::new();
-        for (l, ql) in q[..m].iter().enumerate() {
-            let dx = ql[0] - p[i][0];
-            let dy = ql[1] - p[i][1];
-            near.offer(c.obs_b, dx * dx + dy * dy, l as u32);
-        }
-        for s in 0..c.obs_b {
-            let l = near.idx[s] as usize;
-            ob[4 + 2 * s] = q[l][0] - p[i][0];
-            ob[5 + 2 * s] = q[l][1] - p[i][1];
-        }
-        let mut near = Nearest::new();
-        for j in 0..n {
-            if j == i {
-                continue;
-            }
-            let dx = p[j][0] - p[i][0];
-            let dy = p[j][1] - p[i][1];
-            near.offer(c.obs_a, dx * dx + dy * dy, j as u32);
-        }
-        let base = 4 + 2 * c.obs_b;
-        for s in 0..c.obs_a {
-            let j = near.idx[s] as usize;
-            ob[base + 2 * s] = p[j][0] - p[i][0];
-            ob[base + 2 * s + 1] = p[j][1] - p[i][1];
-        }
+        nearest_rel(c.obs_b, p[i], &q[..m], usize::MAX, &mut ob[4..]);
+        nearest_rel(c.obs_a, p[i], &p[..n], i, &mut ob[4 + 2 * c.obs_b..]);
     }
 }
 
