@@ -6,6 +6,7 @@
 //! - [`engine`]: what both backends share: the parameter layout and the device choice.
 
 pub mod bench;
+pub mod bench_envs;
 pub mod cpu;
 pub mod engine;
 pub mod env;

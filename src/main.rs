@@ -6,6 +6,7 @@ use anyhow::Result;
 use clap::{Parser, Subcommand, ValueEnum};
 
 use ac2c_gpu::bench;
+use ac2c_gpu::bench_envs;
 use ac2c_gpu::engine::{self, Backend, CpuBackend, DeviceChoice, GpuBackend, Resolved};
 use ac2c_gpu::gpu;
 
@@ -71,6 +72,25 @@ enum BenchSuite {
         #[arg(long)]
         only: Option<String>,
     },
+    /// Env throughput through EnvBatch (observe + lists + cost + step, random actions) for
+    /// coop_nav, predator_prey, tj_medium, tj_hard at E = 64, 512, 4096.
+    Envs {
+        /// Backend to measure; `auto` measures the CPU backend and, if present, the GPU it would pick.
+        #[arg(long, value_enum, default_value = "auto")]
+        device: DeviceArg,
+        /// One JSON object per line instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// Minimum seconds of timing per measurement.
+        #[arg(long, default_value_t = 1.0)]
+        min_time: f64,
+        /// Env counts to measure (comma-separated).
+        #[arg(long, value_delimiter = ',', default_values_t = bench_envs::BENCH_ENVS)]
+        envs: Vec<usize>,
+        /// Only the envs whose kind contains this (coop_nav, predator_prey, tj_medium, tj_hard).
+        #[arg(long)]
+        only: Option<String>,
+    },
 }
 
 fn main() -> Result<()> {
@@ -87,7 +107,76 @@ fn main() -> Result<()> {
                     only,
                 },
         } => bench_kernels(device.into(), json, min_time, &rows, only.as_deref()),
+        Cmd::Bench {
+            suite:
+                BenchSuite::Envs {
+                    device,
+                    json,
+                    min_time,
+                    envs,
+                    only,
+                },
+        } => bench_envs_cmd(device.into(), json, min_time, &envs, only.as_deref()),
     }
+}
+
+/// The backends a `--device` choice measures: `auto` and `cpu` the CPU backend, `auto` and
+/// `gpu` the GPU they resolve to.
+fn bench_backends(device: DeviceChoice) -> Result<(Option<CpuBackend>, Option<GpuBackend>)> {
+    let gpu = match device {
+        DeviceChoice::Cpu => None,
+        other => match engine::resolve(other)? {
+            Resolved::Gpu(g) => Some(GpuBackend::new(*g)),
+            Resolved::Cpu => None,
+        },
+    };
+    let cpu = (device != DeviceChoice::Gpu).then(CpuBackend::new);
+    Ok((cpu, gpu))
+}
+
+fn bench_envs_cmd(
+    device: DeviceChoice,
+    json: bool,
+    min_time: f64,
+    envs: &[usize],
+    only: Option<&str>,
+) -> Result<()> {
+    let (cpu, gpu) = bench_backends(device)?;
+    let min_time = Duration::from_secs_f64(min_time);
+    if !json {
+        let on: Vec<String> = [
+            cpu.as_ref().map(|c| c.describe()),
+            gpu.as_ref().map(|g| g.describe()),
+        ]
+        .into_iter()
+        .flatten()
+        .collect();
+        println!(
+            "# envs on {} (observe + lists + cost + step)",
+            on.join(" and ")
+        );
+    }
+    let print = |r: bench_envs::EnvBenchResult| {
+        if json {
+            println!("{}", r.to_json());
+        } else {
+            println!("{}", r.to_row());
+        }
+    };
+    for cfg in bench_envs::bench_configs() {
+        if only.is_some_and(|o| !cfg.kind().contains(o)) {
+            continue;
+        }
+        for &e in envs {
+            if let Some(be) = &cpu {
+                print(bench_envs::measure(be, "cpu", &cfg, e, min_time)?);
+            }
+            if let Some(be) = &gpu {
+                print(bench_envs::measure(be, "gpu", &cfg, e, min_time)?);
+            }
+        }
+    }
+    Ok(())
 }
 
 fn info() -> Result<()> {
