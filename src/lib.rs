@@ -12,3 +12,4 @@ pub mod engine;
 pub mod env;
 pub mod gpu;
 pub mod model;
+pub mod rollout;

@@ -45,6 +45,29 @@ impl From<DeviceArg> for DeviceChoice {
 enum Cmd {
     /// List every GPU adapter with its limits and features, and say which backend `auto` picks.
     Info,
+    /// Run a policy in E envs for T steps and dump every step to a safetensors file (obs,
+    /// actions, positions, rewards, dones, neighbour lists; the config in the metadata).
+    Rollout {
+        /// A config with an [env] table (configs/*.toml).
+        #[arg(long)]
+        config: std::path::PathBuf,
+        /// E, envs stepped at once.
+        #[arg(long, default_value_t = 8)]
+        envs: usize,
+        /// T, steps recorded.
+        #[arg(long, default_value_t = 100)]
+        steps: usize,
+        /// random (uniform force / gas-brake) or zero (no force / always gas).
+        #[arg(long, default_value = "random")]
+        policy: ac2c_gpu::rollout::PolicyKind,
+        #[arg(long, default_value_t = 0)]
+        seed: u32,
+        /// Output file (written atomically).
+        #[arg(long, default_value = "rollout.safetensors")]
+        out: std::path::PathBuf,
+        #[arg(long, value_enum, default_value = "auto")]
+        device: DeviceArg,
+    },
     /// Measure kernels on this machine.
     Bench {
         #[command(subcommand)]
@@ -97,6 +120,15 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Info => info(),
+        Cmd::Rollout {
+            config,
+            envs,
+            steps,
+            policy,
+            seed,
+            out,
+            device,
+        } => rollout_cmd(&config, envs, steps, policy, seed, &out, device.into()),
         Cmd::Bench {
             suite:
                 BenchSuite::Kernels {
@@ -117,6 +149,45 @@ fn main() -> Result<()> {
                     only,
                 },
         } => bench_envs_cmd(device.into(), json, min_time, &envs, only.as_deref()),
+    }
+}
+
+fn rollout_cmd(
+    config: &std::path::Path,
+    envs: usize,
+    steps: usize,
+    policy: ac2c_gpu::rollout::PolicyKind,
+    seed: u32,
+    out: &std::path::Path,
+    device: DeviceChoice,
+) -> Result<()> {
+    use ac2c_gpu::env::batch::{EnvBackend, EnvConfig};
+    use ac2c_gpu::rollout::{self, SimplePolicy};
+    fn go<B: EnvBackend>(
+        be: &B,
+        cfg: &EnvConfig,
+        envs: usize,
+        steps: usize,
+        policy: rollout::PolicyKind,
+        seed: u32,
+        out: &std::path::Path,
+    ) -> Result<()> {
+        let mut p = SimplePolicy::new(be, policy, cfg.spec(), envs, seed);
+        let r = rollout::run(be, cfg, envs, steps, seed, &mut p)?;
+        r.write(out)?;
+        eprintln!(
+            "rollout: {} on {}: {envs} envs x {steps} steps -> {} ({} tensors)",
+            cfg.kind(),
+            be.describe(),
+            out.display(),
+            r.shapes().len()
+        );
+        Ok(())
+    }
+    let cfg = EnvConfig::from_file(config)?;
+    match engine::resolve(device)? {
+        Resolved::Gpu(g) => go(&GpuBackend::new(*g), &cfg, envs, steps, policy, seed, out),
+        Resolved::Cpu => go(&CpuBackend::new(), &cfg, envs, steps, policy, seed, out),
     }
 }
 
