@@ -6,13 +6,16 @@
 mod common;
 use std::path::{Path, PathBuf};
 
+use ac2c_gpu::engine::Backend;
 use ac2c_gpu::engine::{CpuBackend, GpuBackend};
 use ac2c_gpu::env::batch::{EnvBackend, EnvConfig};
 use ac2c_gpu::env::coop_nav::CoopNav;
 use ac2c_gpu::env::mpe::MpeEnv;
 use ac2c_gpu::env::predator_prey::PredatorPrey;
 use ac2c_gpu::env::traffic_junction::TrafficJunction;
-use ac2c_gpu::rollout::{self, PolicyKind, RolloutFile, SimplePolicy};
+use ac2c_gpu::model::actor::Lists;
+use ac2c_gpu::render::{render_file, RenderOptions};
+use ac2c_gpu::rollout::{self, PolicyKind, RolloutFile, RolloutPolicy, SimplePolicy};
 use common::*;
 use safetensors::tensor::{Dtype, SafeTensors};
 
@@ -218,5 +221,104 @@ fn gpu_dump_matches_cpu() {
         for t in ["done", "n1_idx", "n2_count", "active"] {
             assert_eq!(fc.u32(t).unwrap(), fg.u32(t).unwrap(), "{name} {t}");
         }
+    }
+}
+
+// ------------------------------------------------------------------ pluggable policy, render
+
+/// A policy that records a gate z [E, N] (every other agent opens) on top of random actions, as
+/// a trained AC2C actor would.
+struct GatedPolicy<B: Backend> {
+    inner: SimplePolicy<B>,
+    z: B::Buf,
+}
+
+impl<B: Backend> RolloutPolicy<B> for GatedPolicy<B> {
+    fn name(&self) -> String {
+        "gated-test".into()
+    }
+    fn act(
+        &mut self,
+        be: &B,
+        obs: &B::Buf,
+        keep: &B::Buf,
+        l: &Lists<'_, B::Buf>,
+        t: usize,
+    ) -> B::Buf {
+        let n = B::len(&self.z);
+        let z: Vec<f32> = (0..n).map(|r| ((r + t) % 2) as f32).collect();
+        be.write(&self.z, &z);
+        self.inner.act(be, obs, keep, l, t)
+    }
+    fn extras(&self) -> Vec<(String, Vec<usize>, B::Buf)> {
+        let n = B::len(&self.z);
+        vec![("z".into(), vec![n / 4, 4], self.z.clone())]
+    }
+}
+
+#[test]
+fn policy_extras_are_recorded_and_two_hop_links_drawn() {
+    let be = CpuBackend::new();
+    let cfg = smoke("coop_nav");
+    let (e, t) = (2, 12);
+    let mut p = GatedPolicy {
+        inner: SimplePolicy::new(&be, PolicyKind::Random, cfg.spec(), e, 1),
+        z: be.zeros(e * 4, "z"),
+    };
+    let path = tmp("gated.safetensors");
+    rollout::run(&be, &cfg, e, t, 1, &mut p)
+        .unwrap()
+        .write(&path)
+        .unwrap();
+    let f = RolloutFile::open(&path).unwrap();
+    let (shape, z) = f.f32("z").unwrap();
+    assert_eq!(shape, vec![t, e, 4]);
+    assert_eq!(z[1], 1.0);
+    assert_eq!(f.metadata()["policy"], "gated-test");
+    let with_z = render_file(&path, &RenderOptions::default()).unwrap();
+    assert!(
+        with_z.contains("stroke-dasharray=\"4 3\""),
+        "opened two-hop links drawn"
+    );
+}
+
+#[test]
+fn render_draws_one_episode() {
+    let be = CpuBackend::new();
+    for name in ["coop_nav", "predator_prey", "tj_medium"] {
+        let cfg = smoke(name);
+        let path = tmp(&format!("render-{name}.safetensors"));
+        dump(&be, &cfg, 2, 30, 3, &path);
+        let len = cfg.spec().episode_len as usize;
+        let opts = RenderOptions {
+            env: 1,
+            episode: 1,
+            frames: 6,
+            cols: 3,
+        };
+        let svg = render_file(&path, &opts).unwrap();
+        assert!(
+            svg.starts_with("<svg") && svg.ends_with("</svg>"),
+            "{name}: an SVG"
+        );
+        assert_eq!(
+            svg.matches("<g transform").count(),
+            6.min(len),
+            "{name}: frames"
+        );
+        assert!(
+            svg.contains(&format!("step {}", len - 1)),
+            "{name}: last step drawn"
+        );
+        assert!(
+            !svg.contains("stroke-dasharray=\"4 3\""),
+            "{name}: no z, no two-hop links"
+        );
+        assert!(svg.contains("<line"), "{name}: one-hop links");
+        let bad = RenderOptions { env: 2, ..opts };
+        assert!(
+            render_file(&path, &bad).is_err(),
+            "{name}: env out of range is an error"
+        );
     }
 }

@@ -12,4 +12,5 @@ pub mod engine;
 pub mod env;
 pub mod gpu;
 pub mod model;
+pub mod render;
 pub mod rollout;

@@ -68,6 +68,26 @@ enum Cmd {
         #[arg(long, value_enum, default_value = "auto")]
         device: DeviceArg,
     },
+    /// Draw one episode of one env of a rollout file as an SVG grid of frames.
+    Render {
+        /// A file written by `ac2c-gpu rollout`.
+        #[arg(long)]
+        input: std::path::PathBuf,
+        /// Which env of the file.
+        #[arg(long, default_value_t = 0)]
+        env: usize,
+        /// Which episode of that env (0 = the first that starts in the file).
+        #[arg(long, default_value_t = 0)]
+        episode: usize,
+        /// Most frames in the grid (evenly spaced over the episode).
+        #[arg(long, default_value_t = 12)]
+        frames: usize,
+        /// Frames per row.
+        #[arg(long, default_value_t = 4)]
+        cols: usize,
+        #[arg(long, default_value = "episode.svg")]
+        out: std::path::PathBuf,
+    },
     /// Measure kernels on this machine.
     Bench {
         #[command(subcommand)]
@@ -120,6 +140,24 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Info => info(),
+        Cmd::Render {
+            input,
+            env,
+            episode,
+            frames,
+            cols,
+            out,
+        } => {
+            let opts = ac2c_gpu::render::RenderOptions {
+                env,
+                episode,
+                frames,
+                cols,
+            };
+            ac2c_gpu::render::render(&input, &out, &opts)?;
+            eprintln!("render: {} -> {}", input.display(), out.display());
+            Ok(())
+        }
         Cmd::Rollout {
             config,
             envs,
