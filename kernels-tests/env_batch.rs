@@ -360,3 +360,57 @@ fn stats_count_episodes_and_reset_on_take() {
     assert_eq!(env.take_cost(&be).steps, 1);
     assert_eq!(env.take_cost(&be).steps, 0, "take_cost zeroes");
 }
+
+// ------------------------------------------------------------------ vectorised nearest-k
+
+#[test]
+fn nearest_all_matches_one_agent_at_a_time() {
+    use ac2c_gpu::env::mpe::{nearest_all, nearest_rel, MAX_N, MAX_OBS_K};
+    let mut r = rng(3);
+    for case in 0..300 {
+        let n = 2 + case % 31;
+        let m = 1 + (case * 7) % 32;
+        // Coarse grid coordinates so that equal distances (ties) are common.
+        let mut grid = |len: usize| -> Vec<[f32; 2]> {
+            (0..len)
+                .map(|_| {
+                    [
+                        r.random_range(-4i32..4) as f32 * 0.25,
+                        r.random_range(-4i32..4) as f32 * 0.25,
+                    ]
+                })
+                .collect()
+        };
+        let p = grid(n);
+        let q = grid(m);
+        let (mut px, mut py) = ([0.0f32; MAX_N], [0.0f32; MAX_N]);
+        for (i, v) in p.iter().enumerate() {
+            (px[i], py[i]) = (v[0], v[1]);
+        }
+        let qx: Vec<f32> = q.iter().map(|v| v[0]).collect();
+        let qy: Vec<f32> = q.iter().map(|v| v[1]).collect();
+        for (cands, cx, cy, skip) in [
+            (&q, &qx[..], &qy[..], false),
+            (&p, &px[..n], &py[..n], true),
+        ] {
+            let avail = if skip { n - 1 } else { m };
+            let k = 1 + case % MAX_OBS_K.min(avail);
+            let mut idx = [[0u32; MAX_N]; MAX_OBS_K];
+            nearest_all(k, &px, &py, n, cx, cy, skip, &mut idx);
+            for i in 0..n {
+                let mut want = vec![0.0f32; 2 * k];
+                nearest_rel(k, p[i], cands, if skip { i } else { usize::MAX }, &mut want);
+                let got: Vec<f32> = (0..k)
+                    .flat_map(|s| {
+                        let j = idx[s][i] as usize;
+                        [cands[j][0] - p[i][0], cands[j][1] - p[i][1]]
+                    })
+                    .collect();
+                assert_eq!(
+                    got, want,
+                    "case {case} (n {n}, m {m}, k {k}, self {skip}) agent {i}"
+                );
+            }
+        }
+    }
+}

@@ -344,6 +344,9 @@ fn observe_one(c: &Consts, landmarks: &[f32], pos: &[f32], vel: &[f32], obs: &mu
     let (n, m, o) = (c.n, c.m, c.o);
     let mut p = [[0.0f32; 2]; MAX_N];
     load(pos, &mut p[..n]);
+    let (px, py) = soa(&p[..n]);
+    let mut near = [[0u32; MAX_N]; MAX_OBS_K];
+    nearest_all(c.obs_a, &px, &py, n, &px[..n], &py[..n], true, &mut near);
     for i in 0..n {
         let ob = &mut obs[o * i..o * (i + 1)];
         ob[0] = p[i][0];
@@ -354,7 +357,12 @@ fn observe_one(c: &Consts, landmarks: &[f32], pos: &[f32], vel: &[f32], obs: &mu
             ob[4 + 2 * l] = landmarks[2 * l] - p[i][0];
             ob[5 + 2 * l] = landmarks[2 * l + 1] - p[i][1];
         }
-        nearest_rel(c.obs_a, p[i], &p[..n], i, &mut ob[4 + 2 * m..]);
+        let base = 4 + 2 * m;
+        for s in 0..c.obs_a {
+            let j = near[s][i] as usize;
+            ob[base + 2 * s] = p[j][0] - p[i][0];
+            ob[base + 2 * s + 1] = p[j][1] - p[i][1];
+        }
     }
 }
 

@@ -556,9 +556,10 @@ fn nearest_rel_k<const K: usize>(p: [f32; 2], cands: &[[f32; 2]], skip: usize, o
     }
 }
 
-/// [`nearest_rel_k`] for a runtime k ∈ 1..=MAX_OBS_K (monomorphised per k); out [2k].
+/// [`nearest_rel_k`] for a runtime k ∈ 1..=MAX_OBS_K (monomorphised per k); out [2k]. The
+/// one-agent-at-a-time reference of [`nearest_all`] (which the observations use).
 #[inline]
-pub(crate) fn nearest_rel(k: usize, p: [f32; 2], cands: &[[f32; 2]], skip: usize, out: &mut [f32]) {
+pub fn nearest_rel(k: usize, p: [f32; 2], cands: &[[f32; 2]], skip: usize, out: &mut [f32]) {
     let out = &mut out[..2 * k];
     match k {
         1 => nearest_rel_k::<1>(p, cands, skip, out),
@@ -587,4 +588,89 @@ pub(crate) fn store(src: &[[f32; 2]], dst: &mut [f32]) {
         d[0] = s[0];
         d[1] = s[1];
     }
+}
+
+/// Nearest-k for every agent of an env at once, vectorised across the agents (16 or 32 lanes,
+/// lanes past n ignored): for
+/// agent i < n at (px[i], py[i]), `idx[s][i]` (s < k) = the k nearest candidates (cx, cy)[..m]
+/// by `dx·dx + dy·dy`, nearest first, ties to the lower index; with `skip_self` candidate i is
+/// not a candidate of agent i (its distance is +∞, which never beats the initial FAR, so k must
+/// not exceed the number of other candidates — the configs ensure it). Same operations per
+/// (agent, candidate) as [`nearest_rel`] (the reference), so the same result bit for bit.
+/// Measured (2 shared cores, E = 4096): CN observe with it ~10% faster env-steps than with
+/// [`nearest_rel`]; PP (two calls, k = 3) ~13% slower, so PP keeps [`nearest_rel`].
+#[inline]
+#[allow(clippy::too_many_arguments)]
+pub fn nearest_all(
+    k: usize,
+    px: &[f32; MAX_N],
+    py: &[f32; MAX_N],
+    n: usize,
+    cx: &[f32],
+    cy: &[f32],
+    skip_self: bool,
+    idx: &mut [[u32; MAX_N]; MAX_OBS_K],
+) {
+    macro_rules! go {
+        ($($k:literal)*) => {
+            match (k, n <= 16) {
+                $( ($k, true) => nearest_all_k::<$k, 16>(px, py, cx, cy, skip_self, idx), )*
+                $( ($k, false) => nearest_all_k::<$k, 32>(px, py, cx, cy, skip_self, idx), )*
+                _ => unreachable!("nearest_all: k = {k} not in 1..=8"),
+            }
+        };
+    }
+    go!(1 2 3 4 5 6 7 8)
+}
+
+#[inline(always)]
+fn nearest_all_k<const K: usize, const L: usize>(
+    px: &[f32; MAX_N],
+    py: &[f32; MAX_N],
+    cx: &[f32],
+    cy: &[f32],
+    skip_self: bool,
+    idx: &mut [[u32; MAX_N]; MAX_OBS_K],
+) {
+    let mut bd = [[FAR; L]; K];
+    let mut bi = [[0u32; L]; K];
+    for (j, (&qx, &qy)) in cx.iter().zip(cy).enumerate() {
+        let mut cd = [0.0f32; L];
+        let mut cj = [j as u32; L];
+        for i in 0..L {
+            let dx = qx - px[i];
+            let dy = qy - py[i];
+            let d2 = dx * dx + dy * dy;
+            cd[i] = if skip_self && i == j {
+                f32::INFINITY
+            } else {
+                d2
+            };
+        }
+        for s in 0..K {
+            let (d, b) = (&mut bd[s], &mut bi[s]);
+            for i in 0..L {
+                let lt = cd[i] < d[i];
+                let (od, oj) = (d[i], b[i]);
+                d[i] = if lt { cd[i] } else { od };
+                b[i] = if lt { cj[i] } else { oj };
+                cd[i] = if lt { od } else { cd[i] };
+                cj[i] = if lt { oj } else { cj[i] };
+            }
+        }
+    }
+    for s in 0..K {
+        idx[s][..L].copy_from_slice(&bi[s]);
+    }
+}
+
+/// Split `p [n]` into SoA lanes (px, py), zero past n.
+#[inline(always)]
+pub(crate) fn soa(p: &[[f32; 2]]) -> ([f32; MAX_N], [f32; MAX_N]) {
+    let (mut x, mut y) = ([0.0f32; MAX_N], [0.0f32; MAX_N]);
+    for (i, q) in p.iter().enumerate() {
+        x[i] = q[0];
+        y[i] = q[1];
+    }
+    (x, y)
 }
