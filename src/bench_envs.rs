@@ -59,6 +59,19 @@ impl EnvBenchResult {
             "agent_steps_per_s": self.agent_steps_per_s().round(),
         })
     }
+    /// One JSON line with the keys in the documented order (suite, env, backend, envs, agents,
+    /// env_steps_per_s, agent_steps_per_s); `to_json` is the same object as a `Value`.
+    pub fn to_json_line(&self) -> String {
+        format!(
+            r#"{{"suite":"envs","env":{},"backend":{},"envs":{},"agents":{},"env_steps_per_s":{},"agent_steps_per_s":{}}}"#,
+            json!(self.env),
+            json!(self.backend),
+            self.envs,
+            self.agents,
+            self.env_steps_per_s().round(),
+            self.agent_steps_per_s().round()
+        )
+    }
     pub fn to_row(&self) -> String {
         format!(
             "{:<14} {:<4} E={:<5} N={:<3} {:>12.0} env-steps/s {:>13.0} agent-steps/s",

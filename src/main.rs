@@ -267,7 +267,7 @@ fn bench_envs_cmd(
     }
     let print = |r: bench_envs::EnvBenchResult| {
         if json {
-            println!("{}", r.to_json());
+            println!("{}", r.to_json_line());
         } else {
             println!("{}", r.to_row());
         }
