@@ -414,3 +414,16 @@ fn nearest_all_matches_one_agent_at_a_time() {
         }
     }
 }
+
+#[test]
+fn bench_envs_measures_every_task() {
+    use ac2c_gpu::bench_envs::{bench_configs, measure};
+    let be = CpuBackend::new();
+    for cfg in bench_configs() {
+        let r = measure(&be, "cpu", &cfg, 3, std::time::Duration::ZERO).unwrap();
+        assert_eq!((r.env.as_str(), r.envs), (cfg.kind(), 3));
+        assert!(r.steps > 0 && r.env_steps_per_s() > 0.0, "{r:?}");
+        let line: serde_json::Value = serde_json::from_str(&r.to_json_line()).unwrap();
+        assert_eq!(line, r.to_json(), "the JSON line is the documented object");
+    }
+}

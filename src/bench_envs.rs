@@ -55,8 +55,8 @@ impl EnvBenchResult {
             "backend": self.backend,
             "envs": self.envs,
             "agents": self.agents,
-            "env_steps_per_s": self.env_steps_per_s().round(),
-            "agent_steps_per_s": self.agent_steps_per_s().round(),
+            "env_steps_per_s": self.env_steps_per_s().round() as u64,
+            "agent_steps_per_s": self.agent_steps_per_s().round() as u64,
         })
     }
     /// One JSON line with the keys in the documented order (suite, env, backend, envs, agents,
@@ -68,8 +68,8 @@ impl EnvBenchResult {
             json!(self.backend),
             self.envs,
             self.agents,
-            self.env_steps_per_s().round(),
-            self.agent_steps_per_s().round()
+            self.env_steps_per_s().round() as u64,
+            self.agent_steps_per_s().round() as u64
         )
     }
     pub fn to_row(&self) -> String {
