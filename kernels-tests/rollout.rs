@@ -295,6 +295,7 @@ fn render_draws_one_episode() {
             episode: 1,
             frames: 6,
             cols: 3,
+            animate: false,
         };
         let svg = render_file(&path, &opts).unwrap();
         assert!(
@@ -315,6 +316,19 @@ fn render_draws_one_episode() {
             "{name}: no z, no two-hop links"
         );
         assert!(svg.contains("<line"), "{name}: one-hop links");
+        let anim = render_file(
+            &path,
+            &RenderOptions {
+                animate: true,
+                ..opts
+            },
+        )
+        .unwrap();
+        assert_eq!(
+            anim.matches("<animate ").count(),
+            len,
+            "{name}: one animated frame per step"
+        );
         let bad = RenderOptions { env: 2, ..opts };
         assert!(
             render_file(&path, &bad).is_err(),

@@ -85,6 +85,9 @@ enum Cmd {
         /// Frames per row.
         #[arg(long, default_value_t = 4)]
         cols: usize,
+        /// One animated frame (every step in turn, looping) instead of the grid.
+        #[arg(long)]
+        animate: bool,
         #[arg(long, default_value = "episode.svg")]
         out: std::path::PathBuf,
     },
@@ -146,6 +149,7 @@ fn main() -> Result<()> {
             episode,
             frames,
             cols,
+            animate,
             out,
         } => {
             let opts = ac2c_gpu::render::RenderOptions {
@@ -153,6 +157,7 @@ fn main() -> Result<()> {
                 episode,
                 frames,
                 cols,
+                animate,
             };
             ac2c_gpu::render::render(&input, &out, &opts)?;
             eprintln!("render: {} -> {}", input.display(), out.display());

@@ -31,6 +31,9 @@ pub struct RenderOptions {
     pub frames: usize,
     /// Frames per row.
     pub cols: usize,
+    /// One animated frame instead of the grid: every step of the episode, shown in turn
+    /// (SMIL, 4 steps per second, looping; browsers and GitHub play it).
+    pub animate: bool,
 }
 
 impl Default for RenderOptions {
@@ -40,6 +43,7 @@ impl Default for RenderOptions {
             episode: 0,
             frames: 12,
             cols: 4,
+            animate: false,
         }
     }
 }
@@ -162,7 +166,11 @@ pub fn render_file(input: &Path, opts: &RenderOptions) -> Result<String> {
         .find(|&s| done[s * e + opts.env] == 1)
         .unwrap_or(t - 1);
     let len = t1 - t0 + 1;
-    let nf = opts.frames.clamp(1, len);
+    let nf = if opts.animate {
+        len
+    } else {
+        opts.frames.clamp(1, len)
+    };
     let frames: Vec<usize> = (0..nf)
         .map(|i| {
             if nf == 1 {
@@ -173,10 +181,17 @@ pub fn render_file(input: &Path, opts: &RenderOptions) -> Result<String> {
         })
         .collect();
 
-    let cols = opts.cols.clamp(1, nf);
-    let rows = nf.div_ceil(cols);
-    let w = GAP + cols as f64 * (S + GAP);
-    let h = HEAD + rows as f64 * (S + GAP + 16.0) + FOOT;
+    let (cols, rows) = if opts.animate {
+        (1, 1)
+    } else {
+        let cols = opts.cols.clamp(1, nf);
+        (cols, nf.div_ceil(cols))
+    };
+    // The animation shows its one frame at twice the size.
+    let zoom = if opts.animate { 2.0 } else { 1.0 };
+    let w = GAP + cols as f64 * (zoom * S + GAP);
+    let w = if opts.animate { w.max(620.0) } else { w };
+    let h = HEAD + rows as f64 * (zoom * (S + 16.0) + GAP) + FOOT;
     let mut svg = String::new();
     let _ = write!(
         svg,
@@ -223,11 +238,24 @@ pub fn render_file(input: &Path, opts: &RenderOptions) -> Result<String> {
         None => View::world(&ep, &targets, t0, t1),
     };
     for (fi, &ft) in frames.iter().enumerate() {
+        let slot = if opts.animate { 0 } else { fi };
         let (cx, cy) = (
-            GAP + (fi % cols) as f64 * (S + GAP),
-            HEAD + (fi / cols) as f64 * (S + GAP + 16.0),
+            GAP + (slot % cols) as f64 * (S + GAP),
+            HEAD + (slot / cols) as f64 * (S + GAP + 16.0),
         );
-        let _ = write!(svg, r#"<g transform="translate({cx:.1},{cy:.1})">"#);
+        if opts.animate {
+            // Shown only during its own quarter second of the loop.
+            let values: Vec<&str> = (0..nf).map(|k| if k == fi { "1" } else { "0" }).collect();
+            let _ = write!(
+                svg,
+                r#"<g transform="translate({cx:.1},{cy:.1}) scale(2)" opacity="{}"><animate attributeName="opacity" values="{}" dur="{:.2}s" calcMode="discrete" repeatCount="indefinite"/>"#,
+                if fi == nf - 1 { 1 } else { 0 },
+                values.join(";"),
+                0.25 * nf as f64
+            );
+        } else {
+            let _ = write!(svg, r#"<g transform="translate({cx:.1},{cy:.1})">"#);
+        }
         match &tj {
             Some(l) => draw_tj(&mut svg, &ep, l, &view, ft),
             None => draw_mpe(&mut svg, &ep, &cfg, &targets, &view, t0, ft),
