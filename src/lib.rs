@@ -6,9 +6,12 @@
 //! - [`engine`]: what both backends share: the parameter layout and the device choice.
 
 pub mod bench;
+pub mod bench_envs;
 pub mod cpu;
 pub mod engine;
 pub mod env;
 pub mod gpu;
 pub mod model;
 pub mod train;
+pub mod render;
+pub mod rollout;

@@ -7,6 +7,7 @@ use anyhow::Result;
 use clap::{Parser, Subcommand, ValueEnum};
 
 use ac2c_gpu::bench;
+use ac2c_gpu::bench_envs;
 use ac2c_gpu::engine::{self, Backend, CpuBackend, DeviceChoice, GpuBackend, Resolved};
 use ac2c_gpu::gpu;
 use ac2c_gpu::train;
@@ -97,6 +98,52 @@ enum Cmd {
     },
     /// List every GPU adapter with its limits and features, and say which backend `auto` picks.
     Info,
+    /// Run a policy in E envs for T steps and dump every step to a safetensors file (obs,
+    /// actions, positions, rewards, dones, neighbour lists; the config in the metadata).
+    Rollout {
+        /// A config with an [env] table (configs/*.toml).
+        #[arg(long)]
+        config: std::path::PathBuf,
+        /// E, envs stepped at once.
+        #[arg(long, default_value_t = 8)]
+        envs: usize,
+        /// T, steps recorded.
+        #[arg(long, default_value_t = 100)]
+        steps: usize,
+        /// random (uniform force / gas-brake) or zero (no force / always gas).
+        #[arg(long, default_value = "random")]
+        policy: ac2c_gpu::rollout::PolicyKind,
+        #[arg(long, default_value_t = 0)]
+        seed: u32,
+        /// Output file (written atomically).
+        #[arg(long, default_value = "rollout.safetensors")]
+        out: std::path::PathBuf,
+        #[arg(long, value_enum, default_value = "auto")]
+        device: DeviceArg,
+    },
+    /// Draw one episode of one env of a rollout file as an SVG grid of frames.
+    Render {
+        /// A file written by `ac2c-gpu rollout`.
+        #[arg(long)]
+        input: std::path::PathBuf,
+        /// Which env of the file.
+        #[arg(long, default_value_t = 0)]
+        env: usize,
+        /// Which episode of that env (0 = the first that starts in the file).
+        #[arg(long, default_value_t = 0)]
+        episode: usize,
+        /// Most frames in the grid (evenly spaced over the episode).
+        #[arg(long, default_value_t = 12)]
+        frames: usize,
+        /// Frames per row.
+        #[arg(long, default_value_t = 4)]
+        cols: usize,
+        /// One animated frame (every step in turn, looping) instead of the grid.
+        #[arg(long)]
+        animate: bool,
+        #[arg(long, default_value = "episode.svg")]
+        out: std::path::PathBuf,
+    },
     /// Measure kernels on this machine.
     Bench {
         #[command(subcommand)]
@@ -140,6 +187,25 @@ enum BenchSuite {
         /// One JSON object per line instead of a table.
         #[arg(long)]
         json: bool,
+    },
+    /// Env throughput through EnvBatch (observe + lists + cost + step, random actions) for
+    /// coop_nav, predator_prey, tj_medium, tj_hard at E = 64, 512, 4096.
+    Envs {
+        /// Backend to measure; `auto` measures the CPU backend and, if present, the GPU it would pick.
+        #[arg(long, value_enum, default_value = "auto")]
+        device: DeviceArg,
+        /// One JSON object per line instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// Minimum seconds of timing per measurement.
+        #[arg(long, default_value_t = 1.0)]
+        min_time: f64,
+        /// Env counts to measure (comma-separated).
+        #[arg(long, value_delimiter = ',', default_values_t = bench_envs::BENCH_ENVS)]
+        envs: Vec<usize>,
+        /// Only the envs whose kind contains this (coop_nav, predator_prey, tj_medium, tj_hard).
+        #[arg(long)]
+        only: Option<String>,
     },
 }
 
@@ -204,6 +270,35 @@ fn main() -> Result<()> {
             Ok(())
         }
         Cmd::Info => info(),
+        Cmd::Render {
+            input,
+            env,
+            episode,
+            frames,
+            cols,
+            animate,
+            out,
+        } => {
+            let opts = ac2c_gpu::render::RenderOptions {
+                env,
+                episode,
+                frames,
+                cols,
+                animate,
+            };
+            ac2c_gpu::render::render(&input, &out, &opts)?;
+            eprintln!("render: {} -> {}", input.display(), out.display());
+            Ok(())
+        }
+        Cmd::Rollout {
+            config,
+            envs,
+            steps,
+            policy,
+            seed,
+            out,
+            device,
+        } => rollout_cmd(&config, envs, steps, policy, seed, &out, device.into()),
         Cmd::Bench {
             suite:
                 BenchSuite::Kernels {
@@ -274,6 +369,16 @@ fn main() -> Result<()> {
                 |be| run(&|c, e| train::bench::rollout(be, c, e, steps)),
             )
         }
+        Cmd::Bench {
+            suite:
+                BenchSuite::Envs {
+                    device,
+                    json,
+                    min_time,
+                    envs,
+                    only,
+                },
+        } => bench_envs_cmd(device.into(), json, min_time, &envs, only.as_deref()),
     }
 }
 
@@ -295,6 +400,104 @@ fn on_backend<T>(
             gpu(&be)
         }
     }
+}
+
+fn rollout_cmd(
+    config: &std::path::Path,
+    envs: usize,
+    steps: usize,
+    policy: ac2c_gpu::rollout::PolicyKind,
+    seed: u32,
+    out: &std::path::Path,
+    device: DeviceChoice,
+) -> Result<()> {
+    use ac2c_gpu::env::batch::{EnvBackend, EnvConfig};
+    use ac2c_gpu::rollout::{self, SimplePolicy};
+    fn go<B: EnvBackend>(
+        be: &B,
+        cfg: &EnvConfig,
+        envs: usize,
+        steps: usize,
+        policy: rollout::PolicyKind,
+        seed: u32,
+        out: &std::path::Path,
+    ) -> Result<()> {
+        let mut p = SimplePolicy::new(be, policy, cfg.spec(), envs, seed);
+        let r = rollout::run(be, cfg, envs, steps, seed, &mut p)?;
+        r.write(out)?;
+        eprintln!(
+            "rollout: {} on {}: {envs} envs x {steps} steps -> {} ({} tensors)",
+            cfg.kind(),
+            be.describe(),
+            out.display(),
+            r.shapes().len()
+        );
+        Ok(())
+    }
+    let cfg = EnvConfig::from_file(config)?;
+    match engine::resolve(device)? {
+        Resolved::Gpu(g) => go(&GpuBackend::new(*g), &cfg, envs, steps, policy, seed, out),
+        Resolved::Cpu => go(&CpuBackend::new(), &cfg, envs, steps, policy, seed, out),
+    }
+}
+
+/// The backends a `--device` choice measures: `auto` and `cpu` the CPU backend, `auto` and
+/// `gpu` the GPU they resolve to.
+fn bench_backends(device: DeviceChoice) -> Result<(Option<CpuBackend>, Option<GpuBackend>)> {
+    let gpu = match device {
+        DeviceChoice::Cpu => None,
+        other => match engine::resolve(other)? {
+            Resolved::Gpu(g) => Some(GpuBackend::new(*g)),
+            Resolved::Cpu => None,
+        },
+    };
+    let cpu = (device != DeviceChoice::Gpu).then(CpuBackend::new);
+    Ok((cpu, gpu))
+}
+
+fn bench_envs_cmd(
+    device: DeviceChoice,
+    json: bool,
+    min_time: f64,
+    envs: &[usize],
+    only: Option<&str>,
+) -> Result<()> {
+    let (cpu, gpu) = bench_backends(device)?;
+    let min_time = Duration::from_secs_f64(min_time);
+    if !json {
+        let on: Vec<String> = [
+            cpu.as_ref().map(|c| c.describe()),
+            gpu.as_ref().map(|g| g.describe()),
+        ]
+        .into_iter()
+        .flatten()
+        .collect();
+        println!(
+            "# envs on {} (observe + lists + cost + step)",
+            on.join(" and ")
+        );
+    }
+    let print = |r: bench_envs::EnvBenchResult| {
+        if json {
+            println!("{}", r.to_json_line());
+        } else {
+            println!("{}", r.to_row());
+        }
+    };
+    for cfg in bench_envs::bench_configs() {
+        if only.is_some_and(|o| !cfg.kind().contains(o)) {
+            continue;
+        }
+        for &e in envs {
+            if let Some(be) = &cpu {
+                print(bench_envs::measure(be, "cpu", &cfg, e, min_time)?);
+            }
+            if let Some(be) = &gpu {
+                print(bench_envs::measure(be, "gpu", &cfg, e, min_time)?);
+            }
+        }
+    }
+    Ok(())
 }
 
 fn info() -> Result<()> {

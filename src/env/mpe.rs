@@ -29,7 +29,7 @@
 //! a squared radius rounded to f32 once on the host (both backends).
 //!
 //! # Nearest-k
-//! Nearest first by squared distance, ties to the lower index (a stable insertion).
+//! The k nearest by squared distance `dx·dx + dy·dy`, nearest first, ties to the lower index.
 
 use anyhow::{bail, ensure, Result};
 
@@ -518,36 +518,58 @@ pub(crate) fn rewards(c: &Consts, p: &[[f32; 2]], t: &[[f32; 2]], out: &mut [f32
     }
 }
 
-/// Nearest-k state: squared distances and indices, ascending, ties to the earlier candidate.
-pub(crate) struct Nearest {
-    pub d2: [f32; MAX_OBS_K],
-    pub idx: [u32; MAX_OBS_K],
+/// Offer candidate (d2, j) to the sorted K nearest (bd, bi): the candidate bubbles down and
+/// swaps into each slot it is strictly nearer than, so equal distances keep the earlier candidate
+/// (candidates come in ascending index order). Branch-free (selects only); the WGSL insertion
+/// `near_offer` yields the same K (both are the K smallest by (d2, index)).
+#[inline(always)]
+pub(crate) fn offer<const K: usize>(bd: &mut [f32; K], bi: &mut [u32; K], d2: f32, j: u32) {
+    let (mut cd, mut cj) = (d2, j);
+    for s in 0..K {
+        let lt = cd < bd[s];
+        let (od, oj) = (bd[s], bi[s]);
+        bd[s] = if lt { cd } else { od };
+        bi[s] = if lt { cj } else { oj };
+        cd = if lt { od } else { cd };
+        cj = if lt { oj } else { cj };
+    }
 }
 
-impl Nearest {
-    #[inline]
-    pub fn new() -> Self {
-        Nearest {
-            d2: [FAR; MAX_OBS_K],
-            idx: [0; MAX_OBS_K],
+/// out[2s..2s+2] = q_j − p for the K nearest candidates j of `cands` to `p` (skipping index
+/// `skip`, e.g. the agent itself; pass usize::MAX for none), nearest first.
+#[inline(always)]
+fn nearest_rel_k<const K: usize>(p: [f32; 2], cands: &[[f32; 2]], skip: usize, out: &mut [f32]) {
+    let mut bd = [FAR; K];
+    let mut bi = [0u32; K];
+    for (j, q) in cands.iter().enumerate() {
+        if j == skip {
+            continue;
         }
+        let dx = q[0] - p[0];
+        let dy = q[1] - p[1];
+        offer(&mut bd, &mut bi, dx * dx + dy * dy, j as u32);
     }
+    for (o, &j) in out.chunks_exact_mut(2).zip(&bi) {
+        let q = cands[j as usize];
+        o[0] = q[0] - p[0];
+        o[1] = q[1] - p[1];
+    }
+}
 
-    /// Offer candidate `idx` at squared distance `d2`, keeping the `1 ≤ k ≤ MAX_OBS_K` nearest
-    /// (candidates must come in ascending index order).
-    #[inline]
-    pub fn offer(&mut self, k: usize, d2: f32, idx: u32) {
-        if !(d2 < self.d2[k - 1]) {
-            return;
-        }
-        let mut s = k - 1;
-        while s > 0 && d2 < self.d2[s - 1] {
-            self.d2[s] = self.d2[s - 1];
-            self.idx[s] = self.idx[s - 1];
-            s -= 1;
-        }
-        self.d2[s] = d2;
-        self.idx[s] = idx;
+/// [`nearest_rel_k`] for a runtime k ∈ 1..=MAX_OBS_K (monomorphised per k); out [2k]. The
+/// one-agent-at-a-time reference of [`nearest_all`] (which the observations use).
+#[inline]
+pub fn nearest_rel(k: usize, p: [f32; 2], cands: &[[f32; 2]], skip: usize, out: &mut [f32]) {
+    let out = &mut out[..2 * k];
+    match k {
+        1 => nearest_rel_k::<1>(p, cands, skip, out),
+        2 => nearest_rel_k::<2>(p, cands, skip, out),
+        3 => nearest_rel_k::<3>(p, cands, skip, out),
+        4 => nearest_rel_k::<4>(p, cands, skip, out),
+        5 => nearest_rel_k::<5>(p, cands, skip, out),
+        6 => nearest_rel_k::<6>(p, cands, skip, out),
+        7 => nearest_rel_k::<7>(p, cands, skip, out),
+        _ => nearest_rel_k::<8>(p, cands, skip, out),
     }
 }
 
@@ -566,4 +588,89 @@ pub(crate) fn store(src: &[[f32; 2]], dst: &mut [f32]) {
         d[0] = s[0];
         d[1] = s[1];
     }
+}
+
+/// Nearest-k for every agent of an env at once, vectorised across the agents (16 or 32 lanes,
+/// lanes past n ignored): for
+/// agent i < n at (px[i], py[i]), `idx[s][i]` (s < k) = the k nearest candidates (cx, cy)[..m]
+/// by `dx·dx + dy·dy`, nearest first, ties to the lower index; with `skip_self` candidate i is
+/// not a candidate of agent i (its distance is +∞, which never beats the initial FAR, so k must
+/// not exceed the number of other candidates — the configs ensure it). Same operations per
+/// (agent, candidate) as [`nearest_rel`] (the reference), so the same result bit for bit.
+/// Measured (2 shared cores, E = 4096): CN observe with it ~10% faster env-steps than with
+/// [`nearest_rel`]; PP (two calls, k = 3) ~13% slower, so PP keeps [`nearest_rel`].
+#[inline]
+#[allow(clippy::too_many_arguments)]
+pub fn nearest_all(
+    k: usize,
+    px: &[f32; MAX_N],
+    py: &[f32; MAX_N],
+    n: usize,
+    cx: &[f32],
+    cy: &[f32],
+    skip_self: bool,
+    idx: &mut [[u32; MAX_N]; MAX_OBS_K],
+) {
+    macro_rules! go {
+        ($($k:literal)*) => {
+            match (k, n <= 16) {
+                $( ($k, true) => nearest_all_k::<$k, 16>(px, py, cx, cy, skip_self, idx), )*
+                $( ($k, false) => nearest_all_k::<$k, 32>(px, py, cx, cy, skip_self, idx), )*
+                _ => unreachable!("nearest_all: k = {k} not in 1..=8"),
+            }
+        };
+    }
+    go!(1 2 3 4 5 6 7 8)
+}
+
+#[inline(always)]
+fn nearest_all_k<const K: usize, const L: usize>(
+    px: &[f32; MAX_N],
+    py: &[f32; MAX_N],
+    cx: &[f32],
+    cy: &[f32],
+    skip_self: bool,
+    idx: &mut [[u32; MAX_N]; MAX_OBS_K],
+) {
+    let mut bd = [[FAR; L]; K];
+    let mut bi = [[0u32; L]; K];
+    for (j, (&qx, &qy)) in cx.iter().zip(cy).enumerate() {
+        let mut cd = [0.0f32; L];
+        let mut cj = [j as u32; L];
+        for i in 0..L {
+            let dx = qx - px[i];
+            let dy = qy - py[i];
+            let d2 = dx * dx + dy * dy;
+            cd[i] = if skip_self && i == j {
+                f32::INFINITY
+            } else {
+                d2
+            };
+        }
+        for s in 0..K {
+            let (d, b) = (&mut bd[s], &mut bi[s]);
+            for i in 0..L {
+                let lt = cd[i] < d[i];
+                let (od, oj) = (d[i], b[i]);
+                d[i] = if lt { cd[i] } else { od };
+                b[i] = if lt { cj[i] } else { oj };
+                cd[i] = if lt { od } else { cd[i] };
+                cj[i] = if lt { oj } else { cj[i] };
+            }
+        }
+    }
+    for s in 0..K {
+        idx[s][..L].copy_from_slice(&bi[s]);
+    }
+}
+
+/// Split `p [n]` into SoA lanes (px, py), zero past n.
+#[inline(always)]
+pub(crate) fn soa(p: &[[f32; 2]]) -> ([f32; MAX_N], [f32; MAX_N]) {
+    let (mut x, mut y) = ([0.0f32; MAX_N], [0.0f32; MAX_N]);
+    for (i, q) in p.iter().enumerate() {
+        x[i] = q[0];
+        y[i] = q[1];
+    }
+    (x, y)
 }
