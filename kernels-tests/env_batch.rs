@@ -238,6 +238,18 @@ fn tj_medium_batch_matches_cpu() {
 }
 
 #[test]
+fn ranges_nobody_and_everybody_match_cpu() {
+    for l in [0.0, f32::INFINITY] {
+        let mut cn = smoke("coop_nav");
+        cn.set_comm_range(l);
+        cpu_vs_gpu("coop_nav_range", cn, 5, 20, 12);
+        let mut tj = smoke("tj_medium");
+        tj.set_comm_range(l);
+        cpu_vs_gpu("tj_medium_range", tj, 9, 24, 13);
+    }
+}
+
+#[test]
 fn tj_hard_batch_matches_cpu() {
     cpu_vs_gpu("tj_hard_batch", tj_hard_small(), 5, 100, 10);
 }
