@@ -60,11 +60,13 @@ enum Cmd {
         /// random (uniform force / gas-brake) or zero (no force / always gas).
         #[arg(long, default_value = "random")]
         policy: ac2c_gpu::rollout::PolicyKind,
+        /// RNG seed (episodes, CN landmark layout, the random policy).
         #[arg(long, default_value_t = 0)]
         seed: u32,
         /// Output file (written atomically).
         #[arg(long, default_value = "rollout.safetensors")]
         out: std::path::PathBuf,
+        /// Backend the envs run on.
         #[arg(long, value_enum, default_value = "auto")]
         device: DeviceArg,
     },
@@ -88,10 +90,11 @@ enum Cmd {
         /// One animated frame (every step in turn, looping) instead of the grid.
         #[arg(long)]
         animate: bool,
+        /// Output SVG.
         #[arg(long, default_value = "episode.svg")]
         out: std::path::PathBuf,
     },
-    /// Measure kernels on this machine.
+    /// Measure kernels (`bench kernels`) or envs (`bench envs`) on this machine.
     Bench {
         #[command(subcommand)]
         suite: BenchSuite,
