@@ -12,6 +12,6 @@ pub mod engine;
 pub mod env;
 pub mod gpu;
 pub mod model;
-pub mod train;
 pub mod render;
 pub mod rollout;
+pub mod train;
