@@ -239,6 +239,51 @@ fn ddpg_matches_between_backends() {
     );
 }
 
+/// `rollout --policy runs/NAME`: the trained actor acts greedily (actions = argmax y on TJ) and
+/// its gate z, controller probability p and policy output y are recorded per step.
+#[test]
+fn rollout_records_the_trained_policy() {
+    use ac2c_gpu::env::batch::EnvConfig;
+    use ac2c_gpu::rollout::{self, RolloutFile};
+    use ac2c_gpu::train::policy::ActorPolicy;
+    let be = CpuBackend::new();
+    let run = tmp("policy");
+    train(
+        &be,
+        &args("configs/smoke/tj_medium.toml", &run, Some(64 * 12 * 3)),
+    )
+    .unwrap();
+    let cfg = EnvConfig::from_file(&repo("configs/smoke/tj_medium.toml")).unwrap();
+    let (e, t) = (5, 20);
+    let mut p = ActorPolicy::load(&be, &run, &cfg, e, None).unwrap();
+    let file = run.join("dump.safetensors");
+    rollout::run(&be, &cfg, e, t, 3, &mut p)
+        .unwrap()
+        .write(&file)
+        .unwrap();
+    let f = RolloutFile::open(&file).unwrap();
+    let n = cfg.spec().agents;
+    let (ys, y) = f.f32("y").unwrap();
+    assert_eq!(ys, vec![t, e, n, 2]);
+    let (zs, z) = f.f32("z").unwrap();
+    assert_eq!(zs, vec![t, e, n]);
+    assert!(
+        z.iter().all(|&v| v == 0.0 || v == 1.0),
+        "z must be a hard gate"
+    );
+    let (_, p) = f.f32("p").unwrap();
+    assert!(p.iter().all(|&v| (0.0..=1.0).contains(&v)));
+    let (_, a) = f.f32("actions").unwrap();
+    let (_, active) = f.u32("active").unwrap();
+    for r in 0..t * e * n {
+        if active[r] != 0 {
+            let greedy = if y[2 * r + 1] > y[2 * r] { 1.0 } else { 0.0 };
+            assert_eq!(a[r], greedy, "row {r}: not the greedy action");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&run);
+}
+
 #[test]
 fn resume_continues_the_run() {
     let be = CpuBackend::new();

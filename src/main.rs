@@ -110,9 +110,10 @@ enum Cmd {
         /// T, steps recorded.
         #[arg(long, default_value_t = 100)]
         steps: usize,
-        /// random (uniform force / gas-brake) or zero (no force / always gas).
+        /// random (uniform force / gas-brake), zero (no force / always gas), or a run folder
+        /// (runs/NAME): its trained actor, acting greedily; also records z, p and y.
         #[arg(long, default_value = "random")]
-        policy: ac2c_gpu::rollout::PolicyKind,
+        policy: String,
         /// RNG seed (episodes, CN landmark layout, the random policy).
         #[arg(long, default_value_t = 0)]
         seed: u32,
@@ -409,7 +410,7 @@ fn rollout_cmd(
     config: &std::path::Path,
     envs: usize,
     steps: usize,
-    policy: ac2c_gpu::rollout::PolicyKind,
+    policy: String,
     seed: u32,
     out: &std::path::Path,
     device: DeviceChoice,
@@ -421,12 +422,26 @@ fn rollout_cmd(
         cfg: &EnvConfig,
         envs: usize,
         steps: usize,
-        policy: rollout::PolicyKind,
+        policy: &str,
         seed: u32,
         out: &std::path::Path,
     ) -> Result<()> {
-        let mut p = SimplePolicy::new(be, policy, cfg.spec(), envs, seed);
-        let r = rollout::run(be, cfg, envs, steps, seed, &mut p)?;
+        let r = match policy {
+            "random" | "zero" => {
+                let mut p = SimplePolicy::new(be, policy.parse()?, cfg.spec(), envs, seed);
+                rollout::run(be, cfg, envs, steps, seed, &mut p)?
+            }
+            run => {
+                let mut p = train::policy::ActorPolicy::load(
+                    be,
+                    std::path::Path::new(run),
+                    cfg,
+                    envs,
+                    None,
+                )?;
+                rollout::run(be, cfg, envs, steps, seed, &mut p)?
+            }
+        };
         r.write(out)?;
         eprintln!(
             "rollout: {} on {}: {envs} envs x {steps} steps -> {} ({} tensors)",
@@ -437,10 +452,19 @@ fn rollout_cmd(
         );
         Ok(())
     }
-    let cfg = EnvConfig::from_file(config)?;
+    let mut cfg = EnvConfig::from_file(config)?;
+    if policy != "random" && policy != "zero" {
+        // A trained CN actor acts on its training run's landmark layout.
+        let run = train::config::RunConfig::from_file(
+            &std::path::Path::new(&policy).join("config.toml"),
+        )?;
+        if let EnvConfig::CoopNav(c) = &mut cfg {
+            c.layout_seed.get_or_insert(run.train.seed);
+        }
+    }
     match engine::resolve(device)? {
-        Resolved::Gpu(g) => go(&GpuBackend::new(*g), &cfg, envs, steps, policy, seed, out),
-        Resolved::Cpu => go(&CpuBackend::new(), &cfg, envs, steps, policy, seed, out),
+        Resolved::Gpu(g) => go(&GpuBackend::new(*g), &cfg, envs, steps, &policy, seed, out),
+        Resolved::Cpu => go(&CpuBackend::new(), &cfg, envs, steps, &policy, seed, out),
     }
 }
 

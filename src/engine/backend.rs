@@ -44,6 +44,11 @@ pub trait Backend {
     fn submit(&self);
     /// Submit and wait until the device is idle (benchmarks; no-op on the CPU).
     fn sync(&self);
+    /// (kernel dispatches recorded, bytes read back to the host) since the backend was made, for
+    /// the per-step report; None on the CPU backend (no device, nothing to copy).
+    fn device_counters(&self) -> Option<(u64, u64)> {
+        None
+    }
 
     // ------------------------------------------------------------------ linear
     /// y [R, O] = x [R, I] · Wᵀ (+ b).
@@ -1119,6 +1124,10 @@ impl Backend for GpuBackend {
     }
     fn submit(&self) {
         self.gpu.submit()
+    }
+    fn device_counters(&self) -> Option<(u64, u64)> {
+        let c = self.gpu.counters();
+        Some((c.dispatches, c.bytes_read_back))
     }
     fn sync(&self) {
         self.gpu.wait()

@@ -10,6 +10,7 @@ pub mod config;
 pub mod ddpg;
 pub mod eval;
 pub mod metrics;
+pub mod policy;
 pub mod reinforce;
 
 use std::path::{Path, PathBuf};

@@ -140,6 +140,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let mut iters_since_log = 0u64;
     let mut steps_since_log = 0u64;
     let mut t_log = std::time::Instant::now();
+    let mut counters_log = be.device_counters();
     while st.env_steps < tc.total_env_steps && !ctx.stopped() {
         let iter = st.updates as u32;
         // ---------------------------------------------------------------- collect one episode
@@ -362,6 +363,13 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             } else {
                 stats.successes as f64 / stats.episodes as f64
             };
+            let per_update = match (be.device_counters(), counters_log) {
+                (Some(now), Some(then)) => {
+                    let k = iters_since_log.max(1) as f64;
+                    ((now.0 - then.0) as f64 / k, (now.1 - then.1) as f64 / k)
+                }
+                _ => (f64::NAN, f64::NAN),
+            };
             ctx.log(vec![
                 ("global_step", st.env_steps as f64),
                 ("updates", st.updates as f64),
@@ -382,10 +390,13 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     steps_since_log as f64 / dt.max(1e-9),
                 ),
                 ("perf/elapsed_s", ctx.start.elapsed().as_secs_f64()),
+                ("perf/dispatches_per_update", per_update.0),
+                ("perf/bytes_read_back_per_update", per_update.1),
             ])?;
             be.clear(&loss_acc);
             be.clear(&rew_acc);
             iters_since_log = 0;
+            counters_log = be.device_counters();
             steps_since_log = 0;
             t_log = std::time::Instant::now();
         }

@@ -1,0 +1,150 @@
+//! A trained run's actor as a [`RolloutPolicy`], for `ac2c-gpu rollout --policy runs/NAME`: it
+//! acts greedily (tanh of the policy output for forces, argmax for TJ), applies the round-two
+//! gate as execution does, carries the GRU state (reset where keep = 0), and records per step
+//! `z [E, N]` (the gate), `p [E, N]` (the controller's probability) and `y [E, N, U]` (the policy
+//! output before tanh / softmax).
+
+use std::path::Path;
+
+use anyhow::{ensure, Result};
+
+use crate::cpu::activation::Act;
+use crate::engine::Backend;
+use crate::env::batch::{ActionSpace, EnvConfig};
+use crate::model::actor::{self, Actor, ActorActs, ActorDims, Gate, Lists};
+use crate::rollout::RolloutPolicy;
+use crate::train::config::{Method, RunConfig};
+use crate::train::eval::load_run;
+use crate::train::{checkpoint_path, gate_of, EmptyLists};
+
+pub struct ActorPolicy<B: Backend> {
+    name: String,
+    actor: Actor<B>,
+    _params: B::Buf,
+    acts: ActorActs<B>,
+    h: [B::Buf; 2],
+    act: B::Buf,
+    ones: B::Buf,
+    empty: EmptyLists<B>,
+    gate: Gate,
+    method: Method,
+    discrete: bool,
+    rows: usize,
+    hidden: usize,
+    actions: usize,
+    agents: usize,
+    step: usize,
+}
+
+impl<B: Backend> ActorPolicy<B> {
+    /// Load the actor of run folder `run` for `num_envs` envs of `env` (which must be the run's
+    /// task: same N, O, U); `threshold` overrides the controller's T.
+    pub fn load(
+        be: &B,
+        run: &Path,
+        env: &EnvConfig,
+        num_envs: usize,
+        threshold: Option<f32>,
+    ) -> Result<Self> {
+        let (cfg, ck): (RunConfig, _) = load_run(run)?;
+        let (spec, rspec) = (env.spec(), cfg.env.spec());
+        ensure!(
+            spec.agents == rspec.agents && spec.obs == rspec.obs && spec.actions == rspec.actions,
+            "{}: the run was trained on {} (N = {}, O = {}), not on this env {} (N = {}, O = {})",
+            run.display(),
+            cfg.env.kind(),
+            rspec.agents,
+            rspec.obs,
+            env.kind(),
+            spec.agents,
+            spec.obs
+        );
+        let discrete = matches!(spec.actions, ActionSpace::Discrete { .. });
+        let (n, u, d) = (spec.agents, spec.actions.width(), cfg.model.hidden);
+        let dims = ActorDims {
+            agents: n,
+            obs: spec.obs,
+            hidden: d,
+            actions: u,
+            value_head: discrete,
+        };
+        let lay = actor::layout("actor", &dims);
+        let params = be.upload(
+            &ck.read_flat("", &lay, &checkpoint_path(run).display().to_string())?,
+            "policy.actor",
+        );
+        let actor = Actor::new(be, "actor", dims, &params);
+        let rows = num_envs * n;
+        Ok(ActorPolicy {
+            name: format!("{} ({})", run.display(), cfg.model.method.name()),
+            acts: actor.alloc_acts(be, rows),
+            actor,
+            _params: params,
+            h: [
+                be.zeros(rows * d, "policy.h0"),
+                be.zeros(rows * d, "policy.h1"),
+            ],
+            act: be.zeros(if discrete { rows } else { rows * u }, "policy.act"),
+            ones: be.upload(&vec![1.0; rows], "policy.ones"),
+            empty: EmptyLists::new(be, rows, n.saturating_sub(1)),
+            gate: gate_of(cfg.model.method, threshold.unwrap_or(cfg.model.threshold)),
+            method: cfg.model.method,
+            discrete,
+            rows,
+            hidden: d,
+            actions: u,
+            agents: n,
+            step: 0,
+        })
+    }
+}
+
+impl<B: Backend> RolloutPolicy<B> for ActorPolicy<B> {
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+
+    fn act(
+        &mut self,
+        be: &B,
+        obs: &B::Buf,
+        keep: &B::Buf,
+        lists: &Lists<'_, B::Buf>,
+        _t: usize,
+    ) -> B::Buf {
+        let (rows, d, u) = (self.rows, self.hidden, self.actions);
+        let (h_prev, h_t) = (&self.h[self.step % 2], &self.h[(self.step + 1) % 2]);
+        be.scale_rows(h_prev, keep, h_t, rows, d, false);
+        let empty = self.empty.lists();
+        let l = if self.method == Method::NoComm {
+            &empty
+        } else {
+            lists
+        };
+        self.actor
+            .forward(be, obs, h_t, l, self.gate, &mut self.acts);
+        be.copy(&self.acts.c0, h_t);
+        self.step += 1;
+        if self.discrete {
+            be.argmax_rows(&self.acts.y, &self.act, rows, u);
+        } else {
+            be.act_forward(Act::Tanh, &self.acts.y, &self.act, rows * u);
+        }
+        self.act.clone()
+    }
+
+    fn extras(&self) -> Vec<(String, Vec<usize>, B::Buf)> {
+        let (e, n) = (self.rows / self.agents.max(1), self.agents);
+        let z = match self.gate {
+            Gate::Learned { .. } => self.acts.z.clone(),
+            Gate::Open => self.ones.clone(),
+            // Closed (and no_comm): z ≡ 0; acts.z holds zeros (filled by the forward).
+            Gate::Closed => self.acts.z.clone(),
+        };
+        vec![
+            ("z".into(), vec![e, n], z),
+            ("p".into(), vec![e, n], self.acts.p.clone()),
+            ("y".into(), vec![e, n, self.actions], self.acts.y.clone()),
+        ]
+    }
+}
