@@ -116,6 +116,9 @@ pub struct TrainConfig {
     pub noise_end: f32,
     /// ... over this fraction of `total_env_steps`.
     pub noise_decay_fraction: f64,
+    /// Penalty c·mean(y²) on the actor's pre-tanh output (MADDPG's `p_reg`, 1e-3), which keeps
+    /// tanh from saturating at ±1 where its gradient vanishes.
+    pub action_reg: f32,
 
     // ---- REINFORCE (TJ)
     /// Envs per minibatch of the update (activations are recomputed per minibatch).
@@ -149,6 +152,7 @@ impl Default for TrainConfig {
             noise_start: 0.3,
             noise_end: 0.05,
             noise_decay_fraction: 0.5,
+            action_reg: 1e-3,
             minibatch_envs: 128,
             bptt_window: 0,
             value_coef: 0.5,
@@ -271,6 +275,11 @@ impl RunConfig {
         ensure!(
             (0.0..=1.0).contains(&t.noise_decay_fraction),
             "[train] noise_decay_fraction must be in [0, 1]"
+        );
+        ensure!(
+            t.action_reg.is_finite() && t.action_reg >= 0.0,
+            "[train] action_reg = {} must be ≥ 0",
+            t.action_reg
         );
         ensure!(t.minibatch_envs >= 1, "[train] minibatch_envs must be ≥ 1");
         ensure!(

@@ -371,6 +371,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             // The critic's parameter gradients of this pass are discarded (cleared below).
             critic.backward(be, &full, &ca, &dq, &cg, &cs, Some(&d_act));
             be.act_backward(Act::Tanh, &pi_act, &d_act, &dy, r * u);
+            // + action_reg · mean over rows of Σ_u y²: ∂/∂y = 2 · action_reg · y / R.
+            be.add(&ua.y, &dy, r * u, 2.0 * tc.action_reg * scale);
             actor.backward(be, &mb.obs, &mb.h, &l_t, &ua, &dy, None, &ag, &us);
             // Controller: BCE on its own labels, inputs detached.
             if method == Method::Ac2c {
