@@ -12,6 +12,7 @@ pub mod engine;
 pub mod env;
 pub mod gpu;
 pub mod model;
+pub mod plot;
 pub mod render;
 pub mod rollout;
 pub mod train;

@@ -96,6 +96,19 @@ enum Cmd {
         #[arg(long)]
         random: bool,
     },
+    /// Training curves of run folders as one SVG line chart (a metric against env-steps).
+    Plot {
+        /// Run folders (or metrics.jsonl files).
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        /// The metric to draw (a metrics.jsonl name).
+        #[arg(long, default_value = "charts/episode_reward")]
+        y: String,
+        #[arg(long)]
+        title: Option<String>,
+        #[arg(long, default_value = "curves.svg")]
+        out: PathBuf,
+    },
     /// List every GPU adapter with its limits and features, and say which backend `auto` picks.
     Info,
     /// Run a policy in E envs for T steps and dump every step to a safetensors file (obs,
@@ -271,6 +284,16 @@ fn main() -> Result<()> {
             } else {
                 print!("{}", r.table());
             }
+            Ok(())
+        }
+        Cmd::Plot {
+            runs,
+            y,
+            title,
+            out,
+        } => {
+            ac2c_gpu::plot::plot(&runs, &y, title.as_deref(), &out)?;
+            println!("wrote {}", out.display());
             Ok(())
         }
         Cmd::Info => info(),
