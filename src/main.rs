@@ -205,6 +205,23 @@ enum BenchSuite {
         #[arg(long)]
         json: bool,
     },
+    /// DDPG updates (CN/PP): agent-samples/s at B env transitions per update.
+    Update {
+        /// Run configuration (a CN or PP config).
+        #[arg(long, default_value = "configs/coop_nav.toml")]
+        config: PathBuf,
+        /// Env transitions per update (comma-separated).
+        #[arg(long, value_delimiter = ',', default_values_t = [1024usize])]
+        batch: Vec<usize>,
+        /// Timed updates per measurement.
+        #[arg(long, default_value_t = 20)]
+        updates: u64,
+        #[arg(long, value_enum, default_value = "auto")]
+        device: DeviceArg,
+        /// One JSON object per line instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// Env throughput through EnvBatch (observe + lists + cost + step, random actions) for
     /// coop_nav, predator_prey, tj_medium, tj_hard at E = 64, 512, 4096.
     Envs {
@@ -285,6 +302,42 @@ fn main() -> Result<()> {
                 print!("{}", r.table());
             }
             Ok(())
+        }
+        Cmd::Bench {
+            suite:
+                BenchSuite::Update {
+                    config,
+                    batch,
+                    updates,
+                    device,
+                    json,
+                },
+        } => {
+            let cfg = train::config::RunConfig::from_file(&config)?;
+            let show = |r: train::bench::UpdateBench| -> Result<()> {
+                if json {
+                    println!("{}", serde_json::to_string(&r)?);
+                } else {
+                    println!(
+                        "{} B = {} ({} agent rows): {:.0} agent-samples/s, {:.2} updates/s, updates {:.0}% of the loop ({})",
+                        r.env, r.batch, r.rows, r.agent_samples_per_s, r.updates_per_s, 100.0 * r.update_share, r.backend
+                    );
+                }
+                Ok(())
+            };
+            on_backend(
+                device.into(),
+                |be| {
+                    batch
+                        .iter()
+                        .try_for_each(|&b| show(train::bench::update(be, &cfg, b, updates)?))
+                },
+                |be| {
+                    batch
+                        .iter()
+                        .try_for_each(|&b| show(train::bench::update(be, &cfg, b, updates)?))
+                },
+            )
         }
         Cmd::Plot {
             runs,

@@ -118,3 +118,69 @@ pub fn rollout<B: EnvBackend>(
         opening_rate: cost.opening_rate,
     })
 }
+
+/// One `bench update` measurement.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct UpdateBench {
+    pub suite: &'static str,
+    pub env: String,
+    pub backend: String,
+    /// Env transitions per update (B) and agent rows per update (B·N).
+    pub batch: usize,
+    pub rows: usize,
+    pub updates: u64,
+    pub agent_samples_per_s: f64,
+    pub updates_per_s: f64,
+    /// Share of the training loop's time spent in updates (the rest: acting and storing).
+    pub update_share: f64,
+}
+
+/// Time `updates` DDPG updates of B = `batch` env transitions on `cfg`'s task (CN or PP), inside
+/// a real training run (temporary run folder): target actor and critic, critic step, actor step
+/// through the critic, controller step, Polyak; E = 64 envs feed the replay, one update per step.
+pub fn update<B: EnvBackend>(
+    be: &B,
+    cfg: &RunConfig,
+    batch: usize,
+    updates: u64,
+) -> anyhow::Result<UpdateBench> {
+    anyhow::ensure!(
+        cfg.algo() == "ddpg",
+        "bench update: {} trains with REINFORCE, not DDPG",
+        cfg.env.kind()
+    );
+    let mut c = cfg.clone();
+    let t = &mut c.train;
+    t.envs = 64;
+    t.batch_size = batch;
+    t.warmup_transitions = batch;
+    t.replay_size = t.replay_size.max(4 * batch);
+    t.updates_per_step = 1;
+    t.log_every = updates;
+    t.checkpoint_every = u64::MAX / 2;
+    let warm_steps = batch.div_ceil(t.envs) as u64;
+    t.total_env_steps = (warm_steps + updates) * t.envs as u64;
+    let dir = std::env::temp_dir().join(format!("ac2c-bench-update-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)?;
+    crate::train::run_in(be, c.clone(), &dir, None, false)?;
+    let rows = crate::train::metrics::read_jsonl(&dir.join("metrics.jsonl"))?;
+    let _ = std::fs::remove_dir_all(&dir);
+    let last = rows
+        .last()
+        .ok_or_else(|| anyhow::anyhow!("bench update: no metrics row"))?;
+    let get = |k: &str| last.get(k).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
+    let n = c.env.spec().agents;
+    let sps = get("perf/update_agent_samples_per_s");
+    Ok(UpdateBench {
+        suite: "update",
+        env: c.env.kind().into(),
+        backend: be.describe(),
+        batch,
+        rows: batch * n,
+        updates: get("updates") as u64,
+        agent_samples_per_s: sps,
+        updates_per_s: sps / (batch * n) as f64,
+        update_share: get("perf/update_share"),
+    })
+}

@@ -246,7 +246,11 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let mut counters_log = be.device_counters();
     let total = tc.total_env_steps;
     let decay_steps = (tc.noise_decay_fraction * total as f64).max(1.0);
+    // Seconds in collection and in updates since the last log (on the GPU each phase ends with a
+    // sync so the split is real; that costs a little throughput).
+    let (mut t_collect, mut t_update) = (0.0f64, 0.0f64);
     while st.env_steps < total && !ctx.stopped() {
+        let t_phase = std::time::Instant::now();
         // ---- collect one step of every env
         let frac = (st.env_steps as f64 / decay_steps).min(1.0) as f32;
         let sigma = tc.noise_start + (tc.noise_end - tc.noise_start) * frac;
@@ -324,7 +328,10 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be.submit();
             continue;
         }
+        be.sync();
+        t_collect += t_phase.elapsed().as_secs_f64();
         for _ in 0..tc.updates_per_step {
+            let t_up = std::time::Instant::now();
             let key = [
                 tc.seed,
                 SAMPLE_STREAM,
@@ -391,7 +398,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 be.polyak_update(&a_targ, &anet.params, tc.tau);
                 be.polyak_update(&c_targ, &cnet.params, tc.tau);
             }
-            be.submit();
+            be.sync();
+            t_update += t_up.elapsed().as_secs_f64();
 
             // ---- log and checkpoint
             let log_now = st.updates % tc.log_every == 0;
@@ -450,12 +458,21 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                         updates_since_log as f64 / dt.max(1e-9),
                     ),
                     ("perf/elapsed_s", ctx.start.elapsed().as_secs_f64()),
+                    (
+                        "perf/update_share",
+                        t_update / (t_update + t_collect).max(1e-12),
+                    ),
+                    (
+                        "perf/update_agent_samples_per_s",
+                        (updates_since_log * (m * n) as u64) as f64 / t_update.max(1e-12),
+                    ),
                     ("perf/dispatches_per_update", per_update.0),
                     ("perf/bytes_read_back_per_update", per_update.1),
                 ])?;
                 be.clear(&loss_acc);
                 be.clear(&rew_acc);
                 updates_since_log = 0;
+                (t_collect, t_update) = (0.0, 0.0);
                 counters_log = be.device_counters();
                 steps_since_log = 0;
                 t_log = std::time::Instant::now();

@@ -258,8 +258,20 @@ impl RunCtx {
 /// Resolve the config and the run folder, then run the algorithm on `be`.
 pub fn train<B: EnvBackend>(be: &B, args: &TrainArgs) -> Result<PathBuf> {
     let (cfg, dir, resume_from) = prepare_run(args)?;
+    run_in(be, cfg, &dir, resume_from, args.progress)?;
+    Ok(dir)
+}
+
+/// Run the algorithm of `cfg` with its run folder `dir` (which must exist).
+pub fn run_in<B: EnvBackend>(
+    be: &B,
+    cfg: RunConfig,
+    dir: &Path,
+    resume_from: Option<(Checkpoint, RunState)>,
+    progress: bool,
+) -> Result<()> {
     let mut env: Box<dyn EnvBatch<B>> = be.make_env(&cfg.env, cfg.train.envs, cfg.train.seed)?;
-    let bar = if args.progress {
+    let bar = if progress {
         let b = indicatif::ProgressBar::new(cfg.train.total_env_steps);
         b.set_style(
             indicatif::ProgressStyle::with_template(
@@ -281,10 +293,10 @@ pub fn train<B: EnvBackend>(be: &B, args: &TrainArgs) -> Result<PathBuf> {
     }
     let append = resume_from.is_some();
     let mut ctx = RunCtx {
-        metrics: MetricsWriter::open(&dir, append)?,
+        metrics: MetricsWriter::open(dir, append)?,
         device: be.describe(),
         cfg,
-        dir: dir.clone(),
+        dir: dir.to_path_buf(),
         bar,
         stop,
         start: Instant::now(),
@@ -295,7 +307,7 @@ pub fn train<B: EnvBackend>(be: &B, args: &TrainArgs) -> Result<PathBuf> {
         _ => reinforce::run(be, env.as_mut(), &mut ctx)?,
     }
     ctx.bar.finish();
-    Ok(dir)
+    Ok(())
 }
 
 /// Parse the config, apply the overrides, make (or reopen) the run folder.
