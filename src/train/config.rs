@@ -129,6 +129,9 @@ pub struct TrainConfig {
     pub value_coef: f32,
     /// Coefficient c_ent of the entropy bonus.
     pub entropy_coef: f32,
+    /// Rewards are multiplied by this before the returns (TJ's crash penalty −20 makes returns
+    /// O(100), which drowns the entropy bonus; metrics report the unscaled reward).
+    pub return_scale: f32,
 }
 
 impl Default for TrainConfig {
@@ -157,6 +160,7 @@ impl Default for TrainConfig {
             bptt_window: 0,
             value_coef: 0.5,
             entropy_coef: 0.01,
+            return_scale: 1.0,
         }
     }
 }
@@ -280,6 +284,11 @@ impl RunConfig {
             t.action_reg.is_finite() && t.action_reg >= 0.0,
             "[train] action_reg = {} must be ≥ 0",
             t.action_reg
+        );
+        ensure!(
+            t.return_scale.is_finite() && t.return_scale > 0.0,
+            "[train] return_scale = {} must be > 0",
+            t.return_scale
         );
         ensure!(t.minibatch_envs >= 1, "[train] minibatch_envs must be ≥ 1");
         ensure!(
