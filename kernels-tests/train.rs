@@ -309,6 +309,62 @@ fn resume_continues_the_run() {
     let _ = std::fs::remove_dir_all(&run);
 }
 
+/// REINFORCE (on-policy, one episode of every env per iteration) resumes exactly: a run stopped
+/// after 4 updates and resumed to 8 writes the same metrics as one run of 8 updates (timings
+/// aside), on the CPU backend.
+#[test]
+fn reinforce_resume_equals_an_uninterrupted_run() {
+    let be = CpuBackend::new();
+    let text = std::fs::read_to_string(repo("configs/smoke/tj_medium.toml"))
+        .unwrap()
+        .replace("log_every = 20", "log_every = 2");
+    let cfg = tmp("exact.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let per_update = 64 * 12;
+    let (whole, split) = (tmp("exact-whole"), tmp("exact-split"));
+    let a = |out: &Path, steps: u64, resume: bool| TrainArgs {
+        config: cfg.clone(),
+        out: Some(out.to_path_buf()),
+        total_env_steps: Some(steps),
+        resume,
+        ..Default::default()
+    };
+    train(&be, &a(&whole, 8 * per_update, false)).unwrap();
+    train(&be, &a(&split, 4 * per_update, false)).unwrap();
+    train(&be, &a(&split, 8 * per_update, true)).unwrap();
+    let (rw, rs) = (
+        read_jsonl(&whole.join("metrics.jsonl")).unwrap(),
+        read_jsonl(&split.join("metrics.jsonl")).unwrap(),
+    );
+    assert_eq!(rw.len(), 4);
+    assert_eq!(rs.len(), 4, "the resumed run appends to metrics.jsonl");
+    for (w, s) in rw.iter().zip(&rs) {
+        for (k, v) in w {
+            if k.starts_with("perf/") {
+                continue;
+            }
+            assert_eq!(
+                Some(v),
+                s.get(k),
+                "update {}: {k} differs after resume",
+                w["updates"]
+            );
+        }
+    }
+    let (cw, cs) = (
+        Checkpoint::read(&checkpoint_path(&whole)).unwrap(),
+        Checkpoint::read(&checkpoint_path(&split)).unwrap(),
+    );
+    for (name, _, data) in &cw.tensors {
+        let other = &cs.tensors.iter().find(|t| &t.0 == name).unwrap().2;
+        assert!(data == other, "{name} differs after resume");
+    }
+    for d in [&whole, &split] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+    let _ = std::fs::remove_file(&cfg);
+}
+
 #[test]
 fn nan_stops_training_and_keeps_the_checkpoint() {
     let be = CpuBackend::new();

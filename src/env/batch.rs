@@ -215,6 +215,10 @@ pub trait EnvBatch<B: Backend> {
     fn take_stats(&mut self, be: &B) -> EpisodeStats;
     /// Host copy of the current state (reads back to the host).
     fn snapshot(&self, be: &B) -> Snapshot;
+    /// Number every env's current episode `episode` (the episode counter is part of each env's
+    /// RNG key), at an episode boundary (every env at step 0). `train --resume` uses it so that a
+    /// resumed REINFORCE run sees the episodes an uninterrupted run would. TJ only.
+    fn set_episode(&mut self, be: &B, episode: u32) -> Result<()>;
 }
 
 /// A backend that can host batched envs.

@@ -319,6 +319,22 @@ impl EnvBatch<CpuBackend> for CpuEnvBatch {
             },
         }
     }
+
+    fn set_episode(&mut self, _be: &CpuBackend, episode: u32) -> Result<()> {
+        use crate::env::traffic_junction::env_field;
+        let Task::Tj(env) = &mut self.task else {
+            anyhow::bail!("set_episode: only Traffic Junction supports it");
+        };
+        let envs = &mut env.state_mut().envs;
+        for ev in envs.chunks_exact_mut(env_field::FIELDS) {
+            anyhow::ensure!(
+                ev[env_field::STEP] == 0,
+                "set_episode: an env is mid-episode"
+            );
+            ev[env_field::EPISODE] = episode;
+        }
+        Ok(())
+    }
 }
 
 impl EnvBackend for CpuBackend {

@@ -244,6 +244,23 @@ impl EnvBatch<GpuBackend> for GpuEnvBatch {
             }
         }
     }
+
+    fn set_episode(&mut self, be: &GpuBackend, episode: u32) -> Result<()> {
+        use crate::env::traffic_junction::env_field;
+        let Task::Tj(env) = &self.task else {
+            anyhow::bail!("set_episode: only Traffic Junction supports it");
+        };
+        let mut st = env.read_state(&be.gpu);
+        for ev in st.envs.chunks_exact_mut(env_field::FIELDS) {
+            anyhow::ensure!(
+                ev[env_field::STEP] == 0,
+                "set_episode: an env is mid-episode"
+            );
+            ev[env_field::EPISODE] = episode;
+        }
+        env.write_state(&be.gpu, &st);
+        Ok(())
+    }
 }
 
 impl EnvBackend for GpuBackend {

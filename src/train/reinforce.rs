@@ -55,6 +55,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             .to_string();
         net.load(be, &ck, &f, s.actor_t)?;
         st = s;
+        // Every iteration is one episode of every env: continue at episode `updates`.
+        env.set_episode(be, st.updates as u32)?;
         check_finite(
             be,
             "the resumed checkpoint",
