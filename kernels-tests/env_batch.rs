@@ -439,3 +439,57 @@ fn bench_envs_measures_every_task() {
         assert_eq!(line, r.to_json(), "the JSON line is the documented object");
     }
 }
+
+/// `set_episode(k)` at an episode boundary makes a TJ env play episode k: the same episode an env
+/// that already ran k episodes plays (both backends), and mid-episode it is refused.
+#[test]
+fn set_episode_skips_to_that_episode() {
+    fn run<B: EnvBackend>(be: &B, skip: bool) -> Vec<f32> {
+        let cfg = smoke("tj_medium");
+        let len = cfg.spec().episode_len as usize;
+        let (e, n, o) = (3, cfg.spec().agents, cfg.spec().obs);
+        let mut env = be.make_env(&cfg, e, 9).unwrap();
+        let (obs, keep) = (be.zeros(e * n * o, "obs"), be.zeros(e * n, "keep"));
+        let (act, rew, done) = (be.zeros(e * n, "a"), be.zeros(e * n, "r"), be.zeros(e, "d"));
+        let episodes = 2;
+        if skip {
+            env.set_episode(be, episodes as u32).unwrap();
+        } else {
+            for _ in 0..episodes * len {
+                env.observe(be, &obs, &keep);
+                env.step(be, &act, &rew, &done);
+            }
+        }
+        let mut seen = Vec::new();
+        for t in 0..len {
+            env.observe(be, &obs, &keep);
+            seen.extend(be.read(&obs));
+            env.step(be, &act, &rew, &done);
+            seen.extend(be.read(&rew));
+            if t == 0 {
+                let err = env.set_episode(be, 0).unwrap_err().to_string();
+                assert!(err.contains("mid-episode"), "{err}");
+            }
+        }
+        seen
+    }
+    let cpu = CpuBackend::new();
+    let want = run(&cpu, false);
+    assert_eq!(
+        run(&cpu, true),
+        want,
+        "CPU: set_episode(2) must replay episode 2"
+    );
+    assert!(
+        want.iter().any(|&r| r != 0.0),
+        "the episode should have cars"
+    );
+    if let Some(g) = gpu("set_episode_skips_to_that_episode") {
+        let gb = GpuBackend::new(g);
+        assert_eq!(
+            run(&gb, true),
+            want,
+            "GPU: set_episode(2) must replay the CPU's episode 2"
+        );
+    }
+}
