@@ -41,6 +41,8 @@ pub struct EvalResult {
     /// TJ: fraction of episodes without a collision (None for CN/PP).
     pub success_rate: Option<f64>,
     pub success_rate_std: Option<f64>,
+    /// TJ: colliding car-steps per episode (None for CN/PP).
+    pub collisions_per_episode: Option<f64>,
     /// Mean over episodes of (Σ reward) / (active agent-steps).
     pub reward_per_agent_step: f64,
     pub reward_per_agent_step_std: f64,
@@ -112,7 +114,8 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
     let mut acts = actor.alloc_acts(be, rows);
 
     let rounds = episodes.div_ceil(e);
-    let (mut per_ep_reward, mut successes, mut eps) = (Vec::new(), 0u64, 0u64);
+    let (mut per_ep_reward, mut successes, mut eps, mut collisions) =
+        (Vec::new(), 0u64, 0u64, 0u64);
     let zeros = be.zeros(rows * u, "eval.zero_logits");
     for round in 0..rounds {
         be.clear(&rew_acc);
@@ -166,6 +169,7 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
         let st = env.take_stats(be);
         successes += st.successes;
         eps += st.episodes;
+        collisions += st.collisions;
     }
     let cost = env.take_cost(be).report(crate::env::graph::msg_bits(d), e);
     let (rm, rs) = mean_std(&per_ep_reward);
@@ -192,6 +196,7 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
         episodes: per_ep_reward.len() as u64,
         success_rate,
         success_rate_std,
+        collisions_per_episode: discrete.then(|| collisions as f64 / eps.max(1) as f64),
         reward_per_agent_step: rm,
         reward_per_agent_step_std: rs,
         comm_overhead_1e5_bits: comm,
