@@ -219,6 +219,9 @@ impl EvalResult {
                 100.0 * sd
             );
         }
+        if let Some(c) = self.collisions_per_episode {
+            s += &format!("  collisions per episode  {c:9.3}\n");
+        }
         s += &format!(
             "  reward per agent-step   {:9.4} ± {:.4}\n",
             self.reward_per_agent_step, self.reward_per_agent_step_std
