@@ -513,7 +513,7 @@ impl Backend for CpuBackend {
     }
 
     fn act_forward(&self, act: Act, x: &CpuBuf, y: &CpuBuf, n: usize) {
-        cpu_call!([x], [y], |r, o| cpu::activation::forward(
+        cpu_call!([x], [y], |r, o| cpu::activation::forward_f32(
             act,
             &r[0][..n],
             &mut o[0][..n]
