@@ -163,7 +163,7 @@ pub fn update<B: EnvBackend>(
     let dir = std::env::temp_dir().join(format!("ac2c-bench-update-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir)?;
-    crate::train::run_in(be, c.clone(), &dir, None, false)?;
+    crate::train::run_in(be, c.clone(), &dir, None, false, true)?;
     let rows = crate::train::metrics::read_jsonl(&dir.join("metrics.jsonl"))?;
     let _ = std::fs::remove_dir_all(&dir);
     let last = rows

@@ -246,8 +246,10 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let mut counters_log = be.device_counters();
     let total = tc.total_env_steps;
     let decay_steps = (tc.noise_decay_fraction * total as f64).max(1.0);
-    // Seconds in collection and in updates since the last log (on the GPU each phase ends with a
-    // sync so the split is real; that costs a little throughput).
+    // Seconds in collection and in updates since the last log. On a GPU the phases are only
+    // timed when `ctx.timing` (bench update): each then ends with a sync, which stalls the
+    // pipeline, so training does not pay for it and reports the split as unknown (NaN).
+    let timed = ctx.timing || be.device_counters().is_none();
     let (mut t_collect, mut t_update) = (0.0f64, 0.0f64);
     while st.env_steps < total && !ctx.stopped() {
         let t_phase = std::time::Instant::now();
@@ -328,7 +330,9 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be.submit();
             continue;
         }
-        be.sync();
+        if ctx.timing {
+            be.sync();
+        }
         t_collect += t_phase.elapsed().as_secs_f64();
         for _ in 0..tc.updates_per_step {
             let t_up = std::time::Instant::now();
@@ -398,7 +402,11 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 be.polyak_update(&a_targ, &anet.params, tc.tau);
                 be.polyak_update(&c_targ, &cnet.params, tc.tau);
             }
-            be.sync();
+            if ctx.timing {
+                be.sync();
+            } else {
+                be.submit();
+            }
             t_update += t_up.elapsed().as_secs_f64();
 
             // ---- log and checkpoint
@@ -460,11 +468,19 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     ("perf/elapsed_s", ctx.start.elapsed().as_secs_f64()),
                     (
                         "perf/update_share",
-                        t_update / (t_update + t_collect).max(1e-12),
+                        if timed {
+                            t_update / (t_update + t_collect).max(1e-12)
+                        } else {
+                            f64::NAN
+                        },
                     ),
                     (
                         "perf/update_agent_samples_per_s",
-                        (updates_since_log * (m * n) as u64) as f64 / t_update.max(1e-12),
+                        if timed {
+                            (updates_since_log * (m * n) as u64) as f64 / t_update.max(1e-12)
+                        } else {
+                            f64::NAN
+                        },
                     ),
                     ("perf/dispatches_per_update", per_update.0),
                     ("perf/bytes_read_back_per_update", per_update.1),

@@ -213,6 +213,8 @@ pub struct RunCtx {
     pub start: Instant,
     /// Where a resumed run starts (None: a fresh run).
     pub resume_from: Option<(Checkpoint, RunState)>,
+    /// Sync the device at phase boundaries so `perf/update_share` is real on a GPU (bench only).
+    pub timing: bool,
 }
 
 /// The checkpoint file of a run folder.
@@ -258,7 +260,7 @@ impl RunCtx {
 /// Resolve the config and the run folder, then run the algorithm on `be`.
 pub fn train<B: EnvBackend>(be: &B, args: &TrainArgs) -> Result<PathBuf> {
     let (cfg, dir, resume_from) = prepare_run(args)?;
-    run_in(be, cfg, &dir, resume_from, args.progress)?;
+    run_in(be, cfg, &dir, resume_from, args.progress, false)?;
     Ok(dir)
 }
 
@@ -269,6 +271,7 @@ pub fn run_in<B: EnvBackend>(
     dir: &Path,
     resume_from: Option<(Checkpoint, RunState)>,
     progress: bool,
+    timing: bool,
 ) -> Result<()> {
     let mut env: Box<dyn EnvBatch<B>> = be.make_env(&cfg.env, cfg.train.envs, cfg.train.seed)?;
     let bar = if progress {
@@ -301,6 +304,7 @@ pub fn run_in<B: EnvBackend>(
         stop,
         start: Instant::now(),
         resume_from,
+        timing,
     };
     match ctx.cfg.algo() {
         "ddpg" => ddpg::run(be, env.as_mut(), &mut ctx)?,
