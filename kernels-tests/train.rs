@@ -398,3 +398,59 @@ fn nan_stops_training_and_keeps_the_checkpoint() {
     );
     let _ = std::fs::remove_dir_all(&run);
 }
+
+/// Every `[model] method` trains (one REINFORCE iteration on TJ, the first DDPG update on CN) and
+/// its metrics report its protocol: no_comm costs nothing, one round never opens round two,
+/// no-controller and AC2C-GNN open it for every agent, every communicating method costs bits
+/// (the cost formulas themselves are checked on a hand-made count in `train::tests`).
+#[test]
+fn every_method_trains_and_reports_its_cost() {
+    let be = CpuBackend::new();
+    for (config, steps) in [
+        ("configs/smoke/tj_medium.toml", 64 * 12),
+        ("configs/smoke/coop_nav.toml", 16 * 17),
+    ] {
+        for method in [
+            "ac2c",
+            "ac2c_no_controller",
+            "ac2c_one_round",
+            "ac2c_gnn",
+            "no_comm",
+        ] {
+            let text = std::fs::read_to_string(repo(config))
+                .unwrap()
+                .replace("log_every = 50", "log_every = 1")
+                .replace("log_every = 20", "log_every = 1")
+                .replace("[model]", &format!("[model]\nmethod = \"{method}\""));
+            let name = format!("method-{method}-{}", config.len());
+            let cfg = tmp(&format!("{name}.toml"));
+            std::fs::write(&cfg, text).unwrap();
+            let run = tmp(&name);
+            let a = TrainArgs {
+                config: cfg.clone(),
+                out: Some(run.clone()),
+                total_env_steps: Some(steps),
+                ..Default::default()
+            };
+            train(&be, &a).unwrap_or_else(|e| panic!("{config} {method}: {e:#}"));
+            let row = read_jsonl(&run.join("metrics.jsonl")).unwrap().remove(0);
+            let (cost, open) = (
+                row["comm/overhead_1e5_bits"].as_f64().unwrap(),
+                row["comm/opening_rate"].as_f64().unwrap(),
+            );
+            match method {
+                "no_comm" => assert_eq!(cost, 0.0, "{config}: no_comm must cost nothing"),
+                "ac2c_one_round" => assert_eq!(open, 0.0, "{config}: one round never opens"),
+                "ac2c_no_controller" | "ac2c_gnn" => {
+                    assert_eq!(open, 1.0, "{config} {method}: every gate open")
+                }
+                _ => {}
+            }
+            if method != "no_comm" {
+                assert!(cost > 0.0, "{config} {method}: communication costs bits");
+            }
+            let _ = std::fs::remove_dir_all(&run);
+            let _ = std::fs::remove_file(&cfg);
+        }
+    }
+}

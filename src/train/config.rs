@@ -20,6 +20,9 @@ pub enum Method {
     Ac2cNoController,
     /// AC2C one round: round two never opened (z ≡ 0).
     Ac2cOneRound,
+    /// AC2C-GNN: round two over the one-hop lists again (two rounds of one-hop, the baselines'
+    /// protocol), for every agent; cost Σ|N1|·w per round (DESIGN §5, §7).
+    Ac2cGnn,
     /// No communication at all: both rounds see only the agent itself (the lists are empty).
     NoComm,
 }
@@ -30,6 +33,7 @@ impl Method {
             Method::Ac2c => "ac2c",
             Method::Ac2cNoController => "ac2c_no_controller",
             Method::Ac2cOneRound => "ac2c_one_round",
+            Method::Ac2cGnn => "ac2c_gnn",
             Method::NoComm => "no_comm",
         }
     }
@@ -40,7 +44,7 @@ impl Method {
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
     /// Communication method (see [`Method`]): "ac2c", "ac2c_no_controller", "ac2c_one_round",
-    /// "no_comm".
+    /// "ac2c_gnn", "no_comm".
     pub method: Method,
     /// D, the hidden size of every layer and message (128 in the paper).
     pub hidden: usize,

@@ -22,7 +22,9 @@ use crate::model::critic::{self, Critic, CriticDims};
 use crate::model::init::init_uniform;
 use crate::train::checkpoint::Checkpoint;
 use crate::train::config::Method;
-use crate::train::{check_finite, gate_of, EmptyLists, Net, RunCtx, RunState, ALIGN};
+use crate::train::{
+    check_finite, comm_overhead, gate_of, method_lists, EmptyLists, Net, RunCtx, RunState, ALIGN,
+};
 
 /// RNG stream of minibatch sampling (key: seed, stream, update, 0).
 const SAMPLE_STREAM: u32 = 0x5A3E;
@@ -257,12 +259,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         let frac = (st.env_steps as f64 / decay_steps).min(1.0) as f32;
         let sigma = tc.noise_start + (tc.noise_end - tc.noise_start) * frac;
         {
-            let env_lists = env.lists();
-            let lists = if method == Method::NoComm {
-                empty_roll.lists()
-            } else {
-                env_lists
-            };
+            let lists = method_lists(method, env.lists(), empty_roll.lists());
             actor.forward(be, &cur.obs, &cur.h, &lists, gate, &mut roll);
         }
         be.act_forward(Act::Tanh, &roll.y, &cur.act, rows * u);
@@ -352,11 +349,10 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 }
                 be.gather_rows(src, &idx, dst, m, w);
             }
-            let (l_t, l_t2) = if method == Method::NoComm {
-                (empty_mb.lists(), empty_mb.lists())
-            } else {
-                (lists_of::<B>(&mb.lists), lists_of::<B>(&mb.lists2))
-            };
+            let (l_t, l_t2) = (
+                method_lists(method, lists_of::<B>(&mb.lists), empty_mb.lists()),
+                method_lists(method, lists_of::<B>(&mb.lists2), empty_mb.lists()),
+            );
             // Critic: Q(o, a, h) → r + γ keep' Q'(o', μ'(o'), h').
             t_actor.forward(be, &mb.obs2, &mb.h2, &l_t2, gate, &mut ta);
             be.act_forward(Act::Tanh, &ta.y, &t_act, r * u);
@@ -434,11 +430,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     ra.iter().map(|&x| x as f64).sum::<f64>() / (steps * rows as f64);
                 let dt = t_log.elapsed().as_secs_f64();
                 let ul = updates_since_log.max(1) as f64;
-                let comm_total = match method {
-                    Method::NoComm => 0.0,
-                    Method::Ac2cOneRound => c.cost1,
-                    _ => c.total_ac2c,
-                };
+                let comm_total = comm_overhead(method, &c);
                 let per_update = match (be.device_counters(), counters_log) {
                     (Some(now), Some(then)) => {
                         let k = updates_since_log.max(1) as f64;

@@ -12,7 +12,7 @@ use crate::cpu::activation::Act;
 use crate::env::batch::{ActionSpace, EnvBackend, EnvBatch};
 use crate::model::actor::{self, Actor, ActorDims, Gate};
 use crate::train::checkpoint::Checkpoint;
-use crate::train::config::{Method, RunConfig};
+use crate::train::config::RunConfig;
 use crate::train::{checkpoint_path, gate_of, mean_std, EmptyLists};
 
 /// `ac2c-gpu eval` options.
@@ -127,12 +127,7 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
             let (h_prev, h_t) = (&h[t % 2], &h[(t + 1) % 2]);
             be.scale_rows(h_prev, &keep, h_t, rows, d, false);
             {
-                let env_lists = env.lists();
-                let lists = if method == Method::NoComm {
-                    empty.lists()
-                } else {
-                    env_lists
-                };
+                let lists = crate::train::method_lists(method, env.lists(), empty.lists());
                 actor.forward(be, &obs, h_t, &lists, gate, &mut acts);
             }
             be.copy(&acts.c0, h_t);
@@ -179,11 +174,10 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
     } else {
         (None, None)
     };
-    let comm = match method {
-        _ if args.random => 0.0,
-        Method::NoComm => 0.0,
-        Method::Ac2cOneRound => cost.cost1,
-        _ => cost.total_ac2c,
+    let comm = if args.random {
+        0.0
+    } else {
+        crate::train::comm_overhead(method, &cost)
     };
     Ok(EvalResult {
         env: cfg.env.kind().into(),

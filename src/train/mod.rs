@@ -110,8 +110,33 @@ impl<B: Backend> Net<B> {
 pub fn gate_of(method: Method, threshold: f32) -> Gate {
     match method {
         Method::Ac2c => Gate::Learned { threshold },
-        Method::Ac2cNoController => Gate::Open,
+        Method::Ac2cNoController | Method::Ac2cGnn => Gate::Open,
         Method::Ac2cOneRound | Method::NoComm => Gate::Closed,
+    }
+}
+
+/// The lists a method's actor sees given the env's: no_comm sees `empty` (self only), AC2C-GNN
+/// runs round two over the one-hop lists, the others use the one- and two-hop lists as built.
+pub fn method_lists<'a, T>(method: Method, env: Lists<'a, T>, empty: Lists<'a, T>) -> Lists<'a, T> {
+    match method {
+        Method::NoComm => empty,
+        Method::Ac2cGnn => Lists {
+            n1_idx: env.n1_idx,
+            n1_count: env.n1_count,
+            n2_idx: env.n1_idx,
+            n2_count: env.n1_count,
+        },
+        _ => env,
+    }
+}
+
+/// Messages per timestep per env (1e5 bits) under the method's protocol (DESIGN §5).
+pub fn comm_overhead(method: Method, c: &crate::env::graph::CommCost) -> f64 {
+    match method {
+        Method::NoComm => 0.0,
+        Method::Ac2cOneRound => c.cost1,
+        Method::Ac2cGnn => c.total_gnn,
+        Method::Ac2c | Method::Ac2cNoController => c.total_ac2c,
     }
 }
 
@@ -381,4 +406,80 @@ pub fn mean_std(v: &[f64]) -> (f64, f64) {
     let m = v.iter().sum::<f64>() / v.len() as f64;
     let var = v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / v.len() as f64;
     (m, var.sqrt())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::graph::CommCounts;
+
+    #[test]
+    fn each_method_pays_its_protocol() {
+        // 2 envs, 1 step: Σ|N1| = 6, Σ|N2| = 4, two agents opened with 3 two-hop neighbours.
+        let c = CommCounts {
+            n1: 6,
+            n2_open: 3,
+            n2_all: 4,
+            opened: 2,
+            agents: 8,
+            steps: 1,
+        };
+        let r = c.report(4096.0, 2);
+        let w = 4096.0 / (2.0 * 1e5);
+        assert!((comm_overhead(Method::Ac2cOneRound, &r) - 6.0 * w).abs() < 1e-12);
+        assert!((comm_overhead(Method::Ac2cGnn, &r) - 12.0 * w).abs() < 1e-12);
+        assert!((comm_overhead(Method::Ac2c, &r) - (6.0 + 2.0 * 3.0) * w).abs() < 1e-12);
+        assert_eq!(comm_overhead(Method::NoComm, &r), 0.0);
+        let (a, b, e) = (1u32, 2u32, 0u32);
+        let env = Lists {
+            n1_idx: &a,
+            n1_count: &a,
+            n2_idx: &b,
+            n2_count: &b,
+        };
+        let empty = Lists {
+            n1_idx: &e,
+            n1_count: &e,
+            n2_idx: &e,
+            n2_count: &e,
+        };
+        let g = method_lists(Method::Ac2cGnn, env, empty);
+        assert_eq!(
+            (*g.n2_idx, *g.n2_count),
+            (1, 1),
+            "GNN round two uses the one-hop lists"
+        );
+        let l = method_lists(
+            Method::Ac2c,
+            Lists {
+                n1_idx: &a,
+                n1_count: &a,
+                n2_idx: &b,
+                n2_count: &b,
+            },
+            Lists {
+                n1_idx: &e,
+                n1_count: &e,
+                n2_idx: &e,
+                n2_count: &e,
+            },
+        );
+        assert_eq!(*l.n2_idx, 2);
+        let n = method_lists(
+            Method::NoComm,
+            Lists {
+                n1_idx: &a,
+                n1_count: &a,
+                n2_idx: &b,
+                n2_count: &b,
+            },
+            Lists {
+                n1_idx: &e,
+                n1_count: &e,
+                n2_idx: &e,
+                n2_count: &e,
+            },
+        );
+        assert_eq!((*n.n1_count, *n.n2_count), (0, 0));
+    }
 }

@@ -115,12 +115,13 @@ impl<B: Backend> RolloutPolicy<B> for ActorPolicy<B> {
         let (rows, d, u) = (self.rows, self.hidden, self.actions);
         let (h_prev, h_t) = (&self.h[self.step % 2], &self.h[(self.step + 1) % 2]);
         be.scale_rows(h_prev, keep, h_t, rows, d, false);
-        let empty = self.empty.lists();
-        let l = if self.method == Method::NoComm {
-            &empty
-        } else {
-            lists
+        let env_lists = Lists {
+            n1_idx: lists.n1_idx,
+            n1_count: lists.n1_count,
+            n2_idx: lists.n2_idx,
+            n2_count: lists.n2_count,
         };
+        let l = &crate::train::method_lists(self.method, env_lists, self.empty.lists());
         self.actor
             .forward(be, obs, h_t, l, self.gate, &mut self.acts);
         be.copy(&self.acts.c0, h_t);

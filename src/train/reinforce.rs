@@ -16,7 +16,9 @@ use crate::model::actor::{self, Actor, ActorActs, ActorDims, Gate, LabelAct, Lis
 use crate::model::init::init_uniform;
 use crate::train::checkpoint::Checkpoint;
 use crate::train::config::Method;
-use crate::train::{check_finite, gate_of, EmptyLists, Net, RunCtx, RunState, ALIGN};
+use crate::train::{
+    check_finite, comm_overhead, gate_of, method_lists, EmptyLists, Net, RunCtx, RunState, ALIGN,
+};
 
 /// Train TJ with REINFORCE; returns when `total_env_steps` are done or Ctrl-C was pressed.
 pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -> Result<()> {
@@ -168,12 +170,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             let (h_prev, h_t) = (&h_roll[t % 2], &h_roll[(t + 1) % 2]);
             be.scale_rows(h_prev, &keep_t, h_t, rows, d, false);
             {
-                let env_lists = env.lists();
-                let lists = if method == Method::NoComm {
-                    empty_roll.lists()
-                } else {
-                    env_lists
-                };
+                let lists = method_lists(method, env.lists(), empty_roll.lists());
                 actor.forward(be, &obs_t, h_t, &lists, gate, &mut roll);
             }
             let act_t = at(&acts, 1);
@@ -359,11 +356,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             let c = cost.report(crate::env::graph::msg_bits(d), e);
             let dt = t_log.elapsed().as_secs_f64();
             let it = iters_since_log.max(1) as f64;
-            let comm_total = match method {
-                Method::NoComm => 0.0,
-                Method::Ac2cOneRound => c.cost1,
-                _ => c.total_ac2c,
-            };
+            let comm_total = comm_overhead(method, &c);
             let success = if stats.episodes == 0 {
                 f64::NAN
             } else {
@@ -436,15 +429,16 @@ fn window_lists<'a, B: Backend>(
     method: Method,
     k: usize,
 ) -> Lists<'a, B::Buf> {
-    if method == Method::NoComm || k == 0 {
+    if k == 0 {
         return empty.lists();
     }
-    Lists {
+    let stored = Lists {
         n1_idx: &m.lists[0],
         n1_count: &m.lists[1],
         n2_idx: &m.lists[2],
         n2_count: &m.lists[3],
-    }
+    };
+    method_lists(method, stored, empty.lists())
 }
 
 fn save<B: Backend>(be: &B, ctx: &RunCtx, net: &Net<B>, mut st: RunState) -> Result<()> {
