@@ -677,7 +677,7 @@ impl Backend for CpuBackend {
     fn argmax_rows(&self, x: &CpuBuf, a: &CpuBuf, rows: usize, cols: usize) {
         cpu_call!([x], [a], |r, o| cpu::activation::argmax_rows(
             &r[0][..rows * cols],
-            &mut bytemuck::cast_slice_mut::<f32, u32>(&mut o[0][..rows]),
+            bytemuck::cast_slice_mut::<f32, u32>(&mut o[0][..rows]),
             cols
         ))
     }

@@ -340,7 +340,10 @@ pub fn run_in<B: EnvBackend>(
 }
 
 /// Parse the config, apply the overrides, make (or reopen) the run folder.
-fn prepare_run(args: &TrainArgs) -> Result<(RunConfig, PathBuf, Option<(Checkpoint, RunState)>)> {
+/// A resolved run: its config, its folder, and where a resumed run starts.
+type PreparedRun = (RunConfig, PathBuf, Option<(Checkpoint, RunState)>);
+
+fn prepare_run(args: &TrainArgs) -> Result<PreparedRun> {
     if args.resume {
         let dir = args
             .out
