@@ -530,13 +530,11 @@ fn rollout_cmd(
     }
     let mut cfg = EnvConfig::from_file(config)?;
     if policy != "random" && policy != "zero" {
-        // A trained CN actor acts on its training run's landmark layout.
+        // A trained actor acts on its training run's task (CN: the run's landmark layout).
         let run = train::config::RunConfig::from_file(
             &std::path::Path::new(&policy).join("config.toml"),
         )?;
-        if let EnvConfig::CoopNav(c) = &mut cfg {
-            c.layout_seed.get_or_insert(run.train.seed);
-        }
+        cfg = train::config::RunConfig { env: cfg, ..run }.env_for_new_episodes();
     }
     match engine::resolve(device)? {
         Resolved::Gpu(g) => go(&GpuBackend::new(*g), &cfg, envs, steps, &policy, seed, out),

@@ -251,6 +251,14 @@ pub struct Lists<'a, T> {
     pub n2_count: &'a T,
 }
 
+// Four references: copyable whatever T is (a derive would demand T: Copy).
+impl<T> Clone for Lists<'_, T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for Lists<'_, T> {}
+
 /// The actor: dims, layout and the views of its parameters in a flat buffer.
 pub struct Actor<B: Backend> {
     pub dims: ActorDims,

@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use crate::cpu::activation::Act;
 use crate::env::batch::{ActionSpace, EnvBackend};
-use crate::model::actor::{self, Actor, ActorDims, Gate};
+use crate::model::actor::{self, Actor, ActorDims};
 use crate::model::init::init_uniform;
 use crate::train::config::RunConfig;
 use crate::train::gate_of;
@@ -66,7 +66,6 @@ pub fn rollout<B: EnvBackend>(
     let act = be.zeros(if discrete { rows } else { rows * u }, "bench.act");
     let reward = be.zeros(rows, "bench.reward");
     let done = be.zeros(envs, "bench.done");
-    let ones = be.upload(&vec![1.0; rows], "ones");
     let mut acts = actor.alloc_acts(be, rows);
     let (mut t_env, mut t_actor) = (0.0f64, 0.0f64);
     for s in 0..steps + 3 {
@@ -89,11 +88,8 @@ pub fn rollout<B: EnvBackend>(
         be.copy(&acts.c0, &h);
         be.sync();
         let t2 = Instant::now();
-        match gate {
-            Gate::Learned { .. } => env.accumulate_cost(be, Some(&acts.z)),
-            Gate::Open => env.accumulate_cost(be, Some(&ones)),
-            Gate::Closed => env.accumulate_cost(be, None),
-        }
+        // z holds the gate the forward ran with (0/1 for every gate mode).
+        env.accumulate_cost(be, Some(&acts.z));
         env.step(be, &act, &reward, &done);
         be.sync();
         let t3 = Instant::now();

@@ -302,6 +302,17 @@ impl RunConfig {
         Ok(())
     }
 
+    /// The env config for fresh episodes of the trained task (eval, rollouts of a run): the
+    /// same, except that CN pins its landmark layout to the training seed, so a new env seed
+    /// changes the episodes but not the landmarks the policy learned.
+    pub fn env_for_new_episodes(&self) -> EnvConfig {
+        let mut env = self.env.clone();
+        if let EnvConfig::CoopNav(c) = &mut env {
+            c.layout_seed.get_or_insert(self.train.seed);
+        }
+        env
+    }
+
     /// The algorithm the env's action space implies.
     pub fn algo(&self) -> &'static str {
         match self.env.spec().actions {

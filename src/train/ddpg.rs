@@ -17,7 +17,7 @@ use crate::cpu::rng::rng_u32;
 use crate::engine::Backend;
 use crate::env::batch::{EnvBackend, EnvBatch};
 use crate::env::stream;
-use crate::model::actor::{self, Actor, ActorDims, Gate, LabelAct, Lists};
+use crate::model::actor::{self, Actor, ActorDims, LabelAct, Lists};
 use crate::model::critic::{self, Critic, CriticDims};
 use crate::model::init::init_uniform;
 use crate::train::checkpoint::Checkpoint;
@@ -199,7 +199,6 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let keep = be.zeros(rows, "keep");
     let reward = be.zeros(rows, "reward");
     let done = be.zeros(e, "done");
-    let ones = be.upload(&vec![1.0; rows], "ones");
     let mut roll = actor.alloc_acts(be, rows);
     let empty_roll = EmptyLists::new(be, rows, k);
     let rew_acc = be.zeros(rows, "reward_acc");
@@ -271,11 +270,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             sigma,
             0,
         );
-        match gate {
-            Gate::Learned { .. } => env.accumulate_cost(be, Some(&roll.z)),
-            Gate::Open => env.accumulate_cost(be, Some(&ones)),
-            Gate::Closed => env.accumulate_cost(be, None),
-        }
+        // z holds the gate the forward ran with (0/1 for every gate mode).
+        env.accumulate_cost(be, Some(&roll.z));
         env.step(be, &cur.act, &reward, &done);
         be.add(&reward, &rew_acc, rows, 1.0);
         be.copy(&reward, &cur.rew);

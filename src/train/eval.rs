@@ -8,12 +8,12 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 
-use crate::cpu::activation::Act;
 use crate::env::batch::{ActionSpace, EnvBackend, EnvBatch};
-use crate::model::actor::{self, Actor, ActorDims, Gate};
+use crate::rollout::RolloutPolicy;
 use crate::train::checkpoint::Checkpoint;
 use crate::train::config::RunConfig;
-use crate::train::{checkpoint_path, gate_of, mean_std, EmptyLists};
+use crate::train::policy::ActorPolicy;
+use crate::train::{checkpoint_path, mean_std};
 
 /// `ac2c-gpu eval` options.
 #[derive(Clone, Debug)]
@@ -73,45 +73,27 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
         spec.actions.width(),
         cfg.model.hidden,
     );
-    let k = n.saturating_sub(1);
     let discrete = matches!(spec.actions, ActionSpace::Discrete { .. });
-    let dims = ActorDims {
-        agents: n,
-        obs: o,
-        hidden: d,
-        actions: u,
-        value_head: discrete,
-    };
-    let lay = actor::layout("actor", &dims);
-    let file = checkpoint_path(&args.run).display().to_string();
-    let params = be.upload(&ck.read_flat("", &lay, &file)?, "eval.actor");
-    let actor = Actor::new(be, "actor", dims, &params);
     let threshold = args.threshold.unwrap_or(cfg.model.threshold);
     let method = cfg.model.method;
-    let gate = gate_of(method, threshold);
 
     let episodes = args.episodes.max(1);
     let e = args.envs.unwrap_or(cfg.train.envs).clamp(1, episodes);
     let seed = args.seed.unwrap_or(cfg.train.seed.wrapping_add(1_000_003));
-    // New episodes, the trained task: CN keeps the training run's landmark layout.
-    let mut env_cfg = cfg.env.clone();
-    if let crate::env::batch::EnvConfig::CoopNav(c) = &mut env_cfg {
-        c.layout_seed.get_or_insert(cfg.train.seed);
-    }
+    let env_cfg = cfg.env_for_new_episodes();
     let mut env: Box<dyn EnvBatch<B>> = be.make_env(&env_cfg, e, seed)?;
+    // The trained actor acts through the same code as `rollout --policy RUN` (greedy, gated,
+    // GRU state carried where keep = 1).
+    let mut policy = ActorPolicy::from_run(be, &args.run, &cfg, &ck, &env_cfg, e, args.threshold)?;
     let rows = e * n;
     let obs = be.zeros(rows * o, "eval.obs");
     let keep = be.zeros(rows, "eval.keep");
-    let h = [be.zeros(rows * d, "eval.h0"), be.zeros(rows * d, "eval.h1")];
     let act = be.zeros(if discrete { rows } else { rows * u }, "eval.act");
     let reward = be.zeros(rows, "eval.reward");
     let done = be.zeros(e, "eval.done");
-    let ones = be.upload(&vec![1.0; rows], "ones");
     let active_f = be.zeros(rows, "eval.active");
     let rew_acc = be.zeros(rows, "eval.reward_acc");
     let act_acc = be.zeros(rows, "eval.active_acc");
-    let empty = EmptyLists::new(be, rows, k);
-    let mut acts = actor.alloc_acts(be, rows);
 
     let rounds = episodes.div_ceil(e);
     let (mut per_ep_reward, mut successes, mut eps, mut collisions) =
@@ -120,37 +102,27 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
     for round in 0..rounds {
         be.clear(&rew_acc);
         be.clear(&act_acc);
-        be.clear(&h[0]);
         for t in 0..spec.episode_len as usize {
             env.observe(be, &obs, &keep);
             env.build_lists(be);
-            let (h_prev, h_t) = (&h[t % 2], &h[(t + 1) % 2]);
-            be.scale_rows(h_prev, &keep, h_t, rows, d, false);
-            {
-                let lists = crate::train::method_lists(method, env.lists(), empty.lists());
-                actor.forward(be, &obs, h_t, &lists, gate, &mut acts);
-            }
-            be.copy(&acts.c0, h_t);
-            let key = [seed, crate::env::stream::POLICY, round as u32, t as u32];
-            if args.random && discrete {
-                be.categorical_sample(&zeros, &act, rows, u, key, 0);
-            } else if args.random {
-                be.clear(&act);
-                be.gaussian_noise(&act, rows * u, key, 1.0, 0);
-            } else if discrete {
-                be.argmax_rows(&acts.y, &act, rows, u);
+            let a = if args.random {
+                let key = [seed, crate::env::stream::POLICY, round as u32, t as u32];
+                if discrete {
+                    be.categorical_sample(&zeros, &act, rows, u, key, 0);
+                } else {
+                    be.clear(&act);
+                    be.gaussian_noise(&act, rows * u, key, 1.0, 0);
+                }
+                env.accumulate_cost(be, None);
+                act.clone()
             } else {
-                be.act_forward(Act::Tanh, &acts.y, &act, rows * u);
-            }
-            match gate {
-                _ if args.random => env.accumulate_cost(be, None),
-                Gate::Learned { .. } => env.accumulate_cost(be, Some(&acts.z)),
-                Gate::Open => env.accumulate_cost(be, Some(&ones)),
-                Gate::Closed => env.accumulate_cost(be, None),
-            }
+                let a = policy.act(be, &obs, &keep, &env.lists(), t);
+                env.accumulate_cost(be, Some(policy.z()));
+                a
+            };
             be.cast_u32_f32(&env.active(), &active_f, rows);
             be.add(&active_f, &act_acc, rows, 1.0);
-            env.step(be, &act, &reward, &done);
+            env.step(be, &a, &reward, &done);
             be.add(&reward, &rew_acc, rows, 1.0);
             be.submit();
         }

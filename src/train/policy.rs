@@ -13,6 +13,7 @@ use crate::engine::Backend;
 use crate::env::batch::{ActionSpace, EnvConfig};
 use crate::model::actor::{self, Actor, ActorActs, ActorDims, Gate, Lists};
 use crate::rollout::RolloutPolicy;
+use crate::train::checkpoint::Checkpoint;
 use crate::train::config::{Method, RunConfig};
 use crate::train::eval::load_run;
 use crate::train::{checkpoint_path, gate_of, EmptyLists};
@@ -24,7 +25,6 @@ pub struct ActorPolicy<B: Backend> {
     acts: ActorActs<B>,
     h: [B::Buf; 2],
     act: B::Buf,
-    ones: B::Buf,
     empty: EmptyLists<B>,
     gate: Gate,
     method: Method,
@@ -46,7 +46,20 @@ impl<B: Backend> ActorPolicy<B> {
         num_envs: usize,
         threshold: Option<f32>,
     ) -> Result<Self> {
-        let (cfg, ck): (RunConfig, _) = load_run(run)?;
+        let (cfg, ck) = load_run(run)?;
+        Self::from_run(be, run, &cfg, &ck, env, num_envs, threshold)
+    }
+
+    /// [`ActorPolicy::load`] from a run's config and checkpoint already read (`run` names it).
+    pub fn from_run(
+        be: &B,
+        run: &Path,
+        cfg: &RunConfig,
+        ck: &Checkpoint,
+        env: &EnvConfig,
+        num_envs: usize,
+        threshold: Option<f32>,
+    ) -> Result<Self> {
         let (spec, rspec) = (env.spec(), cfg.env.spec());
         ensure!(
             spec.agents == rspec.agents && spec.obs == rspec.obs && spec.actions == rspec.actions,
@@ -85,7 +98,6 @@ impl<B: Backend> ActorPolicy<B> {
                 be.zeros(rows * d, "policy.h1"),
             ],
             act: be.zeros(if discrete { rows } else { rows * u }, "policy.act"),
-            ones: be.upload(&vec![1.0; rows], "policy.ones"),
             empty: EmptyLists::new(be, rows, n.saturating_sub(1)),
             gate: gate_of(cfg.model.method, threshold.unwrap_or(cfg.model.threshold)),
             method: cfg.model.method,
@@ -96,6 +108,13 @@ impl<B: Backend> ActorPolicy<B> {
             agents: n,
             step: 0,
         })
+    }
+}
+
+impl<B: Backend> ActorPolicy<B> {
+    /// The round-two gate z [E, N] of the last `act` (0/1 in every gate mode).
+    pub fn z(&self) -> &B::Buf {
+        &self.acts.z
     }
 }
 
@@ -115,13 +134,7 @@ impl<B: Backend> RolloutPolicy<B> for ActorPolicy<B> {
         let (rows, d, u) = (self.rows, self.hidden, self.actions);
         let (h_prev, h_t) = (&self.h[self.step % 2], &self.h[(self.step + 1) % 2]);
         be.scale_rows(h_prev, keep, h_t, rows, d, false);
-        let env_lists = Lists {
-            n1_idx: lists.n1_idx,
-            n1_count: lists.n1_count,
-            n2_idx: lists.n2_idx,
-            n2_count: lists.n2_count,
-        };
-        let l = &crate::train::method_lists(self.method, env_lists, self.empty.lists());
+        let l = &crate::train::method_lists(self.method, *lists, self.empty.lists());
         self.actor
             .forward(be, obs, h_t, l, self.gate, &mut self.acts);
         be.copy(&self.acts.c0, h_t);
@@ -136,14 +149,8 @@ impl<B: Backend> RolloutPolicy<B> for ActorPolicy<B> {
 
     fn extras(&self) -> Vec<(String, Vec<usize>, B::Buf)> {
         let (e, n) = (self.rows / self.agents.max(1), self.agents);
-        let z = match self.gate {
-            Gate::Learned { .. } => self.acts.z.clone(),
-            Gate::Open => self.ones.clone(),
-            // Closed (and no_comm): z ≡ 0; acts.z holds zeros (filled by the forward).
-            Gate::Closed => self.acts.z.clone(),
-        };
         vec![
-            ("z".into(), vec![e, n], z),
+            ("z".into(), vec![e, n], self.acts.z.clone()),
             ("p".into(), vec![e, n], self.acts.p.clone()),
             ("y".into(), vec![e, n, self.actions], self.acts.y.clone()),
         ]

@@ -12,7 +12,7 @@ use anyhow::Result;
 use crate::engine::Backend;
 use crate::env::batch::{EnvBackend, EnvBatch};
 use crate::env::stream;
-use crate::model::actor::{self, Actor, ActorActs, ActorDims, Gate, LabelAct, Lists};
+use crate::model::actor::{self, Actor, ActorActs, ActorDims, LabelAct, Lists};
 use crate::model::init::init_uniform;
 use crate::train::checkpoint::Checkpoint;
 use crate::train::config::Method;
@@ -87,7 +87,6 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     ];
     let done = be.zeros(e, "done");
     let reward_scale = be.upload(&vec![tc.return_scale; steps * plane(1)], "ro.reward_scale");
-    let ones = be.upload(&vec![1.0; rows], "ones");
     let h_roll = [z(rows * d, "ro.h0"), z(rows * d, "ro.h1")];
     let mut roll = actor.alloc_acts(be, rows);
     let empty_roll = EmptyLists::new(be, rows, k);
@@ -176,11 +175,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             let act_t = at(&acts, 1);
             let key = [tc.seed, stream::POLICY, iter, t as u32];
             be.categorical_sample(&roll.y, &act_t, rows, u, key, 0);
-            match gate {
-                Gate::Learned { .. } => env.accumulate_cost(be, Some(&roll.z)),
-                Gate::Open => env.accumulate_cost(be, Some(&ones)),
-                Gate::Closed => env.accumulate_cost(be, None),
-            }
+            // z holds the gate the forward ran with (0/1 for every gate mode).
+            env.accumulate_cost(be, Some(&roll.z));
             let rew_t = at(&rew, 1);
             env.step(be, &act_t, &rew_t, &done);
             be.sum_rows(&rew_t, &loss_one, rows, 1);
