@@ -103,6 +103,16 @@ fn lists_of<B: Backend>(l: &[B::Buf; 4]) -> Lists<'_, B::Buf> {
     }
 }
 
+/// dst = the four list buffers of `l` (n1_idx, n1_count, n2_idx, n2_count).
+fn copy_lists<B: Backend>(be: &B, l: Lists<'_, B::Buf>, dst: &[B::Buf; 4]) {
+    for (src, dst) in [l.n1_idx, l.n1_count, l.n2_idx, l.n2_count]
+        .into_iter()
+        .zip(dst)
+    {
+        be.copy(src, dst);
+    }
+}
+
 /// Train CN or PP with DDPG; returns when `total_env_steps` are done or Ctrl-C was pressed.
 pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -> Result<()> {
     let cfg = ctx.cfg.clone();
@@ -275,29 +285,13 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         env.step(be, &cur.act, &reward, &done);
         be.add(&reward, &rew_acc, rows, 1.0);
         be.copy(&reward, &cur.rew);
-        {
-            let l = env.lists();
-            for (src, dst) in [l.n1_idx, l.n1_count, l.n2_idx, l.n2_count]
-                .into_iter()
-                .zip(&cur.lists)
-            {
-                if k > 0 {
-                    be.copy(src, dst);
-                }
-            }
+        if k > 0 {
+            copy_lists(be, env.lists(), &cur.lists);
         }
         env.observe(be, &cur.obs2, &cur.keep2);
         env.build_lists(be);
-        {
-            let l = env.lists();
-            for (src, dst) in [l.n1_idx, l.n1_count, l.n2_idx, l.n2_count]
-                .into_iter()
-                .zip(&cur.lists2)
-            {
-                if k > 0 {
-                    be.copy(src, dst);
-                }
-            }
+        if k > 0 {
+            copy_lists(be, env.lists(), &cur.lists2);
         }
         // h for the next step (and h' of this transition): the new state where the agent stays.
         be.scale_rows(&roll.c0, &cur.keep2, &cur.h2, rows, d, false);

@@ -86,7 +86,9 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         z(steps * plane(1), "ro.n2_count"),
     ];
     let done = be.zeros(e, "done");
-    let reward_scale = be.upload(&vec![tc.return_scale; steps * plane(1)], "ro.reward_scale");
+    // return_scale as a [T, plane] factor for `mul` (only when it is not 1).
+    let reward_scale = (tc.return_scale != 1.0)
+        .then(|| be.upload(&vec![tc.return_scale; steps * plane(1)], "ro.reward_scale"));
     let h_roll = [z(rows * d, "ro.h0"), z(rows * d, "ro.h1")];
     let mut roll = actor.alloc_acts(be, rows);
     let empty_roll = EmptyLists::new(be, rows, k);
@@ -185,8 +187,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be.copy(&roll.c0, h_t);
         }
         // Over [T, plane(1)]: the padding rows have zero reward and keep, so zero returns.
-        if tc.return_scale != 1.0 {
-            be.mul(&reward_scale, &rew, steps * plane(1));
+        if let Some(scale) = &reward_scale {
+            be.mul(scale, &rew, steps * plane(1));
         }
         be.discounted_returns(&rew, &keep, &ret, steps, plane(1), tc.gamma);
         st.env_steps += (steps * e) as u64;
