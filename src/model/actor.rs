@@ -1,4 +1,4 @@
-//! The AC2C actor (DESIGN §2), parameters shared by all agents, forward and backward composed
+//! The AC2C actor (DESIGN §2) and the baselines' actors (§7), parameters shared by all agents, forward and backward composed
 //! from the engine's kernels on either [`Backend`].
 //!
 //! For B = E·N agent rows with observation o [B, O], GRU state h [B, D] and padded neighbour
@@ -19,6 +19,10 @@
 //! The controller learns only from its own loss ([`Actor::controller_backward`]): its inputs
 //! [c0; c1] are detached (DESIGN §2), so that backward stops at W_c1.
 //! Parameter names follow DESIGN §8 (PyTorch conventions, weight [out, in]).
+//!
+//! The baselines of DESIGN §7 (TarMAC, SARNet, DICG, DGN) share the encoder, the GRU and the
+//! head, and replace steps 3–5 by their own two rounds of messages ([`Comm`]; their forward and
+//! backward are in `model::baselines`). Their parameters live under `actor.<module>.…`.
 
 use crate::cpu::activation::Act;
 use crate::engine::{Backend, ParamLayout};
@@ -36,6 +40,8 @@ pub struct ActorDims {
     pub actions: usize,
     /// Whether the value head (REINFORCE baseline) exists.
     pub value_head: bool,
+    /// The communication module.
+    pub comm: Comm,
 }
 
 impl ActorDims {
@@ -56,6 +62,56 @@ pub enum Gate {
     Closed,
 }
 
+/// The communication module between the GRU and the policy head. Every module turns c0 into
+/// the head's c1 and c2 with two rounds over the step's lists (round one over `n1`, round two
+/// over `n2`; the baselines are given the one-hop lists twice, DESIGN §7).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Comm {
+    /// AC2C (DESIGN §2): round one over one hop, the controller, round two over two hops gated.
+    Ac2c,
+    /// TarMAC: per round r, signature k, query q and value v of the state h_{r−1} (h_0 = c0),
+    /// m_r = Σ softmax(q·k/√D) v (plain dot-product attention, linear output), and the
+    /// message updates the state through a GRU cell: h_r = GRU_u(m_r, h_{r−1}); c1 = h_1,
+    /// c2 = h_2, and h_2 is the state carried to the next step (messages feed the recurrent
+    /// state).
+    Tarmac,
+    /// SARNet: a memory m_0 = c0; per round the control (the query of the memory) reads the
+    /// neighbours' keys and values of their memories, r_r = Σ softmax(q·k/√D) v, and the write
+    /// unit updates the memory, m_r = tanh(W_w [m_{r−1}; r_r] + b_w) (W_w shared by the rounds);
+    /// c1 = m_1, c2 = m_2, and m_2 is carried to the next step.
+    Sarnet,
+    /// DICG: the coordination graph μ_ij = softmax_j (e_iᵀ W_a e_j / √D) over S1 (e = c0, the
+    /// query W_a e, the key e itself), two GCN layers E^l = tanh(μ (E^{l−1} W_l + b_l)) (E^0 = e),
+    /// c1 = E^1, c2 = e + E^2 (the residual).
+    Dicg,
+    /// DGN: two layers of multi-head ([`DGN_HEADS`]) dot-product attention convolution over
+    /// neighbours ∪ self, h_l = relu(W_o,l concat_heads(Σ softmax(q·k/√(D/H)) v) + b_o,l)
+    /// (h_0 = c0); the head on [c0; h_1; h_2] is DGN's Q head on [h, h', h''].
+    Dgn,
+}
+
+/// DGN's attention heads (D must be a multiple).
+pub const DGN_HEADS: usize = 4;
+
+impl Comm {
+    /// The module name of its parameters (`actor.<module>.…`; AC2C keeps DESIGN §8's names).
+    pub fn module(self) -> Option<&'static str> {
+        match self {
+            Comm::Ac2c => None,
+            Comm::Tarmac => Some("tarmac"),
+            Comm::Sarnet => Some("sarnet"),
+            Comm::Dicg => Some("dicg"),
+            Comm::Dgn => Some("dgn"),
+        }
+    }
+
+    /// Whether the state carried to the next step is c2 (the state after the messages) rather
+    /// than c0 (the GRU's output).
+    pub fn carries_messages(self) -> bool {
+        matches!(self, Comm::Tarmac | Comm::Sarnet)
+    }
+}
+
 /// The parameter layout of the actor under `prefix` (e.g. "actor").
 pub fn layout(prefix: &str, d: &ActorDims) -> ParamLayout {
     let (o, h, u) = (d.obs, d.hidden, d.actions);
@@ -67,15 +123,49 @@ pub fn layout(prefix: &str, d: &ActorDims) -> ParamLayout {
     l.add(&n("gru.weight_hh"), &[3 * h, h]);
     l.add(&n("gru.bias_ih"), &[3 * h]);
     l.add(&n("gru.bias_hh"), &[3 * h]);
-    for r in ["round1", "round2"] {
+    let qkv = |l: &mut ParamLayout, r: &str| {
         for w in ["wq", "wk", "wv"] {
             l.add(&n(&format!("{r}.{w}")), &[h, h]);
         }
+    };
+    match d.comm {
+        Comm::Ac2c => {
+            qkv(&mut l, "round1");
+            qkv(&mut l, "round2");
+            l.add(&n("controller.0.weight"), &[h, 2 * h]);
+            l.add(&n("controller.0.bias"), &[h]);
+            l.add(&n("controller.1.weight"), &[1, h]);
+            l.add(&n("controller.1.bias"), &[1]);
+        }
+        Comm::Tarmac => {
+            qkv(&mut l, "tarmac.round1");
+            qkv(&mut l, "tarmac.round2");
+            l.add(&n("tarmac.update.weight_ih"), &[3 * h, h]);
+            l.add(&n("tarmac.update.weight_hh"), &[3 * h, h]);
+            l.add(&n("tarmac.update.bias_ih"), &[3 * h]);
+            l.add(&n("tarmac.update.bias_hh"), &[3 * h]);
+        }
+        Comm::Sarnet => {
+            qkv(&mut l, "sarnet.round1");
+            qkv(&mut l, "sarnet.round2");
+            l.add(&n("sarnet.write.weight"), &[h, 2 * h]);
+            l.add(&n("sarnet.write.bias"), &[h]);
+        }
+        Comm::Dicg => {
+            l.add(&n("dicg.attention.weight"), &[h, h]);
+            for g in ["gcn1", "gcn2"] {
+                l.add(&n(&format!("dicg.{g}.weight")), &[h, h]);
+                l.add(&n(&format!("dicg.{g}.bias")), &[h]);
+            }
+        }
+        Comm::Dgn => {
+            for layer in ["layer1", "layer2"] {
+                qkv(&mut l, &format!("dgn.{layer}"));
+                l.add(&n(&format!("dgn.{layer}.out.weight")), &[h, h]);
+                l.add(&n(&format!("dgn.{layer}.out.bias")), &[h]);
+            }
+        }
     }
-    l.add(&n("controller.0.weight"), &[h, 2 * h]);
-    l.add(&n("controller.0.bias"), &[h]);
-    l.add(&n("controller.1.weight"), &[1, h]);
-    l.add(&n("controller.1.bias"), &[1]);
     l.add(&n("policy.0.weight"), &[h, 3 * h]);
     l.add(&n("policy.0.bias"), &[h]);
     l.add(&n("policy.1.weight"), &[u, h]);
@@ -101,6 +191,7 @@ pub fn init_bound(prefix: &str, d: &ActorDims, name: &str) -> f32 {
         "controller" if local.starts_with("controller.0") => 2.0 * h,
         "controller" => h,
         "policy" if local.starts_with("policy.0") => 3.0 * h,
+        "sarnet" if local.starts_with("sarnet.write") => 2.0 * h,
         _ => h,
     };
     1.0 / fan_in.max(1.0).sqrt()
@@ -115,18 +206,47 @@ pub struct ActorTensors<T> {
     pub gru_whh: T,
     pub gru_bih: T,
     pub gru_bhh: T,
-    /// [Wq, Wk, Wv] of round one and round two.
-    pub round1: [T; 3],
-    pub round2: [T; 3],
-    pub ctrl0_w: T,
-    pub ctrl0_b: T,
-    pub ctrl1_w: T,
-    pub ctrl1_b: T,
+    /// The communication module's tensors.
+    pub comm: CommTensors<T>,
     pub pol0_w: T,
     pub pol0_b: T,
     pub pol1_w: T,
     pub pol1_b: T,
     pub value: Option<(T, T)>,
+}
+
+/// The tensors of each [`Comm`] module. `[Wq, Wk, Wv]` per round (or layer).
+#[derive(Clone, Debug)]
+pub enum CommTensors<T> {
+    Ac2c {
+        round1: [T; 3],
+        round2: [T; 3],
+        ctrl0_w: T,
+        ctrl0_b: T,
+        ctrl1_w: T,
+        ctrl1_b: T,
+    },
+    Tarmac {
+        rounds: [[T; 3]; 2],
+        /// The state-update GRU cell: weight_ih, weight_hh, bias_ih, bias_hh.
+        update: [T; 4],
+    },
+    Sarnet {
+        rounds: [[T; 3]; 2],
+        write_w: T,
+        write_b: T,
+    },
+    Dicg {
+        /// W_a of the coordination graph's scores (applied as q = W_a e).
+        attn_w: T,
+        /// (weight, bias) of the two GCN layers.
+        gcn: [(T, T); 2],
+    },
+    Dgn {
+        layers: [[T; 3]; 2],
+        /// (weight, bias) of each layer's output projection W_o.
+        out: [(T, T); 2],
+    },
 }
 
 impl<T> ActorTensors<T> {
@@ -136,9 +256,47 @@ impl<T> ActorTensors<T> {
             let e = l.entry(&format!("{prefix}.{s}"));
             view(e.offset, e.len)
         };
-        let value = l
-            .get(&format!("{prefix}.value.weight"))
-            .map(|_| (v("value.weight"), v("value.bias")));
+        let qkv = |r: &str| [v(&format!("{r}.wq")), v(&format!("{r}.wk")), v(&format!("{r}.wv"))];
+        let has = |s: &str| l.get(&format!("{prefix}.{s}")).is_some();
+        let value = has("value.weight").then(|| (v("value.weight"), v("value.bias")));
+        let comm = if has("round1.wq") {
+            CommTensors::Ac2c {
+                round1: qkv("round1"),
+                round2: qkv("round2"),
+                ctrl0_w: v("controller.0.weight"),
+                ctrl0_b: v("controller.0.bias"),
+                ctrl1_w: v("controller.1.weight"),
+                ctrl1_b: v("controller.1.bias"),
+            }
+        } else if has("tarmac.round1.wq") {
+            CommTensors::Tarmac {
+                rounds: [qkv("tarmac.round1"), qkv("tarmac.round2")],
+                update: ["weight_ih", "weight_hh", "bias_ih", "bias_hh"]
+                    .map(|t| v(&format!("tarmac.update.{t}"))),
+            }
+        } else if has("sarnet.round1.wq") {
+            CommTensors::Sarnet {
+                rounds: [qkv("sarnet.round1"), qkv("sarnet.round2")],
+                write_w: v("sarnet.write.weight"),
+                write_b: v("sarnet.write.bias"),
+            }
+        } else if has("dicg.attention.weight") {
+            CommTensors::Dicg {
+                attn_w: v("dicg.attention.weight"),
+                gcn: ["gcn1", "gcn2"]
+                    .map(|g| (v(&format!("dicg.{g}.weight")), v(&format!("dicg.{g}.bias")))),
+            }
+        } else {
+            CommTensors::Dgn {
+                layers: [qkv("dgn.layer1"), qkv("dgn.layer2")],
+                out: ["layer1", "layer2"].map(|g| {
+                    (
+                        v(&format!("dgn.{g}.out.weight")),
+                        v(&format!("dgn.{g}.out.bias")),
+                    )
+                }),
+            }
+        };
         ActorTensors {
             enc_w: v("encoder.weight"),
             enc_b: v("encoder.bias"),
@@ -146,12 +304,7 @@ impl<T> ActorTensors<T> {
             gru_whh: v("gru.weight_hh"),
             gru_bih: v("gru.bias_ih"),
             gru_bhh: v("gru.bias_hh"),
-            round1: [v("round1.wq"), v("round1.wk"), v("round1.wv")],
-            round2: [v("round2.wq"), v("round2.wk"), v("round2.wv")],
-            ctrl0_w: v("controller.0.weight"),
-            ctrl0_b: v("controller.0.bias"),
-            ctrl1_w: v("controller.1.weight"),
-            ctrl1_b: v("controller.1.bias"),
+            comm,
             pol0_w: v("policy.0.weight"),
             pol0_b: v("policy.0.bias"),
             pol1_w: v("policy.1.weight"),
@@ -161,32 +314,91 @@ impl<T> ActorTensors<T> {
     }
 }
 
+/// The saved activations of one attention round: q, k, v (the inputs the attention read),
+/// scores and weights [B, K+1], and its output.
+pub struct RoundActs<B: Backend> {
+    pub qkv: [B::Buf; 3],
+    pub scores: B::Buf,
+    pub weights: B::Buf,
+}
+
+impl<B: Backend> RoundActs<B> {
+    fn alloc(be: &B, rows: usize, width: usize, ks: usize, label: &str) -> Self {
+        let z = |n: usize, l: &str| be.zeros(n, &format!("{label}.{l}"));
+        RoundActs {
+            qkv: [z(rows * width, "q"), z(rows * width, "k"), z(rows * width, "v")],
+            scores: z(rows * ks, "scores"),
+            weights: z(rows * ks, "weights"),
+        }
+    }
+}
+
+/// What each [`Comm`] module keeps for its backward (besides c0, c1, c2).
+pub enum CommActs<B: Backend> {
+    Ac2c {
+        round1: RoundActs<B>,
+        round2: RoundActs<B>,
+        /// [c0; c1] [B, 2D], the controller's input.
+        cat01: B::Buf,
+        ctrl_h: B::Buf,
+        /// Controller logit [B] (p = sigmoid(logit) is [`ActorActs::p`]).
+        logit: B::Buf,
+    },
+    Tarmac {
+        rounds: [RoundActs<B>; 2],
+        /// The aggregated messages m_1, m_2 [B, D].
+        msg: [B::Buf; 2],
+        /// The update GRU's saved gates [B, 4D] per round.
+        update_saved: [B::Buf; 2],
+    },
+    Sarnet {
+        rounds: [RoundActs<B>; 2],
+        /// The reads r_1, r_2 [B, D].
+        read: [B::Buf; 2],
+        /// The write unit's inputs [m_{r−1}; r_r] [B, 2D].
+        write_in: [B::Buf; 2],
+    },
+    Dicg {
+        /// q = W_a e [B, D], shared by both layers (the key is e = c0 itself).
+        q: B::Buf,
+        /// Layer l's v = E^{l−1} W_l + b_l [B, D].
+        v: [B::Buf; 2],
+        /// Layer l's scores and μ (the weights) [B, K+1]; μ is the same in both layers.
+        scores: [B::Buf; 2],
+        weights: [B::Buf; 2],
+        /// E^2 [B, D] (c2 = e + E^2; the attention's backward reads its own output).
+        e2: B::Buf,
+    },
+    Dgn {
+        /// The full-width q, k, v of each layer (scores and weights unused: see `heads`).
+        layers: [RoundActs<B>; 2],
+        /// Per layer, per head: the head's q, k, v [B, D/H] with its scores and weights.
+        heads: [Vec<RoundActs<B>>; 2],
+        /// Per layer, per head: the head's attention output [B, D/H].
+        head_out: [Vec<B::Buf>; 2],
+        /// Per layer: the heads concatenated [B, D] (the output projection's input).
+        cat: [B::Buf; 2],
+    },
+}
+
 /// Activations of one forward over `rows` rows, kept for the backward.
 pub struct ActorActs<B: Backend> {
     pub rows: usize,
     /// Pre-activation scratch [B, D] (shared by the layers; the backwards need only outputs).
     pub pre: B::Buf,
     pub enc: B::Buf,
-    /// c0 = the new GRU state [B, D].
+    /// c0 = the GRU's new state [B, D].
     pub c0: B::Buf,
     pub gru_saved: B::Buf,
-    /// q, k, v of round one [B, D] each.
-    pub qkv1: [B::Buf; 3],
+    /// The communication module's two outputs [B, D] each (AC2C: c2 = 0 where z = 0).
     pub c1: B::Buf,
-    pub scores1: B::Buf,
-    pub weights1: B::Buf,
-    /// [c0; c1] [B, 2D], the controller's input.
-    pub cat01: B::Buf,
-    pub ctrl_h: B::Buf,
-    /// Controller logit [B] and p = sigmoid(logit) [B].
-    pub logit: B::Buf,
-    pub p: B::Buf,
-    /// Gate z [B] (0 or 1).
-    pub z: B::Buf,
-    pub qkv2: [B::Buf; 3],
     pub c2: B::Buf,
-    pub scores2: B::Buf,
-    pub weights2: B::Buf,
+    /// p = sigmoid(controller logit) [B] (AC2C; 1 for the baselines, which have no controller).
+    pub p: B::Buf,
+    /// Gate z [B] (0 or 1): whether the agent's second round happened (1 for the baselines).
+    pub z: B::Buf,
+    /// The module's saved activations.
+    pub comm: CommActs<B>,
     /// [c0; c1; c2] [B, 3D].
     pub cat012: B::Buf,
     pub hid: B::Buf,
@@ -196,23 +408,148 @@ pub struct ActorActs<B: Backend> {
     pub value: Option<B::Buf>,
     /// The gate the forward ran with.
     pub gate: Gate,
+    /// Whether the carried state is c2 ([`Comm::carries_messages`]).
+    carries: bool,
+}
+
+impl<B: Backend> ActorActs<B> {
+    /// The recurrent state to carry to the next step [B, D]: c0, or c2 for the modules whose
+    /// messages feed the state ([`Comm::carries_messages`]).
+    pub fn h_next(&self) -> &B::Buf {
+        if self.carries {
+            &self.c2
+        } else {
+            &self.c0
+        }
+    }
+
+    /// The controller's logit [B] (AC2C only).
+    pub fn logit(&self) -> &B::Buf {
+        match &self.comm {
+            CommActs::Ac2c { logit, .. } => logit,
+            _ => panic!("actor: only AC2C has a controller logit"),
+        }
+    }
+
+    /// Every saved buffer with a name (for equivalence tests that compare every intermediate).
+    pub fn named(&self) -> Vec<(String, &B::Buf)> {
+        let mut v: Vec<(String, &B::Buf)> = vec![
+            ("enc".into(), &self.enc),
+            ("c0".into(), &self.c0),
+            ("gru_saved".into(), &self.gru_saved),
+            ("c1".into(), &self.c1),
+            ("c2".into(), &self.c2),
+            ("p".into(), &self.p),
+            ("z".into(), &self.z),
+            ("cat012".into(), &self.cat012),
+            ("hid".into(), &self.hid),
+            ("y".into(), &self.y),
+        ];
+        if let Some(x) = &self.value {
+            v.push(("value".into(), x));
+        }
+        fn round<'a, B: Backend>(v: &mut Vec<(String, &'a B::Buf)>, name: &str, r: &'a RoundActs<B>) {
+            for (t, b) in ["q", "k", "v"].iter().zip(&r.qkv) {
+                v.push((format!("{name}.{t}"), b));
+            }
+            v.push((format!("{name}.scores"), &r.scores));
+            v.push((format!("{name}.weights"), &r.weights));
+        }
+        let open = self.gate != Gate::Closed;
+        match &self.comm {
+            CommActs::Ac2c {
+                round1,
+                round2,
+                cat01,
+                ctrl_h,
+                logit,
+            } => {
+                round(&mut v, "round1", round1);
+                if open {
+                    round(&mut v, "round2", round2);
+                }
+                v.push(("cat01".into(), cat01));
+                v.push(("ctrl_h".into(), ctrl_h));
+                v.push(("logit".into(), logit));
+            }
+            CommActs::Tarmac {
+                rounds,
+                msg,
+                update_saved,
+            } => {
+                for r in 0..2 {
+                    round(&mut v, &format!("round{}", r + 1), &rounds[r]);
+                    v.push((format!("msg{}", r + 1), &msg[r]));
+                    v.push((format!("update_saved{}", r + 1), &update_saved[r]));
+                }
+            }
+            CommActs::Sarnet {
+                rounds,
+                read,
+                write_in,
+            } => {
+                for r in 0..2 {
+                    round(&mut v, &format!("round{}", r + 1), &rounds[r]);
+                    v.push((format!("read{}", r + 1), &read[r]));
+                    v.push((format!("write_in{}", r + 1), &write_in[r]));
+                }
+            }
+            CommActs::Dicg {
+                q,
+                v: val,
+                scores,
+                weights,
+                e2,
+            } => {
+                v.push(("q".into(), q));
+                for l in 0..2 {
+                    v.push((format!("layer{}.v", l + 1), &val[l]));
+                    v.push((format!("layer{}.scores", l + 1), &scores[l]));
+                    v.push((format!("layer{}.weights", l + 1), &weights[l]));
+                }
+                v.push(("e2".into(), e2));
+            }
+            CommActs::Dgn {
+                layers,
+                heads,
+                head_out,
+                cat,
+            } => {
+                for l in 0..2 {
+                    for (t, b) in ["q", "k", "v"].iter().zip(&layers[l].qkv) {
+                        v.push((format!("layer{}.{t}", l + 1), b));
+                    }
+                    for (h, (ra, o)) in heads[l].iter().zip(&head_out[l]).enumerate() {
+                        round(&mut v, &format!("layer{}.head{h}", l + 1), ra);
+                        v.push((format!("layer{}.head{h}.out", l + 1), o));
+                    }
+                    v.push((format!("layer{}.cat", l + 1), &cat[l]));
+                }
+            }
+        }
+        v
+    }
 }
 
 /// Gradient scratch of one backward over `rows` rows.
 pub struct ActorGradScratch<B: Backend> {
-    d_hid: B::Buf,
-    d_pre: B::Buf,
-    d_cat012: B::Buf,
-    d_c: [B::Buf; 3],
-    d_qkv: [B::Buf; 3],
-    d_scores: B::Buf,
-    tmp: B::Buf,
-    d_enc: B::Buf,
-    d_h: B::Buf,
+    pub(super) d_hid: B::Buf,
+    pub(super) d_pre: B::Buf,
+    pub(super) d_cat012: B::Buf,
+    pub(super) d_c: [B::Buf; 3],
+    pub(super) d_qkv: [B::Buf; 3],
+    pub(super) d_scores: B::Buf,
+    pub(super) tmp: B::Buf,
+    /// ∂L/∂(a round's message or read) [B, D] (baselines; DICG: ∂L/∂q summed over layers).
+    pub(super) d_msg: B::Buf,
+    /// DGN: ∂L/∂ of one head's output, q, k, v [B, D/H] (empty for the other modules).
+    pub(super) d_head: Vec<B::Buf>,
+    pub(super) d_enc: B::Buf,
+    pub(super) d_h: B::Buf,
 }
 
 impl<B: Backend> ActorGradScratch<B> {
-    /// ∂L/∂h [B, D] of the last backward (the previous step's c0 gradient, for BPTT).
+    /// ∂L/∂h [B, D] of the last backward (the previous step's carried state, for BPTT).
     pub fn d_h(&self) -> &B::Buf {
         &self.d_h
     }
@@ -275,6 +612,11 @@ impl<B: Backend> Actor<B> {
             B::len(flat) >= layout.total(),
             "actor: parameter buffer too small"
         );
+        assert!(
+            dims.comm != Comm::Dgn || dims.hidden % DGN_HEADS == 0,
+            "actor: DGN needs the hidden size {} to be a multiple of its {DGN_HEADS} heads",
+            dims.hidden
+        );
         let params = ActorTensors::views(prefix, &layout, |o, n| be.slice(flat, o, n));
         Actor {
             dims,
@@ -293,38 +635,80 @@ impl<B: Backend> Actor<B> {
     pub fn alloc_acts(&self, be: &B, rows: usize) -> ActorActs<B> {
         let (d, ks, u) = (self.dims.hidden, self.dims.slots() + 1, self.dims.actions);
         let z = |n: usize, l: &str| be.zeros(n, l);
+        let round = |l: &str| RoundActs::alloc(be, rows, d, ks, l);
+        let comm = match self.dims.comm {
+            Comm::Ac2c => CommActs::Ac2c {
+                round1: round("actor.round1"),
+                round2: round("actor.round2"),
+                cat01: z(rows * 2 * d, "actor.cat01"),
+                ctrl_h: z(rows * d, "actor.ctrl_h"),
+                logit: z(rows, "actor.logit"),
+            },
+            Comm::Tarmac => CommActs::Tarmac {
+                rounds: [round("actor.tarmac.round1"), round("actor.tarmac.round2")],
+                msg: [z(rows * d, "actor.tarmac.m1"), z(rows * d, "actor.tarmac.m2")],
+                update_saved: [
+                    z(rows * 4 * d, "actor.tarmac.update_saved1"),
+                    z(rows * 4 * d, "actor.tarmac.update_saved2"),
+                ],
+            },
+            Comm::Sarnet => CommActs::Sarnet {
+                rounds: [round("actor.sarnet.round1"), round("actor.sarnet.round2")],
+                read: [z(rows * d, "actor.sarnet.r1"), z(rows * d, "actor.sarnet.r2")],
+                write_in: [
+                    z(rows * 2 * d, "actor.sarnet.write_in1"),
+                    z(rows * 2 * d, "actor.sarnet.write_in2"),
+                ],
+            },
+            Comm::Dicg => CommActs::Dicg {
+                q: z(rows * d, "actor.dicg.q"),
+                v: [z(rows * d, "actor.dicg.v1"), z(rows * d, "actor.dicg.v2")],
+                scores: [z(rows * ks, "actor.dicg.scores1"), z(rows * ks, "actor.dicg.scores2")],
+                weights: [
+                    z(rows * ks, "actor.dicg.weights1"),
+                    z(rows * ks, "actor.dicg.weights2"),
+                ],
+                e2: z(rows * d, "actor.dicg.e2"),
+            },
+            Comm::Dgn => {
+                let dh = d / DGN_HEADS;
+                let heads = |l: usize| -> Vec<RoundActs<B>> {
+                    (0..DGN_HEADS)
+                        .map(|h| RoundActs::alloc(be, rows, dh, ks, &format!("actor.dgn.l{l}h{h}")))
+                        .collect()
+                };
+                let outs = |l: usize| -> Vec<B::Buf> {
+                    (0..DGN_HEADS)
+                        .map(|h| z(rows * dh, &format!("actor.dgn.l{l}h{h}.out")))
+                        .collect()
+                };
+                // The full-width layers keep q, k, v only: their scores and weights are 1-wide.
+                let layer = |l: &str| RoundActs::alloc(be, rows, d, 1, l);
+                CommActs::Dgn {
+                    layers: [layer("actor.dgn.layer1"), layer("actor.dgn.layer2")],
+                    heads: [heads(1), heads(2)],
+                    head_out: [outs(1), outs(2)],
+                    cat: [z(rows * d, "actor.dgn.cat1"), z(rows * d, "actor.dgn.cat2")],
+                }
+            }
+        };
         ActorActs {
             rows,
             pre: z(rows * d, "actor.pre"),
             enc: z(rows * d, "actor.enc"),
             c0: z(rows * d, "actor.c0"),
             gru_saved: z(rows * 4 * d, "actor.gru_saved"),
-            qkv1: [
-                z(rows * d, "actor.q1"),
-                z(rows * d, "actor.k1"),
-                z(rows * d, "actor.v1"),
-            ],
             c1: z(rows * d, "actor.c1"),
-            scores1: z(rows * ks, "actor.scores1"),
-            weights1: z(rows * ks, "actor.weights1"),
-            cat01: z(rows * 2 * d, "actor.cat01"),
-            ctrl_h: z(rows * d, "actor.ctrl_h"),
-            logit: z(rows, "actor.logit"),
+            c2: z(rows * d, "actor.c2"),
             p: z(rows, "actor.p"),
             z: z(rows, "actor.z"),
-            qkv2: [
-                z(rows * d, "actor.q2"),
-                z(rows * d, "actor.k2"),
-                z(rows * d, "actor.v2"),
-            ],
-            c2: z(rows * d, "actor.c2"),
-            scores2: z(rows * ks, "actor.scores2"),
-            weights2: z(rows * ks, "actor.weights2"),
+            comm,
             cat012: z(rows * 3 * d, "actor.cat012"),
             hid: z(rows * d, "actor.hid"),
             y: z(rows * u, "actor.y"),
             value: self.dims.value_head.then(|| z(rows, "actor.value")),
             gate: Gate::Closed,
+            carries: self.dims.comm.carries_messages(),
         }
     }
 
@@ -332,6 +716,14 @@ impl<B: Backend> Actor<B> {
     pub fn alloc_grad_scratch(&self, be: &B, rows: usize) -> ActorGradScratch<B> {
         let (d, ks) = (self.dims.hidden, self.dims.slots() + 1);
         let z = |n: usize, l: &str| be.zeros(n, l);
+        let d_head = if self.dims.comm == Comm::Dgn {
+            ["out", "q", "k", "v"]
+                .iter()
+                .map(|t| z(rows * d / DGN_HEADS, &format!("actor.d_head_{t}")))
+                .collect()
+        } else {
+            Vec::new()
+        };
         ActorGradScratch {
             d_hid: z(rows * d, "actor.d_hid"),
             d_pre: z(rows * d, "actor.d_pre"),
@@ -348,12 +740,15 @@ impl<B: Backend> Actor<B> {
             ],
             d_scores: z(rows * ks, "actor.d_scores"),
             tmp: z(rows * d, "actor.tmp"),
+            d_msg: z(rows * d, "actor.d_msg"),
+            d_head,
             d_enc: z(rows * d, "actor.d_enc"),
             d_h: z(rows * d, "actor.d_h"),
         }
     }
 
     /// The forward of the module docs. `obs` [B, O], `h` [B, D]; writes every buffer of `a`.
+    /// The baselines run both rounds for every agent whatever `gate` says (z ≡ 1, p ≡ 1).
     pub fn forward(
         &self,
         be: &B,
@@ -364,7 +759,7 @@ impl<B: Backend> Actor<B> {
         a: &mut ActorActs<B>,
     ) {
         let (rows, d, o) = (a.rows, self.dims.hidden, self.dims.obs);
-        let (n, k) = (self.dims.agents, self.dims.slots());
+        let n = self.dims.agents;
         assert_eq!(
             rows % n.max(1),
             0,
@@ -390,76 +785,14 @@ impl<B: Backend> Actor<B> {
             d,
             d,
         );
-        // 3. Round one over N1 ∪ self.
-        for (w, t) in p.round1.iter().zip(&a.qkv1) {
-            be.linear_forward(&a.c0, w, None, t, rows, d, d);
-        }
-        let [q1, k1, v1] = &a.qkv1;
-        be.attention_forward(
-            q1,
-            k1,
-            v1,
-            lists.n1_idx,
-            lists.n1_count,
-            None,
-            &a.c1,
-            &a.scores1,
-            &a.weights1,
-            n,
-            k,
-            d,
-        );
-        // 4. Controller: p = sigmoid(W_c2 relu(W_c1 [c0; c1] + b) + b), z.
-        be.concat(&a.c0, &a.cat01, rows, d, 2 * d, 0);
-        be.concat(&a.c1, &a.cat01, rows, d, 2 * d, d);
-        be.linear_forward(
-            &a.cat01,
-            &p.ctrl0_w,
-            Some(&p.ctrl0_b),
-            &a.pre,
-            rows,
-            2 * d,
-            d,
-        );
-        be.act_forward(Act::Relu, &a.pre, &a.ctrl_h, rows * d);
-        be.linear_forward(
-            &a.ctrl_h,
-            &p.ctrl1_w,
-            Some(&p.ctrl1_b),
-            &a.logit,
-            rows,
-            d,
-            1,
-        );
-        be.act_forward(Act::Sigmoid, &a.logit, &a.p, rows);
-        match gate {
-            Gate::Learned { threshold } => be.threshold(&a.p, &a.z, rows, threshold),
-            Gate::Open => be.fill(&a.z, rows, 1.0),
-            Gate::Closed => be.fill(&a.z, rows, 0.0),
-        }
-        // 5. Round two over N2 ∪ self, gated (rows with z = 0 do no work).
-        if gate == Gate::Closed {
-            be.clear(&a.c2);
+        // 3–5. Communication: c1, c2 (and p, z).
+        if self.dims.comm == Comm::Ac2c {
+            self.ac2c_forward(be, lists, gate, a);
         } else {
-            for (w, t) in p.round2.iter().zip(&a.qkv2) {
-                be.linear_forward(&a.c1, w, None, t, rows, d, d);
-            }
-            let [q2, k2, v2] = &a.qkv2;
-            let z = (gate != Gate::Open).then_some(&a.z);
-            be.attention_forward(
-                q2,
-                k2,
-                v2,
-                lists.n2_idx,
-                lists.n2_count,
-                z,
-                &a.c2,
-                &a.scores2,
-                &a.weights2,
-                n,
-                k,
-                d,
-            );
+            a.gate = Gate::Open;
+            be.fill(&a.p, rows, 1.0);
+            be.fill(&a.z, rows, 1.0);
+            self.baseline_forward(be, lists, a);
         }
         // 6. Policy (and value) head on [c0; c1; c2].
         self.head(
@@ -473,6 +806,88 @@ impl<B: Backend> Actor<B> {
         );
         if let (Some((w, b)), Some(v)) = (&p.value, &a.value) {
             be.linear_forward(&a.hid, w, Some(b), v, rows, d, 1);
+        }
+    }
+
+    /// AC2C's steps 3–5: round one, the controller, round two gated by z.
+    fn ac2c_forward(&self, be: &B, lists: &Lists<B::Buf>, gate: Gate, a: &mut ActorActs<B>) {
+        let (rows, d) = (a.rows, self.dims.hidden);
+        let (n, k) = (self.dims.agents, self.dims.slots());
+        let CommTensors::Ac2c {
+            round1: w1,
+            round2: w2,
+            ctrl0_w,
+            ctrl0_b,
+            ctrl1_w,
+            ctrl1_b,
+        } = &self.params.comm
+        else {
+            unreachable!("AC2C parameters")
+        };
+        let CommActs::Ac2c {
+            round1,
+            round2,
+            cat01,
+            ctrl_h,
+            logit,
+        } = &a.comm
+        else {
+            unreachable!("AC2C activations")
+        };
+        // 3. Round one over N1 ∪ self.
+        for (w, t) in w1.iter().zip(&round1.qkv) {
+            be.linear_forward(&a.c0, w, None, t, rows, d, d);
+        }
+        let [q1, k1, v1] = &round1.qkv;
+        be.attention_forward(
+            q1,
+            k1,
+            v1,
+            lists.n1_idx,
+            lists.n1_count,
+            None,
+            &a.c1,
+            &round1.scores,
+            &round1.weights,
+            n,
+            k,
+            d,
+        );
+        // 4. Controller: p = sigmoid(W_c2 relu(W_c1 [c0; c1] + b) + b), z.
+        be.concat(&a.c0, cat01, rows, d, 2 * d, 0);
+        be.concat(&a.c1, cat01, rows, d, 2 * d, d);
+        be.linear_forward(cat01, ctrl0_w, Some(ctrl0_b), &a.pre, rows, 2 * d, d);
+        be.act_forward(Act::Relu, &a.pre, ctrl_h, rows * d);
+        be.linear_forward(ctrl_h, ctrl1_w, Some(ctrl1_b), logit, rows, d, 1);
+        be.act_forward(Act::Sigmoid, logit, &a.p, rows);
+        match gate {
+            Gate::Learned { threshold } => be.threshold(&a.p, &a.z, rows, threshold),
+            Gate::Open => be.fill(&a.z, rows, 1.0),
+            Gate::Closed => be.fill(&a.z, rows, 0.0),
+        }
+        // 5. Round two over N2 ∪ self, gated (rows with z = 0 do no work).
+        if gate == Gate::Closed {
+            be.clear(&a.c2);
+        } else {
+            for (w, t) in w2.iter().zip(&round2.qkv) {
+                be.linear_forward(&a.c1, w, None, t, rows, d, d);
+            }
+            let [q2, k2, v2] = &round2.qkv;
+            let z = (gate != Gate::Open).then_some(&a.z);
+            be.attention_forward(
+                q2,
+                k2,
+                v2,
+                lists.n2_idx,
+                lists.n2_count,
+                z,
+                &a.c2,
+                &round2.scores,
+                &round2.weights,
+                n,
+                k,
+                d,
+            );
         }
     }
 
@@ -526,6 +941,7 @@ impl<B: Backend> Actor<B> {
     /// forward `a`: a_I = act(policy(c0, c1, 0)), a_II = act(policy(c0, c1, c2)) with c2
     /// computed for every agent (gate open), label = 1[‖a_I − a_II‖₂ > t] in `s.label`.
     /// `act` maps the policy output to the action the agent takes: tanh (forces) or softmax.
+    /// AC2C only (the baselines have no controller).
     pub fn controller_labels(
         &self,
         be: &B,
@@ -537,8 +953,10 @@ impl<B: Backend> Actor<B> {
     ) {
         let (rows, d, u) = (a.rows, self.dims.hidden, self.dims.actions);
         let (n, k) = (self.dims.agents, self.dims.slots());
-        let p = &self.params;
-        for (w, q) in p.round2.iter().zip(&s.qkv) {
+        let CommTensors::Ac2c { round2, .. } = &self.params.comm else {
+            panic!("actor: controller labels need AC2C's controller")
+        };
+        for (w, q) in round2.iter().zip(&s.qkv) {
             be.linear_forward(&a.c1, w, None, q, rows, d, d);
         }
         let [q2, k2, v2] = &s.qkv;
@@ -589,9 +1007,10 @@ impl<B: Backend> Actor<B> {
         self.backward_through_time(be, obs, h, lists, a, dy, dvalue, None, g, s);
     }
 
-    /// [`Actor::backward`] for backprop through time: `dc0_next` [B, D] (if given) is ∂L/∂c0
-    /// arriving from the next step (c0 is the next step's h), added before the GRU backward;
-    /// afterwards [`ActorGradScratch::d_h`] holds ∂L/∂h [B, D] for the previous step.
+    /// [`Actor::backward`] for backprop through time: `dh_next` [B, D] (if given) is ∂L/∂ of the
+    /// carried state ([`ActorActs::h_next`]: c0, or c2 for the modules that carry their
+    /// messages) arriving from the next step; afterwards [`ActorGradScratch::d_h`] holds ∂L/∂h
+    /// [B, D] for the previous step.
     #[allow(clippy::too_many_arguments)]
     pub fn backward_through_time(
         &self,
@@ -602,15 +1021,13 @@ impl<B: Backend> Actor<B> {
         a: &ActorActs<B>,
         dy: &B::Buf,
         dvalue: Option<&B::Buf>,
-        dc0_next: Option<&B::Buf>,
+        dh_next: Option<&B::Buf>,
         g: &ActorTensors<B::Buf>,
         s: &ActorGradScratch<B>,
     ) {
         let (rows, d, o, u) = (a.rows, self.dims.hidden, self.dims.obs, self.dims.actions);
-        let (n, k) = (self.dims.agents, self.dims.slots());
         let p = &self.params;
-        let [d_c0, d_c1, d_c2] = &s.d_c;
-        let [dq, dk, dv] = &s.d_qkv;
+        let [d_c0, _, d_c2] = &s.d_c;
 
         // 6. y = W_p2 hid + b_p2; value = W_v hid + b_v; hid = relu(W_p1 cat012 + b_p1).
         be.linear_backward(
@@ -643,63 +1060,18 @@ impl<B: Backend> Actor<B> {
         for (i, dc) in s.d_c.iter().enumerate() {
             be.split(&s.d_cat012, dc, rows, 3 * d, i * d, d, false);
         }
-        // 5. c2 = z · tanh(att(Wq2 c1, Wk2 c1, Wv2 c1)): into d_c1.
-        if a.gate != Gate::Closed {
-            let [q2, k2, v2] = &a.qkv2;
-            let z = (a.gate != Gate::Open).then_some(&a.z);
-            be.attention_backward(
-                q2,
-                k2,
-                v2,
-                lists.n2_idx,
-                lists.n2_count,
-                z,
-                &a.c2,
-                &a.scores2,
-                &a.weights2,
-                d_c2,
-                dq,
-                dk,
-                dv,
-                &s.d_scores,
-                n,
-                k,
-                d,
-            );
-            for ((w, gw), dt) in p.round2.iter().zip(&g.round2).zip([dq, dk, dv]) {
-                be.linear_backward(&a.c1, w, dt, Some(&s.tmp), gw, None, rows, d, d);
-                be.add(&s.tmp, d_c1, rows * d, 1.0);
-            }
+        // The carried state's gradient from the next step.
+        let carries = self.dims.comm.carries_messages();
+        if let Some(dn) = dh_next {
+            be.add(dn, if carries { d_c2 } else { d_c0 }, rows * d, 1.0);
         }
-        // 3. c1 = tanh(att(Wq1 c0, Wk1 c0, Wv1 c0)): into d_c0.
-        let [q1, k1, v1] = &a.qkv1;
-        be.attention_backward(
-            q1,
-            k1,
-            v1,
-            lists.n1_idx,
-            lists.n1_count,
-            None,
-            &a.c1,
-            &a.scores1,
-            &a.weights1,
-            d_c1,
-            dq,
-            dk,
-            dv,
-            &s.d_scores,
-            n,
-            k,
-            d,
-        );
-        for ((w, gw), dt) in p.round1.iter().zip(&g.round1).zip([dq, dk, dv]) {
-            be.linear_backward(&a.c0, w, dt, Some(&s.tmp), gw, None, rows, d, d);
-            be.add(&s.tmp, d_c0, rows * d, 1.0);
+        // 5–3. Communication: d_c2, d_c1 into d_c0.
+        if self.dims.comm == Comm::Ac2c {
+            self.ac2c_backward(be, lists, a, g, s);
+        } else {
+            self.baseline_backward(be, lists, a, g, s);
         }
         // 2. c0 = GRUCell(enc, h). d_h goes to the caller (BPTT) or is dropped (DDPG, DESIGN §4).
-        if let Some(dn) = dc0_next {
-            be.add(dn, d_c0, rows * d, 1.0);
-        }
         be.gru_backward(
             &a.enc,
             h,
@@ -729,8 +1101,93 @@ impl<B: Backend> Actor<B> {
         );
     }
 
+    /// AC2C's steps 5 and 3 backwards: from d_c2, d_c1 (split from the head) into d_c0.
+    fn ac2c_backward(
+        &self,
+        be: &B,
+        lists: &Lists<B::Buf>,
+        a: &ActorActs<B>,
+        g: &ActorTensors<B::Buf>,
+        s: &ActorGradScratch<B>,
+    ) {
+        let (rows, d) = (a.rows, self.dims.hidden);
+        let (n, k) = (self.dims.agents, self.dims.slots());
+        let [d_c0, d_c1, d_c2] = &s.d_c;
+        let [dq, dk, dv] = &s.d_qkv;
+        let (
+            CommTensors::Ac2c {
+                round1: w1,
+                round2: w2,
+                ..
+            },
+            CommTensors::Ac2c {
+                round1: g1,
+                round2: g2,
+                ..
+            },
+            CommActs::Ac2c { round1, round2, .. },
+        ) = (&self.params.comm, &g.comm, &a.comm)
+        else {
+            unreachable!("AC2C tensors")
+        };
+        // 5. c2 = z · tanh(att(Wq2 c1, Wk2 c1, Wv2 c1)): into d_c1.
+        if a.gate != Gate::Closed {
+            let [q2, k2, v2] = &round2.qkv;
+            let z = (a.gate != Gate::Open).then_some(&a.z);
+            be.attention_backward(
+                q2,
+                k2,
+                v2,
+                lists.n2_idx,
+                lists.n2_count,
+                z,
+                &a.c2,
+                &round2.scores,
+                &round2.weights,
+                d_c2,
+                dq,
+                dk,
+                dv,
+                &s.d_scores,
+                n,
+                k,
+                d,
+            );
+            for ((w, gw), dt) in w2.iter().zip(g2).zip([dq, dk, dv]) {
+                be.linear_backward(&a.c1, w, dt, Some(&s.tmp), gw, None, rows, d, d);
+                be.add(&s.tmp, d_c1, rows * d, 1.0);
+            }
+        }
+        // 3. c1 = tanh(att(Wq1 c0, Wk1 c0, Wv1 c0)): into d_c0.
+        let [q1, k1, v1] = &round1.qkv;
+        be.attention_backward(
+            q1,
+            k1,
+            v1,
+            lists.n1_idx,
+            lists.n1_count,
+            None,
+            &a.c1,
+            &round1.scores,
+            &round1.weights,
+            d_c1,
+            dq,
+            dk,
+            dv,
+            &s.d_scores,
+            n,
+            k,
+            d,
+        );
+        for ((w, gw), dt) in w1.iter().zip(g1).zip([dq, dk, dv]) {
+            be.linear_backward(&a.c0, w, dt, Some(&s.tmp), gw, None, rows, d, d);
+            be.add(&s.tmp, d_c0, rows * d, 1.0);
+        }
+    }
+
     /// Backward of the controller's own loss: given ∂L/∂logit [B] (from the BCE on p), accumulate
     /// the gradients of W_c1, b_c1, W_c2, b_c2. Its input [c0; c1] is detached (DESIGN §2).
+    /// AC2C only.
     pub fn controller_backward(
         &self,
         be: &B,
@@ -740,27 +1197,42 @@ impl<B: Backend> Actor<B> {
         s: &ActorGradScratch<B>,
     ) {
         let (rows, d) = (a.rows, self.dims.hidden);
-        let p = &self.params;
+        let (
+            CommTensors::Ac2c {
+                ctrl0_w, ctrl1_w, ..
+            },
+            CommTensors::Ac2c {
+                ctrl0_w: g0w,
+                ctrl0_b: g0b,
+                ctrl1_w: g1w,
+                ctrl1_b: g1b,
+                ..
+            },
+            CommActs::Ac2c { cat01, ctrl_h, .. },
+        ) = (&self.params.comm, &g.comm, &a.comm)
+        else {
+            panic!("actor: the controller's backward needs AC2C's controller")
+        };
         // logit = W_c2 ctrl_h + b_c2; ctrl_h = relu(W_c1 cat01 + b_c1).
         be.linear_backward(
-            &a.ctrl_h,
-            &p.ctrl1_w,
+            ctrl_h,
+            ctrl1_w,
             dlogit,
             Some(&s.d_hid),
-            &g.ctrl1_w,
-            Some(&g.ctrl1_b),
+            g1w,
+            Some(g1b),
             rows,
             d,
             1,
         );
-        be.act_backward(Act::Relu, &a.ctrl_h, &s.d_hid, &s.d_pre, rows * d);
+        be.act_backward(Act::Relu, ctrl_h, &s.d_hid, &s.d_pre, rows * d);
         be.linear_backward(
-            &a.cat01,
-            &p.ctrl0_w,
+            cat01,
+            ctrl0_w,
             &s.d_pre,
             None,
-            &g.ctrl0_w,
-            Some(&g.ctrl0_b),
+            g0w,
+            Some(g0b),
             rows,
             2 * d,
             d,

@@ -52,6 +52,7 @@ pub fn rollout<B: EnvBackend>(
         hidden: d,
         actions: u,
         value_head: discrete,
+        comm: cfg.model.method.comm(),
     };
     let lay = actor::layout("actor", &dims);
     let init = init_uniform(&lay, 7, |name, _| actor::init_bound("actor", &dims, name));
@@ -85,7 +86,7 @@ pub fn rollout<B: EnvBackend>(
         } else {
             be.act_forward(Act::Tanh, &acts.y, &act, rows * u);
         }
-        be.copy(&acts.c0, &h);
+        be.copy(acts.h_next(), &h);
         be.sync();
         let t2 = Instant::now();
         // z holds the gate the forward ran with (0/1 for every gate mode).

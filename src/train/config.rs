@@ -9,6 +9,7 @@ use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::env::batch::{ActionSpace, EnvConfig};
+use crate::model::actor::{Comm, DGN_HEADS};
 
 /// Which communication the actor uses (DESIGN §2, §7 ablations).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -25,6 +26,18 @@ pub enum Method {
     Ac2cGnn,
     /// No communication at all: both rounds see only the agent itself (the lists are empty).
     NoComm,
+    /// TarMAC (DESIGN §7): signature/query/value soft attention over one-hop neighbours, two
+    /// rounds, each round's message updating the recurrent state through a GRU cell.
+    Tarmac,
+    /// SARNet (DESIGN §7): query/key/value attention read from a memory written every round
+    /// and carried across steps.
+    Sarnet,
+    /// DICG (DESIGN §7): an attention-derived coordination graph masked by the one-hop lists,
+    /// two GCN layers, residual.
+    Dicg,
+    /// DGN (DESIGN §7): two layers of multi-head dot-product attention convolution over
+    /// neighbours ∪ self, head on [h, h', h''].
+    Dgn,
 }
 
 impl Method {
@@ -35,7 +48,45 @@ impl Method {
             Method::Ac2cOneRound => "ac2c_one_round",
             Method::Ac2cGnn => "ac2c_gnn",
             Method::NoComm => "no_comm",
+            Method::Tarmac => "tarmac",
+            Method::Sarnet => "sarnet",
+            Method::Dicg => "dicg",
+            Method::Dgn => "dgn",
         }
+    }
+
+    /// Every method, in the order the tables list them.
+    pub const ALL: [Method; 9] = [
+        Method::Ac2c,
+        Method::Tarmac,
+        Method::Sarnet,
+        Method::Dicg,
+        Method::Dgn,
+        Method::Ac2cNoController,
+        Method::Ac2cGnn,
+        Method::Ac2cOneRound,
+        Method::NoComm,
+    ];
+
+    /// The method named `s` (a config's `method` value).
+    pub fn parse(s: &str) -> Option<Method> {
+        Method::ALL.into_iter().find(|m| m.name() == s)
+    }
+
+    /// The actor's communication module.
+    pub fn comm(self) -> Comm {
+        match self {
+            Method::Tarmac => Comm::Tarmac,
+            Method::Sarnet => Comm::Sarnet,
+            Method::Dicg => Comm::Dicg,
+            Method::Dgn => Comm::Dgn,
+            _ => Comm::Ac2c,
+        }
+    }
+
+    /// Whether the method trains AC2C's controller (only AC2C itself gates round two by it).
+    pub fn has_controller(self) -> bool {
+        self == Method::Ac2c
     }
 }
 
@@ -44,7 +95,7 @@ impl Method {
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
     /// Communication method (see [`Method`]): "ac2c", "ac2c_no_controller", "ac2c_one_round",
-    /// "ac2c_gnn", "no_comm".
+    /// "ac2c_gnn", "no_comm", or a baseline: "tarmac", "sarnet", "dicg", "dgn".
     pub method: Method,
     /// D, the hidden size of every layer and message (128 in the paper).
     pub hidden: usize,
@@ -241,6 +292,12 @@ impl RunConfig {
         ensure!(
             m.label_threshold.is_finite(),
             "[model] label_threshold must be finite"
+        );
+        ensure!(
+            m.method != Method::Dgn || m.hidden % DGN_HEADS == 0,
+            "[model] hidden = {} must be a multiple of {DGN_HEADS} for method = \"dgn\" (its \
+             attention heads)",
+            m.hidden
         );
         ensure!(t.envs >= 1, "[train] envs must be ≥ 1");
 

@@ -21,7 +21,6 @@ use crate::model::actor::{self, Actor, ActorDims, LabelAct, Lists};
 use crate::model::critic::{self, Critic, CriticDims};
 use crate::model::init::init_uniform;
 use crate::train::checkpoint::Checkpoint;
-use crate::train::config::Method;
 use crate::train::{
     check_finite, comm_overhead, gate_of, method_lists, EmptyLists, Net, RunCtx, RunState, ALIGN,
 };
@@ -137,6 +136,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         hidden: d,
         actions: u,
         value_head: false,
+        comm: method.comm(),
     };
     let cdims = CriticDims {
         agents: n,
@@ -294,7 +294,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             copy_lists(be, env.lists(), &cur.lists2);
         }
         // h for the next step (and h' of this transition): the new state where the agent stays.
-        be.scale_rows(&roll.c0, &cur.keep2, &cur.h2, rows, d, false);
+        be.scale_rows(roll.h_next(), &cur.keep2, &cur.h2, rows, d, false);
         // ---- store the transition of every env in slot `next_slot`
         let base = next_slot * e;
         for ((src, w), (dst, _)) in cur.fields(&f).into_iter().zip(replay.fields(&f)) {
@@ -372,12 +372,12 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be.add(&ua.y, &dy, r * u, 2.0 * tc.action_reg * scale);
             actor.backward(be, &mb.obs, &mb.h, &l_t, &ua, &dy, None, &ag, &us);
             // Controller: BCE on its own labels, inputs detached.
-            if method == Method::Ac2c {
+            if method.has_controller() {
                 actor.controller_labels(be, &l_t, &ua, LabelAct::Tanh, mc.label_t(), &ls);
-                be.bce_forward(&ua.logit, &ls.label, None, None, &loss, r, scale);
+                be.bce_forward(ua.logit(), &ls.label, None, None, &loss, r, scale);
                 be.sum_rows(&loss, &loss_one, r, 1);
                 be.add(&loss_one, &be.slice(&loss_acc, 2 * ALIGN, 1), 1, 1.0);
-                be.bce_backward(&ua.logit, &ls.label, None, None, &dlogit, r, scale);
+                be.bce_backward(ua.logit(), &ls.label, None, None, &dlogit, r, scale);
                 actor.controller_backward(be, &ua, &dlogit, &ag, &us);
             }
             anet.adam(be);

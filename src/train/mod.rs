@@ -112,15 +112,18 @@ pub fn gate_of(method: Method, threshold: f32) -> Gate {
         Method::Ac2c => Gate::Learned { threshold },
         Method::Ac2cNoController | Method::Ac2cGnn => Gate::Open,
         Method::Ac2cOneRound | Method::NoComm => Gate::Closed,
+        // The baselines' second round always happens (z ≡ 1).
+        Method::Tarmac | Method::Sarnet | Method::Dicg | Method::Dgn => Gate::Open,
     }
 }
 
 /// The lists a method's actor sees given the env's: no_comm sees `empty` (self only), AC2C-GNN
-/// runs round two over the one-hop lists, the others use the one- and two-hop lists as built.
+/// and the baselines run round two over the one-hop lists (two rounds of one-hop), AC2C and its
+/// other ablations use the one- and two-hop lists as built.
 pub fn method_lists<'a, T>(method: Method, env: Lists<'a, T>, empty: Lists<'a, T>) -> Lists<'a, T> {
     match method {
         Method::NoComm => empty,
-        Method::Ac2cGnn => Lists {
+        Method::Ac2cGnn | Method::Tarmac | Method::Sarnet | Method::Dicg | Method::Dgn => Lists {
             n1_idx: env.n1_idx,
             n1_count: env.n1_count,
             n2_idx: env.n1_idx,
@@ -135,7 +138,9 @@ pub fn comm_overhead(method: Method, c: &crate::env::graph::CommCost) -> f64 {
     match method {
         Method::NoComm => 0.0,
         Method::Ac2cOneRound => c.cost1,
-        Method::Ac2cGnn => c.total_gnn,
+        Method::Ac2cGnn | Method::Tarmac | Method::Sarnet | Method::Dicg | Method::Dgn => {
+            c.total_gnn
+        }
         Method::Ac2c | Method::Ac2cNoController => c.total_ac2c,
     }
 }

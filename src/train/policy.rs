@@ -80,6 +80,7 @@ impl<B: Backend> ActorPolicy<B> {
             hidden: d,
             actions: u,
             value_head: discrete,
+            comm: cfg.model.method.comm(),
         };
         let lay = actor::layout("actor", &dims);
         let params = be.upload(
@@ -137,7 +138,7 @@ impl<B: Backend> RolloutPolicy<B> for ActorPolicy<B> {
         let l = &crate::train::method_lists(self.method, *lists, self.empty.lists());
         self.actor
             .forward(be, obs, h_t, l, self.gate, &mut self.acts);
-        be.copy(&self.acts.c0, h_t);
+        be.copy(self.acts.h_next(), h_t);
         self.step += 1;
         if self.discrete {
             be.argmax_rows(&self.acts.y, &self.act, rows, u);

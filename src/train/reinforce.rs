@@ -44,6 +44,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         hidden: d,
         actions: u,
         value_head: true,
+        comm: method.comm(),
     };
     let lay = actor::layout("actor", &dims);
     let init = init_uniform(&lay, tc.seed, |name, _| {
@@ -183,8 +184,9 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             env.step(be, &act_t, &rew_t, &done);
             be.sum_rows(&rew_t, &loss_one, rows, 1);
             be.add(&loss_one, &rew_acc, 1, 1.0);
-            // c0 is the next step's h (before keep); it replaces h_t, which is no longer needed.
-            be.copy(&roll.c0, h_t);
+            // The carried state (c0; c2 for TarMAC and SARNet) is the next step's h (before
+            // keep); it replaces h_t, which is no longer needed.
+            be.copy(roll.h_next(), h_t);
         }
         // Over [T, plane(1)]: the padding rows have zero reward and keep, so zero returns.
         if let Some(scale) = &reward_scale {
@@ -226,15 +228,15 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     let prev = if j == 0 {
                         sub(&h_carry, d)
                     } else {
-                        sub(&wa[j - 1].c0, d)
+                        sub(wa[j - 1].h_next(), d)
                     };
                     be.scale_rows(&prev, &m.keep, &sub(&h_in[j], d), r, d, false);
                     let l = window_lists(m, &empty_mb, method, k);
                     let a = &mut wa[j];
                     actor.forward(be, &m.obs, &sub(&h_in[j], d), &l, gate, a);
                 }
-                be.copy(&sub(&wa[w1 - w0 - 1].c0, d), &sub(&h_carry, d));
-                // Backward, last step first, carrying ∂L/∂c0 through h.
+                be.copy(&sub(wa[w1 - w0 - 1].h_next(), d), &sub(&h_carry, d));
+                // Backward, last step first, carrying ∂L/∂(carried state) through h.
                 for t in (w0..w1).rev() {
                     let j = t - w0;
                     let a = &wa[j];
@@ -292,7 +294,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                         &g,
                         &gs,
                     );
-                    // h_in(t) = keep_t ⊙ c0(t − 1): the gradient reaching c0(t − 1).
+                    // h_in(t) = keep_t ⊙ h_next(t − 1): the gradient reaching h_next(t − 1).
                     be.scale_rows(
                         &sub(gs.d_h(), d),
                         &m.keep,
@@ -301,10 +303,10 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                         d,
                         false,
                     );
-                    if method == Method::Ac2c {
+                    if method.has_controller() {
                         actor.controller_labels(be, &l, a, LabelAct::Softmax, mc.label_t(), &ls);
                         be.bce_forward(
-                            &a.logit,
+                            a.logit(),
                             &sub(&ls.label, 1),
                             None,
                             Some(mask_t),
@@ -315,7 +317,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                         be.sum_rows(&sub(&loss, 1), &loss_one, r, 1);
                         be.add(&loss_one, &be.slice(&loss_acc, 2 * ALIGN, 1), 1, 1.0);
                         be.bce_backward(
-                            &a.logit,
+                            a.logit(),
                             &sub(&ls.label, 1),
                             None,
                             Some(mask_t),
