@@ -4,7 +4,7 @@
 
 mod common;
 use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
-use ac2c_gpu::model::actor::{self, Actor, ActorActs, ActorDims, Gate, Lists};
+use ac2c_gpu::model::actor::{self, Actor, ActorActs, ActorDims, Comm, Gate, Lists};
 use ac2c_gpu::model::init::init_uniform;
 use common::*;
 
@@ -102,35 +102,11 @@ fn run<B: Backend>(
     Run { acts, grads }
 }
 
-fn named_acts<B: Backend>(be: &B, a: &ActorActs<B>) -> Vec<(&'static str, Vec<f32>)> {
-    let mut v = vec![
-        ("enc", be.read(&a.enc)),
-        ("c0", be.read(&a.c0)),
-        ("gru_saved", be.read(&a.gru_saved)),
-        ("q1", be.read(&a.qkv1[0])),
-        ("k1", be.read(&a.qkv1[1])),
-        ("v1", be.read(&a.qkv1[2])),
-        ("c1", be.read(&a.c1)),
-        ("scores1", be.read(&a.scores1)),
-        ("weights1", be.read(&a.weights1)),
-        ("ctrl_h", be.read(&a.ctrl_h)),
-        ("logit", be.read(&a.logit)),
-        ("p", be.read(&a.p)),
-        ("z", be.read(&a.z)),
-        ("c2", be.read(&a.c2)),
-        ("cat012", be.read(&a.cat012)),
-        ("hid", be.read(&a.hid)),
-        ("y", be.read(&a.y)),
-    ];
-    if a.gate != Gate::Closed {
-        v.push(("scores2", be.read(&a.scores2)));
-        v.push(("weights2", be.read(&a.weights2)));
-        v.push(("q2", be.read(&a.qkv2[0])));
-    }
-    if let Some(x) = &a.value {
-        v.push(("value", be.read(x)));
-    }
-    v
+fn named_acts<B: Backend>(be: &B, a: &ActorActs<B>) -> Vec<(String, Vec<f32>)> {
+    a.named()
+        .into_iter()
+        .map(|(name, b)| (name, be.read(b)))
+        .collect()
 }
 
 /// A threshold in the widest gap of the CPU's p values around their median, so that rounding
@@ -269,6 +245,7 @@ fn actor_forward_backward_matches_cpu() {
             hidden: 30,
             actions: 2,
             value_head: false,
+            comm: Comm::Ac2c,
         },
         11,
     );
@@ -284,6 +261,7 @@ fn actor_with_value_head_matches_cpu() {
             hidden: 128,
             actions: 2,
             value_head: true,
+            comm: Comm::Ac2c,
         },
         12,
     );
@@ -314,7 +292,7 @@ fn losses(
     if let Some(v) = &r.acts.value {
         lp += dot32(&be.read(v), dv);
     }
-    (lp, dot32(&be.read(&r.acts.logit), dl))
+    (lp, dot32(&be.read(r.acts.logit()), dl))
 }
 
 /// The composition is right, not only equal on both backends: for each parameter tensor, the
@@ -330,6 +308,7 @@ fn actor_backward_is_the_gradient_of_forward() {
         hidden: 12,
         actions: 2,
         value_head: true,
+        comm: Comm::Ac2c,
     };
     let rows = E * dims.agents;
     let layout = actor::layout("actor", &dims);

@@ -70,6 +70,14 @@ fn every_config_parses() {
 
 /// Train a smoke config, then evaluate it and its own initial policy on the same episodes.
 fn learns(config: &str, name: &str) -> (EvalResult, EvalResult) {
+    let (before, after, _) = learns_with_metrics(config, name);
+    (before, after)
+}
+
+/// [`learns`], also returning the run's metrics rows.
+type Row = serde_json::Map<String, serde_json::Value>;
+
+fn learns_with_metrics(config: &str, name: &str) -> (EvalResult, EvalResult, Vec<Row>) {
     let be = CpuBackend::new();
     let start = tmp(&format!("{name}-start"));
     train(&be, &args(config, &start, Some(0))).unwrap();
@@ -83,7 +91,7 @@ fn learns(config: &str, name: &str) -> (EvalResult, EvalResult) {
     println!("{name}: before {before:?}\n{name}: after {after:?}");
     let _ = std::fs::remove_dir_all(&start);
     let _ = std::fs::remove_dir_all(&run);
-    (before, after)
+    (before, after, rows)
 }
 
 /// A real improvement: the mean reward per agent-step rises by more than 3 standard errors of
@@ -110,16 +118,66 @@ fn smoke_coop_nav_learns() {
 #[test]
 fn smoke_tj_medium_learns() {
     let (before, after) = learns("configs/smoke/tj_medium.toml", "tj_medium");
+    assert_success_improves("tj_medium", &before, &after);
+}
+
+/// TJ's success rate rises by more than 3 binomial standard errors of the difference.
+fn assert_success_improves(name: &str, before: &EvalResult, after: &EvalResult) {
     let (p0, p1) = (before.success_rate.unwrap(), after.success_rate.unwrap());
-    // Binomial standard error of the difference over the evaluation episodes.
     let se = ((p0 * (1.0 - p0) + p1 * (1.0 - p1)) / before.episodes as f64).sqrt();
     assert!(
         p1 > p0 + 3.0 * se,
-        "tj_medium: success {:.3} after training vs {:.3} before (3 s.e. = {:.3})",
+        "{name}: success {:.3} after training vs {:.3} before (3 s.e. = {:.3})",
         p1,
         p0,
         3.0 * se
     );
+}
+
+/// `config` with `[model] method = "{method}"`, written next to the test's runs.
+fn with_method(config: &str, method: &str) -> String {
+    let text = std::fs::read_to_string(repo(config))
+        .unwrap()
+        .replace("[model]", &format!("[model]\nmethod = \"{method}\""));
+    let path = tmp(&format!("{method}-{}", config.replace('/', "_")));
+    std::fs::write(&path, text).unwrap();
+    path.display().to_string()
+}
+
+/// Each baseline (DESIGN §7) learns CN with the same DDPG code.
+#[test]
+fn smoke_baselines_learn_coop_nav() {
+    for method in ["tarmac", "sarnet", "dicg", "dgn"] {
+        let config = with_method("configs/smoke/coop_nav.toml", method);
+        let name = format!("coop_nav-{method}");
+        let (before, after) = learns(&config, &name);
+        assert_reward_improves(&name, &before, &after);
+    }
+}
+
+/// Each baseline learns TJ with the same REINFORCE code (backprop through time included): the
+/// success rate of the policy being trained (sampled actions) rises from the first logged
+/// metrics row to the last by more than 3 binomial standard errors. The greedy evaluation is
+/// not the criterion here: in the smoke world "always gas" is a strong greedy policy that some
+/// initialisations already are (SARNet's at seed 1), so greedy success can start at its plateau.
+#[test]
+fn smoke_baselines_learn_tj_medium() {
+    for method in ["tarmac", "sarnet", "dicg", "dgn"] {
+        let config = with_method("configs/smoke/tj_medium.toml", method);
+        let name = format!("tj_medium-{method}");
+        let (_, _, rows) = learns_with_metrics(&config, &name);
+        let get = |r: &Row, k: &str| r[k].as_f64().unwrap();
+        let (first, last) = (&rows[0], &rows[rows.len() - 1]);
+        let (p0, n0) = (get(first, "charts/success_rate"), get(first, "charts/episodes"));
+        let (p1, n1) = (get(last, "charts/success_rate"), get(last, "charts/episodes"));
+        let se = (p0 * (1.0 - p0) / n0 + p1 * (1.0 - p1) / n1).sqrt();
+        println!("{name}: training success {p0:.3} ({n0} episodes) → {p1:.3} ({n1} episodes)");
+        assert!(
+            p1 > p0 + 3.0 * se,
+            "{name}: training success {p1:.3} at the end vs {p0:.3} at the first log (3 s.e. = {:.3})",
+            3.0 * se
+        );
+    }
 }
 
 #[test]
@@ -416,6 +474,10 @@ fn every_method_trains_and_reports_its_cost() {
             "ac2c_one_round",
             "ac2c_gnn",
             "no_comm",
+            "tarmac",
+            "sarnet",
+            "dicg",
+            "dgn",
         ] {
             let text = std::fs::read_to_string(repo(config))
                 .unwrap()
@@ -441,7 +503,7 @@ fn every_method_trains_and_reports_its_cost() {
             match method {
                 "no_comm" => assert_eq!(cost, 0.0, "{config}: no_comm must cost nothing"),
                 "ac2c_one_round" => assert_eq!(open, 0.0, "{config}: one round never opens"),
-                "ac2c_no_controller" | "ac2c_gnn" => {
+                "ac2c_no_controller" | "ac2c_gnn" | "tarmac" | "sarnet" | "dicg" | "dgn" => {
                     assert_eq!(open, 1.0, "{config} {method}: every gate open")
                 }
                 _ => {}

@@ -436,6 +436,10 @@ mod tests {
         let w = 4096.0 / (2.0 * 1e5);
         assert!((comm_overhead(Method::Ac2cOneRound, &r) - 6.0 * w).abs() < 1e-12);
         assert!((comm_overhead(Method::Ac2cGnn, &r) - 12.0 * w).abs() < 1e-12);
+        // The baselines pay the GNN protocol: two rounds of one-hop, whatever N2 is.
+        for m in [Method::Tarmac, Method::Sarnet, Method::Dicg, Method::Dgn] {
+            assert!((comm_overhead(m, &r) - 12.0 * w).abs() < 1e-12, "{m:?}");
+        }
         assert!((comm_overhead(Method::Ac2c, &r) - (6.0 + 2.0 * 3.0) * w).abs() < 1e-12);
         assert_eq!(comm_overhead(Method::NoComm, &r), 0.0);
         let (a, b, e) = (1u32, 2u32, 0u32);
@@ -451,12 +455,20 @@ mod tests {
             n2_idx: &e,
             n2_count: &e,
         };
-        let g = method_lists(Method::Ac2cGnn, env, empty);
-        assert_eq!(
-            (*g.n2_idx, *g.n2_count),
-            (1, 1),
-            "GNN round two uses the one-hop lists"
-        );
+        for m in [
+            Method::Ac2cGnn,
+            Method::Tarmac,
+            Method::Sarnet,
+            Method::Dicg,
+            Method::Dgn,
+        ] {
+            let g = method_lists(m, env, empty);
+            assert_eq!(
+                (*g.n1_idx, *g.n1_count, *g.n2_idx, *g.n2_count),
+                (1, 1, 1, 1),
+                "{m:?}: both rounds use the one-hop lists"
+            );
+        }
         let l = method_lists(
             Method::Ac2c,
             Lists {
