@@ -1,10 +1,13 @@
 //! `attention` family tests: GPU vs CPU (forward: out, scores, weights; backward: dq, dk, dv and
 //! the dscores intermediate) over random neighbour lists, the CPU fast path vs the plain loops,
-//! the layout of the saved buffers, a hand-worked case, exact masking, and the f64
-//! finite-difference check of the CPU backward.
+//! the layout of the saved buffers, hand-worked cases, exact masking, and the f64
+//! finite-difference check of the CPU backward. The unsuffixed tests run AC2C's options; the
+//! `*_options_*` tests repeat the GPU-vs-CPU, fast-vs-naive and gradient checks for every other
+//! entry of [`OPTS`].
 
 mod common;
 use ac2c_gpu::cpu::attention as cpu_attn;
+use ac2c_gpu::engine::AttnOpts;
 use ac2c_gpu::gpu::attention::{self as gpu_attn, Variant};
 use common::*;
 use rand::rngs::StdRng;
@@ -181,7 +184,31 @@ struct Bwd {
     dscores: Vec<f32>,
 }
 
+/// The options the tests run: AC2C's, the baselines' plain dot product with a linear output, and
+/// the two in between (each nonlinearity on its own), plus a slope other than 0.01 and 1 without
+/// tanh.
+const OPTS: [AttnOpts; 5] = [
+    AttnOpts::AC2C,
+    AttnOpts::PLAIN,
+    AttnOpts {
+        slope: 0.2,
+        tanh: true,
+    },
+    AttnOpts {
+        slope: 1.0,
+        tanh: true,
+    },
+    AttnOpts {
+        slope: 0.2,
+        tanh: false,
+    },
+];
+
 fn cpu_forward(x: &Inputs, c: Case, naive: bool) -> Fwd {
+    cpu_forward_with(AttnOpts::AC2C, x, c, naive)
+}
+
+fn cpu_forward_with(opts: AttnOpts, x: &Inputs, c: Case, naive: bool) -> Fwd {
     let mut f = Fwd {
         out: vec![f32::NAN; c.b() * c.d],
         scores: vec![f32::NAN; c.b() * c.ks()],
@@ -193,6 +220,7 @@ fn cpu_forward(x: &Inputs, c: Case, naive: bool) -> Fwd {
         cpu_attn::forward
     };
     run(
+        opts,
         &x.q,
         &x.k,
         &x.v,
@@ -210,6 +238,10 @@ fn cpu_forward(x: &Inputs, c: Case, naive: bool) -> Fwd {
 }
 
 fn cpu_backward(x: &Inputs, f: &Fwd, c: Case, naive: bool) -> Bwd {
+    cpu_backward_with(AttnOpts::AC2C, x, f, c, naive)
+}
+
+fn cpu_backward_with(opts: AttnOpts, x: &Inputs, f: &Fwd, c: Case, naive: bool) -> Bwd {
     let bd = c.b() * c.d;
     let mut b = Bwd {
         dq: vec![f32::NAN; bd],
@@ -223,6 +255,7 @@ fn cpu_backward(x: &Inputs, f: &Fwd, c: Case, naive: bool) -> Bwd {
         cpu_attn::backward
     };
     run(
+        opts,
         &x.q,
         &x.k,
         &x.v,
@@ -250,6 +283,10 @@ fn nan_buf(g: &Gpu, len: usize, label: &str) -> ac2c_gpu::gpu::GpuBuf {
 }
 
 fn gpu_forward(g: &Gpu, var: Variant, x: &Inputs, c: Case) -> Fwd {
+    gpu_forward_with(g, var, AttnOpts::AC2C, x, c)
+}
+
+fn gpu_forward_with(g: &Gpu, var: Variant, opts: AttnOpts, x: &Inputs, c: Case) -> Fwd {
     let (q, k, v) = (
         g.upload(&x.q, "q"),
         g.upload(&x.k, "k"),
@@ -263,6 +300,7 @@ fn gpu_forward(g: &Gpu, var: Variant, x: &Inputs, c: Case) -> Fwd {
     gpu_attn::forward_with(
         g,
         var,
+        opts,
         &q,
         &k,
         &v,
@@ -283,7 +321,7 @@ fn gpu_forward(g: &Gpu, var: Variant, x: &Inputs, c: Case) -> Fwd {
     }
 }
 
-fn gpu_backward(g: &Gpu, var: Variant, x: &Inputs, f: &Fwd, c: Case) -> Bwd {
+fn gpu_backward_with(g: &Gpu, var: Variant, opts: AttnOpts, x: &Inputs, f: &Fwd, c: Case) -> Bwd {
     let (q, k, v) = (
         g.upload(&x.q, "q"),
         g.upload(&x.k, "k"),
@@ -307,6 +345,7 @@ fn gpu_backward(g: &Gpu, var: Variant, x: &Inputs, f: &Fwd, c: Case) -> Bwd {
     gpu_attn::backward_with(
         g,
         var,
+        opts,
         &q,
         &k,
         &v,
@@ -364,18 +403,16 @@ fn report(test: &str, var: Variant, names: &[&str], worst: &[f32]) {
     );
 }
 
-#[test]
-fn attention_forward_matches_cpu() {
-    let Some(g) = gpu("attention_forward_matches_cpu") else {
-        return;
-    };
+/// GPU forward (both variants) vs the CPU fast path over every case with `opts`; case ci draws
+/// its inputs from seed `seed0 + ci`.
+fn forward_matches_cpu(g: &Gpu, opts: AttnOpts, seed0: u64) {
     for var in VARIANTS {
         let mut worst = [0.0f32; 3];
         for (ci, c) in cases().into_iter().enumerate() {
-            let x = inputs(ci as u64, c);
-            let want = cpu_forward(&x, c, false);
-            let got = gpu_forward(&g, var, &x, c);
-            let name = format!("{var:?} {c:?}");
+            let x = inputs(seed0 + ci as u64, c);
+            let want = cpu_forward_with(opts, &x, c, false);
+            let got = gpu_forward_with(g, var, opts, &x, c);
+            let name = format!("{var:?} {opts:?} {c:?}");
             let (t, rd, sd) = (tol(c), row_dims(c), slot_dims(c));
             let errs = [
                 assert_close(&format!("out {name}"), &got.out, &want.out, &rd, t, RTOL),
@@ -400,23 +437,45 @@ fn attention_forward_matches_cpu() {
                 *w = w.max(e);
             }
         }
-        report("forward", var, &["out", "scores", "weights"], &worst);
+        report(
+            &format!("forward {opts:?}"),
+            var,
+            &["out", "scores", "weights"],
+            &worst,
+        );
     }
 }
 
 #[test]
-fn attention_backward_matches_cpu() {
-    let Some(g) = gpu("attention_backward_matches_cpu") else {
+fn attention_forward_matches_cpu() {
+    let Some(g) = gpu("attention_forward_matches_cpu") else {
         return;
     };
+    forward_matches_cpu(&g, AttnOpts::AC2C, 0);
+}
+
+/// [`attention_forward_matches_cpu`] for the options other than AC2C's.
+#[test]
+fn attention_forward_options_match_cpu() {
+    let Some(g) = gpu("attention_forward_options_match_cpu") else {
+        return;
+    };
+    for (oi, &opts) in OPTS.iter().enumerate().skip(1) {
+        forward_matches_cpu(&g, opts, 10_000 * oi as u64);
+    }
+}
+
+/// GPU backward (both variants) vs the CPU fast path over every case with `opts`, from the CPU
+/// forward's saved buffers; case ci draws its inputs from seed `seed0 + ci`.
+fn backward_matches_cpu(g: &Gpu, opts: AttnOpts, seed0: u64) {
     for var in VARIANTS {
         let mut worst = [0.0f32; 4];
         for (ci, c) in cases().into_iter().enumerate() {
-            let x = inputs(1000 + ci as u64, c);
-            let f = cpu_forward(&x, c, false);
-            let want = cpu_backward(&x, &f, c, false);
-            let got = gpu_backward(&g, var, &x, &f, c);
-            let name = format!("{var:?} {c:?}");
+            let x = inputs(seed0 + ci as u64, c);
+            let f = cpu_forward_with(opts, &x, c, false);
+            let want = cpu_backward_with(opts, &x, &f, c, false);
+            let got = gpu_backward_with(g, var, opts, &x, &f, c);
+            let name = format!("{var:?} {opts:?} {c:?}");
             let (t, rd, sd) = (tol(c), row_dims(c), slot_dims(c));
             let errs = [
                 assert_close(&format!("dq {name}"), &got.dq, &want.dq, &rd, t, RTOL),
@@ -435,7 +494,31 @@ fn attention_backward_matches_cpu() {
                 *w = w.max(e);
             }
         }
-        report("backward", var, &["dq", "dk", "dv", "dscores"], &worst);
+        report(
+            &format!("backward {opts:?}"),
+            var,
+            &["dq", "dk", "dv", "dscores"],
+            &worst,
+        );
+    }
+}
+
+#[test]
+fn attention_backward_matches_cpu() {
+    let Some(g) = gpu("attention_backward_matches_cpu") else {
+        return;
+    };
+    backward_matches_cpu(&g, AttnOpts::AC2C, 1000);
+}
+
+/// [`attention_backward_matches_cpu`] for the options other than AC2C's.
+#[test]
+fn attention_backward_options_match_cpu() {
+    let Some(g) = gpu("attention_backward_options_match_cpu") else {
+        return;
+    };
+    for (oi, &opts) in OPTS.iter().enumerate().skip(1) {
+        backward_matches_cpu(&g, opts, 1000 + 10_000 * oi as u64);
     }
 }
 
@@ -474,20 +557,23 @@ fn attention_rejects_self_in_list() {
 }
 
 /// The rayon/4-accumulator path keeps the plain loops' summation order exactly, so it agrees with
-/// them bit for bit, except `out`, where the fast path's rational tanh is within 4.1e-7 of libm's
-/// (the tanh argument itself is bit-identical).
-#[test]
-fn attention_fast_path_matches_naive() {
+/// them bit for bit, except `out` with tanh, where the fast path's rational tanh is within 4.1e-7
+/// of libm's (the tanh argument itself is bit-identical). Case ci draws from seed `seed0 + ci`.
+fn fast_path_matches_naive(opts: AttnOpts, seed0: u64) {
+    let out_tol = if opts.tanh { 4.1e-7 } else { 0.0 };
     for (ci, c) in cases().into_iter().enumerate() {
-        let x = inputs(2000 + ci as u64, c);
-        let (f0, f1) = (cpu_forward(&x, c, true), cpu_forward(&x, c, false));
-        let name = format!("{c:?}");
+        let x = inputs(seed0 + ci as u64, c);
+        let (f0, f1) = (
+            cpu_forward_with(opts, &x, c, true),
+            cpu_forward_with(opts, &x, c, false),
+        );
+        let name = format!("{opts:?} {c:?}");
         assert_close(
             &format!("out {name}"),
             &f1.out,
             &f0.out,
             &row_dims(c),
-            4.1e-7,
+            out_tol,
             0.0,
         );
         let sd = slot_dims(c);
@@ -508,8 +594,8 @@ fn attention_fast_path_matches_naive() {
             0.0,
         );
         let (b0, b1) = (
-            cpu_backward(&x, &f0, c, true),
-            cpu_backward(&x, &f0, c, false),
+            cpu_backward_with(opts, &x, &f0, c, true),
+            cpu_backward_with(opts, &x, &f0, c, false),
         );
         let rd = row_dims(c);
         assert_close(&format!("dq {name}"), &b1.dq, &b0.dq, &rd, 0.0, 0.0);
@@ -523,6 +609,19 @@ fn attention_fast_path_matches_naive() {
             0.0,
             0.0,
         );
+    }
+}
+
+#[test]
+fn attention_fast_path_matches_naive() {
+    fast_path_matches_naive(AttnOpts::AC2C, 2000);
+}
+
+/// [`attention_fast_path_matches_naive`] for the options other than AC2C's.
+#[test]
+fn attention_fast_path_options_match_naive() {
+    for (oi, &opts) in OPTS.iter().enumerate().skip(1) {
+        fast_path_matches_naive(opts, 2000 + 10_000 * oi as u64);
     }
 }
 
@@ -699,6 +798,7 @@ fn attention_forward_hand_worked() {
     let mut f64s_out = vec![0.0f64; 8];
     let (mut s64, mut w64) = (vec![0.0f64; 8], vec![0.0f64; 8]);
     cpu_attn::forward_naive::<f64>(
+        AttnOpts::AC2C,
         &f64s(&x.q),
         &f64s(&x.k),
         &f64s(&x.v),
@@ -740,6 +840,197 @@ fn attention_forward_hand_worked() {
             );
         }
     }
+}
+
+/// PLAIN (slope 1, no tanh) on 1 env of N = 2, D = 2 (K = 1), forward and backward, worked by
+/// hand: the agents see each other, and agent 1's self score is negative, so a slope other than 1
+/// or a leftover tanh shows. Gated too (z = [1, 0]): row 1 is skipped, but agent 1 is still
+/// heard by agent 0.
+#[test]
+fn attention_plain_hand_worked() {
+    let (n, k, d) = (2, 1, 2);
+    let c = Case {
+        e: 1,
+        n,
+        d,
+        gated: false,
+        directed: false,
+    };
+    let x = Inputs {
+        q: vec![1.0, 0.0, 0.0, 1.0],  // q0 = (1, 0), q1 = (0, 1)
+        k: vec![1.0, 1.0, 2.0, -1.0], // k0 = (1, 1), k1 = (2, −1)
+        v: vec![0.5, -0.5, 1.0, 2.0], // v0 = (½, −½), v1 = (1, 2)
+        idx: vec![1, 0],
+        count: vec![1, 1],
+        gate: None,
+        dout: vec![0.25, -1.0, 0.5, 2.0], // dout0 = (¼, −1), dout1 = (½, 2)
+    };
+    let r2 = 2f64.sqrt();
+    let sig = |t: f64| 1.0 / (1.0 + (-t).exp());
+    // Row 0, S = (0, 1): e00 = q0·k0/√2 = 1/√2, e01 = q0·k1/√2 = 2/√2.
+    // Row 1, S = (1, 0): e11 = q1·k1/√2 = −1/√2 (slope 1: kept), e10 = q1·k0/√2 = 1/√2.
+    let (e00, e01, e11, e10) = (1.0 / r2, 2.0 / r2, -1.0 / r2, 1.0 / r2);
+    // Two slots: α_first = σ(e_first − e_second).
+    let (a00, a11) = (sig(e00 - e01), sig(e11 - e10));
+    let (a01, a10) = (1.0 - a00, 1.0 - a11);
+    // out_i = Σ_s α_is v_js (no tanh).
+    let out = [
+        a00 * 0.5 + a01 * 1.0,
+        a00 * -0.5 + a01 * 2.0,
+        a11 * 1.0 + a10 * 0.5,
+        a11 * 2.0 + a10 * -0.5,
+    ];
+    // dα_is = dout_i · v_js: dα00 = ⅛ + ½, dα01 = ¼ − 2, dα11 = ½ + 4, dα10 = ¼ − 1. With two
+    // slots de_first = α_first α_second (dα_first − dα_second) = −de_second; slope 1: dscores = de.
+    let de00 = a00 * a01 * (0.625 - -1.75);
+    let de11 = a11 * a10 * (4.5 - -0.75);
+    // dq_i = Σ_s de_is k_js/√2;  dk_j = Σ_(i,s): js=j de_is q_i/√2;  dv_j = Σ α_is dout_i.
+    let dq = [-de00 / r2, 2.0 * de00 / r2, de11 / r2, -2.0 * de11 / r2];
+    let dk = [de00 / r2, -de11 / r2, -de00 / r2, de11 / r2];
+    let dv = [
+        a00 * 0.25 + a10 * 0.5,
+        -a00 + a10 * 2.0,
+        a01 * 0.25 + a11 * 0.5,
+        -a01 + a11 * 2.0,
+    ];
+    let want = Worked64 {
+        out: out.to_vec(),
+        scores: vec![e00, e01, e11, e10],
+        weights: vec![a00, a01, a11, a10],
+        dq: dq.to_vec(),
+        dk: dk.to_vec(),
+        dv: dv.to_vec(),
+        dscores: vec![de00, -de00, de11, -de11],
+    };
+    // Gated, z = [1, 0]: row 1's outputs, saved buffers, dscores and dq are 0, and only row 0
+    // sends gradient to k and v.
+    let want_gated = Worked64 {
+        out: vec![out[0], out[1], 0.0, 0.0],
+        scores: vec![e00, e01, 0.0, 0.0],
+        weights: vec![a00, a01, 0.0, 0.0],
+        dq: vec![dq[0], dq[1], 0.0, 0.0],
+        dk: vec![de00 / r2, 0.0, -de00 / r2, 0.0],
+        dv: vec![a00 * 0.25, -a00, a01 * 0.25, -a01],
+        dscores: vec![de00, -de00, 0.0, 0.0],
+    };
+    let xg = Inputs {
+        gate: Some(vec![1.0, 0.0]),
+        ..x.clone()
+    };
+    let cg = Case { gated: true, ..c };
+    let opts = AttnOpts::PLAIN;
+
+    // f64 plain loops, to 1e-12.
+    for (x, w) in [(&x, &want), (&xg, &want_gated)] {
+        let g64 = x.gate.as_deref().map(f64s);
+        let (q, kk, v, dout) = (f64s(&x.q), f64s(&x.k), f64s(&x.v), f64s(&x.dout));
+        let mut o = vec![f64::NAN; 4];
+        let (mut sc, mut wt) = (vec![f64::NAN; 4], vec![f64::NAN; 4]);
+        cpu_attn::forward_naive(
+            opts,
+            &q,
+            &kk,
+            &v,
+            &x.idx,
+            &x.count,
+            g64.as_deref(),
+            &mut o,
+            &mut sc,
+            &mut wt,
+            n,
+            k,
+            d,
+        );
+        let (mut gq, mut gk, mut gv, mut ds) = (
+            vec![f64::NAN; 4],
+            vec![f64::NAN; 4],
+            vec![f64::NAN; 4],
+            vec![f64::NAN; 4],
+        );
+        cpu_attn::backward_naive(
+            opts,
+            &q,
+            &kk,
+            &v,
+            &x.idx,
+            &x.count,
+            g64.as_deref(),
+            &o,
+            &sc,
+            &wt,
+            &dout,
+            &mut gq,
+            &mut gk,
+            &mut gv,
+            &mut ds,
+            n,
+            k,
+            d,
+        );
+        for (name, got, want) in [
+            ("out", &o, &w.out),
+            ("scores", &sc, &w.scores),
+            ("weights", &wt, &w.weights),
+            ("dq", &gq, &w.dq),
+            ("dk", &gk, &w.dk),
+            ("dv", &gv, &w.dv),
+            ("dscores", &ds, &w.dscores),
+        ] {
+            for (i, (a, b)) in got.iter().zip(want.iter()).enumerate() {
+                assert!(
+                    (a - b).abs() < 1e-12,
+                    "f64 reference {name}[{i}] (gated {}): {a} vs {b}",
+                    x.gate.is_some()
+                );
+            }
+        }
+    }
+
+    // f32: CPU fast and naive, GPU both variants (the backward from the CPU forward's buffers).
+    let check = |who: &str, c: Case, f: &Fwd, b: &Bwd, w: &Worked64| {
+        let to32 = |x: &[f64]| x.iter().map(|&v| v as f32).collect::<Vec<_>>();
+        let (rd, sd) = (row_dims(c), slot_dims(c));
+        for (name, got, want, dims) in [
+            ("out", &f.out, &w.out, &rd),
+            ("scores", &f.scores, &w.scores, &sd),
+            ("weights", &f.weights, &w.weights, &sd),
+            ("dq", &b.dq, &w.dq, &rd),
+            ("dk", &b.dk, &w.dk, &rd),
+            ("dv", &b.dv, &w.dv, &rd),
+            ("dscores", &b.dscores, &w.dscores, &sd),
+        ] {
+            assert_close(&format!("{who} {name}"), got, &to32(want), dims, ATOL, RTOL);
+        }
+    };
+    let g = gpu("attention_plain_hand_worked");
+    for (x, c, w) in [(&x, c, &want), (&xg, cg, &want_gated)] {
+        let tag = if c.gated { " gated" } else { "" };
+        for naive in [false, true] {
+            let f = cpu_forward_with(opts, x, c, naive);
+            let b = cpu_backward_with(opts, x, &f, c, naive);
+            let who = if naive { "cpu naive" } else { "cpu" };
+            check(&format!("{who}{tag}"), c, &f, &b, w);
+        }
+        if let Some(g) = &g {
+            let f_cpu = cpu_forward_with(opts, x, c, false);
+            for var in VARIANTS {
+                let f = gpu_forward_with(g, var, opts, x, c);
+                let b = gpu_backward_with(g, var, opts, x, &f_cpu, c);
+                check(&format!("gpu {var:?}{tag}"), c, &f, &b, w);
+            }
+        }
+    }
+}
+
+/// What a hand-worked case must give, in f64: the forward's buffers and the backward's.
+struct Worked64 {
+    out: Vec<f64>,
+    scores: Vec<f64>,
+    weights: Vec<f64>,
+    dq: Vec<f64>,
+    dk: Vec<f64>,
+    dv: Vec<f64>,
+    dscores: Vec<f64>,
 }
 
 /// Rows whose set lacks agent b are bit-for-bit unchanged when b's k and v change, and nothing
@@ -854,12 +1145,13 @@ fn gradcheck_lists(r: &mut StdRng) -> (Vec<u32>, Vec<u32>) {
     (idx, count)
 }
 
-#[test]
-fn attention_backward_gradcheck_f64() {
+/// Finite differences of the f64 plain loops with `opts` (N = 4, K = 3, D = 3; the lists of
+/// [`gradcheck_lists`]), ungated and gated, seeds `seed0` and `seed0 + 1`.
+fn backward_gradcheck_f64(opts: AttnOpts, seed0: u64) {
     let (e, n, kk, d) = (3, 4, 3, 3);
     let b = e * n;
     for gated in [false, true] {
-        let mut r = rng(77 + gated as u64);
+        let mut r = rng(seed0 + gated as u64);
         let (idx, count) = gradcheck_lists(&mut r);
         assert_eq!(&count[4..8], &[2, 1, 0, 3]);
         let q = uniform64(&mut r, b * d, -1.5, 1.5);
@@ -872,17 +1164,19 @@ fn attention_backward_gradcheck_f64() {
         let fwd = |q: &[f64], k: &[f64], v: &[f64]| {
             let mut out = vec![0.0; b * d];
             let (mut s, mut w) = (vec![0.0; b * n], vec![0.0; b * n]);
-            cpu_attn::forward_naive(q, k, v, &idx, &count, z, &mut out, &mut s, &mut w, n, kk, d);
+            cpu_attn::forward_naive(
+                opts, q, k, v, &idx, &count, z, &mut out, &mut s, &mut w, n, kk, d,
+            );
             (out, s, w)
         };
         let (out, s, w) = fwd(&q, &k, &v);
         let (mut dq, mut dk, mut dv) = (vec![0.0; b * d], vec![0.0; b * d], vec![0.0; b * d]);
         let mut ds = vec![0.0; b * n];
         cpu_attn::backward_naive(
-            &q, &k, &v, &idx, &count, z, &out, &s, &w, &gy, &mut dq, &mut dk, &mut dv, &mut ds, n,
-            kk, d,
+            opts, &q, &k, &v, &idx, &count, z, &out, &s, &w, &gy, &mut dq, &mut dk, &mut dv,
+            &mut ds, n, kk, d,
         );
-        let tag = if gated { " gated" } else { "" };
+        let tag = format!("{}{opts:?}", if gated { " gated " } else { " " });
         grad_check(
             &format!("attention dq{tag}"),
             &q,
@@ -909,5 +1203,18 @@ fn attention_backward_gradcheck_f64() {
             dk[6 * d..7 * d].iter().any(|&x| x != 0.0),
             "dk of a listed-only agent"
         );
+    }
+}
+
+#[test]
+fn attention_backward_gradcheck_f64() {
+    backward_gradcheck_f64(AttnOpts::AC2C, 77);
+}
+
+/// [`attention_backward_gradcheck_f64`] for the options other than AC2C's.
+#[test]
+fn attention_backward_options_gradcheck_f64() {
+    for (oi, &opts) in OPTS.iter().enumerate().skip(1) {
+        backward_gradcheck_f64(opts, 77 + 10 * oi as u64);
     }
 }

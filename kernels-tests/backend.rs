@@ -3,7 +3,7 @@
 //! argument swapped in a trait impl would show here, not only deep inside training).
 
 mod common;
-use ac2c_gpu::engine::{AdamConfig, Backend, CpuBackend, GpuBackend};
+use ac2c_gpu::engine::{AdamConfig, AttnOpts, Backend, CpuBackend, GpuBackend};
 use common::*;
 
 fn cmp(what: &str, got: Vec<f32>, want: Vec<f32>, atol: f32) {
@@ -134,6 +134,79 @@ fn scenario<B: Backend>(be: &B, rows: usize, u: usize) -> Vec<(&'static str, Vec
     outs.push(("scale_rows", f(be, &y)));
     be.copy(&x, &y);
     outs.push(("copy", f(be, &y)));
+
+    // Attention with the baselines' options (AC2C's go through the actor test): 5 envs of N = 3,
+    // D = u, env e's agents listing the first e % 3 of the others, every fourth row gated off.
+    let (n, kk, ba) = (3usize, 2usize, 15usize);
+    let (mut idx, mut count) = (Vec::new(), Vec::new());
+    for i in 0..ba {
+        idx.extend((0..n as u32).filter(|&b| b as usize != i % n));
+        count.push(((i / n) % n) as u32);
+    }
+    let gate: Vec<f32> = (0..ba)
+        .map(|i| if i % 4 == 1 { 0.0 } else { 1.0 })
+        .collect();
+    let (idx, count, gate) = (
+        be.upload_u32(&idx, "idx"),
+        be.upload_u32(&count, "count"),
+        be.upload(&gate, "gate"),
+    );
+    let bd = |be: &B, r: &mut rand::rngs::StdRng, label| {
+        be.upload(&uniform(r, ba * u, -1.0, 1.0), label)
+    };
+    let (q, k, v, dout) = (
+        bd(be, &mut r, "q"),
+        bd(be, &mut r, "k"),
+        bd(be, &mut r, "v"),
+        bd(be, &mut r, "dout"),
+    );
+    let zd = |label| be.zeros(ba * u, label);
+    let (out, dq, dk, dv) = (zd("out"), zd("dq"), zd("dk"), zd("dv"));
+    let zk = |label| be.zeros(ba * (kk + 1), label);
+    let (scores, weights, dscores) = (zk("scores"), zk("weights"), zk("dscores"));
+    let opts = AttnOpts::PLAIN;
+    be.attention_forward_with(
+        opts,
+        &q,
+        &k,
+        &v,
+        &idx,
+        &count,
+        Some(&gate),
+        &out,
+        &scores,
+        &weights,
+        n,
+        kk,
+        u,
+    );
+    outs.push(("attention_forward_with out", f(be, &out)));
+    outs.push(("attention_forward_with scores", f(be, &scores)));
+    outs.push(("attention_forward_with weights", f(be, &weights)));
+    be.attention_backward_with(
+        opts,
+        &q,
+        &k,
+        &v,
+        &idx,
+        &count,
+        Some(&gate),
+        &out,
+        &scores,
+        &weights,
+        &dout,
+        &dq,
+        &dk,
+        &dv,
+        &dscores,
+        n,
+        kk,
+        u,
+    );
+    outs.push(("attention_backward_with dq", f(be, &dq)));
+    outs.push(("attention_backward_with dk", f(be, &dk)));
+    outs.push(("attention_backward_with dv", f(be, &dv)));
+    outs.push(("attention_backward_with dscores", f(be, &dscores)));
     outs
 }
 

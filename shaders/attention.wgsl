@@ -7,12 +7,15 @@
 //
 // For row i (env e, agent a) the attention set is S(i) = {a} ∪ {idx[i, s] : s < count[i]}, with
 // self in slot 0 and neighbour slot s in slot s+1:
-//   e_is = leaky_relu(q_i · k_js / √D, 0.01)       scores[i, s]
+//   e_is = leaky_relu(q_i · k_js / √D, p.slope)    scores[i, s]
 //   α_is = softmax_s e_is                           weights[i, s]
-//   out_i = z_i · tanh(Σ_s α_is v_js)               (ungated: z_i = 1)
-// Slots past count[i] hold 0 in scores and weights. A row with z_i = 0 is skipped: out, scores and
-// weights are 0. Because z is 0 or 1, out_i is tanh(...) itself on every open row, so the
-// backward reads out as the saved tanh (no extra buffer).
+//   out_i = z_i · tanh(Σ_s α_is v_js)               p.tanh = 1 (ungated: z_i = 1)
+//   out_i = z_i · Σ_s α_is v_js                     p.tanh = 0
+// (cpu::attention::AttnOpts: AC2C is slope 0.01 with tanh; the baselines' plain scaled dot
+// product is slope 1 without tanh.) Slots past count[i] hold 0 in scores and weights. A row with
+// z_i = 0 is skipped: out, scores and weights are 0. Because z is 0 or 1, out_i is tanh(...)
+// itself on every open row, so the backward reads out as the saved tanh (no extra buffer; without
+// tanh it does not read out).
 //
 // Summation orders (mirrored by cpu::attention): dot products over d ascending; softmax sums and
 // weighted sums over slots ascending; dk and dv gathered over source agents ascending, then their
@@ -33,6 +36,9 @@ struct Params {
     inv_sqrt_d: f32,  // 1/√D
     n_agents: u32,    // N
     k_slots: u32,     // K
+    slope: f32,       // negative slope of the leaky relu on the scores (1: plain dot product)
+    tanh: u32,        // 1: out = z·tanh(Σ α v); 0: out = z·Σ α v
+    _pad: u32,
 }
 
 // D is specialised per pipeline (a pipeline constant), so the (row, channel) index arithmetic
@@ -59,8 +65,6 @@ override D: u32;
 @group(0) @binding(12) var<storage, read_write> dq: array<f32>;
 @group(0) @binding(13) var<storage, read_write> dk: array<f32>;
 @group(0) @binding(14) var<storage, read_write> dv: array<f32>;
-
-const SLOPE: f32 = 0.01;
 
 fn row_index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return gid.x + gid.y * nwg.x * 64u;
@@ -97,10 +101,21 @@ fn tanh_safe(x: f32) -> f32 {
     return tanh(clamp(x, -10.0, 10.0));
 }
 
+// The output nonlinearity: tanh_safe, or the identity when p.tanh = 0.
+fn act(h: f32) -> f32 {
+    if (p.tanh == 0u) { return h; }
+    return tanh_safe(h);
+}
+
+// e = leaky_relu(raw, p.slope).
+fn leaky(raw: f32) -> f32 {
+    return select(p.slope * raw, raw, raw > 0.0);
+}
+
 // ---------------------------------------------------------------- row variant (reference)
 
 // Forward. One invocation per row i:
-//   scores[i, s] = e_is, weights[i, s] = α_is (0 past count[i]), out[i, :] = z_i · tanh(Σ α v).
+//   scores[i, s] = e_is, weights[i, s] = α_is (0 past count[i]), out[i, :] = z_i · act(Σ α v).
 @compute @workgroup_size(64)
 fn attention_forward(@builtin(global_invocation_id) gid: vec3<u32>,
                      @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -120,7 +135,7 @@ fn attention_forward(@builtin(global_invocation_id) gid: vec3<u32>,
     var m = 0.0;
     for (var s = 0u; s <= c; s += 1u) {
         let raw = dot_qk(i, slot_row(i, base, s)) * p.inv_sqrt_d;
-        let e = select(SLOPE * raw, raw, raw > 0.0);
+        let e = leaky(raw);
         scores[i * ks + s] = e;
         if (s == 0u || e > m) { m = e; }
     }
@@ -141,18 +156,22 @@ fn attention_forward(@builtin(global_invocation_id) gid: vec3<u32>,
         for (var s = 0u; s <= c; s += 1u) {
             h += weights[i * ks + s] * v[slot_row(i, base, s) * D + d];
         }
-        out[i * D + d] = z * tanh_safe(h);
+        out[i * D + d] = z * act(h);
     }
 }
 
-// dh_i[d] = ∂L/∂(Σ_s α_is v_js)[d] = z_i · dout[i, d] · (1 − t_i[d]²), with t_i = out_i on open rows.
+// dh_i[d] = ∂L/∂(Σ_s α_is v_js)[d] = z_i · dout[i, d] · (1 − t_i[d]²), with t_i = out_i on open
+// rows; z_i · dout[i, d] without tanh.
 fn dh(i: u32, d: u32) -> f32 {
+    let g = gate_of(i) * dout[i * D + d];
+    if (p.tanh == 0u) { return g; }
     let t = out[i * D + d];
-    return gate_of(i) * dout[i * D + d] * (1.0 - t * t);
+    return g * (1.0 - t * t);
 }
 
 // Backward, pass 1 (one invocation per row i), inverting
-//   out_i = z_i · tanh(Σ_s α_is v_js),  α_is = softmax_s e_is,  e_is = leaky_relu(q_i·k_js/√D):
+//   out_i = z_i · act(Σ_s α_is v_js),  α_is = softmax_s e_is,
+//   e_is = leaky_relu(q_i·k_js/√D, p.slope):
 //   dα_is = dh_i · v_js;  de_is = α_is (dα_is − Σ_r α_ir dα_ir);  dscores[i, s] = de_is · leaky'(·)
 //   (the gradient w.r.t. q_i·k_js/√D, written; 0 past count[i] and on closed rows);
 //   dq_i = Σ_s (dscores[i, s] / √D) · k_js   (written).
@@ -180,7 +199,7 @@ fn attention_backward_query(@builtin(global_invocation_id) gid: vec3<u32>,
     }
     for (var s = 0u; s <= c; s += 1u) {
         let de = weights[i * ks + s] * (dscores[i * ks + s] - adot);
-        dscores[i * ks + s] = select(SLOPE * de, de, scores[i * ks + s] > 0.0);
+        dscores[i * ks + s] = select(p.slope * de, de, scores[i * ks + s] > 0.0);
     }
     for (var s = c + 1u; s < ks; s += 1u) { dscores[i * ks + s] = 0.0; }
     for (var d = 0u; d < D; d += 1u) {
@@ -248,7 +267,7 @@ fn attention_scores(@builtin(global_invocation_id) gid: vec3<u32>,
     }
     let base = (i / p.n_agents) * p.n_agents;
     let raw = dot_qk(i, slot_row(i, base, s)) * p.inv_sqrt_d;
-    scores[t] = select(SLOPE * raw, raw, raw > 0.0);
+    scores[t] = leaky(raw);
 }
 
 // weights[i, :] = softmax of scores[i, 0..=count] (one invocation per row; 0 elsewhere).
@@ -286,7 +305,7 @@ fn groups() -> u32 {
     return (D + CH - 1u) / CH;
 }
 
-// out[i, d] = z_i · tanh(Σ_s α_is v[js, d]) (one invocation per (row, group of CH channels)).
+// out[i, d] = z_i · act(Σ_s α_is v[js, d]) (one invocation per (row, group of CH channels)).
 @compute @workgroup_size(64)
 fn attention_mix(@builtin(global_invocation_id) gid: vec3<u32>,
                  @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -309,7 +328,7 @@ fn attention_mix(@builtin(global_invocation_id) gid: vec3<u32>,
         for (var u = 0u; u < nc; u += 1u) { h[u] += w * v[rv + u * groups()]; }
     }
     let z = gate_of(i);
-    for (var u = 0u; u < nc; u += 1u) { out[i * D + g + u * groups()] = z * tanh_safe(h[u]); }
+    for (var u = 0u; u < nc; u += 1u) { out[i * D + g + u * groups()] = z * act(h[u]); }
 }
 
 // dscores[i, s] = dα_is = dh_i · v_js (one invocation per (row, slot); 0 for closed/unused).
@@ -343,7 +362,7 @@ fn attention_backward_softmax(@builtin(global_invocation_id) gid: vec3<u32>,
     for (var s = 0u; s <= c; s += 1u) { adot += weights[i * ks + s] * dscores[i * ks + s]; }
     for (var s = 0u; s <= c; s += 1u) {
         let de = weights[i * ks + s] * (dscores[i * ks + s] - adot);
-        dscores[i * ks + s] = select(SLOPE * de, de, scores[i * ks + s] > 0.0);
+        dscores[i * ks + s] = select(p.slope * de, de, scores[i * ks + s] > 0.0);
     }
 }
 

@@ -9,12 +9,16 @@
 //!
 //! For row i (env e, agent a), S(i) = {a} ∪ {idx[i, s] : s < count[i]}, self in slot 0 and
 //! neighbour slot s in slot s+1:
-//!   e_is = leaky_relu(q_i · k_js / √D, 0.01)   → scores[i, s]
+//!   e_is = leaky_relu(q_i · k_js / √D, slope)  → scores[i, s]
 //!   α_is = softmax_s e_is                       → weights[i, s]
-//!   out_i = z_i · tanh(Σ_s α_is v_js)           (ungated: z ≡ 1)
-//! Slots past count[i] hold 0; a row with z_i = 0 is skipped (out, scores, weights all 0); a row
-//! with count 0 attends to itself only (α = 1). Because z is 0 or 1, out_i is the tanh itself on
-//! every open row, and the backward reads `out` as the saved tanh.
+//!   out_i = z_i · tanh(Σ_s α_is v_js)           with `tanh` (ungated: z ≡ 1)
+//!   out_i = z_i · Σ_s α_is v_js                 without
+//! The options are an [`AttnOpts`]: AC2C uses [`AttnOpts::AC2C`] (slope 0.01, tanh); the
+//! baselines' plain scaled dot-product attention with a linear output is [`AttnOpts::PLAIN`]
+//! (slope 1: leaky_relu is the identity). Slots past count[i] hold 0; a row with z_i = 0 is
+//! skipped (out, scores, weights all 0); a row with count 0 attends to itself only (α = 1).
+//! Because z is 0 or 1, out_i is the tanh itself on every open row, and the backward reads `out`
+//! as the saved tanh (without tanh the backward does not read `out`).
 //!
 //! All gradients here are activation gradients and are written (`=`), dk and dv included: they are
 //! gathered (every row whose set contains j contributes, summed over source agents ascending, then
@@ -25,8 +29,45 @@ use rayon::prelude::*;
 
 use super::{Real, ROW_CHUNK};
 
-/// Negative slope of the leaky relu on the scores.
-pub const SLOPE: f64 = 0.01;
+/// How the attention scores and the output are shaped. AC2C (DESIGN §2) uses `AttnOpts::AC2C`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AttnOpts {
+    /// Negative slope of the leaky relu on the scores: 0.01 for AC2C; 1.0 = the plain scaled dot
+    /// product.
+    pub slope: f32,
+    /// out = z·tanh(Σ α v) when true (AC2C); out = z·Σ α v when false.
+    pub tanh: bool,
+}
+
+impl AttnOpts {
+    /// AC2C's attention (DESIGN §2): leaky relu 0.01 on the scores, tanh on the output.
+    pub const AC2C: AttnOpts = AttnOpts {
+        slope: 0.01,
+        tanh: true,
+    };
+    /// Plain scaled dot-product attention with a linear output (TarMAC, DGN, DICG, SARNet).
+    pub const PLAIN: AttnOpts = AttnOpts {
+        slope: 1.0,
+        tanh: false,
+    };
+
+    /// The slope in `R`, taken from the shortest decimal that reads back as the f32 (0.01, not
+    /// the widened 0.0099999998), so that the f64 reference computes with the slope as written;
+    /// in f32 it is `slope` exactly (checked).
+    fn slope_as<R: Real>(&self) -> R {
+        let x: f64 = self
+            .slope
+            .to_string()
+            .parse()
+            .expect("an f32 prints as a number");
+        assert!(
+            x as f32 == self.slope,
+            "attention: slope {} does not survive the decimal round trip",
+            self.slope
+        );
+        R::lit(x)
+    }
+}
 
 /// Shapes of one call, checked once.
 #[derive(Clone, Copy, Debug)]
@@ -111,11 +152,11 @@ fn check<R: Real>(
     Dims { rows, n, k: kk, d }
 }
 
-fn leaky<R: Real>(x: R) -> R {
+fn leaky<R: Real>(x: R, slope: R) -> R {
     if x > R::zero() {
         x
     } else {
-        R::lit(SLOPE) * x
+        slope * x
     }
 }
 
@@ -144,6 +185,7 @@ fn gate_of<R: Real>(gate: Option<&[R]>, i: usize) -> R {
 /// out [B, D], scores [B, K+1] (e), weights [B, K+1] (α); see the module doc.
 #[allow(clippy::too_many_arguments)]
 pub fn forward_naive<R: Real>(
+    opts: AttnOpts,
     q: &[R],
     k: &[R],
     v: &[R],
@@ -186,6 +228,7 @@ pub fn forward_naive<R: Real>(
         "attention::forward: weights is not [B, K+1]"
     );
     let inv = R::one() / R::lit(d as f64).sqrt();
+    let slope = opts.slope_as::<R>();
     let mut set = Vec::new();
     for i in 0..dm.rows {
         for s in 0..ks {
@@ -199,13 +242,13 @@ pub fn forward_naive<R: Real>(
             continue;
         }
         set_rows(i, idx, count, dm, &mut set);
-        // e_is = leaky_relu(q_i · k_js / √D)
+        // e_is = leaky_relu(q_i · k_js / √D, slope)
         for (s, &j) in set.iter().enumerate() {
             let mut dot = R::zero();
             for c in 0..d {
                 dot = dot + q[i * d + c] * k[j * d + c];
             }
-            scores[i * ks + s] = leaky(dot * inv);
+            scores[i * ks + s] = leaky(dot * inv, slope);
         }
         // α_is = softmax_s e_is
         let mut m = scores[i * ks];
@@ -221,27 +264,30 @@ pub fn forward_naive<R: Real>(
         for s in 0..set.len() {
             weights[i * ks + s] = weights[i * ks + s] / sum;
         }
-        // out_i = z_i · tanh(Σ_s α_is v_js)
+        // out_i = z_i · tanh(Σ_s α_is v_js), or z_i · Σ_s α_is v_js without tanh
         let z = gate_of(gate, i);
         for c in 0..d {
             let mut h = R::zero();
             for (s, &j) in set.iter().enumerate() {
                 h = h + weights[i * ks + s] * v[j * d + c];
             }
-            out[i * d + c] = z * h.tanh();
+            out[i * d + c] = z * if opts.tanh { h.tanh() } else { h };
         }
     }
 }
 
 /// Plain-loop reference of the backward (generic; f64 in the gradient check), inverting
-///   out_i = z_i · tanh(Σ_s α_is v_js),  α_is = softmax_s e_is,  e_is = leaky_relu(q_i·k_js/√D):
-///   dh_i = z_i · dout_i ⊙ (1 − out_i²);  dα_is = dh_i · v_js;
-///   dscores[i, s] = leaky'(·) · α_is (dα_is − Σ_r α_ir dα_ir)   (∂L/∂(q_i·k_js/√D))
+///   out_i = z_i · tanh(Σ_s α_is v_js),  α_is = softmax_s e_is,
+///   e_is = leaky_relu(q_i·k_js/√D, slope):
+///   dh_i = z_i · dout_i ⊙ (1 − out_i²)  (without tanh: dh_i = z_i · dout_i);  dα_is = dh_i · v_js;
+///   dscores[i, s] = leaky'(·) · α_is (dα_is − Σ_r α_ir dα_ir)   (∂L/∂(q_i·k_js/√D); leaky' is
+///   1 where the saved e_is > 0, else the slope)
 ///   dq_i = Σ_s (dscores[i, s]/√D) k_js;  dk_j = Σ_(i,s): js=j (dscores[i, s]/√D) q_i;
 ///   dv_j = Σ_(i,s): js=j α_is dh_i.
 /// dq, dk, dv [B, D] and dscores [B, K+1] are written (0 for closed rows / unused slots).
 #[allow(clippy::too_many_arguments)]
 pub fn backward_naive<R: Real>(
+    opts: AttnOpts,
     q: &[R],
     k: &[R],
     v: &[R],
@@ -276,6 +322,7 @@ pub fn backward_naive<R: Real>(
     check_backward_lens(dm, out.len(), scores.len(), weights.len(), dout.len());
     check_grad_lens(dm, dq.len(), dk.len(), dv.len(), dscores.len());
     let inv = R::one() / R::lit(d as f64).sqrt();
+    let slope = opts.slope_as::<R>();
     for buf in [&mut *dq, &mut *dk, &mut *dv, &mut *dscores] {
         buf.iter_mut().for_each(|x| *x = R::zero());
     }
@@ -288,8 +335,12 @@ pub fn backward_naive<R: Real>(
         set_rows(i, idx, count, dm, &mut set);
         let z = gate_of(gate, i);
         for c in 0..d {
-            let t = out[i * d + c];
-            dh[c] = z * dout[i * d + c] * (R::one() - t * t);
+            dh[c] = if opts.tanh {
+                let t = out[i * d + c];
+                z * dout[i * d + c] * (R::one() - t * t)
+            } else {
+                z * dout[i * d + c]
+            };
         }
         let mut adot = R::zero();
         for (s, &j) in set.iter().enumerate() {
@@ -305,7 +356,7 @@ pub fn backward_naive<R: Real>(
             dscores[i * ks + s] = if scores[i * ks + s] > R::zero() {
                 de
             } else {
-                R::lit(SLOPE) * de
+                slope * de
             };
         }
         for c in 0..d {
@@ -403,9 +454,11 @@ pub fn tanh_fast(x: f32) -> f32 {
 
 /// Fast f32 forward (the CPU backend's), same contract and summation orders as
 /// [`forward_naive`]: envs in parallel, dot products four slots at a time, the weighted sum and
-/// [`tanh_fast`] vectorised over D. Only the tanh differs from the plain loops (≤ 4.1e-7).
+/// [`tanh_fast`] vectorised over D. Only the tanh differs from the plain loops (≤ 4.1e-7; without
+/// tanh the two agree bit for bit).
 #[allow(clippy::too_many_arguments)]
 pub fn forward(
+    opts: AttnOpts,
     q: &[f32],
     k: &[f32],
     v: &[f32],
@@ -448,6 +501,7 @@ pub fn forward(
         "attention::forward: weights is not [B, K+1]"
     );
     let inv = 1.0 / (d as f32).sqrt();
+    let slope = opts.slope;
     let tr = envs_per_task(dm.n) * dm.n;
     out.par_chunks_mut(tr * d)
         .zip(scores.par_chunks_mut(tr * ks))
@@ -475,7 +529,7 @@ pub fn forward(
                 krows.extend(set.iter().map(|&j| &k[j * d..(j + 1) * d]));
                 dots(&q[i * d..(i + 1) * d], &krows, &mut e[..n]);
                 for x in &mut e[..n] {
-                    *x = leaky(*x * inv);
+                    *x = leaky(*x * inv, slope);
                 }
                 let m = e[1..n].iter().fold(e[0], |m, &x| m.max(x));
                 let mut sum = 0.0f32;
@@ -494,8 +548,14 @@ pub fn forward(
                     }
                 }
                 let z = gate_of(gate, i);
-                for h in o.iter_mut() {
-                    *h = z * tanh_fast(*h);
+                if opts.tanh {
+                    for h in o.iter_mut() {
+                        *h = z * tanh_fast(*h);
+                    }
+                } else {
+                    for h in o.iter_mut() {
+                        *h *= z;
+                    }
                 }
             }
         });
@@ -507,6 +567,7 @@ pub fn forward(
 /// of the shader's gather. dq, dk, dv [B, D] and dscores [B, K+1] are written.
 #[allow(clippy::too_many_arguments)]
 pub fn backward(
+    opts: AttnOpts,
     q: &[f32],
     k: &[f32],
     v: &[f32],
@@ -541,6 +602,7 @@ pub fn backward(
     check_backward_lens(dm, out.len(), scores.len(), weights.len(), dout.len());
     check_grad_lens(dm, dq.len(), dk.len(), dv.len(), dscores.len());
     let inv = 1.0 / (d as f32).sqrt();
+    let slope = opts.slope;
     let tr = envs_per_task(dm.n) * dm.n;
     dq.par_chunks_mut(tr * d)
         .zip(dk.par_chunks_mut(tr * d))
@@ -570,8 +632,14 @@ pub fn backward(
                 let n = set.len();
                 let z = gate_of(gate, i);
                 let (ti, gi) = (&out[i * d..(i + 1) * d], &dout[i * d..(i + 1) * d]);
-                for ((h, &t), &g) in dh.iter_mut().zip(ti).zip(gi) {
-                    *h = z * g * (1.0 - t * t);
+                if opts.tanh {
+                    for ((h, &t), &g) in dh.iter_mut().zip(ti).zip(gi) {
+                        *h = z * g * (1.0 - t * t);
+                    }
+                } else {
+                    for (h, &g) in dh.iter_mut().zip(gi) {
+                        *h = z * g;
+                    }
                 }
                 vrows.clear();
                 vrows.extend(set.iter().map(|&j| &v[j * d..(j + 1) * d]));
@@ -583,7 +651,7 @@ pub fn backward(
                 }
                 for s in 0..n {
                     let de = w[s] * (da[s] - adot);
-                    dsi[s] = if e[s] > 0.0 { de } else { SLOPE as f32 * de };
+                    dsi[s] = if e[s] > 0.0 { de } else { slope * de };
                 }
                 for (s, &j) in set.iter().enumerate() {
                     let c = dsi[s] * inv;

@@ -12,6 +12,7 @@ use std::cell::RefCell;
 use super::CpuBuf;
 use crate::cpu;
 pub use crate::cpu::activation::Act;
+pub use crate::cpu::attention::AttnOpts;
 pub use crate::cpu::optim::AdamConfig;
 use crate::gpu::{self, Gpu, GpuBuf};
 
@@ -184,7 +185,48 @@ pub trait Backend {
 
     // ------------------------------------------------------------------ attention
     /// Masked attention over padded neighbour lists (see `cpu::attention`): q, k, v [B, D],
-    /// idx [B, K] u32, count [B] u32, gate [B] → out [B, D], scores, weights [B, K+1].
+    /// idx [B, K] u32, count [B] u32, gate [B] → out [B, D], scores, weights [B, K+1]; the score
+    /// slope and the output tanh as `opts` says.
+    fn attention_forward_with(
+        &self,
+        opts: AttnOpts,
+        q: &Self::Buf,
+        k: &Self::Buf,
+        v: &Self::Buf,
+        idx: &Self::Buf,
+        count: &Self::Buf,
+        gate: Option<&Self::Buf>,
+        out: &Self::Buf,
+        scores: &Self::Buf,
+        weights: &Self::Buf,
+        n_agents: usize,
+        k_slots: usize,
+        d: usize,
+    );
+    /// Backward of [`Backend::attention_forward_with`] (the same `opts`): dq, dk, dv [B, D],
+    /// dscores [B, K+1] written.
+    fn attention_backward_with(
+        &self,
+        opts: AttnOpts,
+        q: &Self::Buf,
+        k: &Self::Buf,
+        v: &Self::Buf,
+        idx: &Self::Buf,
+        count: &Self::Buf,
+        gate: Option<&Self::Buf>,
+        out: &Self::Buf,
+        scores: &Self::Buf,
+        weights: &Self::Buf,
+        dout: &Self::Buf,
+        dq: &Self::Buf,
+        dk: &Self::Buf,
+        dv: &Self::Buf,
+        dscores: &Self::Buf,
+        n_agents: usize,
+        k_slots: usize,
+        d: usize,
+    );
+    /// [`Backend::attention_forward_with`] with AC2C's options ([`AttnOpts::AC2C`]).
     fn attention_forward(
         &self,
         q: &Self::Buf,
@@ -199,8 +241,24 @@ pub trait Backend {
         n_agents: usize,
         k_slots: usize,
         d: usize,
-    );
-    /// Backward of [`Backend::attention_forward`]: dq, dk, dv [B, D], dscores [B, K+1] written.
+    ) {
+        self.attention_forward_with(
+            AttnOpts::AC2C,
+            q,
+            k,
+            v,
+            idx,
+            count,
+            gate,
+            out,
+            scores,
+            weights,
+            n_agents,
+            k_slots,
+            d,
+        )
+    }
+    /// [`Backend::attention_backward_with`] with AC2C's options ([`AttnOpts::AC2C`]).
     fn attention_backward(
         &self,
         q: &Self::Buf,
@@ -220,7 +278,28 @@ pub trait Backend {
         n_agents: usize,
         k_slots: usize,
         d: usize,
-    );
+    ) {
+        self.attention_backward_with(
+            AttnOpts::AC2C,
+            q,
+            k,
+            v,
+            idx,
+            count,
+            gate,
+            out,
+            scores,
+            weights,
+            dout,
+            dq,
+            dk,
+            dv,
+            dscores,
+            n_agents,
+            k_slots,
+            d,
+        )
+    }
 
     // ------------------------------------------------------------------ softmax, sampling, noise
     /// y [B, U] = softmax(x) per row.
@@ -715,8 +794,9 @@ impl Backend for CpuBackend {
         ))
     }
 
-    fn attention_forward(
+    fn attention_forward_with(
         &self,
+        opts: AttnOpts,
         q: &CpuBuf,
         k: &CpuBuf,
         v: &CpuBuf,
@@ -739,6 +819,7 @@ impl Backend for CpuBackend {
                     unreachable!()
                 };
                 cpu::attention::forward(
+                    opts,
                     r[0],
                     r[1],
                     r[2],
@@ -756,8 +837,9 @@ impl Backend for CpuBackend {
         )
     }
 
-    fn attention_backward(
+    fn attention_backward_with(
         &self,
+        opts: AttnOpts,
         q: &CpuBuf,
         k: &CpuBuf,
         v: &CpuBuf,
@@ -783,6 +865,7 @@ impl Backend for CpuBackend {
             |r, o| {
                 let [dq, dk, dv, ds] = o else { unreachable!() };
                 cpu::attention::backward(
+                    opts,
                     r[0],
                     r[1],
                     r[2],
@@ -1324,8 +1407,9 @@ impl Backend for GpuBackend {
         gpu::activation::scale_rows(&self.gpu, x, s, y, rows, cols, accumulate)
     }
 
-    fn attention_forward(
+    fn attention_forward_with(
         &self,
+        opts: AttnOpts,
         q: &GpuBuf,
         k: &GpuBuf,
         v: &GpuBuf,
@@ -1340,12 +1424,13 @@ impl Backend for GpuBackend {
         d: usize,
     ) {
         gpu::attention::forward(
-            &self.gpu, q, k, v, idx, count, gate, out, scores, weights, n_agents, k_slots, d,
+            &self.gpu, opts, q, k, v, idx, count, gate, out, scores, weights, n_agents, k_slots, d,
         )
     }
 
-    fn attention_backward(
+    fn attention_backward_with(
         &self,
+        opts: AttnOpts,
         q: &GpuBuf,
         k: &GpuBuf,
         v: &GpuBuf,
@@ -1365,8 +1450,8 @@ impl Backend for GpuBackend {
         d: usize,
     ) {
         gpu::attention::backward(
-            &self.gpu, q, k, v, idx, count, gate, out, scores, weights, dout, dq, dk, dv, dscores,
-            n_agents, k_slots, d,
+            &self.gpu, opts, q, k, v, idx, count, gate, out, scores, weights, dout, dq, dk, dv,
+            dscores, n_agents, k_slots, d,
         )
     }
 

@@ -2,6 +2,8 @@
 //! (DESIGN §2 steps 3 and 5). Same contract and shapes as [`crate::cpu::attention`]:
 //! B = E·N rows; q, k, v, out, dout, dq, dk, dv [B, D]; idx [B, K] u32; count [B] u32; gate z [B]
 //! (0 or 1, optional); scores, weights, dscores [B, K+1]. All gradients are written (`=`).
+//! The [`AttnOpts`] (leaky-relu slope on the scores, tanh on the output or not) are uniforms, so
+//! every option runs on the same pipelines.
 //!
 //! Two layouts of the same arithmetic (same summation orders, hence the same bits), neither with
 //! barriers or atomics:
@@ -16,6 +18,7 @@
 //! boundary).
 
 use super::{grid_for, r, rw, Gpu, GpuBuf};
+use crate::cpu::attention::AttnOpts;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -25,6 +28,9 @@ struct Params {
     inv_sqrt_d: f32,
     n_agents: u32,
     k_slots: u32,
+    slope: f32,
+    tanh: u32,
+    _pad: u32,
 }
 
 /// Channels per invocation of the wide variant's (row, channel) passes; mirrors `CH` in the
@@ -91,13 +97,15 @@ fn check(what: &str, bufs: &[(&str, &GpuBuf, usize)], rows: usize, n: usize) {
     }
 }
 
-/// Forward: for every row i, scores[i, s] = e_is = leaky_relu(q_i·k_js/√D, 0.01),
-/// weights[i, s] = α_is = softmax_s e_is (both 0 past count[i]), out_i = z_i·tanh(Σ_s α_is v_js);
-/// rows with z_i = 0 are skipped (all three 0). B is `count.len()`.
+/// Forward: for every row i, scores[i, s] = e_is = leaky_relu(q_i·k_js/√D, opts.slope),
+/// weights[i, s] = α_is = softmax_s e_is (both 0 past count[i]), out_i = z_i·tanh(Σ_s α_is v_js)
+/// (z_i·Σ_s α_is v_js when `!opts.tanh`); rows with z_i = 0 are skipped (all three 0). B is
+/// `count.len()`.
 ///   q, k, v [B, D], idx [B, K], count [B], gate [B] → out [B, D], scores, weights [B, K+1].
 #[allow(clippy::too_many_arguments)]
 pub fn forward(
     g: &Gpu,
+    opts: AttnOpts,
     q: &GpuBuf,
     k: &GpuBuf,
     v: &GpuBuf,
@@ -113,7 +121,7 @@ pub fn forward(
 ) {
     let v0 = default_variant(g);
     forward_with(
-        g, v0, q, k, v, idx, count, gate, out, scores, weights, n_agents, k_slots, d,
+        g, v0, opts, q, k, v, idx, count, gate, out, scores, weights, n_agents, k_slots, d,
     )
 }
 
@@ -122,6 +130,7 @@ pub fn forward(
 pub fn forward_with(
     g: &Gpu,
     variant: Variant,
+    opts: AttnOpts,
     q: &GpuBuf,
     k: &GpuBuf,
     v: &GpuBuf,
@@ -151,7 +160,7 @@ pub fn forward_with(
     }
     check("attention::forward", &shapes, rows, n_agents);
     for (r0, nr) in chunks(g, rows, n_agents, k_slots, d) {
-        let p = params(nr, n_agents, k_slots, d, gate.is_some());
+        let p = params(opts, nr, n_agents, k_slots, d, gate.is_some());
         let cs = [("D", d as u64)];
         let cv = Views {
             r0,
@@ -198,15 +207,18 @@ pub fn forward_with(
 }
 
 /// Backward of [`forward`], inverting
-///   out_i = z_i · tanh(Σ_s α_is v_js),  α_is = softmax_s e_is,  e_is = leaky_relu(q_i·k_js/√D):
+///   out_i = z_i · tanh(Σ_s α_is v_js),  α_is = softmax_s e_is,
+///   e_is = leaky_relu(q_i·k_js/√D, opts.slope):
 ///   dscores[i, s] = ∂L/∂(q_i·k_js/√D),  dq_i = Σ_s (dscores[i, s]/√D) k_js,
 /// and, gathered over the rows i of j's env whose sets contain j (source agents ascending, then
-/// slots; no atomics): dk_j = Σ (dscores[i, s]/√D) q_i, dv_j = Σ α_is z_i dout_i ⊙ (1 − out_i²).
+/// slots; no atomics): dk_j = Σ (dscores[i, s]/√D) q_i, dv_j = Σ α_is z_i dout_i ⊙ (1 − out_i²)
+/// (without tanh: out_i = z_i · Σ_s α_is v_js, and dv_j = Σ α_is z_i dout_i; `out` is not read).
 ///   q, k, v, out, dout [B, D], idx [B, K], count [B], gate [B], scores, weights [B, K+1]
 ///   → dq, dk, dv [B, D], dscores [B, K+1], all written.
 #[allow(clippy::too_many_arguments)]
 pub fn backward(
     g: &Gpu,
+    opts: AttnOpts,
     q: &GpuBuf,
     k: &GpuBuf,
     v: &GpuBuf,
@@ -227,7 +239,7 @@ pub fn backward(
 ) {
     let v0 = default_variant(g);
     backward_with(
-        g, v0, q, k, v, idx, count, gate, out, scores, weights, dout, dq, dk, dv, dscores,
+        g, v0, opts, q, k, v, idx, count, gate, out, scores, weights, dout, dq, dk, dv, dscores,
         n_agents, k_slots, d,
     )
 }
@@ -237,6 +249,7 @@ pub fn backward(
 pub fn backward_with(
     g: &Gpu,
     variant: Variant,
+    opts: AttnOpts,
     q: &GpuBuf,
     k: &GpuBuf,
     v: &GpuBuf,
@@ -276,7 +289,7 @@ pub fn backward_with(
     }
     check("attention::backward", &shapes, rows, n_agents);
     for (r0, nr) in chunks(g, rows, n_agents, k_slots, d) {
-        let p = params(nr, n_agents, k_slots, d, gate.is_some());
+        let p = params(opts, nr, n_agents, k_slots, d, gate.is_some());
         let cs = [("D", d as u64)];
         let cv = Views {
             r0,
@@ -327,13 +340,16 @@ pub fn backward_with(
 }
 
 /// The uniform block; D also goes in as the pipeline constant `D` (one pipeline per width).
-fn params(rows: usize, n: usize, k: usize, d: usize, gated: bool) -> Params {
+fn params(opts: AttnOpts, rows: usize, n: usize, k: usize, d: usize, gated: bool) -> Params {
     Params {
         rows: rows as u32,
         has_gate: gated as u32,
         inv_sqrt_d: 1.0 / (d as f32).sqrt(),
         n_agents: n as u32,
         k_slots: k as u32,
+        slope: opts.slope,
+        tanh: opts.tanh as u32,
+        _pad: 0,
     }
 }
 
