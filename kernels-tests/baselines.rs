@@ -173,14 +173,7 @@ fn baseline_actors_match_cpu() {
             cpu_be.read(&c.acts.z).iter().all(|&z| z == 1.0),
             "{comm:?}: the baselines' second round happens for every agent"
         );
-        let err = assert_close(
-            &format!("{comm:?} d_h"),
-            &gr.d_h,
-            &c.d_h,
-            &[],
-            ATOL,
-            RTOL,
-        );
+        let err = assert_close(&format!("{comm:?} d_h"), &gr.d_h, &c.d_h, &[], ATOL, RTOL);
         eprintln!("  {comm:?} d_h: max err {err:e}");
         let layout = actor::layout("actor", &dims);
         for e in layout.entries() {

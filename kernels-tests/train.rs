@@ -134,12 +134,13 @@ fn assert_success_improves(name: &str, before: &EvalResult, after: &EvalResult) 
     );
 }
 
-/// `config` with `[model] method = "{method}"`, written next to the test's runs.
-fn with_method(config: &str, method: &str) -> String {
+/// `config` with `[model] method = "{method}"`, written next to the test's runs (`tag` keeps
+/// tests running in parallel off each other's files).
+fn with_method(config: &str, method: &str, tag: &str) -> String {
     let text = std::fs::read_to_string(repo(config))
         .unwrap()
         .replace("[model]", &format!("[model]\nmethod = \"{method}\""));
-    let path = tmp(&format!("{method}-{}", config.replace('/', "_")));
+    let path = tmp(&format!("{tag}-{method}-{}", config.replace('/', "_")));
     std::fs::write(&path, text).unwrap();
     path.display().to_string()
 }
@@ -148,7 +149,7 @@ fn with_method(config: &str, method: &str) -> String {
 #[test]
 fn smoke_baselines_learn_coop_nav() {
     for method in ["tarmac", "sarnet", "dicg", "dgn"] {
-        let config = with_method("configs/smoke/coop_nav.toml", method);
+        let config = with_method("configs/smoke/coop_nav.toml", method, "learn");
         let name = format!("coop_nav-{method}");
         let (before, after) = learns(&config, &name);
         assert_reward_improves(&name, &before, &after);
@@ -163,13 +164,19 @@ fn smoke_baselines_learn_coop_nav() {
 #[test]
 fn smoke_baselines_learn_tj_medium() {
     for method in ["tarmac", "sarnet", "dicg", "dgn"] {
-        let config = with_method("configs/smoke/tj_medium.toml", method);
+        let config = with_method("configs/smoke/tj_medium.toml", method, "learn");
         let name = format!("tj_medium-{method}");
         let (_, _, rows) = learns_with_metrics(&config, &name);
         let get = |r: &Row, k: &str| r[k].as_f64().unwrap();
         let (first, last) = (&rows[0], &rows[rows.len() - 1]);
-        let (p0, n0) = (get(first, "charts/success_rate"), get(first, "charts/episodes"));
-        let (p1, n1) = (get(last, "charts/success_rate"), get(last, "charts/episodes"));
+        let (p0, n0) = (
+            get(first, "charts/success_rate"),
+            get(first, "charts/episodes"),
+        );
+        let (p1, n1) = (
+            get(last, "charts/success_rate"),
+            get(last, "charts/episodes"),
+        );
         let se = (p0 * (1.0 - p0) / n0 + p1 * (1.0 - p1) / n1).sqrt();
         println!("{name}: training success {p0:.3} ({n0} episodes) → {p1:.3} ({n1} episodes)");
         assert!(
@@ -265,6 +272,36 @@ fn reinforce_matches_between_backends() {
         &["losses/actor", "losses/entropy", "losses/controller"],
         1e-3,
     );
+}
+
+/// Each baseline's whole pipeline gives the CPU's numbers on the GPU: REINFORCE on TJ (with
+/// backprop through time through the carried state) and DDPG on CN, first logged update.
+#[test]
+fn baselines_match_between_backends() {
+    for method in ["tarmac", "sarnet", "dicg", "dgn"] {
+        let name = format!("baselines_match_between_backends-{method}");
+        let tj = with_method("configs/smoke/tj_medium.toml", method, "match");
+        let Some(rows) = first_rows_on_both(&tj, &name, 64 * 12) else {
+            return;
+        };
+        let keys = [
+            "charts/success_rate",
+            "charts/episode_reward",
+            "comm/overhead_1e5_bits",
+        ];
+        assert_rows_close(&format!("tj_medium {method}"), &rows, &keys, 1e-6);
+        let losses = ["losses/actor", "losses/entropy"];
+        assert_rows_close(&format!("tj_medium {method}"), &rows, &losses, 1e-3);
+        let cn = with_method("configs/smoke/coop_nav.toml", method, "match");
+        let rows = first_rows_on_both(&cn, &name, 16 * 17).expect("the GPU was found above");
+        assert_rows_close(&format!("coop_nav {method}"), &rows, &keys[1..], 1e-4);
+        assert_rows_close(
+            &format!("coop_nav {method}"),
+            &rows,
+            &["losses/actor", "losses/critic"],
+            1e-3,
+        );
+    }
 }
 
 /// DDPG on the GPU gives the CPU's numbers over the first update after warm-up: the same

@@ -256,7 +256,13 @@ impl<T> ActorTensors<T> {
             let e = l.entry(&format!("{prefix}.{s}"));
             view(e.offset, e.len)
         };
-        let qkv = |r: &str| [v(&format!("{r}.wq")), v(&format!("{r}.wk")), v(&format!("{r}.wv"))];
+        let qkv = |r: &str| {
+            [
+                v(&format!("{r}.wq")),
+                v(&format!("{r}.wk")),
+                v(&format!("{r}.wv")),
+            ]
+        };
         let has = |s: &str| l.get(&format!("{prefix}.{s}")).is_some();
         let value = has("value.weight").then(|| (v("value.weight"), v("value.bias")));
         let comm = if has("round1.wq") {
@@ -326,7 +332,11 @@ impl<B: Backend> RoundActs<B> {
     fn alloc(be: &B, rows: usize, width: usize, ks: usize, label: &str) -> Self {
         let z = |n: usize, l: &str| be.zeros(n, &format!("{label}.{l}"));
         RoundActs {
-            qkv: [z(rows * width, "q"), z(rows * width, "k"), z(rows * width, "v")],
+            qkv: [
+                z(rows * width, "q"),
+                z(rows * width, "k"),
+                z(rows * width, "v"),
+            ],
             scores: z(rows * ks, "scores"),
             weights: z(rows * ks, "weights"),
         }
@@ -448,7 +458,11 @@ impl<B: Backend> ActorActs<B> {
         if let Some(x) = &self.value {
             v.push(("value".into(), x));
         }
-        fn round<'a, B: Backend>(v: &mut Vec<(String, &'a B::Buf)>, name: &str, r: &'a RoundActs<B>) {
+        fn round<'a, B: Backend>(
+            v: &mut Vec<(String, &'a B::Buf)>,
+            name: &str,
+            r: &'a RoundActs<B>,
+        ) {
             for (t, b) in ["q", "k", "v"].iter().zip(&r.qkv) {
                 v.push((format!("{name}.{t}"), b));
             }
@@ -646,7 +660,10 @@ impl<B: Backend> Actor<B> {
             },
             Comm::Tarmac => CommActs::Tarmac {
                 rounds: [round("actor.tarmac.round1"), round("actor.tarmac.round2")],
-                msg: [z(rows * d, "actor.tarmac.m1"), z(rows * d, "actor.tarmac.m2")],
+                msg: [
+                    z(rows * d, "actor.tarmac.m1"),
+                    z(rows * d, "actor.tarmac.m2"),
+                ],
                 update_saved: [
                     z(rows * 4 * d, "actor.tarmac.update_saved1"),
                     z(rows * 4 * d, "actor.tarmac.update_saved2"),
@@ -654,7 +671,10 @@ impl<B: Backend> Actor<B> {
             },
             Comm::Sarnet => CommActs::Sarnet {
                 rounds: [round("actor.sarnet.round1"), round("actor.sarnet.round2")],
-                read: [z(rows * d, "actor.sarnet.r1"), z(rows * d, "actor.sarnet.r2")],
+                read: [
+                    z(rows * d, "actor.sarnet.r1"),
+                    z(rows * d, "actor.sarnet.r2"),
+                ],
                 write_in: [
                     z(rows * 2 * d, "actor.sarnet.write_in1"),
                     z(rows * 2 * d, "actor.sarnet.write_in2"),
@@ -663,7 +683,10 @@ impl<B: Backend> Actor<B> {
             Comm::Dicg => CommActs::Dicg {
                 q: z(rows * d, "actor.dicg.q"),
                 v: [z(rows * d, "actor.dicg.v1"), z(rows * d, "actor.dicg.v2")],
-                scores: [z(rows * ks, "actor.dicg.scores1"), z(rows * ks, "actor.dicg.scores2")],
+                scores: [
+                    z(rows * ks, "actor.dicg.scores1"),
+                    z(rows * ks, "actor.dicg.scores2"),
+                ],
                 weights: [
                     z(rows * ks, "actor.dicg.weights1"),
                     z(rows * ks, "actor.dicg.weights2"),

@@ -14,8 +14,8 @@
 use crate::cpu::activation::Act;
 use crate::engine::{AttnOpts, Backend};
 use crate::model::actor::{
-    Actor, ActorActs, ActorGradScratch, ActorTensors, CommActs, CommTensors, Lists,
-    RoundActs, DGN_HEADS,
+    Actor, ActorActs, ActorGradScratch, ActorTensors, CommActs, CommTensors, Lists, RoundActs,
+    DGN_HEADS,
 };
 
 /// DICG's GCN layers: plain scores, tanh(μ (E W + b)) as the kernel's output.
@@ -143,7 +143,18 @@ impl<B: Backend> Actor<B> {
                     self.project(be, prev, &w[r], &rounds[r], rows);
                     let [q, k, v] = &rounds[r].qkv;
                     let ra = &rounds[r];
-                    self.attend(be, plain, q, k, v, l[r], &msg[r], &ra.scores, &ra.weights, d);
+                    self.attend(
+                        be,
+                        plain,
+                        q,
+                        k,
+                        v,
+                        l[r],
+                        &msg[r],
+                        &ra.scores,
+                        &ra.weights,
+                        d,
+                    );
                     let [wih, whh, bih, bhh] = update;
                     be.gru_forward(
                         &msg[r],
@@ -179,7 +190,18 @@ impl<B: Backend> Actor<B> {
                     self.project(be, prev, &w[r], &rounds[r], rows);
                     let [q, k, v] = &rounds[r].qkv;
                     let ra = &rounds[r];
-                    self.attend(be, plain, q, k, v, l[r], &read[r], &ra.scores, &ra.weights, d);
+                    self.attend(
+                        be,
+                        plain,
+                        q,
+                        k,
+                        v,
+                        l[r],
+                        &read[r],
+                        &ra.scores,
+                        &ra.weights,
+                        d,
+                    );
                     be.concat(prev, &write_in[r], rows, d, 2 * d, 0);
                     be.concat(&read[r], &write_in[r], rows, d, 2 * d, d);
                     be.linear_forward(&write_in[r], write_w, Some(write_b), &a.pre, rows, 2 * d, d);
