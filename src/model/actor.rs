@@ -627,7 +627,7 @@ impl<B: Backend> Actor<B> {
             "actor: parameter buffer too small"
         );
         assert!(
-            dims.comm != Comm::Dgn || dims.hidden % DGN_HEADS == 0,
+            dims.comm != Comm::Dgn || dims.hidden.is_multiple_of(DGN_HEADS),
             "actor: DGN needs the hidden size {} to be a multiple of its {DGN_HEADS} heads",
             dims.hidden
         );

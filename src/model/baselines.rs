@@ -102,6 +102,7 @@ impl<B: Backend> Actor<B> {
     }
 
     /// Backward of [`Actor::project`]: dx += Σ Wᵀ d(q, k, v); the weights' gradients +=.
+    #[allow(clippy::too_many_arguments)]
     fn project_backward(
         &self,
         be: &B,

@@ -294,7 +294,7 @@ impl RunConfig {
             "[model] label_threshold must be finite"
         );
         ensure!(
-            m.method != Method::Dgn || m.hidden % DGN_HEADS == 0,
+            m.method != Method::Dgn || m.hidden.is_multiple_of(DGN_HEADS),
             "[model] hidden = {} must be a multiple of {DGN_HEADS} for method = \"dgn\" (its \
              attention heads)",
             m.hidden
