@@ -4,6 +4,7 @@
 //! - [`gpu`]: the wgpu backend (the only module that touches wgpu) and the kernel launchers.
 //! - [`cpu`]: the CPU reference kernels and fast paths (the fallback backend).
 //! - [`engine`]: what both backends share: the parameter layout and the device choice.
+//! - [`train`]: DDPG / REINFORCE training and evaluation; [`reproduce`]: the paper's tables.
 
 pub mod bench;
 pub mod bench_envs;
@@ -14,5 +15,6 @@ pub mod gpu;
 pub mod model;
 pub mod plot;
 pub mod render;
+pub mod reproduce;
 pub mod rollout;
 pub mod train;

@@ -161,6 +161,40 @@ enum Cmd {
         #[arg(long, default_value = "episode.svg")]
         out: std::path::PathBuf,
     },
+    /// Train and evaluate every cell of the paper's tables (DESIGN §9) and write them as markdown
+    /// beside the paper's numbers, with training curves (mean ± std over seeds) as SVG.
+    /// Resumable cell by cell: rerun the same command after a crash or Ctrl-C.
+    Reproduce {
+        /// 1, 2, 3, 4, 5, ablation, or all.
+        #[arg(long)]
+        table: String,
+        /// Seeds 1..=S of every cell.
+        #[arg(long, default_value_t = 5)]
+        seeds: u32,
+        /// tiny (minutes, CI), cpu (hours on 2 cores), full (the paper's scale, a GPU).
+        #[arg(long, default_value = "cpu")]
+        budget: String,
+        #[arg(long, value_enum, default_value = "auto")]
+        device: DeviceArg,
+        /// The results folder (cells/, table*.md, ablation.md, curves/, jobs.txt).
+        #[arg(long, default_value = "results")]
+        out: PathBuf,
+        /// Write OUT/jobs.txt (one self-contained command per cell, for GNU parallel or a SLURM
+        /// job array) and train nothing.
+        #[arg(long)]
+        emit_jobs: bool,
+        /// Train and evaluate only this cell (an id of jobs.txt, e.g. cn-ac2c-T0.3-L1-s1), write
+        /// no tables.
+        #[arg(long)]
+        cell: Option<String>,
+        /// Write the tables and curves from the cells of these results folders into --out,
+        /// without training (missing cells are listed and left out of the means).
+        #[arg(long, num_args = 1..)]
+        collect: Vec<PathBuf>,
+        /// No progress bar for each cell's training.
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Measure kernels (`bench kernels`) or envs (`bench envs`) on this machine.
     Bench {
         #[command(subcommand)]
@@ -350,6 +384,66 @@ fn main() -> Result<()> {
             Ok(())
         }
         Cmd::Info => info(),
+        Cmd::Reproduce {
+            table,
+            seeds,
+            budget,
+            device,
+            out,
+            emit_jobs,
+            cell,
+            collect,
+            quiet,
+        } => {
+            let device_name = match device {
+                DeviceArg::Auto => "auto",
+                DeviceArg::Gpu => "gpu",
+                DeviceArg::Cpu => "cpu",
+            };
+            let program = std::env::current_exe()
+                .map(|p| p.display().to_string())
+                .unwrap_or_else(|_| "ac2c-gpu".into());
+            let args = ac2c_gpu::reproduce::ReproduceArgs {
+                table,
+                seeds,
+                budget,
+                device: device_name.into(),
+                out,
+                emit_jobs,
+                cell,
+                collect,
+                program,
+                command: std::iter::once("ac2c-gpu".to_string())
+                    .chain(std::env::args().skip(1))
+                    .collect::<Vec<_>>()
+                    .join(" "),
+                progress: !quiet,
+            };
+            if args.emit_jobs || !args.collect.is_empty() {
+                ac2c_gpu::reproduce::without_backend(&args)?;
+                return Ok(());
+            }
+            // One handler for the whole sweep (train's own is per process, so it would only
+            // ever stop the first cell): stop at once; every file is written atomically, so a
+            // rerun continues from the finished cells and the last checkpoint.
+            let _ = ctrlc::set_handler(|| {
+                eprintln!(
+                    "\nreproduce: interrupted; rerun the same command to continue (finished \
+                     cells are kept)"
+                );
+                std::process::exit(130);
+            });
+            let sum = on_backend(
+                device.into(),
+                |be| ac2c_gpu::reproduce::reproduce(be, &args),
+                |be| ac2c_gpu::reproduce::reproduce(be, &args),
+            )?;
+            println!(
+                "{} cells: {} trained, {} resumed, {} evaluated, {} skipped (already evaluated)",
+                sum.cells, sum.trained, sum.resumed, sum.evaluated, sum.skipped
+            );
+            Ok(())
+        }
         Cmd::Render {
             input,
             env,

@@ -1,5 +1,7 @@
 //! `ac2c-gpu plot`: training curves from run folders' `metrics.jsonl` as one SVG line chart
 //! (x: env-steps, y: any metric, one line per run, legend by run name). No plotting stack needed.
+//! [`svg_banded`] draws the across-seed variant `reproduce` writes: per method a mean line and a
+//! ±std band, from the seeds' curves put on one x grid by [`band`].
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -69,7 +71,13 @@ fn fmt_tick(v: f64) -> String {
     if a >= 1e6 {
         format!("{:.1}M", v / 1e6)
     } else if a >= 1e3 {
-        format!("{:.0}k", v / 1e3)
+        // 1.2k, not a second "1k".
+        let k = v / 1e3;
+        if (k - k.round()).abs() < 1e-9 {
+            format!("{k:.0}k")
+        } else {
+            format!("{k:.1}k")
+        }
     } else if a == 0.0 || a >= 1.0 {
         format!("{v:.1}")
     } else {
@@ -77,100 +85,285 @@ fn fmt_tick(v: f64) -> String {
     }
 }
 
+const COLORS: [&str; 8] = [
+    "#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf",
+];
+
+/// Dash patterns for series beyond the first [`COLORS`].len() (the colours repeat).
+const DASHES: [&str; 4] = ["", "6 3", "2 2", "8 3 2 3"];
+
+/// Plot area and the data → pixel map of one chart.
+struct Frame {
+    x0: f64,
+    x1: f64,
+    y0: f64,
+    y1: f64,
+    w: f64,
+    h: f64,
+    ml: f64,
+    mr: f64,
+    mt: f64,
+    mb: f64,
+}
+
+impl Frame {
+    /// A frame covering every (x, y) in `pts` (y padded by 5 %).
+    fn covering(pts: impl Iterator<Item = (f64, f64)>) -> Frame {
+        let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+        for (x, y) in pts {
+            x0 = x0.min(x);
+            x1 = x1.max(x);
+            y0 = y0.min(y);
+            y1 = y1.max(y);
+        }
+        if x1 <= x0 {
+            x1 = x0 + 1.0;
+        }
+        if y1 <= y0 {
+            y1 = y0 + 1.0;
+        }
+        let pad = 0.05 * (y1 - y0);
+        Frame {
+            x0,
+            x1,
+            y0: y0 - pad,
+            y1: y1 + pad,
+            w: 720.0,
+            h: 420.0,
+            ml: 70.0,
+            mr: 20.0,
+            mt: 40.0,
+            mb: 50.0,
+        }
+    }
+
+    fn px(&self, x: f64) -> f64 {
+        self.ml + (x - self.x0) / (self.x1 - self.x0) * (self.w - self.ml - self.mr)
+    }
+
+    fn py(&self, y: f64) -> f64 {
+        self.mt + (1.0 - (y - self.y0) / (self.y1 - self.y0)) * (self.h - self.mt - self.mb)
+    }
+
+    /// The SVG header, title, grid, ticks, box and axis labels.
+    fn open(&self, title: &str, y_label: &str) -> String {
+        let (w, h, ml, mr, mt, mb) = (self.w, self.h, self.ml, self.mr, self.mt, self.mb);
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="12">"#
+        );
+        let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
+        let _ = writeln!(
+            s,
+            r#"<text x="{}" y="22" text-anchor="middle" font-size="15">{}</text>"#,
+            w / 2.0,
+            xml_escape(title)
+        );
+        for t in ticks(self.x0, self.x1, 6) {
+            let x = self.px(t);
+            let _ = writeln!(
+                s,
+                r##"<line x1="{x:.1}" y1="{mt}" x2="{x:.1}" y2="{}" stroke="#eee"/><text x="{x:.1}" y="{}" text-anchor="middle">{}</text>"##,
+                h - mb,
+                h - mb + 16.0,
+                fmt_tick(t)
+            );
+        }
+        for t in ticks(self.y0, self.y1, 6) {
+            let y = self.py(t);
+            let _ = writeln!(
+                s,
+                r##"<line x1="{ml}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#eee"/><text x="{}" y="{:.1}" text-anchor="end">{}</text>"##,
+                w - mr,
+                ml - 6.0,
+                y + 4.0,
+                fmt_tick(t)
+            );
+        }
+        let _ = writeln!(
+            s,
+            r##"<rect x="{ml}" y="{mt}" width="{}" height="{}" fill="none" stroke="#444"/>"##,
+            w - ml - mr,
+            h - mt - mb
+        );
+        let _ = writeln!(
+            s,
+            r#"<text x="{}" y="{}" text-anchor="middle">env-steps</text>"#,
+            (ml + w - mr) / 2.0,
+            h - 12.0
+        );
+        let _ = writeln!(
+            s,
+            r#"<text transform="translate(16 {}) rotate(-90)" text-anchor="middle">{}</text>"#,
+            (mt + h - mb) / 2.0,
+            xml_escape(y_label)
+        );
+        s
+    }
+
+    /// The legend entry of series `i`.
+    fn legend(&self, s: &mut String, i: usize, label: &str) {
+        let (c, dash) = style(i);
+        let ly = self.mt + 14.0 + 16.0 * i as f64;
+        let _ = writeln!(
+            s,
+            r#"<line x1="{}" y1="{ly}" x2="{}" y2="{ly}" stroke="{c}" stroke-width="3"{dash}/><text x="{}" y="{}">{}</text>"#,
+            self.ml + 10.0,
+            self.ml + 30.0,
+            self.ml + 36.0,
+            ly + 4.0,
+            xml_escape(label)
+        );
+    }
+}
+
+/// Colour and dash attribute of series `i`.
+fn style(i: usize) -> (&'static str, String) {
+    let dash = DASHES[(i / COLORS.len()) % DASHES.len()];
+    let dash = if dash.is_empty() {
+        String::new()
+    } else {
+        format!(r#" stroke-dasharray="{dash}""#)
+    };
+    (COLORS[i % COLORS.len()], dash)
+}
+
+/// `&`, `<`, `>` escaped for SVG text.
+fn xml_escape(t: &str) -> String {
+    t.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
 /// The chart as SVG text.
 pub fn svg(series: &[Series], title: &str, y_label: &str) -> String {
-    let (w, h, ml, mr, mt, mb) = (720.0, 420.0, 70.0, 20.0, 40.0, 50.0);
-    let pts = series.iter().flat_map(|s| s.points.iter());
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for &(x, y) in pts {
-        x0 = x0.min(x);
-        x1 = x1.max(x);
-        y0 = y0.min(y);
-        y1 = y1.max(y);
-    }
-    if x1 <= x0 {
-        x1 = x0 + 1.0;
-    }
-    if y1 <= y0 {
-        y1 = y0 + 1.0;
-    }
-    let pad = 0.05 * (y1 - y0);
-    let (y0, y1) = (y0 - pad, y1 + pad);
-    let px = |x: f64| ml + (x - x0) / (x1 - x0) * (w - ml - mr);
-    let py = |y: f64| mt + (1.0 - (y - y0) / (y1 - y0)) * (h - mt - mb);
-    let colors = [
-        "#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf",
-    ];
-    let mut s = String::new();
-    let _ = writeln!(
-        s,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="12">"#
-    );
-    let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
-    let _ = writeln!(
-        s,
-        r#"<text x="{}" y="22" text-anchor="middle" font-size="15">{title}</text>"#,
-        w / 2.0
-    );
-    for t in ticks(x0, x1, 6) {
-        let x = px(t);
-        let _ = writeln!(
-            s,
-            r##"<line x1="{x:.1}" y1="{mt}" x2="{x:.1}" y2="{}" stroke="#eee"/><text x="{x:.1}" y="{}" text-anchor="middle">{}</text>"##,
-            h - mb,
-            h - mb + 16.0,
-            fmt_tick(t)
-        );
-    }
-    for t in ticks(y0, y1, 6) {
-        let y = py(t);
-        let _ = writeln!(
-            s,
-            r##"<line x1="{ml}" y1="{y:.1}" x2="{}" y2="{y:.1}" stroke="#eee"/><text x="{}" y="{:.1}" text-anchor="end">{}</text>"##,
-            w - mr,
-            ml - 6.0,
-            y + 4.0,
-            fmt_tick(t)
-        );
-    }
-    let _ = writeln!(
-        s,
-        r##"<rect x="{ml}" y="{mt}" width="{}" height="{}" fill="none" stroke="#444"/>"##,
-        w - ml - mr,
-        h - mt - mb
-    );
-    let _ = writeln!(
-        s,
-        r#"<text x="{}" y="{}" text-anchor="middle">env-steps</text>"#,
-        (ml + w - mr) / 2.0,
-        h - 12.0
-    );
-    let _ = writeln!(
-        s,
-        r#"<text transform="translate(16 {}) rotate(-90)" text-anchor="middle">{y_label}</text>"#,
-        (mt + h - mb) / 2.0
-    );
+    let f = Frame::covering(series.iter().flat_map(|s| s.points.iter().copied()));
+    let mut s = f.open(title, y_label);
     for (i, ser) in series.iter().enumerate() {
-        let c = colors[i % colors.len()];
+        let (c, dash) = style(i);
         let path: Vec<String> = ser
             .points
             .iter()
-            .map(|&(x, y)| format!("{:.1},{:.1}", px(x), py(y)))
+            .map(|&(x, y)| format!("{:.1},{:.1}", f.px(x), f.py(y)))
             .collect();
         let _ = writeln!(
             s,
-            r#"<polyline fill="none" stroke="{c}" stroke-width="1.6" points="{}"/>"#,
+            r#"<polyline fill="none" stroke="{c}" stroke-width="1.6"{dash} points="{}"/>"#,
             path.join(" ")
         );
-        let ly = mt + 14.0 + 16.0 * i as f64;
+        f.legend(&mut s, i, &ser.label);
+    }
+    s.push_str("</svg>\n");
+    s
+}
+
+/// One curve across seeds: a label, the x grid, the mean and the (population) std of the seeds
+/// at each x, and how many seeds went into it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BandSeries {
+    /// Legend text.
+    pub label: String,
+    /// (x, mean, std) in increasing x.
+    pub points: Vec<(f64, f64, f64)>,
+    /// Seeds (curves) the band was computed from.
+    pub seeds: usize,
+}
+
+/// Most grid points of a [`band`] (more are thinned evenly).
+pub const BAND_POINTS: usize = 200;
+
+/// The mean and std across `curves` (one per seed, each (x, y) in increasing x) on one x grid:
+/// the union of the curves' x values (thinned to at most [`BAND_POINTS`]); each curve is
+/// linearly interpolated there and counts only inside its own x range, so seeds logged at other
+/// steps or for fewer steps are still averaged where they have data. Empty curves are ignored.
+pub fn band(label: &str, curves: &[Vec<(f64, f64)>]) -> BandSeries {
+    let curves: Vec<&Vec<(f64, f64)>> = curves.iter().filter(|c| !c.is_empty()).collect();
+    let mut xs: Vec<f64> = curves.iter().flat_map(|c| c.iter().map(|p| p.0)).collect();
+    xs.sort_by(|a, b| a.total_cmp(b));
+    xs.dedup();
+    if xs.len() > BAND_POINTS {
+        let n = xs.len();
+        xs = (0..BAND_POINTS)
+            .map(|i| xs[i * (n - 1) / (BAND_POINTS - 1)])
+            .collect();
+    }
+    let at = |c: &[(f64, f64)], x: f64| -> Option<f64> {
+        let (first, last) = (c[0], c[c.len() - 1]);
+        if x < first.0 || x > last.0 {
+            return None;
+        }
+        let j = c.partition_point(|p| p.0 < x);
+        let b = c[j.min(c.len() - 1)];
+        if j == 0 || b.0 == x {
+            return Some(b.1);
+        }
+        let a = c[j - 1];
+        Some(a.1 + (b.1 - a.1) * (x - a.0) / (b.0 - a.0))
+    };
+    let points = xs
+        .into_iter()
+        .filter_map(|x| {
+            let ys: Vec<f64> = curves.iter().filter_map(|c| at(c, x)).collect();
+            if ys.is_empty() {
+                return None;
+            }
+            let (m, sd) = crate::train::mean_std(&ys);
+            Some((x, m, sd))
+        })
+        .collect();
+    BandSeries {
+        label: label.into(),
+        points,
+        seeds: curves.len(),
+    }
+}
+
+/// The across-seed chart as SVG text: per series a translucent ±std band and the mean line;
+/// the legend says how many seeds each series has.
+pub fn svg_banded(series: &[BandSeries], title: &str, y_label: &str) -> String {
+    let f = Frame::covering(series.iter().flat_map(|s| {
+        s.points
+            .iter()
+            .flat_map(|&(x, m, sd)| [(x, m - sd), (x, m + sd)])
+    }));
+    let mut s = f.open(title, y_label);
+    for (i, ser) in series.iter().enumerate() {
+        let (c, dash) = style(i);
+        if ser.points.is_empty() {
+            f.legend(&mut s, i, &format!("{} (no data)", ser.label));
+            continue;
+        }
+        let upper = ser
+            .points
+            .iter()
+            .map(|&(x, m, sd)| format!("{:.1},{:.1}", f.px(x), f.py(m + sd)));
+        let lower = ser
+            .points
+            .iter()
+            .rev()
+            .map(|&(x, m, sd)| format!("{:.1},{:.1}", f.px(x), f.py(m - sd)));
+        let poly: Vec<String> = upper.chain(lower).collect();
         let _ = writeln!(
             s,
-            r#"<line x1="{}" y1="{ly}" x2="{}" y2="{ly}" stroke="{c}" stroke-width="3"/><text x="{}" y="{}">{}</text>"#,
-            ml + 10.0,
-            ml + 30.0,
-            ml + 36.0,
-            ly + 4.0,
-            ser.label
+            r#"<polygon fill="{c}" fill-opacity="0.18" stroke="none" points="{}"/>"#,
+            poly.join(" ")
+        );
+        let line: Vec<String> = ser
+            .points
+            .iter()
+            .map(|&(x, m, _)| format!("{:.1},{:.1}", f.px(x), f.py(m)))
+            .collect();
+        let _ = writeln!(
+            s,
+            r#"<polyline fill="none" stroke="{c}" stroke-width="1.6"{dash} points="{}"/>"#,
+            line.join(" ")
+        );
+        let n = ser.seeds;
+        f.legend(
+            &mut s,
+            i,
+            &format!("{} ({n} seed{})", ser.label, if n == 1 { "" } else { "s" }),
         );
     }
     s.push_str("</svg>\n");
@@ -205,5 +398,60 @@ mod tests {
         assert_eq!(out.matches("<polyline").count(), 2);
         assert!(out.contains(">a</text>") && out.contains(">b</text>"));
         assert_eq!(ticks(0.0, 10.0, 5), vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0]);
+        assert_eq!(fmt_tick(1000.0), "1k");
+        assert_eq!(fmt_tick(1200.0), "1.2k");
+        assert_eq!(fmt_tick(2.5e6), "2.5M");
+    }
+
+    #[test]
+    fn band_interpolates_seeds_onto_one_grid() {
+        // Seed a at x = 0, 10, 20; seed b at x = 0, 20 (interpolated at 10) and only to 20;
+        // seed c has data only from 10 on.
+        let a = vec![(0.0, 0.0), (10.0, 2.0), (20.0, 4.0)];
+        let b = vec![(0.0, 2.0), (20.0, 6.0)];
+        let c = vec![(10.0, 8.0), (30.0, 8.0)];
+        let s = band("m", &[a, b, c, Vec::new()]);
+        assert_eq!(s.seeds, 3);
+        let xs: Vec<f64> = s.points.iter().map(|p| p.0).collect();
+        assert_eq!(xs, vec![0.0, 10.0, 20.0, 30.0]);
+        // x = 0: a 0, b 2 → mean 1, std 1.
+        assert_eq!(s.points[0], (0.0, 1.0, 1.0));
+        // x = 10: a 2, b 4 (interpolated), c 8 → mean 14/3.
+        assert!((s.points[1].1 - 14.0 / 3.0).abs() < 1e-12);
+        // x = 30: only c.
+        assert_eq!(s.points[3], (30.0, 8.0, 0.0));
+        let one = band("one", &[vec![(0.0, 1.0), (1.0, 3.0)]]);
+        assert!(one.points.iter().all(|p| p.2 == 0.0));
+    }
+
+    #[test]
+    fn banded_svg_draws_a_band_and_a_line_per_series() {
+        let s = [
+            band(
+                "x",
+                &[vec![(0.0, 1.0), (1.0, 2.0)], vec![(0.0, 3.0), (1.0, 2.0)]],
+            ),
+            band("y", &[vec![(0.0, 0.0), (1.0, 1.0)]]),
+            band("z", &[]),
+        ];
+        let out = svg_banded(&s, "t <1>", "y");
+        assert_eq!(out.matches("<polygon").count(), 2);
+        assert_eq!(out.matches("<polyline").count(), 2);
+        assert!(out.contains("x (2 seeds)") && out.contains("y (1 seed)"));
+        assert!(out.contains("z (no data)") && out.contains("t &lt;1&gt;"));
+    }
+
+    #[test]
+    fn many_series_get_dashes_once_colours_repeat() {
+        let s: Vec<Series> = (0..10)
+            .map(|i| Series {
+                label: format!("s{i}"),
+                points: vec![(0.0, i as f64), (1.0, 1.0)],
+            })
+            .collect();
+        let out = svg(&s, "t", "y");
+        assert_eq!(out.matches("<polyline").count(), 10);
+        // Series 8 and 9 reuse colours 0 and 1 with a dash pattern (lines and legend).
+        assert_eq!(out.matches("stroke-dasharray").count(), 4);
     }
 }
