@@ -380,8 +380,8 @@ pub enum CommActs<B: Backend> {
         e2: B::Buf,
     },
     Dgn {
-        /// The full-width q, k, v of each layer (scores and weights unused: see `heads`).
-        layers: [RoundActs<B>; 2],
+        /// The full-width q, k, v [B, D] of each layer (split into the heads' below).
+        qkv: [[B::Buf; 3]; 2],
         /// Per layer, per head: the head's q, k, v [B, D/H] with its scores and weights.
         heads: [Vec<RoundActs<B>>; 2],
         /// Per layer, per head: the head's attention output [B, D/H].
@@ -403,7 +403,8 @@ pub struct ActorActs<B: Backend> {
     /// The communication module's two outputs [B, D] each (AC2C: c2 = 0 where z = 0).
     pub c1: B::Buf,
     pub c2: B::Buf,
-    /// p = sigmoid(controller logit) [B] (AC2C; 1 for the baselines, which have no controller).
+    /// p = sigmoid(controller logit) [B] (AC2C; 1 for the baselines, which have no controller:
+    /// set once by [`Actor::alloc_acts`]).
     pub p: B::Buf,
     /// Gate z [B] (0 or 1): whether the agent's second round happened (1 for the baselines).
     pub z: B::Buf,
@@ -524,13 +525,13 @@ impl<B: Backend> ActorActs<B> {
                 v.push(("e2".into(), e2));
             }
             CommActs::Dgn {
-                layers,
+                qkv,
                 heads,
                 head_out,
                 cat,
             } => {
                 for l in 0..2 {
-                    for (t, b) in ["q", "k", "v"].iter().zip(&layers[l].qkv) {
+                    for (t, b) in ["q", "k", "v"].iter().zip(&qkv[l]) {
                         v.push((format!("layer{}.{t}", l + 1), b));
                     }
                     for (h, (ra, o)) in heads[l].iter().zip(&head_out[l]).enumerate() {
@@ -705,17 +706,17 @@ impl<B: Backend> Actor<B> {
                         .map(|h| z(rows * dh, &format!("actor.dgn.l{l}h{h}.out")))
                         .collect()
                 };
-                // The full-width layers keep q, k, v only: their scores and weights are 1-wide.
-                let layer = |l: &str| RoundActs::alloc(be, rows, d, 1, l);
+                let qkv =
+                    |l: usize| ["q", "k", "v"].map(|t| z(rows * d, &format!("actor.dgn.l{l}.{t}")));
                 CommActs::Dgn {
-                    layers: [layer("actor.dgn.layer1"), layer("actor.dgn.layer2")],
+                    qkv: [qkv(1), qkv(2)],
                     heads: [heads(1), heads(2)],
                     head_out: [outs(1), outs(2)],
                     cat: [z(rows * d, "actor.dgn.cat1"), z(rows * d, "actor.dgn.cat2")],
                 }
             }
         };
-        ActorActs {
+        let acts = ActorActs {
             rows,
             pre: z(rows * d, "actor.pre"),
             enc: z(rows * d, "actor.enc"),
@@ -732,7 +733,13 @@ impl<B: Backend> Actor<B> {
             value: self.dims.value_head.then(|| z(rows, "actor.value")),
             gate: Gate::Closed,
             carries: self.dims.comm.carries_messages(),
+        };
+        if self.dims.comm != Comm::Ac2c {
+            // The baselines never write p or z: no controller, the second round for everyone.
+            be.fill(&acts.p, rows, 1.0);
+            be.fill(&acts.z, rows, 1.0);
         }
+        acts
     }
 
     /// Gradient scratch for a backward over `rows` rows.
@@ -812,9 +819,8 @@ impl<B: Backend> Actor<B> {
         if self.dims.comm == Comm::Ac2c {
             self.ac2c_forward(be, lists, gate, a);
         } else {
+            // p and z are ones from the allocation on (no controller, both rounds always).
             a.gate = Gate::Open;
-            be.fill(&a.p, rows, 1.0);
-            be.fill(&a.z, rows, 1.0);
             self.baseline_forward(be, lists, a);
         }
         // 6. Policy (and value) head on [c0; c1; c2].

@@ -94,9 +94,9 @@ impl<B: Backend> Actor<B> {
     }
 
     /// q, k, v [B, D] = [Wq, Wk, Wv] x.
-    fn project(&self, be: &B, x: &B::Buf, w: &[B::Buf; 3], r: &RoundActs<B>, rows: usize) {
+    fn project(&self, be: &B, x: &B::Buf, w: &[B::Buf; 3], qkv: &[B::Buf; 3], rows: usize) {
         let d = self.dims.hidden;
-        for (w, t) in w.iter().zip(&r.qkv) {
+        for (w, t) in w.iter().zip(qkv) {
             be.linear_forward(x, w, None, t, rows, d, d);
         }
     }
@@ -120,6 +120,67 @@ impl<B: Backend> Actor<B> {
         }
     }
 
+    /// One round of plain dot-product messages over `list`: q, k, v = [Wq, Wk, Wv] x into `r`,
+    /// out = att(q, k, v) (TarMAC's message, SARNet's read).
+    #[allow(clippy::too_many_arguments)]
+    fn message_round(
+        &self,
+        be: &B,
+        x: &B::Buf,
+        w: &[B::Buf; 3],
+        r: &RoundActs<B>,
+        list: (&B::Buf, &B::Buf),
+        out: &B::Buf,
+        rows: usize,
+    ) {
+        self.project(be, x, w, &r.qkv, rows);
+        let [q, k, v] = &r.qkv;
+        let d = self.dims.hidden;
+        self.attend(
+            be,
+            AttnOpts::PLAIN,
+            q,
+            k,
+            v,
+            list,
+            out,
+            &r.scores,
+            &r.weights,
+            d,
+        );
+    }
+
+    /// Backward of [`Actor::message_round`]: from dout (∂L/∂out), dx += the gradient through
+    /// q, k, v; the projections' gradients `gw` +=.
+    #[allow(clippy::too_many_arguments)]
+    fn message_round_backward(
+        &self,
+        be: &B,
+        x: &B::Buf,
+        (w, gw): (&[B::Buf; 3], &[B::Buf; 3]),
+        r: &RoundActs<B>,
+        list: (&B::Buf, &B::Buf),
+        (out, dout): (&B::Buf, &B::Buf),
+        dx: &B::Buf,
+        s: &ActorGradScratch<B>,
+        rows: usize,
+    ) {
+        let [q, k, v] = &r.qkv;
+        let [dq, dk, dv] = &s.d_qkv;
+        self.attend_backward(
+            be,
+            AttnOpts::PLAIN,
+            (q, k, v),
+            list,
+            (out, &r.scores, &r.weights),
+            dout,
+            [dq, dk, dv],
+            &s.d_scores,
+            self.dims.hidden,
+        );
+        self.project_backward(be, x, w, gw, dx, s, rows);
+    }
+
     /// The baselines' steps 3–5: c1, c2 from c0 (see [`Comm`]).
     pub(super) fn baseline_forward(&self, be: &B, lists: &Lists<B::Buf>, a: &ActorActs<B>) {
         let (rows, d) = (a.rows, self.dims.hidden);
@@ -141,21 +202,7 @@ impl<B: Backend> Actor<B> {
                 // h_r = GRU_u(m_r, h_{r−1}), m_r = att(Wq h, Wk h, Wv h), h_0 = c0.
                 let mut prev = &a.c0;
                 for r in 0..2 {
-                    self.project(be, prev, &w[r], &rounds[r], rows);
-                    let [q, k, v] = &rounds[r].qkv;
-                    let ra = &rounds[r];
-                    self.attend(
-                        be,
-                        plain,
-                        q,
-                        k,
-                        v,
-                        l[r],
-                        &msg[r],
-                        &ra.scores,
-                        &ra.weights,
-                        d,
-                    );
+                    self.message_round(be, prev, &w[r], &rounds[r], l[r], &msg[r], rows);
                     let [wih, whh, bih, bhh] = update;
                     be.gru_forward(
                         &msg[r],
@@ -188,21 +235,7 @@ impl<B: Backend> Actor<B> {
                 // m_r = tanh(W_w [m_{r−1}; r_r] + b_w), r_r = att(Wq m, Wk m, Wv m), m_0 = c0.
                 let mut prev = &a.c0;
                 for r in 0..2 {
-                    self.project(be, prev, &w[r], &rounds[r], rows);
-                    let [q, k, v] = &rounds[r].qkv;
-                    let ra = &rounds[r];
-                    self.attend(
-                        be,
-                        plain,
-                        q,
-                        k,
-                        v,
-                        l[r],
-                        &read[r],
-                        &ra.scores,
-                        &ra.weights,
-                        d,
-                    );
+                    self.message_round(be, prev, &w[r], &rounds[r], l[r], &read[r], rows);
                     be.concat(prev, &write_in[r], rows, d, 2 * d, 0);
                     be.concat(&read[r], &write_in[r], rows, d, 2 * d, d);
                     be.linear_forward(&write_in[r], write_w, Some(write_b), &a.pre, rows, 2 * d, d);
@@ -248,7 +281,7 @@ impl<B: Backend> Actor<B> {
             (
                 CommTensors::Dgn { layers: w, out },
                 CommActs::Dgn {
-                    layers,
+                    qkv,
                     heads,
                     head_out,
                     cat,
@@ -258,9 +291,9 @@ impl<B: Backend> Actor<B> {
                 let dh = d / DGN_HEADS;
                 let mut prev = &a.c0;
                 for r in 0..2 {
-                    self.project(be, prev, &w[r], &layers[r], rows);
+                    self.project(be, prev, &w[r], &qkv[r], rows);
                     for (hd, (ha, ho)) in heads[r].iter().zip(&head_out[r]).enumerate() {
-                        for (full, part) in layers[r].qkv.iter().zip(&ha.qkv) {
+                        for (full, part) in qkv[r].iter().zip(&ha.qkv) {
                             be.split(full, part, rows, d, hd * dh, dh, false);
                         }
                         let [q, k, v] = &ha.qkv;
@@ -329,20 +362,17 @@ impl<B: Backend> Actor<B> {
                     );
                     be.add(&s.tmp, d_in[r], rows * d, 1.0);
                     // m_r = att(q, k, v).
-                    let ra = &rounds[r];
-                    let [q, k, v] = &ra.qkv;
-                    self.attend_backward(
+                    self.message_round_backward(
                         be,
-                        plain,
-                        (q, k, v),
+                        ins[r],
+                        (&w[r], &gw[r]),
+                        &rounds[r],
                         l[r],
-                        (&msg[r], &ra.scores, &ra.weights),
-                        &s.d_msg,
-                        [dq, dk, dv],
-                        &s.d_scores,
-                        d,
+                        (&msg[r], &s.d_msg),
+                        d_in[r],
+                        s,
+                        rows,
                     );
-                    self.project_backward(be, ins[r], &w[r], &gw[r], d_in[r], s, rows);
                 }
             }
             (
@@ -377,20 +407,17 @@ impl<B: Backend> Actor<B> {
                     be.split(&s.d_cat012, d_in[r], rows, 2 * d, 0, d, true);
                     be.split(&s.d_cat012, &s.d_msg, rows, 2 * d, d, d, false);
                     // r_r = att(q, k, v).
-                    let ra = &rounds[r];
-                    let [q, k, v] = &ra.qkv;
-                    self.attend_backward(
+                    self.message_round_backward(
                         be,
-                        plain,
-                        (q, k, v),
+                        ins[r],
+                        (&w[r], &gw[r]),
+                        &rounds[r],
                         l[r],
-                        (&read[r], &ra.scores, &ra.weights),
-                        &s.d_msg,
-                        [dq, dk, dv],
-                        &s.d_scores,
-                        d,
+                        (&read[r], &s.d_msg),
+                        d_in[r],
+                        s,
+                        rows,
                     );
-                    self.project_backward(be, ins[r], &w[r], &gw[r], d_in[r], s, rows);
                 }
             }
             (

@@ -84,6 +84,12 @@ impl Method {
         }
     }
 
+    /// Whether round two runs over the one-hop lists again (two rounds of one-hop, the GNN
+    /// protocol of DESIGN §5, §7): AC2C-GNN and every baseline.
+    pub fn one_hop_twice(self) -> bool {
+        self == Method::Ac2cGnn || self.comm() != Comm::Ac2c
+    }
+
     /// Whether the method trains AC2C's controller (only AC2C itself gates round two by it).
     pub fn has_controller(self) -> bool {
         self == Method::Ac2c

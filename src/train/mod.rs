@@ -123,11 +123,10 @@ pub fn gate_of(method: Method, threshold: f32) -> Gate {
 pub fn method_lists<'a, T>(method: Method, env: Lists<'a, T>, empty: Lists<'a, T>) -> Lists<'a, T> {
     match method {
         Method::NoComm => empty,
-        Method::Ac2cGnn | Method::Tarmac | Method::Sarnet | Method::Dicg | Method::Dgn => Lists {
-            n1_idx: env.n1_idx,
-            n1_count: env.n1_count,
+        m if m.one_hop_twice() => Lists {
             n2_idx: env.n1_idx,
             n2_count: env.n1_count,
+            ..env
         },
         _ => env,
     }
@@ -138,10 +137,8 @@ pub fn comm_overhead(method: Method, c: &crate::env::graph::CommCost) -> f64 {
     match method {
         Method::NoComm => 0.0,
         Method::Ac2cOneRound => c.cost1,
-        Method::Ac2cGnn | Method::Tarmac | Method::Sarnet | Method::Dicg | Method::Dgn => {
-            c.total_gnn
-        }
-        Method::Ac2c | Method::Ac2cNoController => c.total_ac2c,
+        m if m.one_hop_twice() => c.total_gnn,
+        _ => c.total_ac2c,
     }
 }
 
@@ -469,37 +466,9 @@ mod tests {
                 "{m:?}: both rounds use the one-hop lists"
             );
         }
-        let l = method_lists(
-            Method::Ac2c,
-            Lists {
-                n1_idx: &a,
-                n1_count: &a,
-                n2_idx: &b,
-                n2_count: &b,
-            },
-            Lists {
-                n1_idx: &e,
-                n1_count: &e,
-                n2_idx: &e,
-                n2_count: &e,
-            },
-        );
+        let l = method_lists(Method::Ac2c, env, empty);
         assert_eq!(*l.n2_idx, 2);
-        let n = method_lists(
-            Method::NoComm,
-            Lists {
-                n1_idx: &a,
-                n1_count: &a,
-                n2_idx: &b,
-                n2_count: &b,
-            },
-            Lists {
-                n1_idx: &e,
-                n1_count: &e,
-                n2_idx: &e,
-                n2_count: &e,
-            },
-        );
+        let n = method_lists(Method::NoComm, env, empty);
         assert_eq!((*n.n1_count, *n.n2_count), (0, 0));
     }
 }
