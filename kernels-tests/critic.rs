@@ -396,3 +396,50 @@ fn critic_backward_is_the_gradient_of_forward() {
     // N = 1 (self-only attention).
     check_fd(&Case::new(CriticDims { agents: 1, ..dims }, 5, 42, 2.0));
 }
+
+/// The actor's step needs ∂Q/∂a only: `backward_action` writes the same ∂L/∂a as `backward`
+/// (bit-equal: the same calls) and touches no parameter gradient, on each backend.
+fn check_backward_action<B: Backend>(be: &B) {
+    let dims = CriticDims {
+        agents: 5,
+        obs: 7,
+        actions: 2,
+        hidden: 12,
+    };
+    let c = Case::new(dims, 3, 35, 2.0);
+    let rows = c.rows();
+    let want = run(be, &c, &c.params, &c.act);
+    let flat = be.upload(&c.params, "params");
+    let net = Critic::new(be, "critic", dims, &flat);
+    let (obs, a, h) = (
+        be.upload(&c.obs, "obs"),
+        be.upload(&c.act, "act"),
+        be.upload(&c.h, "h"),
+    );
+    let lists = full_lists(be, c.envs, dims.agents);
+    let mut acts = net.alloc_acts(be, rows);
+    let s = net.alloc_grad_scratch(be, rows);
+    net.forward(be, &obs, &a, &h, &lists, &mut acts);
+    let dq = be.upload(&c.w, "dq");
+    let da = be.upload(&vec![f32::NAN; rows * dims.actions], "d_action");
+    net.backward_action(be, &lists, &acts, &dq, &s, &da);
+    let got = be.read(&da);
+    assert!(
+        got == want.d_action,
+        "backward_action's ∂L/∂a differs from backward's"
+    );
+    assert!(got.iter().any(|&v| v != 0.0), "d_action all zero");
+    assert_eq!(
+        be.read(&flat),
+        c.params,
+        "backward_action changed the parameters"
+    );
+}
+
+#[test]
+fn critic_backward_action_matches_backward() {
+    check_backward_action(&CpuBackend::new());
+    if let Some(g) = gpu("critic_backward_action_matches_backward") {
+        check_backward_action(&GpuBackend::new(g));
+    }
+}

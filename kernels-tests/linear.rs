@@ -234,3 +234,81 @@ fn linear_backward_gradcheck_f64() {
     grad_check("linear dW", &w, &dw, |v| loss(&x, v, &b), 1000);
     grad_check("linear db", &b, &db, |v| loss(&x, &w, v), 1000);
 }
+
+/// The input-only backward (the critic in the actor's step): GPU (every variant) = CPU on the
+/// awkward shapes, CPU fast = plain loops, and equal to `backward`'s dx.
+#[test]
+fn linear_backward_input_matches_cpu() {
+    let g = gpu("linear_backward_input_matches_cpu");
+    for (si, &(rows, din, dout)) in SHAPES.iter().enumerate() {
+        let (x, w, _, dy) = inputs(400 + si as u64, rows, din, dout);
+        let mut want = vec![0.0; rows * din];
+        cpu::linear::backward_input(&w, &dy, &mut want, rows, din, dout);
+        // The dx of the full backward is computed the same way: bit-equal.
+        let (mut dx, mut dw, mut db) = (
+            vec![0.0; rows * din],
+            vec![0.0; dout * din],
+            vec![0.0; dout],
+        );
+        cpu::linear::backward(
+            &x,
+            &w,
+            &dy,
+            Some(&mut dx),
+            &mut dw,
+            &mut db,
+            rows,
+            din,
+            dout,
+        );
+        assert!(
+            dx == want,
+            "{rows}x{din}->{dout}: backward_input != backward's dx"
+        );
+        if rows * din * dout <= 50_000_000 {
+            let mut naive = vec![0.0; rows * din];
+            cpu::linear::backward_input_naive(&w, &dy, &mut naive, rows, din, dout);
+            assert_close(
+                &format!("linear dx (input only) fast vs naive {rows}x{din}->{dout}"),
+                &want,
+                &naive,
+                &[("row", rows), ("in", din)],
+                atol_for_sum(dout),
+                RTOL,
+            );
+        }
+        let Some(g) = &g else { continue };
+        for v in [Variant::Register4, Variant::Register, Variant::Shared] {
+            let (gw, gdy) = (g.upload(&w, "w"), g.upload(&dy, "dy"));
+            // Written, not accumulated: start from garbage.
+            let gdx = g.upload(&vec![7.0f32; rows * din], "dx");
+            gpu::linear::backward_input_with(g, v, &gw, &gdy, &gdx, rows, din, dout);
+            assert_close(
+                &format!("linear dx (input only) {v:?} {rows}x{din}->{dout}"),
+                &g.read(&gdx),
+                &want,
+                &[("row", rows), ("in", din)],
+                atol_for_sum(dout),
+                RTOL,
+            );
+        }
+    }
+}
+
+#[test]
+fn linear_backward_input_gradcheck_f64() {
+    let (rows, din, dout) = (4, 6, 5);
+    let mut r = rng(8);
+    let x = uniform64(&mut r, rows * din, -1.0, 1.0);
+    let w = uniform64(&mut r, dout * din, -1.0, 1.0);
+    let b = uniform64(&mut r, dout, -1.0, 1.0);
+    let gy = uniform64(&mut r, rows * dout, -1.0, 1.0);
+    let mut dx = vec![0.0; rows * din];
+    cpu::linear::backward_input_naive(&w, &gy, &mut dx, rows, din, dout);
+    let loss = |x: &[f64]| {
+        let mut y = vec![0.0; rows * dout];
+        cpu::linear::forward_naive(x, &w, &b, &mut y, rows, din, dout);
+        dot(&y, &gy)
+    };
+    grad_check("linear dx (input only)", &x, &dx, loss, 1000);
+}

@@ -1,5 +1,5 @@
 //! CPU twin of `shaders/activation.wgsl` (`gpu::activation`): relu, leaky_relu (slope 0.01),
-//! tanh and sigmoid forward/backward on flat slices [n], `concat`, `split`, `add`, `fill` on
+//! tanh and sigmoid forward/backward on flat slices [n], `concat`, `split`, `add`, `fill`, `copy` on
 //! row-major [B, ·] tensors (B = E·N rows), and `mul` (y ⊙= x, masks). Generic over [`Real`]
 //! (f64 for the gradient checks, f32 for the backend); long slices are split across both cores,
 //! each element computed by the same scalar formula, so the parallel result equals the plain
@@ -182,12 +182,16 @@ pub fn concat<R: Real>(
     if cols == 0 {
         return;
     }
-    for (d, s) in dst[..rows * wide]
-        .chunks_exact_mut(wide)
-        .zip(src.chunks_exact(cols))
-    {
-        d[off..off + cols].copy_from_slice(s);
-    }
+    // Blocks of rows in parallel (a copy is memory-bound, but one core cannot saturate it).
+    let rb = (CHUNK / wide).max(1);
+    dst[..rows * wide]
+        .par_chunks_mut(rb * wide)
+        .zip(src[..rows * cols].par_chunks(rb * cols))
+        .for_each(|(db, sb)| {
+            for (d, s) in db.chunks_exact_mut(wide).zip(sb.chunks_exact(cols)) {
+                d[off..off + cols].copy_from_slice(s);
+            }
+        });
 }
 
 /// dst [B, cols] = (or, with `accumulate`, +=) src [B, wide] columns [off, off + cols).
@@ -212,19 +216,30 @@ pub fn split<R: Real>(
     if cols == 0 {
         return;
     }
-    for (d, s) in dst[..rows * cols]
-        .chunks_exact_mut(cols)
-        .zip(src.chunks_exact(wide))
-    {
-        let s = &s[off..off + cols];
-        if accumulate {
-            for (a, &b) in d.iter_mut().zip(s) {
-                *a = *a + b;
+    let rb = (CHUNK / wide).max(1);
+    dst[..rows * cols]
+        .par_chunks_mut(rb * cols)
+        .zip(src[..rows * wide].par_chunks(rb * wide))
+        .for_each(|(db, sb)| {
+            for (d, s) in db.chunks_exact_mut(cols).zip(sb.chunks_exact(wide)) {
+                let s = &s[off..off + cols];
+                if accumulate {
+                    for (a, &b) in d.iter_mut().zip(s) {
+                        *a = *a + b;
+                    }
+                } else {
+                    d.copy_from_slice(s);
+                }
             }
-        } else {
-            d.copy_from_slice(s);
-        }
-    }
+        });
+}
+
+/// dst [n] = src [n], long slices split across both cores.
+pub fn copy<R: Real>(src: &[R], dst: &mut [R]) {
+    assert_eq!(src.len(), dst.len(), "copy: src and dst lengths differ");
+    dst.par_chunks_mut(4 * CHUNK)
+        .zip(src.par_chunks(4 * CHUNK))
+        .for_each(|(d, s)| d.copy_from_slice(s));
 }
 
 /// y [n] += alpha · x [n].

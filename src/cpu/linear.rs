@@ -79,6 +79,45 @@ pub fn backward_naive<R: Real>(
     }
 }
 
+/// Reference input gradient of `y = x Wᵀ + b` alone, for callers that need ∂L/∂x but not the
+/// parameter gradients (the critic in the actor's step): dx[r, i] = Σ_o dy[r, o] · W[o, i]
+/// (written). The same line as [`backward_naive`]'s `dx`.
+pub fn backward_input_naive<R: Real>(
+    w: &[R],
+    dy: &[R],
+    dx: &mut [R],
+    rows: usize,
+    din: usize,
+    dout: usize,
+) {
+    matmul_naive(
+        dy,
+        row_major(dout),
+        w,
+        row_major(din),
+        dx,
+        rows,
+        din,
+        dout,
+        false,
+    );
+}
+
+/// Fast f32 input gradient, same contract as [`backward_input_naive`].
+pub fn backward_input(w: &[f32], dy: &[f32], dx: &mut [f32], rows: usize, din: usize, dout: usize) {
+    matmul(
+        dy,
+        row_major(dout),
+        w,
+        row_major(din),
+        dx,
+        rows,
+        din,
+        dout,
+        false,
+    );
+}
+
 /// Fast f32 forward (GEMM + bias), same contract as [`forward_naive`].
 pub fn forward(
     x: &[f32],
@@ -95,9 +134,15 @@ pub fn forward(
         "linear::forward: bias has {} entries, expected {dout}",
         b.len()
     );
-    // Seed y with the bias, then accumulate the product into it (one pass over y).
-    for row in y[..rows * dout].chunks_exact_mut(dout) {
-        row.copy_from_slice(b);
+    // Seed y with the bias (row blocks in parallel), then accumulate the product into it.
+    {
+        use rayon::prelude::*;
+        let rb = crate::cpu::ROW_CHUNK;
+        y[..rows * dout].par_chunks_mut(rb * dout).for_each(|blk| {
+            for row in blk.chunks_exact_mut(dout) {
+                row.copy_from_slice(b);
+            }
+        });
     }
     matmul(
         x,

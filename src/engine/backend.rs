@@ -63,6 +63,17 @@ pub trait Backend {
         din: usize,
         dout: usize,
     );
+    /// dx [B, I] = dy [B, O] · W [O, I] (written) and nothing else: the input gradient of
+    /// [`Backend::linear_forward`] where the parameter gradients are not wanted.
+    fn linear_backward_input(
+        &self,
+        w: &Self::Buf,
+        dy: &Self::Buf,
+        dx: &Self::Buf,
+        rows: usize,
+        din: usize,
+        dout: usize,
+    );
     /// dx = dy·W (written, if given); dW += dyᵀx; db += Σ_r dy (if given).
     fn linear_backward(
         &self,
@@ -508,10 +519,10 @@ impl Backend for CpuBackend {
         b.len()
     }
     fn clear(&self, b: &CpuBuf) {
-        cpu_call!([], [b], |_r, w| w[0].fill(0.0))
+        cpu_call!([], [b], |_r, w| cpu::activation::fill(w[0], 0.0))
     }
     fn copy(&self, src: &CpuBuf, dst: &CpuBuf) {
-        cpu_call!([src], [dst], |r, w| w[0].copy_from_slice(r[0]))
+        cpu_call!([src], [dst], |r, w| cpu::activation::copy(r[0], w[0]))
     }
     fn submit(&self) {}
     fn sync(&self) {}
@@ -545,6 +556,20 @@ impl Backend for CpuBackend {
                 )
             }),
         }
+    }
+
+    fn linear_backward_input(
+        &self,
+        w: &CpuBuf,
+        dy: &CpuBuf,
+        dx: &CpuBuf,
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        cpu_call!([w, dy], [dx], |r, o| cpu::linear::backward_input(
+            r[0], r[1], o[0], rows, din, dout
+        ))
     }
 
     fn linear_backward(
@@ -1239,6 +1264,18 @@ impl Backend for GpuBackend {
             (rows, dout, din),
             false,
         )
+    }
+
+    fn linear_backward_input(
+        &self,
+        w: &GpuBuf,
+        dy: &GpuBuf,
+        dx: &GpuBuf,
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        gpu::linear::backward_input(&self.gpu, w, dy, dx, rows, din, dout)
     }
 
     fn linear_backward(

@@ -238,6 +238,46 @@ pub fn backward(
     backward_with(g, default_variant(g), x, w, dy, dx, dw, db, rows, din, dout)
 }
 
+/// dx [B, I] = dy [B, O] · W [O, I] (written), no parameter gradients: the CPU twin is
+/// `cpu::linear::backward_input`.
+pub fn backward_input(
+    g: &Gpu,
+    w: &GpuBuf,
+    dy: &GpuBuf,
+    dx: &GpuBuf,
+    rows: usize,
+    din: usize,
+    dout: usize,
+) {
+    backward_input_with(g, default_variant(g), w, dy, dx, rows, din, dout)
+}
+
+/// [`backward_input`] with an explicit variant.
+#[allow(clippy::too_many_arguments)]
+pub fn backward_input_with(
+    g: &Gpu,
+    v: Variant,
+    w: &GpuBuf,
+    dy: &GpuBuf,
+    dx: &GpuBuf,
+    rows: usize,
+    din: usize,
+    dout: usize,
+) {
+    matmul(
+        g,
+        v,
+        dy,
+        (dout, 1),
+        w,
+        (din, 1),
+        None,
+        dx,
+        (rows, din, dout),
+        false,
+    );
+}
+
 /// [`backward`] with an explicit variant.
 #[allow(clippy::too_many_arguments)]
 pub fn backward_with(

@@ -335,33 +335,71 @@ impl<B: Backend> Critic<B> {
         s: &CriticGradScratch<B>,
         d_action: Option<&B::Buf>,
     ) {
+        self.backward_impl(be, lists, a, dq, Some(g), s, d_action);
+    }
+
+    /// ∂L/∂a [B, U] alone (written into `d_action`), no parameter gradients: the actor's step
+    /// moves the actor along ∂Q/∂a and leaves the critic as it is, so the critic's dW/db GEMMs
+    /// of that pass are not computed. Same ∂L/∂a as [`Critic::backward`] (the same calls).
+    pub fn backward_action(
+        &self,
+        be: &B,
+        lists: &FullLists<B::Buf>,
+        a: &CriticActs<B>,
+        dq: &B::Buf,
+        s: &CriticGradScratch<B>,
+        d_action: &B::Buf,
+    ) {
+        self.backward_impl(be, lists, a, dq, None, s, Some(d_action));
+    }
+
+    /// [`Critic::backward`] with the parameter gradients optional (`g = None`: only the input
+    /// gradients flow).
+    #[allow(clippy::too_many_arguments)]
+    fn backward_impl(
+        &self,
+        be: &B,
+        lists: &FullLists<B::Buf>,
+        a: &CriticActs<B>,
+        dq: &B::Buf,
+        g: Option<&CriticTensors<B::Buf>>,
+        s: &CriticGradScratch<B>,
+        d_action: Option<&B::Buf>,
+    ) {
         let (rows, d, o, u) = (a.rows, self.dims.hidden, self.dims.obs, self.dims.actions);
         let (n, k, w) = (self.dims.agents, self.dims.slots(), self.dims.input());
         let p = &self.params;
         let [d_e, d_g1, d_g2] = &s.d_c;
         let [dqq, dk, dv] = &s.d_qkv;
 
+        // A linear layer's backward: dx written; dW, db accumulated only when `g` is given.
+        let linear = |x: &B::Buf,
+                      w: &B::Buf,
+                      dy: &B::Buf,
+                      dx: &B::Buf,
+                      grads: Option<(&B::Buf, Option<&B::Buf>)>,
+                      din: usize,
+                      dout: usize| match grads {
+            Some((dw, db)) => be.linear_backward(x, w, dy, Some(dx), dw, db, rows, din, dout),
+            None => be.linear_backward_input(w, dy, dx, rows, din, dout),
+        };
         // Q = W_2 hid + b_2; hid = relu(W_1 cat + b_1).
-        be.linear_backward(
+        linear(
             &a.hid,
             &p.head1_w,
             dq,
-            Some(&s.d_hid),
-            &g.head1_w,
-            Some(&g.head1_b),
-            rows,
+            &s.d_hid,
+            g.map(|g| (&g.head1_w, Some(&g.head1_b))),
             d,
             1,
         );
         be.act_backward(Act::Relu, &a.hid, &s.d_hid, &s.d_pre, rows * d);
-        be.linear_backward(
+        linear(
             &a.cat,
             &p.head0_w,
             &s.d_pre,
-            Some(&s.d_cat),
-            &g.head0_w,
-            Some(&g.head0_b),
-            rows,
+            &s.d_cat,
+            g.map(|g| (&g.head0_w, Some(&g.head0_b))),
             3 * d,
             d,
         );
@@ -374,7 +412,7 @@ impl<B: Backend> Critic<B> {
             (
                 &a.g1,
                 &p.round2,
-                &g.round2,
+                g.map(|g| &g.round2),
                 &a.qkv2,
                 &a.g2,
                 &a.scores2,
@@ -385,7 +423,7 @@ impl<B: Backend> Critic<B> {
             (
                 &a.enc,
                 &p.round1,
-                &g.round1,
+                g.map(|g| &g.round1),
                 &a.qkv1,
                 &a.g1,
                 &a.scores1,
@@ -414,24 +452,27 @@ impl<B: Backend> Critic<B> {
                 k,
                 d,
             );
-            for ((wt, gw), dt) in ws.iter().zip(gws).zip([dqq, dk, dv]) {
-                be.linear_backward(x, wt, dt, Some(&s.tmp), gw, None, rows, d, d);
+            for (j, (wt, dt)) in ws.iter().zip([dqq, dk, dv]).enumerate() {
+                linear(x, wt, dt, &s.tmp, gws.map(|gw| (&gw[j], None)), d, d);
                 be.add(&s.tmp, dx, rows * d, 1.0);
             }
         }
         // e = relu(W_e in + b_e); in = [o; a; h]: ∂L/∂a is columns O..O+U of ∂L/∂in.
         be.act_backward(Act::Relu, &a.enc, d_e, &s.d_pre, rows * d);
-        be.linear_backward(
-            &a.input,
-            &p.enc_w,
-            &s.d_pre,
-            d_action.map(|_| &s.d_in),
-            &g.enc_w,
-            Some(&g.enc_b),
-            rows,
-            w,
-            d,
-        );
+        match g {
+            Some(g) => be.linear_backward(
+                &a.input,
+                &p.enc_w,
+                &s.d_pre,
+                d_action.map(|_| &s.d_in),
+                &g.enc_w,
+                Some(&g.enc_b),
+                rows,
+                w,
+                d,
+            ),
+            None => be.linear_backward_input(&p.enc_w, &s.d_pre, &s.d_in, rows, w, d),
+        }
         if let Some(da) = d_action {
             be.split(&s.d_in, da, rows, w, o, u, false);
         }

@@ -365,8 +365,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be.sum_rows(&ca.q, &loss_one, r, 1);
             be.add(&loss_one, &be.slice(&loss_acc, ALIGN, 1), 1, 1.0);
             be.fill(&dq, r, -scale);
-            // The critic's parameter gradients of this pass are discarded (cleared below).
-            critic.backward(be, &full, &ca, &dq, &cg, &cs, Some(&d_act));
+            // ∂Q/∂a only: the critic's parameters are not trained by this pass.
+            critic.backward_action(be, &full, &ca, &dq, &cs, &d_act);
             be.act_backward(Act::Tanh, &pi_act, &d_act, &dy, r * u);
             // + action_reg · mean over rows of Σ_u y²: ∂/∂y = 2 · action_reg · y / R.
             be.add(&ua.y, &dy, r * u, 2.0 * tc.action_reg * scale);
@@ -381,7 +381,6 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 actor.controller_backward(be, &ua, &dlogit, &ag, &us);
             }
             anet.adam(be);
-            be.clear(&cnet.grads);
             st.updates += 1;
             updates_since_log += 1;
             if st.updates % tc.target_update_period == 0 {
