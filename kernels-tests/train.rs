@@ -50,7 +50,7 @@ fn evaluate(run: &Path, episodes: usize) -> EvalResult {
 
 #[test]
 fn every_config_parses() {
-    for dir in ["configs", "configs/smoke"] {
+    for dir in ["configs", "configs/smoke", "configs/cpu"] {
         for entry in std::fs::read_dir(repo(dir)).unwrap() {
             let p = entry.unwrap().path();
             if p.extension().is_some_and(|e| e == "toml") {
@@ -551,5 +551,53 @@ fn every_method_trains_and_reports_its_cost() {
             let _ = std::fs::remove_dir_all(&run);
             let _ = std::fs::remove_file(&cfg);
         }
+    }
+}
+
+/// The arrival-rate curriculum drives the env: with `p_arrive_start = 0` held for two
+/// iterations no car ever enters (no reward, no collision, every episode a success), then the
+/// env's own rate takes over (cars, time penalties); `charts/p_arrive` logs the schedule. On the
+/// CPU backend and, where there is one, the GPU.
+fn check_curriculum<B: ac2c_gpu::env::batch::EnvBackend>(be: &B, name: &str) {
+    let per_iter = 64 * 12;
+    let text = std::fs::read_to_string(repo("configs/smoke/tj_medium.toml"))
+        .unwrap()
+        .replace("log_every = 20", "log_every = 1")
+        + &format!(
+            "p_arrive_start = 0.0\ncurriculum_start = {0}\ncurriculum_end = {0}\n",
+            2 * per_iter - 1
+        );
+    let run = tmp(name);
+    let cfg = run.with_extension("toml");
+    std::fs::write(&cfg, text).unwrap();
+    let a = TrainArgs {
+        config: cfg.clone(),
+        out: Some(run.clone()),
+        total_env_steps: Some(4 * per_iter as u64),
+        ..Default::default()
+    };
+    train(be, &a).unwrap();
+    let rows = read_jsonl(&run.join("metrics.jsonl")).unwrap();
+    assert_eq!(rows.len(), 4);
+    let f = |r: &Row, k: &str| r[k].as_f64().unwrap();
+    for r in &rows[..2] {
+        assert_eq!(f(r, "charts/p_arrive"), 0.0);
+        assert_eq!(f(r, "charts/episode_reward"), 0.0, "no car, no reward");
+        assert_eq!(f(r, "charts/collisions_per_episode"), 0.0);
+        assert_eq!(f(r, "charts/success_rate"), 1.0);
+    }
+    for r in &rows[2..] {
+        assert!((f(r, "charts/p_arrive") - 0.2).abs() < 1e-7, "{r:?}");
+        assert!(f(r, "charts/episode_reward") < 0.0, "cars pay time: {r:?}");
+    }
+    let _ = std::fs::remove_dir_all(&run);
+    let _ = std::fs::remove_file(&cfg);
+}
+
+#[test]
+fn tj_curriculum_sets_the_arrival_rate() {
+    check_curriculum(&CpuBackend::new(), "curriculum-cpu");
+    if let Some(g) = common::gpu("tj_curriculum_sets_the_arrival_rate") {
+        check_curriculum(&GpuBackend::new(g), "curriculum-gpu");
     }
 }

@@ -219,6 +219,9 @@ pub trait EnvBatch<B: Backend> {
     /// RNG key), at an episode boundary (every env at step 0). `train --resume` uses it so that a
     /// resumed REINFORCE run sees the episodes an uninterrupted run would. TJ only.
     fn set_episode(&mut self, be: &B, episode: u32) -> Result<()>;
+    /// Change TJ's arrival probability from the next step on (the training curriculum,
+    /// `[train] p_arrive_start`). TJ only.
+    fn set_p_arrive(&mut self, be: &B, p: f32) -> Result<()>;
 }
 
 /// A backend that can host batched envs.

@@ -261,6 +261,18 @@ impl EnvBatch<GpuBackend> for GpuEnvBatch {
         env.write_state(&be.gpu, &st);
         Ok(())
     }
+
+    fn set_p_arrive(&mut self, _be: &GpuBackend, p: f32) -> Result<()> {
+        let Task::Tj(env) = &mut self.task else {
+            anyhow::bail!("set_p_arrive: only Traffic Junction has an arrival rate");
+        };
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&p),
+            "set_p_arrive: p = {p} not in [0, 1]"
+        );
+        env.set_p_arrive(p);
+        Ok(())
+    }
 }
 
 impl EnvBackend for GpuBackend {

@@ -193,6 +193,34 @@ pub struct TrainConfig {
     /// Rewards are multiplied by this before the returns (TJ's crash penalty −20 makes returns
     /// O(100), which drowns the entropy bonus; metrics report the unscaled reward).
     pub return_scale: f32,
+    /// Arrival-rate curriculum (IC3Net's `add_rate_min` → `add_rate_max`): TJ's `p_arrive`
+    /// starts at this value and ramps linearly to `[env] p_arrive` between the env-steps
+    /// `curriculum_start` and `curriculum_end`. Negative: no curriculum (`[env] p_arrive` from
+    /// the start).
+    pub p_arrive_start: f32,
+    /// Env-step where the curriculum's ramp begins (`p_arrive_start` before it).
+    pub curriculum_start: u64,
+    /// Env-step where the ramp reaches `[env] p_arrive` (kept after it).
+    pub curriculum_end: u64,
+}
+
+impl TrainConfig {
+    /// The TJ arrival probability for an iteration starting at `env_steps` (the curriculum of
+    /// `p_arrive_start`, or `p_final` without one).
+    pub fn p_arrive_at(&self, env_steps: u64, p_final: f32) -> f32 {
+        if self.p_arrive_start < 0.0 {
+            return p_final;
+        }
+        let (a, b) = (self.curriculum_start, self.curriculum_end);
+        if env_steps <= a {
+            return self.p_arrive_start;
+        }
+        if env_steps >= b {
+            return p_final;
+        }
+        let f = (env_steps - a) as f64 / (b - a) as f64;
+        (self.p_arrive_start as f64 + (p_final as f64 - self.p_arrive_start as f64) * f) as f32
+    }
 }
 
 impl Default for TrainConfig {
@@ -222,6 +250,9 @@ impl Default for TrainConfig {
             value_coef: 0.5,
             entropy_coef: 0.01,
             return_scale: 1.0,
+            p_arrive_start: -1.0,
+            curriculum_start: 0,
+            curriculum_end: 0,
         }
     }
 }
@@ -362,6 +393,26 @@ impl RunConfig {
             t.value_coef >= 0.0 && t.entropy_coef >= 0.0,
             "[train] value_coef and entropy_coef must be ≥ 0"
         );
+        if t.p_arrive_start >= 0.0 {
+            ensure!(
+                matches!(self.env, EnvConfig::TrafficJunction(_)),
+                "[train] p_arrive_start = {} is a Traffic Junction curriculum; remove it for {} \
+                 (or set it negative)",
+                t.p_arrive_start,
+                self.env.kind()
+            );
+            ensure!(
+                t.p_arrive_start <= 1.0,
+                "[train] p_arrive_start = {} must be in [0, 1] (negative: no curriculum)",
+                t.p_arrive_start
+            );
+            ensure!(
+                t.curriculum_end >= t.curriculum_start,
+                "[train] curriculum_end = {} must be ≥ curriculum_start = {}",
+                t.curriculum_end,
+                t.curriculum_start
+            );
+        }
         Ok(())
     }
 
@@ -439,5 +490,48 @@ mod tests {
         let err =
             RunConfig::parse("[env]\nkind = \"coop_nav\"\n[trian]\n", "bad.toml").unwrap_err();
         assert!(format!("{err:#}").contains("trian"));
+    }
+
+    #[test]
+    fn p_arrive_curriculum_ramps_and_is_tj_only() {
+        let text = "[env]\nkind = \"tj_medium\"\n[train]\np_arrive_start = 0.05\n\
+                    curriculum_start = 100\ncurriculum_end = 300\n";
+        let c = RunConfig::parse(text, "t.toml").unwrap();
+        let t = &c.train;
+        assert_eq!(t.p_arrive_at(0, 0.2), 0.05);
+        assert_eq!(t.p_arrive_at(100, 0.2), 0.05);
+        assert!((t.p_arrive_at(200, 0.2) - 0.125).abs() < 1e-7);
+        assert_eq!(t.p_arrive_at(300, 0.2), 0.2);
+        assert_eq!(t.p_arrive_at(10_000, 0.2), 0.2);
+        // The resolved config keeps the schedule.
+        assert_eq!(RunConfig::parse(&c.to_toml(), "back.toml").unwrap(), c);
+        // Off by default: the env's rate from the start.
+        let off = TrainConfig::default();
+        assert_eq!(off.p_arrive_at(0, 0.2), 0.2);
+        // A start equal to the end is a step at that env-step.
+        let step = "[env]\nkind = \"tj_medium\"\n[train]\np_arrive_start = 0.0\n\
+                    curriculum_start = 50\ncurriculum_end = 50\n";
+        let c = RunConfig::parse(step, "t.toml").unwrap();
+        assert_eq!(c.train.p_arrive_at(50, 0.2), 0.0);
+        assert_eq!(c.train.p_arrive_at(51, 0.2), 0.2);
+        for (bad, key) in [
+            (
+                "[env]\nkind = \"coop_nav\"\n[train]\np_arrive_start = 0.1\n",
+                "Traffic Junction",
+            ),
+            (
+                "[env]\nkind = \"tj_medium\"\n[train]\np_arrive_start = 1.5\n",
+                "p_arrive_start",
+            ),
+            (
+                "[env]\nkind = \"tj_medium\"\n[train]\np_arrive_start = 0.1\n\
+                 curriculum_start = 9\ncurriculum_end = 3\n",
+                "curriculum_end",
+            ),
+        ] {
+            let err = RunConfig::parse(bad, "bad.toml").unwrap_err();
+            let msg = format!("{err:#}");
+            assert!(msg.contains("bad.toml") && msg.contains(key), "{msg}");
+        }
     }
 }

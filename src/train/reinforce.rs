@@ -148,8 +148,19 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let mut steps_since_log = 0u64;
     let mut t_log = std::time::Instant::now();
     let mut counters_log = be.device_counters();
+    // The arrival-rate curriculum ramps TJ's p_arrive to the env's own (a function of the
+    // env-steps done, so a resumed run follows the same schedule).
+    let p_final = match &cfg.env {
+        crate::env::batch::EnvConfig::TrafficJunction(c) => c.p_arrive,
+        _ => anyhow::bail!("REINFORCE trains Traffic Junction only"),
+    };
+    let mut p_arrive = p_final;
     while st.env_steps < tc.total_env_steps && !ctx.stopped() {
         let iter = st.updates as u32;
+        if tc.p_arrive_start >= 0.0 {
+            p_arrive = tc.p_arrive_at(st.env_steps, p_final);
+            env.set_p_arrive(be, p_arrive)?;
+        }
         // ---------------------------------------------------------------- collect one episode
         be.clear(&h_roll[0]);
         for t in 0..steps {
@@ -379,6 +390,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     stats.collisions as f64 / (stats.episodes.max(1)) as f64,
                 ),
                 ("charts/episode_reward", ra / (cost.agents.max(1)) as f64),
+                ("charts/p_arrive", p_arrive as f64),
                 ("comm/overhead_1e5_bits", comm_total),
                 ("comm/opening_rate", c.opening_rate),
                 ("losses/actor", la[0] as f64 / it),
