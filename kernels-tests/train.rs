@@ -601,3 +601,30 @@ fn tj_curriculum_sets_the_arrival_rate() {
         check_curriculum(&GpuBackend::new(g), "curriculum-gpu");
     }
 }
+
+/// `bench rollout --policy RUN` measures with the run's actor weights: a checkpoint whose
+/// controller bias is pushed to −100 (p ≈ 0) never opens round two, +100 always does, and
+/// random weights (no run) open it everywhere on this config.
+#[test]
+fn bench_rollout_uses_the_runs_weights() {
+    use ac2c_gpu::train::bench::rollout;
+    let be = CpuBackend::new();
+    let run = tmp("bench-policy");
+    train(&be, &args("configs/smoke/coop_nav.toml", &run, Some(0))).unwrap();
+    let cfg = RunConfig::from_file(&run.join("config.toml")).unwrap();
+    let random = rollout(&be, &cfg, 8, 4, None).unwrap();
+    assert_eq!(random.opening_rate, 1.0);
+    let ck_path = checkpoint_path(&run);
+    for (bias, want) in [(-100.0f32, 0.0), (100.0, 1.0)] {
+        let mut ck = Checkpoint::read(&ck_path).unwrap();
+        let t = ck
+            .tensors
+            .iter_mut()
+            .find(|t| t.0 == "actor.controller.1.bias")
+            .expect("the controller's output bias");
+        t.2.iter_mut().for_each(|b| *b = bias);
+        let r = rollout(&be, &cfg, 8, 4, Some((&run, &ck))).unwrap();
+        assert_eq!(r.opening_rate, want, "controller bias {bias}");
+    }
+    let _ = std::fs::remove_dir_all(&run);
+}

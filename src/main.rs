@@ -233,6 +233,11 @@ enum BenchSuite {
         /// Timed steps per measurement.
         #[arg(long, default_value_t = 20)]
         steps: usize,
+        /// A trained run folder (runs/NAME): measure its task with its actor's weights, so the
+        /// controller opens round two as trained (random weights open it for every agent).
+        /// Replaces --config.
+        #[arg(long)]
+        policy: Option<PathBuf>,
         #[arg(long, value_enum, default_value = "auto")]
         device: DeviceArg,
         /// One JSON object per line instead of a table.
@@ -489,10 +494,19 @@ fn main() -> Result<()> {
                     config,
                     envs,
                     steps,
+                    policy,
                     device,
                     json,
                 },
         } => {
+            anyhow::ensure!(
+                policy.is_none() || config.is_empty(),
+                "bench rollout: give --policy runs/NAME (its own config) or --config, not both"
+            );
+            let trained = match &policy {
+                Some(run) => Some((run.clone(), train::eval::load_run(run)?)),
+                None => None,
+            };
             let configs = if config.is_empty() {
                 ["coop_nav", "predator_prey", "tj_medium", "tj_hard"]
                     .iter()
@@ -501,10 +515,19 @@ fn main() -> Result<()> {
             } else {
                 config
             };
-            let cfgs = configs
-                .iter()
-                .map(|c| train::config::RunConfig::from_file(c))
-                .collect::<Result<Vec<_>>>()?;
+            let cfgs = match &trained {
+                // The run's task, with the training landmark layout (CN), and its weights.
+                Some((_, (cfg, _))) => {
+                    let mut c = cfg.clone();
+                    c.env = cfg.env_for_new_episodes();
+                    vec![c]
+                }
+                None => configs
+                    .iter()
+                    .map(|c| train::config::RunConfig::from_file(c))
+                    .collect::<Result<Vec<_>>>()?,
+            };
+            let weights = trained.as_ref().map(|(run, (_, ck))| (run.as_path(), ck));
             let run = |be: &dyn Fn(
                 &train::config::RunConfig,
                 usize,
@@ -539,8 +562,8 @@ fn main() -> Result<()> {
             };
             on_backend(
                 device.into(),
-                |be| run(&|c, e| train::bench::rollout(be, c, e, steps)),
-                |be| run(&|c, e| train::bench::rollout(be, c, e, steps)),
+                |be| run(&|c, e| train::bench::rollout(be, c, e, steps, weights)),
+                |be| run(&|c, e| train::bench::rollout(be, c, e, steps, weights)),
             )
         }
         Cmd::Bench {

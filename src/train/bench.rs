@@ -1,6 +1,7 @@
 //! `ac2c-gpu bench rollout`: what acting costs. Per step of E envs: observe + neighbour lists +
 //! cost accounting + env step ("env") and the AC2C actor forward with the gate as configured
-//! ("actor": the controller really skips round two where z = 0), with random initial weights.
+//! ("actor": the controller really skips round two where z = 0), with random initial weights
+//! (the untrained controller opens round two everywhere) or a trained run's (`--policy`).
 //! Reported as agent-steps/s with the share of time in each phase; on the GPU each phase is
 //! closed by a sync so it can be timed (which costs a little throughput).
 
@@ -10,8 +11,9 @@ use crate::cpu::activation::Act;
 use crate::env::batch::{ActionSpace, EnvBackend};
 use crate::model::actor::{self, Actor, ActorDims};
 use crate::model::init::init_uniform;
+use crate::train::checkpoint::Checkpoint;
 use crate::train::config::RunConfig;
-use crate::train::gate_of;
+use crate::train::{checkpoint_path, gate_of};
 
 /// One measurement.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -31,12 +33,14 @@ pub struct RolloutBench {
     pub opening_rate: f64,
 }
 
-/// Measure `steps` steps (after 3 warm-up steps) of `cfg`'s task at E = `envs`.
+/// Measure `steps` steps (after 3 warm-up steps) of `cfg`'s task at E = `envs`, with random
+/// initial weights or, given `weights` (a run folder and its checkpoint), the trained actor's.
 pub fn rollout<B: EnvBackend>(
     be: &B,
     cfg: &RunConfig,
     envs: usize,
     steps: usize,
+    weights: Option<(&std::path::Path, &Checkpoint)>,
 ) -> anyhow::Result<RolloutBench> {
     let spec = cfg.env.spec();
     let (n, o, u, d) = (
@@ -55,7 +59,10 @@ pub fn rollout<B: EnvBackend>(
         comm: cfg.model.method.comm(),
     };
     let lay = actor::layout("actor", &dims);
-    let init = init_uniform(&lay, 7, |name, _| actor::init_bound("actor", &dims, name));
+    let init = match weights {
+        Some((run, ck)) => ck.read_flat("", &lay, &checkpoint_path(run).display().to_string())?,
+        None => init_uniform(&lay, 7, |name, _| actor::init_bound("actor", &dims, name)),
+    };
     let params = be.upload(&init, "bench.actor");
     let actor = Actor::new(be, "actor", dims, &params);
     let gate = gate_of(cfg.model.method, cfg.model.threshold);
