@@ -172,6 +172,23 @@ fn cell_forward_rows_f32(
     }
 }
 
+/// [`cell_forward_rows_f32`] compiled for AVX-512 (16 lanes).
+///
+/// # Safety
+/// The CPU must support AVX-512F (checked by the caller).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn cell_forward_rows_avx512(
+    gi: &[f32],
+    gh: &[f32],
+    h: &[f32],
+    h_out: &mut [f32],
+    saved: &mut [f32],
+    d: usize,
+) {
+    cell_forward_rows_f32(gi, gh, h, h_out, saved, d)
+}
+
 /// [`cell_forward_rows_f32`] compiled for AVX2 (8 lanes).
 ///
 /// # Safety
@@ -189,7 +206,8 @@ unsafe fn cell_forward_rows_avx2(
     cell_forward_rows_f32(gi, gh, h, h_out, saved, d)
 }
 
-/// The fast cell over a block of rows: the AVX2 build when the CPU has it, else portable code.
+/// The fast cell over a block of rows: the AVX-512 or AVX2 build when the CPU has it, else
+/// portable code (the same arithmetic in each).
 fn cell_forward_block(
     gi: &[f32],
     gh: &[f32],
@@ -199,9 +217,15 @@ fn cell_forward_block(
     d: usize,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: AVX2 support was just checked.
-        return unsafe { cell_forward_rows_avx2(gi, gh, h, h_out, saved, d) };
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: AVX-512F support was just checked.
+            return unsafe { cell_forward_rows_avx512(gi, gh, h, h_out, saved, d) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 support was just checked.
+            return unsafe { cell_forward_rows_avx2(gi, gh, h, h_out, saved, d) };
+        }
     }
     cell_forward_rows_f32(gi, gh, h, h_out, saved, d)
 }
