@@ -493,3 +493,109 @@ fn set_episode_skips_to_that_episode() {
         );
     }
 }
+
+/// `save_state` → a fresh env of the same task and seed → `load_state` continues exactly: after
+/// 23 steps (mid-episode, cost counters and the stats baseline mid-interval) the restored env's
+/// observation, keep, active and rebuilt lists are bit-equal to the original's, and so are 15
+/// more steps of rewards, dones, observations and lists, the cost counters, the episode stats
+/// and the final snapshot. Returns the saved state (for the cross-backend check).
+fn state_round_trip<B: EnvBackend>(
+    be: &B,
+    cfg: &EnvConfig,
+    e: usize,
+) -> ac2c_gpu::env::batch::EnvState {
+    let seed = 5;
+    let mut a = be.make_env(cfg, e, seed).unwrap();
+    let mut b = be.make_env(cfg, e, seed).unwrap();
+    let (ia, ib) = (Io::new(be, a.as_ref()), Io::new(be, b.as_ref()));
+    let mut r = rng(17);
+    let n = a.spec().agents;
+    let step = |env: &mut dyn EnvBatch<B>, io: &Io<B>, z: &[f32], acts: &[u32]| {
+        be.write(&io.z, z);
+        env.accumulate_cost(be, Some(&io.z));
+        be.write_u32(&io.actions, acts);
+        env.step(be, &io.actions, &io.reward, &io.done);
+        (be.read(&io.reward), be.read_u32(&io.done))
+    };
+    let draw = |r: &mut rand::rngs::StdRng, env: &dyn EnvBatch<B>, io: &Io<B>| {
+        write_actions(be, env, io, r);
+        let z: Vec<f32> = (0..e * n).map(|_| r.random_bool(0.5) as u32 as f32).collect();
+        (z, be.read_u32(&io.actions))
+    };
+    for t in 0..23 {
+        observe(be, a.as_mut(), &ia);
+        let (z, acts) = draw(&mut r, a.as_ref(), &ia);
+        step(a.as_mut(), &ia, &z, &acts);
+        if t == 9 {
+            a.take_cost(be);
+            a.take_stats(be);
+        }
+    }
+    let mut state = a.save_state(be).unwrap();
+    state.source = "test state".into();
+    b.load_state(be, &state).unwrap();
+    let mut again = b.save_state(be).unwrap();
+    again.source = state.source.clone();
+    assert_eq!(again, state, "save_state after load_state");
+    for t in 0..15 {
+        let (oa, ob) = (observe(be, a.as_mut(), &ia), observe(be, b.as_mut(), &ib));
+        let what = format!("{} step {t} after the restore", cfg.kind());
+        assert_eq!(ob.obs, oa.obs, "{what}: obs");
+        assert_eq!(ob.keep, oa.keep, "{what}: keep");
+        assert_eq!(ob.active, oa.active, "{what}: active");
+        assert_eq!(ob.lists, oa.lists, "{what}: lists");
+        let (z, acts) = draw(&mut r, a.as_ref(), &ia);
+        assert_eq!(
+            step(b.as_mut(), &ib, &z, &acts),
+            step(a.as_mut(), &ia, &z, &acts),
+            "{what}: reward, done"
+        );
+    }
+    assert_eq!(b.take_cost(be), a.take_cost(be), "cost counters");
+    let (sa, sb) = (a.take_stats(be), b.take_stats(be));
+    assert_eq!(sb, sa, "episode stats");
+    assert!(sa.episodes > 0, "episodes ended after the restore");
+    assert_eq!(b.snapshot(be), a.snapshot(be), "snapshot");
+    state
+}
+
+#[test]
+fn env_state_round_trips_exactly() {
+    let be = CpuBackend::new();
+    let cfgs = [smoke("coop_nav"), smoke("predator_prey"), smoke("tj_medium")];
+    let states: Vec<_> = cfgs.iter().map(|c| state_round_trip(&be, c, 6)).collect();
+    // A state of another task or another E is refused, naming the source and the tensor.
+    let mut pp = be.make_env(&cfgs[1], 6, 5).unwrap();
+    let err = format!("{:#}", pp.load_state(&be, &states[0]).unwrap_err());
+    assert!(
+        err.contains("test state") && err.contains("env.prey_pos"),
+        "{err}"
+    );
+    let mut cn7 = be.make_env(&cfgs[0], 7, 5).unwrap();
+    let err = format!("{:#}", cn7.load_state(&be, &states[0]).unwrap_err());
+    assert!(
+        err.contains("env.pos") && err.contains("[6, 4, 2]") && err.contains("[7, 4, 2]"),
+        "{err}"
+    );
+    let mut tj = be.make_env(&cfgs[2], 6, 5).unwrap();
+    let err = format!("{:#}", tj.load_state(&be, &states[0]).unwrap_err());
+    assert!(err.contains("env.vel"), "{err}");
+    let Some(g) = gpu("env_state_round_trips_exactly") else {
+        return;
+    };
+    let gb = GpuBackend::new(g);
+    for (c, cpu_state) in cfgs.iter().zip(&states) {
+        let gpu_state = state_round_trip(&gb, c, 6);
+        // Both backends save the same tensors (names, types, shapes); TJ's values agree exactly.
+        let layout = |s: &ac2c_gpu::env::batch::EnvState| -> Vec<(String, Vec<usize>)> {
+            s.tensors
+                .iter()
+                .map(|t| (t.name.clone(), t.shape.clone()))
+                .collect()
+        };
+        assert_eq!(layout(&gpu_state), layout(cpu_state), "{}", c.kind());
+        if matches!(c, EnvConfig::TrafficJunction(_)) {
+            assert_eq!(&gpu_state, cpu_state, "TJ state on the GPU");
+        }
+    }
+}

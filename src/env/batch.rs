@@ -12,7 +12,7 @@
 //!   env.step(be, actions, reward, done)   reward [E, N] f32, done [E] u32; done envs reset
 //! ```
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 
 use crate::engine::Backend;
 use crate::env::coop_nav::CoopNavConfig;
@@ -171,6 +171,177 @@ pub struct EpisodeStats {
     pub collisions: u64,
 }
 
+impl EpisodeStats {
+    /// Words of [`EnvState`]'s `env.stats_taken`: (lo, hi) pairs of episodes, successes,
+    /// collisions.
+    pub const WORDS: usize = 6;
+
+    pub fn to_words(&self) -> [u32; 6] {
+        let w = |x: u64| [x as u32, (x >> 32) as u32];
+        let [a, b, c] = [w(self.episodes), w(self.successes), w(self.collisions)];
+        [a[0], a[1], b[0], b[1], c[0], c[1]]
+    }
+
+    pub fn from_words(w: &[u32]) -> Self {
+        assert_eq!(w.len(), Self::WORDS, "EpisodeStats::from_words: 6 words");
+        let q = |i: usize| w[2 * i] as u64 | (w[2 * i + 1] as u64) << 32;
+        EpisodeStats {
+            episodes: q(0),
+            successes: q(1),
+            collisions: q(2),
+        }
+    }
+}
+
+/// How the 32-bit words of a [`StateTensor`] are meant (safetensors F32 or U32).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WordType {
+    F32,
+    U32,
+}
+
+/// One named tensor of an env batch's dynamic state, as raw 32-bit words (bit-exact).
+#[derive(Clone, Debug, PartialEq)]
+pub struct StateTensor {
+    pub name: String,
+    pub dtype: WordType,
+    pub shape: Vec<usize>,
+    pub words: Vec<u32>,
+}
+
+/// The dynamic state of E envs ([`EnvBatch::save_state`]): what a resumed run needs to continue
+/// every env's episode exactly. Names (shapes for E envs of N agents, M targets):
+///
+/// | tensor | dtype | shape | |
+/// |---|---|---|---|
+/// | `env.pos`, `env.vel` | F32 | [E, N, 2] | CN, PP |
+/// | `env.prey_pos`, `env.prey_vel` | F32 | [E, M, 2] | PP |
+/// | `env.step`, `env.episode` | U32 | [E] | CN, PP: step within the episode, episode number |
+/// | `env.cars`, `env.envs`, `env.pos` | U32, U32, F32 | [6, plane], [E, S], [E, N, 2] | TJ ([`crate::env::traffic_junction::TjState`]) |
+/// | `env.comm_counts` | U32 | [12] | the cost counters since the last `take_cost` |
+/// | `env.stats_taken` | U32 | [6] | the episode totals at the last `take_stats` |
+///
+/// The neighbour lists are not part of it: they are a function of the positions
+/// ([`EnvBatch::build_lists`] after [`EnvBatch::load_state`]).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EnvState {
+    /// Where the state came from (a file), for errors.
+    pub source: String,
+    pub tensors: Vec<StateTensor>,
+}
+
+impl EnvState {
+    pub fn push_f32(&mut self, name: &str, shape: &[usize], data: &[f32]) {
+        self.push(
+            name,
+            WordType::F32,
+            shape,
+            bytemuck::cast_slice(data).to_vec(),
+        );
+    }
+
+    pub fn push_u32(&mut self, name: &str, shape: &[usize], data: &[u32]) {
+        self.push(name, WordType::U32, shape, data.to_vec());
+    }
+
+    fn push(&mut self, name: &str, dtype: WordType, shape: &[usize], words: Vec<u32>) {
+        assert_eq!(
+            shape.iter().product::<usize>(),
+            words.len(),
+            "env state `{name}`: shape {shape:?} vs {} words",
+            words.len()
+        );
+        self.tensors.push(StateTensor {
+            name: name.into(),
+            dtype,
+            shape: shape.to_vec(),
+            words,
+        });
+    }
+
+    /// Error unless the tensors are exactly `want` (name, dtype, shape), in any order.
+    pub fn check(&self, want: &[(String, WordType, Vec<usize>)]) -> Result<()> {
+        let src = &self.source;
+        for t in &self.tensors {
+            ensure!(
+                want.iter().any(|w| w.0 == t.name),
+                "{src}: env state tensor `{}` does not belong to this env (expected {}); was the \
+                 file written by a run of another task?",
+                t.name,
+                want.iter()
+                    .map(|w| format!("`{}`", w.0))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
+        for (name, dtype, shape) in want {
+            let Some(t) = self.tensors.iter().find(|t| t.name == *name) else {
+                bail!(
+                    "{src}: no env state tensor `{name}`; was the file written by a run of \
+                     another task?"
+                );
+            };
+            ensure!(
+                t.dtype == *dtype && t.shape == *shape,
+                "{src}: env state tensor `{name}` is {:?} {:?}, this run's envs need {dtype:?} \
+                 {shape:?} (were the run's [env] table or its envs changed since the checkpoint?)",
+                t.dtype,
+                t.shape
+            );
+        }
+        Ok(())
+    }
+
+    /// The words of `name` (after [`EnvState::check`]).
+    pub fn words(&self, name: &str) -> &[u32] {
+        &self
+            .tensors
+            .iter()
+            .find(|t| t.name == name)
+            .unwrap_or_else(|| panic!("env state `{name}`: call check first"))
+            .words
+    }
+
+    /// The words of `name` as f32 (after [`EnvState::check`]).
+    pub fn f32s(&self, name: &str) -> &[f32] {
+        bytemuck::cast_slice(self.words(name))
+    }
+}
+
+impl EnvConfig {
+    /// The tensors of [`EnvState`] for `num_envs` envs of this task (both backends save and
+    /// check these).
+    pub fn state_layout(&self, num_envs: usize) -> Vec<(String, WordType, Vec<usize>)> {
+        use WordType::{F32, U32};
+        let spec = self.spec();
+        let (e, n) = (num_envs, spec.agents);
+        let t = |name: &str, d: WordType, s: &[usize]| (name.to_string(), d, s.to_vec());
+        let mut v = match self {
+            EnvConfig::CoopNav(_) | EnvConfig::PredatorPrey(_) => {
+                let mut v = vec![t("env.pos", F32, &[e, n, 2]), t("env.vel", F32, &[e, n, 2])];
+                if let EnvConfig::PredatorPrey(c) = self {
+                    v.push(t("env.prey_pos", F32, &[e, c.prey, 2]));
+                    v.push(t("env.prey_vel", F32, &[e, c.prey, 2]));
+                }
+                v.push(t("env.step", U32, &[e]));
+                v.push(t("env.episode", U32, &[e]));
+                v
+            }
+            EnvConfig::TrafficJunction(_) => {
+                use crate::env::traffic_junction::{car, env_field, plane_stride};
+                vec![
+                    t("env.cars", U32, &[car::FIELDS, plane_stride(e, n)]),
+                    t("env.envs", U32, &[e, env_field::FIELDS]),
+                    t("env.pos", F32, &[e, n, 2]),
+                ]
+            }
+        };
+        v.push(t("env.comm_counts", U32, &[CommCounts::WORDS]));
+        v.push(t("env.stats_taken", U32, &[EpisodeStats::WORDS]));
+        v
+    }
+}
+
 /// Host copy of what a rollout dump or a picture needs from the current state.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Snapshot {
@@ -219,6 +390,12 @@ pub trait EnvBatch<B: Backend> {
     /// RNG key), at an episode boundary (every env at step 0). `train --resume` uses it so that a
     /// resumed REINFORCE run sees the episodes an uninterrupted run would. TJ only.
     fn set_episode(&mut self, be: &B, episode: u32) -> Result<()>;
+    /// The dynamic state ([`EnvState`]: bodies, per-env counters, the cost counters since the
+    /// last `take_cost`, the `take_stats` baseline), for an exact resume (reads back).
+    fn save_state(&self, be: &B) -> Result<EnvState>;
+    /// Restore what [`EnvBatch::save_state`] wrote for the same task, E and seed (errors name
+    /// `state.source`, the tensor and the fix); call [`EnvBatch::build_lists`] after it.
+    fn load_state(&mut self, be: &B, state: &EnvState) -> Result<()>;
 }
 
 /// A backend that can host batched envs.

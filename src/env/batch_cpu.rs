@@ -6,12 +6,12 @@
 
 use anyhow::Result;
 
-use super::batch::{EnvBackend, EnvBatch, EnvConfig, EnvSpec, EpisodeStats, Snapshot};
+use super::batch::{EnvBackend, EnvBatch, EnvConfig, EnvSpec, EnvState, EpisodeStats, Snapshot};
 use super::coop_nav::CoopNav;
 use super::graph::{self, CommCounts};
 use super::mpe::MpeEnv;
 use super::predator_prey::PredatorPrey;
-use super::traffic_junction::{env_field, TjStats, TrafficJunction};
+use super::traffic_junction::{car, env_field, TjStats, TrafficJunction};
 use crate::engine::{CpuBackend, CpuBuf};
 use crate::model::actor::Lists;
 
@@ -333,6 +333,82 @@ impl EnvBatch<CpuBackend> for CpuEnvBatch {
             );
             ev[env_field::EPISODE] = episode;
         }
+        Ok(())
+    }
+
+    fn save_state(&self, _be: &CpuBackend) -> Result<EnvState> {
+        let mut s = EnvState::default();
+        let (e, n) = (self.num_envs, self.spec.agents);
+        match &self.task {
+            Task::CoopNav(env) => {
+                s.push_f32("env.pos", &[e, n, 2], env.pos());
+                s.push_f32("env.vel", &[e, n, 2], env.vel());
+                s.push_u32("env.step", &[e], env.steps());
+                s.push_u32("env.episode", &[e], env.episodes());
+            }
+            Task::PredatorPrey(env) => {
+                let m = env.num_prey();
+                s.push_f32("env.pos", &[e, n, 2], env.pos());
+                s.push_f32("env.vel", &[e, n, 2], env.vel());
+                s.push_f32("env.prey_pos", &[e, m, 2], env.prey_pos());
+                s.push_f32("env.prey_vel", &[e, m, 2], env.prey_vel());
+                s.push_u32("env.step", &[e], env.steps());
+                s.push_u32("env.episode", &[e], env.episodes());
+            }
+            Task::Tj(env) => {
+                let st = env.state();
+                let stride = st.cars.len() / car::FIELDS;
+                s.push_u32("env.cars", &[car::FIELDS, stride], &st.cars);
+                s.push_u32("env.envs", &[e, env_field::FIELDS], &st.envs);
+                s.push_f32("env.pos", &[e, n, 2], &st.pos);
+            }
+        }
+        s.push_u32(
+            "env.comm_counts",
+            &[CommCounts::WORDS],
+            &self.counts.to_words(),
+        );
+        s.push_u32(
+            "env.stats_taken",
+            &[EpisodeStats::WORDS],
+            &self.taken.to_words(),
+        );
+        Ok(s)
+    }
+
+    fn load_state(&mut self, _be: &CpuBackend, state: &EnvState) -> Result<()> {
+        state.check(&self.cfg.state_layout(self.num_envs))?;
+        match &mut self.task {
+            Task::CoopNav(env) => {
+                env.pos_mut().copy_from_slice(state.f32s("env.pos"));
+                env.vel_mut().copy_from_slice(state.f32s("env.vel"));
+                let (step, episode) = env.counters_mut();
+                step.copy_from_slice(state.words("env.step"));
+                episode.copy_from_slice(state.words("env.episode"));
+            }
+            Task::PredatorPrey(env) => {
+                let (pos, vel, prey_pos, prey_vel) = env.state_mut();
+                pos.copy_from_slice(state.f32s("env.pos"));
+                vel.copy_from_slice(state.f32s("env.vel"));
+                prey_pos.copy_from_slice(state.f32s("env.prey_pos"));
+                prey_vel.copy_from_slice(state.f32s("env.prey_vel"));
+                let (step, episode) = env.counters_mut();
+                step.copy_from_slice(state.words("env.step"));
+                episode.copy_from_slice(state.words("env.episode"));
+            }
+            Task::Tj(env) => {
+                let st = env.state_mut();
+                st.cars.copy_from_slice(state.words("env.cars"));
+                st.envs.copy_from_slice(state.words("env.envs"));
+                st.pos.copy_from_slice(state.f32s("env.pos"));
+                let a = env.active();
+                CpuBuf::borrow_set(&[], &[&self.active], |_, w| {
+                    as_u32_mut(w[0]).copy_from_slice(a)
+                });
+            }
+        }
+        self.counts = CommCounts::from_words(state.words("env.comm_counts"));
+        self.taken = EpisodeStats::from_words(state.words("env.stats_taken"));
         Ok(())
     }
 }

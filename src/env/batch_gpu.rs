@@ -5,12 +5,12 @@
 
 use anyhow::{ensure, Result};
 
-use super::batch::{EnvBackend, EnvBatch, EnvConfig, EnvSpec, EpisodeStats, Snapshot};
+use super::batch::{EnvBackend, EnvBatch, EnvConfig, EnvSpec, EnvState, EpisodeStats, Snapshot};
 use super::graph::{CommCounts, MAX_AGENTS};
-use super::traffic_junction::{car, env_field, plane_stride, TjLayout};
+use super::traffic_junction::{car, env_field, plane_stride, TjLayout, TjState};
 use crate::engine::GpuBackend;
 use crate::gpu::env_graph::GpuNeighbourLists;
-use crate::gpu::env_mpe::GpuMpe;
+use crate::gpu::env_mpe::{GpuMpe, MpeKind, MpeState};
 use crate::gpu::env_tj::TjGpu;
 use crate::gpu::GpuBuf;
 use crate::model::actor::Lists;
@@ -259,6 +259,84 @@ impl EnvBatch<GpuBackend> for GpuEnvBatch {
             ev[env_field::EPISODE] = episode;
         }
         env.write_state(&be.gpu, &st);
+        Ok(())
+    }
+
+    fn save_state(&self, be: &GpuBackend) -> Result<EnvState> {
+        let g = &be.gpu;
+        let mut s = EnvState::default();
+        let (e, n) = (self.num_envs, self.spec.agents);
+        match &self.task {
+            Task::Mpe(env) => {
+                let st = env.read_state(g);
+                s.push_f32("env.pos", &[e, n, 2], &st.pos);
+                s.push_f32("env.vel", &[e, n, 2], &st.vel);
+                if env.kind() == MpeKind::PredatorPrey {
+                    let m = env.num_targets();
+                    s.push_f32("env.prey_pos", &[e, m, 2], &st.prey_pos);
+                    s.push_f32("env.prey_vel", &[e, m, 2], &st.prey_vel);
+                }
+                s.push_u32("env.step", &[e], &st.step);
+                s.push_u32("env.episode", &[e], &st.episode);
+            }
+            Task::Tj(env) => {
+                let st = env.read_state(g);
+                let stride = st.cars.len() / car::FIELDS;
+                s.push_u32("env.cars", &[car::FIELDS, stride], &st.cars);
+                s.push_u32("env.envs", &[e, env_field::FIELDS], &st.envs);
+                s.push_f32("env.pos", &[e, n, 2], &st.pos);
+            }
+        }
+        s.push_u32(
+            "env.comm_counts",
+            &[CommCounts::WORDS],
+            &self.lists.read_counts(g).to_words(),
+        );
+        s.push_u32(
+            "env.stats_taken",
+            &[EpisodeStats::WORDS],
+            &self.taken.to_words(),
+        );
+        Ok(s)
+    }
+
+    fn load_state(&mut self, be: &GpuBackend, state: &EnvState) -> Result<()> {
+        let g = &be.gpu;
+        state.check(&self.cfg.state_layout(self.num_envs))?;
+        match &self.task {
+            Task::Mpe(env) => {
+                let pp = env.kind() == MpeKind::PredatorPrey;
+                let prey = |name: &str| {
+                    if pp {
+                        state.f32s(name).to_vec()
+                    } else {
+                        Vec::new()
+                    }
+                };
+                env.write_state(
+                    g,
+                    &MpeState {
+                        pos: state.f32s("env.pos").to_vec(),
+                        vel: state.f32s("env.vel").to_vec(),
+                        prey_pos: prey("env.prey_pos"),
+                        prey_vel: prey("env.prey_vel"),
+                        step: state.words("env.step").to_vec(),
+                        episode: state.words("env.episode").to_vec(),
+                    },
+                );
+            }
+            Task::Tj(env) => env.write_state(
+                g,
+                &TjState {
+                    cars: state.words("env.cars").to_vec(),
+                    envs: state.words("env.envs").to_vec(),
+                    pos: state.f32s("env.pos").to_vec(),
+                },
+            ),
+        }
+        self.lists
+            .write_counts(g, &CommCounts::from_words(state.words("env.comm_counts")));
+        self.taken = EpisodeStats::from_words(state.words("env.stats_taken"));
         Ok(())
     }
 }

@@ -280,6 +280,11 @@ impl CoopNav {
         &mut self.vel
     }
 
+    /// Mutable (step within the episode, episode number), [E] each (a resumed run's state).
+    pub fn counters_mut(&mut self) -> (&mut [u32], &mut [u32]) {
+        (&mut self.step, &mut self.episode)
+    }
+
     /// Step one env (local index e): `actions [N, 2]` → `reward [N]`; returns done. This is what
     /// [`MpeEnv::step`] runs for every env.
     pub fn step_env(&mut self, e: usize, actions: &[f32], reward: &mut [f32]) -> u32 {

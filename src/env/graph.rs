@@ -353,6 +353,24 @@ impl CommCounts {
         self.steps += 1;
     }
 
+    /// The device accumulator's words ((lo, hi) pairs in field order).
+    pub fn to_words(&self) -> [u32; Self::WORDS] {
+        let mut w = [0u32; Self::WORDS];
+        let f = [
+            self.n1,
+            self.n2_open,
+            self.n2_all,
+            self.opened,
+            self.agents,
+            self.steps,
+        ];
+        for (i, x) in f.into_iter().enumerate() {
+            w[2 * i] = x as u32;
+            w[2 * i + 1] = (x >> 32) as u32;
+        }
+        w
+    }
+
     /// From the device accumulator's words.
     pub fn from_words(w: &[u32]) -> Self {
         assert_eq!(w.len(), Self::WORDS, "CommCounts::from_words: 12 words");

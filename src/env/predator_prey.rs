@@ -302,6 +302,11 @@ impl PredatorPrey {
         )
     }
 
+    /// Mutable (step within the episode, episode number), [E] each (a resumed run's state).
+    pub fn counters_mut(&mut self) -> (&mut [u32], &mut [u32]) {
+        (&mut self.step, &mut self.episode)
+    }
+
     /// Step one env (local index e): `actions [N, 2]` → `reward [N]`; returns done.
     pub fn step_env(&mut self, e: usize, actions: &[f32], reward: &mut [f32]) -> u32 {
         let (n2, m2) = (2 * self.c.n, 2 * self.c.m);

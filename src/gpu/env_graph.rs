@@ -132,6 +132,11 @@ impl GpuNeighbourLists {
         g.clear(&self.acc);
     }
 
+    /// Overwrite the cost counters (a resumed run's counts since its last `take_cost`).
+    pub fn write_counts(&self, g: &Gpu, c: &CommCounts) {
+        g.write(&self.acc, &c.to_words());
+    }
+
     /// Read the cost counters back (submits and waits).
     pub fn read_counts(&self, g: &Gpu) -> CommCounts {
         CommCounts::from_words(&g.read_u32(&self.acc))

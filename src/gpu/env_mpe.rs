@@ -413,6 +413,24 @@ impl GpuMpe {
         }
     }
 
+    /// Overwrite the whole state, counters included (the inverse of [`GpuMpe::read_state`]; a
+    /// resumed run). Lengths as `read_state` gives them; the prey fields are empty for CN.
+    pub fn write_state(&self, g: &Gpu, s: &MpeState) {
+        let e = self.num_envs;
+        assert!(
+            s.step.len() == e && s.episode.len() == e,
+            "write_state: step and episode must be [E]"
+        );
+        self.write_bodies(g, &s.pos, &s.vel, &s.prey_pos, &s.prey_vel);
+        let cnt: Vec<u32> = s
+            .step
+            .iter()
+            .zip(&s.episode)
+            .flat_map(|(&a, &b)| [a, b])
+            .collect();
+        g.write(&self.counters, &cnt);
+    }
+
     /// Overwrite the bodies' state (pos, vel [E, N, 2]; prey_pos, prey_vel [E, M, 2] for PP,
     /// empty slices for CN); counters are kept. For hand-built states and syncing from the CPU.
     pub fn write_bodies(
