@@ -519,7 +519,9 @@ fn state_round_trip<B: EnvBackend>(
     };
     let draw = |r: &mut rand::rngs::StdRng, env: &dyn EnvBatch<B>, io: &Io<B>| {
         write_actions(be, env, io, r);
-        let z: Vec<f32> = (0..e * n).map(|_| r.random_bool(0.5) as u32 as f32).collect();
+        let z: Vec<f32> = (0..e * n)
+            .map(|_| r.random_bool(0.5) as u32 as f32)
+            .collect();
         (z, be.read_u32(&io.actions))
     };
     for t in 0..23 {
@@ -562,7 +564,11 @@ fn state_round_trip<B: EnvBackend>(
 #[test]
 fn env_state_round_trips_exactly() {
     let be = CpuBackend::new();
-    let cfgs = [smoke("coop_nav"), smoke("predator_prey"), smoke("tj_medium")];
+    let cfgs = [
+        smoke("coop_nav"),
+        smoke("predator_prey"),
+        smoke("tj_medium"),
+    ];
     let states: Vec<_> = cfgs.iter().map(|c| state_round_trip(&be, c, 6)).collect();
     // A state of another task or another E is refused, naming the source and the tensor.
     let mut pp = be.make_env(&cfgs[1], 6, 5).unwrap();

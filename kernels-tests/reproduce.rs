@@ -1,9 +1,10 @@
 //! `ac2c-gpu reproduce` end to end on the CPU backend with the tiny budget: every table and
 //! curve file of `--table all`, a row per method with finite numbers, a rerun that skips every
-//! cell, a crashed cell that continues to the uninterrupted result, `--emit-jobs` listing every
+//! cell, crashed cells that continue to the uninterrupted result, `--emit-jobs` listing every
 //! cell once (and one of its commands training just that cell), and `--collect` over two folders
 //! of disjoint seeds giving the table of one folder with both.
 
+mod common;
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
@@ -11,13 +12,21 @@ use ac2c_gpu::engine::CpuBackend;
 use ac2c_gpu::reproduce::{
     cell_dir, reproduce, without_backend, Budget, ReproduceArgs, Summary, Table, ABLATED, COMPARED,
 };
+use ac2c_gpu::train::checkpoint::Checkpoint;
+use ac2c_gpu::train::config::RunConfig;
 use ac2c_gpu::train::metrics::read_jsonl;
-use ac2c_gpu::train::{train, TrainArgs};
+use ac2c_gpu::train::{checkpoint_path, replay_path, train, RunState, TrainArgs};
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("ac2c-repro-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     d
+}
+
+/// The counters of a run folder's checkpoint.
+fn run_state(run: &Path) -> RunState {
+    let ck = Checkpoint::read(&checkpoint_path(run)).unwrap();
+    serde_json::from_str(&ck.metadata["state"]).unwrap()
 }
 
 fn run(args: &ReproduceArgs) -> Summary {
@@ -193,31 +202,48 @@ fn table_all_tiny_writes_every_table_and_curve_then_skips_every_cell() {
         t1_before
     );
 
-    // A crash in the middle of a TJ cell (REINFORCE resumes exactly) and of a CN cell (DDPG
-    // restarts): both continue to the uninterrupted cell's numbers.
+    // A crash in the middle of a TJ cell and of a CN cell: both resume (REINFORCE from its
+    // episode-boundary checkpoint, DDPG with its replay file) to the uninterrupted cell's
+    // numbers; a CN cell without its replay file starts over, to the same numbers.
     let be = CpuBackend::new();
     // Halfway: 4 of 8 REINFORCE iterations; 40 of 80 DDPG steps of 16 envs.
-    for (id, halfway) in [
-        ("tjm-ac2c-T0.1-L2-s1", 64 * 12 * 4u64),
-        ("cn-tarmac-T0.3-L1-s1", 16 * 40u64),
+    for (id, halfway, replay) in [
+        ("tjm-ac2c-T0.1-L2-s1", 64 * 12 * 4u64, true),
+        ("cn-tarmac-T0.3-L1-s1", 16 * 40u64, true),
+        ("pp-ac2c-T0.3-L1-s1", 16 * 40u64, false),
     ] {
         let dir = cell_dir(&out, id);
+        let tj = id.starts_with("tj");
         let eval_before = std::fs::read_to_string(dir.join("eval.json")).unwrap();
         let metrics_before = read_jsonl(&dir.join("run/metrics.jsonl")).unwrap();
         std::fs::remove_file(dir.join("eval.json")).unwrap();
         std::fs::remove_dir_all(dir.join("run")).unwrap();
-        // The run as it was when the crash hit: a checkpoint halfway, and a metrics row logged
-        // after it.
+        // The run as it was when the crash hit: a checkpoint halfway (stopped as Ctrl-C
+        // stops it, the schedules unchanged), and a metrics row logged after it.
         train(
             &be,
             &TrainArgs {
                 config: dir.join("config.toml"),
                 out: Some(dir.join("run")),
-                total_env_steps: Some(halfway),
+                stop_at_env_steps: Some(halfway),
                 ..Default::default()
             },
         )
         .unwrap();
+        assert_eq!(
+            ac2c_gpu::train::ddpg::replay_status(
+                &dir.join("run"),
+                &RunConfig::from_file(&dir.join("config.toml")).unwrap(),
+                run_state(&dir.join("run")),
+            )
+            .unwrap()
+                == ac2c_gpu::train::ddpg::ReplayStatus::Matches,
+            !tj,
+            "{id}: a DDPG checkpoint has its replay file"
+        );
+        if !replay {
+            std::fs::remove_file(replay_path(&dir.join("run"))).unwrap();
+        }
         let mut f = std::fs::OpenOptions::new()
             .append(true)
             .open(dir.join("run/metrics.jsonl"))
@@ -227,10 +253,9 @@ fn table_all_tiny_writes_every_table_and_curve_then_skips_every_cell() {
         let mut one = args.clone();
         one.cell = Some(id.into());
         let s = run(&one);
-        let tj = id.starts_with("tj");
         assert_eq!(
             (s.cells, s.resumed, s.trained, s.evaluated),
-            (1, tj as usize, !tj as usize, 1),
+            (1, replay as usize, !replay as usize, 1),
             "{id}"
         );
         let eval_after = std::fs::read_to_string(dir.join("eval.json")).unwrap();
@@ -445,4 +470,67 @@ fn collect_over_disjoint_seeds_equals_one_folder_with_both() {
     for d in [&whole, &a, &b, &merged, &partial] {
         let _ = std::fs::remove_dir_all(d);
     }
+}
+
+/// Ctrl-C (SIGINT) during `ac2c-gpu reproduce`: it stops after the current cell has written its
+/// final checkpoint, starts no other cell, exits with 130 and says to rerun the same command;
+/// rerunning it finishes the table.
+#[cfg(unix)]
+#[test]
+fn ctrl_c_stops_reproduce_after_the_current_cell() {
+    use std::process::{Command, Stdio};
+    let out = tmp("ctrl-c");
+    let cells = out.join("cells");
+    let child = Command::new(env!("CARGO_BIN_EXE_ac2c-gpu"))
+        .args([
+            "reproduce",
+            "--table",
+            "3",
+            "--budget",
+            "tiny",
+            "--seeds",
+            "1",
+        ])
+        .args(["--device", "cpu", "--quiet", "--out"])
+        .arg(&out)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let run_dirs = || -> Vec<PathBuf> {
+        std::fs::read_dir(&cells)
+            .map(|d| d.map(|e| e.unwrap().path().join("run")).collect())
+            .unwrap_or_default()
+    };
+    // A cell's training has begun once its metrics file exists.
+    let started = || run_dirs().iter().any(|r| r.join("metrics.jsonl").exists());
+    let res = common::interrupt_when(child, started, 300);
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert_eq!(res.status.code(), Some(130), "{stderr}");
+    assert!(
+        stderr.contains("interrupted") && stderr.contains("Rerun the same command"),
+        "{stderr}"
+    );
+    let evals = || {
+        run_dirs()
+            .iter()
+            .filter(|r| r.with_file_name("eval.json").exists())
+            .count()
+    };
+    let done = evals();
+    assert!(
+        done < 5,
+        "the other cells were not started ({done} of 5 done)"
+    );
+    for r in run_dirs() {
+        assert!(
+            checkpoint_path(&r).exists(),
+            "{}: a started cell has its checkpoint",
+            r.display()
+        );
+    }
+    let s = run(&ReproduceArgs::new("3", "tiny", &out));
+    assert_eq!((s.cells, s.skipped, s.evaluated), (5, done, 5 - done));
+    assert_eq!(evals(), 5);
+    let _ = std::fs::remove_dir_all(&out);
 }

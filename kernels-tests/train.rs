@@ -11,7 +11,8 @@ use ac2c_gpu::train::checkpoint::Checkpoint;
 use ac2c_gpu::train::config::RunConfig;
 use ac2c_gpu::train::eval::{eval, EvalArgs, EvalResult};
 use ac2c_gpu::train::metrics::read_jsonl;
-use ac2c_gpu::train::{checkpoint_path, train, TrainArgs};
+use ac2c_gpu::train::state_file::StateFile;
+use ac2c_gpu::train::{checkpoint_path, replay_path, train, TrainArgs};
 
 fn repo(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
@@ -552,4 +553,307 @@ fn every_method_trains_and_reports_its_cost() {
             let _ = std::fs::remove_file(&cfg);
         }
     }
+}
+
+// ------------------------------------------------------------------ DDPG resume
+
+/// Smoke DDPG envs: 16 envs, 256 warm-up transitions (16 steps without an update), then one
+/// update per step: update `u` is made at env-step `ddpg_at(u)`.
+fn ddpg_at(u: u64) -> u64 {
+    16 * (15 + u)
+}
+
+/// A smoke DDPG config for the resume tests, written next to the test's runs: a metrics row
+/// every 3 updates and a checkpoint every 7, so that the stops below (updates 20 and 31, and
+/// one in the warm-up) fall on neither. σ is constant: the noise decays over
+/// `total_env_steps`, which the first piece of a split run sets lower (the stop under test is
+/// Ctrl-C's, which leaves the schedule alone: `stop_at_env_steps`).
+fn ddpg_resume_config(config: &str, tag: &str) -> PathBuf {
+    let mut c = RunConfig::from_file(&repo(config)).unwrap();
+    assert_eq!(
+        (c.train.envs, c.train.warmup_transitions),
+        (16, 256),
+        "ddpg_at"
+    );
+    c.train.log_every = 3;
+    c.train.checkpoint_every = 7;
+    c.train.noise_end = c.train.noise_start;
+    let path = tmp(&format!("{tag}.toml"));
+    std::fs::write(&path, c.to_toml()).unwrap();
+    path
+}
+
+fn ddpg_args(cfg: &Path, out: &Path, total: u64, stop_at: Option<u64>, resume: bool) -> TrainArgs {
+    TrainArgs {
+        config: cfg.to_path_buf(),
+        out: Some(out.to_path_buf()),
+        total_env_steps: Some(total),
+        resume,
+        stop_at_env_steps: stop_at,
+        ..Default::default()
+    }
+}
+
+fn run_state(run: &Path) -> serde_json::Value {
+    let ck = Checkpoint::read(&checkpoint_path(run)).unwrap();
+    serde_json::from_str(&ck.metadata["state"]).unwrap()
+}
+
+/// Every tensor of two safetensors files (checkpoint or replay file) bit-equal, and the
+/// metadata values `keys`.
+fn assert_same_file(what: &str, a: &Path, b: &Path, keys: &[&str]) {
+    let (mut fa, mut fb) = (StateFile::open(a).unwrap(), StateFile::open(b).unwrap());
+    let names: Vec<String> = fa.names().into_iter().map(String::from).collect();
+    assert_eq!(
+        names,
+        fb.names(),
+        "{what}: the same tensors in {} and {}",
+        a.display(),
+        b.display()
+    );
+    for name in &names {
+        let (dtype, shape) = fa.info(name).unwrap();
+        assert_eq!(
+            fb.info(name),
+            Some((dtype, shape.clone())),
+            "{what}: {name}"
+        );
+        let (wa, wb) = (
+            fa.read_host(name, dtype, &shape).unwrap(),
+            fb.read_host(name, dtype, &shape).unwrap(),
+        );
+        assert!(wa == wb, "{what}: tensor {name} differs after resume");
+    }
+    for k in keys {
+        assert_eq!(
+            fa.metadata.get(*k),
+            fb.metadata.get(*k),
+            "{what}: metadata {k}"
+        );
+    }
+}
+
+/// Every metrics row equal (all but perf/*, bit-equal f64 from the JSON), as many rows.
+fn assert_same_rows(what: &str, whole: &Path, split: &Path) -> usize {
+    let (rw, rs) = (
+        read_jsonl(&whole.join("metrics.jsonl")).unwrap(),
+        read_jsonl(&split.join("metrics.jsonl")).unwrap(),
+    );
+    assert_eq!(rw.len(), rs.len(), "{what}: metrics rows");
+    for (w, s) in rw.iter().zip(&rs) {
+        assert_eq!(w.len(), s.len(), "{what}: columns");
+        for (k, v) in w {
+            if !k.starts_with("perf/") {
+                assert_eq!(
+                    Some(v),
+                    s.get(k),
+                    "{what}: update {}: {k} differs after resume",
+                    w["updates"]
+                );
+            }
+        }
+    }
+    rw.len()
+}
+
+/// DDPG resumes exactly on the CPU backend: a run stopped three times (in the warm-up by
+/// `total_env_steps`, at updates 20 and 31 by Ctrl-C's path, none a log or checkpoint boundary)
+/// and resumed each time writes the metrics rows of an uninterrupted run (timings aside), ends
+/// with the same checkpoint tensors and counters, and the same replay file.
+fn ddpg_resume_equals_an_uninterrupted_run(config: &str, tag: &str) {
+    let be = CpuBackend::new();
+    let cfg = ddpg_resume_config(config, tag);
+    let total = ddpg_at(40);
+    let (whole, split) = (tmp(&format!("{tag}-whole")), tmp(&format!("{tag}-split")));
+    let t0 = std::time::Instant::now();
+    train(&be, &ddpg_args(&cfg, &whole, total, None, false)).unwrap();
+    let t_whole = t0.elapsed().as_secs_f64();
+    let t0 = std::time::Instant::now();
+    train(&be, &ddpg_args(&cfg, &split, 16 * 10, None, false)).unwrap();
+    assert_eq!(run_state(&split)["updates"], 0, "stopped in the warm-up");
+    for stop in [ddpg_at(20), ddpg_at(31)] {
+        train(&be, &ddpg_args(&cfg, &split, total, Some(stop), true)).unwrap();
+        assert_eq!(run_state(&split)["env_steps"], stop);
+    }
+    train(&be, &ddpg_args(&cfg, &split, total, None, true)).unwrap();
+    println!(
+        "{tag}: uninterrupted {t_whole:.1} s, in four pieces {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
+    assert_eq!(assert_same_rows(tag, &whole, &split), 13);
+    assert_eq!(run_state(&split), run_state(&whole));
+    assert_eq!(run_state(&whole)["updates"], 40);
+    assert_same_file(
+        &format!("{tag} checkpoint"),
+        &checkpoint_path(&whole),
+        &checkpoint_path(&split),
+        &["state"],
+    );
+    assert_same_file(
+        &format!("{tag} replay file"),
+        &replay_path(&whole),
+        &replay_path(&split),
+        &["stamp", "loop"],
+    );
+    for d in [&whole, &split] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+    let _ = std::fs::remove_file(&cfg);
+}
+
+#[test]
+fn ddpg_resume_equals_an_uninterrupted_run_coop_nav() {
+    ddpg_resume_equals_an_uninterrupted_run("configs/smoke/coop_nav.toml", "ddpg-exact-cn");
+}
+
+#[test]
+fn ddpg_resume_equals_an_uninterrupted_run_predator_prey() {
+    ddpg_resume_equals_an_uninterrupted_run("configs/smoke/predator_prey.toml", "ddpg-exact-pp");
+}
+
+/// Without its replay file a DDPG run still resumes, refilling the replay (the warm-up's 15
+/// steps without an update come again) from new episodes; with a replay file of other
+/// counters than the checkpoint it refuses, naming the file and the fix; with
+/// `save_replay = false` it writes none and removes a stale one.
+#[test]
+fn ddpg_resume_without_its_replay_file_refills_or_refuses() {
+    let be = CpuBackend::new();
+    let cfg = ddpg_resume_config("configs/smoke/coop_nav.toml", "ddpg-refill");
+    let run = tmp("ddpg-refill");
+    train(&be, &ddpg_args(&cfg, &run, ddpg_at(20), None, false)).unwrap();
+    let old = std::fs::read(replay_path(&run)).unwrap();
+    train(&be, &ddpg_args(&cfg, &run, ddpg_at(31), None, true)).unwrap();
+    // A crash between the replay file and the checkpoint: the file is one save older.
+    std::fs::write(replay_path(&run), &old).unwrap();
+    let err = format!(
+        "{:#}",
+        train(&be, &ddpg_args(&cfg, &run, ddpg_at(60), None, true)).unwrap_err()
+    );
+    assert!(
+        err.contains("replay.safetensors")
+            && err.contains("update 20")
+            && err.contains("update 31")
+            && err.contains("Delete"),
+        "{err}"
+    );
+    assert_eq!(run_state(&run)["updates"], 31, "nothing was overwritten");
+    std::fs::remove_file(replay_path(&run)).unwrap();
+    train(&be, &ddpg_args(&cfg, &run, ddpg_at(60), None, true)).unwrap();
+    let s = run_state(&run);
+    assert_eq!(s["env_steps"], ddpg_at(60));
+    assert_eq!(s["updates"], 60 - 15, "the replay refilled from empty");
+    let f = StateFile::open(&replay_path(&run)).unwrap();
+    assert!(f.meta("stamp").unwrap().contains("\"updates\":45"));
+    // save_replay = false (set in the run's config): no file, a stale one removed.
+    let rc = run.join("config.toml");
+    let mut c = RunConfig::from_file(&rc).unwrap();
+    assert!(c.train.save_replay, "the default");
+    c.train.save_replay = false;
+    std::fs::write(&rc, c.to_toml()).unwrap();
+    train(&be, &ddpg_args(&cfg, &run, ddpg_at(80), None, true)).unwrap();
+    assert_eq!(run_state(&run)["updates"], 80 - 30, "refilled again");
+    assert!(
+        !replay_path(&run).exists(),
+        "the stale replay file is removed"
+    );
+    let _ = std::fs::remove_dir_all(&run);
+    let _ = std::fs::remove_file(&cfg);
+}
+
+/// A DDPG run on the GPU stops and resumes: its counters continue, and (the device kernels
+/// being deterministic) it writes the uninterrupted GPU run's metrics and checkpoint.
+#[test]
+fn ddpg_resume_on_the_gpu_continues() {
+    let Some(g) = common::gpu("ddpg_resume_on_the_gpu_continues") else {
+        return;
+    };
+    let be = GpuBackend::new(g);
+    let cfg = ddpg_resume_config("configs/smoke/coop_nav.toml", "ddpg-gpu");
+    let total = ddpg_at(12);
+    let (whole, split) = (tmp("ddpg-gpu-whole"), tmp("ddpg-gpu-split"));
+    train(&be, &ddpg_args(&cfg, &whole, total, None, false)).unwrap();
+    train(&be, &ddpg_args(&cfg, &split, ddpg_at(5), None, false)).unwrap();
+    assert_eq!(run_state(&split)["updates"], 5);
+    train(&be, &ddpg_args(&cfg, &split, total, None, true)).unwrap();
+    assert_eq!(run_state(&split), run_state(&whole));
+    assert_eq!(run_state(&split)["updates"], 12);
+    assert_eq!(assert_same_rows("gpu", &whole, &split), 4);
+    assert_same_file(
+        "gpu checkpoint",
+        &checkpoint_path(&whole),
+        &checkpoint_path(&split),
+        &["state"],
+    );
+    for d in [&whole, &split] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+    let _ = std::fs::remove_file(&cfg);
+}
+
+/// Ctrl-C (SIGINT) during `ac2c-gpu train`: the run stops after the current update, writes a
+/// final checkpoint and a replay file that belongs to it, exits 0 and says how to continue.
+/// Resumed without the replay file it warns that the resume is not exact, and continues.
+#[cfg(unix)]
+#[test]
+fn ctrl_c_stops_train_with_a_final_checkpoint() {
+    use std::process::{Command, Stdio};
+    let cfg = ddpg_resume_config("configs/smoke/coop_nav.toml", "ctrl-c");
+    let run = tmp("ctrl-c");
+    let bin = env!("CARGO_BIN_EXE_ac2c-gpu");
+    let child = Command::new(bin)
+        .args([
+            "train",
+            "--device",
+            "cpu",
+            "--quiet",
+            "--total-env-steps",
+            "100000000",
+        ])
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&run)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The first periodic checkpoint (update 7) says training is under way.
+    let out = common::interrupt_when(child, || checkpoint_path(&run).exists(), 300);
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{}\n{stderr}", out.status);
+    assert!(stderr.contains("interrupted"), "{stderr}");
+    assert!(stdout.contains("train --resume --out"), "{stdout}");
+    let s = run_state(&run);
+    let steps = s["env_steps"].as_u64().unwrap();
+    assert!(
+        steps < 100_000_000 && s["updates"].as_u64().unwrap() >= 7,
+        "{s}"
+    );
+    let state: ac2c_gpu::train::RunState = serde_json::from_value(s).unwrap();
+    use ac2c_gpu::train::ddpg::{replay_status, ReplayStatus};
+    let rc = RunConfig::from_file(&run.join("config.toml")).unwrap();
+    assert_eq!(
+        replay_status(&run, &rc, state).unwrap(),
+        ReplayStatus::Matches
+    );
+    std::fs::remove_file(replay_path(&run)).unwrap();
+    let out = Command::new(bin)
+        .args(["train", "--resume", "--device", "cpu", "--quiet"])
+        .args(["--total-env-steps", &(steps + 32).to_string()])
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("without its replay buffer") && stderr.contains("not exactly"),
+        "{stderr}"
+    );
+    assert_eq!(run_state(&run)["env_steps"], steps + 32);
+    let _ = std::fs::remove_dir_all(&run);
+    let _ = std::fs::remove_file(&cfg);
 }

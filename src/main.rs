@@ -298,6 +298,7 @@ fn main() -> Result<()> {
                 out,
                 resume,
                 progress: !quiet,
+                stop_at_env_steps: None,
             };
             let dir = on_backend(
                 device.into(),
@@ -305,6 +306,13 @@ fn main() -> Result<()> {
                 |be| train::train(be, &args),
             )?;
             println!("run folder: {}", dir.display());
+            if train::stop_requested() {
+                println!(
+                    "stopped early; the final checkpoint is written. Continue with: ac2c-gpu \
+                     train --resume --out {}",
+                    dir.display()
+                );
+            }
             Ok(())
         }
         Cmd::Eval {
@@ -423,21 +431,21 @@ fn main() -> Result<()> {
                 ac2c_gpu::reproduce::without_backend(&args)?;
                 return Ok(());
             }
-            // One handler for the whole sweep (train's own is per process, so it would only
-            // ever stop the first cell): stop at once; every file is written atomically, so a
-            // rerun continues from the finished cells and the last checkpoint.
-            let _ = ctrlc::set_handler(|| {
-                eprintln!(
-                    "\nreproduce: interrupted; rerun the same command to continue (finished \
-                     cells are kept)"
-                );
-                std::process::exit(130);
-            });
-            let sum = on_backend(
+            // Ctrl-C stops the sweep after the current cell has written its final checkpoint
+            // (the process-wide handler that training uses); a second Ctrl-C exits at once.
+            ac2c_gpu::train::install_stop_handler();
+            let sum = match on_backend(
                 device.into(),
                 |be| ac2c_gpu::reproduce::reproduce(be, &args),
                 |be| ac2c_gpu::reproduce::reproduce(be, &args),
-            )?;
+            ) {
+                Ok(s) => s,
+                Err(e) if train::stop_requested() => {
+                    eprintln!("{e:#}");
+                    std::process::exit(130);
+                }
+                Err(e) => return Err(e),
+            };
             println!(
                 "{} cells: {} trained, {} resumed, {} evaluated, {} skipped (already evaluated)",
                 sum.cells, sum.trained, sum.resumed, sum.evaluated, sum.skipped

@@ -16,11 +16,13 @@
 //!
 //! Resumable cell by cell: a cell with `eval.json` is skipped. A cell whose run stopped before
 //! its last env-step (a crash, Ctrl-C, a job's time limit) continues according to how `train
-//! --resume` behaves for its algorithm: REINFORCE (TJ) resumes exactly (the metrics rows logged
-//! after the checkpoint are dropped first, so the resumed run writes the rows an uninterrupted
-//! run would), DDPG (CN, PP) restarts from scratch, because its resume refills the replay buffer
-//! and would not give the uninterrupted run's numbers. Either way a crash loses at most the cell
-//! in progress.
+//! --resume`: it resumes exactly (the metrics rows logged after the checkpoint are dropped
+//! first, so the resumed run writes the rows an uninterrupted run would): REINFORCE (TJ) from
+//! its episode-boundary checkpoint, DDPG (CN, PP) from its checkpoint and the replay file
+//! written with it. A DDPG run without a matching replay file (`save_replay = false`, or a crash
+//! between the two writes) starts over instead, so the tables hold uninterrupted runs' numbers.
+//! Either way a crash loses at most the cell in progress. Ctrl-C stops after the current cell
+//! has written its final checkpoint; rerunning the same command continues.
 //!
 //! Beyond one machine: `--emit-jobs` writes one command per cell (`--cell ID` trains and
 //! evaluates only that cell), for GNU parallel or a SLURM job array; `--collect DIR...` reads the
@@ -536,9 +538,9 @@ impl ReproduceArgs {
 pub struct Summary {
     /// Cells the requested tables need (all seeds), or 1 with `--cell`.
     pub cells: usize,
-    /// Cells trained from scratch (DDPG cells that had stopped early count here).
+    /// Cells trained from scratch (stopped DDPG cells without their replay file count here).
     pub trained: usize,
-    /// Cells whose stopped REINFORCE run was resumed from its checkpoint.
+    /// Cells whose stopped run was resumed from its checkpoint.
     pub resumed: usize,
     /// Cells evaluated in this call (trained, resumed, or trained earlier without an eval).
     pub evaluated: usize,
@@ -655,7 +657,22 @@ pub fn reproduce<B: EnvBackend>(be: &B, args: &ReproduceArgs) -> Result<Summary>
         let (i, n) = (i + 1, todo.len());
         // A failing cell (e.g. the NaN guard) would fail again on every rerun: report it, go on
         // with the others, and fail at the end.
-        match run_cell(be, args, plan.budget, cell, cfg, &mut sum) {
+        let result = run_cell(be, args, plan.budget, cell, cfg, &mut sum);
+        if crate::train::stop_requested() {
+            // Ctrl-C: the cell's training has written its final checkpoint (or the cell
+            // finished); nothing else starts.
+            let what = match &result {
+                Ok(_) => "done",
+                Err(_) => "stopped, checkpoint written",
+            };
+            println!("[{i}/{n}] {id} ... {what} ({:.0} s)", secs());
+            bail!(
+                "reproduce: interrupted after cell {id} ({i} of {n}); every finished cell and the \
+                 stopped cell's checkpoint are kept. Rerun the same command to continue:\n  {}",
+                args.command
+            );
+        }
+        match result {
             Ok((what, r)) => println!("[{i}/{n}] {id} ... {what}: {} ({:.0} s)", brief(&r), secs()),
             Err(e) => {
                 println!("[{i}/{n}] {id} ... FAILED ({:.0} s): {e:#}", secs());
@@ -852,9 +869,8 @@ fn run_cell<B: EnvBackend>(
     let mut what = "trained";
     match run_state(&run)? {
         Some(s) if s.env_steps >= total => what = "evaluated (trained earlier)",
-        Some(s) if cfg.algo() == "reinforce" => {
-            // REINFORCE resumes exactly (one episode of every env per iteration, counters and
-            // Adam moments in the checkpoint): drop the rows logged after the checkpoint.
+        Some(s) if resumes_exactly(&run, cfg, s)? => {
+            // Drop the rows logged after the checkpoint: the resumed run writes them again.
             truncate_metrics(&run, s.updates)?;
             crate::train::train(
                 be,
@@ -870,8 +886,8 @@ fn run_cell<B: EnvBackend>(
             sum.resumed += 1;
         }
         state => {
-            // A fresh run; a stopped DDPG run starts over (its resume refills the replay
-            // buffer, so it would not give the uninterrupted run's numbers).
+            // A fresh run; a stopped run that cannot resume exactly (a DDPG run without its
+            // replay file) starts over, so the tables hold uninterrupted runs' numbers.
             if state.is_some() || run.exists() {
                 std::fs::remove_dir_all(&run)
                     .with_context(|| format!("removing the stopped run {}", run.display()))?;
@@ -909,6 +925,14 @@ fn run_cell<B: EnvBackend>(
     write_file_atomic(&eval_path, serde_json::to_string_pretty(&r)?.as_bytes())?;
     sum.evaluated += 1;
     Ok((what, read_eval(&eval_path)?))
+}
+
+/// Whether `train --resume` continues the stopped run in `run` (checkpoint at `s`) exactly:
+/// REINFORCE always (the checkpoint is at an episode boundary); DDPG when its replay file
+/// belongs to the checkpoint.
+fn resumes_exactly(run: &Path, cfg: &RunConfig, s: RunState) -> Result<bool> {
+    use crate::train::ddpg::{replay_status, ReplayStatus};
+    Ok(cfg.algo() == "reinforce" || replay_status(run, cfg, s)? == ReplayStatus::Matches)
 }
 
 /// Quote `s` for a POSIX shell if it needs it.

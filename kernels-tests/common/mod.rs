@@ -181,3 +181,31 @@ pub fn dot(y: &[f64], gy: &[f64]) -> f64 {
 pub fn f64s(v: &[f32]) -> Vec<f64> {
     v.iter().map(|&x| x as f64).collect()
 }
+
+/// Send SIGINT to `child` once `ready()` holds (polled; panics after `secs` or if the child
+/// exits first), then wait for it.
+#[cfg(unix)]
+pub fn interrupt_when(
+    mut child: std::process::Child,
+    ready: impl Fn() -> bool,
+    secs: u64,
+) -> std::process::Output {
+    let t0 = std::time::Instant::now();
+    while !ready() {
+        if let Some(status) = child.try_wait().unwrap() {
+            let out = child.wait_with_output().unwrap();
+            panic!(
+                "exited ({status}) before it could be interrupted:\n{}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        assert!(t0.elapsed().as_secs() < secs, "not ready after {secs} s");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let kill = std::process::Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success(), "kill -INT");
+    child.wait_with_output().unwrap()
+}

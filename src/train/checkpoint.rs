@@ -112,6 +112,15 @@ impl Checkpoint {
 
 /// Write `bytes` to `path` atomically (temp file in the same folder, fsync, rename).
 pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    write_stream_atomic(path, |f| Ok(f.write_all(bytes)?))
+}
+
+/// Write `path` atomically from `fill`, which writes the contents into the temp file (so a big
+/// file need not be built in memory first).
+pub fn write_stream_atomic(
+    path: &Path,
+    fill: impl FnOnce(&mut std::fs::File) -> Result<()>,
+) -> Result<()> {
     let tmp = path.with_extension(match path.extension() {
         Some(e) => format!("{}.tmp", e.to_string_lossy()),
         None => "tmp".into(),
@@ -119,8 +128,7 @@ pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     {
         let mut f =
             std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(bytes)
-            .with_context(|| format!("writing {}", tmp.display()))?;
+        fill(&mut f).with_context(|| format!("writing {}", tmp.display()))?;
         f.sync_all()
             .with_context(|| format!("syncing {}", tmp.display()))?;
     }

@@ -180,6 +180,13 @@ pub struct TrainConfig {
     /// Penalty c·mean(y²) on the actor's pre-tanh output (MADDPG's `p_reg`, 1e-3), which keeps
     /// tanh from saturating at ±1 where its gradient vanishes.
     pub action_reg: f32,
+    /// Write the loop state beside every checkpoint, in `replay.safetensors`: the replay buffer's
+    /// filled part, the envs (bodies, counters), the current step and the metric accumulators, so
+    /// that `--resume` continues exactly as an uninterrupted run would (same seed, same device).
+    /// About 4 bytes × (2O + 2D + U + 6 + 4K) × N per stored env transition: 1.4 GB at the
+    /// paper's CN sizes (100 000 transitions). `false`: no file; a resume then starts with an
+    /// empty replay buffer and new episodes (not exact, and it says so).
+    pub save_replay: bool,
 
     // ---- REINFORCE (TJ)
     /// Envs per minibatch of the update (activations are recomputed per minibatch).
@@ -217,6 +224,7 @@ impl Default for TrainConfig {
             noise_end: 0.05,
             noise_decay_fraction: 0.5,
             action_reg: 1e-3,
+            save_replay: true,
             minibatch_envs: 128,
             bptt_window: 0,
             value_coef: 0.5,

@@ -10,12 +10,12 @@
 //! keep' (0 when the next observation starts a new episode) masks the bootstrap: the episode's
 //! time limit is treated as terminal, as the auto-reset makes o' the next episode's first state.
 
-use anyhow::Result;
+use anyhow::{ensure, Context, Result};
 
 use crate::cpu::activation::Act;
 use crate::cpu::rng::rng_u32;
 use crate::engine::Backend;
-use crate::env::batch::{EnvBackend, EnvBatch};
+use crate::env::batch::{EnvBackend, EnvBatch, EnvState, StateTensor, WordType};
 use crate::env::stream;
 use crate::model::actor::{self, Actor, ActorDims, LabelAct, Lists};
 use crate::model::critic::{self, Critic, CriticDims};
@@ -28,7 +28,7 @@ use crate::train::{
 /// RNG stream of minibatch sampling (key: seed, stream, update, 0).
 const SAMPLE_STREAM: u32 = 0x5A3E;
 
-/// Per-env-transition fields of the replay buffer: (name, words per env).
+/// Per-env-transition fields of the replay buffer: words per env.
 struct Fields {
     obs: usize,
     h: usize,
@@ -76,7 +76,7 @@ impl<B: Backend> Batch<B> {
         }
     }
 
-    /// The fields with their widths, in one order (for copies and gathers).
+    /// The fields with their widths, in one order (for copies, gathers and the replay file).
     fn fields<'a>(&'a self, f: &Fields) -> Vec<(&'a B::Buf, usize)> {
         let l =
             |ls: &'a [B::Buf; 4]| [(&ls[0], f.nk), (&ls[1], f.n), (&ls[2], f.nk), (&ls[3], f.n)];
@@ -91,6 +91,237 @@ impl<B: Backend> Batch<B> {
         v.extend(l(&self.lists2));
         v
     }
+}
+
+/// Names (`replay.{name}` in the replay file) and word types of [`Batch::fields`], in order.
+const FIELD_NAMES: [(&str, WordType); 15] = [
+    ("obs", WordType::F32),
+    ("h", WordType::F32),
+    ("act", WordType::F32),
+    ("rew", WordType::F32),
+    ("n1_idx", WordType::U32),
+    ("n1_count", WordType::U32),
+    ("n2_idx", WordType::U32),
+    ("n2_count", WordType::U32),
+    ("obs2", WordType::F32),
+    ("keep2", WordType::F32),
+    ("h2", WordType::F32),
+    ("n1_idx2", WordType::U32),
+    ("n1_count2", WordType::U32),
+    ("n2_idx2", WordType::U32),
+    ("n2_count2", WordType::U32),
+];
+
+/// The host counters the loop carries between iterations (metadata `loop` of the replay file).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+struct LoopCounters {
+    /// Env transitions in the replay (rows [0, filled) of every field).
+    filled: usize,
+    /// The slot (of E env transitions) the next step writes.
+    next_slot: usize,
+    updates_since_log: u64,
+    steps_since_log: u64,
+    /// The replay's capacity in env transitions (a check: `replay_size` and `envs` unchanged).
+    capacity: usize,
+}
+
+/// Which (env-steps, updates) a replay file belongs to: the checkpoint written after it has the
+/// same counters (metadata `stamp`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+struct Stamp {
+    env_steps: u64,
+    updates: u64,
+}
+
+impl From<RunState> for Stamp {
+    fn from(s: RunState) -> Self {
+        Stamp {
+            env_steps: s.env_steps,
+            updates: s.updates,
+        }
+    }
+}
+
+/// Everything the loop carries between iterations besides the networks and the host counters:
+/// what the replay file holds.
+struct Carry<'a, B: Backend> {
+    f: &'a Fields,
+    replay: &'a Batch<B>,
+    /// The current step: its obs and h are the next step's o and h.
+    cur: &'a Batch<B>,
+    /// Σ reward [E·N] and the loss sums [3 · ALIGN] since the last log.
+    rew_acc: &'a B::Buf,
+    loss_acc: &'a B::Buf,
+    /// E, N, O, D.
+    dims: [usize; 4],
+}
+
+/// Write the replay file of `dir` (the carried state at `st`), atomically; returns its size.
+fn save_carry<B: Backend>(
+    be: &B,
+    dir: &std::path::Path,
+    env: &dyn EnvBatch<B>,
+    c: &Carry<'_, B>,
+    lc: LoopCounters,
+    st: RunState,
+) -> Result<u64> {
+    use crate::train::state_file::{self, Tensor};
+    let [e, n, o, d] = c.dims;
+    let envs = env.save_state(be)?;
+    let losses: Vec<u32> = be
+        .read_u32(c.loss_acc)
+        .into_iter()
+        .step_by(ALIGN)
+        .take(3)
+        .collect();
+    let mut ts: Vec<Tensor<'_, B>> = Vec::new();
+    for ((name, dtype), (buf, w)) in FIELD_NAMES.iter().zip(c.replay.fields(c.f)) {
+        if w > 0 && lc.filled > 0 {
+            let name = format!("replay.{name}");
+            ts.push(Tensor::device(be, &name, *dtype, &[lc.filled, w], buf));
+        }
+    }
+    ts.push(Tensor::device(
+        be,
+        "step.obs",
+        WordType::F32,
+        &[e, n, o],
+        &c.cur.obs,
+    ));
+    ts.push(Tensor::device(
+        be,
+        "step.h",
+        WordType::F32,
+        &[e, n, d],
+        &c.cur.h,
+    ));
+    ts.push(Tensor::device(
+        be,
+        "acc.reward",
+        WordType::F32,
+        &[e, n],
+        c.rew_acc,
+    ));
+    ts.push(Tensor::host("acc.losses", WordType::F32, &[3], &losses));
+    for t in &envs.tensors {
+        ts.push(Tensor::host(&t.name, t.dtype, &t.shape, &t.words));
+    }
+    let mut meta = std::collections::HashMap::new();
+    meta.insert("stamp".into(), serde_json::to_string(&Stamp::from(st))?);
+    meta.insert("loop".into(), serde_json::to_string(&lc)?);
+    meta.insert(
+        "about".into(),
+        "ac2c-gpu DDPG loop state for an exact --resume: replay.* [filled, width] (the filled \
+         rows of the replay ring), step.* (the next step's o and h), acc.* (metric sums since \
+         the last log), env.* (the envs' state)"
+            .into(),
+    );
+    state_file::write(be, &crate::train::replay_path(dir), &ts, meta)
+}
+
+/// Whether a run folder's replay file can continue its checkpoint (at `st`) exactly.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum ReplayStatus {
+    /// It belongs to the checkpoint: `--resume` continues exactly.
+    Matches,
+    /// `[train] save_replay = false`: resume refills the replay (not exact, with a warning).
+    Off,
+    /// No file (a run made before replay files, or one that had it off): as `Off`.
+    Missing,
+    /// The file belongs to other counters than the checkpoint (the run stopped between writing
+    /// the two): `--resume` refuses, with this message and the fix.
+    Stale(String),
+}
+
+/// The [`ReplayStatus`] of `dir` for `cfg` and the checkpoint's counters `st` (reads the
+/// replay file's header only).
+pub fn replay_status(
+    dir: &std::path::Path,
+    cfg: &crate::train::config::RunConfig,
+    st: RunState,
+) -> Result<ReplayStatus> {
+    let path = crate::train::replay_path(dir);
+    if !cfg.train.save_replay {
+        return Ok(ReplayStatus::Off);
+    }
+    if !path.exists() {
+        return Ok(ReplayStatus::Missing);
+    }
+    let p = path.display();
+    let file = crate::train::state_file::StateFile::open(&path)?;
+    let stamp: Stamp = serde_json::from_str(file.meta("stamp")?)
+        .with_context(|| format!("{p}: bad `stamp` metadata"))?;
+    if stamp == Stamp::from(st) {
+        return Ok(ReplayStatus::Matches);
+    }
+    Ok(ReplayStatus::Stale(format!(
+        "{p} belongs to env-step {} / update {}, but the checkpoint to env-step {} / update {} \
+         (the run stopped between writing the two). Delete {p} to resume with an empty replay \
+         buffer and new episodes (not exact), or start the run again",
+        stamp.env_steps, stamp.updates, st.env_steps, st.updates
+    )))
+}
+
+/// Restore the carried state from the replay file of `dir` (whose stamp the caller has checked:
+/// [`ReplayStatus::Matches`]); returns the host counters. The caller rebuilds the lists
+/// (`env.build_lists`).
+fn load_carry<B: Backend>(
+    be: &B,
+    dir: &std::path::Path,
+    env: &mut dyn EnvBatch<B>,
+    c: &Carry<'_, B>,
+    capacity: usize,
+) -> Result<LoopCounters> {
+    use crate::train::state_file::StateFile;
+    let path = crate::train::replay_path(dir);
+    let p = path.display();
+    let [e, n, o, d] = c.dims;
+    let mut file = StateFile::open(&path)?;
+    let lc: LoopCounters = serde_json::from_str(file.meta("loop")?)
+        .with_context(|| format!("{p}: bad `loop` metadata"))?;
+    ensure!(
+        lc.capacity == capacity && lc.filled <= capacity && lc.next_slot * e < capacity.max(1),
+        "{p}: a replay of {} env transitions, this run's holds {capacity} (were [train] \
+         replay_size or envs changed since the checkpoint?). Restore them in config.toml, or \
+         delete {p} to resume with an empty replay buffer (not exact)",
+        lc.capacity
+    );
+    for ((name, dtype), (buf, w)) in FIELD_NAMES.iter().zip(c.replay.fields(c.f)) {
+        if w > 0 && lc.filled > 0 {
+            let name = format!("replay.{name}");
+            file.read_into(be, &name, *dtype, &[lc.filled, w], buf)?;
+        }
+    }
+    file.read_into(be, "step.obs", WordType::F32, &[e, n, o], &c.cur.obs)?;
+    file.read_into(be, "step.h", WordType::F32, &[e, n, d], &c.cur.h)?;
+    file.read_into(be, "acc.reward", WordType::F32, &[e, n], c.rew_acc)?;
+    let losses = file.read_host("acc.losses", WordType::F32, &[3])?;
+    be.clear(c.loss_acc);
+    for (i, w) in losses.into_iter().enumerate() {
+        be.write_u32(&be.slice(c.loss_acc, i * ALIGN, 1), &[w]);
+    }
+    let mut envs = EnvState {
+        source: p.to_string(),
+        ..Default::default()
+    };
+    let names: Vec<String> = file
+        .names()
+        .into_iter()
+        .filter(|x| x.starts_with("env."))
+        .map(String::from)
+        .collect();
+    for name in names {
+        let (dtype, shape) = file.info(&name).expect("a listed tensor");
+        let words = file.read_host(&name, dtype, &shape)?;
+        envs.tensors.push(StateTensor {
+            name,
+            dtype,
+            shape,
+            words,
+        });
+    }
+    env.load_state(be, &envs)?;
+    Ok(lc)
 }
 
 fn lists_of<B: Backend>(l: &[B::Buf; 4]) -> Lists<'_, B::Buf> {
@@ -171,6 +402,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let a_targ = be.upload(&a_init, "target.actor");
     let c_targ = be.upload(&c_init, "target.critic");
     let mut st = RunState::default();
+    let resuming = ctx.resume_from.is_some();
     if let Some((ck, s)) = ctx.resume_from.take() {
         let f = crate::train::checkpoint_path(&ctx.dir)
             .display()
@@ -217,8 +449,6 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let slots = (tc.replay_size / e).max(1);
     let cap = slots * e;
     let replay = Batch::new(be, cap, &f, "replay");
-    let mut filled = 0usize;
-    let mut next_slot = 0usize;
 
     // ---------------------------------------------------------------- update buffers
     let m = tc.batch_size;
@@ -248,11 +478,53 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let loss_one = be.zeros(1, "loss_one");
     let scale = 1.0 / r as f32;
 
-    // ---------------------------------------------------------------- loop
-    env.observe(be, &cur.obs, &keep);
+    // ---------------------------------------------------------------- start, or continue
+    let carry = Carry {
+        f: &f,
+        replay: &replay,
+        cur: &cur,
+        rew_acc: &rew_acc,
+        loss_acc: &loss_acc,
+        dims: [e, n, o, d],
+    };
+    let mut lc = LoopCounters {
+        capacity: cap,
+        ..Default::default()
+    };
+    let status = match resuming {
+        true => replay_status(&ctx.dir, &cfg, st)?,
+        false => ReplayStatus::Missing,
+    };
+    match status {
+        // Exactly where the checkpoint left off: replay, envs, current step, accumulators.
+        ReplayStatus::Matches => lc = load_carry(be, &ctx.dir, env, &carry, cap)?,
+        ReplayStatus::Stale(msg) => anyhow::bail!("{msg}"),
+        why => {
+            if resuming {
+                let why = match why {
+                    ReplayStatus::Off => "[train] save_replay = false".to_string(),
+                    _ => format!("no {}", crate::train::replay_path(&ctx.dir).display()),
+                };
+                ctx.bar.suspend(|| {
+                    eprintln!(
+                        "warning: resuming {} without its replay buffer ({why}): the replay \
+                         starts empty and refills, the envs start new episodes; the run \
+                         continues, but not exactly as an uninterrupted run would",
+                        ctx.dir.display()
+                    )
+                });
+            }
+            env.observe(be, &cur.obs, &keep);
+        }
+    }
+    // The lists are a function of the positions (the same as the stopped run's last build).
     env.build_lists(be);
-    let mut updates_since_log = 0u64;
-    let mut steps_since_log = 0u64;
+    // The counters of the last save (a resumed run's checkpoint is already written).
+    let mut saved = resuming.then_some(Stamp::from(st));
+    let (mut filled, mut next_slot) = (lc.filled, lc.next_slot);
+    let (mut updates_since_log, mut steps_since_log) = (lc.updates_since_log, lc.steps_since_log);
+
+    // ---------------------------------------------------------------- loop
     let mut t_log = std::time::Instant::now();
     let mut counters_log = be.device_counters();
     let total = tc.total_env_steps;
@@ -262,7 +534,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     // pipeline, so training does not pay for it and reports the split as unknown (NaN).
     let timed = ctx.timing || be.device_counters().is_none();
     let (mut t_collect, mut t_update) = (0.0f64, 0.0f64);
-    while st.env_steps < total && !ctx.stopped() {
+    while st.env_steps < total && !ctx.stopped(st.env_steps) {
         let t_phase = std::time::Instant::now();
         // ---- collect one step of every env
         let frac = (st.env_steps as f64 / decay_steps).min(1.0) as f32;
@@ -317,6 +589,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be.submit();
             continue;
         }
+        let mut ck_due = false;
         if ctx.timing {
             be.sync();
         }
@@ -398,6 +671,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             // ---- log and checkpoint
             let log_now = st.updates % tc.log_every == 0;
             let ck_now = st.updates % tc.checkpoint_every == 0;
+            ck_due |= ck_now;
             if log_now || ck_now {
                 check_finite(
                     be,
@@ -475,9 +749,32 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 steps_since_log = 0;
                 t_log = std::time::Instant::now();
             }
-            if ck_now {
-                save(be, ctx, &anet, &cnet, &a_targ, &c_targ, st)?;
-            }
+        }
+        // Checkpoints at iteration boundaries (with updates_per_step > 1 a periodic one comes
+        // after the rest of its step's updates), so a resumed run starts with a collect.
+        if ck_due {
+            let lc = LoopCounters {
+                filled,
+                next_slot,
+                updates_since_log,
+                steps_since_log,
+                capacity: cap,
+            };
+            save(
+                be,
+                ctx,
+                &*env,
+                &carry,
+                lc,
+                Nets {
+                    actor: &anet,
+                    critic: &cnet,
+                    actor_target: &a_targ,
+                    critic_target: &c_targ,
+                },
+                st,
+            )?;
+            saved = Some(Stamp::from(st));
         }
     }
     check_finite(
@@ -488,26 +785,65 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             ("critic parameters", &cnet.params, Some(&clay)),
         ],
     )?;
-    save(be, ctx, &anet, &cnet, &a_targ, &c_targ, st)?;
+    if saved != Some(Stamp::from(st)) {
+        let lc = LoopCounters {
+            filled,
+            next_slot,
+            updates_since_log,
+            steps_since_log,
+            capacity: cap,
+        };
+        save(
+            be,
+            ctx,
+            &*env,
+            &carry,
+            lc,
+            Nets {
+                actor: &anet,
+                critic: &cnet,
+                actor_target: &a_targ,
+                critic_target: &c_targ,
+            },
+            st,
+        )?;
+    }
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
+/// The networks a checkpoint holds.
+struct Nets<'a, B: Backend> {
+    actor: &'a Net<B>,
+    critic: &'a Net<B>,
+    actor_target: &'a B::Buf,
+    critic_target: &'a B::Buf,
+}
+
+/// Write the replay file (if `save_replay`; else remove a stale one), then the checkpoint: a
+/// crash between the two leaves a replay file whose stamp is not the checkpoint's, which resume
+/// detects.
 fn save<B: Backend>(
     be: &B,
     ctx: &RunCtx,
-    anet: &Net<B>,
-    cnet: &Net<B>,
-    a_targ: &B::Buf,
-    c_targ: &B::Buf,
+    env: &dyn EnvBatch<B>,
+    carry: &Carry<'_, B>,
+    lc: LoopCounters,
+    nets: Nets<'_, B>,
     mut st: RunState,
 ) -> Result<()> {
+    let rp = crate::train::replay_path(&ctx.dir);
+    if ctx.cfg.train.save_replay {
+        save_carry(be, &ctx.dir, env, carry, lc, st)?;
+    } else if rp.exists() {
+        std::fs::remove_file(&rp)
+            .with_context(|| format!("removing the stale {}", rp.display()))?;
+    }
     let mut ck = Checkpoint::default();
-    anet.save(be, &mut ck);
-    cnet.save(be, &mut ck);
-    ck.add_flat("target.", &anet.layout, &be.read(a_targ));
-    ck.add_flat("target.", &cnet.layout, &be.read(c_targ));
-    st.actor_t = anet.t;
-    st.critic_t = cnet.t;
+    nets.actor.save(be, &mut ck);
+    nets.critic.save(be, &mut ck);
+    ck.add_flat("target.", &nets.actor.layout, &be.read(nets.actor_target));
+    ck.add_flat("target.", &nets.critic.layout, &be.read(nets.critic_target));
+    st.actor_t = nets.actor.t;
+    st.critic_t = nets.critic.t;
     ctx.save(ck, st)
 }

@@ -12,10 +12,11 @@ pub mod eval;
 pub mod metrics;
 pub mod policy;
 pub mod reinforce;
+pub mod state_file;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::OnceLock;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
@@ -218,6 +219,10 @@ pub struct TrainArgs {
     pub resume: bool,
     /// Show the progress bar (off in tests).
     pub progress: bool,
+    /// Stop as Ctrl-C does once this many env-steps are done (a final checkpoint; the schedules
+    /// still follow `total_env_steps`, so a resumed run continues as if never stopped). For
+    /// tests and scripts that train in pieces.
+    pub stop_at_env_steps: Option<u64>,
 }
 
 /// Counters saved with each checkpoint (metadata key `state`).
@@ -236,7 +241,8 @@ pub struct RunCtx {
     pub device: String,
     pub metrics: MetricsWriter,
     pub bar: indicatif::ProgressBar,
-    pub stop: Arc<AtomicBool>,
+    /// [`TrainArgs::stop_at_env_steps`].
+    pub stop_at: Option<u64>,
     pub start: Instant,
     /// Where a resumed run starts (None: a fresh run).
     pub resume_from: Option<(Checkpoint, RunState)>,
@@ -247,6 +253,49 @@ pub struct RunCtx {
 /// The checkpoint file of a run folder.
 pub fn checkpoint_path(dir: &Path) -> PathBuf {
     dir.join("checkpoint.safetensors")
+}
+
+/// DDPG's loop state beside the checkpoint (replay buffer, envs, current step, accumulators;
+/// `[train] save_replay`).
+pub fn replay_path(dir: &Path) -> PathBuf {
+    dir.join("replay.safetensors")
+}
+
+/// Set by the first Ctrl-C (or SIGTERM) of the process.
+static STOP: AtomicBool = AtomicBool::new(false);
+static HANDLER: OnceLock<()> = OnceLock::new();
+
+/// Install the process-wide Ctrl-C / SIGTERM handler (once; later calls do nothing). The first
+/// signal sets the flag [`stop_requested`] reads: every training loop then stops after its
+/// current update and writes its final checkpoint, and `reproduce` stops after the current
+/// cell. A second signal exits at once with status 130; every file is written atomically, so
+/// the last complete checkpoint is kept.
+pub fn install_stop_handler() {
+    HANDLER.get_or_init(|| {
+        let set = ctrlc::set_handler(|| {
+            if STOP.swap(true, Ordering::SeqCst) {
+                eprintln!(
+                    "\ninterrupted again: exiting now (the last complete checkpoint is kept)"
+                );
+                std::process::exit(130);
+            }
+            eprintln!(
+                "\ninterrupted: stopping after the current update and writing a final checkpoint \
+                 (Ctrl-C again to quit at once)"
+            );
+        });
+        if let Err(e) = set {
+            eprintln!(
+                "warning: could not install the Ctrl-C handler ({e}); Ctrl-C will end training \
+                 without a final checkpoint"
+            );
+        }
+    });
+}
+
+/// Whether Ctrl-C (or SIGTERM) asked this process to stop ([`install_stop_handler`]).
+pub fn stop_requested() -> bool {
+    STOP.load(Ordering::Relaxed)
 }
 
 impl RunCtx {
@@ -279,15 +328,25 @@ impl RunCtx {
         ck.write_atomic(&checkpoint_path(&self.dir))
     }
 
-    pub fn stopped(&self) -> bool {
-        self.stop.load(Ordering::Relaxed)
+    /// Whether the loop should stop (before its next iteration) at `env_steps`: Ctrl-C, or
+    /// [`RunCtx::stop_at`] reached.
+    pub fn stopped(&self, env_steps: u64) -> bool {
+        stop_requested() || self.stop_at.is_some_and(|s| env_steps >= s)
     }
 }
 
 /// Resolve the config and the run folder, then run the algorithm on `be`.
 pub fn train<B: EnvBackend>(be: &B, args: &TrainArgs) -> Result<PathBuf> {
     let (cfg, dir, resume_from) = prepare_run(args)?;
-    run_in(be, cfg, &dir, resume_from, args.progress, false)?;
+    run_until(
+        be,
+        cfg,
+        &dir,
+        resume_from,
+        args.progress,
+        false,
+        args.stop_at_env_steps,
+    )?;
     Ok(dir)
 }
 
@@ -299,6 +358,19 @@ pub fn run_in<B: EnvBackend>(
     resume_from: Option<(Checkpoint, RunState)>,
     progress: bool,
     timing: bool,
+) -> Result<()> {
+    run_until(be, cfg, dir, resume_from, progress, timing, None)
+}
+
+/// [`run_in`], stopping early (as Ctrl-C does) at `stop_at` env-steps if given.
+pub fn run_until<B: EnvBackend>(
+    be: &B,
+    cfg: RunConfig,
+    dir: &Path,
+    resume_from: Option<(Checkpoint, RunState)>,
+    progress: bool,
+    timing: bool,
+    stop_at: Option<u64>,
 ) -> Result<()> {
     let mut env: Box<dyn EnvBatch<B>> = be.make_env(&cfg.env, cfg.train.envs, cfg.train.seed)?;
     let bar = if progress {
@@ -314,13 +386,7 @@ pub fn run_in<B: EnvBackend>(
     } else {
         indicatif::ProgressBar::hidden()
     };
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let s = stop.clone();
-        // A second handler in one process (tests) is an error we can ignore: Ctrl-C then
-        // simply kills the process, as without a handler.
-        let _ = ctrlc::set_handler(move || s.store(true, Ordering::Relaxed));
-    }
+    install_stop_handler();
     let append = resume_from.is_some();
     let mut ctx = RunCtx {
         metrics: MetricsWriter::open(dir, append)?,
@@ -328,7 +394,7 @@ pub fn run_in<B: EnvBackend>(
         cfg,
         dir: dir.to_path_buf(),
         bar,
-        stop,
+        stop_at,
         start: Instant::now(),
         resume_from,
         timing,

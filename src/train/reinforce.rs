@@ -148,7 +148,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let mut steps_since_log = 0u64;
     let mut t_log = std::time::Instant::now();
     let mut counters_log = be.device_counters();
-    while st.env_steps < tc.total_env_steps && !ctx.stopped() {
+    while st.env_steps < tc.total_env_steps && !ctx.stopped(st.env_steps) {
         let iter = st.updates as u32;
         // ---------------------------------------------------------------- collect one episode
         be.clear(&h_roll[0]);
