@@ -265,3 +265,61 @@ impl StateFile {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::CpuBackend;
+
+    #[test]
+    fn round_trip_through_chunks_and_the_safetensors_reader() {
+        let be = CpuBackend::new();
+        // A device tensor longer than one chunk (the last chunk partial), NaN payloads and
+        // u32 words included: every word comes back bit-exact.
+        let n = CHUNK + 3;
+        let big: Vec<u32> = (0..n as u32)
+            .map(|i| i.wrapping_mul(2_654_435_761))
+            .collect();
+        let buf = be.upload_u32(&big, "big");
+        let small = [f32::NAN.to_bits() | 7, 1.5f32.to_bits(), u32::MAX];
+        let dir = std::env::temp_dir().join(format!("ac2c-state-file-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("s.safetensors");
+        let meta = HashMap::from([("stamp".to_string(), "{\"updates\":3}".to_string())]);
+        let ts = [
+            Tensor::device(&be, "a.big", WordType::U32, &[n], &buf),
+            Tensor::host("b.small", WordType::F32, &[3], &small),
+        ];
+        let size = write(&be, &path, &ts, meta).unwrap();
+        assert_eq!(std::fs::metadata(&path).unwrap().len(), size);
+        assert!(!dir.join("s.safetensors.tmp").exists());
+
+        // The safetensors library reads it.
+        let bytes = std::fs::read(&path).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        assert_eq!(st.tensor("b.small").unwrap().dtype(), Dtype::F32);
+        assert_eq!(st.tensor("a.big").unwrap().shape(), &[n]);
+
+        let mut f = StateFile::open(&path).unwrap();
+        assert_eq!(f.names(), vec!["a.big", "b.small"]);
+        assert_eq!(f.meta("stamp").unwrap(), "{\"updates\":3}");
+        assert_eq!(f.info("b.small"), Some((WordType::F32, vec![3])));
+        assert_eq!(f.read_host("b.small", WordType::F32, &[3]).unwrap(), small);
+        let back = be.zeros(n + 5, "back");
+        f.read_into(&be, "a.big", WordType::U32, &[n], &back)
+            .unwrap();
+        let got = be.read_u32(&back);
+        assert!(got[..n] == big[..], "device round trip");
+        assert_eq!(got[n..], [0; 5], "past the tensor untouched");
+
+        // Errors name the file, the tensor and what was expected.
+        let e = f.read_host("b.small", WordType::U32, &[3]).unwrap_err();
+        assert!(format!("{e}").contains("b.small") && format!("{e}").contains("U32"));
+        let e = f.read_host("c", WordType::F32, &[1]).unwrap_err();
+        assert!(format!("{e}").contains("no tensor `c`"), "{e}");
+        std::fs::write(&path, &bytes[..bytes.len() - 4]).unwrap();
+        let e = StateFile::open(&path).err().unwrap();
+        assert!(format!("{e}").contains("truncated"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
