@@ -9,6 +9,13 @@
 //!
 //! keep' (0 when the next observation starts a new episode) masks the bootstrap: the episode's
 //! time limit is treated as terminal, as the auto-reset makes o' the next episode's first state.
+//!
+//! Resume is exact: every checkpoint (periodic ones at step boundaries, the final one, Ctrl-C's)
+//! comes after `replay.safetensors`, which holds what the loop carries between steps besides
+//! the networks ([`Carry`], [`LoopCounters`], the envs' [`EnvState`]) and the checkpoint's
+//! counters as its stamp; `--resume` restores it and rebuilds the lists from the restored
+//! positions, so the run goes on as if never stopped (`[train] save_replay = false`: no file,
+//! a refilled replay and new episodes, with a warning).
 
 use anyhow::{ensure, Context, Result};
 
