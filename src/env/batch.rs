@@ -16,7 +16,7 @@ use anyhow::{bail, ensure, Context, Result};
 
 use crate::engine::Backend;
 use crate::env::coop_nav::CoopNavConfig;
-use crate::env::graph::CommCounts;
+use crate::env::graph::{u64_at, u64_words, CommCounts};
 use crate::env::predator_prey::PredatorPreyConfig;
 use crate::env::traffic_junction::TjConfig;
 use crate::model::actor::Lists;
@@ -176,19 +176,16 @@ impl EpisodeStats {
     /// collisions.
     pub const WORDS: usize = 6;
 
-    pub fn to_words(&self) -> [u32; 6] {
-        let w = |x: u64| [x as u32, (x >> 32) as u32];
-        let [a, b, c] = [w(self.episodes), w(self.successes), w(self.collisions)];
-        [a[0], a[1], b[0], b[1], c[0], c[1]]
+    pub fn to_words(&self) -> [u32; Self::WORDS] {
+        u64_words(&[self.episodes, self.successes, self.collisions])
     }
 
     pub fn from_words(w: &[u32]) -> Self {
         assert_eq!(w.len(), Self::WORDS, "EpisodeStats::from_words: 6 words");
-        let q = |i: usize| w[2 * i] as u64 | (w[2 * i + 1] as u64) << 32;
         EpisodeStats {
-            episodes: q(0),
-            successes: q(1),
-            collisions: q(2),
+            episodes: u64_at(w, 0),
+            successes: u64_at(w, 1),
+            collisions: u64_at(w, 2),
         }
     }
 }
@@ -257,6 +254,45 @@ impl EnvState {
             shape: shape.to_vec(),
             words,
         });
+    }
+
+    /// CN/PP tensors of E envs of N agents: bodies, (PP) prey [E, M, 2] as (pos, vel), counters.
+    #[allow(clippy::too_many_arguments)]
+    pub fn push_mpe(
+        &mut self,
+        e: usize,
+        n: usize,
+        pos: &[f32],
+        vel: &[f32],
+        prey: Option<(&[f32], &[f32])>,
+        step: &[u32],
+        episode: &[u32],
+    ) {
+        self.push_f32("env.pos", &[e, n, 2], pos);
+        self.push_f32("env.vel", &[e, n, 2], vel);
+        if let Some((pp, pv)) = prey {
+            let m = pp.len() / (2 * e.max(1));
+            self.push_f32("env.prey_pos", &[e, m, 2], pp);
+            self.push_f32("env.prey_vel", &[e, m, 2], pv);
+        }
+        self.push_u32("env.step", &[e], step);
+        self.push_u32("env.episode", &[e], episode);
+    }
+
+    /// TJ tensors of E envs of N car slots.
+    pub fn push_tj(&mut self, e: usize, n: usize, st: &crate::env::traffic_junction::TjState) {
+        use crate::env::traffic_junction::{car, env_field};
+        let stride = st.cars.len() / car::FIELDS;
+        self.push_u32("env.cars", &[car::FIELDS, stride], &st.cars);
+        self.push_u32("env.envs", &[e, env_field::FIELDS], &st.envs);
+        self.push_f32("env.pos", &[e, n, 2], &st.pos);
+    }
+
+    /// The counters every task has: cost counts since the last `take_cost`, the `take_stats`
+    /// baseline.
+    pub fn push_counters(&mut self, cost: &CommCounts, taken: &EpisodeStats) {
+        self.push_u32("env.comm_counts", &[CommCounts::WORDS], &cost.to_words());
+        self.push_u32("env.stats_taken", &[EpisodeStats::WORDS], &taken.to_words());
     }
 
     /// Error unless the tensors are exactly `want` (name, dtype, shape), in any order.

@@ -11,7 +11,7 @@ use super::coop_nav::CoopNav;
 use super::graph::{self, CommCounts};
 use super::mpe::MpeEnv;
 use super::predator_prey::PredatorPrey;
-use super::traffic_junction::{car, env_field, TjStats, TrafficJunction};
+use super::traffic_junction::{env_field, TjStats, TrafficJunction};
 use crate::engine::{CpuBackend, CpuBuf};
 use crate::model::actor::Lists;
 
@@ -340,39 +340,30 @@ impl EnvBatch<CpuBackend> for CpuEnvBatch {
         let mut s = EnvState::default();
         let (e, n) = (self.num_envs, self.spec.agents);
         match &self.task {
-            Task::CoopNav(env) => {
-                s.push_f32("env.pos", &[e, n, 2], env.pos());
-                s.push_f32("env.vel", &[e, n, 2], env.vel());
-                s.push_u32("env.step", &[e], env.steps());
-                s.push_u32("env.episode", &[e], env.episodes());
-            }
+            Task::CoopNav(env) => s.push_mpe(
+                e,
+                n,
+                env.pos(),
+                env.vel(),
+                None,
+                env.steps(),
+                env.episodes(),
+            ),
             Task::PredatorPrey(env) => {
-                let m = env.num_prey();
-                s.push_f32("env.pos", &[e, n, 2], env.pos());
-                s.push_f32("env.vel", &[e, n, 2], env.vel());
-                s.push_f32("env.prey_pos", &[e, m, 2], env.prey_pos());
-                s.push_f32("env.prey_vel", &[e, m, 2], env.prey_vel());
-                s.push_u32("env.step", &[e], env.steps());
-                s.push_u32("env.episode", &[e], env.episodes());
+                let prey = Some((env.prey_pos(), env.prey_vel()));
+                s.push_mpe(
+                    e,
+                    n,
+                    env.pos(),
+                    env.vel(),
+                    prey,
+                    env.steps(),
+                    env.episodes(),
+                )
             }
-            Task::Tj(env) => {
-                let st = env.state();
-                let stride = st.cars.len() / car::FIELDS;
-                s.push_u32("env.cars", &[car::FIELDS, stride], &st.cars);
-                s.push_u32("env.envs", &[e, env_field::FIELDS], &st.envs);
-                s.push_f32("env.pos", &[e, n, 2], &st.pos);
-            }
+            Task::Tj(env) => s.push_tj(e, n, env.state()),
         }
-        s.push_u32(
-            "env.comm_counts",
-            &[CommCounts::WORDS],
-            &self.counts.to_words(),
-        );
-        s.push_u32(
-            "env.stats_taken",
-            &[EpisodeStats::WORDS],
-            &self.taken.to_words(),
-        );
+        s.push_counters(&self.counts, &self.taken);
         Ok(s)
     }
 

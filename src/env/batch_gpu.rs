@@ -269,34 +269,13 @@ impl EnvBatch<GpuBackend> for GpuEnvBatch {
         match &self.task {
             Task::Mpe(env) => {
                 let st = env.read_state(g);
-                s.push_f32("env.pos", &[e, n, 2], &st.pos);
-                s.push_f32("env.vel", &[e, n, 2], &st.vel);
-                if env.kind() == MpeKind::PredatorPrey {
-                    let m = env.num_targets();
-                    s.push_f32("env.prey_pos", &[e, m, 2], &st.prey_pos);
-                    s.push_f32("env.prey_vel", &[e, m, 2], &st.prey_vel);
-                }
-                s.push_u32("env.step", &[e], &st.step);
-                s.push_u32("env.episode", &[e], &st.episode);
+                let pp = env.kind() == MpeKind::PredatorPrey;
+                let prey = pp.then_some((&st.prey_pos[..], &st.prey_vel[..]));
+                s.push_mpe(e, n, &st.pos, &st.vel, prey, &st.step, &st.episode);
             }
-            Task::Tj(env) => {
-                let st = env.read_state(g);
-                let stride = st.cars.len() / car::FIELDS;
-                s.push_u32("env.cars", &[car::FIELDS, stride], &st.cars);
-                s.push_u32("env.envs", &[e, env_field::FIELDS], &st.envs);
-                s.push_f32("env.pos", &[e, n, 2], &st.pos);
-            }
+            Task::Tj(env) => s.push_tj(e, n, &env.read_state(g)),
         }
-        s.push_u32(
-            "env.comm_counts",
-            &[CommCounts::WORDS],
-            &self.lists.read_counts(g).to_words(),
-        );
-        s.push_u32(
-            "env.stats_taken",
-            &[EpisodeStats::WORDS],
-            &self.taken.to_words(),
-        );
+        s.push_counters(&self.lists.read_counts(g), &self.taken);
         Ok(s)
     }
 

@@ -286,6 +286,27 @@ impl NeighbourLists {
     }
 }
 
+/// u64 counters as W = 2·len u32 words, (lo, hi) pairs (the device counters' layout).
+pub fn u64_words<const W: usize>(x: &[u64]) -> [u32; W] {
+    assert_eq!(
+        2 * x.len(),
+        W,
+        "u64_words: {} counters into {W} words",
+        x.len()
+    );
+    let mut w = [0u32; W];
+    for (i, &v) in x.iter().enumerate() {
+        w[2 * i] = v as u32;
+        w[2 * i + 1] = (v >> 32) as u32;
+    }
+    w
+}
+
+/// Counter `i` of words laid out by [`u64_words`].
+pub fn u64_at(w: &[u32], i: usize) -> u64 {
+    w[2 * i] as u64 | (w[2 * i + 1] as u64) << 32
+}
+
 /// Message size in bits for hidden size D: w = 32·D.
 pub fn msg_bits(d: usize) -> f64 {
     32.0 * d as f64
@@ -355,33 +376,26 @@ impl CommCounts {
 
     /// The device accumulator's words ((lo, hi) pairs in field order).
     pub fn to_words(&self) -> [u32; Self::WORDS] {
-        let mut w = [0u32; Self::WORDS];
-        let f = [
+        u64_words(&[
             self.n1,
             self.n2_open,
             self.n2_all,
             self.opened,
             self.agents,
             self.steps,
-        ];
-        for (i, x) in f.into_iter().enumerate() {
-            w[2 * i] = x as u32;
-            w[2 * i + 1] = (x >> 32) as u32;
-        }
-        w
+        ])
     }
 
     /// From the device accumulator's words.
     pub fn from_words(w: &[u32]) -> Self {
         assert_eq!(w.len(), Self::WORDS, "CommCounts::from_words: 12 words");
-        let q = |i: usize| w[2 * i] as u64 | (w[2 * i + 1] as u64) << 32;
         CommCounts {
-            n1: q(0),
-            n2_open: q(1),
-            n2_all: q(2),
-            opened: q(3),
-            agents: q(4),
-            steps: q(5),
+            n1: u64_at(w, 0),
+            n2_open: u64_at(w, 1),
+            n2_all: u64_at(w, 2),
+            opened: u64_at(w, 3),
+            agents: u64_at(w, 4),
+            steps: u64_at(w, 5),
         }
     }
 

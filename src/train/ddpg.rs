@@ -163,6 +163,18 @@ struct Carry<'a, B: Backend> {
     dims: [usize; 4],
 }
 
+impl<B: Backend> Carry<'_, B> {
+    /// The f32 tensors besides the replay fields, with their replay-file names and shapes.
+    fn device_tensors(&self) -> [(&'static str, Vec<usize>, &B::Buf); 3] {
+        let [e, n, o, d] = self.dims;
+        [
+            ("step.obs", vec![e, n, o], &self.cur.obs),
+            ("step.h", vec![e, n, d], &self.cur.h),
+            ("acc.reward", vec![e, n], self.rew_acc),
+        ]
+    }
+}
+
 /// Write the replay file of `dir` (the carried state at `st`), atomically; returns its size.
 fn save_carry<B: Backend>(
     be: &B,
@@ -173,7 +185,6 @@ fn save_carry<B: Backend>(
     st: RunState,
 ) -> Result<u64> {
     use crate::train::state_file::{self, Tensor};
-    let [e, n, o, d] = c.dims;
     let envs = env.save_state(be)?;
     let losses: Vec<u32> = be
         .read_u32(c.loss_acc)
@@ -188,27 +199,9 @@ fn save_carry<B: Backend>(
             ts.push(Tensor::device(be, &name, *dtype, &[lc.filled, w], buf));
         }
     }
-    ts.push(Tensor::device(
-        be,
-        "step.obs",
-        WordType::F32,
-        &[e, n, o],
-        &c.cur.obs,
-    ));
-    ts.push(Tensor::device(
-        be,
-        "step.h",
-        WordType::F32,
-        &[e, n, d],
-        &c.cur.h,
-    ));
-    ts.push(Tensor::device(
-        be,
-        "acc.reward",
-        WordType::F32,
-        &[e, n],
-        c.rew_acc,
-    ));
+    for (name, shape, buf) in c.device_tensors() {
+        ts.push(Tensor::device(be, name, WordType::F32, &shape, buf));
+    }
     ts.push(Tensor::host("acc.losses", WordType::F32, &[3], &losses));
     for t in &envs.tensors {
         ts.push(Tensor::host(&t.name, t.dtype, &t.shape, &t.words));
@@ -282,7 +275,7 @@ fn load_carry<B: Backend>(
     use crate::train::state_file::StateFile;
     let path = crate::train::replay_path(dir);
     let p = path.display();
-    let [e, n, o, d] = c.dims;
+    let e = c.dims[0];
     let mut file = StateFile::open(&path)?;
     let lc: LoopCounters = serde_json::from_str(file.meta("loop")?)
         .with_context(|| format!("{p}: bad `loop` metadata"))?;
@@ -299,9 +292,9 @@ fn load_carry<B: Backend>(
             file.read_into(be, &name, *dtype, &[lc.filled, w], buf)?;
         }
     }
-    file.read_into(be, "step.obs", WordType::F32, &[e, n, o], &c.cur.obs)?;
-    file.read_into(be, "step.h", WordType::F32, &[e, n, d], &c.cur.h)?;
-    file.read_into(be, "acc.reward", WordType::F32, &[e, n], c.rew_acc)?;
+    for (name, shape, buf) in c.device_tensors() {
+        file.read_into(be, name, WordType::F32, &shape, buf)?;
+    }
     let losses = file.read_host("acc.losses", WordType::F32, &[3])?;
     be.clear(c.loss_acc);
     for (i, w) in losses.into_iter().enumerate() {
@@ -494,6 +487,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         loss_acc: &loss_acc,
         dims: [e, n, o, d],
     };
+    // The host counters the loop carries (a resumed run's from the replay file).
     let mut lc = LoopCounters {
         capacity: cap,
         ..Default::default()
@@ -528,8 +522,6 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     env.build_lists(be);
     // The counters of the last save (a resumed run's checkpoint is already written).
     let mut saved = resuming.then_some(Stamp::from(st));
-    let (mut filled, mut next_slot) = (lc.filled, lc.next_slot);
-    let (mut updates_since_log, mut steps_since_log) = (lc.updates_since_log, lc.steps_since_log);
 
     // ---------------------------------------------------------------- loop
     let mut t_log = std::time::Instant::now();
@@ -541,7 +533,32 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     // pipeline, so training does not pay for it and reports the split as unknown (NaN).
     let timed = ctx.timing || be.device_counters().is_none();
     let (mut t_collect, mut t_update) = (0.0f64, 0.0f64);
-    while st.env_steps < total && !ctx.stopped(st.env_steps) {
+    // A periodic checkpoint is due (written at the step boundary, before the next collect).
+    let mut ck_due = false;
+    loop {
+        let finished = st.env_steps >= total || ctx.stopped(st.env_steps);
+        if finished {
+            check_finite(
+                be,
+                "end of training",
+                &[
+                    ("actor parameters", &anet.params, Some(&alay)),
+                    ("critic parameters", &cnet.params, Some(&clay)),
+                ],
+            )?;
+        }
+        // Checkpoints at step boundaries (with updates_per_step > 1 a periodic one comes after
+        // the rest of its step's updates), so a resumed run starts with a collect; the final one
+        // unless this state is already saved.
+        if ck_due || (finished && saved != Some(Stamp::from(st))) {
+            let nets = Nets(&anet, &cnet, &a_targ, &c_targ);
+            save(be, ctx, &*env, &carry, lc, nets, st)?;
+            saved = Some(Stamp::from(st));
+            ck_due = false;
+        }
+        if finished {
+            break;
+        }
         let t_phase = std::time::Instant::now();
         // ---- collect one step of every env
         let frac = (st.env_steps as f64 / decay_steps).min(1.0) as f32;
@@ -575,28 +592,27 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         // h for the next step (and h' of this transition): the new state where the agent stays.
         be.scale_rows(roll.h_next(), &cur.keep2, &cur.h2, rows, d, false);
         // ---- store the transition of every env in slot `next_slot`
-        let base = next_slot * e;
+        let base = lc.next_slot * e;
         for ((src, w), (dst, _)) in cur.fields(&f).into_iter().zip(replay.fields(&f)) {
             if w == 0 {
                 continue;
             }
             be.copy(src, &be.slice(dst, base * w, e * w));
         }
-        next_slot = (next_slot + 1) % slots;
-        filled = (filled + e).min(cap);
+        lc.next_slot = (lc.next_slot + 1) % slots;
+        lc.filled = (lc.filled + e).min(cap);
         // The next step starts from o', keep', h'.
         be.copy(&cur.obs2, &cur.obs);
         be.copy(&cur.h2, &cur.h);
         st.env_steps += e as u64;
-        steps_since_log += e as u64;
+        lc.steps_since_log += e as u64;
         ctx.bar.set_position(st.env_steps);
 
         // ---- updates
-        if filled < tc.warmup_transitions.max(m.min(cap)) {
+        if lc.filled < tc.warmup_transitions.max(m.min(cap)) {
             be.submit();
             continue;
         }
-        let mut ck_due = false;
         if ctx.timing {
             be.sync();
         }
@@ -610,7 +626,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 (st.updates >> 32) as u32,
             ];
             let picks: Vec<u32> = (0..m as u32)
-                .map(|j| rng_u32(key, j) % filled as u32)
+                .map(|j| rng_u32(key, j) % lc.filled as u32)
                 .collect();
             be.write_u32(&idx, &picks);
             for ((src, w), (dst, _)) in replay.fields(&f).into_iter().zip(mb.fields(&f)) {
@@ -663,7 +679,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             anet.adam(be);
             be.clear(&cnet.grads);
             st.updates += 1;
-            updates_since_log += 1;
+            lc.updates_since_log += 1;
             if st.updates % tc.target_update_period == 0 {
                 be.polyak_update(&a_targ, &anet.params, tc.tau);
                 be.polyak_update(&c_targ, &cnet.params, tc.tau);
@@ -696,15 +712,15 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 let cost = env.take_cost(be);
                 let stats = env.take_stats(be);
                 let c = cost.report(crate::env::graph::msg_bits(d), e);
-                let steps = (steps_since_log / e as u64).max(1) as f64;
+                let steps = (lc.steps_since_log / e as u64).max(1) as f64;
                 let reward_per_agent_step =
                     ra.iter().map(|&x| x as f64).sum::<f64>() / (steps * rows as f64);
                 let dt = t_log.elapsed().as_secs_f64();
-                let ul = updates_since_log.max(1) as f64;
+                let ul = lc.updates_since_log.max(1) as f64;
                 let comm_total = comm_overhead(method, &c);
                 let per_update = match (be.device_counters(), counters_log) {
                     (Some(now), Some(then)) => {
-                        let k = updates_since_log.max(1) as f64;
+                        let k = lc.updates_since_log.max(1) as f64;
                         ((now.0 - then.0) as f64 / k, (now.1 - then.1) as f64 / k)
                     }
                     _ => (f64::NAN, f64::NAN),
@@ -722,11 +738,11 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     ("losses/controller", la[2] as f64 / ul),
                     (
                         "perf/env_steps_per_s",
-                        steps_since_log as f64 / dt.max(1e-9),
+                        lc.steps_since_log as f64 / dt.max(1e-9),
                     ),
                     (
                         "perf/updates_per_s",
-                        updates_since_log as f64 / dt.max(1e-9),
+                        lc.updates_since_log as f64 / dt.max(1e-9),
                     ),
                     ("perf/elapsed_s", ctx.start.elapsed().as_secs_f64()),
                     (
@@ -740,7 +756,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     (
                         "perf/update_agent_samples_per_s",
                         if timed {
-                            (updates_since_log * (m * n) as u64) as f64 / t_update.max(1e-12)
+                            (lc.updates_since_log * (m * n) as u64) as f64 / t_update.max(1e-12)
                         } else {
                             f64::NAN
                         },
@@ -750,81 +766,19 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 ])?;
                 be.clear(&loss_acc);
                 be.clear(&rew_acc);
-                updates_since_log = 0;
+                lc.updates_since_log = 0;
                 (t_collect, t_update) = (0.0, 0.0);
                 counters_log = be.device_counters();
-                steps_since_log = 0;
+                lc.steps_since_log = 0;
                 t_log = std::time::Instant::now();
             }
         }
-        // Checkpoints at iteration boundaries (with updates_per_step > 1 a periodic one comes
-        // after the rest of its step's updates), so a resumed run starts with a collect.
-        if ck_due {
-            let lc = LoopCounters {
-                filled,
-                next_slot,
-                updates_since_log,
-                steps_since_log,
-                capacity: cap,
-            };
-            save(
-                be,
-                ctx,
-                &*env,
-                &carry,
-                lc,
-                Nets {
-                    actor: &anet,
-                    critic: &cnet,
-                    actor_target: &a_targ,
-                    critic_target: &c_targ,
-                },
-                st,
-            )?;
-            saved = Some(Stamp::from(st));
-        }
-    }
-    check_finite(
-        be,
-        "end of training",
-        &[
-            ("actor parameters", &anet.params, Some(&alay)),
-            ("critic parameters", &cnet.params, Some(&clay)),
-        ],
-    )?;
-    if saved != Some(Stamp::from(st)) {
-        let lc = LoopCounters {
-            filled,
-            next_slot,
-            updates_since_log,
-            steps_since_log,
-            capacity: cap,
-        };
-        save(
-            be,
-            ctx,
-            &*env,
-            &carry,
-            lc,
-            Nets {
-                actor: &anet,
-                critic: &cnet,
-                actor_target: &a_targ,
-                critic_target: &c_targ,
-            },
-            st,
-        )?;
     }
     Ok(())
 }
 
-/// The networks a checkpoint holds.
-struct Nets<'a, B: Backend> {
-    actor: &'a Net<B>,
-    critic: &'a Net<B>,
-    actor_target: &'a B::Buf,
-    critic_target: &'a B::Buf,
-}
+/// The networks a checkpoint holds: actor, critic, target actor, target critic.
+struct Nets<'a, B: Backend>(&'a Net<B>, &'a Net<B>, &'a B::Buf, &'a B::Buf);
 
 /// Write the replay file (if `save_replay`; else remove a stale one), then the checkpoint: a
 /// crash between the two leaves a replay file whose stamp is not the checkpoint's, which resume
@@ -845,12 +799,13 @@ fn save<B: Backend>(
         std::fs::remove_file(&rp)
             .with_context(|| format!("removing the stale {}", rp.display()))?;
     }
+    let Nets(actor, critic, actor_target, critic_target) = nets;
     let mut ck = Checkpoint::default();
-    nets.actor.save(be, &mut ck);
-    nets.critic.save(be, &mut ck);
-    ck.add_flat("target.", &nets.actor.layout, &be.read(nets.actor_target));
-    ck.add_flat("target.", &nets.critic.layout, &be.read(nets.critic_target));
-    st.actor_t = nets.actor.t;
-    st.critic_t = nets.critic.t;
+    actor.save(be, &mut ck);
+    critic.save(be, &mut ck);
+    ck.add_flat("target.", &actor.layout, &be.read(actor_target));
+    ck.add_flat("target.", &critic.layout, &be.read(critic_target));
+    st.actor_t = actor.t;
+    st.critic_t = critic.t;
     ctx.save(ck, st)
 }

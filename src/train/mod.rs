@@ -338,15 +338,12 @@ impl RunCtx {
 /// Resolve the config and the run folder, then run the algorithm on `be`.
 pub fn train<B: EnvBackend>(be: &B, args: &TrainArgs) -> Result<PathBuf> {
     let (cfg, dir, resume_from) = prepare_run(args)?;
-    run_until(
-        be,
-        cfg,
-        &dir,
-        resume_from,
-        args.progress,
-        false,
-        args.stop_at_env_steps,
-    )?;
+    let opts = RunOptions {
+        progress: args.progress,
+        timing: false,
+        stop_at: args.stop_at_env_steps,
+    };
+    run_with(be, cfg, &dir, resume_from, opts)?;
     Ok(dir)
 }
 
@@ -359,19 +356,38 @@ pub fn run_in<B: EnvBackend>(
     progress: bool,
     timing: bool,
 ) -> Result<()> {
-    run_until(be, cfg, dir, resume_from, progress, timing, None)
+    let opts = RunOptions {
+        progress,
+        timing,
+        stop_at: None,
+    };
+    run_with(be, cfg, dir, resume_from, opts)
 }
 
-/// [`run_in`], stopping early (as Ctrl-C does) at `stop_at` env-steps if given.
-pub fn run_until<B: EnvBackend>(
+/// How [`run_with`] runs.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct RunOptions {
+    /// Show the progress bar.
+    pub progress: bool,
+    /// [`RunCtx::timing`].
+    pub timing: bool,
+    /// [`RunCtx::stop_at`].
+    pub stop_at: Option<u64>,
+}
+
+/// [`run_in`] with all its options.
+pub fn run_with<B: EnvBackend>(
     be: &B,
     cfg: RunConfig,
     dir: &Path,
     resume_from: Option<(Checkpoint, RunState)>,
-    progress: bool,
-    timing: bool,
-    stop_at: Option<u64>,
+    opts: RunOptions,
 ) -> Result<()> {
+    let RunOptions {
+        progress,
+        timing,
+        stop_at,
+    } = opts;
     let mut env: Box<dyn EnvBatch<B>> = be.make_env(&cfg.env, cfg.train.envs, cfg.train.seed)?;
     let bar = if progress {
         let b = indicatif::ProgressBar::new(cfg.train.total_env_steps);
