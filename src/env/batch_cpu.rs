@@ -6,7 +6,7 @@
 
 use anyhow::Result;
 
-use super::batch::{EnvBackend, EnvBatch, EnvConfig, EnvSpec, EpisodeStats, Snapshot};
+use super::batch::{EnvBackend, EnvBatch, EnvConfig, EnvSpec, EnvState, EpisodeStats, Snapshot};
 use super::coop_nav::CoopNav;
 use super::graph::{self, CommCounts};
 use super::mpe::MpeEnv;
@@ -345,6 +345,73 @@ impl EnvBatch<CpuBackend> for CpuEnvBatch {
             "set_p_arrive: p = {p} not in [0, 1]"
         );
         env.set_p_arrive(p);
+        Ok(())
+    }
+
+    fn save_state(&self, _be: &CpuBackend) -> Result<EnvState> {
+        let mut s = EnvState::default();
+        let (e, n) = (self.num_envs, self.spec.agents);
+        match &self.task {
+            Task::CoopNav(env) => s.push_mpe(
+                e,
+                n,
+                env.pos(),
+                env.vel(),
+                None,
+                env.steps(),
+                env.episodes(),
+            ),
+            Task::PredatorPrey(env) => {
+                let prey = Some((env.prey_pos(), env.prey_vel()));
+                s.push_mpe(
+                    e,
+                    n,
+                    env.pos(),
+                    env.vel(),
+                    prey,
+                    env.steps(),
+                    env.episodes(),
+                )
+            }
+            Task::Tj(env) => s.push_tj(e, n, env.state()),
+        }
+        s.push_counters(&self.counts, &self.taken);
+        Ok(s)
+    }
+
+    fn load_state(&mut self, _be: &CpuBackend, state: &EnvState) -> Result<()> {
+        state.check(&self.cfg.state_layout(self.num_envs))?;
+        match &mut self.task {
+            Task::CoopNav(env) => {
+                env.pos_mut().copy_from_slice(state.f32s("env.pos"));
+                env.vel_mut().copy_from_slice(state.f32s("env.vel"));
+                let (step, episode) = env.counters_mut();
+                step.copy_from_slice(state.words("env.step"));
+                episode.copy_from_slice(state.words("env.episode"));
+            }
+            Task::PredatorPrey(env) => {
+                let (pos, vel, prey_pos, prey_vel) = env.state_mut();
+                pos.copy_from_slice(state.f32s("env.pos"));
+                vel.copy_from_slice(state.f32s("env.vel"));
+                prey_pos.copy_from_slice(state.f32s("env.prey_pos"));
+                prey_vel.copy_from_slice(state.f32s("env.prey_vel"));
+                let (step, episode) = env.counters_mut();
+                step.copy_from_slice(state.words("env.step"));
+                episode.copy_from_slice(state.words("env.episode"));
+            }
+            Task::Tj(env) => {
+                let st = env.state_mut();
+                st.cars.copy_from_slice(state.words("env.cars"));
+                st.envs.copy_from_slice(state.words("env.envs"));
+                st.pos.copy_from_slice(state.f32s("env.pos"));
+                let a = env.active();
+                CpuBuf::borrow_set(&[], &[&self.active], |_, w| {
+                    as_u32_mut(w[0]).copy_from_slice(a)
+                });
+            }
+        }
+        self.counts = CommCounts::from_words(state.words("env.comm_counts"));
+        self.taken = EpisodeStats::from_words(state.words("env.stats_taken"));
         Ok(())
     }
 }

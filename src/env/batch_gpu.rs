@@ -5,12 +5,12 @@
 
 use anyhow::{ensure, Result};
 
-use super::batch::{EnvBackend, EnvBatch, EnvConfig, EnvSpec, EpisodeStats, Snapshot};
+use super::batch::{EnvBackend, EnvBatch, EnvConfig, EnvSpec, EnvState, EpisodeStats, Snapshot};
 use super::graph::{CommCounts, MAX_AGENTS};
-use super::traffic_junction::{car, env_field, plane_stride, TjLayout};
+use super::traffic_junction::{car, env_field, plane_stride, TjLayout, TjState};
 use crate::engine::GpuBackend;
 use crate::gpu::env_graph::GpuNeighbourLists;
-use crate::gpu::env_mpe::GpuMpe;
+use crate::gpu::env_mpe::{GpuMpe, MpeKind, MpeState};
 use crate::gpu::env_tj::TjGpu;
 use crate::gpu::GpuBuf;
 use crate::model::actor::Lists;
@@ -271,6 +271,63 @@ impl EnvBatch<GpuBackend> for GpuEnvBatch {
             "set_p_arrive: p = {p} not in [0, 1]"
         );
         env.set_p_arrive(p);
+        Ok(())
+    }
+
+    fn save_state(&self, be: &GpuBackend) -> Result<EnvState> {
+        let g = &be.gpu;
+        let mut s = EnvState::default();
+        let (e, n) = (self.num_envs, self.spec.agents);
+        match &self.task {
+            Task::Mpe(env) => {
+                let st = env.read_state(g);
+                let pp = env.kind() == MpeKind::PredatorPrey;
+                let prey = pp.then_some((&st.prey_pos[..], &st.prey_vel[..]));
+                s.push_mpe(e, n, &st.pos, &st.vel, prey, &st.step, &st.episode);
+            }
+            Task::Tj(env) => s.push_tj(e, n, &env.read_state(g)),
+        }
+        s.push_counters(&self.lists.read_counts(g), &self.taken);
+        Ok(s)
+    }
+
+    fn load_state(&mut self, be: &GpuBackend, state: &EnvState) -> Result<()> {
+        let g = &be.gpu;
+        state.check(&self.cfg.state_layout(self.num_envs))?;
+        match &self.task {
+            Task::Mpe(env) => {
+                let pp = env.kind() == MpeKind::PredatorPrey;
+                let prey = |name: &str| {
+                    if pp {
+                        state.f32s(name).to_vec()
+                    } else {
+                        Vec::new()
+                    }
+                };
+                env.write_state(
+                    g,
+                    &MpeState {
+                        pos: state.f32s("env.pos").to_vec(),
+                        vel: state.f32s("env.vel").to_vec(),
+                        prey_pos: prey("env.prey_pos"),
+                        prey_vel: prey("env.prey_vel"),
+                        step: state.words("env.step").to_vec(),
+                        episode: state.words("env.episode").to_vec(),
+                    },
+                );
+            }
+            Task::Tj(env) => env.write_state(
+                g,
+                &TjState {
+                    cars: state.words("env.cars").to_vec(),
+                    envs: state.words("env.envs").to_vec(),
+                    pos: state.f32s("env.pos").to_vec(),
+                },
+            ),
+        }
+        self.lists
+            .write_counts(g, &CommCounts::from_words(state.words("env.comm_counts")));
+        self.taken = EpisodeStats::from_words(state.words("env.stats_taken"));
         Ok(())
     }
 }

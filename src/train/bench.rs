@@ -162,6 +162,8 @@ pub fn update<B: EnvBackend>(
     t.updates_per_step = 1;
     t.log_every = updates;
     t.checkpoint_every = u64::MAX / 2;
+    // The run folder is a temporary one: no replay file with its final checkpoint.
+    t.save_replay = false;
     let warm_steps = batch.div_ceil(t.envs) as u64;
     t.total_env_steps = (warm_steps + updates) * t.envs as u64;
     let dir = std::env::temp_dir().join(format!("ac2c-bench-update-{}", std::process::id()));

@@ -155,7 +155,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         _ => anyhow::bail!("REINFORCE trains Traffic Junction only"),
     };
     let mut p_arrive = p_final;
-    while st.env_steps < tc.total_env_steps && !ctx.stopped() {
+    while st.env_steps < tc.total_env_steps && !ctx.stopped(st.env_steps) {
         let iter = st.updates as u32;
         if tc.p_arrive_start >= 0.0 {
             p_arrive = tc.p_arrive_at(st.env_steps, p_final);
