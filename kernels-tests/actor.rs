@@ -371,3 +371,149 @@ fn actor_backward_is_the_gradient_of_forward() {
         }
     }
 }
+
+/// Under the learned gate round two projects only the rows it reads: q of the open rows, k and
+/// v of the rows in S2 ∪ self of an open row (`round2.needed`, checked against its definition
+/// over the brute-force lists: this also checks that the two-hop relation is symmetric, which
+/// the actor relies on), zeros elsewhere; the kept rows, c2 and y equal a dense round two
+/// (every row projected, then gated attention) on the same c1.
+fn check_learned_gate_rows<B: Backend>(be: &B, seed: u64) {
+    let dims = ActorDims {
+        agents: 6,
+        obs: 9,
+        hidden: 20,
+        actions: 2,
+        value_head: false,
+        comm: Comm::Ac2c,
+    };
+    let (n, d, k) = (dims.agents, dims.hidden, dims.agents - 1);
+    let rows = E * n;
+    let layout = actor::layout("actor", &dims);
+    let params = init_uniform(&layout, seed as u32, |name, _| {
+        3.0 * actor::init_bound("actor", &dims, name)
+    });
+    let mut r = rng(seed);
+    let obs = uniform(&mut r, rows * dims.obs, -1.0, 1.0);
+    let h = uniform(&mut r, rows * d, -1.0, 1.0);
+    let l = lists(n, 0.7, seed + 1);
+    let flat = be.upload(&params, "params");
+    let a = Actor::new(be, "actor", dims, &flat);
+    let (ob, hb) = (be.upload(&obs, "obs"), be.upload(&h, "h"));
+    let lb: Vec<B::Buf> = l.iter().map(|v| be.upload_u32(v, "list")).collect();
+    let lists = Lists {
+        n1_idx: &lb[0],
+        n1_count: &lb[1],
+        n2_idx: &lb[2],
+        n2_count: &lb[3],
+    };
+    let mut acts = a.alloc_acts(be, rows);
+    a.forward(be, &ob, &hb, &lists, Gate::Open, &mut acts);
+    // A threshold that opens about a sixth of the rows, in a gap of the p values.
+    let mut p = be.read(&acts.p);
+    p.sort_by(|x, y| x.partial_cmp(y).unwrap());
+    let at = rows - rows / 6;
+    let t = 0.5 * (p[at - 1] + p[at]);
+    assert!(p[at] - p[at - 1] > 1e-5, "p too clustered");
+    a.forward(
+        be,
+        &ob,
+        &hb,
+        &lists,
+        Gate::Learned { threshold: t },
+        &mut acts,
+    );
+    let named: std::collections::HashMap<String, Vec<f32>> = acts
+        .named()
+        .into_iter()
+        .map(|(name, b)| (name, be.read(b)))
+        .collect();
+    let (z, needed) = (&named["z"], &named["round2.needed"]);
+    // needed[j] = z_j or some open i has j in N2(i), from the lists themselves.
+    let mut want = z.clone();
+    for row in 0..rows {
+        if z[row] == 1.0 {
+            let e = row / n;
+            for s in 0..l[3][row] as usize {
+                want[e * n + l[2][row * k + s] as usize] = 1.0;
+            }
+        }
+    }
+    assert_eq!(needed, &want, "round2.needed");
+    let open = z.iter().filter(|&&v| v == 1.0).count();
+    let kept = needed.iter().filter(|&&v| v == 1.0).count();
+    assert!(
+        0 < open && open < kept && kept < rows,
+        "want open rows, k/v-only rows and skipped rows: {open} open, {kept} kept of {rows}"
+    );
+    // The dense round two on the same c1.
+    let c1 = be.upload(&named["c1"], "c1");
+    let w = |name: &str| {
+        let e = layout.entry(&format!("actor.round2.{name}"));
+        be.upload(&params[e.offset..e.offset + e.len], name)
+    };
+    let dense: Vec<B::Buf> = ["wq", "wk", "wv"]
+        .iter()
+        .map(|name| {
+            let y = be.zeros(rows * d, "dense");
+            be.linear_forward(&c1, &w(name), None, &y, rows, d, d);
+            y
+        })
+        .collect();
+    for (i, (t, mask)) in ["q", "k", "v"].iter().zip([z, needed, needed]).enumerate() {
+        let got = &named[&format!("round2.{t}")];
+        let full = be.read(&dense[i]);
+        let kept_rows: Vec<f32> = (0..rows * d)
+            .map(|x| if mask[x / d] == 1.0 { full[x] } else { 0.0 })
+            .collect();
+        assert_close(
+            &format!("round2.{t}"),
+            got,
+            &kept_rows,
+            &[("row", rows), ("ch", d)],
+            ATOL,
+            RTOL,
+        );
+        for row in (0..rows).filter(|&row| mask[row] == 0.0) {
+            assert!(
+                got[row * d..(row + 1) * d].iter().all(|&v| v == 0.0),
+                "{t} row {row}"
+            );
+        }
+    }
+    let (c2, sc, wt) = (
+        be.zeros(rows * d, "c2"),
+        be.zeros(rows * (k + 1), "s"),
+        be.zeros(rows * (k + 1), "w"),
+    );
+    let zb = be.upload(z, "z");
+    be.attention_forward(
+        &dense[0],
+        &dense[1],
+        &dense[2],
+        &lb[2],
+        &lb[3],
+        Some(&zb),
+        &c2,
+        &sc,
+        &wt,
+        n,
+        k,
+        d,
+    );
+    assert_close(
+        "c2",
+        &named["c2"],
+        &be.read(&c2),
+        &[("row", rows), ("ch", d)],
+        ATOL,
+        RTOL,
+    );
+}
+
+#[test]
+fn learned_gate_projects_only_the_rows_round_two_reads() {
+    check_learned_gate_rows(&CpuBackend::new(), 31);
+    if let Some(g) = gpu("learned_gate_projects_only_the_rows_round_two_reads") {
+        check_learned_gate_rows(&GpuBackend::new(g), 31);
+    }
+}

@@ -312,3 +312,68 @@ fn linear_backward_input_gradcheck_f64() {
     };
     grad_check("linear dx (input only)", &x, &dx, loss, 1000);
 }
+
+/// The row-masked forward (round two's projections under the learned gate): the CPU fast path
+/// (gather, GEMM, scatter) = the plain loops, and the GPU (linear + scale rows) = the CPU, with
+/// masks keeping no row, every row, and a random third of them; masked rows are exactly 0.
+#[test]
+fn linear_forward_rows_matches_cpu() {
+    use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
+    let g = gpu("linear_forward_rows_matches_cpu").map(GpuBackend::new);
+    let cb = CpuBackend::new();
+    for (si, &(rows, din, dout)) in SHAPES.iter().enumerate() {
+        if rows * din * dout > 50_000_000 {
+            continue;
+        }
+        let (x, w, _, _) = inputs(500 + si as u64, rows, din, dout);
+        let mut r = rng(600 + si as u64);
+        let third: Vec<f32> = uniform(&mut r, rows, 0.0, 1.0)
+            .into_iter()
+            .map(|u| if u < 0.33 { 1.0 } else { 0.0 })
+            .collect();
+        for (mi, mask) in [vec![0.0; rows], vec![1.0; rows], third].iter().enumerate() {
+            let mut want = vec![0.0; rows * dout];
+            cpu::linear::forward_rows_naive(&x, &w, mask, &mut want, rows, din, dout);
+            let name = format!("{rows}x{din}->{dout} mask {mi}");
+            let cpu_got = {
+                let (bx, bw, bm) = (cb.upload(&x, "x"), cb.upload(&w, "w"), cb.upload(mask, "m"));
+                // Written, not accumulated: start from garbage.
+                let by = cb.upload(&vec![7.0f32; rows * dout], "y");
+                let bt = cb.zeros(rows * dout, "t");
+                cb.linear_forward_rows(&bx, &bw, &bm, &by, &bt, rows, din, dout);
+                cb.read(&by)
+            };
+            assert_close(
+                &format!("linear_forward_rows cpu {name}"),
+                &cpu_got,
+                &want,
+                &[("row", rows), ("out", dout)],
+                atol_for_sum(din),
+                RTOL,
+            );
+            for (row, &m) in mask.iter().enumerate() {
+                if m == 0.0 {
+                    assert!(cpu_got[row * dout..(row + 1) * dout]
+                        .iter()
+                        .all(|&v| v == 0.0));
+                }
+            }
+            if let Some(gb) = &g {
+                let (bx, bw, bm) = (gb.upload(&x, "x"), gb.upload(&w, "w"), gb.upload(mask, "m"));
+                let (by, bt) = (
+                    gb.upload(&vec![7.0f32; rows * dout], "y"),
+                    gb.zeros(rows * dout, "t"),
+                );
+                gb.linear_forward_rows(&bx, &bw, &bm, &by, &bt, rows, din, dout);
+                assert_close(
+                    &format!("linear_forward_rows gpu {name}"),
+                    &gb.read(&by),
+                    &cpu_got,
+                    &[("row", rows), ("out", dout)],
+                    atol_for_sum(din),
+                    RTOL,
+                );
+            }
+        }
+    }
+}

@@ -118,6 +118,109 @@ pub fn backward_input(w: &[f32], dy: &[f32], dx: &mut [f32], rows: usize, din: u
     );
 }
 
+/// Reference row-masked forward without bias: y[r] = x[r] Wᵀ where mask[r] ≠ 0, y[r] = 0
+/// elsewhere (written). For a layer whose masked-out rows nobody reads: round two's q/k/v of
+/// agents that neither opened nor are attended to by one that did.
+pub fn forward_rows_naive<R: Real>(
+    x: &[R],
+    w: &[R],
+    mask: &[R],
+    y: &mut [R],
+    rows: usize,
+    din: usize,
+    dout: usize,
+) {
+    for r in 0..rows {
+        let yr = &mut y[r * dout..(r + 1) * dout];
+        if mask[r] == R::zero() {
+            yr.fill(R::zero());
+            continue;
+        }
+        let xr = &x[r * din..(r + 1) * din];
+        for (o, v) in yr.iter_mut().enumerate() {
+            let wo = &w[o * din..(o + 1) * din];
+            *v = xr
+                .iter()
+                .zip(wo)
+                .fold(R::zero(), |acc, (&a, &b)| acc + a * b);
+        }
+    }
+}
+
+/// Host scratch of [`forward_rows`]: the kept rows' inputs and outputs and their indices.
+#[derive(Default)]
+pub struct RowsScratch {
+    idx: Vec<usize>,
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+}
+
+/// Fast f32 row-masked forward, same contract as [`forward_rows_naive`]: the kept rows are
+/// gathered, multiplied by one GEMM and scattered back, so the cost follows the kept rows.
+#[allow(clippy::too_many_arguments)]
+pub fn forward_rows(
+    x: &[f32],
+    w: &[f32],
+    mask: &[f32],
+    y: &mut [f32],
+    scratch: &mut RowsScratch,
+    rows: usize,
+    din: usize,
+    dout: usize,
+) {
+    use rayon::prelude::*;
+    let RowsScratch { idx, xs, ys } = scratch;
+    idx.clear();
+    idx.extend((0..rows).filter(|&r| mask[r] != 0.0));
+    let m = idx.len();
+    if m == rows {
+        // Every row kept: the plain GEMM (no copies).
+        return matmul(
+            x,
+            row_major(din),
+            w,
+            transposed(din),
+            y,
+            rows,
+            dout,
+            din,
+            false,
+        );
+    }
+    let rb = crate::cpu::ROW_CHUNK;
+    y[..rows * dout]
+        .par_chunks_mut(rb * dout)
+        .for_each(|b| b.fill(0.0));
+    if m == 0 || dout == 0 {
+        return;
+    }
+    xs.resize(m * din.max(1), 0.0);
+    ys.resize(m * dout, 0.0);
+    xs[..m * din]
+        .par_chunks_mut(rb * din.max(1))
+        .zip(idx.par_chunks(rb))
+        .for_each(|(xb, ib)| {
+            for (xr, &r) in xb.chunks_exact_mut(din.max(1)).zip(ib) {
+                xr[..din].copy_from_slice(&x[r * din..(r + 1) * din]);
+            }
+        });
+    matmul(
+        &xs[..m * din],
+        row_major(din),
+        w,
+        transposed(din),
+        &mut ys[..m * dout],
+        m,
+        dout,
+        din,
+        false,
+    );
+    // Scatter: each kept row to its place (distinct rows; sequential copies of D floats).
+    for (yr, &r) in ys[..m * dout].chunks_exact(dout).zip(idx.iter()) {
+        y[r * dout..(r + 1) * dout].copy_from_slice(yr);
+    }
+}
+
 /// Fast f32 forward (GEMM + bias), same contract as [`forward_naive`].
 pub fn forward(
     x: &[f32],

@@ -63,6 +63,26 @@ pub trait Backend {
         din: usize,
         dout: usize,
     );
+    /// y [B, O] = x [B, I] Wᵀ on the rows where mask [B] ≠ 0, and 0 on the others (written; no
+    /// bias): a layer whose masked-out rows nobody reads (AC2C's round-two q/k/v under the
+    /// learned gate). The CPU multiplies only the kept rows (`cpu::linear::forward_rows`); this
+    /// default, which the GPU uses, multiplies every row into `tmp` [B, O] and scales the rows
+    /// by the mask (the linear and scale-rows shaders).
+    #[allow(clippy::too_many_arguments)]
+    fn linear_forward_rows(
+        &self,
+        x: &Self::Buf,
+        w: &Self::Buf,
+        mask: &Self::Buf,
+        y: &Self::Buf,
+        tmp: &Self::Buf,
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        self.linear_forward(x, w, None, tmp, rows, din, dout);
+        self.scale_rows(tmp, mask, y, rows, dout, false);
+    }
     /// dx [B, I] = dy [B, O] · W [O, I] (written) and nothing else: the input gradient of
     /// [`Backend::linear_forward`] where the parameter gradients are not wanted.
     fn linear_backward_input(
@@ -470,6 +490,7 @@ pub trait Backend {
 #[derive(Default)]
 pub struct CpuBackend {
     gru_scratch: RefCell<cpu::gru::Scratch>,
+    rows_scratch: RefCell<cpu::linear::RowsScratch>,
 }
 
 impl CpuBackend {
@@ -556,6 +577,23 @@ impl Backend for CpuBackend {
                 )
             }),
         }
+    }
+
+    fn linear_forward_rows(
+        &self,
+        x: &CpuBuf,
+        w: &CpuBuf,
+        mask: &CpuBuf,
+        y: &CpuBuf,
+        _tmp: &CpuBuf,
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        let mut s = self.rows_scratch.borrow_mut();
+        cpu_call!([x, w, mask], [y], |r, o| cpu::linear::forward_rows(
+            r[0], r[1], r[2], o[0], &mut s, rows, din, dout
+        ))
     }
 
     fn linear_backward_input(

@@ -25,7 +25,7 @@
 //! backward are in `model::baselines`). Their parameters live under `actor.<module>.…`.
 
 use crate::cpu::activation::Act;
-use crate::engine::{Backend, ParamLayout};
+use crate::engine::{AttnOpts, Backend, ParamLayout};
 
 /// Sizes of one actor.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -353,6 +353,12 @@ pub enum CommActs<B: Backend> {
         ctrl_h: B::Buf,
         /// Controller logit [B] (p = sigmoid(logit) is [`ActorActs::p`]).
         logit: B::Buf,
+        /// Under the learned gate, the rows whose round-two k, v some open row reads [B]
+        /// (1/0), the mean of z over S2 ∪ self it is computed from [B], and zeros [B] (the
+        /// zero q and k of that pass).
+        needed: B::Buf,
+        needed_mean: B::Buf,
+        zero1: B::Buf,
     },
     Tarmac {
         rounds: [RoundActs<B>; 2],
@@ -478,10 +484,17 @@ impl<B: Backend> ActorActs<B> {
                 cat01,
                 ctrl_h,
                 logit,
+                needed,
+                needed_mean,
+                ..
             } => {
                 round(&mut v, "round1", round1);
                 if open {
                     round(&mut v, "round2", round2);
+                }
+                if matches!(self.gate, Gate::Learned { .. }) {
+                    v.push(("round2.needed".into(), needed));
+                    v.push(("round2.needed_mean".into(), needed_mean));
                 }
                 v.push(("cat01".into(), cat01));
                 v.push(("ctrl_h".into(), ctrl_h));
@@ -658,6 +671,9 @@ impl<B: Backend> Actor<B> {
                 cat01: z(rows * 2 * d, "actor.cat01"),
                 ctrl_h: z(rows * d, "actor.ctrl_h"),
                 logit: z(rows, "actor.logit"),
+                needed: z(rows, "actor.round2.needed"),
+                needed_mean: z(rows, "actor.round2.needed_mean"),
+                zero1: z(rows, "actor.round2.zero1"),
             },
             Comm::Tarmac => CommActs::Tarmac {
                 rounds: [round("actor.tarmac.round1"), round("actor.tarmac.round2")],
@@ -859,6 +875,9 @@ impl<B: Backend> Actor<B> {
             cat01,
             ctrl_h,
             logit,
+            needed,
+            needed_mean,
+            zero1,
         } = &a.comm
         else {
             unreachable!("AC2C activations")
@@ -898,10 +917,39 @@ impl<B: Backend> Actor<B> {
         if gate == Gate::Closed {
             be.clear(&a.c2);
         } else {
-            for (w, t) in w2.iter().zip(&round2.qkv) {
-                be.linear_forward(&a.c1, w, None, t, rows, d, d);
-            }
             let [q2, k2, v2] = &round2.qkv;
+            if gate == Gate::Open {
+                for (w, t) in w2.iter().zip(&round2.qkv) {
+                    be.linear_forward(&a.c1, w, None, t, rows, d, d);
+                }
+            } else {
+                // Only the rows round two reads are projected (the others are 0): q of the
+                // open rows; k, v of the rows in S2 ∪ self of an open row. The two-hop relation
+                // is symmetric (DESIGN §5: j ∈ N2(i) ⇔ i ∈ N2(j)), so those are the rows with an
+                // open row in their own S2 ∪ self: mean(z) over it > 0, which the attention
+                // kernel computes with zero scores (uniform weights) and v = z, D = 1. Its
+                // scores and weights go to round two's buffers, which the real round two then
+                // overwrites. `a.pre` is free between the controller and the head: the tmp.
+                be.attention_forward_with(
+                    AttnOpts::PLAIN,
+                    zero1,
+                    zero1,
+                    &a.z,
+                    lists.n2_idx,
+                    lists.n2_count,
+                    None,
+                    needed_mean,
+                    &round2.scores,
+                    &round2.weights,
+                    n,
+                    k,
+                    1,
+                );
+                be.threshold(needed_mean, needed, rows, 0.0);
+                for (w, (t, mask)) in w2.iter().zip(round2.qkv.iter().zip([&a.z, needed, needed])) {
+                    be.linear_forward_rows(&a.c1, w, mask, t, &a.pre, rows, d, d);
+                }
+            }
             let z = (gate != Gate::Open).then_some(&a.z);
             be.attention_forward(
                 q2,
