@@ -932,3 +932,41 @@ fn bench_rollout_uses_the_runs_weights() {
     }
     let _ = std::fs::remove_dir_all(&run);
 }
+
+/// `train --stop-at-env-steps N` stops where asked with a final checkpoint and says how to
+/// continue; a `--resume` without it then finishes the run (and says nothing of continuing).
+#[test]
+fn train_stop_at_env_steps_trains_in_pieces() {
+    use std::process::Command;
+    let bin = env!("CARGO_BIN_EXE_ac2c-gpu");
+    let run = tmp("stop-at");
+    let train_cli = |extra: &[&str]| {
+        let out = Command::new(bin)
+            .args(["train", "--device", "cpu", "--quiet", "--out"])
+            .arg(&run)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    let cfg = repo("configs/smoke/coop_nav.toml");
+    let stdout = train_cli(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "--total-env-steps",
+        "1024",
+        "--stop-at-env-steps",
+        "512",
+    ]);
+    assert_eq!(run_state(&run)["env_steps"], 512);
+    assert!(stdout.contains("train --resume --out"), "{stdout}");
+    let stdout = train_cli(&["--resume"]);
+    assert_eq!(run_state(&run)["env_steps"], 1024);
+    assert!(!stdout.contains("--resume"), "{stdout}");
+    let _ = std::fs::remove_dir_all(&run);
+}

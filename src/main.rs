@@ -67,6 +67,11 @@ enum Cmd {
         /// Continue the run in --out from its checkpoint.
         #[arg(long)]
         resume: bool,
+        /// Stop as Ctrl-C does once this many env-steps are done (final checkpoint; the noise
+        /// and curriculum schedules still follow the total), to train in pieces that a later
+        /// --resume joins exactly, e.g. one per job of a time-limited queue.
+        #[arg(long)]
+        stop_at_env_steps: Option<u64>,
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
@@ -293,6 +298,7 @@ fn main() -> Result<()> {
             total_env_steps,
             out,
             resume,
+            stop_at_env_steps,
             quiet,
         } => {
             let args = train::TrainArgs {
@@ -303,7 +309,7 @@ fn main() -> Result<()> {
                 out,
                 resume,
                 progress: !quiet,
-                stop_at_env_steps: None,
+                stop_at_env_steps,
             };
             let dir = on_backend(
                 device.into(),
@@ -311,7 +317,14 @@ fn main() -> Result<()> {
                 |be| train::train(be, &args),
             )?;
             println!("run folder: {}", dir.display());
-            if train::stop_requested() {
+            let unfinished = || -> Result<bool> {
+                let (cfg, ck) = train::eval::load_run(&dir)?;
+                let state: train::RunState = serde_json::from_str(
+                    ck.metadata.get("state").map(String::as_str).unwrap_or("{}"),
+                )?;
+                Ok(state.env_steps < cfg.train.total_env_steps)
+            };
+            if train::stop_requested() || (stop_at_env_steps.is_some() && unfinished()?) {
                 println!(
                     "stopped early; the final checkpoint is written. Continue with: ac2c-gpu \
                      train --resume --out {}",
