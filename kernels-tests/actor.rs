@@ -47,6 +47,21 @@ fn lists(n: usize, range: f32, seed: u64) -> [Vec<u32>; 4] {
     [i1, c1, i2, c2]
 }
 
+/// The four list arrays of [`lists`] on the device (n1_idx, n1_count, n2_idx, n2_count).
+fn upload_lists<B: Backend>(be: &B, l: &[Vec<u32>; 4]) -> Vec<B::Buf> {
+    l.iter().map(|v| be.upload_u32(v, "list")).collect()
+}
+
+/// The [`Lists`] view of [`upload_lists`]'s buffers.
+fn lists_of<B: Backend>(lb: &[B::Buf]) -> Lists<'_, B::Buf> {
+    Lists {
+        n1_idx: &lb[0],
+        n1_count: &lb[1],
+        n2_idx: &lb[2],
+        n2_count: &lb[3],
+    }
+}
+
 struct Run<B: Backend> {
     acts: ActorActs<B>,
     grads: Vec<f32>,
@@ -71,13 +86,8 @@ fn run<B: Backend>(
     let grads = be.zeros(params.len(), "grads");
     let gv = a.grad_views(be, &grads);
     let (obs, h) = (be.upload(obs, "obs"), be.upload(h, "h"));
-    let lb: Vec<B::Buf> = l.iter().map(|v| be.upload_u32(v, "list")).collect();
-    let lists = Lists {
-        n1_idx: &lb[0],
-        n1_count: &lb[1],
-        n2_idx: &lb[2],
-        n2_count: &lb[3],
-    };
+    let lb = upload_lists(be, l);
+    let lists = lists_of::<B>(&lb);
     let mut acts = a.alloc_acts(be, rows);
     let s = a.alloc_grad_scratch(be, rows);
     a.forward(be, &obs, &h, &lists, gate, &mut acts);
@@ -399,13 +409,8 @@ fn check_learned_gate_rows<B: Backend>(be: &B, seed: u64) {
     let flat = be.upload(&params, "params");
     let a = Actor::new(be, "actor", dims, &flat);
     let (ob, hb) = (be.upload(&obs, "obs"), be.upload(&h, "h"));
-    let lb: Vec<B::Buf> = l.iter().map(|v| be.upload_u32(v, "list")).collect();
-    let lists = Lists {
-        n1_idx: &lb[0],
-        n1_count: &lb[1],
-        n2_idx: &lb[2],
-        n2_count: &lb[3],
-    };
+    let lb = upload_lists(be, &l);
+    let lists = lists_of::<B>(&lb);
     let mut acts = a.alloc_acts(be, rows);
     a.forward(be, &ob, &hb, &lists, Gate::Open, &mut acts);
     // A threshold that opens about a sixth of the rows, in a gap of the p values.

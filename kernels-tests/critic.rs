@@ -52,13 +52,21 @@ struct Run<B: Backend> {
     d_action: Vec<f32>,
 }
 
-/// Forward with `params` and `act` (overriding the case's), then one backward of L = Σ w Q.
-fn run<B: Backend>(be: &B, c: &Case, params: &[f32], act: &[f32]) -> Run<B> {
+/// A critic with `params` after its forward on the case's inputs with actions `act`: what a
+/// backward needs (the upstream ∂L/∂Q = w in `dq`).
+struct Forwarded<B: Backend> {
+    params: B::Buf,
+    net: Critic<B>,
+    lists: critic::FullLists<B::Buf>,
+    acts: CriticActs<B>,
+    scratch: critic::CriticGradScratch<B>,
+    dq: B::Buf,
+}
+
+fn forward<B: Backend>(be: &B, c: &Case, params: &[f32], act: &[f32]) -> Forwarded<B> {
     let rows = c.rows();
     let flat = be.upload(params, "params");
     let net = Critic::new(be, "critic", c.dims, &flat);
-    let grads = be.zeros(params.len(), "grads");
-    let gv = net.grad_views(be, &grads);
     let (obs, a, h) = (
         be.upload(&c.obs, "obs"),
         be.upload(act, "act"),
@@ -66,14 +74,29 @@ fn run<B: Backend>(be: &B, c: &Case, params: &[f32], act: &[f32]) -> Run<B> {
     );
     let lists = full_lists(be, c.envs, c.dims.agents);
     let mut acts = net.alloc_acts(be, rows);
-    let s = net.alloc_grad_scratch(be, rows);
+    let scratch = net.alloc_grad_scratch(be, rows);
     net.forward(be, &obs, &a, &h, &lists, &mut acts);
-    let dq = be.upload(&c.w, "dq");
-    // Prefilled with NaN: the backward must write every entry.
-    let da = be.upload(&vec![f32::NAN; rows * c.dims.actions], "d_action");
-    net.backward(be, &lists, &acts, &dq, &gv, &s, Some(&da));
-    Run {
+    Forwarded {
+        params: flat,
+        net,
+        lists,
         acts,
+        scratch,
+        dq: be.upload(&c.w, "dq"),
+    }
+}
+
+/// Forward with `params` and `act` (overriding the case's), then one backward of L = Σ w Q.
+fn run<B: Backend>(be: &B, c: &Case, params: &[f32], act: &[f32]) -> Run<B> {
+    let f = forward(be, c, params, act);
+    let grads = be.zeros(params.len(), "grads");
+    let gv = f.net.grad_views(be, &grads);
+    // Prefilled with NaN: the backward must write every entry.
+    let da = be.upload(&vec![f32::NAN; c.rows() * c.dims.actions], "d_action");
+    f.net
+        .backward(be, &f.lists, &f.acts, &f.dq, &gv, &f.scratch, Some(&da));
+    Run {
+        acts: f.acts,
         grads: be.read(&grads),
         d_action: be.read(&da),
     }
@@ -407,22 +430,11 @@ fn check_backward_action<B: Backend>(be: &B) {
         hidden: 12,
     };
     let c = Case::new(dims, 3, 35, 2.0);
-    let rows = c.rows();
     let want = run(be, &c, &c.params, &c.act);
-    let flat = be.upload(&c.params, "params");
-    let net = Critic::new(be, "critic", dims, &flat);
-    let (obs, a, h) = (
-        be.upload(&c.obs, "obs"),
-        be.upload(&c.act, "act"),
-        be.upload(&c.h, "h"),
-    );
-    let lists = full_lists(be, c.envs, dims.agents);
-    let mut acts = net.alloc_acts(be, rows);
-    let s = net.alloc_grad_scratch(be, rows);
-    net.forward(be, &obs, &a, &h, &lists, &mut acts);
-    let dq = be.upload(&c.w, "dq");
-    let da = be.upload(&vec![f32::NAN; rows * dims.actions], "d_action");
-    net.backward_action(be, &lists, &acts, &dq, &s, &da);
+    let f = forward(be, &c, &c.params, &c.act);
+    let da = be.upload(&vec![f32::NAN; c.rows() * dims.actions], "d_action");
+    f.net
+        .backward_action(be, &f.lists, &f.acts, &f.dq, &f.scratch, &da);
     let got = be.read(&da);
     assert!(
         got == want.d_action,
@@ -430,7 +442,7 @@ fn check_backward_action<B: Backend>(be: &B) {
     );
     assert!(got.iter().any(|&v| v != 0.0), "d_action all zero");
     assert_eq!(
-        be.read(&flat),
+        be.read(&f.params),
         c.params,
         "backward_action changed the parameters"
     );

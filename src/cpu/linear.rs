@@ -49,17 +49,7 @@ pub fn backward_naive<R: Real>(
     dout: usize,
 ) {
     if let Some(dx) = dx {
-        matmul_naive(
-            dy,
-            row_major(dout),
-            w,
-            row_major(din),
-            dx,
-            rows,
-            din,
-            dout,
-            false,
-        );
+        backward_input_naive(w, dy, dx, rows, din, dout);
     }
     matmul_naive(
         dy,
@@ -274,17 +264,7 @@ pub fn backward(
     dout: usize,
 ) {
     if let Some(dx) = dx {
-        matmul(
-            dy,
-            row_major(dout),
-            w,
-            row_major(din),
-            dx,
-            rows,
-            din,
-            dout,
-            false,
-        );
+        backward_input(w, dy, dx, rows, din, dout);
     }
     matmul(
         dy,

@@ -624,17 +624,7 @@ impl Backend for CpuBackend {
     ) {
         use cpu::gemm::{matmul, row_major, transposed};
         if let Some(dx) = dx {
-            cpu_call!([dy, w], [dx], |r, o| matmul(
-                r[0],
-                row_major(dout),
-                r[1],
-                row_major(din),
-                o[0],
-                rows,
-                din,
-                dout,
-                false
-            ));
+            self.linear_backward_input(w, dy, dx, rows, din, dout);
         }
         cpu_call!([dy, x], [dw], |r, o| matmul(
             r[0],
@@ -1334,18 +1324,7 @@ impl Backend for GpuBackend {
             None => {
                 let v = gpu::linear::default_variant(g);
                 if let Some(dx) = dx {
-                    gpu::linear::matmul(
-                        g,
-                        v,
-                        dy,
-                        (dout, 1),
-                        w,
-                        (din, 1),
-                        None,
-                        dx,
-                        (rows, din, dout),
-                        false,
-                    );
+                    gpu::linear::backward_input_with(g, v, w, dy, dx, rows, din, dout);
                 }
                 gpu::linear::matmul(
                     g,

@@ -266,12 +266,7 @@ impl EnvBatch<GpuBackend> for GpuEnvBatch {
         let Task::Tj(env) = &mut self.task else {
             anyhow::bail!("set_p_arrive: only Traffic Junction has an arrival rate");
         };
-        anyhow::ensure!(
-            (0.0..=1.0).contains(&p),
-            "set_p_arrive: p = {p} not in [0, 1]"
-        );
-        env.set_p_arrive(p);
-        Ok(())
+        env.set_p_arrive(p)
     }
 
     fn save_state(&self, be: &GpuBackend) -> Result<EnvState> {

@@ -436,9 +436,13 @@ impl TrafficJunction {
         self.seed
     }
     /// Change the arrival probability (e.g. a curriculum); takes effect from the next step.
-    pub fn set_p_arrive(&mut self, p: f32) {
-        assert!((0.0..=1.0).contains(&p), "p_arrive = {p} not in [0, 1]");
+    pub fn set_p_arrive(&mut self, p: f32) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&p),
+            "set_p_arrive: p = {p} not in [0, 1]"
+        );
         self.cfg.p_arrive = p;
+        Ok(())
     }
 
     /// The whole state (for tests, dumps and checkpoints).

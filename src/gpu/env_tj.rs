@@ -147,10 +147,14 @@ impl TjGpu {
         self.layout.obs_dim() as usize
     }
     /// Change the arrival probability; takes effect from the next recorded step.
-    pub fn set_p_arrive(&mut self, p: f32) {
-        assert!((0.0..=1.0).contains(&p), "p_arrive = {p} not in [0, 1]");
+    pub fn set_p_arrive(&mut self, p: f32) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&p),
+            "set_p_arrive: p = {p} not in [0, 1]"
+        );
         self.cfg.p_arrive = p;
         self.params.p_arrive = p;
+        Ok(())
     }
 
     /// active [E, N] u32 (a view of plane 0 of the car state; bindable, read it only).

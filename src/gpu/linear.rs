@@ -294,18 +294,7 @@ pub fn backward_with(
     dout: usize,
 ) {
     if let Some(dx) = dx {
-        matmul(
-            g,
-            v,
-            dy,
-            (dout, 1),
-            w,
-            (din, 1),
-            None,
-            dx,
-            (rows, din, dout),
-            false,
-        );
+        backward_input_with(g, v, w, dy, dx, rows, din, dout);
     }
     matmul(
         g,

@@ -154,13 +154,11 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         crate::env::batch::EnvConfig::TrafficJunction(c) => c.p_arrive,
         _ => anyhow::bail!("REINFORCE trains Traffic Junction only"),
     };
-    let mut p_arrive = p_final;
     while st.env_steps < tc.total_env_steps && !ctx.stopped(st.env_steps) {
         let iter = st.updates as u32;
-        if tc.p_arrive_start >= 0.0 {
-            p_arrive = tc.p_arrive_at(st.env_steps, p_final);
-            env.set_p_arrive(be, p_arrive)?;
-        }
+        // p_final itself without a curriculum.
+        let p_arrive = tc.p_arrive_at(st.env_steps, p_final);
+        env.set_p_arrive(be, p_arrive)?;
         // ---------------------------------------------------------------- collect one episode
         be.clear(&h_roll[0]);
         for t in 0..steps {
