@@ -332,6 +332,13 @@ fn linear_forward_rows_matches_cpu() {
             .map(|u| if u < 0.33 { 1.0 } else { 0.0 })
             .collect();
         for (mi, mask) in [vec![0.0; rows], vec![1.0; rows], third].iter().enumerate() {
+            // The masked rows' inputs are NaN: neither backend may read them.
+            let mut x = x.clone();
+            for (row, &m) in mask.iter().enumerate() {
+                if m == 0.0 {
+                    x[row * din..(row + 1) * din].fill(f32::NAN);
+                }
+            }
             let mut want = vec![0.0; rows * dout];
             cpu::linear::forward_rows_naive(&x, &w, mask, &mut want, rows, din, dout);
             let name = format!("{rows}x{din}->{dout} mask {mi}");
@@ -351,13 +358,17 @@ fn linear_forward_rows_matches_cpu() {
                 atol_for_sum(din),
                 RTOL,
             );
-            for (row, &m) in mask.iter().enumerate() {
-                if m == 0.0 {
-                    assert!(cpu_got[row * dout..(row + 1) * dout]
-                        .iter()
-                        .all(|&v| v == 0.0));
+            let masked_rows_are_zero = |got: &[f32], what: &str| {
+                for (row, &m) in mask.iter().enumerate() {
+                    if m == 0.0 {
+                        assert!(
+                            got[row * dout..(row + 1) * dout].iter().all(|&v| v == 0.0),
+                            "linear_forward_rows {what} {name}: masked row {row} is not 0"
+                        );
+                    }
                 }
-            }
+            };
+            masked_rows_are_zero(&cpu_got, "cpu");
             if let Some(gb) = &g {
                 let (bx, bw, bm) = (gb.upload(&x, "x"), gb.upload(&w, "w"), gb.upload(mask, "m"));
                 let (by, bt) = (
@@ -365,13 +376,22 @@ fn linear_forward_rows_matches_cpu() {
                     gb.zeros(rows * dout, "t"),
                 );
                 gb.linear_forward_rows(&bx, &bw, &bm, &by, &bt, rows, din, dout);
+                let gpu_got = gb.read(&by);
                 assert_close(
                     &format!("linear_forward_rows gpu {name}"),
-                    &gb.read(&by),
+                    &gpu_got,
                     &cpu_got,
                     &[("row", rows), ("out", dout)],
                     atol_for_sum(din),
                     RTOL,
+                );
+                masked_rows_are_zero(&gpu_got, "gpu");
+                // Twice in a row on the same scratch (the row list is rebuilt, not appended to).
+                gb.linear_forward_rows(&bx, &bw, &bm, &by, &bt, rows, din, dout);
+                assert_eq!(
+                    gb.read(&by),
+                    gpu_got,
+                    "linear_forward_rows gpu {name}: a second call differs"
                 );
             }
         }

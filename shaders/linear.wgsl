@@ -187,3 +187,80 @@ fn linear_bias_backward(@builtin(global_invocation_id) gid: vec3<u32>,
     for (var r = 0u; r < p.m; r += 1u) { s += a[r * p.n + o]; }
     c[o] = c[o] + s;
 }
+
+// ---------------------------------------------------------------------------------------------
+// Row-masked forward without bias (CPU twin: `cpu::linear::forward_rows`):
+//   y[r, :] = x[r, :] · Wᵀ  where mask[r] ≠ 0; the other rows of y are not touched (the launcher
+//   clears y first, so they read 0).
+// For a layer whose masked-out rows nobody reads (round two's q/k/v under the learned gate): the
+// cost follows the kept rows. `linear_rows_compact` lists the kept rows in rows_idx[0 .. count)
+// (one atomic per kept row, so in any order: a row's result does not depend on where it is
+// listed); `matmul_rows` runs matmul_reg4's 4×4 register tile over the listed rows only, k in the
+// same order, so a kept row equals the dense forward's row bit for bit. The grid covers every row;
+// tiles past the count return at once.
+//   p.m = R (rows), p.n = O, p.k = I, p.tiles_n = ⌈O/4⌉; a = x [R, I], b = W [O, I], c = y [R, O];
+//   p.a_kc = 1 when I % 4 == 0 and both views start on 16 bytes (vec4 loads along k).
+@group(0) @binding(7) var<storage, read> rows_mask: array<f32>;
+@group(0) @binding(8) var<storage, read_write> rows_idx: array<u32>;
+@group(0) @binding(9) var<storage, read_write> rows_count: array<atomic<u32>>;
+
+@compute @workgroup_size(64)
+fn linear_rows_compact(@builtin(global_invocation_id) gid: vec3<u32>,
+                       @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = gid.x + gid.y * nwg.x * 64u;
+    if (r >= p.m) { return; }
+    if (rows_mask[r] != 0.0) {
+        let s = atomicAdd(&rows_count[0], 1u);
+        rows_idx[s] = r;
+    }
+}
+
+@compute @workgroup_size(64)
+fn matmul_rows(@builtin(global_invocation_id) gid: vec3<u32>,
+               @builtin(num_workgroups) nwg: vec3<u32>) {
+    let t = gid.x + gid.y * nwg.x * 64u;
+    let count = atomicLoad(&rows_count[0]);
+    let tiles_m = (count + TM - 1u) / TM;
+    if (t >= tiles_m * p.tiles_n) { return; }
+    let i0 = (t / p.tiles_n) * TM;
+    let n0 = (t % p.tiles_n) * TN;
+    // The tile's rows of x and y; slots past the count read row 0 (always valid) and store nothing.
+    var rr: array<u32, 4>;
+    for (var i = 0u; i < TM; i += 1u) {
+        rr[i] = 0u;
+        if (i0 + i < count) { rr[i] = rows_idx[i0 + i]; }
+    }
+    var acc: array<vec4<f32>, 4>;
+    var k0 = 0u;
+    if (p.a_kc != 0u && n0 + TN <= p.n) {
+        for (; k0 + 4u <= p.k; k0 += 4u) {
+            let at = transpose(mat4x4<f32>(
+                a4[(rr[0] * p.k + k0) / 4u], a4[(rr[1] * p.k + k0) / 4u],
+                a4[(rr[2] * p.k + k0) / 4u], a4[(rr[3] * p.k + k0) / 4u]));
+            let bt = transpose(mat4x4<f32>(
+                b4[(n0 * p.k + k0) / 4u], b4[((n0 + 1u) * p.k + k0) / 4u],
+                b4[((n0 + 2u) * p.k + k0) / 4u], b4[((n0 + 3u) * p.k + k0) / 4u]));
+            for (var kk = 0u; kk < 4u; kk += 1u) {
+                acc[0] = fma(vec4<f32>(at[kk].x), bt[kk], acc[0]);
+                acc[1] = fma(vec4<f32>(at[kk].y), bt[kk], acc[1]);
+                acc[2] = fma(vec4<f32>(at[kk].z), bt[kk], acc[2]);
+                acc[3] = fma(vec4<f32>(at[kk].w), bt[kk], acc[3]);
+            }
+        }
+    }
+    // Edge tiles (n past O), unaligned widths and the k tail: guarded scalar loads.
+    for (var kk = k0; kk < p.k; kk += 1u) {
+        var bv: vec4<f32>;
+        for (var j = 0u; j < TN; j += 1u) {
+            if (n0 + j < p.n) { bv[j] = b[(n0 + j) * p.k + kk]; }
+        }
+        for (var i = 0u; i < TM; i += 1u) { acc[i] = fma(vec4<f32>(a[rr[i] * p.k + kk]), bv, acc[i]); }
+    }
+    for (var i = 0u; i < TM; i += 1u) {
+        if (i0 + i < count) {
+            for (var j = 0u; j < TN; j += 1u) {
+                if (n0 + j < p.n) { c[rr[i] * p.n + n0 + j] = acc[i][j]; }
+            }
+        }
+    }
+}

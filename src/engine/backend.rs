@@ -65,9 +65,10 @@ pub trait Backend {
     );
     /// y [B, O] = x [B, I] Wᵀ on the rows where mask [B] ≠ 0, and 0 on the others (written; no
     /// bias): a layer whose masked-out rows nobody reads (AC2C's round-two q/k/v under the
-    /// learned gate). The CPU multiplies only the kept rows (`cpu::linear::forward_rows`); this
-    /// default, which the GPU uses, multiplies every row into `tmp` [B, O] and scales the rows
-    /// by the mask (the linear and scale-rows shaders).
+    /// learned gate). Both backends multiply only the kept rows (`cpu::linear::forward_rows`
+    /// gathers them; `gpu::linear::forward_rows` lists them on the device), so the cost follows
+    /// the kept rows. This default multiplies every row into `tmp` [B, O] and scales the rows by
+    /// the mask; the GPU falls back to it past one binding's size.
     #[allow(clippy::too_many_arguments)]
     fn linear_forward_rows(
         &self,
@@ -1194,6 +1195,8 @@ fn opt(b: Option<&CpuBuf>) -> CpuBuf {
 pub struct GpuBackend {
     pub gpu: Gpu,
     gru_scratch: RefCell<Option<(usize, gpu::gru::Scratch)>>,
+    /// `linear_forward_rows`' row list (u32 [≥ R]) and its length (one u32), grown on demand.
+    rows_scratch: RefCell<Option<(GpuBuf, GpuBuf)>>,
 }
 
 impl GpuBackend {
@@ -1201,6 +1204,7 @@ impl GpuBackend {
         GpuBackend {
             gpu,
             gru_scratch: RefCell::new(None),
+            rows_scratch: RefCell::new(None),
         }
     }
 
@@ -1292,6 +1296,30 @@ impl Backend for GpuBackend {
             (rows, dout, din),
             false,
         )
+    }
+
+    fn linear_forward_rows(
+        &self,
+        x: &GpuBuf,
+        w: &GpuBuf,
+        mask: &GpuBuf,
+        y: &GpuBuf,
+        tmp: &GpuBuf,
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        let g = &self.gpu;
+        let mut s = self.rows_scratch.borrow_mut();
+        if s.as_ref().is_none_or(|(idx, _)| idx.len() < rows) {
+            *s = Some((g.zeros(rows, "linear_rows.idx"), g.zeros(1, "linear_rows.count")));
+        }
+        let (idx, count) = s.as_ref().expect("allocated above");
+        if !gpu::linear::forward_rows(g, x, w, mask, y, (idx, count), rows, din, dout) {
+            // Past one binding: project every row, then zero the masked ones.
+            self.linear_forward(x, w, None, tmp, rows, din, dout);
+            self.scale_rows(tmp, mask, y, rows, dout, false);
+        }
     }
 
     fn linear_backward_input(

@@ -339,3 +339,65 @@ pub fn backward_with(
         );
     }
 }
+
+/// Row-masked forward without bias (`matmul_rows`; CPU twin `cpu::linear::forward_rows`):
+/// y [R, O] = x [R, I] · Wᵀ on the rows with `mask` [R] ≠ 0, 0 on the others (written). The
+/// kept rows are listed on the device (`idx` u32 [≥ R], `count` u32 [≥ 1] are scratch), then
+/// only they are multiplied: no readback, and the cost follows the kept rows. Returns false,
+/// recording nothing, when x or y exceed one binding (the caller then projects every row).
+#[allow(clippy::too_many_arguments)]
+pub fn forward_rows(
+    g: &Gpu,
+    x: &GpuBuf,
+    w: &GpuBuf,
+    mask: &GpuBuf,
+    y: &GpuBuf,
+    (idx, count): (&GpuBuf, &GpuBuf),
+    rows: usize,
+    din: usize,
+    dout: usize,
+) -> bool {
+    assert!(idx.len() >= rows && !count.is_empty(), "forward_rows: scratch too small");
+    let limit = (g.limits().max_storage_buffer_binding_size / 4) as usize;
+    if rows * din.max(dout) > limit || din * dout > limit {
+        return false;
+    }
+    let y = y.slice(0, rows * dout);
+    g.clear(&y);
+    if rows == 0 || dout == 0 {
+        return true;
+    }
+    let count = count.slice(0, 1);
+    g.clear(&count);
+    let x = x.slice(0, rows * din);
+    let aligned = din % 4 == 0 && x.byte_offset() % 16 == 0 && w.byte_offset() % 16 == 0;
+    let p = Params {
+        m: rows as u32,
+        n: dout as u32,
+        k: din as u32,
+        sam: din as u32,
+        sak: 1,
+        sbk: 1,
+        sbn: din as u32,
+        beta: 0.0,
+        has_bias: 0,
+        tiles_n: dout.div_ceil(4) as u32,
+        a_kc: aligned as u32,
+        b_kc: 1,
+    };
+    let bufs = [
+        r(&x),
+        r(w),
+        r(&x),
+        rw(&y),
+        r(&x),
+        r(w),
+        r(mask),
+        rw(idx),
+        rw(&count),
+    ];
+    g.dispatch("linear", "linear_rows_compact", &[], &p, &bufs, grid_for(rows, 64));
+    let tiles = rows.div_ceil(4) * p.tiles_n as usize;
+    g.dispatch("linear", "matmul_rows", &[], &p, &bufs, grid_for(tiles, 64));
+    true
+}
