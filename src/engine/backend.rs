@@ -1312,7 +1312,10 @@ impl Backend for GpuBackend {
         let g = &self.gpu;
         let mut s = self.rows_scratch.borrow_mut();
         if s.as_ref().is_none_or(|(idx, _)| idx.len() < rows) {
-            *s = Some((g.zeros(rows, "linear_rows.idx"), g.zeros(1, "linear_rows.count")));
+            *s = Some((
+                g.zeros(rows, "linear_rows.idx"),
+                g.zeros(1, "linear_rows.count"),
+            ));
         }
         let (idx, count) = s.as_ref().expect("allocated above");
         if !gpu::linear::forward_rows(g, x, w, mask, y, (idx, count), rows, din, dout) {

@@ -357,7 +357,10 @@ pub fn forward_rows(
     din: usize,
     dout: usize,
 ) -> bool {
-    assert!(idx.len() >= rows && !count.is_empty(), "forward_rows: scratch too small");
+    assert!(
+        idx.len() >= rows && !count.is_empty(),
+        "forward_rows: scratch too small"
+    );
     let limit = (g.limits().max_storage_buffer_binding_size / 4) as usize;
     if rows * din.max(dout) > limit || din * dout > limit {
         return false;
@@ -370,7 +373,9 @@ pub fn forward_rows(
     let count = count.slice(0, 1);
     g.clear(&count);
     let x = x.slice(0, rows * din);
-    let aligned = din % 4 == 0 && x.byte_offset() % 16 == 0 && w.byte_offset() % 16 == 0;
+    let aligned = din.is_multiple_of(4)
+        && x.byte_offset().is_multiple_of(16)
+        && w.byte_offset().is_multiple_of(16);
     let p = Params {
         m: rows as u32,
         n: dout as u32,
@@ -396,7 +401,14 @@ pub fn forward_rows(
         rw(idx),
         rw(&count),
     ];
-    g.dispatch("linear", "linear_rows_compact", &[], &p, &bufs, grid_for(rows, 64));
+    g.dispatch(
+        "linear",
+        "linear_rows_compact",
+        &[],
+        &p,
+        &bufs,
+        grid_for(rows, 64),
+    );
     let tiles = rows.div_ceil(4) * p.tiles_n as usize;
     g.dispatch("linear", "matmul_rows", &[], &p, &bufs, grid_for(tiles, 64));
     true
