@@ -237,6 +237,28 @@ fn cases_for<'a, B: Backend>(
             move |be| be.linear_backward(&x, &w, &dy, Some(&dx), &dw, Some(&db), rows, din, dout),
         ));
     }
+    // Row-masked projection (round two's q/k/v under the learned gate) with 5 % and 50 % of the
+    // rows kept: the cost should follow the kept rows (FLOPs counted for those only).
+    for kept_pct in [5usize, 50] {
+        let (x, w) = (up(rows * D, 12), up(D * D, 13));
+        let mask: Vec<f32> = (0..rows)
+            .map(|r| (splitmix64(r as u64 ^ 0x5eed) % 100 < kept_pct as u64) as u32 as f32)
+            .collect();
+        let kept = mask.iter().filter(|&&m| m != 0.0).count();
+        let mask = be.upload(&mask, "bench mask");
+        let (y, tmp) = (be.zeros(rows * D, "y"), be.zeros(rows * D, "tmp"));
+        let shape = vec![("rows", rows), ("in", D), ("out", D), ("kept_pct", kept_pct)];
+        let flops = 2.0 * (kept * D * D) as f64;
+        let bytes = 4.0 * (kept * 2 * D + D * D + rows) as f64;
+        out.push(case(
+            be,
+            backend,
+            "linear_forward_rows",
+            shape,
+            (flops, bytes),
+            move |be| be.linear_forward_rows(&x, &w, &mask, &y, &tmp, rows, D, D),
+        ));
+    }
     // GRU cell (I = D = 128): two matmuls + the fused gates.
     {
         let (x, h) = (up(rows * D, 5), up(rows * D, 6));
