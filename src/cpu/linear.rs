@@ -177,38 +177,51 @@ pub fn forward_rows(
             false,
         );
     }
-    let rb = crate::cpu::ROW_CHUNK;
-    y[..rows * dout]
-        .par_chunks_mut(rb * dout)
-        .for_each(|b| b.fill(0.0));
-    if m == 0 || dout == 0 {
+    if dout == 0 {
         return;
     }
+    let rb = crate::cpu::ROW_CHUNK;
     xs.resize(m * din.max(1), 0.0);
     ys.resize(m * dout, 0.0);
-    xs[..m * din]
-        .par_chunks_mut(rb * din.max(1))
-        .zip(idx.par_chunks(rb))
-        .for_each(|(xb, ib)| {
-            for (xr, &r) in xb.chunks_exact_mut(din.max(1)).zip(ib) {
-                xr[..din].copy_from_slice(&x[r * din..(r + 1) * din]);
+    if m > 0 {
+        xs[..m * din]
+            .par_chunks_mut(rb * din.max(1))
+            .zip(idx.par_chunks(rb))
+            .for_each(|(xb, ib)| {
+                for (xr, &r) in xb.chunks_exact_mut(din.max(1)).zip(ib) {
+                    xr[..din].copy_from_slice(&x[r * din..(r + 1) * din]);
+                }
+            });
+        matmul(
+            &xs[..m * din],
+            row_major(din),
+            w,
+            transposed(din),
+            &mut ys[..m * dout],
+            m,
+            dout,
+            din,
+            false,
+        );
+    }
+    // Scatter and zero in one pass over blocks of y: `idx` is ascending, so a block's kept rows
+    // are one run of it.
+    let (idx, ys) = (&idx[..], &ys[..m * dout]);
+    y[..rows * dout]
+        .par_chunks_mut(rb * dout)
+        .enumerate()
+        .for_each(|(c, blk)| {
+            let r0 = c * rb;
+            let mut s = idx.partition_point(|&r| r < r0);
+            for (i, yr) in blk.chunks_exact_mut(dout).enumerate() {
+                if s < m && idx[s] == r0 + i {
+                    yr.copy_from_slice(&ys[s * dout..(s + 1) * dout]);
+                    s += 1;
+                } else {
+                    yr.fill(0.0);
+                }
             }
         });
-    matmul(
-        &xs[..m * din],
-        row_major(din),
-        w,
-        transposed(din),
-        &mut ys[..m * dout],
-        m,
-        dout,
-        din,
-        false,
-    );
-    // Scatter: each kept row to its place (distinct rows; sequential copies of D floats).
-    for (yr, &r) in ys[..m * dout].chunks_exact(dout).zip(idx.iter()) {
-        y[r * dout..(r + 1) * dout].copy_from_slice(yr);
-    }
 }
 
 /// Fast f32 forward (GEMM + bias), same contract as [`forward_naive`].
