@@ -214,10 +214,19 @@ fn gru_forward_matches_cpu() {
                 // gi: sums of I products; gh: of D products; the gates and h' see both.
                 let (ai, ah, ag) = (atol_for_sum(din), atol_for_sum(d), atol_for_sum(din + d));
                 let dims3 = [("row", rows), ("gate", 3), ("ch", d)];
+                // The GPU's scratch holds x W_ihᵀ + b_ih (and h W_hhᵀ + b_hh); the CPU's holds
+                // the products alone (its cell pass adds the biases): compare the biased sums.
+                let biased = |prod: &[f32], b: &[f32]| -> Vec<f32> {
+                    prod[..rows * 3 * d]
+                        .iter()
+                        .enumerate()
+                        .map(|(i, &v)| v + b[i % (3 * d)])
+                        .collect()
+                };
                 assert_close(
                     &format!("{name} gi"),
                     &g.read(&gs.gi),
-                    &s.gi,
+                    &biased(&s.gi, &c.b_ih),
                     &dims3,
                     ai,
                     RTOL,
@@ -225,7 +234,7 @@ fn gru_forward_matches_cpu() {
                 assert_close(
                     &format!("{name} gh"),
                     &g.read(&gs.gh),
-                    &s.gh,
+                    &biased(&s.gh, &c.b_hh),
                     &dims3,
                     ah,
                     RTOL,

@@ -247,7 +247,12 @@ fn cases_for<'a, B: Backend>(
         let kept = mask.iter().filter(|&&m| m != 0.0).count();
         let mask = be.upload(&mask, "bench mask");
         let (y, tmp) = (be.zeros(rows * D, "y"), be.zeros(rows * D, "tmp"));
-        let shape = vec![("rows", rows), ("in", D), ("out", D), ("kept_pct", kept_pct)];
+        let shape = vec![
+            ("rows", rows),
+            ("in", D),
+            ("out", D),
+            ("kept_pct", kept_pct),
+        ];
         let flops = 2.0 * (kept * D * D) as f64;
         let bytes = 4.0 * (kept * 2 * D + D * D + rows) as f64;
         out.push(case(

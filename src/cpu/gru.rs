@@ -74,7 +74,8 @@ pub fn tanh_f32(x: f32) -> f32 {
     }
 }
 
-/// Scratch for the f32 path: gi and gh [B, 3D] in the forward, dgi and dgh in the backward.
+/// Scratch for the f32 path: gi = x W_ihᵀ and gh = h W_hhᵀ [B, 3D] in the forward (without the
+/// biases, which the cell pass adds), dgi and dgh in the backward.
 /// Grows on demand, so one `Scratch` kept across steps allocates only once.
 #[derive(Default)]
 pub struct Scratch {
@@ -130,23 +131,33 @@ fn cell_forward_row<R: Real>(gi: &[R], gh: &[R], h: &[R], h_out: &mut [R], saved
 
 /// [`cell_forward_row`] for the f32 fast path, with the inline exp/σ/tanh.
 #[inline(always)]
-fn cell_forward_row_f32(gi: &[f32], gh: &[f32], h: &[f32], h_out: &mut [f32], saved: &mut [f32]) {
+fn cell_forward_row_f32(
+    gi: &[f32],
+    gh: &[f32],
+    (bi, bh): (&[f32], &[f32]),
+    h: &[f32],
+    h_out: &mut [f32],
+    saved: &mut [f32],
+) {
     let d = h.len();
     let (gi_r, gi_z, gi_n) = (&gi[..d], &gi[d..2 * d], &gi[2 * d..3 * d]);
     let (gh_r, gh_z, gh_n) = (&gh[..d], &gh[d..2 * d], &gh[2 * d..3 * d]);
+    let (bi_r, bi_z, bi_n) = (&bi[..d], &bi[d..2 * d], &bi[2 * d..3 * d]);
+    let (bh_r, bh_z, bh_n) = (&bh[..d], &bh[d..2 * d], &bh[2 * d..3 * d]);
     let h_out = &mut h_out[..d];
     let (sr, rest) = saved[..4 * d].split_at_mut(d);
     let (sz, rest) = rest.split_at_mut(d);
     let (sn, sg) = rest.split_at_mut(d);
     for j in 0..d {
-        let r = sigmoid_f32(gi_r[j] + gh_r[j]);
-        let z = sigmoid_f32(gi_z[j] + gh_z[j]);
-        let n = tanh_f32(gi_n[j] + r * gh_n[j]);
+        let r = sigmoid_f32((gi_r[j] + bi_r[j]) + (gh_r[j] + bh_r[j]));
+        let z = sigmoid_f32((gi_z[j] + bi_z[j]) + (gh_z[j] + bh_z[j]));
+        let ghn = gh_n[j] + bh_n[j];
+        let n = tanh_f32((gi_n[j] + bi_n[j]) + r * ghn);
         h_out[j] = (1.0 - z) * n + z * h[j];
         sr[j] = r;
         sz[j] = z;
         sn[j] = n;
-        sg[j] = gh_n[j];
+        sg[j] = ghn;
     }
 }
 
@@ -156,6 +167,7 @@ fn cell_forward_row_f32(gi: &[f32], gh: &[f32], h: &[f32], h_out: &mut [f32], sa
 fn cell_forward_rows_f32(
     gi: &[f32],
     gh: &[f32],
+    b: (&[f32], &[f32]),
     h: &[f32],
     h_out: &mut [f32],
     saved: &mut [f32],
@@ -168,7 +180,7 @@ fn cell_forward_rows_f32(
         .zip(gh.chunks_exact(3 * d))
         .zip(h.chunks_exact(d))
     {
-        cell_forward_row_f32(gi, gh, h, ho, sv);
+        cell_forward_row_f32(gi, gh, b, h, ho, sv);
     }
 }
 
@@ -181,12 +193,13 @@ fn cell_forward_rows_f32(
 unsafe fn cell_forward_rows_avx512(
     gi: &[f32],
     gh: &[f32],
+    b: (&[f32], &[f32]),
     h: &[f32],
     h_out: &mut [f32],
     saved: &mut [f32],
     d: usize,
 ) {
-    cell_forward_rows_f32(gi, gh, h, h_out, saved, d)
+    cell_forward_rows_f32(gi, gh, b, h, h_out, saved, d)
 }
 
 /// [`cell_forward_rows_f32`] compiled for AVX2 (8 lanes).
@@ -198,12 +211,13 @@ unsafe fn cell_forward_rows_avx512(
 unsafe fn cell_forward_rows_avx2(
     gi: &[f32],
     gh: &[f32],
+    b: (&[f32], &[f32]),
     h: &[f32],
     h_out: &mut [f32],
     saved: &mut [f32],
     d: usize,
 ) {
-    cell_forward_rows_f32(gi, gh, h, h_out, saved, d)
+    cell_forward_rows_f32(gi, gh, b, h, h_out, saved, d)
 }
 
 /// The fast cell over a block of rows: the AVX-512 or AVX2 build when the CPU has it, else
@@ -211,6 +225,7 @@ unsafe fn cell_forward_rows_avx2(
 fn cell_forward_block(
     gi: &[f32],
     gh: &[f32],
+    b: (&[f32], &[f32]),
     h: &[f32],
     h_out: &mut [f32],
     saved: &mut [f32],
@@ -220,14 +235,14 @@ fn cell_forward_block(
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
             // SAFETY: AVX-512F support was just checked.
-            return unsafe { cell_forward_rows_avx512(gi, gh, h, h_out, saved, d) };
+            return unsafe { cell_forward_rows_avx512(gi, gh, b, h, h_out, saved, d) };
         }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: AVX2 support was just checked.
-            return unsafe { cell_forward_rows_avx2(gi, gh, h, h_out, saved, d) };
+            return unsafe { cell_forward_rows_avx2(gi, gh, b, h, h_out, saved, d) };
         }
     }
-    cell_forward_rows_f32(gi, gh, h, h_out, saved, d)
+    cell_forward_rows_f32(gi, gh, b, h, h_out, saved, d)
 }
 
 /// One row of the cell backward (forward lines inverted):
@@ -338,9 +353,28 @@ pub fn gru_cell_forward(
     rows: usize,
     d: usize,
 ) {
+    let zero = vec![0.0; 3 * d];
+    cell_forward_biased(gi, gh, (&zero, &zero), h, h_out, saved, rows, d)
+}
+
+/// [`gru_cell_forward`] with the GEMMs' biases added in the pass: gi + b_ih and gh + b_hh
+/// (`b` = (b_ih, b_hh), [3D] each), so [`forward`] runs its two GEMMs without seeding [B, 3D]
+/// outputs with the biases first. `saved` holds the biased gh_n, as the unfused path does.
+#[allow(clippy::too_many_arguments)]
+fn cell_forward_biased(
+    gi: &[f32],
+    gh: &[f32],
+    b: (&[f32], &[f32]),
+    h: &[f32],
+    h_out: &mut [f32],
+    saved: &mut [f32],
+    rows: usize,
+    d: usize,
+) {
     if rows == 0 || d == 0 {
         return;
     }
+    assert!(b.0.len() >= 3 * d && b.1.len() >= 3 * d, "gru: biases [3D]");
     let c = ROW_CHUNK;
     h_out[..rows * d]
         .par_chunks_mut(c * d)
@@ -348,7 +382,7 @@ pub fn gru_cell_forward(
         .zip(gi[..rows * 3 * d].par_chunks(c * 3 * d))
         .zip(gh[..rows * 3 * d].par_chunks(c * 3 * d))
         .zip(h[..rows * d].par_chunks(c * d))
-        .for_each(|((((ho, sv), gi), gh), h)| cell_forward_block(gi, gh, h, ho, sv, d));
+        .for_each(|((((ho, sv), gi), gh), h)| cell_forward_block(gi, gh, b, h, ho, sv, d));
 }
 
 /// Fast f32 cell backward, same contract as [`gru_cell_backward_naive`]: one fused pass, rows in
@@ -458,8 +492,8 @@ pub fn backward_naive<R: Real>(
     }
 }
 
-/// Fast f32 GRU forward, same contract as [`forward_naive`]: two GEMMs into `scratch`, then the
-/// fused cell.
+/// Fast f32 GRU forward, same contract as [`forward_naive`]: two GEMMs into `scratch` (no bias
+/// seed), then the fused cell, which adds the biases.
 #[allow(clippy::too_many_arguments)]
 pub fn forward(
     x: &[f32],
@@ -475,10 +509,32 @@ pub fn forward(
     din: usize,
     d: usize,
 ) {
+    use super::gemm::{matmul, row_major, transposed};
     let (gi, gh) = scratch.views(rows, d);
-    linear::forward(x, w_ih, b_ih, gi, rows, din, 3 * d);
-    linear::forward(h, w_hh, b_hh, gh, rows, d, 3 * d);
-    gru_cell_forward(gi, gh, h, h_out, saved, rows, d);
+    // gi = x W_ihᵀ, gh = h W_hhᵀ written (no bias seed); the cell pass adds the biases.
+    matmul(
+        x,
+        row_major(din),
+        w_ih,
+        transposed(din),
+        gi,
+        rows,
+        3 * d,
+        din,
+        false,
+    );
+    matmul(
+        h,
+        row_major(d),
+        w_hh,
+        transposed(d),
+        gh,
+        rows,
+        3 * d,
+        d,
+        false,
+    );
+    cell_forward_biased(gi, gh, (b_ih, b_hh), h, h_out, saved, rows, d);
 }
 
 /// Fast f32 GRU backward, same contract as [`backward_naive`]: the fused cell backward into
