@@ -44,6 +44,7 @@ fn evaluate(run: &Path, episodes: usize) -> EvalResult {
             threshold: None,
             seed: Some(4242),
             random: false,
+            zero: false,
         },
     )
     .unwrap()
@@ -968,5 +969,57 @@ fn train_stop_at_env_steps_trains_in_pieces() {
     let stdout = train_cli(&["--resume"]);
     assert_eq!(run_state(&run)["env_steps"], 1024);
     assert!(!stdout.contains("--resume"), "{stdout}");
+    let _ = std::fs::remove_dir_all(&run);
+}
+
+/// `eval --zero` takes the zero action (TJ: always gas) whatever the actor says: its success
+/// rate is that of stepping the same envs with all-zero actions, and no message is counted.
+#[test]
+fn eval_zero_is_always_gas() {
+    use ac2c_gpu::engine::Backend;
+    use ac2c_gpu::env::batch::EnvBackend;
+    let be = CpuBackend::new();
+    let run = tmp("eval-zero");
+    train(&be, &args("configs/smoke/tj_medium.toml", &run, Some(0))).unwrap();
+    let (e, seed, rounds) = (64usize, 77u32, 3usize);
+    let r = eval(
+        &be,
+        &EvalArgs {
+            run: run.clone(),
+            episodes: e * rounds,
+            envs: Some(e),
+            threshold: None,
+            seed: Some(seed),
+            random: false,
+            zero: true,
+        },
+    )
+    .unwrap();
+    assert_eq!(r.method, "zero");
+    assert_eq!(r.comm_overhead_1e5_bits, 0.0);
+    // The same episodes stepped by hand with action 0 (gas) for every car.
+    let cfg = RunConfig::from_file(&run.join("config.toml")).unwrap();
+    let env_cfg = cfg.env_for_new_episodes();
+    let mut env = be.make_env(&env_cfg, e, seed).unwrap();
+    let spec = env.spec();
+    let rows = e * spec.agents;
+    let (obs, keep) = (be.zeros(rows * spec.obs, "obs"), be.zeros(rows, "keep"));
+    let (act, rew, done) = (
+        be.zeros(rows, "act"),
+        be.zeros(rows, "rew"),
+        be.zeros(e, "done"),
+    );
+    for _ in 0..rounds * spec.episode_len as usize {
+        env.observe(&be, &obs, &keep);
+        env.build_lists(&be);
+        env.step(&be, &act, &rew, &done);
+    }
+    let st = env.take_stats(&be);
+    assert_eq!(st.episodes, (e * rounds) as u64);
+    let want = st.successes as f64 / st.episodes as f64;
+    assert_eq!(r.success_rate, Some(want), "{r:?}");
+    // The untrained actor (greedy) brakes somewhere: a different policy (the test can tell).
+    let actor = evaluate(&run, e * rounds);
+    assert_ne!(actor.collisions_per_episode, r.collisions_per_episode);
     let _ = std::fs::remove_dir_all(&run);
 }

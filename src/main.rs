@@ -98,8 +98,12 @@ enum Cmd {
         #[arg(long)]
         json: bool,
         /// Act at random instead (TJ: gas/brake ½ each; CN/PP: N(0, 1) forces, clipped).
-        #[arg(long)]
+        #[arg(long, conflicts_with = "zero")]
         random: bool,
+        /// Act with the zero action instead (TJ: always gas; CN/PP: no force), the reference a
+        /// TJ policy must beat to have learned to brake.
+        #[arg(long)]
+        zero: bool,
     },
     /// Training curves of run folders as one SVG line chart (a metric against env-steps).
     Plot {
@@ -342,6 +346,7 @@ fn main() -> Result<()> {
             device,
             json,
             random,
+            zero,
         } => {
             let args = train::eval::EvalArgs {
                 run,
@@ -350,6 +355,7 @@ fn main() -> Result<()> {
                 threshold,
                 seed,
                 random,
+                zero,
             };
             let r = on_backend(
                 device.into(),

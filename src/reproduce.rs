@@ -919,6 +919,7 @@ fn run_cell<B: EnvBackend>(
             threshold: None,
             seed: None,
             random: false,
+            zero: false,
         },
     )
     .with_context(|| format!("evaluating cell {id}"))?;

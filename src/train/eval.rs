@@ -29,6 +29,9 @@ pub struct EvalArgs {
     /// Ignore the actor and act at random: TJ gas/brake with probability ½ each; CN/PP a force
     /// N(0, 1) per axis, clipped to [−1, 1] by the env. No communication is counted.
     pub random: bool,
+    /// Ignore the actor and take the zero action: TJ always gas, CN/PP no force. No
+    /// communication is counted. (`random` wins if both are set.)
+    pub zero: bool,
 }
 
 /// What `eval` measures (`--json` prints it as one object).
@@ -105,7 +108,11 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
         for t in 0..spec.episode_len as usize {
             env.observe(be, &obs, &keep);
             env.build_lists(be);
-            let a = if args.random {
+            let a = if args.zero && !args.random {
+                be.clear(&act);
+                env.accumulate_cost(be, None);
+                act.clone()
+            } else if args.random {
                 let key = [seed, crate::env::stream::POLICY, round as u32, t as u32];
                 if discrete {
                     be.categorical_sample(&zeros, &act, rows, u, key, 0);
@@ -146,7 +153,7 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
     } else {
         (None, None)
     };
-    let comm = if args.random {
+    let comm = if args.random || args.zero {
         0.0
     } else {
         crate::train::comm_overhead(method, &cost)
@@ -155,6 +162,8 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
         env: cfg.env.kind().into(),
         method: if args.random {
             "random".into()
+        } else if args.zero {
+            "zero".into()
         } else {
             method.name().into()
         },
