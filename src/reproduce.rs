@@ -401,8 +401,9 @@ pub const BUDGETS: [Budget; 3] = [
     },
     Budget {
         name: "cpu",
-        about: "configs/cpu (the paper's envs and D = 128, lr 1e-3 and clip 1.0 so learning shows \
-                on 2 cores), 2048 eval episodes",
+        about: "configs/cpu (the paper's envs and D = 128, larger learning rates and clip 1.0 so \
+                learning shows on 2 cores; TJ medium in IC3Net's 14×14 setting with its arrival \
+                curriculum), 2048 eval episodes",
         configs: [
             (
                 "configs/cpu/coop_nav.toml",
