@@ -313,12 +313,30 @@ fn linear_backward_input_gradcheck_f64() {
     grad_check("linear dx (input only)", &x, &dx, loss, 1000);
 }
 
-/// The row-masked forward (round two's projections under the learned gate): the CPU fast path
-/// (gather, GEMM, scatter) = the plain loops, and the GPU (linear + scale rows) = the CPU, with
-/// masks keeping no row, every row, and a random third of them; masked rows are exactly 0.
+/// The row-masked forward (round two's projections under the learned gate), two weights sharing
+/// one mask as k and v do: the CPU fast path (gather once, GEMM, scatter) = the plain loops, and
+/// the GPU (rows listed on the device) = the CPU, with masks keeping no row, every row, and a
+/// random third of them; masked rows are exactly 0.
 #[test]
 fn linear_forward_rows_matches_cpu() {
     use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
+    /// Both outputs of one call, starting from garbage (they are written, not accumulated).
+    fn run<B: Backend>(
+        be: &B,
+        x: &[f32],
+        ws: [&[f32]; 2],
+        mask: &[f32],
+        shape: (usize, usize, usize),
+    ) -> Vec<Vec<f32>> {
+        let (rows, din, dout) = shape;
+        let (bx, bm) = (be.upload(x, "x"), be.upload(mask, "m"));
+        let bw = ws.map(|w| be.upload(w, "w"));
+        let by = [0, 1].map(|_| be.upload(&vec![7.0f32; rows * dout], "y"));
+        let bt = be.zeros(rows * dout, "t");
+        let (wr, yr) = ([&bw[0], &bw[1]], [&by[0], &by[1]]);
+        be.linear_forward_rows(&bx, &wr, &bm, &yr, &bt, rows, din, dout);
+        by.iter().map(|y| be.read(y)).collect()
+    }
     let g = gpu("linear_forward_rows_matches_cpu").map(GpuBackend::new);
     let cb = CpuBackend::new();
     for (si, &(rows, din, dout)) in SHAPES.iter().enumerate() {
@@ -326,6 +344,7 @@ fn linear_forward_rows_matches_cpu() {
             continue;
         }
         let (x, w, _, _) = inputs(500 + si as u64, rows, din, dout);
+        let (_, w2, _, _) = inputs(700 + si as u64, rows, din, dout);
         let mut r = rng(600 + si as u64);
         let third: Vec<f32> = uniform(&mut r, rows, 0.0, 1.0)
             .into_iter()
@@ -339,60 +358,52 @@ fn linear_forward_rows_matches_cpu() {
                     x[row * din..(row + 1) * din].fill(f32::NAN);
                 }
             }
-            let mut want = vec![0.0; rows * dout];
-            cpu::linear::forward_rows_naive(&x, &w, mask, &mut want, rows, din, dout);
-            let name = format!("{rows}x{din}->{dout} mask {mi}");
-            let cpu_got = {
-                let (bx, bw, bm) = (cb.upload(&x, "x"), cb.upload(&w, "w"), cb.upload(mask, "m"));
-                // Written, not accumulated: start from garbage.
-                let by = cb.upload(&vec![7.0f32; rows * dout], "y");
-                let bt = cb.zeros(rows * dout, "t");
-                cb.linear_forward_rows(&bx, &bw, &bm, &by, &bt, rows, din, dout);
-                cb.read(&by)
-            };
-            assert_close(
-                &format!("linear_forward_rows cpu {name}"),
-                &cpu_got,
-                &want,
-                &[("row", rows), ("out", dout)],
-                atol_for_sum(din),
-                RTOL,
-            );
-            let masked_rows_are_zero = |got: &[f32], what: &str| {
-                for (row, &m) in mask.iter().enumerate() {
-                    if m == 0.0 {
-                        assert!(
-                            got[row * dout..(row + 1) * dout].iter().all(|&v| v == 0.0),
-                            "linear_forward_rows {what} {name}: masked row {row} is not 0"
-                        );
-                    }
-                }
-            };
-            masked_rows_are_zero(&cpu_got, "cpu");
-            if let Some(gb) = &g {
-                let (bx, bw, bm) = (gb.upload(&x, "x"), gb.upload(&w, "w"), gb.upload(mask, "m"));
-                let (by, bt) = (
-                    gb.upload(&vec![7.0f32; rows * dout], "y"),
-                    gb.zeros(rows * dout, "t"),
-                );
-                gb.linear_forward_rows(&bx, &bw, &bm, &by, &bt, rows, din, dout);
-                let gpu_got = gb.read(&by);
+            let shape = (rows, din, dout);
+            let cpu_got = run(&cb, &x, [&w, &w2], mask, shape);
+            let gpu_got = g.as_ref().map(|gb| {
+                let first = run(gb, &x, [&w, &w2], mask, shape);
+                // Twice in a row on the same scratch (the row list is rebuilt, not appended to).
+                let second = run(gb, &x, [&w, &w2], mask, shape);
+                (first, second)
+            });
+            for (j, wj) in [&w, &w2].into_iter().enumerate() {
+                let mut want = vec![0.0; rows * dout];
+                cpu::linear::forward_rows_naive(&x, wj, mask, &mut want, rows, din, dout);
+                let name = format!("{rows}x{din}->{dout} mask {mi} weight {j}");
                 assert_close(
-                    &format!("linear_forward_rows gpu {name}"),
-                    &gpu_got,
-                    &cpu_got,
+                    &format!("linear_forward_rows cpu {name}"),
+                    &cpu_got[j],
+                    &want,
                     &[("row", rows), ("out", dout)],
                     atol_for_sum(din),
                     RTOL,
                 );
-                masked_rows_are_zero(&gpu_got, "gpu");
-                // Twice in a row on the same scratch (the row list is rebuilt, not appended to).
-                gb.linear_forward_rows(&bx, &bw, &bm, &by, &bt, rows, din, dout);
-                assert_eq!(
-                    gb.read(&by),
-                    gpu_got,
-                    "linear_forward_rows gpu {name}: a second call differs"
-                );
+                let masked_rows_are_zero = |got: &[f32], what: &str| {
+                    for (row, &m) in mask.iter().enumerate() {
+                        if m == 0.0 {
+                            assert!(
+                                got[row * dout..(row + 1) * dout].iter().all(|&v| v == 0.0),
+                                "linear_forward_rows {what} {name}: masked row {row} is not 0"
+                            );
+                        }
+                    }
+                };
+                masked_rows_are_zero(&cpu_got[j], "cpu");
+                if let Some((first, second)) = &gpu_got {
+                    assert_close(
+                        &format!("linear_forward_rows gpu {name}"),
+                        &first[j],
+                        &cpu_got[j],
+                        &[("row", rows), ("out", dout)],
+                        atol_for_sum(din),
+                        RTOL,
+                    );
+                    masked_rows_are_zero(&first[j], "gpu");
+                    assert_eq!(
+                        second[j], first[j],
+                        "linear_forward_rows gpu {name}: a second call differs"
+                    );
+                }
             }
         }
     }

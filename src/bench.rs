@@ -261,7 +261,7 @@ fn cases_for<'a, B: Backend>(
             "linear_forward_rows",
             shape,
             (flops, bytes),
-            move |be| be.linear_forward_rows(&x, &w, &mask, &y, &tmp, rows, D, D),
+            move |be| be.linear_forward_rows(&x, &[&w], &mask, &[&y], &tmp, rows, D, D),
         ));
     }
     // GRU cell (I = D = 128): two matmuls + the fused gates.

@@ -145,44 +145,54 @@ pub struct RowsScratch {
     ys: Vec<f32>,
 }
 
-/// Fast f32 row-masked forward, same contract as [`forward_rows_naive`]: the kept rows are
-/// gathered, multiplied by one GEMM and scattered back, so the cost follows the kept rows.
+/// Fast f32 row-masked forward of several projections that share their input and mask:
+/// ys[j] = [`forward_rows_naive`] of (x, ws[j], mask) for each j. The kept rows are listed and
+/// gathered once, then each weight is one GEMM whose result is scattered back, so the cost
+/// follows the kept rows (round two's k and v share the list).
 #[allow(clippy::too_many_arguments)]
 pub fn forward_rows(
     x: &[f32],
-    w: &[f32],
+    ws: &[&[f32]],
     mask: &[f32],
-    y: &mut [f32],
+    ys: &mut [&mut [f32]],
     scratch: &mut RowsScratch,
     rows: usize,
     din: usize,
     dout: usize,
 ) {
     use rayon::prelude::*;
-    let RowsScratch { idx, xs, ys } = scratch;
+    assert_eq!(
+        ws.len(),
+        ys.len(),
+        "linear::forward_rows: one output per weight"
+    );
+    let RowsScratch { idx, xs, ys: yk } = scratch;
     idx.clear();
     idx.extend((0..rows).filter(|&r| mask[r] != 0.0));
     let m = idx.len();
     if m == rows {
-        // Every row kept: the plain GEMM (no copies).
-        return matmul(
-            x,
-            row_major(din),
-            w,
-            transposed(din),
-            y,
-            rows,
-            dout,
-            din,
-            false,
-        );
+        // Every row kept: the plain GEMMs (no copies).
+        for (w, y) in ws.iter().zip(ys.iter_mut()) {
+            matmul(
+                x,
+                row_major(din),
+                w,
+                transposed(din),
+                y,
+                rows,
+                dout,
+                din,
+                false,
+            );
+        }
+        return;
     }
     if dout == 0 {
         return;
     }
     let rb = crate::cpu::ROW_CHUNK;
     xs.resize(m * din.max(1), 0.0);
-    ys.resize(m * dout, 0.0);
+    yk.resize(m * dout, 0.0);
     if m > 0 {
         xs[..m * din]
             .par_chunks_mut(rb * din.max(1))
@@ -192,36 +202,40 @@ pub fn forward_rows(
                     xr[..din].copy_from_slice(&x[r * din..(r + 1) * din]);
                 }
             });
-        matmul(
-            &xs[..m * din],
-            row_major(din),
-            w,
-            transposed(din),
-            &mut ys[..m * dout],
-            m,
-            dout,
-            din,
-            false,
-        );
     }
-    // Scatter and zero in one pass over blocks of y: `idx` is ascending, so a block's kept rows
-    // are one run of it.
-    let (idx, ys) = (&idx[..], &ys[..m * dout]);
-    y[..rows * dout]
-        .par_chunks_mut(rb * dout)
-        .enumerate()
-        .for_each(|(c, blk)| {
-            let r0 = c * rb;
-            let mut s = idx.partition_point(|&r| r < r0);
-            for (i, yr) in blk.chunks_exact_mut(dout).enumerate() {
-                if s < m && idx[s] == r0 + i {
-                    yr.copy_from_slice(&ys[s * dout..(s + 1) * dout]);
-                    s += 1;
-                } else {
-                    yr.fill(0.0);
+    for (w, y) in ws.iter().zip(ys.iter_mut()) {
+        if m > 0 {
+            matmul(
+                &xs[..m * din],
+                row_major(din),
+                w,
+                transposed(din),
+                &mut yk[..m * dout],
+                m,
+                dout,
+                din,
+                false,
+            );
+        }
+        // Scatter and zero in one pass over blocks of y: `idx` is ascending, so a block's kept
+        // rows are one run of it.
+        let (idx, yk) = (&idx[..], &yk[..m * dout]);
+        y[..rows * dout]
+            .par_chunks_mut(rb * dout)
+            .enumerate()
+            .for_each(|(c, blk)| {
+                let r0 = c * rb;
+                let mut s = idx.partition_point(|&r| r < r0);
+                for (i, yr) in blk.chunks_exact_mut(dout).enumerate() {
+                    if s < m && idx[s] == r0 + i {
+                        yr.copy_from_slice(&yk[s * dout..(s + 1) * dout]);
+                        s += 1;
+                    } else {
+                        yr.fill(0.0);
+                    }
                 }
-            }
-        });
+            });
+    }
 }
 
 /// Fast f32 forward (GEMM + bias), same contract as [`forward_naive`].

@@ -63,26 +63,27 @@ pub trait Backend {
         din: usize,
         dout: usize,
     );
-    /// y [B, O] = x [B, I] Wᵀ on the rows where mask [B] ≠ 0, and 0 on the others (written; no
-    /// bias): a layer whose masked-out rows nobody reads (AC2C's round-two q/k/v under the
-    /// learned gate). Both backends multiply only the kept rows (`cpu::linear::forward_rows`
-    /// gathers them; `gpu::linear::forward_rows` lists them on the device), so the cost follows
-    /// the kept rows. This default multiplies every row into `tmp` [B, O] and scales the rows by
-    /// the mask; the GPU falls back to it past one binding's size.
+    /// ys[j] [B, O] = x [B, I] W_jᵀ for each W_j of `ws` on the rows where mask [B] ≠ 0, and 0
+    /// on the others (written; no bias): layers whose masked-out rows nobody reads (AC2C's
+    /// round-two q, and k with v, under the learned gate). Projections of one input under one
+    /// mask share the row selection. Both backends multiply only the kept rows
+    /// (`cpu::linear::forward_rows` gathers them once; `gpu::linear::forward_rows` lists them
+    /// once on the device), so the cost follows the kept rows. This default projects every row
+    /// ([`project_every_row`], `tmp` [B, O] scratch); the GPU falls back to it past one
+    /// binding's size.
     #[allow(clippy::too_many_arguments)]
     fn linear_forward_rows(
         &self,
         x: &Self::Buf,
-        w: &Self::Buf,
+        ws: &[&Self::Buf],
         mask: &Self::Buf,
-        y: &Self::Buf,
+        ys: &[&Self::Buf],
         tmp: &Self::Buf,
         rows: usize,
         din: usize,
         dout: usize,
     ) {
-        self.linear_forward(x, w, None, tmp, rows, din, dout);
-        self.scale_rows(tmp, mask, y, rows, dout, false);
+        project_every_row(self, x, ws, mask, ys, tmp, rows, din, dout)
     }
     /// dx [B, I] = dy [B, O] · W [O, I] (written) and nothing else: the input gradient of
     /// [`Backend::linear_forward`] where the parameter gradients are not wanted.
@@ -501,6 +502,31 @@ impl CpuBackend {
 }
 
 /// Borrow a set of CPU views (inputs, outputs) for one kernel call.
+/// [`Backend::linear_forward_rows`] by projecting every row into `tmp` and zeroing the masked
+/// ones (linear + scale-rows, per weight): the trait's default and the GPU's fallback.
+#[allow(clippy::too_many_arguments)]
+fn project_every_row<B: Backend + ?Sized>(
+    be: &B,
+    x: &B::Buf,
+    ws: &[&B::Buf],
+    mask: &B::Buf,
+    ys: &[&B::Buf],
+    tmp: &B::Buf,
+    rows: usize,
+    din: usize,
+    dout: usize,
+) {
+    assert_eq!(
+        ws.len(),
+        ys.len(),
+        "linear_forward_rows: one output per weight"
+    );
+    for (w, y) in ws.iter().zip(ys) {
+        be.linear_forward(x, w, None, tmp, rows, din, dout);
+        be.scale_rows(tmp, mask, y, rows, dout, false);
+    }
+}
+
 macro_rules! cpu_call {
     ([$($r:expr),*], [$($w:expr),*], |$rs:ident, $ws:ident| $body:expr) => {
         CpuBuf::borrow_set(&[$($r),*], &[$($w),*], |$rs, $ws| $body)
@@ -583,18 +609,19 @@ impl Backend for CpuBackend {
     fn linear_forward_rows(
         &self,
         x: &CpuBuf,
-        w: &CpuBuf,
+        ws: &[&CpuBuf],
         mask: &CpuBuf,
-        y: &CpuBuf,
+        ys: &[&CpuBuf],
         _tmp: &CpuBuf,
         rows: usize,
         din: usize,
         dout: usize,
     ) {
         let mut s = self.rows_scratch.borrow_mut();
-        cpu_call!([x, w, mask], [y], |r, o| cpu::linear::forward_rows(
-            r[0], r[1], r[2], o[0], &mut s, rows, din, dout
-        ))
+        let reads: Vec<&CpuBuf> = [x, mask].into_iter().chain(ws.iter().copied()).collect();
+        CpuBuf::borrow_set(&reads, ys, |r, o| {
+            cpu::linear::forward_rows(r[0], &r[2..], r[1], o, &mut s, rows, din, dout)
+        })
     }
 
     fn linear_backward_input(
@@ -1301,9 +1328,9 @@ impl Backend for GpuBackend {
     fn linear_forward_rows(
         &self,
         x: &GpuBuf,
-        w: &GpuBuf,
+        ws: &[&GpuBuf],
         mask: &GpuBuf,
-        y: &GpuBuf,
+        ys: &[&GpuBuf],
         tmp: &GpuBuf,
         rows: usize,
         din: usize,
@@ -1318,10 +1345,9 @@ impl Backend for GpuBackend {
             ));
         }
         let (idx, count) = s.as_ref().expect("allocated above");
-        if !gpu::linear::forward_rows(g, x, w, mask, y, (idx, count), rows, din, dout) {
-            // Past one binding: project every row, then zero the masked ones.
-            self.linear_forward(x, w, None, tmp, rows, din, dout);
-            self.scale_rows(tmp, mask, y, rows, dout, false);
+        if !gpu::linear::forward_rows(g, x, ws, mask, ys, (idx, count), rows, din, dout) {
+            // Past one binding.
+            project_every_row(self, x, ws, mask, ys, tmp, rows, din, dout);
         }
     }
 

@@ -340,23 +340,25 @@ pub fn backward_with(
     }
 }
 
-/// Row-masked forward without bias (`matmul_rows`; CPU twin `cpu::linear::forward_rows`):
-/// y [R, O] = x [R, I] · Wᵀ on the rows with `mask` [R] ≠ 0, 0 on the others (written). The
-/// kept rows are listed on the device (`idx` u32 [≥ R], `count` u32 [≥ 1] are scratch), then
-/// only they are multiplied: no readback, and the cost follows the kept rows. Returns false,
-/// recording nothing, when x or y exceed one binding (the caller then projects every row).
+/// Row-masked forward without bias (`matmul_rows`; CPU twin `cpu::linear::forward_rows`) of
+/// projections sharing one input and mask: ys[j] [R, O] = x [R, I] · W_jᵀ on the rows with
+/// `mask` [R] ≠ 0, 0 on the others (written). The kept rows are listed once on the device
+/// (`idx` u32 [≥ R], `count` u32 [≥ 1] are scratch), then only they are multiplied, one
+/// `matmul_rows` per weight: no readback, and the cost follows the kept rows. Returns false,
+/// recording nothing, when x or a y exceeds one binding (the caller then projects every row).
 #[allow(clippy::too_many_arguments)]
 pub fn forward_rows(
     g: &Gpu,
     x: &GpuBuf,
-    w: &GpuBuf,
+    ws: &[&GpuBuf],
     mask: &GpuBuf,
-    y: &GpuBuf,
+    ys: &[&GpuBuf],
     (idx, count): (&GpuBuf, &GpuBuf),
     rows: usize,
     din: usize,
     dout: usize,
 ) -> bool {
+    assert_eq!(ws.len(), ys.len(), "forward_rows: one output per weight");
     assert!(
         idx.len() >= rows && !count.is_empty(),
         "forward_rows: scratch too small"
@@ -365,18 +367,17 @@ pub fn forward_rows(
     if rows * din.max(dout) > limit || din * dout > limit {
         return false;
     }
-    let y = y.slice(0, rows * dout);
-    g.clear(&y);
-    if rows == 0 || dout == 0 {
+    let ys: Vec<GpuBuf> = ys.iter().map(|y| y.slice(0, rows * dout)).collect();
+    for y in &ys {
+        g.clear(y);
+    }
+    if rows == 0 || dout == 0 || ws.is_empty() {
         return true;
     }
     let count = count.slice(0, 1);
     g.clear(&count);
     let x = x.slice(0, rows * din);
-    let aligned = din.is_multiple_of(4)
-        && x.byte_offset().is_multiple_of(16)
-        && w.byte_offset().is_multiple_of(16);
-    let p = Params {
+    let params = |w: &GpuBuf| Params {
         m: rows as u32,
         n: dout as u32,
         k: din as u32,
@@ -387,29 +388,45 @@ pub fn forward_rows(
         beta: 0.0,
         has_bias: 0,
         tiles_n: dout.div_ceil(4) as u32,
-        a_kc: aligned as u32,
+        a_kc: (din.is_multiple_of(4)
+            && x.byte_offset().is_multiple_of(16)
+            && w.byte_offset().is_multiple_of(16)) as u32,
         b_kc: 1,
     };
-    let bufs = [
-        r(&x),
-        r(w),
-        r(&x),
-        rw(&y),
-        r(&x),
-        r(w),
-        r(mask),
-        rw(idx),
-        rw(&count),
-    ];
+    // Bindings 1–9 (x, W, bias, y, x4, W4, mask, idx, count); the compaction reads only the
+    // mask and writes idx and count, the others are placeholders.
+    let bufs = |w, y| {
+        [
+            r(&x),
+            r(w),
+            r(&x),
+            rw(y),
+            r(&x),
+            r(w),
+            r(mask),
+            rw(idx),
+            rw(&count),
+        ]
+    };
+    let p = params(ws[0]);
     g.dispatch(
         "linear",
         "linear_rows_compact",
         &[],
         &p,
-        &bufs,
+        &bufs(ws[0], &ys[0]),
         grid_for(rows, 64),
     );
     let tiles = rows.div_ceil(4) * p.tiles_n as usize;
-    g.dispatch("linear", "matmul_rows", &[], &p, &bufs, grid_for(tiles, 64));
+    for (w, y) in ws.iter().zip(&ys) {
+        g.dispatch(
+            "linear",
+            "matmul_rows",
+            &[],
+            &params(w),
+            &bufs(w, y),
+            grid_for(tiles, 64),
+        );
+    }
     true
 }

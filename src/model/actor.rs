@@ -946,9 +946,10 @@ impl<B: Backend> Actor<B> {
                     1,
                 );
                 be.threshold(needed_mean, needed, rows, 0.0);
-                for (w, (t, mask)) in w2.iter().zip(round2.qkv.iter().zip([&a.z, needed, needed])) {
-                    be.linear_forward_rows(&a.c1, w, mask, t, &a.pre, rows, d, d);
-                }
+                let [wq, wk, wv] = w2;
+                be.linear_forward_rows(&a.c1, &[wq], &a.z, &[q2], &a.pre, rows, d, d);
+                // k and v share their rows (one selection for both).
+                be.linear_forward_rows(&a.c1, &[wk, wv], needed, &[k2, v2], &a.pre, rows, d, d);
             }
             let z = (gate != Gate::Open).then_some(&a.z);
             be.attention_forward(
