@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use ac2c_gpu::engine::{CpuBackend, GpuBackend};
 use ac2c_gpu::train::checkpoint::Checkpoint;
 use ac2c_gpu::train::config::RunConfig;
-use ac2c_gpu::train::eval::{eval, EvalArgs, EvalResult};
+use ac2c_gpu::train::eval::{eval, EvalArgs, EvalPolicy, EvalResult};
 use ac2c_gpu::train::metrics::read_jsonl;
 use ac2c_gpu::train::state_file::StateFile;
 use ac2c_gpu::train::{checkpoint_path, replay_path, train, TrainArgs};
@@ -43,8 +43,7 @@ fn evaluate(run: &Path, episodes: usize) -> EvalResult {
             envs: Some(64),
             threshold: None,
             seed: Some(4242),
-            random: false,
-            zero: false,
+            policy: EvalPolicy::Actor,
         },
     )
     .unwrap()
@@ -990,8 +989,7 @@ fn eval_zero_is_always_gas() {
             envs: Some(e),
             threshold: None,
             seed: Some(seed),
-            random: false,
-            zero: true,
+            policy: EvalPolicy::Zero,
         },
     )
     .unwrap();

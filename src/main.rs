@@ -354,8 +354,13 @@ fn main() -> Result<()> {
                 envs,
                 threshold,
                 seed,
-                random,
-                zero,
+                policy: if random {
+                    train::eval::EvalPolicy::Random
+                } else if zero {
+                    train::eval::EvalPolicy::Zero
+                } else {
+                    train::eval::EvalPolicy::Actor
+                },
             };
             let r = on_backend(
                 device.into(),

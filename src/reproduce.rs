@@ -919,8 +919,7 @@ fn run_cell<B: EnvBackend>(
             envs: None,
             threshold: None,
             seed: None,
-            random: false,
-            zero: false,
+            policy: Default::default(),
         },
     )
     .with_context(|| format!("evaluating cell {id}"))?;

@@ -26,12 +26,21 @@ pub struct EvalArgs {
     pub threshold: Option<f32>,
     /// Env seed (default: the run's seed + 1 000 003, so evaluation episodes are not training's).
     pub seed: Option<u32>,
-    /// Ignore the actor and act at random: TJ gas/brake with probability ½ each; CN/PP a force
-    /// N(0, 1) per axis, clipped to [−1, 1] by the env. No communication is counted.
-    pub random: bool,
-    /// Ignore the actor and take the zero action: TJ always gas, CN/PP no force. No
-    /// communication is counted. (`random` wins if both are set.)
-    pub zero: bool,
+    /// Who acts: the run's actor, or a reference policy that ignores it.
+    pub policy: EvalPolicy,
+}
+
+/// The policy `eval` measures.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum EvalPolicy {
+    /// The run's trained actor, greedy, gated as in execution.
+    #[default]
+    Actor,
+    /// At random: TJ gas/brake with probability ½ each; CN/PP a force N(0, 1) per axis, clipped
+    /// to [−1, 1] by the env. No communication is counted.
+    Random,
+    /// The zero action: TJ always gas, CN/PP no force. No communication is counted.
+    Zero,
 }
 
 /// What `eval` measures (`--json` prints it as one object).
@@ -108,24 +117,28 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
         for t in 0..spec.episode_len as usize {
             env.observe(be, &obs, &keep);
             env.build_lists(be);
-            let a = if args.zero && !args.random {
-                be.clear(&act);
-                env.accumulate_cost(be, None);
-                act.clone()
-            } else if args.random {
-                let key = [seed, crate::env::stream::POLICY, round as u32, t as u32];
-                if discrete {
-                    be.categorical_sample(&zeros, &act, rows, u, key, 0);
-                } else {
-                    be.clear(&act);
-                    be.gaussian_noise(&act, rows * u, key, 1.0, 0);
+            let a = match args.policy {
+                EvalPolicy::Actor => {
+                    let a = policy.act(be, &obs, &keep, &env.lists(), t);
+                    env.accumulate_cost(be, Some(policy.z()));
+                    a
                 }
-                env.accumulate_cost(be, None);
-                act.clone()
-            } else {
-                let a = policy.act(be, &obs, &keep, &env.lists(), t);
-                env.accumulate_cost(be, Some(policy.z()));
-                a
+                EvalPolicy::Random => {
+                    let key = [seed, crate::env::stream::POLICY, round as u32, t as u32];
+                    if discrete {
+                        be.categorical_sample(&zeros, &act, rows, u, key, 0);
+                    } else {
+                        be.clear(&act);
+                        be.gaussian_noise(&act, rows * u, key, 1.0, 0);
+                    }
+                    env.accumulate_cost(be, None);
+                    act.clone()
+                }
+                EvalPolicy::Zero => {
+                    be.clear(&act);
+                    env.accumulate_cost(be, None);
+                    act.clone()
+                }
             };
             be.cast_u32_f32(&env.active(), &active_f, rows);
             be.add(&active_f, &act_acc, rows, 1.0);
@@ -153,19 +166,17 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
     } else {
         (None, None)
     };
-    let comm = if args.random || args.zero {
+    let comm = if args.policy != EvalPolicy::Actor {
         0.0
     } else {
         crate::train::comm_overhead(method, &cost)
     };
     Ok(EvalResult {
         env: cfg.env.kind().into(),
-        method: if args.random {
-            "random".into()
-        } else if args.zero {
-            "zero".into()
-        } else {
-            method.name().into()
+        method: match args.policy {
+            EvalPolicy::Actor => method.name().into(),
+            EvalPolicy::Random => "random".into(),
+            EvalPolicy::Zero => "zero".into(),
         },
         threshold,
         episodes: per_ep_reward.len() as u64,
