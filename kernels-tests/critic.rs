@@ -255,22 +255,17 @@ fn critic_backward_accumulates_parameters_and_writes_d_action() {
     };
     let c = Case::new(dims, 3, 34, 2.0);
     let be = CpuBackend::new();
-    let rows = c.rows();
-    let flat = be.upload(&c.params, "params");
-    let net = Critic::new(&be, "critic", dims, &flat);
+    let Forwarded {
+        net,
+        lists,
+        acts,
+        scratch: s,
+        dq,
+        ..
+    } = forward(&be, &c, &c.params, &c.act);
     let grads = be.zeros(c.params.len(), "grads");
     let gv = net.grad_views(&be, &grads);
-    let (obs, a, h) = (
-        be.upload(&c.obs, "obs"),
-        be.upload(&c.act, "act"),
-        be.upload(&c.h, "h"),
-    );
-    let lists = full_lists(&be, c.envs, dims.agents);
-    let mut acts = net.alloc_acts(&be, rows);
-    let s = net.alloc_grad_scratch(&be, rows);
-    net.forward(&be, &obs, &a, &h, &lists, &mut acts);
-    let dq = be.upload(&c.w, "dq");
-    let da = be.zeros(rows * dims.actions, "d_action");
+    let da = be.zeros(c.rows() * dims.actions, "d_action");
     net.backward(&be, &lists, &acts, &dq, &gv, &s, Some(&da));
     let (g1, d1) = (be.read(&grads), be.read(&da));
     net.backward(&be, &lists, &acts, &dq, &gv, &s, Some(&da));
