@@ -906,6 +906,49 @@ fn tj_curriculum_sets_the_arrival_rate() {
     }
 }
 
+/// `[train] gate_open_until` holds AC2C's round two open for every agent (opening rate exactly 1)
+/// while the controller keeps learning (a controller loss is logged), then hands over to the
+/// learned gate. The threshold 0.99 shuts the untrained controller's gate (p ≈ 0.5), so the
+/// hand-over shows. REINFORCE (TJ) and DDPG (CN).
+#[test]
+fn gate_open_until_holds_round_two_open_then_hands_over() {
+    let be = CpuBackend::new();
+    for (config, threshold, until, total) in [
+        ("configs/smoke/tj_medium.toml", "threshold = 0.1", 2 * 64 * 12, 4 * 64 * 12),
+        ("configs/smoke/coop_nav.toml", "threshold = 0.3", 16 * 20, 16 * 26),
+    ] {
+        let text = std::fs::read_to_string(repo(config))
+            .unwrap()
+            .replace("log_every = 50", "log_every = 1")
+            .replace("log_every = 20", "log_every = 1")
+            .replace(threshold, "threshold = 0.99")
+            + &format!("gate_open_until = {until}\n");
+        let name = format!("gate-open-until-{}", config.len());
+        let cfg = tmp(&format!("{name}.toml"));
+        std::fs::write(&cfg, text).unwrap();
+        let run = tmp(&name);
+        train(&be, &args(cfg.to_str().unwrap(), &run, Some(total))).unwrap();
+        let rows = read_jsonl(&run.join("metrics.jsonl")).unwrap();
+        let f = |r: &Row, k: &str| r[k].as_f64().unwrap();
+        let (mut held, mut learned, mut g0) = (0, 0, 0.0);
+        for r in &rows {
+            let (g, open) = (f(r, "global_step"), f(r, "comm/opening_rate"));
+            if g <= until as f64 {
+                assert_eq!(open, 1.0, "{config}: held open up to {until}: {r:?}");
+                assert!(f(r, "losses/controller") > 0.0, "{config}: it learns: {r:?}");
+                held += 1;
+            } else if g0 >= until as f64 {
+                assert!(open < 0.5, "{config}: the learned gate at T = 0.99: {r:?}");
+                learned += 1;
+            }
+            g0 = g;
+        }
+        assert!(held >= 1 && learned >= 1, "{config}: {held} held, {learned} learned rows");
+        let _ = std::fs::remove_dir_all(&run);
+        let _ = std::fs::remove_file(&cfg);
+    }
+}
+
 /// `bench rollout --policy RUN` measures with the run's actor weights: a checkpoint whose
 /// controller bias is pushed to −100 (p ≈ 0) never opens round two, +100 always does, and
 /// random weights (no run) open it everywhere on this config.

@@ -9,7 +9,7 @@ use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::env::batch::{ActionSpace, EnvConfig};
-use crate::model::actor::{Comm, DGN_HEADS};
+use crate::model::actor::{Comm, Gate, DGN_HEADS};
 
 /// Which communication the actor uses (DESIGN §2, §7 ablations).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -209,6 +209,14 @@ pub struct TrainConfig {
     pub curriculum_start: u64,
     /// Env-step where the ramp reaches `[env] p_arrive` (kept after it).
     pub curriculum_end: u64,
+
+    // ---- AC2C's gate
+    /// Before this env-step, AC2C's rollouts and updates run round two for every agent (z ≡ 1,
+    /// as the ablation without controller) while the controller still learns from its labels;
+    /// from it on, the learned gate z = 1[p > T] acts. A row with z = 0 passes no gradient into
+    /// round two, so a controller that shuts round two early leaves it untrained (TJ). 0: the
+    /// learned gate from the start. `method = "ac2c"` only.
+    pub gate_open_until: u64,
 }
 
 impl TrainConfig {
@@ -227,6 +235,15 @@ impl TrainConfig {
         }
         let f = (env_steps - a) as f64 / (b - a) as f64;
         (self.p_arrive_start as f64 + (p_final as f64 - self.p_arrive_start as f64) * f) as f32
+    }
+
+    /// The gate an iteration starting at `env_steps` runs with: `Open` in place of the learned
+    /// gate before `gate_open_until`, `gate` otherwise.
+    pub fn gate_at(&self, env_steps: u64, gate: Gate) -> Gate {
+        match gate {
+            Gate::Learned { .. } if env_steps < self.gate_open_until => Gate::Open,
+            g => g,
+        }
     }
 }
 
@@ -261,6 +278,7 @@ impl Default for TrainConfig {
             p_arrive_start: -1.0,
             curriculum_start: 0,
             curriculum_end: 0,
+            gate_open_until: 0,
         }
     }
 }
@@ -400,6 +418,13 @@ impl RunConfig {
         ensure!(
             t.value_coef >= 0.0 && t.entropy_coef >= 0.0,
             "[train] value_coef and entropy_coef must be ≥ 0"
+        );
+        ensure!(
+            t.gate_open_until == 0 || m.method == Method::Ac2c,
+            "[train] gate_open_until = {} holds AC2C's learned gate open; method = \"{}\" has \
+             no learned gate (remove the key)",
+            t.gate_open_until,
+            m.method.name()
         );
         if t.p_arrive_start >= 0.0 {
             ensure!(
@@ -541,5 +566,28 @@ mod tests {
             let msg = format!("{err:#}");
             assert!(msg.contains("bad.toml") && msg.contains(key), "{msg}");
         }
+    }
+
+    #[test]
+    fn gate_open_until_holds_only_the_learned_gate_open() {
+        let text = "[env]\nkind = \"tj_medium\"\n[train]\ngate_open_until = 1000\n";
+        let c = RunConfig::parse(text, "t.toml").unwrap();
+        let t = &c.train;
+        let learned = Gate::Learned { threshold: 0.1 };
+        assert_eq!(t.gate_at(0, learned), Gate::Open);
+        assert_eq!(t.gate_at(999, learned), Gate::Open);
+        assert_eq!(t.gate_at(1000, learned), learned);
+        // The ablations' fixed gates are theirs throughout.
+        assert_eq!(t.gate_at(0, Gate::Closed), Gate::Closed);
+        assert_eq!(t.gate_at(0, Gate::Open), Gate::Open);
+        assert_eq!(TrainConfig::default().gate_at(0, learned), learned);
+        assert_eq!(RunConfig::parse(&c.to_toml(), "back.toml").unwrap(), c);
+        let bad = "[env]\nkind = \"tj_medium\"\n[model]\nmethod = \"no_comm\"\n\
+                   [train]\ngate_open_until = 10\n";
+        let msg = format!("{:#}", RunConfig::parse(bad, "bad.toml").unwrap_err());
+        assert!(
+            msg.contains("bad.toml") && msg.contains("gate_open_until") && msg.contains("no_comm"),
+            "{msg}"
+        );
     }
 }

@@ -358,7 +358,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let k = n.saturating_sub(1);
     let rows = e * n;
     let method = mc.method;
-    let gate = gate_of(method, mc.threshold);
+    let learned = gate_of(method, mc.threshold);
 
     // ---------------------------------------------------------------- networks
     let adims = ActorDims {
@@ -563,6 +563,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         // ---- collect one step of every env
         let frac = (st.env_steps as f64 / decay_steps).min(1.0) as f32;
         let sigma = tc.noise_start + (tc.noise_end - tc.noise_start) * frac;
+        // This step's gate, and its updates' (`gate_open_until`).
+        let gate = tc.gate_at(st.env_steps, learned);
         {
             let lists = method_lists(method, env.lists(), empty_roll.lists());
             actor.forward(be, &cur.obs, &cur.h, &lists, gate, &mut roll);

@@ -36,7 +36,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let rows = e * n;
     let steps = spec.episode_len as usize;
     let method = mc.method;
-    let gate = gate_of(method, mc.threshold);
+    let learned = gate_of(method, mc.threshold);
 
     let dims = ActorDims {
         agents: n,
@@ -159,6 +159,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         // p_final itself without a curriculum.
         let p_arrive = tc.p_arrive_at(st.env_steps, p_final);
         env.set_p_arrive(be, p_arrive)?;
+        // This iteration's gate, in its rollout and its update (`gate_open_until`).
+        let gate = tc.gate_at(st.env_steps, learned);
         // ---------------------------------------------------------------- collect one episode
         be.clear(&h_roll[0]);
         for t in 0..steps {
