@@ -914,8 +914,18 @@ fn tj_curriculum_sets_the_arrival_rate() {
 fn gate_open_until_holds_round_two_open_then_hands_over() {
     let be = CpuBackend::new();
     for (config, threshold, until, total) in [
-        ("configs/smoke/tj_medium.toml", "threshold = 0.1", 2 * 64 * 12, 4 * 64 * 12),
-        ("configs/smoke/coop_nav.toml", "threshold = 0.3", 16 * 20, 16 * 26),
+        (
+            "configs/smoke/tj_medium.toml",
+            "threshold = 0.1",
+            2 * 64 * 12,
+            4 * 64 * 12,
+        ),
+        (
+            "configs/smoke/coop_nav.toml",
+            "threshold = 0.3",
+            16 * 20,
+            16 * 26,
+        ),
     ] {
         let text = std::fs::read_to_string(repo(config))
             .unwrap()
@@ -935,7 +945,10 @@ fn gate_open_until_holds_round_two_open_then_hands_over() {
             let (g, open) = (f(r, "global_step"), f(r, "comm/opening_rate"));
             if g <= until as f64 {
                 assert_eq!(open, 1.0, "{config}: held open up to {until}: {r:?}");
-                assert!(f(r, "losses/controller") > 0.0, "{config}: it learns: {r:?}");
+                assert!(
+                    f(r, "losses/controller") > 0.0,
+                    "{config}: it learns: {r:?}"
+                );
                 held += 1;
             } else if g0 >= until as f64 {
                 assert!(open < 0.5, "{config}: the learned gate at T = 0.99: {r:?}");
@@ -943,7 +956,10 @@ fn gate_open_until_holds_round_two_open_then_hands_over() {
             }
             g0 = g;
         }
-        assert!(held >= 1 && learned >= 1, "{config}: {held} held, {learned} learned rows");
+        assert!(
+            held >= 1 && learned >= 1,
+            "{config}: {held} held, {learned} learned rows"
+        );
         let _ = std::fs::remove_dir_all(&run);
         let _ = std::fs::remove_file(&cfg);
     }

@@ -31,6 +31,10 @@ enum DeviceArg {
     Gpu,
     /// The native CPU backend.
     Cpu,
+    /// The native CPU backend with every matrix product in bf16 on Intel AMX (f32 sums; the
+    /// other kernels f32). Faster where the CPU has AMX (Xeon Sapphire Rapids and later); an
+    /// error elsewhere. Its numbers differ from `cpu`'s by bf16 rounding.
+    CpuBf16,
 }
 
 impl From<DeviceArg> for DeviceChoice {
@@ -39,6 +43,7 @@ impl From<DeviceArg> for DeviceChoice {
             DeviceArg::Auto => DeviceChoice::Auto,
             DeviceArg::Gpu => DeviceChoice::Gpu,
             DeviceArg::Cpu => DeviceChoice::Cpu,
+            DeviceArg::CpuBf16 => DeviceChoice::CpuBf16,
         }
     }
 }
@@ -436,6 +441,7 @@ fn main() -> Result<()> {
                 DeviceArg::Auto => "auto",
                 DeviceArg::Gpu => "gpu",
                 DeviceArg::Cpu => "cpu",
+                DeviceArg::CpuBf16 => "cpu-bf16",
             };
             let program = std::env::current_exe()
                 .map(|p| p.display().to_string())
@@ -618,8 +624,8 @@ fn on_backend<T>(
     gpu: impl FnOnce(&GpuBackend) -> Result<T>,
 ) -> Result<T> {
     match engine::resolve(device)? {
-        Resolved::Cpu => {
-            let be = CpuBackend::new();
+        Resolved::Cpu(p) => {
+            let be = engine::cpu_backend(p)?;
             eprintln!("device: {}", be.describe());
             cpu(&be)
         }
@@ -687,22 +693,34 @@ fn rollout_cmd(
     }
     match engine::resolve(device)? {
         Resolved::Gpu(g) => go(&GpuBackend::new(*g), &cfg, envs, steps, &policy, seed, out),
-        Resolved::Cpu => go(&CpuBackend::new(), &cfg, envs, steps, &policy, seed, out),
+        Resolved::Cpu(p) => go(
+            &engine::cpu_backend(p)?,
+            &cfg,
+            envs,
+            steps,
+            &policy,
+            seed,
+            out,
+        ),
     }
 }
 
-/// The backends a `--device` choice measures: `auto` and `cpu` the CPU backend, `auto` and
-/// `gpu` the GPU they resolve to.
+/// The backends a `--device` choice measures: `auto` and `cpu` the CPU backend (`cpu-bf16`
+/// its bf16 form), `auto` and `gpu` the GPU they resolve to.
 fn bench_backends(device: DeviceChoice) -> Result<(Option<CpuBackend>, Option<GpuBackend>)> {
-    let gpu = match device {
-        DeviceChoice::Cpu => None,
-        other => match engine::resolve(other)? {
-            Resolved::Gpu(g) => Some(GpuBackend::new(*g)),
-            Resolved::Cpu => None,
-        },
-    };
-    let cpu = (device != DeviceChoice::Gpu).then(CpuBackend::new);
-    Ok((cpu, gpu))
+    use ac2c_gpu::cpu::gemm::Precision;
+    Ok(match device {
+        DeviceChoice::Cpu => (Some(CpuBackend::new()), None),
+        DeviceChoice::CpuBf16 => (Some(engine::cpu_backend(Precision::Bf16)?), None),
+        DeviceChoice::Gpu | DeviceChoice::Auto => {
+            let gpu = match engine::resolve(device)? {
+                Resolved::Gpu(g) => Some(GpuBackend::new(*g)),
+                Resolved::Cpu(_) => None,
+            };
+            let cpu = (device == DeviceChoice::Auto).then(CpuBackend::new);
+            (cpu, gpu)
+        }
+    })
 }
 
 fn bench_envs_cmd(
@@ -795,15 +813,7 @@ fn bench_kernels(
     rows: &[usize],
     only: Option<&str>,
 ) -> Result<()> {
-    // `auto` and `cpu` measure the CPU backend; `auto` and `gpu` the GPU they resolve to.
-    let gpu = match device {
-        DeviceChoice::Cpu => None,
-        other => match engine::resolve(other)? {
-            Resolved::Gpu(g) => Some(GpuBackend::new(*g)),
-            Resolved::Cpu => None,
-        },
-    };
-    let cpu = (device != DeviceChoice::Gpu).then(CpuBackend::new);
+    let (cpu, gpu) = bench_backends(device)?;
     let targets = bench::Targets {
         cpu: cpu.as_ref(),
         gpu: gpu.as_ref(),

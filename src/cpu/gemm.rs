@@ -5,7 +5,35 @@
 //! threading. Chosen by measurement over a hand-written micro-kernel (see the README's benchmark
 //! section). [`matmul_naive`] is the plain-loop reference the fast path is tested against.
 
+use std::cell::Cell;
+
 use super::Real;
+
+/// How [`matmul`] multiplies: f32 (the default and the reference), or bf16 inputs with f32 sums
+/// on Intel AMX ([`super::amx`]). Set per calling thread with [`with_precision`]: the CPU
+/// backend wraps its GEMM-using kernels in it, so one backend's choice never leaks into another's.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Precision {
+    #[default]
+    F32,
+    Bf16,
+}
+
+thread_local! {
+    static PRECISION: Cell<Precision> = const { Cell::new(Precision::F32) };
+}
+
+/// Run `f` with [`matmul`] at precision `p` on this thread (restored afterwards, also on panic).
+pub fn with_precision<T>(p: Precision, f: impl FnOnce() -> T) -> T {
+    struct Restore(Precision);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            PRECISION.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(PRECISION.with(|c| c.replace(p)));
+    f()
+}
 
 /// Strided matrix view: element (i, j) is at `i * rs + j * cs`.
 #[derive(Clone, Copy, Debug)]
@@ -60,7 +88,7 @@ fn check_extent(len: usize, s: Strides, rows: usize, cols: usize, what: &str) {
     );
 }
 
-/// Fast f32 path: same contract as [`matmul_naive`].
+/// Fast path: same contract as [`matmul_naive`], in f32 or (under [`with_precision`]) bf16.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul(
     a: &[f32],
@@ -83,6 +111,10 @@ pub fn matmul(
         if !accumulate {
             c[..m * n].fill(0.0);
         }
+        return;
+    }
+    if PRECISION.with(Cell::get) == Precision::Bf16 {
+        super::amx::matmul_bf16(a, sa, b, sb, c, m, n, k, accumulate);
         return;
     }
     // Small problems: threads cost more than they save.

@@ -12,6 +12,7 @@
 //! are accumulated (`+=`). Shapes use the letters of DESIGN §1 (E, N, B = E·N, K, D, O, U).
 
 pub mod activation;
+pub mod amx;
 pub mod attention;
 pub mod gemm;
 pub mod gru;

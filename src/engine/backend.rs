@@ -493,11 +493,28 @@ pub trait Backend {
 pub struct CpuBackend {
     gru_scratch: RefCell<cpu::gru::Scratch>,
     rows_scratch: RefCell<cpu::linear::RowsScratch>,
+    /// How its matrix products multiply (`--device cpu-bf16`: bf16 on AMX).
+    precision: cpu::gemm::Precision,
 }
 
 impl CpuBackend {
+    /// The f32 backend (the default, and the reference the GPU is tested against).
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// Every matrix product with bf16 inputs and f32 sums on Intel AMX (`cpu::amx`); the other
+    /// kernels stay f32. An error on a machine without AMX.
+    pub fn bf16() -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            cpu::amx::available(),
+            "--device cpu-bf16 needs Intel AMX (a CPU with amx-tile and amx-bf16, e.g. Xeon \
+             Sapphire Rapids, and Linux ≥ 5.16); this machine has none: use --device cpu"
+        );
+        Ok(CpuBackend {
+            precision: cpu::gemm::Precision::Bf16,
+            ..Self::default()
+        })
     }
 }
 
@@ -533,11 +550,22 @@ macro_rules! cpu_call {
     };
 }
 
+/// [`cpu_call!`] for the kernels that multiply matrices, at the backend's GEMM precision.
+macro_rules! cpu_gemm {
+    ($be:expr, [$($r:expr),*], [$($w:expr),*], |$rs:ident, $ws:ident| $body:expr) => {
+        cpu::gemm::with_precision($be.precision, || cpu_call!([$($r),*], [$($w),*], |$rs, $ws| $body))
+    };
+}
+
 impl Backend for CpuBackend {
     type Buf = CpuBuf;
 
     fn describe(&self) -> String {
-        format!("cpu ({} threads)", rayon::current_num_threads())
+        let t = rayon::current_num_threads();
+        match self.precision {
+            cpu::gemm::Precision::F32 => format!("cpu ({t} threads)"),
+            cpu::gemm::Precision::Bf16 => format!("cpu ({t} threads, bf16 AMX matmul)"),
+        }
     }
     fn zeros(&self, len: usize, _label: &str) -> CpuBuf {
         CpuBuf::zeros(len)
@@ -586,10 +614,10 @@ impl Backend for CpuBackend {
         dout: usize,
     ) {
         match b {
-            Some(b) => cpu_call!([x, w, b], [y], |r, o| cpu::linear::forward(
+            Some(b) => cpu_gemm!(self, [x, w, b], [y], |r, o| cpu::linear::forward(
                 r[0], r[1], r[2], o[0], rows, din, dout
             )),
-            None => cpu_call!([x, w], [y], |r, o| {
+            None => cpu_gemm!(self, [x, w], [y], |r, o| {
                 use cpu::gemm::{matmul, row_major, transposed};
                 matmul(
                     r[0],
@@ -619,8 +647,10 @@ impl Backend for CpuBackend {
     ) {
         let mut s = self.rows_scratch.borrow_mut();
         let reads: Vec<&CpuBuf> = [x, mask].into_iter().chain(ws.iter().copied()).collect();
-        CpuBuf::borrow_set(&reads, ys, |r, o| {
-            cpu::linear::forward_rows(r[0], &r[2..], r[1], o, &mut s, rows, din, dout)
+        cpu::gemm::with_precision(self.precision, || {
+            CpuBuf::borrow_set(&reads, ys, |r, o| {
+                cpu::linear::forward_rows(r[0], &r[2..], r[1], o, &mut s, rows, din, dout)
+            })
         })
     }
 
@@ -633,7 +663,7 @@ impl Backend for CpuBackend {
         din: usize,
         dout: usize,
     ) {
-        cpu_call!([w, dy], [dx], |r, o| cpu::linear::backward_input(
+        cpu_gemm!(self, [w, dy], [dx], |r, o| cpu::linear::backward_input(
             r[0], r[1], o[0], rows, din, dout
         ))
     }
@@ -654,7 +684,7 @@ impl Backend for CpuBackend {
         if let Some(dx) = dx {
             self.linear_backward_input(w, dy, dx, rows, din, dout);
         }
-        cpu_call!([dy, x], [dw], |r, o| matmul(
+        cpu_gemm!(self, [dy, x], [dw], |r, o| matmul(
             r[0],
             transposed(dout),
             r[1],
@@ -666,7 +696,7 @@ impl Backend for CpuBackend {
             true
         ));
         if let Some(db) = db {
-            cpu_call!([dy], [db], |r, o| cpu::linear::bias_backward(
+            cpu_gemm!(self, [dy], [db], |r, o| cpu::linear::bias_backward(
                 r[0], o[0], rows, dout
             ));
         }

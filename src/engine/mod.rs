@@ -85,6 +85,8 @@ pub enum DeviceChoice {
     Gpu,
     /// The native CPU backend.
     Cpu,
+    /// The native CPU backend with its matrix products in bf16 on Intel AMX (f32 sums).
+    CpuBf16,
 }
 
 impl std::str::FromStr for DeviceChoice {
@@ -94,23 +96,35 @@ impl std::str::FromStr for DeviceChoice {
             "auto" => Ok(Self::Auto),
             "gpu" => Ok(Self::Gpu),
             "cpu" => Ok(Self::Cpu),
-            other => bail!("unknown device `{other}`: expected auto, gpu or cpu"),
+            "cpu-bf16" => Ok(Self::CpuBf16),
+            other => bail!("unknown device `{other}`: expected auto, gpu, cpu or cpu-bf16"),
         }
     }
 }
 
 /// The backend a choice resolved to.
 pub enum Resolved {
-    Cpu,
+    Cpu(crate::cpu::gemm::Precision),
     Gpu(Box<crate::gpu::Gpu>),
 }
 
 impl Resolved {
     pub fn name(&self) -> String {
         match self {
-            Resolved::Cpu => format!("cpu ({} threads)", rayon::current_num_threads()),
+            Resolved::Cpu(p) => format!(
+                "cpu ({} threads, {p:?} matmul)",
+                rayon::current_num_threads()
+            ),
             Resolved::Gpu(g) => format!("gpu: {}", g.describe()),
         }
+    }
+}
+
+/// The CPU backend at a matmul precision (bf16: an error without AMX).
+pub fn cpu_backend(p: crate::cpu::gemm::Precision) -> Result<CpuBackend> {
+    match p {
+        crate::cpu::gemm::Precision::F32 => Ok(CpuBackend::new()),
+        crate::cpu::gemm::Precision::Bf16 => CpuBackend::bf16(),
     }
 }
 
@@ -118,11 +132,15 @@ impl Resolved {
 pub fn resolve(choice: DeviceChoice) -> Result<Resolved> {
     use crate::gpu::{AdapterPolicy, Gpu};
     Ok(match choice {
-        DeviceChoice::Cpu => Resolved::Cpu,
+        DeviceChoice::Cpu => Resolved::Cpu(crate::cpu::gemm::Precision::F32),
+        DeviceChoice::CpuBf16 => {
+            CpuBackend::bf16()?;
+            Resolved::Cpu(crate::cpu::gemm::Precision::Bf16)
+        }
         DeviceChoice::Gpu => Resolved::Gpu(Box::new(Gpu::open(AdapterPolicy::Any)?)),
         DeviceChoice::Auto => match Gpu::open(AdapterPolicy::HardwareOnly) {
             Ok(g) => Resolved::Gpu(Box::new(g)),
-            Err(_) => Resolved::Cpu,
+            Err(_) => Resolved::Cpu(crate::cpu::gemm::Precision::F32),
         },
     })
 }

@@ -1,0 +1,230 @@
+//! The bf16 AMX matmul (`--device cpu-bf16`): its rounding, its equivalence with the plain-loop
+//! reference of the same rounding on awkward shapes and strides (the f32 sums may differ only by
+//! summation order), its distance from the f32 matmul (bf16's rounding, bounded), and that the
+//! CPU backend's choice of precision stays with that backend. Runs where the CPU and OS offer
+//! AMX; elsewhere it says so and skips, unless `AC2C_REQUIRE_AMX` is set (CI sets it where
+//! /proc/cpuinfo lists amx_bf16), which turns the skip into a failure.
+
+mod common;
+use ac2c_gpu::cpu::amx::{available, bf16_bits, bf16_value, matmul_bf16, matmul_bf16_naive};
+use ac2c_gpu::cpu::gemm::{matmul, matmul_naive, row_major, transposed, Strides};
+use ac2c_gpu::engine::{Backend, CpuBackend};
+
+fn amx(test: &str) -> bool {
+    if available() {
+        eprintln!("[amx] {test}: running on AMX");
+        return true;
+    }
+    assert!(
+        std::env::var_os("AC2C_REQUIRE_AMX").is_none(),
+        "{test}: AC2C_REQUIRE_AMX is set but this machine offers no AMX (cpu flags or arch_prctl)"
+    );
+    eprintln!("[amx] {test}: skipped, no AMX on this machine");
+    false
+}
+
+#[test]
+fn bf16_rounds_to_nearest_even() {
+    for (x, want) in [
+        (1.0f32, 0x3f80u16),
+        (-2.0, 0xc000),
+        // 1 + 2^-8 is half-way between 1 and 1 + 2^-7: ties go to the even mantissa (1).
+        (f32::from_bits(0x3f80_8000), 0x3f80),
+        // 1 + 3·2^-8 is half-way between 1 + 2^-7 and 1 + 2^-6: to the even one.
+        (f32::from_bits(0x3f81_8000), 0x3f82),
+        // Just above half-way rounds up.
+        (f32::from_bits(0x3f80_8001), 0x3f81),
+        (f32::INFINITY, 0x7f80),
+        (f32::NEG_INFINITY, 0xff80),
+        // The largest f32 rounds to infinity; zero keeps its sign.
+        (f32::MAX, 0x7f80),
+        (-0.0, 0x8000),
+        // Subnormals flush to a signed zero, as the AVX512-BF16 and AMX units treat them.
+        (f32::from_bits(0x0000_0001), 0x0000),
+        (f32::from_bits(0x807f_ffff), 0x8000),
+    ] {
+        assert_eq!(bf16_bits(x), want, "bf16({x:e}) = {:#06x}", bf16_bits(x));
+    }
+    // A NaN whose payload sits in the low bits must stay a NaN (not become infinity).
+    for bits in [0x7f80_0001u32, 0xff80_0001, 0x7fc0_0000, 0x7fff_ffff] {
+        let h = bf16_bits(f32::from_bits(bits));
+        assert!(bf16_value(h).is_nan(), "{bits:#x} → {h:#06x}");
+    }
+    // Every bf16 value converts to itself (subnormals to their signed zero).
+    for h in (0..=u16::MAX).step_by(7) {
+        let v = bf16_value(h);
+        let want = if h & 0x7f80 == 0 { h & 0x8000 } else { h };
+        if !v.is_nan() {
+            assert_eq!(bf16_bits(v), want, "{h:#06x}");
+        }
+    }
+}
+
+/// A [m, k] and B [k, n] in the layout a stride pair asks for (the element values do not depend
+/// on the layout).
+fn operands(
+    m: usize,
+    n: usize,
+    k: usize,
+    ta: bool,
+    tb: bool,
+    seed: u64,
+) -> (Vec<f32>, Strides, Vec<f32>, Strides) {
+    let mut r = common::rng(seed);
+    let a = common::uniform(&mut r, m * k, -1.0, 1.0);
+    let b = common::uniform(&mut r, k * n, -1.0, 1.0);
+    let sa = if ta { transposed(m) } else { row_major(k) };
+    let sb = if tb { transposed(k) } else { row_major(n) };
+    (a, sa, b, sb)
+}
+
+#[test]
+fn matmul_bf16_matches_its_reference() {
+    if !amx("matmul_bf16_matches_its_reference") {
+        return;
+    }
+    let shapes = [
+        (1, 1, 1),
+        (1, 128, 256),
+        (17, 1, 33),
+        (31, 15, 31),
+        (33, 17, 65),
+        (64, 32, 32),
+        (100, 129, 7),
+        (300, 384, 384),
+        (128, 128, 1000),
+    ];
+    for (i, &(m, n, k)) in shapes.iter().enumerate() {
+        for (ta, tb) in [(false, true), (false, false), (true, false), (true, true)] {
+            for accumulate in [false, true] {
+                let (a, sa, b, sb) = operands(m, n, k, ta, tb, 100 + i as u64);
+                let c0 = common::uniform(&mut common::rng(7), m * n, -1.0, 1.0);
+                let (mut got, mut want) = (c0.clone(), c0.clone());
+                matmul_bf16(&a, sa, &b, sb, &mut got, m, n, k, accumulate);
+                matmul_bf16_naive(&a, sa, &b, sb, &mut want, m, n, k, accumulate);
+                // Σ|a||b| per element: the f32 sums of exact bf16 products differ from the f64
+                // one by summation-order rounding only, ≤ a few √k ulps of that.
+                let (aa, bb): (Vec<f32>, Vec<f32>) = (
+                    a.iter().map(|x| x.abs()).collect(),
+                    b.iter().map(|x| x.abs()).collect(),
+                );
+                let mut mag = vec![0f32; m * n];
+                matmul_bf16_naive(&aa, sa, &bb, sb, &mut mag, m, n, k, false);
+                for e in 0..m * n {
+                    let tol = 4.0 * (k as f32).sqrt() * f32::EPSILON * mag[e]
+                        + if accumulate {
+                            2.0 * f32::EPSILON * c0[e].abs()
+                        } else {
+                            0.0
+                        };
+                    assert!(
+                        (got[e] - want[e]).abs() <= tol,
+                        "m={m} n={n} k={k} ta={ta} tb={tb} acc={accumulate}: C[{}, {}] = {} \
+                         want {} (tol {tol:e})",
+                        e / n,
+                        e % n,
+                        got[e],
+                        want[e]
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn matmul_bf16_is_within_bf16_rounding_of_f32() {
+    if !amx("matmul_bf16_is_within_bf16_rounding_of_f32") {
+        return;
+    }
+    let (m, n, k) = (77, 130, 257);
+    let (a, sa, b, sb) = operands(m, n, k, false, true, 3);
+    let mut got = vec![0f32; m * n];
+    let mut f32_ref = vec![0f32; m * n];
+    matmul_bf16(&a, sa, &b, sb, &mut got, m, n, k, false);
+    matmul_naive(&a, sa, &b, sb, &mut f32_ref, m, n, k, false);
+    let (aa, bb): (Vec<f32>, Vec<f32>) = (
+        a.iter().map(|x| x.abs()).collect(),
+        b.iter().map(|x| x.abs()).collect(),
+    );
+    let mut mag = vec![0f32; m * n];
+    matmul_naive(&aa, sa, &bb, sb, &mut mag, m, n, k, false);
+    let mut worst = 0f32;
+    let mut differs = 0;
+    for e in 0..m * n {
+        // Each bf16 input is within 2^-9 relative of its f32: a product within ≈ 2^-8.
+        let err = (got[e] - f32_ref[e]).abs();
+        assert!(
+            err <= mag[e] / 256.0 + 1e-6,
+            "C[{e}]: {} vs f32 {}",
+            got[e],
+            f32_ref[e]
+        );
+        worst = worst.max(err / mag[e]);
+        differs += (err > 0.0) as usize;
+    }
+    // The rounding really happens (this is not the f32 path under another name).
+    assert!(
+        differs > m * n / 2,
+        "only {differs} of {} entries differ from f32",
+        m * n
+    );
+    eprintln!("bf16 vs f32: worst |err| / Σ|a||b| = {worst:e}");
+}
+
+/// `CpuBackend::bf16()` multiplies in bf16; a plain backend in the same thread stays f32, bit
+/// for bit the f32 matmul, before and after.
+#[test]
+fn cpu_bf16_backend_keeps_its_precision_to_itself() {
+    if !amx("cpu_bf16_backend_keeps_its_precision_to_itself") {
+        return;
+    }
+    let (rows, din, dout) = (70, 96, 33);
+    let mut r = common::rng(11);
+    let x = common::uniform(&mut r, rows * din, -1.0, 1.0);
+    let w = common::uniform(&mut r, dout * din, -1.0, 1.0);
+    let mut want32 = vec![0f32; rows * dout];
+    matmul(
+        &x,
+        row_major(din),
+        &w,
+        transposed(din),
+        &mut want32,
+        rows,
+        dout,
+        din,
+        false,
+    );
+    let mut want16 = vec![0f32; rows * dout];
+    matmul_bf16(
+        &x,
+        row_major(din),
+        &w,
+        transposed(din),
+        &mut want16,
+        rows,
+        dout,
+        din,
+        false,
+    );
+    let f32_be = CpuBackend::new();
+    let bf16_be = CpuBackend::bf16().unwrap();
+    let run = |be: &CpuBackend| {
+        let (xb, wb, y) = (
+            be.upload(&x, "x"),
+            be.upload(&w, "w"),
+            be.zeros(rows * dout, "y"),
+        );
+        be.linear_forward(&xb, &wb, None, &y, rows, din, dout);
+        be.read(&y)
+    };
+    assert_eq!(run(&f32_be), want32, "f32 backend before");
+    assert_eq!(run(&bf16_be), want16, "bf16 backend");
+    assert_eq!(run(&f32_be), want32, "f32 backend after");
+    assert_ne!(want16, want32);
+    assert!(
+        bf16_be.describe().contains("bf16"),
+        "{}",
+        bf16_be.describe()
+    );
+}

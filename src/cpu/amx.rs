@@ -1,0 +1,380 @@
+//! The bf16 matmul on Intel AMX (Sapphire Rapids and later, Linux ≥ 5.16): the contract of
+//! [`super::gemm::matmul`] with A and B rounded to bf16 (round to nearest even) and the products
+//! summed in f32 by the tile unit. `--device cpu-bf16` routes every CPU GEMM through it; the f32
+//! path stays the default (and the reference).
+//!
+//! Layout. A is packed per panel of 32 rows into blocks of 32 rows × 32 k (two 16 × 32 A tiles,
+//! row stride 64 bytes); B is packed once per call into VNNI tiles of 16 k-pairs × 16 columns
+//! (16 × 64 bytes, the pair of k for one column adjacent); zeros pad m, n and k up to the tiles.
+//! Each panel runs 2 × 2 accumulator tiles (32 × 32 of C) over the k blocks, stores them to a
+//! stack tile and adds or copies the valid part into C. Panels are split over rayon's threads;
+//! every task loads the tile configuration itself (it is per-thread state).
+//!
+//! [`matmul_bf16_naive`] is the plain-loop reference: the same rounding, the sum in f64.
+
+use super::gemm::Strides;
+
+/// Rows of a panel (two A tiles) and columns of a C block pair (two B tiles).
+const MR: usize = 32;
+const NR: usize = 32;
+/// k per A tile row (bf16) and per B tile (16 pairs).
+const KB: usize = 32;
+/// u16 words of one A block (32 rows × 32 k) and one B tile (16 pairs × 16 columns × 2).
+const A_BLOCK: usize = MR * KB;
+const B_TILE: usize = 16 * 16 * 2;
+
+/// f32 → bf16 as the AVX512-BF16 and AMX units round: to nearest even; NaN stays NaN (quiet);
+/// ±inf and overflow give ±inf; subnormals flush to a signed zero (the tile unit treats bf16
+/// subnormal inputs as zero anyway). Branch-free, so the packing loops vectorise.
+#[inline(always)]
+pub fn bf16_bits(x: f32) -> u16 {
+    let b = x.to_bits();
+    let rounded = (b.wrapping_add(0x7fff + ((b >> 16) & 1))) >> 16;
+    let nan = (b >> 16) | 0x40;
+    let zero = (b >> 16) & 0x8000;
+    let r = if b & 0x7fff_ffff > 0x7f80_0000 {
+        nan
+    } else if b & 0x7f80_0000 == 0 {
+        zero
+    } else {
+        rounded
+    };
+    r as u16
+}
+
+/// The f32 a bf16 stands for.
+#[inline(always)]
+pub fn bf16_value(h: u16) -> f32 {
+    f32::from_bits((h as u32) << 16)
+}
+
+/// Whether this machine runs the AMX kernels: the CPU has AMX-TILE and AMX-BF16, the OS saves
+/// the tile state (XCR0 bits 17, 18) and grants this process the tile data (arch_prctl). Checked
+/// once.
+pub fn available() -> bool {
+    static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *AVAILABLE.get_or_init(detect)
+}
+
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn detect() -> bool {
+    use std::arch::x86_64::__cpuid_count;
+    // SAFETY: cpuid exists on every x86_64; xgetbv only runs where cpuid reports OSXSAVE; the
+    // arch_prctl syscall only reads its integer arguments.
+    unsafe {
+        if __cpuid_count(0, 0).eax < 7 {
+            return false;
+        }
+        let leaf7 = __cpuid_count(7, 0);
+        let (amx_bf16, amx_tile) = (leaf7.edx >> 22 & 1 == 1, leaf7.edx >> 24 & 1 == 1);
+        // The packers are compiled for AVX-512 (every AMX CPU has it; checked all the same).
+        let avx512 = std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512vl");
+        if !avx512 {
+            return false;
+        }
+        let osxsave = __cpuid_count(1, 0).ecx >> 27 & 1 == 1;
+        if !(amx_bf16 && amx_tile && osxsave) {
+            return false;
+        }
+        let (lo, _hi): (u32, u32);
+        std::arch::asm!("xgetbv", in("ecx") 0u32, out("eax") lo, out("edx") _hi,
+                        options(nomem, nostack));
+        if lo >> 17 & 3 != 3 {
+            return false;
+        }
+        // arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA): permission for the whole process.
+        let ret: i64;
+        std::arch::asm!("syscall", inlateout("rax") 158i64 => ret, in("rdi") 0x1023u64,
+                        in("rsi") 18u64, lateout("rcx") _, lateout("r11") _, options(nostack));
+        ret == 0
+    }
+}
+
+#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+fn detect() -> bool {
+    false
+}
+
+/// Plain loops: C[m, n] (row-major) = beta·C + bf16(A)·bf16(B), the sum in f64.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_bf16_naive(
+    a: &[f32],
+    sa: Strides,
+    b: &[f32],
+    sb: Strides,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    accumulate: bool,
+) {
+    let r = |x: f32| bf16_value(bf16_bits(x)) as f64;
+    for i in 0..m {
+        for j in 0..n {
+            let mut s = 0.0f64;
+            for kk in 0..k {
+                s += r(a[i * sa.rs + kk * sa.cs]) * r(b[kk * sb.rs + j * sb.cs]);
+            }
+            let dst = &mut c[i * n + j];
+            *dst = if accumulate {
+                *dst + s as f32
+            } else {
+                s as f32
+            };
+        }
+    }
+}
+
+/// AMX path of [`super::gemm::matmul`] (extents already checked, m, n, k ≥ 1). Panics where
+/// [`available`] is false.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_bf16(
+    a: &[f32],
+    sa: Strides,
+    b: &[f32],
+    sb: Strides,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    accumulate: bool,
+) {
+    assert!(
+        available(),
+        "the bf16 matmul needs Intel AMX (amx-tile, amx-bf16) on Linux ≥ 5.16"
+    );
+    kernel::run(a, sa, b, sb, c, m, n, k, accumulate);
+}
+
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+mod kernel {
+    use super::*;
+    use rayon::prelude::*;
+    use std::arch::asm;
+
+    /// palette 1; tiles 0–7 all 16 rows × 64 bytes (C: 16 × 16 f32, A: 16 × 32 bf16,
+    /// B: 16 pairs × 16 columns).
+    #[repr(C, align(64))]
+    struct TileConfig([u8; 64]);
+
+    const CONFIG: TileConfig = {
+        let mut c = [0u8; 64];
+        c[0] = 1;
+        let mut t = 0;
+        while t < 8 {
+            c[16 + 2 * t] = 64;
+            c[48 + t] = 16;
+            t += 1;
+        }
+        TileConfig(c)
+    };
+
+    /// Convert a contiguous run (vectorised by the compiler).
+    #[inline(always)]
+    fn convert(src: &[f32], dst: &mut [u16]) {
+        for (d, &s) in dst.iter_mut().zip(src) {
+            *d = bf16_bits(s);
+        }
+    }
+
+    // The packers are compiled for AVX-512 (every AMX CPU has it; `available` checks), so the
+    // conversions vectorise 16 wide.
+
+    /// B [k, n] into VNNI tiles: word (kk, j) of tile (nb, kb) at
+    /// ((kk % 32) / 2)·32 + (j % 16)·2 + kk % 2, tiles ordered nb-major.
+    fn pack_b(b: &[f32], sb: Strides, n: usize, k: usize, kbn: usize, bp: &mut [u16], par: bool) {
+        let fill = |(nb, t): (usize, &mut [u16])| {
+            // SAFETY: AVX-512 is present wherever this runs (`available`).
+            unsafe { pack_b_tiles(b, sb, n, k, nb, t) }
+        };
+        if par {
+            bp.par_chunks_mut(kbn * B_TILE).enumerate().for_each(fill);
+        } else {
+            bp.chunks_mut(kbn * B_TILE).enumerate().for_each(fill);
+        }
+    }
+
+    /// The k tiles of B's column block `nb` (16 columns) into `t`.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    unsafe fn pack_b_tiles(b: &[f32], sb: Strides, n: usize, k: usize, nb: usize, t: &mut [u16]) {
+        let j0 = nb * 16;
+        let nv = n.saturating_sub(j0).min(16);
+        if nv < 16 || !k.is_multiple_of(KB) {
+            t.fill(0);
+        }
+        if nv == 0 {
+            return;
+        }
+        let at = |kk: usize, jj: usize| (kk / KB) * B_TILE + ((kk % KB) / 2) * 32 + jj * 2 + kk % 2;
+        if sb.cs == 1 {
+            for kk in 0..k {
+                let row = &b[kk * sb.rs + j0..][..nv];
+                for (jj, &x) in row.iter().enumerate() {
+                    t[at(kk, jj)] = bf16_bits(x);
+                }
+            }
+        } else {
+            for jj in 0..nv {
+                let col = (j0 + jj) * sb.cs;
+                for kk in 0..k {
+                    t[at(kk, jj)] = bf16_bits(b[col + kk * sb.rs]);
+                }
+            }
+        }
+    }
+
+    /// Rows i0 .. i0 + mv of A into k blocks of 32 rows × 32 k (row stride 32 words).
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    unsafe fn pack_a(a: &[f32], sa: Strides, i0: usize, mv: usize, k: usize, ap: &mut [u16]) {
+        if mv < MR || !k.is_multiple_of(KB) {
+            ap.fill(0);
+        }
+        if sa.cs == 1 {
+            for r in 0..mv {
+                let row = &a[(i0 + r) * sa.rs..][..k];
+                for (kb, src) in row.chunks(KB).enumerate() {
+                    convert(src, &mut ap[kb * A_BLOCK + r * KB..][..src.len()]);
+                }
+            }
+        } else {
+            for kk in 0..k {
+                let base = kk * sa.cs + i0 * sa.rs;
+                let blk = (kk / KB) * A_BLOCK + kk % KB;
+                for r in 0..mv {
+                    ap[blk + r * KB] = bf16_bits(a[base + r * sa.rs]);
+                }
+            }
+        }
+    }
+
+    /// 32 × 32 of C for one panel and one pair of B tile columns, into `tmp` (row stride 32).
+    ///
+    /// # Safety
+    /// The tile configuration is loaded on this thread; `ap` holds `kbn` A blocks, `b0` and
+    /// `b1` point at `kbn` B tiles each, `tmp` has 32 × 32 floats.
+    #[inline(always)]
+    unsafe fn block(ap: *const u16, b0: *const u16, b1: *const u16, kbn: usize, tmp: *mut f32) {
+        asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack, nomem)
+        );
+        for kb in 0..kbn {
+            let a = ap.add(kb * A_BLOCK);
+            asm!(
+                "tileloadd tmm4, [{a0} + {s}]",
+                "tileloadd tmm5, [{a1} + {s}]",
+                "tileloadd tmm6, [{b0} + {s}]",
+                "tileloadd tmm7, [{b1} + {s}]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                a0 = in(reg) a,
+                a1 = in(reg) a.add(16 * KB),
+                b0 = in(reg) b0.add(kb * B_TILE),
+                b1 = in(reg) b1.add(kb * B_TILE),
+                s = in(reg) 64usize,
+                options(nostack, readonly)
+            );
+        }
+        asm!(
+            "tilestored [{t0} + {s}], tmm0",
+            "tilestored [{t1} + {s}], tmm1",
+            "tilestored [{t2} + {s}], tmm2",
+            "tilestored [{t3} + {s}], tmm3",
+            t0 = in(reg) tmp,
+            t1 = in(reg) tmp.add(16),
+            t2 = in(reg) tmp.add(16 * NR),
+            t3 = in(reg) tmp.add(16 * NR + 16),
+            s = in(reg) (NR * 4),
+            options(nostack)
+        );
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn run(
+        a: &[f32],
+        sa: Strides,
+        b: &[f32],
+        sb: Strides,
+        c: &mut [f32],
+        m: usize,
+        n: usize,
+        k: usize,
+        accumulate: bool,
+    ) {
+        let kbn = k.div_ceil(KB);
+        let nbn = n.div_ceil(NR) * 2;
+        // Small problems: threads cost more than they save (as the f32 path).
+        let par = 2 * m * n * k >= 1 << 20;
+        let mut bp = vec![0u16; nbn * kbn * B_TILE];
+        pack_b(b, sb, n, k, kbn, &mut bp, par);
+        let bp = &bp;
+        let panel = |ap: &mut Vec<u16>, (p, cc): (usize, &mut [f32])| {
+            let i0 = p * MR;
+            let mv = (m - i0).min(MR);
+            ap.resize(kbn * A_BLOCK, 0);
+            // SAFETY: AVX-512 is present wherever this runs (`available`).
+            unsafe { pack_a(a, sa, i0, mv, k, ap) };
+            let mut tmp = [0f32; MR * NR];
+            // SAFETY: the configuration is loaded before the tiles are used and released
+            // after; the pointers cover kbn blocks/tiles (sizes above), tmp is 32 × 32.
+            unsafe {
+                asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+                for jp in 0..nbn / 2 {
+                    let b0 = bp.as_ptr().add(2 * jp * kbn * B_TILE);
+                    let b1 = b0.add(kbn * B_TILE);
+                    block(ap.as_ptr(), b0, b1, kbn, tmp.as_mut_ptr());
+                    let j0 = jp * NR;
+                    let nv = (n - j0).min(NR);
+                    for r in 0..mv {
+                        let dst = &mut cc[r * n + j0..][..nv];
+                        let src = &tmp[r * NR..][..nv];
+                        if accumulate {
+                            dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
+                        } else {
+                            dst.copy_from_slice(src);
+                        }
+                    }
+                }
+                asm!("tilerelease", options(nostack, nomem));
+            }
+        };
+        if par {
+            c[..m * n]
+                .par_chunks_mut(MR * n)
+                .enumerate()
+                .for_each_init(Vec::new, panel);
+        } else {
+            let mut ap = Vec::new();
+            c[..m * n]
+                .chunks_mut(MR * n)
+                .enumerate()
+                .for_each(|x| panel(&mut ap, x));
+        }
+    }
+}
+
+#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+mod kernel {
+    use super::*;
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn run(
+        _: &[f32],
+        _: Strides,
+        _: &[f32],
+        _: Strides,
+        _: &mut [f32],
+        _: usize,
+        _: usize,
+        _: usize,
+        _: bool,
+    ) {
+        unreachable!("matmul_bf16 checks `available()` first")
+    }
+}
