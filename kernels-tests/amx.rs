@@ -228,3 +228,127 @@ fn cpu_bf16_backend_keeps_its_precision_to_itself() {
         bf16_be.describe()
     );
 }
+
+/// Every CPU backend kernel that multiplies matrices runs at the backend's precision: the bf16
+/// backend's GRU forward and backward and linear backward and row-masked forward equal the CPU
+/// functions run under `with_precision(Bf16)` exactly, and differ from the f32 backend's.
+#[test]
+fn cpu_bf16_backend_runs_every_gemm_kernel_in_bf16() {
+    use ac2c_gpu::cpu::gemm::{with_precision, Precision};
+    use ac2c_gpu::cpu::{gru, linear};
+    if !amx("cpu_bf16_backend_runs_every_gemm_kernel_in_bf16") {
+        return;
+    }
+    let (rows, din, d) = (37, 20, 24);
+    let mut r = common::rng(5);
+    let mut u = |n: usize| common::uniform(&mut r, n, -1.0, 1.0);
+    let (x, h, w_ih, w_hh, b_ih, b_hh) = (
+        u(rows * din),
+        u(rows * d),
+        u(3 * d * din),
+        u(3 * d * d),
+        u(3 * d),
+        u(3 * d),
+    );
+    let dh_out = u(rows * d);
+    let mask: Vec<f32> = (0..rows).map(|i| (i % 3 != 0) as u8 as f32).collect();
+    let bufs =
+        |be: &CpuBackend, v: &[&Vec<f32>]| v.iter().map(|x| be.upload(x, "in")).collect::<Vec<_>>();
+
+    // Reference: the CPU functions under bf16 on this thread.
+    let want = with_precision(Precision::Bf16, || {
+        let (mut ho, mut saved) = (vec![0f32; rows * d], vec![0f32; rows * 4 * d]);
+        let mut s = gru::Scratch::default();
+        gru::forward(
+            &x, &h, &w_ih, &w_hh, &b_ih, &b_hh, &mut ho, &mut saved, &mut s, rows, din, d,
+        );
+        let (mut dx, mut dh) = (vec![0f32; rows * din], vec![0f32; rows * d]);
+        let mut g = [
+            vec![0f32; 3 * d * din],
+            vec![0f32; 3 * d * d],
+            vec![0f32; 3 * d],
+            vec![0f32; 3 * d],
+        ];
+        let [g0, g1, g2, g3] = &mut g;
+        gru::backward(
+            &x,
+            &h,
+            &w_ih,
+            &w_hh,
+            &saved,
+            &dh_out,
+            Some(&mut dx),
+            &mut dh,
+            g0,
+            g1,
+            g2,
+            g3,
+            &mut s,
+            rows,
+            din,
+            d,
+        );
+        let mut y = vec![0f32; rows * 3 * d];
+        let mut rs = linear::RowsScratch::default();
+        linear::forward_rows(
+            &x,
+            &[&w_ih],
+            &mask,
+            &mut [&mut y[..]],
+            &mut rs,
+            rows,
+            din,
+            3 * d,
+        );
+        [ho, saved, dx, dh, g[0].clone(), g[1].clone(), y]
+    });
+    let run = |be: &CpuBackend| {
+        let b = bufs(be, &[&x, &h, &w_ih, &w_hh, &b_ih, &b_hh, &dh_out, &mask]);
+        let (ho, saved) = (be.zeros(rows * d, "ho"), be.zeros(rows * 4 * d, "saved"));
+        be.gru_forward(
+            &b[0], &b[1], &b[2], &b[3], &b[4], &b[5], &ho, &saved, rows, din, d,
+        );
+        let (dx, dh) = (be.zeros(rows * din, "dx"), be.zeros(rows * d, "dh"));
+        let g = [
+            be.zeros(3 * d * din, "g0"),
+            be.zeros(3 * d * d, "g1"),
+            be.zeros(3 * d, "g2"),
+            be.zeros(3 * d, "g3"),
+        ];
+        be.gru_backward(
+            &b[0],
+            &b[1],
+            &b[2],
+            &b[3],
+            &saved,
+            &b[6],
+            Some(&dx),
+            &dh,
+            [&g[0], &g[1], &g[2], &g[3]],
+            rows,
+            din,
+            d,
+        );
+        let (y, tmp) = (be.zeros(rows * 3 * d, "y"), be.zeros(rows * 3 * d, "tmp"));
+        be.linear_forward_rows(&b[0], &[&b[2]], &b[7], &[&y], &tmp, rows, din, 3 * d);
+        [ho, saved, dx, dh, g[0].clone(), g[1].clone(), y].map(|t| be.read(&t))
+    };
+    let got16 = run(&CpuBackend::bf16().unwrap());
+    let got32 = run(&CpuBackend::new());
+    let names = [
+        "gru h_out",
+        "gru saved",
+        "gru dx",
+        "gru dh",
+        "gru dW_ih",
+        "gru dW_hh",
+        "forward_rows y",
+    ];
+    for ((name, (g16, g32)), w) in names.iter().zip(got16.iter().zip(&got32)).zip(&want) {
+        assert!(
+            g16 == w,
+            "{name}: the bf16 backend equals the bf16 CPU functions"
+        );
+        assert!(g16 != g32, "{name}: and differs from the f32 backend");
+    }
+}

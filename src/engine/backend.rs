@@ -791,12 +791,17 @@ impl Backend for CpuBackend {
         d: usize,
     ) {
         let mut s = self.gru_scratch.borrow_mut();
-        cpu_call!([x, h, w_ih, w_hh, b_ih, b_hh], [h_out, saved], |r, o| {
-            let (ho, rest) = o.split_at_mut(1);
-            cpu::gru::forward(
-                r[0], r[1], r[2], r[3], r[4], r[5], ho[0], rest[0], &mut s, rows, din, d,
-            )
-        })
+        cpu_gemm!(
+            self,
+            [x, h, w_ih, w_hh, b_ih, b_hh],
+            [h_out, saved],
+            |r, o| {
+                let (ho, rest) = o.split_at_mut(1);
+                cpu::gru::forward(
+                    r[0], r[1], r[2], r[3], r[4], r[5], ho[0], rest[0], &mut s, rows, din, d,
+                )
+            }
+        )
     }
 
     fn gru_backward(
@@ -817,7 +822,8 @@ impl Backend for CpuBackend {
         let mut s = self.gru_scratch.borrow_mut();
         let [dw_ih, dw_hh, db_ih, db_hh] = grads;
         match dx {
-            Some(dx) => cpu_call!(
+            Some(dx) => cpu_gemm!(
+                self,
                 [x, h, w_ih, w_hh, saved, dh_out],
                 [dx, dh, dw_ih, dw_hh, db_ih, db_hh],
                 |r, o| {
@@ -844,7 +850,8 @@ impl Backend for CpuBackend {
                     )
                 }
             ),
-            None => cpu_call!(
+            None => cpu_gemm!(
+                self,
                 [x, h, w_ih, w_hh, saved, dh_out],
                 [dh, dw_ih, dw_hh, db_ih, db_hh],
                 |r, o| {
