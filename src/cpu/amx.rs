@@ -182,23 +182,26 @@ mod kernel {
     // The packers are compiled for AVX-512 (every AMX CPU has it; `available` checks), so the
     // conversions vectorise 16 wide.
 
-    /// B [k, n] into VNNI tiles: word (kk, j) of tile (nb, kb) at
-    /// ((kk % 32) / 2)·32 + (j % 16)·2 + kk % 2, tiles ordered nb-major.
-    fn pack_b(b: &[f32], sb: Strides, n: usize, k: usize, kbn: usize, bp: &mut [u16], par: bool) {
-        let fill = |(nb, t): (usize, &mut [u16])| {
+    /// B [k, n] into VNNI tiles, one u32 per (k-pair, column): bf16(B[2p, j]) in the low half,
+    /// bf16(B[2p + 1, j]) in the high half; pair p, column j of tile (nb, kb) at word
+    /// (p % 16)·16 + j % 16, tiles ordered nb-major.
+    fn pack_b(b: &[f32], sb: Strides, n: usize, k: usize, kbn: usize, bp: &mut [u32], par: bool) {
+        let fill = |(nb, t): (usize, &mut [u32])| {
             // SAFETY: AVX-512 is present wherever this runs (`available`).
             unsafe { pack_b_tiles(b, sb, n, k, nb, t) }
         };
         if par {
-            bp.par_chunks_mut(kbn * B_TILE).enumerate().for_each(fill);
+            bp.par_chunks_mut(kbn * B_TILE / 2)
+                .enumerate()
+                .for_each(fill);
         } else {
-            bp.chunks_mut(kbn * B_TILE).enumerate().for_each(fill);
+            bp.chunks_mut(kbn * B_TILE / 2).enumerate().for_each(fill);
         }
     }
 
     /// The k tiles of B's column block `nb` (16 columns) into `t`.
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    unsafe fn pack_b_tiles(b: &[f32], sb: Strides, n: usize, k: usize, nb: usize, t: &mut [u16]) {
+    unsafe fn pack_b_tiles(b: &[f32], sb: Strides, n: usize, k: usize, nb: usize, t: &mut [u32]) {
         let j0 = nb * 16;
         let nv = n.saturating_sub(j0).min(16);
         if nv < 16 || !k.is_multiple_of(KB) {
@@ -207,19 +210,35 @@ mod kernel {
         if nv == 0 {
             return;
         }
-        let at = |kk: usize, jj: usize| (kk / KB) * B_TILE + ((kk % KB) / 2) * 32 + jj * 2 + kk % 2;
+        let pair = |lo: f32, hi: f32| bf16_bits(lo) as u32 | (bf16_bits(hi) as u32) << 16;
+        // The word of pair p (k = 2p, 2p + 1) and column 0 of the block.
+        let at = |p: usize| (2 * p / KB) * (B_TILE / 2) + (p % (KB / 2)) * 16;
         if sb.cs == 1 {
-            for kk in 0..k {
-                let row = &b[kk * sb.rs + j0..][..nv];
-                for (jj, &x) in row.iter().enumerate() {
-                    t[at(kk, jj)] = bf16_bits(x);
+            // Rows 2p and 2p + 1 side by side: 16 contiguous words per pair.
+            for p in 0..k / 2 {
+                let r0 = &b[2 * p * sb.rs + j0..][..nv];
+                let r1 = &b[(2 * p + 1) * sb.rs + j0..][..nv];
+                for ((d, &lo), &hi) in t[at(p)..][..nv].iter_mut().zip(r0).zip(r1) {
+                    *d = pair(lo, hi);
+                }
+            }
+            if k % 2 == 1 {
+                let r0 = &b[(k - 1) * sb.rs + j0..][..nv];
+                for (d, &lo) in t[at(k / 2)..][..nv].iter_mut().zip(r0) {
+                    *d = pair(lo, 0.0);
                 }
             }
         } else {
             for jj in 0..nv {
                 let col = (j0 + jj) * sb.cs;
-                for kk in 0..k {
-                    t[at(kk, jj)] = bf16_bits(b[col + kk * sb.rs]);
+                for p in 0..k.div_ceil(2) {
+                    let lo = b[col + 2 * p * sb.rs];
+                    let hi = if 2 * p + 1 < k {
+                        b[col + (2 * p + 1) * sb.rs]
+                    } else {
+                        0.0
+                    };
+                    t[at(p) + jj] = pair(lo, hi);
                 }
             }
         }
@@ -238,6 +257,17 @@ mod kernel {
                     convert(src, &mut ap[kb * A_BLOCK + r * KB..][..src.len()]);
                 }
             }
+        } else if sa.rs == 1 {
+            // A transposed (dW's dyᵀ): the panel's 32 rows of one k are contiguous; convert
+            // them together, then scatter down the block's rows.
+            let mut h = [0u16; MR];
+            for kk in 0..k {
+                convert(&a[kk * sa.cs + i0..][..mv], &mut h[..mv]);
+                let blk = (kk / KB) * A_BLOCK + kk % KB;
+                for (r, &v) in h[..mv].iter().enumerate() {
+                    ap[blk + r * KB] = v;
+                }
+            }
         } else {
             for kk in 0..k {
                 let base = kk * sa.cs + i0 * sa.rs;
@@ -249,20 +279,42 @@ mod kernel {
         }
     }
 
-    /// 32 × 32 of C for one panel and one pair of B tile columns, into `tmp` (row stride 32).
+    /// 32 × 32 of C for one panel and one pair of B tile columns, at `c` with row stride
+    /// `ldc` floats: C = (accumulate ? C : 0) + A·B over the k blocks, C read and written by the
+    /// tile unit.
     ///
     /// # Safety
     /// The tile configuration is loaded on this thread; `ap` holds `kbn` A blocks, `b0` and
-    /// `b1` point at `kbn` B tiles each, `tmp` has 32 × 32 floats.
+    /// `b1` point at `kbn` B tiles each, `c` covers 32 rows of 32 floats at stride `ldc`.
     #[inline(always)]
-    unsafe fn block(ap: *const u16, b0: *const u16, b1: *const u16, kbn: usize, tmp: *mut f32) {
-        asm!(
-            "tilezero tmm0",
-            "tilezero tmm1",
-            "tilezero tmm2",
-            "tilezero tmm3",
-            options(nostack, nomem)
-        );
+    unsafe fn block(
+        ap: *const u16,
+        b0: *const u16,
+        b1: *const u16,
+        kbn: usize,
+        c: *mut f32,
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        let (c1, c2, c3, s) = (c.add(16), c.add(16 * ldc), c.add(16 * ldc + 16), ldc * 4);
+        if accumulate {
+            asm!(
+                "tileloadd tmm0, [{c0} + {s}]",
+                "tileloadd tmm1, [{c1} + {s}]",
+                "tileloadd tmm2, [{c2} + {s}]",
+                "tileloadd tmm3, [{c3} + {s}]",
+                c0 = in(reg) c, c1 = in(reg) c1, c2 = in(reg) c2, c3 = in(reg) c3, s = in(reg) s,
+                options(nostack, readonly)
+            );
+        } else {
+            asm!(
+                "tilezero tmm0",
+                "tilezero tmm1",
+                "tilezero tmm2",
+                "tilezero tmm3",
+                options(nostack, nomem)
+            );
+        }
         for kb in 0..kbn {
             let a = ap.add(kb * A_BLOCK);
             asm!(
@@ -283,15 +335,11 @@ mod kernel {
             );
         }
         asm!(
-            "tilestored [{t0} + {s}], tmm0",
-            "tilestored [{t1} + {s}], tmm1",
-            "tilestored [{t2} + {s}], tmm2",
-            "tilestored [{t3} + {s}], tmm3",
-            t0 = in(reg) tmp,
-            t1 = in(reg) tmp.add(16),
-            t2 = in(reg) tmp.add(16 * NR),
-            t3 = in(reg) tmp.add(16 * NR + 16),
-            s = in(reg) (NR * 4),
+            "tilestored [{c0} + {s}], tmm0",
+            "tilestored [{c1} + {s}], tmm1",
+            "tilestored [{c2} + {s}], tmm2",
+            "tilestored [{c3} + {s}], tmm3",
+            c0 = in(reg) c, c1 = in(reg) c1, c2 = in(reg) c2, c3 = in(reg) c3, s = in(reg) s,
             options(nostack)
         );
     }
@@ -312,7 +360,7 @@ mod kernel {
         let nbn = n.div_ceil(NR) * 2;
         // Small problems: threads cost more than they save (as the f32 path).
         let par = 2 * m * n * k >= 1 << 20;
-        let mut bp = vec![0u16; nbn * kbn * B_TILE];
+        let mut bp = vec![0u32; nbn * kbn * B_TILE / 2];
         pack_b(b, sb, n, k, kbn, &mut bp, par);
         let bp = &bp;
         let panel = |ap: &mut Vec<u16>, (p, cc): (usize, &mut [f32])| {
@@ -323,15 +371,23 @@ mod kernel {
             unsafe { pack_a(a, sa, i0, mv, k, ap) };
             let mut tmp = [0f32; MR * NR];
             // SAFETY: the configuration is loaded before the tiles are used and released
-            // after; the pointers cover kbn blocks/tiles (sizes above), tmp is 32 × 32.
+            // after; the pointers cover kbn blocks/tiles (sizes above); a whole block's 32 rows
+            // of 32 columns lie in this panel's chunk of C, an edge block goes to tmp (32 × 32).
             unsafe {
                 asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
                 for jp in 0..nbn / 2 {
-                    let b0 = bp.as_ptr().add(2 * jp * kbn * B_TILE);
+                    let b0 = bp.as_ptr().cast::<u16>().add(2 * jp * kbn * B_TILE);
                     let b1 = b0.add(kbn * B_TILE);
-                    block(ap.as_ptr(), b0, b1, kbn, tmp.as_mut_ptr());
                     let j0 = jp * NR;
                     let nv = (n - j0).min(NR);
+                    if mv == MR && nv == NR {
+                        // A whole block: the tiles load and store C in place.
+                        let c = cc.as_mut_ptr().add(j0);
+                        block(ap.as_ptr(), b0, b1, kbn, c, n, accumulate);
+                        continue;
+                    }
+                    // An edge block: through the stack tile, then its valid part.
+                    block(ap.as_ptr(), b0, b1, kbn, tmp.as_mut_ptr(), NR, false);
                     for r in 0..mv {
                         let dst = &mut cc[r * n + j0..][..nv];
                         let src = &tmp[r * NR..][..nv];
