@@ -79,12 +79,16 @@ fn learns(config: &str, name: &str) -> (EvalResult, EvalResult) {
 type Row = serde_json::Map<String, serde_json::Value>;
 
 fn learns_with_metrics(config: &str, name: &str) -> (EvalResult, EvalResult, Vec<Row>) {
-    let be = CpuBackend::new();
+    learns_on(&CpuBackend::new(), config, name)
+}
+
+/// [`learns_with_metrics`] trained on the CPU backend `be` (evaluated in f32).
+fn learns_on(be: &CpuBackend, config: &str, name: &str) -> (EvalResult, EvalResult, Vec<Row>) {
     let start = tmp(&format!("{name}-start"));
-    train(&be, &args(config, &start, Some(0))).unwrap();
+    train(be, &args(config, &start, Some(0))).unwrap();
     let run = tmp(name);
     let t0 = std::time::Instant::now();
-    train(&be, &args(config, &run, None)).unwrap();
+    train(be, &args(config, &run, None)).unwrap();
     println!("{name}: trained in {:.1} s", t0.elapsed().as_secs_f64());
     let rows = read_jsonl(&run.join("metrics.jsonl")).unwrap();
     assert!(!rows.is_empty(), "{name}: no metrics written");
@@ -114,6 +118,24 @@ fn assert_reward_improves(name: &str, before: &EvalResult, after: &EvalResult) {
 fn smoke_coop_nav_learns() {
     let (before, after) = learns("configs/smoke/coop_nav.toml", "coop_nav");
     assert_reward_improves("coop_nav", &before, &after);
+}
+
+/// Training with every matrix product in bf16 (`--device cpu-bf16`, Intel AMX) still learns:
+/// the policy it ends with beats its own start, evaluated in f32. Skips without AMX unless
+/// `AC2C_REQUIRE_AMX` is set.
+#[test]
+fn smoke_coop_nav_learns_in_bf16() {
+    if !ac2c_gpu::cpu::amx::available() {
+        assert!(
+            std::env::var_os("AC2C_REQUIRE_AMX").is_none(),
+            "AC2C_REQUIRE_AMX is set but this machine offers no AMX"
+        );
+        eprintln!("[amx] smoke_coop_nav_learns_in_bf16: skipped, no AMX on this machine");
+        return;
+    }
+    let be = CpuBackend::bf16().unwrap();
+    let (before, after, _) = learns_on(&be, "configs/smoke/coop_nav.toml", "coop_nav_bf16");
+    assert_reward_improves("coop_nav in bf16", &before, &after);
 }
 
 #[test]

@@ -801,6 +801,14 @@ fn info() -> Result<()> {
         );
     }
     println!("CPU backend: {} threads", rayon::current_num_threads());
+    println!(
+        "CPU bf16 AMX matmul (--device cpu-bf16): {}",
+        if ac2c_gpu::cpu::amx::available() {
+            "available"
+        } else {
+            "not available (needs amx-tile and amx-bf16, Linux ≥ 5.16)"
+        }
+    );
     let chosen = engine::resolve(DeviceChoice::Auto)?;
     println!("--device auto picks: {}", chosen.name());
     Ok(())

@@ -544,6 +544,15 @@ fn project_every_row<B: Backend + ?Sized>(
     }
 }
 
+/// The CPU backend's name: its threads and, for bf16, its matmul.
+pub fn describe_cpu(p: cpu::gemm::Precision) -> String {
+    let t = rayon::current_num_threads();
+    match p {
+        cpu::gemm::Precision::F32 => format!("cpu ({t} threads)"),
+        cpu::gemm::Precision::Bf16 => format!("cpu ({t} threads, bf16 AMX matmul)"),
+    }
+}
+
 macro_rules! cpu_call {
     ([$($r:expr),*], [$($w:expr),*], |$rs:ident, $ws:ident| $body:expr) => {
         CpuBuf::borrow_set(&[$($r),*], &[$($w),*], |$rs, $ws| $body)
@@ -561,11 +570,7 @@ impl Backend for CpuBackend {
     type Buf = CpuBuf;
 
     fn describe(&self) -> String {
-        let t = rayon::current_num_threads();
-        match self.precision {
-            cpu::gemm::Precision::F32 => format!("cpu ({t} threads)"),
-            cpu::gemm::Precision::Bf16 => format!("cpu ({t} threads, bf16 AMX matmul)"),
-        }
+        describe_cpu(self.precision)
     }
     fn zeros(&self, len: usize, _label: &str) -> CpuBuf {
         CpuBuf::zeros(len)

@@ -111,10 +111,7 @@ pub enum Resolved {
 impl Resolved {
     pub fn name(&self) -> String {
         match self {
-            Resolved::Cpu(p) => format!(
-                "cpu ({} threads, {p:?} matmul)",
-                rayon::current_num_threads()
-            ),
+            Resolved::Cpu(p) => backend::describe_cpu(*p),
             Resolved::Gpu(g) => format!("gpu: {}", g.describe()),
         }
     }
