@@ -110,20 +110,17 @@ pub fn matmul_bf16_naive(
     k: usize,
     accumulate: bool,
 ) {
-    let r = |x: f32| bf16_value(bf16_bits(x)) as f64;
-    for i in 0..m {
-        for j in 0..n {
-            let mut s = 0.0f64;
-            for kk in 0..k {
-                s += r(a[i * sa.rs + kk * sa.cs]) * r(b[kk * sb.rs + j * sb.cs]);
-            }
-            let dst = &mut c[i * n + j];
-            *dst = if accumulate {
-                *dst + s as f32
-            } else {
-                s as f32
-            };
-        }
+    // The plain-loop matmul in f64 on the rounded inputs (products of bf16s are exact there).
+    let r =
+        |v: &[f32]| -> Vec<f64> { v.iter().map(|&x| bf16_value(bf16_bits(x)) as f64).collect() };
+    let mut s = vec![0.0f64; m * n];
+    super::gemm::matmul_naive(&r(a), sa, &r(b), sb, &mut s, m, n, k, false);
+    for (dst, &v) in c[..m * n].iter_mut().zip(&s) {
+        *dst = if accumulate {
+            *dst + v as f32
+        } else {
+            v as f32
+        };
     }
 }
 
