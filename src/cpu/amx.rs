@@ -357,58 +357,97 @@ mod kernel {
         let nbn = n.div_ceil(NR) * 2;
         // Small problems: threads cost more than they save (as the f32 path).
         let par = 2 * m * n * k >= 1 << 20;
-        let mut bp = vec![0u32; nbn * kbn * B_TILE / 2];
-        pack_b(b, sb, n, k, kbn, &mut bp, par);
-        let bp = &bp;
-        let panel = |ap: &mut Vec<u16>, (p, cc): (usize, &mut [f32])| {
-            let i0 = p * MR;
-            let mv = (m - i0).min(MR);
-            ap.resize(kbn * A_BLOCK, 0);
-            // SAFETY: AVX-512 is present wherever this runs (`available`).
-            unsafe { pack_a(a, sa, i0, mv, k, ap) };
-            let mut tmp = [0f32; MR * NR];
-            // SAFETY: the configuration is loaded before the tiles are used and released
-            // after; the pointers cover kbn blocks/tiles (sizes above); a whole block's 32 rows
-            // of 32 columns lie in this panel's chunk of C, an edge block goes to tmp (32 × 32).
-            unsafe {
-                asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
-                for jp in 0..nbn / 2 {
-                    let b0 = bp.as_ptr().cast::<u16>().add(2 * jp * kbn * B_TILE);
-                    let b1 = b0.add(kbn * B_TILE);
-                    let j0 = jp * NR;
-                    let nv = (n - j0).min(NR);
-                    if mv == MR && nv == NR {
-                        // A whole block: the tiles load and store C in place.
-                        let c = cc.as_mut_ptr().add(j0);
-                        block(ap.as_ptr(), b0, b1, kbn, c, n, accumulate);
-                        continue;
-                    }
-                    // An edge block: through the stack tile, then its valid part.
-                    block(ap.as_ptr(), b0, b1, kbn, tmp.as_mut_ptr(), NR, false);
-                    for r in 0..mv {
-                        let dst = &mut cc[r * n + j0..][..nv];
-                        let src = &tmp[r * NR..][..nv];
-                        if accumulate {
-                            dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
-                        } else {
-                            dst.copy_from_slice(src);
+        // Packed B and each thread's A panel live in thread-local buffers that only grow:
+        // fresh allocations of this size are fresh pages (the kernel zeroes them) every call.
+        // The packers write every word they use (padding included).
+        scratch(&B_PACKED, |bp| {
+            bp.resize(bp.len().max(nbn * kbn * B_TILE / 2), 0);
+            let bp = &mut bp[..nbn * kbn * B_TILE / 2];
+            pack_b(b, sb, n, k, kbn, bp, par);
+            panels(a, sa, bp, c, m, n, k, kbn, nbn, accumulate, par);
+        });
+    }
+
+    thread_local! {
+        static B_PACKED: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
+        static A_PANEL: std::cell::RefCell<Vec<u16>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+
+    /// Run `f` on this thread's buffer `key`, or on a fresh one where it is in use (a rayon
+    /// worker waiting inside one matmul may run another's job).
+    fn scratch<T: 'static, R>(
+        key: &'static std::thread::LocalKey<std::cell::RefCell<Vec<T>>>,
+        f: impl FnOnce(&mut Vec<T>) -> R,
+    ) -> R {
+        key.with(|cell| match cell.try_borrow_mut() {
+            Ok(mut v) => f(&mut v),
+            Err(_) => f(&mut Vec::new()),
+        })
+    }
+
+    /// Every 32-row panel of C against the packed B.
+    #[allow(clippy::too_many_arguments)]
+    fn panels(
+        a: &[f32],
+        sa: Strides,
+        bp: &[u32],
+        c: &mut [f32],
+        m: usize,
+        n: usize,
+        k: usize,
+        kbn: usize,
+        nbn: usize,
+        accumulate: bool,
+        par: bool,
+    ) {
+        let panel = |(p, cc): (usize, &mut [f32])| {
+            scratch(&A_PANEL, |ap| {
+                let i0 = p * MR;
+                let mv = (m - i0).min(MR);
+                ap.resize(ap.len().max(kbn * A_BLOCK), 0);
+                let ap = &mut ap[..kbn * A_BLOCK];
+                // SAFETY: AVX-512 is present wherever this runs (`available`).
+                unsafe { pack_a(a, sa, i0, mv, k, ap) };
+                let mut tmp = [0f32; MR * NR];
+                // SAFETY: the configuration is loaded before the tiles are used and released
+                // after; the pointers cover kbn blocks/tiles (sizes above); a whole block's 32 rows
+                // of 32 columns lie in this panel's chunk of C, an edge block goes to tmp (32 × 32).
+                unsafe {
+                    asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+                    for jp in 0..nbn / 2 {
+                        let b0 = bp.as_ptr().cast::<u16>().add(2 * jp * kbn * B_TILE);
+                        let b1 = b0.add(kbn * B_TILE);
+                        let j0 = jp * NR;
+                        let nv = (n - j0).min(NR);
+                        if mv == MR && nv == NR {
+                            // A whole block: the tiles load and store C in place.
+                            let c = cc.as_mut_ptr().add(j0);
+                            block(ap.as_ptr(), b0, b1, kbn, c, n, accumulate);
+                            continue;
+                        }
+                        // An edge block: through the stack tile, then its valid part.
+                        block(ap.as_ptr(), b0, b1, kbn, tmp.as_mut_ptr(), NR, false);
+                        for r in 0..mv {
+                            let dst = &mut cc[r * n + j0..][..nv];
+                            let src = &tmp[r * NR..][..nv];
+                            if accumulate {
+                                dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
+                            } else {
+                                dst.copy_from_slice(src);
+                            }
                         }
                     }
+                    asm!("tilerelease", options(nostack, nomem));
                 }
-                asm!("tilerelease", options(nostack, nomem));
-            }
+            })
         };
         if par {
             c[..m * n]
                 .par_chunks_mut(MR * n)
                 .enumerate()
-                .for_each_init(Vec::new, panel);
+                .for_each(panel);
         } else {
-            let mut ap = Vec::new();
-            c[..m * n]
-                .chunks_mut(MR * n)
-                .enumerate()
-                .for_each(|x| panel(&mut ap, x));
+            c[..m * n].chunks_mut(MR * n).enumerate().for_each(panel);
         }
     }
 }
