@@ -144,7 +144,7 @@ pub fn kernel_cases<'a>(t: &Targets<'a>, rows: &[usize]) -> Vec<Case<'a>> {
     let mut cases = Vec::new();
     for &r in rows {
         if let Some(be) = t.cpu {
-            cases_for(be, "cpu", r, &mut cases);
+            cases_for(be, be.label(), r, &mut cases);
         }
         if let Some(be) = t.gpu {
             cases_for(be, "gpu", r, &mut cases);

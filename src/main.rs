@@ -758,7 +758,7 @@ fn bench_envs_cmd(
         }
         for &e in envs {
             if let Some(be) = &cpu {
-                print(bench_envs::measure(be, "cpu", &cfg, e, min_time)?);
+                print(bench_envs::measure(be, be.label(), &cfg, e, min_time)?);
             }
             if let Some(be) = &gpu {
                 print(bench_envs::measure(be, "gpu", &cfg, e, min_time)?);

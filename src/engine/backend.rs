@@ -503,6 +503,14 @@ impl CpuBackend {
         Self::default()
     }
 
+    /// The label benches give it: "cpu", or "cpu-bf16" (the `--device` that makes it).
+    pub fn label(&self) -> &'static str {
+        match self.precision {
+            cpu::gemm::Precision::F32 => "cpu",
+            cpu::gemm::Precision::Bf16 => "cpu-bf16",
+        }
+    }
+
     /// Every matrix product with bf16 inputs and f32 sums on Intel AMX (`cpu::amx`); the other
     /// kernels stay f32. An error on a machine without AMX.
     pub fn bf16() -> anyhow::Result<Self> {
