@@ -305,6 +305,10 @@ impl Cell {
     pub fn config(&self, budget: &Budget) -> Result<RunConfig> {
         let mut c = budget.base(self.key.task)?;
         c.model.method = self.key.method;
+        if c.model.method != Method::Ac2c {
+            // The hold of AC2C's learned gate means nothing to a method without one.
+            c.train.gate_open_until = 0;
+        }
         c.model.threshold = self.key.threshold;
         c.env.set_comm_range(self.key.comm_range);
         c.train.seed = self.seed;
@@ -1509,6 +1513,10 @@ mod tests {
                     assert_eq!(c.model.threshold, k.threshold);
                     assert_eq!(c.env.spec().comm_range, k.comm_range);
                     assert_eq!(c.train.seed, 3);
+                    // AC2C keeps the base config's hold of its gate; no other method has one.
+                    let hold = b.base(k.task).unwrap().train.gate_open_until;
+                    let want = if k.method == Method::Ac2c { hold } else { 0 };
+                    assert_eq!(c.train.gate_open_until, want, "{}", k.cell(3).id());
                 }
             }
         }
