@@ -5,10 +5,12 @@
 //!
 //! Layout. A is packed per panel of 32 rows into blocks of 32 rows × 32 k (two 16 × 32 A tiles,
 //! row stride 64 bytes); B is packed once per call into VNNI tiles of 16 k-pairs × 16 columns
-//! (16 × 64 bytes, the pair of k for one column adjacent); zeros pad m, n and k up to the tiles.
-//! Each panel runs 2 × 2 accumulator tiles (32 × 32 of C) over the k blocks, stores them to a
-//! stack tile and adds or copies the valid part into C. Panels are split over rayon's threads;
-//! every task loads the tile configuration itself (it is per-thread state).
+//! (one u32 per pair and column: the two k side by side); zeros pad m, n and k up to the tiles.
+//! Each panel runs 2 × 2 accumulator tiles (32 × 32 of C) over the k blocks: a whole block is
+//! loaded from (when accumulating) and stored to C by the tile unit in place, an edge block goes
+//! through a stack tile and only its valid part is written. Panels are split over rayon's threads;
+//! every task loads the tile configuration itself (it is per-thread state). The packed operands
+//! live in thread-local buffers that only grow.
 //!
 //! [`matmul_bf16_naive`] is the plain-loop reference: the same rounding, the sum in f64.
 
