@@ -93,6 +93,8 @@ fn matmul_bf16_matches_its_reference() {
         (100, 129, 7),
         (300, 384, 384),
         (128, 128, 1000),
+        // k past one slice of the kernel (2048): three slices, the last partial.
+        (45, 20, 4500),
     ];
     for (i, &(m, n, k)) in shapes.iter().enumerate() {
         for (ta, tb) in [(false, true), (false, false), (true, false), (true, true)] {
