@@ -93,7 +93,7 @@ fn matmul_bf16_matches_its_reference() {
         (100, 129, 7),
         (300, 384, 384),
         (128, 128, 1000),
-        // k past one slice of the kernel (2048): three slices, the last partial.
+        // A long k (the weight gradients' k is the row count), not a multiple of 32.
         (45, 20, 4500),
     ];
     for (i, &(m, n, k)) in shapes.iter().enumerate() {

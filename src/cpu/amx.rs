@@ -355,34 +355,6 @@ mod kernel {
         k: usize,
         accumulate: bool,
     ) {
-        // Long k (the weight gradients: k = rows) in slices of KC, each accumulated onto the
-        // last, so one panel of A and the packed B stay in L2 (a 40 960-row panel would be 2.6 MB).
-        if k > KC {
-            for k0 in (0..k).step_by(KC) {
-                let kc = KC.min(k - k0);
-                let (a0, b0) = (&a[k0 * sa.cs..], &b[k0 * sb.rs..]);
-                slice(a0, sa, b0, sb, c, m, n, kc, accumulate || k0 > 0);
-            }
-        } else {
-            slice(a, sa, b, sb, c, m, n, k, accumulate);
-        }
-    }
-
-    /// k per slice of [`run`] (a multiple of KB).
-    const KC: usize = 2048;
-
-    #[allow(clippy::too_many_arguments)]
-    fn slice(
-        a: &[f32],
-        sa: Strides,
-        b: &[f32],
-        sb: Strides,
-        c: &mut [f32],
-        m: usize,
-        n: usize,
-        k: usize,
-        accumulate: bool,
-    ) {
         let kbn = k.div_ceil(KB);
         let nbn = n.div_ceil(NR) * 2;
         // Small problems: threads cost more than they save (as the f32 path).
