@@ -407,7 +407,8 @@ pub const BUDGETS: [Budget; 3] = [
         name: "cpu",
         about: "configs/cpu (the paper's envs and D = 128, larger learning rates and clip 1.0 so \
                 learning shows on 2 cores; TJ medium in IC3Net's 14×14 setting with its arrival \
-                curriculum), 2048 eval episodes",
+                curriculum, AC2C's round two held open for its first 1.2 M env-steps), 2048 eval \
+                episodes",
         configs: [
             (
                 "configs/cpu/coop_nav.toml",
