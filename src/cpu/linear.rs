@@ -137,6 +137,22 @@ pub fn forward_rows_naive<R: Real>(
     }
 }
 
+/// y [rows, dout] = x [rows, din] · wᵀ (w is [dout, din]), no bias: the GEMM of every linear
+/// layer.
+pub fn project(x: &[f32], w: &[f32], y: &mut [f32], rows: usize, din: usize, dout: usize) {
+    matmul(
+        x,
+        row_major(din),
+        w,
+        transposed(din),
+        y,
+        rows,
+        dout,
+        din,
+        false,
+    );
+}
+
 /// Host scratch of [`forward_rows`]: the kept rows' inputs and outputs and their indices.
 #[derive(Default)]
 pub struct RowsScratch {
@@ -173,17 +189,7 @@ pub fn forward_rows(
     if m == rows {
         // Every row kept: the plain GEMMs (no copies).
         for (w, y) in ws.iter().zip(ys.iter_mut()) {
-            matmul(
-                x,
-                row_major(din),
-                w,
-                transposed(din),
-                y,
-                rows,
-                dout,
-                din,
-                false,
-            );
+            project(x, w, y, rows, din, dout);
         }
         return;
     }
@@ -205,17 +211,7 @@ pub fn forward_rows(
     }
     for (w, y) in ws.iter().zip(ys.iter_mut()) {
         if m > 0 {
-            matmul(
-                &xs[..m * din],
-                row_major(din),
-                w,
-                transposed(din),
-                &mut yk[..m * dout],
-                m,
-                dout,
-                din,
-                false,
-            );
+            project(&xs[..m * din], w, &mut yk[..m * dout], m, din, dout);
         }
         // Scatter and zero in one pass over blocks of y: `idx` is ascending, so a block's kept
         // rows are one run of it.

@@ -630,20 +630,9 @@ impl Backend for CpuBackend {
             Some(b) => cpu_gemm!(self, [x, w, b], [y], |r, o| cpu::linear::forward(
                 r[0], r[1], r[2], o[0], rows, din, dout
             )),
-            None => cpu_gemm!(self, [x, w], [y], |r, o| {
-                use cpu::gemm::{matmul, row_major, transposed};
-                matmul(
-                    r[0],
-                    row_major(din),
-                    r[1],
-                    transposed(din),
-                    o[0],
-                    rows,
-                    dout,
-                    din,
-                    false,
-                )
-            }),
+            None => cpu_gemm!(self, [x, w], [y], |r, o| cpu::linear::project(
+                r[0], r[1], o[0], rows, din, dout
+            )),
         }
     }
 
@@ -709,7 +698,7 @@ impl Backend for CpuBackend {
             true
         ));
         if let Some(db) = db {
-            cpu_gemm!(self, [dy], [db], |r, o| cpu::linear::bias_backward(
+            cpu_call!([dy], [db], |r, o| cpu::linear::bias_backward(
                 r[0], o[0], rows, dout
             ));
         }
