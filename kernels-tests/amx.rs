@@ -6,22 +6,9 @@
 //! /proc/cpuinfo lists amx_bf16), which turns the skip into a failure.
 
 mod common;
-use ac2c_gpu::cpu::amx::{available, bf16_bits, bf16_value, matmul_bf16, matmul_bf16_naive};
+use ac2c_gpu::cpu::amx::{bf16_bits, bf16_value, matmul_bf16, matmul_bf16_naive};
 use ac2c_gpu::cpu::gemm::{matmul, matmul_naive, row_major, transposed, Strides};
 use ac2c_gpu::engine::{Backend, CpuBackend};
-
-fn amx(test: &str) -> bool {
-    if available() {
-        eprintln!("[amx] {test}: running on AMX");
-        return true;
-    }
-    assert!(
-        std::env::var_os("AC2C_REQUIRE_AMX").is_none(),
-        "{test}: AC2C_REQUIRE_AMX is set but this machine offers no AMX (cpu flags or arch_prctl)"
-    );
-    eprintln!("[amx] {test}: skipped, no AMX on this machine");
-    false
-}
 
 #[test]
 fn bf16_rounds_to_nearest_even() {
@@ -80,7 +67,7 @@ fn operands(
 
 #[test]
 fn matmul_bf16_matches_its_reference() {
-    if !amx("matmul_bf16_matches_its_reference") {
+    if !common::amx("matmul_bf16_matches_its_reference") {
         return;
     }
     let shapes = [
@@ -136,7 +123,7 @@ fn matmul_bf16_matches_its_reference() {
 
 #[test]
 fn matmul_bf16_is_within_bf16_rounding_of_f32() {
-    if !amx("matmul_bf16_is_within_bf16_rounding_of_f32") {
+    if !common::amx("matmul_bf16_is_within_bf16_rounding_of_f32") {
         return;
     }
     let (m, n, k) = (77, 130, 257);
@@ -178,7 +165,7 @@ fn matmul_bf16_is_within_bf16_rounding_of_f32() {
 /// for bit the f32 matmul, before and after.
 #[test]
 fn cpu_bf16_backend_keeps_its_precision_to_itself() {
-    if !amx("cpu_bf16_backend_keeps_its_precision_to_itself") {
+    if !common::amx("cpu_bf16_backend_keeps_its_precision_to_itself") {
         return;
     }
     let (rows, din, dout) = (70, 96, 33);
@@ -238,7 +225,7 @@ fn cpu_bf16_backend_keeps_its_precision_to_itself() {
 fn cpu_bf16_backend_runs_every_gemm_kernel_in_bf16() {
     use ac2c_gpu::cpu::gemm::{with_precision, Precision};
     use ac2c_gpu::cpu::{gru, linear};
-    if !amx("cpu_bf16_backend_runs_every_gemm_kernel_in_bf16") {
+    if !common::amx("cpu_bf16_backend_runs_every_gemm_kernel_in_bf16") {
         return;
     }
     let (rows, din, d) = (37, 20, 24);

@@ -125,12 +125,7 @@ fn smoke_coop_nav_learns() {
 /// `AC2C_REQUIRE_AMX` is set.
 #[test]
 fn smoke_coop_nav_learns_in_bf16() {
-    if !ac2c_gpu::cpu::amx::available() {
-        assert!(
-            std::env::var_os("AC2C_REQUIRE_AMX").is_none(),
-            "AC2C_REQUIRE_AMX is set but this machine offers no AMX"
-        );
-        eprintln!("[amx] smoke_coop_nav_learns_in_bf16: skipped, no AMX on this machine");
+    if !common::amx("smoke_coop_nav_learns_in_bf16") {
         return;
     }
     let be = CpuBackend::bf16().unwrap();

@@ -40,6 +40,21 @@ pub fn gpu(test: &str) -> Option<Gpu> {
     Some(g)
 }
 
+/// Whether a test can run the bf16 AMX matmul here. Without AMX it skips (false), unless
+/// `AC2C_REQUIRE_AMX` is set, which makes the skip a failure. Prints where the test ran.
+pub fn amx(test: &str) -> bool {
+    if ac2c_gpu::cpu::amx::available() {
+        eprintln!("[amx] {test}: running on AMX");
+        return true;
+    }
+    assert!(
+        std::env::var_os("AC2C_REQUIRE_AMX").is_none(),
+        "{test}: AC2C_REQUIRE_AMX is set but this machine offers no AMX (cpu flags or arch_prctl)"
+    );
+    eprintln!("[amx] {test}: skipped, no AMX on this machine");
+    false
+}
+
 fn unravel(mut i: usize, dims: &[(&str, usize)]) -> String {
     if dims.is_empty() {
         return format!("[{i}]");
