@@ -6,7 +6,7 @@
 //! /proc/cpuinfo lists amx_bf16), which turns the skip into a failure.
 
 mod common;
-use ac2c_gpu::cpu::amx::{bf16_bits, bf16_value, matmul_bf16, matmul_bf16_naive};
+use ac2c_gpu::cpu::amx::{bf16_bits, bf16_value, matmul_bf16, matmul_bf16_naive, to_bf16};
 use ac2c_gpu::cpu::gemm::{matmul, matmul_naive, row_major, transposed, Strides};
 use ac2c_gpu::engine::{Backend, CpuBackend};
 
@@ -43,6 +43,36 @@ fn bf16_rounds_to_nearest_even() {
         let want = if h & 0x7f80 == 0 { h & 0x8000 } else { h };
         if !v.is_nan() {
             assert_eq!(bf16_bits(v), want, "{h:#06x}");
+        }
+    }
+}
+
+/// The packers' vector conversion (`vcvtne2ps2bf16`, 32 at a time) gives `bf16_bits` bit for bit:
+/// on every exponent with mantissas at and around the rounding ties, on NaN payloads, infinities,
+/// subnormals and signed zeros, at lengths with and without a scalar tail.
+#[test]
+fn vector_bf16_conversion_matches_bf16_bits() {
+    if !common::amx("vector_bf16_conversion_matches_bf16_bits") {
+        return;
+    }
+    let mut bits = Vec::new();
+    for sign in [0u32, 0x8000_0000] {
+        for exp in 0..=255u32 {
+            for mant in [
+                0u32, 1, 0x7fff, 0x8000, 0x8001, 0x1_7fff, 0x1_8000, 0x1_8001, 0x40_0000, 0x7f_ffff,
+            ] {
+                bits.push(sign | exp << 23 | mant);
+            }
+        }
+    }
+    let mut r = common::rng(11);
+    bits.extend((0..4000).map(|_| rand::Rng::random::<u32>(&mut r)));
+    let src: Vec<f32> = bits.iter().map(|&b| f32::from_bits(b)).collect();
+    for len in [src.len(), 31, 32, 33, 1000, 0] {
+        let mut got = vec![0u16; len];
+        to_bf16(&src[..len], &mut got);
+        for (i, (&g, &x)) in got.iter().zip(&src).enumerate() {
+            assert_eq!(g, bf16_bits(x), "len {len}, element {i}: {:#010x}", x.to_bits());
         }
     }
 }

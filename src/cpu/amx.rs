@@ -50,6 +50,20 @@ pub fn bf16_value(h: u16) -> f32 {
     f32::from_bits((h as u32) << 16)
 }
 
+/// dst[i] = bf16_bits(src[i]) over the shorter of the two, by the packers' vector conversion
+/// where [`available`] (so tests can hold it to [`bf16_bits`]), else by [`bf16_bits`].
+pub fn to_bf16(src: &[f32], dst: &mut [u16]) {
+    #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+    if available() {
+        // SAFETY: `available` checked AVX512-BF16.
+        unsafe { kernel::convert(src, dst) };
+        return;
+    }
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d = bf16_bits(s);
+    }
+}
+
 /// Whether this machine runs the AMX kernels: the CPU has AMX-TILE and AMX-BF16, the OS saves
 /// the tile state (XCR0 bits 17, 18) and grants this process the tile data (arch_prctl). Checked
 /// once.
@@ -69,10 +83,12 @@ fn detect() -> bool {
         }
         let leaf7 = __cpuid_count(7, 0);
         let (amx_bf16, amx_tile) = (leaf7.edx >> 22 & 1 == 1, leaf7.edx >> 24 & 1 == 1);
-        // The packers are compiled for AVX-512 (every AMX CPU has it; checked all the same).
+        // The packers are compiled for AVX-512 with BF16 (every AMX CPU has them; checked all
+        // the same).
         let avx512 = std::arch::is_x86_feature_detected!("avx512f")
             && std::arch::is_x86_feature_detected!("avx512bw")
-            && std::arch::is_x86_feature_detected!("avx512vl");
+            && std::arch::is_x86_feature_detected!("avx512vl")
+            && std::arch::is_x86_feature_detected!("avx512bf16");
         if !avx512 {
             return false;
         }
@@ -170,10 +186,29 @@ mod kernel {
         TileConfig(c)
     };
 
-    /// Convert a contiguous run (vectorised by the compiler).
-    #[inline(always)]
-    fn convert(src: &[f32], dst: &mut [u16]) {
-        for (d, &s) in dst.iter_mut().zip(src) {
+    /// Convert a contiguous run: 32 values per `vcvtne2ps2bf16` (AVX512-BF16 rounds exactly as
+    /// [`bf16_bits`]: nearest even, NaN quieted, subnormals flushed), the tail through
+    /// [`bf16_bits`].
+    ///
+    /// # Safety
+    /// The CPU has AVX512-BF16 (`available` checks).
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
+    pub(super) unsafe fn convert(src: &[f32], dst: &mut [u16]) {
+        use std::arch::x86_64::*;
+        let len = src.len().min(dst.len());
+        let whole = len / 32 * 32;
+        for (d, s) in dst[..whole]
+            .chunks_exact_mut(32)
+            .zip(src[..whole].chunks_exact(32))
+        {
+            let lo = _mm512_loadu_ps(s.as_ptr());
+            let hi = _mm512_loadu_ps(s.as_ptr().add(16));
+            // Element i of the result is bf16(lo[i]) for i < 16, bf16(hi[i − 16]) above.
+            let r = _mm512_cvtne2ps_pbh(hi, lo);
+            _mm512_storeu_si512(d.as_mut_ptr().cast(), std::mem::transmute::<__m512bh, __m512i>(r));
+        }
+        for (d, &s) in dst[whole..len].iter_mut().zip(&src[whole..len]) {
             *d = bf16_bits(s);
         }
     }
@@ -244,7 +279,7 @@ mod kernel {
     }
 
     /// Rows i0 .. i0 + mv of A into k blocks of 32 rows × 32 k (row stride 32 words).
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
     unsafe fn pack_a(a: &[f32], sa: Strides, i0: usize, mv: usize, k: usize, ap: &mut [u16]) {
         if mv < MR || !k.is_multiple_of(KB) {
             ap.fill(0);
