@@ -72,7 +72,12 @@ fn vector_bf16_conversion_matches_bf16_bits() {
         let mut got = vec![0u16; len];
         to_bf16(&src[..len], &mut got);
         for (i, (&g, &x)) in got.iter().zip(&src).enumerate() {
-            assert_eq!(g, bf16_bits(x), "len {len}, element {i}: {:#010x}", x.to_bits());
+            assert_eq!(
+                g,
+                bf16_bits(x),
+                "len {len}, element {i}: {:#010x}",
+                x.to_bits()
+            );
         }
     }
 }

@@ -118,7 +118,6 @@ fn named_acts<B: Backend>(be: &B, a: &CriticActs<B>) -> Vec<(&'static str, Vec<f
         ("g2", be.read(&a.g2)),
         ("scores2", be.read(&a.scores2)),
         ("weights2", be.read(&a.weights2)),
-        ("cat", be.read(&a.cat)),
         ("hid", be.read(&a.hid)),
         ("q", be.read(&a.q)),
     ]

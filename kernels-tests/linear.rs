@@ -408,3 +408,236 @@ fn linear_forward_rows_matches_cpu() {
         }
     }
 }
+
+/// `linear_forward_cat` / `linear_backward_cat` (a linear layer over the column-wise
+/// concatenation of blocks, the actor's and critic's heads and the controller) against the same
+/// backend's concat + `linear_forward` / `linear_backward` + split on the materialised
+/// concatenation: on the CPU in f32 (each block multiplies its own columns of W, so only the
+/// summation order differs) and in bf16 where AMX exists (the A panels are packed from the blocks:
+/// the forward is bit for bit the concatenation's), and on the GPU (the trait's composition).
+/// The CPU gets empty `cat`/`dcat` buffers, as the models allocate them there: it must not touch
+/// them. Widths off the 32-k blocks, a width-1 block, bias and no bias, some input gradients not
+/// asked for, dW and db accumulating onto nonzero values, parameter gradients not asked for.
+#[test]
+fn linear_cat_matches_concat_then_linear() {
+    use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
+    const CASES: &[(usize, &[usize], usize)] = &[
+        (1, &[1, 1], 1),
+        (67, &[29, 3, 17], 33),
+        (130, &[128, 128, 128], 128),
+        (641, &[128, 128], 128),
+        (5, &[17, 2, 128], 7),
+        (97, &[40, 1, 64], 65),
+    ];
+    struct Out {
+        y: Vec<f32>,
+        dxs: Vec<Vec<f32>>,
+        dw: Vec<f32>,
+        db: Vec<f32>,
+    }
+    /// `fused`: the cat ops; else the composition on an explicit concatenation. `want_dx[j]`:
+    /// ask for block j's input gradient; `grads`: ask for dW and db.
+    #[allow(clippy::too_many_arguments)]
+    fn run<B: Backend>(
+        be: &B,
+        fused: bool,
+        xs: &[Vec<f32>],
+        widths: &[usize],
+        w: &[f32],
+        b: Option<&[f32]>,
+        dy: &[f32],
+        acc: (&[f32], &[f32]),
+        want_dx: &[bool],
+        grads: bool,
+        rows: usize,
+        dout: usize,
+    ) -> Out {
+        let din: usize = widths.iter().sum();
+        let bx: Vec<B::Buf> = xs.iter().map(|x| be.upload(x, "x")).collect();
+        let blocks: Vec<(&B::Buf, usize)> = bx.iter().zip(widths).map(|(x, &c)| (x, c)).collect();
+        let cat_len = if !fused || be.materialises_cat() {
+            rows * din
+        } else {
+            0
+        };
+        let (cat, dcat) = (be.zeros(cat_len, "cat"), be.zeros(cat_len, "dcat"));
+        let (bw, bdy) = (be.upload(w, "w"), be.upload(dy, "dy"));
+        let bb = b.map(|b| be.upload(b, "b"));
+        let y = be.upload(&vec![7.0; rows * dout], "y");
+        let dxs: Vec<Option<B::Buf>> = widths
+            .iter()
+            .zip(want_dx)
+            .map(|(&c, &want)| want.then(|| be.upload(&vec![f32::NAN; rows * c], "dx")))
+            .collect();
+        let (dw, db) = (be.upload(acc.0, "dw"), be.upload(acc.1, "db"));
+        let dx_refs: Vec<Option<&B::Buf>> = dxs.iter().map(Option::as_ref).collect();
+        if fused {
+            be.linear_forward_cat(&blocks, &cat, &bw, bb.as_ref(), &y, rows, dout);
+            let (gw, gb) = if grads {
+                (Some(&dw), Some(&db))
+            } else {
+                (None, None)
+            };
+            be.linear_backward_cat(
+                &blocks, &cat, &bw, &bdy, &dx_refs, &dcat, gw, gb, rows, dout,
+            );
+        } else {
+            let mut off = 0;
+            for &(x, c) in &blocks {
+                be.concat(x, &cat, rows, c, din, off);
+                off += c;
+            }
+            be.linear_forward(&cat, &bw, bb.as_ref(), &y, rows, din, dout);
+            if grads {
+                be.linear_backward(
+                    &cat,
+                    &bw,
+                    &bdy,
+                    Some(&dcat),
+                    &dw,
+                    Some(&db),
+                    rows,
+                    din,
+                    dout,
+                );
+            } else {
+                be.linear_backward_input(&bw, &bdy, &dcat, rows, din, dout);
+            }
+            let mut off = 0;
+            for (&c, dx) in widths.iter().zip(&dx_refs) {
+                if let Some(dx) = dx {
+                    be.split(&dcat, dx, rows, din, off, c, false);
+                }
+                off += c;
+            }
+        }
+        Out {
+            y: be.read(&y),
+            dxs: dxs
+                .iter()
+                .map(|d| d.as_ref().map(|d| be.read(d)).unwrap_or_default())
+                .collect(),
+            dw: be.read(&dw),
+            db: be.read(&db),
+        }
+    }
+    let cpu = CpuBackend::new();
+    let bf16 = common::amx("linear_cat_matches_concat_then_linear (bf16)")
+        .then(|| CpuBackend::bf16().expect("AMX is available"));
+    let g = gpu("linear_cat_matches_concat_then_linear").map(GpuBackend::new);
+    for (ci, &(rows, widths, dout)) in CASES.iter().enumerate() {
+        let din: usize = widths.iter().sum();
+        let mut r = rng(900 + ci as u64);
+        let xs: Vec<Vec<f32>> = widths
+            .iter()
+            .map(|&c| uniform(&mut r, rows * c, -1.0, 1.0))
+            .collect();
+        let w = uniform(&mut r, dout * din, -1.0, 1.0);
+        let b = uniform(&mut r, dout, -1.0, 1.0);
+        let dy = uniform(&mut r, rows * dout, -1.0, 1.0);
+        let (dw0, db0) = (
+            uniform(&mut r, dout * din, -1.0, 1.0),
+            uniform(&mut r, dout, -1.0, 1.0),
+        );
+        for variant in 0..2 {
+            // Variant 0: bias, every dx, dW/db; variant 1: no bias, the middle dx only, no dW/db.
+            let bias = (variant == 0).then_some(&b[..]);
+            let want_dx: Vec<bool> = (0..widths.len())
+                .map(|j| variant == 0 || j == widths.len() / 2)
+                .collect();
+            let grads = variant == 0;
+            let args = |fused| (fused, bias, &want_dx[..], grads);
+            let check = |what: &str, be_name: &str, got: &Out, want: &Out, exact_y: bool| {
+                let name = format!(
+                    "{be_name} {what} case {ci} ({rows}, {widths:?} -> {dout}) variant {variant}"
+                );
+                if exact_y {
+                    assert_eq!(got.y, want.y, "linear_forward_cat {name}: not bit for bit");
+                }
+                assert_close(
+                    &format!("y {name}"),
+                    &got.y,
+                    &want.y,
+                    &[("row", rows), ("out", dout)],
+                    atol_for_sum(din),
+                    RTOL,
+                );
+                for (j, (gd, wd)) in got.dxs.iter().zip(&want.dxs).enumerate() {
+                    assert_eq!(gd.len(), if want_dx[j] { rows * widths[j] } else { 0 });
+                    assert_close(
+                        &format!("dx{j} {name}"),
+                        gd,
+                        wd,
+                        &[],
+                        atol_for_sum(dout),
+                        RTOL,
+                    );
+                }
+                assert_close(
+                    &format!("dW {name}"),
+                    &got.dw,
+                    &want.dw,
+                    &[("out", dout), ("in", din)],
+                    atol_for_sum(rows),
+                    RTOL,
+                );
+                assert_close(
+                    &format!("db {name}"),
+                    &got.db,
+                    &want.db,
+                    &[],
+                    atol_for_sum(rows),
+                    RTOL,
+                );
+                if !grads {
+                    assert_eq!(got.dw, dw0, "{name}: dW changed without being asked for");
+                }
+            };
+            let go = |be: &dyn Fn(bool) -> Out| (be(true), be(false));
+            let on_cpu = |be: &CpuBackend| {
+                go(&|fused| {
+                    let (f, bias, want_dx, grads) = args(fused);
+                    run(
+                        be,
+                        f,
+                        &xs,
+                        widths,
+                        &w,
+                        bias,
+                        &dy,
+                        (&dw0, &db0),
+                        want_dx,
+                        grads,
+                        rows,
+                        dout,
+                    )
+                })
+            };
+            let (got, want) = on_cpu(&cpu);
+            check("f32", "cpu", &got, &want, false);
+            if let Some(bf) = &bf16 {
+                let (got, want) = on_cpu(bf);
+                check("bf16", "cpu-bf16", &got, &want, true);
+            }
+            if let Some(gb) = &g {
+                let (f, bias, want_dx, grads) = args(true);
+                let got = run(
+                    gb,
+                    f,
+                    &xs,
+                    widths,
+                    &w,
+                    bias,
+                    &dy,
+                    (&dw0, &db0),
+                    want_dx,
+                    grads,
+                    rows,
+                    dout,
+                );
+                let (want, _) = on_cpu(&cpu);
+                check("gpu vs cpu", "gpu", &got, &want, false);
+            }
+        }
+    }
+}

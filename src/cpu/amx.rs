@@ -160,7 +160,38 @@ pub fn matmul_bf16(
         available(),
         "the bf16 matmul needs Intel AMX (amx-tile, amx-bf16) on Linux ≥ 5.16"
     );
-    kernel::run(a, sa, b, sb, c, m, n, k, accumulate);
+    kernel::run(ASrc::Strided(a, sa), b, sb, c, m, n, k, accumulate);
+}
+
+/// AMX path of [`super::gemm::matmul_cat`]: A is the column-wise concatenation of the row-major
+/// blocks `a` ((block [m, k_j], k_j)); the A panels are packed straight from the blocks, so the
+/// result is bit for bit [`matmul_bf16`]'s on the materialised concatenation. Extents checked by
+/// the caller, m, n, Σk_j ≥ 1; panics where [`available`] is false.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_cat_bf16(
+    a: &[(&[f32], usize)],
+    b: &[f32],
+    sb: Strides,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    accumulate: bool,
+) {
+    assert!(
+        available(),
+        "the bf16 matmul needs Intel AMX (amx-tile, amx-bf16) on Linux ≥ 5.16"
+    );
+    let k = a.iter().map(|&(_, kj)| kj).sum();
+    kernel::run(ASrc::Cat(a), b, sb, c, m, n, k, accumulate);
+}
+
+/// Where the kernel's A [m, k] comes from.
+#[derive(Clone, Copy)]
+enum ASrc<'a> {
+    /// One matrix at the given strides.
+    Strided(&'a [f32], Strides),
+    /// The column-wise concatenation of row-major blocks ([m, k_j], k_j).
+    Cat(&'a [(&'a [f32], usize)]),
 }
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
@@ -206,7 +237,10 @@ mod kernel {
             let hi = _mm512_loadu_ps(s.as_ptr().add(16));
             // Element i of the result is bf16(lo[i]) for i < 16, bf16(hi[i − 16]) above.
             let r = _mm512_cvtne2ps_pbh(hi, lo);
-            _mm512_storeu_si512(d.as_mut_ptr().cast(), std::mem::transmute::<__m512bh, __m512i>(r));
+            _mm512_storeu_si512(
+                d.as_mut_ptr().cast(),
+                std::mem::transmute::<__m512bh, __m512i>(r),
+            );
         }
         for (d, &s) in dst[whole..len].iter_mut().zip(&src[whole..len]) {
             *d = bf16_bits(s);
@@ -313,6 +347,37 @@ mod kernel {
         }
     }
 
+    /// Rows i0 .. i0 + mv of the concatenation of row-major `blocks` ([m, k_j], k_j; Σk_j = k)
+    /// into the layout of [`pack_a`]: each block's row segment is converted in place, split at
+    /// the 32-k block edges (whole 32-runs where the widths are multiples of 32).
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
+    unsafe fn pack_a_cat(
+        blocks: &[(&[f32], usize)],
+        i0: usize,
+        mv: usize,
+        k: usize,
+        ap: &mut [u16],
+    ) {
+        if mv < MR || !k.is_multiple_of(KB) {
+            ap.fill(0);
+        }
+        for r in 0..mv {
+            let mut k0 = 0;
+            for &(x, kj) in blocks {
+                let row = &x[(i0 + r) * kj..][..kj];
+                let mut done = 0;
+                while done < kj {
+                    let kk = k0 + done;
+                    let len = (KB - kk % KB).min(kj - done);
+                    let at = (kk / KB) * A_BLOCK + r * KB + kk % KB;
+                    convert(&row[done..done + len], &mut ap[at..][..len]);
+                    done += len;
+                }
+                k0 += kj;
+            }
+        }
+    }
+
     /// 32 × 32 of C for one panel and one pair of B tile columns, at `c` with row stride
     /// `ldc` floats: C = (accumulate ? C : 0) + A·B over the k blocks, C read and written by the
     /// tile unit.
@@ -380,8 +445,7 @@ mod kernel {
 
     #[allow(clippy::too_many_arguments)]
     pub(super) fn run(
-        a: &[f32],
-        sa: Strides,
+        a: ASrc,
         b: &[f32],
         sb: Strides,
         c: &mut [f32],
@@ -401,7 +465,7 @@ mod kernel {
             bp.resize(bp.len().max(nbn * kbn * B_TILE / 2), 0);
             let bp = &mut bp[..nbn * kbn * B_TILE / 2];
             pack_b(b, sb, n, k, kbn, bp, par);
-            panels(a, sa, bp, c, m, n, k, kbn, nbn, accumulate, par);
+            panels(a, bp, c, m, n, k, kbn, nbn, accumulate, par);
         });
     }
 
@@ -425,8 +489,7 @@ mod kernel {
     /// Every 32-row panel of C against the packed B.
     #[allow(clippy::too_many_arguments)]
     fn panels(
-        a: &[f32],
-        sa: Strides,
+        a: ASrc,
         bp: &[u32],
         c: &mut [f32],
         m: usize,
@@ -444,7 +507,12 @@ mod kernel {
                 ap.resize(ap.len().max(kbn * A_BLOCK), 0);
                 let ap = &mut ap[..kbn * A_BLOCK];
                 // SAFETY: AVX-512 is present wherever this runs (`available`).
-                unsafe { pack_a(a, sa, i0, mv, k, ap) };
+                unsafe {
+                    match a {
+                        ASrc::Strided(a, sa) => pack_a(a, sa, i0, mv, k, ap),
+                        ASrc::Cat(blocks) => pack_a_cat(blocks, i0, mv, k, ap),
+                    }
+                };
                 let mut tmp = [0f32; MR * NR];
                 // SAFETY: the configuration is loaded before the tiles are used and released
                 // after; the pointers cover kbn blocks/tiles (sizes above); a whole block's 32 rows
@@ -494,8 +562,7 @@ mod kernel {
     use super::*;
     #[allow(clippy::too_many_arguments)]
     pub(super) fn run(
-        _: &[f32],
-        _: Strides,
+        _: ASrc,
         _: &[f32],
         _: Strides,
         _: &mut [f32],

@@ -149,3 +149,45 @@ pub fn matmul(
         );
     }
 }
+
+/// C [m, n] (=, or += with `accumulate`) [A_0 | A_1 | …] · B without writing the concatenation:
+/// A is the column-wise concatenation of the row-major blocks `a` ((block [m, k_j], k_j)), B
+/// [Σk_j, n] at `sb`. In f32 each block multiplies its own rows of B into C (one [`matmul`] per
+/// block, C accumulating); in bf16 (under [`with_precision`]) the AMX kernel packs its A panels
+/// from the blocks and runs one product, bit for bit the product of the concatenation.
+pub fn matmul_cat(
+    a: &[(&[f32], usize)],
+    b: &[f32],
+    sb: Strides,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    accumulate: bool,
+) {
+    let k: usize = a.iter().map(|&(_, kj)| kj).sum();
+    for &(x, kj) in a {
+        check_extent(x.len(), row_major(kj), m, kj, "an A block");
+    }
+    check_extent(b.len(), sb, k, n, "B");
+    assert!(c.len() >= m * n, "matmul_cat: C has {} < {m}×{n}", c.len());
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k > 0 && PRECISION.with(Cell::get) == Precision::Bf16 {
+        super::amx::matmul_cat_bf16(a, b, sb, c, m, n, accumulate);
+        return;
+    }
+    let mut first = !accumulate;
+    let mut k0 = 0;
+    for &(x, kj) in a {
+        if kj > 0 {
+            matmul(x, row_major(kj), &b[k0 * sb.rs..], sb, c, m, n, kj, !first);
+            first = false;
+        }
+        k0 += kj;
+    }
+    if first {
+        // Every block empty and C written: C = 0.
+        c[..m * n].fill(0.0);
+    }
+}

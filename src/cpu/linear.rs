@@ -1,7 +1,7 @@
 //! Linear layers, PyTorch convention: x [R, I], W [O, I], b [O], y [R, O]; y = x Wᵀ + b.
 //! Twin of `shaders/linear.wgsl` (`gpu::linear`).
 
-use super::gemm::{matmul, matmul_naive, row_major, transposed};
+use super::gemm::{matmul, matmul_cat, matmul_naive, row_major, transposed};
 use super::Real;
 
 /// Reference: y[r, o] = b[o] + Σ_i x[r, i] · W[o, i].
@@ -234,6 +234,118 @@ pub fn forward_rows(
     }
 }
 
+/// y [R, O] = b + [x_0 | x_1 | …] · Wᵀ for the blocks `xs` ((x_j [R, I_j], I_j)) and W [O, ΣI_j]
+/// (no bias where `b` is `None`): [`forward`] on the column-wise concatenation of the blocks,
+/// without writing it ([`matmul_cat`]).
+pub fn forward_cat(
+    xs: &[(&[f32], usize)],
+    w: &[f32],
+    b: Option<&[f32]>,
+    y: &mut [f32],
+    rows: usize,
+    dout: usize,
+) {
+    let din: usize = xs.iter().map(|&(_, c)| c).sum();
+    if let Some(b) = b {
+        seed_bias(b, y, rows, dout);
+    }
+    matmul_cat(xs, w, transposed(din), y, rows, dout, b.is_some());
+}
+
+/// The backward of [`forward_cat`] over the same blocks: dxs[j] = dy · W[:, block j] (written,
+/// where given), dW += dyᵀ [x_0 | x_1 | …] (where given; block j into its columns through the
+/// scratch `tmp`, which grows to O × max I_j), db += Σ_r dy (where given). [`backward`] on the concatenation,
+/// without writing it or its gradient.
+#[allow(clippy::too_many_arguments)]
+pub fn backward_cat(
+    xs: &[(&[f32], usize)],
+    w: &[f32],
+    dy: &[f32],
+    dxs: &mut [Option<&mut [f32]>],
+    mut dw: Option<&mut [f32]>,
+    db: Option<&mut [f32]>,
+    tmp: &mut Vec<f32>,
+    rows: usize,
+    dout: usize,
+) {
+    assert_eq!(
+        dxs.len(),
+        xs.len(),
+        "linear::backward_cat: one input gradient (or None) per block"
+    );
+    let din: usize = xs.iter().map(|&(_, c)| c).sum();
+    if let Some(dw) = &dw {
+        assert!(
+            dw.len() >= dout * din,
+            "linear::backward_cat: dW has {} < {dout}×{din}",
+            dw.len()
+        );
+    }
+    let mut off = 0;
+    for (&(x, c), dx) in xs.iter().zip(dxs.iter_mut()) {
+        if c == 0 {
+            continue;
+        }
+        if let Some(dx) = dx {
+            matmul(
+                dy,
+                row_major(dout),
+                &w[off..],
+                row_major(din),
+                dx,
+                rows,
+                c,
+                dout,
+                false,
+            );
+        }
+        if let Some(dw) = dw.as_deref_mut() {
+            tmp.resize(tmp.len().max(dout * c), 0.0);
+            let t = &mut tmp[..dout * c];
+            matmul(
+                dy,
+                transposed(dout),
+                x,
+                row_major(c),
+                t,
+                dout,
+                c,
+                rows,
+                false,
+            );
+            for (g, tr) in dw[..dout * din]
+                .chunks_exact_mut(din)
+                .zip(t.chunks_exact(c))
+            {
+                for (a, &v) in g[off..off + c].iter_mut().zip(tr) {
+                    *a += v;
+                }
+            }
+        }
+        off += c;
+    }
+    if let Some(db) = db {
+        bias_backward(dy, db, rows, dout);
+    }
+}
+
+/// Every row of y [R, O] = b (row blocks in parallel).
+fn seed_bias(b: &[f32], y: &mut [f32], rows: usize, dout: usize) {
+    use rayon::prelude::*;
+    assert_eq!(
+        b.len(),
+        dout,
+        "linear: bias has {} entries, expected {dout}",
+        b.len()
+    );
+    let rb = crate::cpu::ROW_CHUNK;
+    y[..rows * dout].par_chunks_mut(rb * dout).for_each(|blk| {
+        for row in blk.chunks_exact_mut(dout) {
+            row.copy_from_slice(b);
+        }
+    });
+}
+
 /// Fast f32 forward (GEMM + bias), same contract as [`forward_naive`].
 pub fn forward(
     x: &[f32],
@@ -244,22 +356,8 @@ pub fn forward(
     din: usize,
     dout: usize,
 ) {
-    assert_eq!(
-        b.len(),
-        dout,
-        "linear::forward: bias has {} entries, expected {dout}",
-        b.len()
-    );
-    // Seed y with the bias (row blocks in parallel), then accumulate the product into it.
-    {
-        use rayon::prelude::*;
-        let rb = crate::cpu::ROW_CHUNK;
-        y[..rows * dout].par_chunks_mut(rb * dout).for_each(|blk| {
-            for row in blk.chunks_exact_mut(dout) {
-                row.copy_from_slice(b);
-            }
-        });
-    }
+    // Seed y with the bias, then accumulate the product into it.
+    seed_bias(b, y, rows, dout);
     matmul(
         x,
         row_major(din),

@@ -85,6 +85,84 @@ pub trait Backend {
     ) {
         project_every_row(self, x, ws, mask, ys, tmp, rows, din, dout)
     }
+    /// y [R, O] = [x_0 | x_1 | …] · Wᵀ (+ b): a linear layer over the column-wise concatenation
+    /// of the blocks `xs` ((x_j [R, I_j], I_j)), W [O, ΣI_j]. This default writes the
+    /// concatenation into `cat` [R, ΣI_j] ([`Backend::concat`]) and runs
+    /// [`Backend::linear_forward`] on it (the GPU); the CPU backend multiplies each block by its
+    /// columns of W in place (`cpu::linear::forward_cat`) and never touches `cat`, which
+    /// [`Backend::materialises_cat`] lets it allocate empty. Its backward is
+    /// [`Backend::linear_backward_cat`] over the same blocks and `cat`.
+    #[allow(clippy::too_many_arguments)]
+    fn linear_forward_cat(
+        &self,
+        xs: &[(&Self::Buf, usize)],
+        cat: &Self::Buf,
+        w: &Self::Buf,
+        b: Option<&Self::Buf>,
+        y: &Self::Buf,
+        rows: usize,
+        dout: usize,
+    ) {
+        let din = xs.iter().map(|&(_, c)| c).sum();
+        let mut off = 0;
+        for &(x, c) in xs {
+            self.concat(x, cat, rows, c, din, off);
+            off += c;
+        }
+        self.linear_forward(cat, w, b, y, rows, din, dout);
+    }
+    /// The backward of [`Backend::linear_forward_cat`] over the same blocks `xs` and `cat`
+    /// (neither changed since): dxs[j] [R, I_j] = dy · W[:, block j] (written, where given),
+    /// dW += dyᵀ [x_0 | x_1 | …] and db += Σ_r dy (where given; db only with dW). This default reads the
+    /// concatenation the forward left in `cat` and goes through `dcat` [R, ΣI_j]
+    /// ([`Backend::linear_backward`], then [`Backend::split`]); the CPU backend multiplies the
+    /// blocks in place and touches neither.
+    #[allow(clippy::too_many_arguments)]
+    fn linear_backward_cat(
+        &self,
+        xs: &[(&Self::Buf, usize)],
+        cat: &Self::Buf,
+        w: &Self::Buf,
+        dy: &Self::Buf,
+        dxs: &[Option<&Self::Buf>],
+        dcat: &Self::Buf,
+        dw: Option<&Self::Buf>,
+        db: Option<&Self::Buf>,
+        rows: usize,
+        dout: usize,
+    ) {
+        assert_eq!(
+            dxs.len(),
+            xs.len(),
+            "linear_backward_cat: one input gradient (or None) per block"
+        );
+        assert!(
+            dw.is_some() || db.is_none(),
+            "linear_backward_cat: db without dW"
+        );
+        let din = xs.iter().map(|&(_, c)| c).sum();
+        let want_dx = dxs.iter().any(Option::is_some);
+        match dw {
+            Some(dw) => {
+                self.linear_backward(cat, w, dy, want_dx.then_some(dcat), dw, db, rows, din, dout)
+            }
+            None if want_dx => self.linear_backward_input(w, dy, dcat, rows, din, dout),
+            None => {}
+        }
+        let mut off = 0;
+        for (&(_, c), dx) in xs.iter().zip(dxs) {
+            if let Some(dx) = dx {
+                self.split(dcat, dx, rows, din, off, c, false);
+            }
+            off += c;
+        }
+    }
+    /// Whether [`Backend::linear_forward_cat`] and [`Backend::linear_backward_cat`] use their
+    /// `cat` and `dcat` scratch (the default, which concatenates); where not (the CPU), callers
+    /// allocate them empty.
+    fn materialises_cat(&self) -> bool {
+        true
+    }
     /// dx [B, I] = dy [B, O] · W [O, I] (written) and nothing else: the input gradient of
     /// [`Backend::linear_forward`] where the parameter gradients are not wanted.
     fn linear_backward_input(
@@ -493,6 +571,8 @@ pub trait Backend {
 pub struct CpuBackend {
     gru_scratch: RefCell<cpu::gru::Scratch>,
     rows_scratch: RefCell<cpu::linear::RowsScratch>,
+    /// dW of one block in `linear_backward_cat`.
+    cat_scratch: RefCell<Vec<f32>>,
     /// How its matrix products multiply (`--device cpu-bf16`: bf16 on AMX).
     precision: cpu::gemm::Precision,
 }
@@ -654,6 +734,83 @@ impl Backend for CpuBackend {
                 cpu::linear::forward_rows(r[0], &r[2..], r[1], o, &mut s, rows, din, dout)
             })
         })
+    }
+
+    fn linear_forward_cat(
+        &self,
+        xs: &[(&CpuBuf, usize)],
+        _cat: &CpuBuf,
+        w: &CpuBuf,
+        b: Option<&CpuBuf>,
+        y: &CpuBuf,
+        rows: usize,
+        dout: usize,
+    ) {
+        let n = xs.len();
+        let reads: Vec<&CpuBuf> = xs.iter().map(|&(x, _)| x).chain([w]).chain(b).collect();
+        cpu::gemm::with_precision(self.precision, || {
+            CpuBuf::borrow_set(&reads, &[y], |r, o| {
+                let blocks: Vec<(&[f32], usize)> =
+                    r[..n].iter().zip(xs).map(|(&x, &(_, c))| (x, c)).collect();
+                let b = b.map(|_| r[n + 1]);
+                cpu::linear::forward_cat(&blocks, r[n], b, o[0], rows, dout)
+            })
+        })
+    }
+
+    fn linear_backward_cat(
+        &self,
+        xs: &[(&CpuBuf, usize)],
+        _cat: &CpuBuf,
+        w: &CpuBuf,
+        dy: &CpuBuf,
+        dxs: &[Option<&CpuBuf>],
+        _dcat: &CpuBuf,
+        dw: Option<&CpuBuf>,
+        db: Option<&CpuBuf>,
+        rows: usize,
+        dout: usize,
+    ) {
+        assert!(
+            dw.is_some() || db.is_none(),
+            "linear_backward_cat: db without dW"
+        );
+        let n = xs.len();
+        let reads: Vec<&CpuBuf> = xs.iter().map(|&(x, _)| x).chain([w, dy]).collect();
+        let writes: Vec<&CpuBuf> = dw
+            .into_iter()
+            .chain(db)
+            .chain(dxs.iter().flatten().copied())
+            .collect();
+        let mut tmp = self.cat_scratch.borrow_mut();
+        cpu::gemm::with_precision(self.precision, || {
+            CpuBuf::borrow_set(&reads, &writes, |r, o| {
+                let blocks: Vec<(&[f32], usize)> =
+                    r[..n].iter().zip(xs).map(|(&x, &(_, c))| (x, c)).collect();
+                // The views in the order of `writes`: dW, db, then the given dxs.
+                let mut views = o.iter_mut();
+                let mut next = || &mut **views.next().expect("one view per written buffer");
+                let dw = dw.map(|_| next());
+                let db = db.map(|_| next());
+                let mut dx: Vec<Option<&mut [f32]>> =
+                    dxs.iter().map(|d| d.map(|_| next())).collect();
+                cpu::linear::backward_cat(
+                    &blocks,
+                    r[n],
+                    r[n + 1],
+                    &mut dx,
+                    dw,
+                    db,
+                    &mut tmp,
+                    rows,
+                    dout,
+                )
+            })
+        })
+    }
+
+    fn materialises_cat(&self) -> bool {
+        false
     }
 
     fn linear_backward_input(

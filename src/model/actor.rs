@@ -458,7 +458,6 @@ impl<B: Backend> ActorActs<B> {
             ("c2".into(), &self.c2),
             ("p".into(), &self.p),
             ("z".into(), &self.z),
-            ("cat012".into(), &self.cat012),
             ("hid".into(), &self.hid),
             ("y".into(), &self.y),
         ];
@@ -481,13 +480,13 @@ impl<B: Backend> ActorActs<B> {
             CommActs::Ac2c {
                 round1,
                 round2,
-                cat01,
                 ctrl_h,
                 logit,
                 needed,
                 needed_mean,
                 ..
             } => {
+                // (cat01 and cat012 are scratch only some backends write: not listed.)
                 round(&mut v, "round1", round1);
                 if open {
                     round(&mut v, "round2", round2);
@@ -496,7 +495,6 @@ impl<B: Backend> ActorActs<B> {
                     v.push(("round2.needed".into(), needed));
                     v.push(("round2.needed_mean".into(), needed_mean));
                 }
-                v.push(("cat01".into(), cat01));
                 v.push(("ctrl_h".into(), ctrl_h));
                 v.push(("logit".into(), logit));
             }
@@ -663,12 +661,14 @@ impl<B: Backend> Actor<B> {
     pub fn alloc_acts(&self, be: &B, rows: usize) -> ActorActs<B> {
         let (d, ks, u) = (self.dims.hidden, self.dims.slots() + 1, self.dims.actions);
         let z = |n: usize, l: &str| be.zeros(n, l);
+        // The concatenations only where the backend writes them (`Backend::materialises_cat`).
+        let cat = |n: usize| if be.materialises_cat() { n } else { 0 };
         let round = |l: &str| RoundActs::alloc(be, rows, d, ks, l);
         let comm = match self.dims.comm {
             Comm::Ac2c => CommActs::Ac2c {
                 round1: round("actor.round1"),
                 round2: round("actor.round2"),
-                cat01: z(rows * 2 * d, "actor.cat01"),
+                cat01: z(cat(rows * 2 * d), "actor.cat01"),
                 ctrl_h: z(rows * d, "actor.ctrl_h"),
                 logit: z(rows, "actor.logit"),
                 needed: z(rows, "actor.round2.needed"),
@@ -743,7 +743,7 @@ impl<B: Backend> Actor<B> {
             p: z(rows, "actor.p"),
             z: z(rows, "actor.z"),
             comm,
-            cat012: z(rows * 3 * d, "actor.cat012"),
+            cat012: z(cat(rows * 3 * d), "actor.cat012"),
             hid: z(rows * d, "actor.hid"),
             y: z(rows * u, "actor.y"),
             value: self.dims.value_head.then(|| z(rows, "actor.value")),
@@ -902,9 +902,8 @@ impl<B: Backend> Actor<B> {
             d,
         );
         // 4. Controller: p = sigmoid(W_c2 relu(W_c1 [c0; c1] + b) + b), z.
-        be.concat(&a.c0, cat01, rows, d, 2 * d, 0);
-        be.concat(&a.c1, cat01, rows, d, 2 * d, d);
-        be.linear_forward(cat01, ctrl0_w, Some(ctrl0_b), &a.pre, rows, 2 * d, d);
+        let c01 = [(&a.c0, d), (&a.c1, d)];
+        be.linear_forward_cat(&c01, cat01, ctrl0_w, Some(ctrl0_b), &a.pre, rows, d);
         be.act_forward(Act::Relu, &a.pre, ctrl_h, rows * d);
         be.linear_forward(ctrl_h, ctrl1_w, Some(ctrl1_b), logit, rows, d, 1);
         be.act_forward(Act::Sigmoid, logit, &a.p, rows);
@@ -984,10 +983,8 @@ impl<B: Backend> Actor<B> {
     ) {
         let (d, u) = (self.dims.hidden, self.dims.actions);
         let p = &self.params;
-        for (i, ci) in c.iter().enumerate() {
-            be.concat(ci, cat, rows, d, 3 * d, i * d);
-        }
-        be.linear_forward(cat, &p.pol0_w, Some(&p.pol0_b), pre, rows, 3 * d, d);
+        let c = c.map(|ci| (ci, d));
+        be.linear_forward_cat(&c, cat, &p.pol0_w, Some(&p.pol0_b), pre, rows, d);
         be.act_forward(Act::Relu, pre, hid, rows * d);
         be.linear_forward(hid, &p.pol1_w, Some(&p.pol1_b), y, rows, d, u);
     }
@@ -996,6 +993,8 @@ impl<B: Backend> Actor<B> {
     pub fn alloc_label_scratch(&self, be: &B, rows: usize) -> LabelScratch<B> {
         let (d, ks, u) = (self.dims.hidden, self.dims.slots() + 1, self.dims.actions);
         let z = |n: usize, l: &str| be.zeros(n, l);
+        // The concatenations only where the backend writes them (`Backend::materialises_cat`).
+        let cat = |n: usize| if be.materialises_cat() { n } else { 0 };
         LabelScratch {
             qkv: [
                 z(rows * d, "label.q"),
@@ -1006,7 +1005,7 @@ impl<B: Backend> Actor<B> {
             c2_zero: z(rows * d, "label.c2_zero"),
             scores: z(rows * ks, "label.scores"),
             weights: z(rows * ks, "label.weights"),
-            cat: z(rows * 3 * d, "label.cat"),
+            cat: z(cat(rows * 3 * d), "label.cat"),
             pre: z(rows * d, "label.pre"),
             hid: z(rows * d, "label.hid"),
             y: [z(rows * u, "label.y1"), z(rows * u, "label.y2")],
@@ -1124,20 +1123,19 @@ impl<B: Backend> Actor<B> {
             be.add(&s.tmp, &s.d_hid, rows * d, 1.0);
         }
         be.act_backward(Act::Relu, &a.hid, &s.d_hid, &s.d_pre, rows * d);
-        be.linear_backward(
+        let [d_c0w, d_c1w, d_c2w] = &s.d_c;
+        be.linear_backward_cat(
+            &[(&a.c0, d), (&a.c1, d), (&a.c2, d)],
             &a.cat012,
             &p.pol0_w,
             &s.d_pre,
-            Some(&s.d_cat012),
-            &g.pol0_w,
+            &[Some(d_c0w), Some(d_c1w), Some(d_c2w)],
+            &s.d_cat012,
+            Some(&g.pol0_w),
             Some(&g.pol0_b),
             rows,
-            3 * d,
             d,
         );
-        for (i, dc) in s.d_c.iter().enumerate() {
-            be.split(&s.d_cat012, dc, rows, 3 * d, i * d, d, false);
-        }
         // The carried state's gradient from the next step.
         let carries = self.dims.comm.carries_messages();
         if let Some(dn) = dh_next {
@@ -1304,15 +1302,16 @@ impl<B: Backend> Actor<B> {
             1,
         );
         be.act_backward(Act::Relu, ctrl_h, &s.d_hid, &s.d_pre, rows * d);
-        be.linear_backward(
+        be.linear_backward_cat(
+            &[(&a.c0, d), (&a.c1, d)],
             cat01,
             ctrl0_w,
             &s.d_pre,
-            None,
-            g0w,
+            &[None, None],
+            &s.d_cat012,
+            Some(g0w),
             Some(g0b),
             rows,
-            2 * d,
             d,
         );
     }

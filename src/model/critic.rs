@@ -211,6 +211,8 @@ impl<B: Backend> Critic<B> {
     pub fn alloc_acts(&self, be: &B, rows: usize) -> CriticActs<B> {
         let (d, ks) = (self.dims.hidden, self.dims.slots() + 1);
         let z = |n: usize, l: &str| be.zeros(n, l);
+        // The concatenation only where the backend writes it (`Backend::materialises_cat`).
+        let cat = |n: usize| if be.materialises_cat() { n } else { 0 };
         CriticActs {
             rows,
             input: z(rows * self.dims.input(), "critic.input"),
@@ -232,7 +234,7 @@ impl<B: Backend> Critic<B> {
             g2: z(rows * d, "critic.g2"),
             scores2: z(rows * ks, "critic.scores2"),
             weights2: z(rows * ks, "critic.weights2"),
-            cat: z(rows * 3 * d, "critic.cat"),
+            cat: z(cat(rows * 3 * d), "critic.cat"),
             hid: z(rows * d, "critic.hid"),
             q: z(rows, "critic.q"),
         }
@@ -242,10 +244,12 @@ impl<B: Backend> Critic<B> {
     pub fn alloc_grad_scratch(&self, be: &B, rows: usize) -> CriticGradScratch<B> {
         let (d, ks) = (self.dims.hidden, self.dims.slots() + 1);
         let z = |n: usize, l: &str| be.zeros(n, l);
+        // The concatenation only where the backend writes it (`Backend::materialises_cat`).
+        let cat = |n: usize| if be.materialises_cat() { n } else { 0 };
         CriticGradScratch {
             d_hid: z(rows * d, "critic.d_hid"),
             d_pre: z(rows * d, "critic.d_pre"),
-            d_cat: z(rows * 3 * d, "critic.d_cat"),
+            d_cat: z(cat(rows * 3 * d), "critic.d_cat"),
             d_c: [
                 z(rows * d, "critic.d_e"),
                 z(rows * d, "critic.d_g1"),
@@ -313,10 +317,8 @@ impl<B: Backend> Critic<B> {
             );
         }
         // hid = relu(W_1 [e; g1; g2] + b_1); Q = W_2 hid + b_2.
-        be.concat(&a.enc, &a.cat, rows, d, 3 * d, 0);
-        be.concat(&a.g1, &a.cat, rows, d, 3 * d, d);
-        be.concat(&a.g2, &a.cat, rows, d, 3 * d, 2 * d);
-        be.linear_forward(&a.cat, &p.head0_w, Some(&p.head0_b), &a.pre, rows, 3 * d, d);
+        let c = [(&a.enc, d), (&a.g1, d), (&a.g2, d)];
+        be.linear_forward_cat(&c, &a.cat, &p.head0_w, Some(&p.head0_b), &a.pre, rows, d);
         be.act_forward(Act::Relu, &a.pre, &a.hid, rows * d);
         be.linear_forward(&a.hid, &p.head1_w, Some(&p.head1_b), &a.q, rows, d, 1);
     }
@@ -394,18 +396,18 @@ impl<B: Backend> Critic<B> {
             1,
         );
         be.act_backward(Act::Relu, &a.hid, &s.d_hid, &s.d_pre, rows * d);
-        linear(
+        be.linear_backward_cat(
+            &[(&a.enc, d), (&a.g1, d), (&a.g2, d)],
             &a.cat,
             &p.head0_w,
             &s.d_pre,
+            &[Some(d_e), Some(d_g1), Some(d_g2)],
             &s.d_cat,
-            g.map(|g| (&g.head0_w, Some(&g.head0_b))),
-            3 * d,
+            g.map(|g| &g.head0_w),
+            g.map(|g| &g.head0_b),
+            rows,
             d,
         );
-        for (i, dc) in s.d_c.iter().enumerate() {
-            be.split(&s.d_cat, dc, rows, 3 * d, i * d, d, false);
-        }
         // g2 = tanh(att(Wq2 g1, Wk2 g1, Wv2 g1)) into d_g1, then
         // g1 = tanh(att(Wq1 e, Wk1 e, Wv1 e)) into d_e.
         for (x, ws, gws, qkv, out, scores, weights, dout, dx) in [
