@@ -7,7 +7,9 @@
 
 mod common;
 use ac2c_gpu::cpu::amx::{bf16_bits, bf16_value, matmul_bf16, matmul_bf16_naive, to_bf16};
-use ac2c_gpu::cpu::gemm::{matmul, matmul_naive, row_major, transposed, Strides};
+use ac2c_gpu::cpu::gemm::{
+    matmul, matmul_bias, matmul_naive, row_major, transposed, with_precision, Precision, Strides,
+};
 use ac2c_gpu::engine::{Backend, CpuBackend};
 
 #[test]
@@ -100,6 +102,16 @@ fn operands(
     (a, sa, b, sb)
 }
 
+/// How C starts in [`matmul_bf16_matches_its_reference`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Start {
+    Zero,
+    Accumulate,
+    /// `gemm::matmul_bias` under bf16: the tiles start from the bias (C holds NaN before: it
+    /// must not be read).
+    Bias,
+}
+
 #[test]
 fn matmul_bf16_matches_its_reference() {
     if !common::amx("matmul_bf16_matches_its_reference") {
@@ -120,12 +132,25 @@ fn matmul_bf16_matches_its_reference() {
     ];
     for (i, &(m, n, k)) in shapes.iter().enumerate() {
         for (ta, tb) in [(false, true), (false, false), (true, false), (true, true)] {
-            for accumulate in [false, true] {
+            for start in [Start::Zero, Start::Accumulate, Start::Bias] {
+                let accumulate = start == Start::Accumulate;
                 let (a, sa, b, sb) = operands(m, n, k, ta, tb, 100 + i as u64);
                 let c0 = common::uniform(&mut common::rng(7), m * n, -1.0, 1.0);
+                let bias = common::uniform(&mut common::rng(8), n, -1.0, 1.0);
                 let (mut got, mut want) = (c0.clone(), c0.clone());
-                matmul_bf16(&a, sa, &b, sb, &mut got, m, n, k, accumulate);
-                matmul_bf16_naive(&a, sa, &b, sb, &mut want, m, n, k, accumulate);
+                if start == Start::Bias {
+                    got.fill(f32::NAN);
+                    with_precision(Precision::Bf16, || {
+                        matmul_bias(&a, sa, &b, sb, &bias, &mut got, m, n, k)
+                    });
+                    matmul_bf16_naive(&a, sa, &b, sb, &mut want, m, n, k, false);
+                    for (e, w) in want.iter_mut().enumerate() {
+                        *w += bias[e % n];
+                    }
+                } else {
+                    matmul_bf16(&a, sa, &b, sb, &mut got, m, n, k, accumulate);
+                    matmul_bf16_naive(&a, sa, &b, sb, &mut want, m, n, k, accumulate);
+                }
                 // Σ|a||b| per element: the f32 sums of exact bf16 products differ from the f64
                 // one by summation-order rounding only, ≤ a few √k ulps of that.
                 let (aa, bb): (Vec<f32>, Vec<f32>) = (
@@ -136,14 +161,14 @@ fn matmul_bf16_matches_its_reference() {
                 matmul_bf16_naive(&aa, sa, &bb, sb, &mut mag, m, n, k, false);
                 for e in 0..m * n {
                     let tol = 4.0 * (k as f32).sqrt() * f32::EPSILON * mag[e]
-                        + if accumulate {
-                            2.0 * f32::EPSILON * c0[e].abs()
-                        } else {
-                            0.0
+                        + match start {
+                            Start::Zero => 0.0,
+                            Start::Accumulate => 2.0 * f32::EPSILON * c0[e].abs(),
+                            Start::Bias => 2.0 * f32::EPSILON * bias[e % n].abs(),
                         };
                     assert!(
                         (got[e] - want[e]).abs() <= tol,
-                        "m={m} n={n} k={k} ta={ta} tb={tb} acc={accumulate}: C[{}, {}] = {} \
+                        "m={m} n={n} k={k} ta={ta} tb={tb} {start:?}: C[{}, {}] = {} \
                          want {} (tol {tol:e})",
                         e / n,
                         e % n,

@@ -344,6 +344,12 @@ pub fn forward_f32(act: Act, x: &[f32], y: &mut [f32]) {
     y.par_chunks_mut(CHUNK)
         .zip(x.par_chunks(CHUNK))
         .for_each(|(yb, xb)| match act {
+            // max(x, 0) vectorises; `Act::f`'s branch is the same function (−0 and NaN
+            // included: both give 0 for them).
+            Act::Relu => yb
+                .iter_mut()
+                .zip(xb)
+                .for_each(|(o, &v)| *o = if v > 0.0 { v } else { 0.0 }),
             Act::Tanh => yb.iter_mut().zip(xb).for_each(|(o, &v)| *o = tanh_f32(v)),
             Act::Sigmoid => yb
                 .iter_mut()

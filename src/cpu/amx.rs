@@ -160,34 +160,63 @@ pub fn matmul_bf16(
         available(),
         "the bf16 matmul needs Intel AMX (amx-tile, amx-bf16) on Linux ≥ 5.16"
     );
-    kernel::run(ASrc::Strided(a, sa), b, sb, c, m, n, k, accumulate);
+    let init = if accumulate {
+        Init::Accumulate
+    } else {
+        Init::Zero
+    };
+    kernel::run(ASrc::Strided(a, sa), b, sb, c, m, n, k, init);
 }
 
-/// AMX path of [`super::gemm::matmul_cat`]: A is the column-wise concatenation of the row-major
-/// blocks `a` ((block [m, k_j], k_j)); the A panels are packed straight from the blocks, so the
-/// result is bit for bit [`matmul_bf16`]'s on the materialised concatenation. Extents checked by
-/// the caller, m, n, Σk_j ≥ 1; panics where [`available`] is false.
+/// AMX path of [`super::gemm::matmul_bias`] and [`super::gemm::matmul_cat`]: A one strided
+/// matrix or the column-wise concatenation of row-major blocks ((block [m, k_j], k_j); its
+/// panels are packed straight from the blocks, bit for bit the concatenation's), C started as
+/// `init` says. With [`Init::Bias`] the accumulator tiles start from the bias (a stride-0 tile
+/// load), so C is neither seeded nor read. Extents checked by the caller, m, n, k ≥ 1; panics
+/// where [`available`] is false.
 #[allow(clippy::too_many_arguments)]
-pub fn matmul_cat_bf16(
-    a: &[(&[f32], usize)],
+pub fn matmul_init_bf16(
+    a: ASrc,
     b: &[f32],
     sb: Strides,
+    init: Init,
     c: &mut [f32],
     m: usize,
     n: usize,
-    accumulate: bool,
+    k: usize,
 ) {
     assert!(
         available(),
         "the bf16 matmul needs Intel AMX (amx-tile, amx-bf16) on Linux ≥ 5.16"
     );
-    let k = a.iter().map(|&(_, kj)| kj).sum();
-    kernel::run(ASrc::Cat(a), b, sb, c, m, n, k, accumulate);
+    if let ASrc::Cat(blocks) = a {
+        debug_assert_eq!(blocks.iter().map(|&(_, kj)| kj).sum::<usize>(), k);
+    }
+    if let Init::Bias(bias) = init {
+        assert_eq!(
+            bias.len(),
+            n,
+            "matmul_init_bf16: bias has {} entries, expected {n}",
+            bias.len()
+        );
+    }
+    kernel::run(a, b, sb, c, m, n, k, init);
+}
+
+/// How a product starts C.
+#[derive(Clone, Copy, Debug)]
+pub enum Init<'a> {
+    /// C = A·B.
+    Zero,
+    /// C += A·B.
+    Accumulate,
+    /// C[i, j] = bias[j] + (A·B)[i, j] (`bias` has n entries).
+    Bias(&'a [f32]),
 }
 
 /// Where the kernel's A [m, k] comes from.
 #[derive(Clone, Copy)]
-enum ASrc<'a> {
+pub enum ASrc<'a> {
     /// One matrix at the given strides.
     Strided(&'a [f32], Strides),
     /// The column-wise concatenation of row-major blocks ([m, k_j], k_j).
@@ -199,6 +228,16 @@ mod kernel {
     use super::*;
     use rayon::prelude::*;
     use std::arch::asm;
+
+    /// How [`block`] starts its accumulator tiles.
+    #[derive(Clone, Copy)]
+    enum Start {
+        Zero,
+        /// From C.
+        Load,
+        /// From 32 bias values (every row the same).
+        Bias(*const f32),
+    }
 
     /// palette 1; tiles 0–7 all 16 rows × 64 bytes (C: 16 × 16 f32, A: 16 × 32 bf16,
     /// B: 16 pairs × 16 columns).
@@ -379,8 +418,9 @@ mod kernel {
     }
 
     /// 32 × 32 of C for one panel and one pair of B tile columns, at `c` with row stride
-    /// `ldc` floats: C = (accumulate ? C : 0) + A·B over the k blocks, C read and written by the
-    /// tile unit.
+    /// `ldc` floats: C = start + A·B over the k blocks, the start 0, C itself (read by the tile
+    /// unit) or the 32 bias values at `bias` in every row (`Start::Bias`), C written by the tile
+    /// unit.
     ///
     /// # Safety
     /// The tile configuration is loaded on this thread; `ap` holds `kbn` A blocks, `b0` and
@@ -393,26 +433,34 @@ mod kernel {
         kbn: usize,
         c: *mut f32,
         ldc: usize,
-        accumulate: bool,
+        start: Start,
     ) {
         let (c1, c2, c3, s) = (c.add(16), c.add(16 * ldc), c.add(16 * ldc + 16), ldc * 4);
-        if accumulate {
-            asm!(
+        match start {
+            Start::Load => asm!(
                 "tileloadd tmm0, [{c0} + {s}]",
                 "tileloadd tmm1, [{c1} + {s}]",
                 "tileloadd tmm2, [{c2} + {s}]",
                 "tileloadd tmm3, [{c3} + {s}]",
                 c0 = in(reg) c, c1 = in(reg) c1, c2 = in(reg) c2, c3 = in(reg) c3, s = in(reg) s,
                 options(nostack, readonly)
-            );
-        } else {
-            asm!(
+            ),
+            Start::Zero => asm!(
                 "tilezero tmm0",
                 "tilezero tmm1",
                 "tilezero tmm2",
                 "tilezero tmm3",
                 options(nostack, nomem)
-            );
+            ),
+            // Row stride 0: each of a tile's 16 rows loads the same 16 bias values.
+            Start::Bias(bias) => asm!(
+                "tileloadd tmm0, [{b0} + {z}]",
+                "tileloadd tmm1, [{b1} + {z}]",
+                "tileloadd tmm2, [{b0} + {z}]",
+                "tileloadd tmm3, [{b1} + {z}]",
+                b0 = in(reg) bias, b1 = in(reg) bias.add(16), z = in(reg) 0usize,
+                options(nostack, readonly)
+            ),
         }
         for kb in 0..kbn {
             let a = ap.add(kb * A_BLOCK);
@@ -452,10 +500,20 @@ mod kernel {
         m: usize,
         n: usize,
         k: usize,
-        accumulate: bool,
+        init: Init,
     ) {
         let kbn = k.div_ceil(KB);
         let nbn = n.div_ceil(NR) * 2;
+        // The bias padded to whole 32-column blocks (the tiles load 32 at a time).
+        let bias: Option<Vec<f32>> = match init {
+            Init::Bias(b) => {
+                let mut v = vec![0.0; nbn / 2 * NR];
+                v[..n].copy_from_slice(&b[..n]);
+                Some(v)
+            }
+            _ => None,
+        };
+        let accumulate = matches!(init, Init::Accumulate);
         // Small problems: threads cost more than they save (as the f32 path).
         let par = 2 * m * n * k >= 1 << 20;
         // Packed B and each thread's A panel live in thread-local buffers that only grow:
@@ -465,7 +523,19 @@ mod kernel {
             bp.resize(bp.len().max(nbn * kbn * B_TILE / 2), 0);
             let bp = &mut bp[..nbn * kbn * B_TILE / 2];
             pack_b(b, sb, n, k, kbn, bp, par);
-            panels(a, bp, c, m, n, k, kbn, nbn, accumulate, par);
+            panels(
+                a,
+                bp,
+                c,
+                m,
+                n,
+                k,
+                kbn,
+                nbn,
+                accumulate,
+                bias.as_deref(),
+                par,
+            );
         });
     }
 
@@ -498,6 +568,7 @@ mod kernel {
         kbn: usize,
         nbn: usize,
         accumulate: bool,
+        bias: Option<&[f32]>,
         par: bool,
     ) {
         let panel = |(p, cc): (usize, &mut [f32])| {
@@ -524,14 +595,19 @@ mod kernel {
                         let b1 = b0.add(kbn * B_TILE);
                         let j0 = jp * NR;
                         let nv = (n - j0).min(NR);
+                        let fresh = match bias {
+                            Some(b) => Start::Bias(b.as_ptr().add(j0)),
+                            None => Start::Zero,
+                        };
                         if mv == MR && nv == NR {
                             // A whole block: the tiles load and store C in place.
                             let c = cc.as_mut_ptr().add(j0);
-                            block(ap.as_ptr(), b0, b1, kbn, c, n, accumulate);
+                            let start = if accumulate { Start::Load } else { fresh };
+                            block(ap.as_ptr(), b0, b1, kbn, c, n, start);
                             continue;
                         }
                         // An edge block: through the stack tile, then its valid part.
-                        block(ap.as_ptr(), b0, b1, kbn, tmp.as_mut_ptr(), NR, false);
+                        block(ap.as_ptr(), b0, b1, kbn, tmp.as_mut_ptr(), NR, fresh);
                         for r in 0..mv {
                             let dst = &mut cc[r * n + j0..][..nv];
                             let src = &tmp[r * NR..][..nv];
@@ -569,7 +645,7 @@ mod kernel {
         _: usize,
         _: usize,
         _: usize,
-        _: bool,
+        _: Init,
     ) {
         unreachable!("matmul_bf16 checks `available()` first")
     }

@@ -150,19 +150,49 @@ pub fn matmul(
     }
 }
 
-/// C [m, n] (=, or += with `accumulate`) [A_0 | A_1 | …] · B without writing the concatenation:
-/// A is the column-wise concatenation of the row-major blocks `a` ((block [m, k_j], k_j)), B
-/// [Σk_j, n] at `sb`. In f32 each block multiplies its own rows of B into C (one [`matmul`] per
-/// block, C accumulating); in bf16 (under [`with_precision`]) the AMX kernel packs its A panels
-/// from the blocks and runs one product, bit for bit the product of the concatenation.
+use super::amx::ASrc;
+pub use super::amx::Init;
+
+/// C [m, n] = 1·biasᵀ + A·B (`bias` [n] added to every row). In f32 C is seeded with the bias
+/// and [`matmul`] accumulates into it; in bf16 (under [`with_precision`]) the AMX accumulators
+/// start from the bias, so C is only written.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_bias(
+    a: &[f32],
+    sa: Strides,
+    b: &[f32],
+    sb: Strides,
+    bias: &[f32],
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+) {
+    check_extent(a.len(), sa, m, k, "A");
+    check_extent(b.len(), sb, k, n, "B");
+    assert!(c.len() >= m * n, "matmul_bias: C has {} < {m}×{n}", c.len());
+    if m > 0 && n > 0 && k > 0 && PRECISION.with(Cell::get) == Precision::Bf16 {
+        super::amx::matmul_init_bf16(ASrc::Strided(a, sa), b, sb, Init::Bias(bias), c, m, n, k);
+        return;
+    }
+    seed_bias(bias, c, m, n);
+    matmul(a, sa, b, sb, c, m, n, k, true);
+}
+
+/// C [m, n] = init + [A_0 | A_1 | …] · B without writing the concatenation: A is the
+/// column-wise concatenation of the row-major blocks `a` ((block [m, k_j], k_j)), B [Σk_j, n] at
+/// `sb`, C starting from 0, from itself or from a bias row (`init`). In f32 each block
+/// multiplies its own rows of B into C (one [`matmul`] per block, C accumulating); in bf16
+/// (under [`with_precision`]) the AMX kernel packs its A panels from the blocks and runs one
+/// product, bit for bit the product of the concatenation.
 pub fn matmul_cat(
     a: &[(&[f32], usize)],
     b: &[f32],
     sb: Strides,
+    init: Init,
     c: &mut [f32],
     m: usize,
     n: usize,
-    accumulate: bool,
 ) {
     let k: usize = a.iter().map(|&(_, kj)| kj).sum();
     for &(x, kj) in a {
@@ -174,10 +204,17 @@ pub fn matmul_cat(
         return;
     }
     if k > 0 && PRECISION.with(Cell::get) == Precision::Bf16 {
-        super::amx::matmul_cat_bf16(a, b, sb, c, m, n, accumulate);
+        super::amx::matmul_init_bf16(ASrc::Cat(a), b, sb, init, c, m, n, k);
         return;
     }
-    let mut first = !accumulate;
+    let mut first = match init {
+        Init::Zero => true,
+        Init::Accumulate => false,
+        Init::Bias(bias) => {
+            seed_bias(bias, c, m, n);
+            false
+        }
+    };
     let mut k0 = 0;
     for &(x, kj) in a {
         if kj > 0 {
@@ -190,4 +227,21 @@ pub fn matmul_cat(
         // Every block empty and C written: C = 0.
         c[..m * n].fill(0.0);
     }
+}
+
+/// Every row of C [m, n] = bias (row blocks in parallel).
+fn seed_bias(bias: &[f32], c: &mut [f32], m: usize, n: usize) {
+    use rayon::prelude::*;
+    assert_eq!(
+        bias.len(),
+        n,
+        "matmul: bias has {} entries, expected {n}",
+        bias.len()
+    );
+    let rb = crate::cpu::ROW_CHUNK;
+    c[..m * n].par_chunks_mut(rb * n.max(1)).for_each(|blk| {
+        for row in blk.chunks_exact_mut(n) {
+            row.copy_from_slice(bias);
+        }
+    });
 }

@@ -1,7 +1,7 @@
 //! Linear layers, PyTorch convention: x [R, I], W [O, I], b [O], y [R, O]; y = x Wᵀ + b.
 //! Twin of `shaders/linear.wgsl` (`gpu::linear`).
 
-use super::gemm::{matmul, matmul_cat, matmul_naive, row_major, transposed};
+use super::gemm::{matmul, matmul_bias, matmul_cat, matmul_naive, row_major, transposed, Init};
 use super::Real;
 
 /// Reference: y[r, o] = b[o] + Σ_i x[r, i] · W[o, i].
@@ -246,10 +246,11 @@ pub fn forward_cat(
     dout: usize,
 ) {
     let din: usize = xs.iter().map(|&(_, c)| c).sum();
-    if let Some(b) = b {
-        seed_bias(b, y, rows, dout);
-    }
-    matmul_cat(xs, w, transposed(din), y, rows, dout, b.is_some());
+    let init = match b {
+        Some(b) => Init::Bias(b),
+        None => Init::Zero,
+    };
+    matmul_cat(xs, w, transposed(din), init, y, rows, dout);
 }
 
 /// The backward of [`forward_cat`] over the same blocks: dxs[j] = dy · W[:, block j] (written,
@@ -329,23 +330,6 @@ pub fn backward_cat(
     }
 }
 
-/// Every row of y [R, O] = b (row blocks in parallel).
-fn seed_bias(b: &[f32], y: &mut [f32], rows: usize, dout: usize) {
-    use rayon::prelude::*;
-    assert_eq!(
-        b.len(),
-        dout,
-        "linear: bias has {} entries, expected {dout}",
-        b.len()
-    );
-    let rb = crate::cpu::ROW_CHUNK;
-    y[..rows * dout].par_chunks_mut(rb * dout).for_each(|blk| {
-        for row in blk.chunks_exact_mut(dout) {
-            row.copy_from_slice(b);
-        }
-    });
-}
-
 /// Fast f32 forward (GEMM + bias), same contract as [`forward_naive`].
 pub fn forward(
     x: &[f32],
@@ -356,19 +340,13 @@ pub fn forward(
     din: usize,
     dout: usize,
 ) {
-    // Seed y with the bias, then accumulate the product into it.
-    seed_bias(b, y, rows, dout);
-    matmul(
-        x,
-        row_major(din),
-        w,
-        transposed(din),
-        y,
-        rows,
+    assert_eq!(
+        b.len(),
         dout,
-        din,
-        true,
+        "linear::forward: bias has {} entries, expected {dout}",
+        b.len()
     );
+    matmul_bias(x, row_major(din), w, transposed(din), b, y, rows, dout, din);
 }
 
 /// Fast f32 backward, same contract as [`backward_naive`].
