@@ -307,7 +307,7 @@ mod kernel {
     }
 
     /// The k tiles of B's column block `nb` (16 columns) into `t`.
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
     unsafe fn pack_b_tiles(b: &[f32], sb: Strides, n: usize, k: usize, nb: usize, t: &mut [u32]) {
         let j0 = nb * 16;
         let nv = n.saturating_sub(j0).min(16);
@@ -321,11 +321,32 @@ mod kernel {
         // The word of pair p (k = 2p, 2p + 1) and column 0 of the block.
         let at = |p: usize| (2 * p / KB) * (B_TILE / 2) + (p % (KB / 2)) * 16;
         if sb.cs == 1 {
-            // Rows 2p and 2p + 1 side by side: 16 contiguous words per pair.
+            use std::arch::x86_64::*;
+            // Rows 2p and 2p + 1 side by side: 16 contiguous words per pair. A whole block's
+            // pair converts both rows in one `vcvtne2ps2bf16` (row 2p's 16 values in the low
+            // half) and interleaves the halves (`vpermw`) into the 16 words.
+            let mut idx = [0u16; 32];
+            for (w, v) in idx.iter_mut().enumerate() {
+                *v = ((w % 2) * 16 + w / 2) as u16;
+            }
+            let idx = _mm512_loadu_si512(idx.as_ptr().cast());
             for p in 0..k / 2 {
                 let r0 = &b[2 * p * sb.rs + j0..][..nv];
                 let r1 = &b[(2 * p + 1) * sb.rs + j0..][..nv];
-                for ((d, &lo), &hi) in t[at(p)..][..nv].iter_mut().zip(r0).zip(r1) {
+                let dst = &mut t[at(p)..][..nv];
+                if nv == 16 {
+                    let both = _mm512_cvtne2ps_pbh(
+                        _mm512_loadu_ps(r1.as_ptr()),
+                        _mm512_loadu_ps(r0.as_ptr()),
+                    );
+                    let words = _mm512_permutexvar_epi16(
+                        idx,
+                        std::mem::transmute::<__m512bh, __m512i>(both),
+                    );
+                    _mm512_storeu_si512(dst.as_mut_ptr().cast(), words);
+                    continue;
+                }
+                for ((d, &lo), &hi) in dst.iter_mut().zip(r0).zip(r1) {
                     *d = pair(lo, hi);
                 }
             }
