@@ -386,10 +386,15 @@ mod kernel {
                 }
             }
         } else if sa.rs == 1 {
-            // A transposed (dW's dyᵀ): the panel's 32 rows of one k are contiguous; convert
-            // them together, then scatter down the block's rows.
+            // A transposed (dW's dyᵀ): the panel's 32 rows of one k are contiguous. Whole
+            // 32 × 32 blocks go through registers (`pack_a_transposed_block`); the rest converts
+            // one k at a time and scatters down the block's rows.
+            let whole = if mv == MR { k / KB } else { 0 };
+            for kb in 0..whole {
+                pack_a_transposed_block(a, sa.cs, i0, kb * KB, &mut ap[kb * A_BLOCK..][..A_BLOCK]);
+            }
             let mut h = [0u16; MR];
-            for kk in 0..k {
+            for kk in whole * KB..k {
                 convert(&a[kk * sa.cs + i0..][..mv], &mut h[..mv]);
                 let blk = (kk / KB) * A_BLOCK + kk % KB;
                 for (r, &v) in h[..mv].iter().enumerate() {
@@ -404,6 +409,78 @@ mod kernel {
                     ap[blk + r * KB] = bf16_bits(a[base + r * sa.rs]);
                 }
             }
+        }
+    }
+
+    /// One whole 32 × 32 block of a transposed A (A[i, kk] at `a[kk·ld + i]`): rows i0 .. i0 + 32,
+    /// k kk0 .. kk0 + 32, into `blk` (row r's 32 k at r·32). Each pair of k rows converts in one
+    /// `vcvtne2ps2bf16` per 16 values and interleaves (`vpermw`) into u32 words (k = 2q low,
+    /// 2q + 1 high, as the block's rows hold them); the two 16 × 16 word matrices (panel rows
+    /// 0–15 and 16–31) are then transposed in registers, so each block row is one store.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
+    unsafe fn pack_a_transposed_block(
+        a: &[f32],
+        ld: usize,
+        i0: usize,
+        kk0: usize,
+        blk: &mut [u16],
+    ) {
+        use std::arch::x86_64::*;
+        let mut idx = [0u16; 32];
+        for (w, v) in idx.iter_mut().enumerate() {
+            *v = ((w % 2) * 16 + w / 2) as u16;
+        }
+        let idx = _mm512_loadu_si512(idx.as_ptr().cast());
+        let pairs = |x0: &[f32], x1: &[f32]| {
+            let both =
+                _mm512_cvtne2ps_pbh(_mm512_loadu_ps(x1.as_ptr()), _mm512_loadu_ps(x0.as_ptr()));
+            _mm512_permutexvar_epi16(idx, std::mem::transmute::<__m512bh, __m512i>(both))
+        };
+        let mut lo = [_mm512_setzero_si512(); 16];
+        let mut hi = [_mm512_setzero_si512(); 16];
+        for q in 0..16 {
+            let x0 = &a[(kk0 + 2 * q) * ld + i0..][..MR];
+            let x1 = &a[(kk0 + 2 * q + 1) * ld + i0..][..MR];
+            lo[q] = pairs(&x0[..16], &x1[..16]);
+            hi[q] = pairs(&x0[16..], &x1[16..]);
+        }
+        transpose16(&mut lo);
+        transpose16(&mut hi);
+        let out = blk[..A_BLOCK].as_mut_ptr().cast::<__m512i>();
+        for r in 0..16 {
+            _mm512_storeu_si512(out.add(r), lo[r]);
+            _mm512_storeu_si512(out.add(16 + r), hi[r]);
+        }
+    }
+
+    /// Transpose a 16 × 16 matrix of u32 held as 16 rows: unpack 32- and 64-bit pairs within
+    /// 128-bit lanes, then exchange the lanes (two rounds of `vshufi32x4`).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn transpose16(r: &mut [std::arch::x86_64::__m512i; 16]) {
+        use std::arch::x86_64::*;
+        let mut t = [_mm512_setzero_si512(); 16];
+        for i in 0..8 {
+            t[2 * i] = _mm512_unpacklo_epi32(r[2 * i], r[2 * i + 1]);
+            t[2 * i + 1] = _mm512_unpackhi_epi32(r[2 * i], r[2 * i + 1]);
+        }
+        // r[4g + c] lane L: column 4L + c, rows 4g .. 4g + 3.
+        for g in 0..4 {
+            r[4 * g] = _mm512_unpacklo_epi64(t[4 * g], t[4 * g + 2]);
+            r[4 * g + 1] = _mm512_unpackhi_epi64(t[4 * g], t[4 * g + 2]);
+            r[4 * g + 2] = _mm512_unpacklo_epi64(t[4 * g + 1], t[4 * g + 3]);
+            r[4 * g + 3] = _mm512_unpackhi_epi64(t[4 * g + 1], t[4 * g + 3]);
+        }
+        // Then a 4 × 4 transpose of the 128-bit lanes among r[c], r[4 + c], r[8 + c], r[12 + c].
+        for b in [0, 8] {
+            for j in 0..4 {
+                t[b + j] = _mm512_shuffle_i32x4::<0x88>(r[b + j], r[b + 4 + j]);
+                t[b + 4 + j] = _mm512_shuffle_i32x4::<0xdd>(r[b + j], r[b + 4 + j]);
+            }
+        }
+        for j in 0..8 {
+            r[j] = _mm512_shuffle_i32x4::<0x88>(t[j], t[8 + j]);
+            r[8 + j] = _mm512_shuffle_i32x4::<0xdd>(t[j], t[8 + j]);
         }
     }
 
