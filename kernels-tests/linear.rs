@@ -435,45 +435,46 @@ fn linear_cat_matches_concat_then_linear() {
         dw: Vec<f32>,
         db: Vec<f32>,
     }
-    /// `fused`: the cat ops; else the composition on an explicit concatenation. `want_dx[j]`:
-    /// ask for block j's input gradient; `grads`: ask for dW and db.
-    #[allow(clippy::too_many_arguments)]
-    fn run<B: Backend>(
-        be: &B,
-        fused: bool,
-        xs: &[Vec<f32>],
-        widths: &[usize],
-        w: &[f32],
-        b: Option<&[f32]>,
-        dy: &[f32],
-        acc: (&[f32], &[f32]),
-        want_dx: &[bool],
+    /// One case's inputs; `want_dx[j]`: ask for block j's input gradient; `grads`: ask for dW
+    /// and db (accumulating onto `dw0`, `db0`).
+    struct Inputs<'a> {
+        xs: &'a [Vec<f32>],
+        widths: &'a [usize],
+        w: &'a [f32],
+        bias: Option<&'a [f32]>,
+        dy: &'a [f32],
+        dw0: &'a [f32],
+        db0: &'a [f32],
+        want_dx: &'a [bool],
         grads: bool,
         rows: usize,
         dout: usize,
-    ) -> Out {
+    }
+    /// `fused`: the cat ops; else the composition on an explicit concatenation.
+    fn run<B: Backend>(be: &B, fused: bool, c: &Inputs) -> Out {
+        let (rows, dout, widths) = (c.rows, c.dout, c.widths);
         let din: usize = widths.iter().sum();
-        let bx: Vec<B::Buf> = xs.iter().map(|x| be.upload(x, "x")).collect();
-        let blocks: Vec<(&B::Buf, usize)> = bx.iter().zip(widths).map(|(x, &c)| (x, c)).collect();
+        let bx: Vec<B::Buf> = c.xs.iter().map(|x| be.upload(x, "x")).collect();
+        let blocks: Vec<(&B::Buf, usize)> = bx.iter().zip(widths).map(|(x, &w)| (x, w)).collect();
         let cat_len = if !fused || be.materialises_cat() {
             rows * din
         } else {
             0
         };
         let (cat, dcat) = (be.zeros(cat_len, "cat"), be.zeros(cat_len, "dcat"));
-        let (bw, bdy) = (be.upload(w, "w"), be.upload(dy, "dy"));
-        let bb = b.map(|b| be.upload(b, "b"));
+        let (bw, bdy) = (be.upload(c.w, "w"), be.upload(c.dy, "dy"));
+        let bb = c.bias.map(|b| be.upload(b, "b"));
         let y = be.upload(&vec![7.0; rows * dout], "y");
         let dxs: Vec<Option<B::Buf>> = widths
             .iter()
-            .zip(want_dx)
-            .map(|(&c, &want)| want.then(|| be.upload(&vec![f32::NAN; rows * c], "dx")))
+            .zip(c.want_dx)
+            .map(|(&w, &want)| want.then(|| be.upload(&vec![f32::NAN; rows * w], "dx")))
             .collect();
-        let (dw, db) = (be.upload(acc.0, "dw"), be.upload(acc.1, "db"));
+        let (dw, db) = (be.upload(c.dw0, "dw"), be.upload(c.db0, "db"));
         let dx_refs: Vec<Option<&B::Buf>> = dxs.iter().map(Option::as_ref).collect();
         if fused {
             be.linear_forward_cat(&blocks, &cat, &bw, bb.as_ref(), &y, rows, dout);
-            let (gw, gb) = if grads {
+            let (gw, gb) = if c.grads {
                 (Some(&dw), Some(&db))
             } else {
                 (None, None)
@@ -483,12 +484,12 @@ fn linear_cat_matches_concat_then_linear() {
             );
         } else {
             let mut off = 0;
-            for &(x, c) in &blocks {
-                be.concat(x, &cat, rows, c, din, off);
-                off += c;
+            for &(x, w) in &blocks {
+                be.concat(x, &cat, rows, w, din, off);
+                off += w;
             }
             be.linear_forward(&cat, &bw, bb.as_ref(), &y, rows, din, dout);
-            if grads {
+            if c.grads {
                 be.linear_backward(
                     &cat,
                     &bw,
@@ -504,11 +505,11 @@ fn linear_cat_matches_concat_then_linear() {
                 be.linear_backward_input(&bw, &bdy, &dcat, rows, din, dout);
             }
             let mut off = 0;
-            for (&c, dx) in widths.iter().zip(&dx_refs) {
+            for (&w, dx) in widths.iter().zip(&dx_refs) {
                 if let Some(dx) = dx {
-                    be.split(&dcat, dx, rows, din, off, c, false);
+                    be.split(&dcat, dx, rows, din, off, w, false);
                 }
-                off += c;
+                off += w;
             }
         }
         Out {
@@ -546,7 +547,19 @@ fn linear_cat_matches_concat_then_linear() {
                 .map(|j| variant == 0 || j == widths.len() / 2)
                 .collect();
             let grads = variant == 0;
-            let args = |fused| (fused, bias, &want_dx[..], grads);
+            let inputs = Inputs {
+                xs: &xs,
+                widths,
+                w: &w,
+                bias,
+                dy: &dy,
+                dw0: &dw0,
+                db0: &db0,
+                want_dx: &want_dx,
+                grads,
+                rows,
+                dout,
+            };
             let check = |what: &str, be_name: &str, got: &Out, want: &Out, exact_y: bool| {
                 let name = format!(
                     "{be_name} {what} case {ci} ({rows}, {widths:?} -> {dout}) variant {variant}"
@@ -593,26 +606,7 @@ fn linear_cat_matches_concat_then_linear() {
                     assert_eq!(got.dw, dw0, "{name}: dW changed without being asked for");
                 }
             };
-            let go = |be: &dyn Fn(bool) -> Out| (be(true), be(false));
-            let on_cpu = |be: &CpuBackend| {
-                go(&|fused| {
-                    let (f, bias, want_dx, grads) = args(fused);
-                    run(
-                        be,
-                        f,
-                        &xs,
-                        widths,
-                        &w,
-                        bias,
-                        &dy,
-                        (&dw0, &db0),
-                        want_dx,
-                        grads,
-                        rows,
-                        dout,
-                    )
-                })
-            };
+            let on_cpu = |be: &CpuBackend| (run(be, true, &inputs), run(be, false, &inputs));
             let (got, want) = on_cpu(&cpu);
             check("f32", "cpu", &got, &want, false);
             if let Some(bf) = &bf16 {
@@ -620,21 +614,7 @@ fn linear_cat_matches_concat_then_linear() {
                 check("bf16", "cpu-bf16", &got, &want, true);
             }
             if let Some(gb) = &g {
-                let (f, bias, want_dx, grads) = args(true);
-                let got = run(
-                    gb,
-                    f,
-                    &xs,
-                    widths,
-                    &w,
-                    bias,
-                    &dy,
-                    (&dw0, &db0),
-                    want_dx,
-                    grads,
-                    rows,
-                    dout,
-                );
+                let got = run(gb, true, &inputs);
                 let (want, _) = on_cpu(&cpu);
                 check("gpu vs cpu", "gpu", &got, &want, false);
             }

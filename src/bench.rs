@@ -81,7 +81,7 @@ pub fn time_per_call(mut f: impl FnMut(), sync: impl Fn(), min_time: Duration) -
     while calls < 3 || start.elapsed() < min_time {
         f();
         calls += 1;
-        if calls % 8 == 0 {
+        if calls.is_multiple_of(8) {
             sync();
         }
     }
@@ -185,7 +185,7 @@ fn random_lists(rows: usize) -> (Vec<u32>, Vec<u32>) {
         let me = row % N;
         let mut c = 0;
         for j in 0..N {
-            if j != me && splitmix64((row * N + j) as u64) % 2 == 0 {
+            if j != me && splitmix64((row * N + j) as u64).is_multiple_of(2) {
                 idx[row * k + c] = j as u32;
                 c += 1;
             }

@@ -156,16 +156,12 @@ pub fn matmul_bf16(
     k: usize,
     accumulate: bool,
 ) {
-    assert!(
-        available(),
-        "the bf16 matmul needs Intel AMX (amx-tile, amx-bf16) on Linux ≥ 5.16"
-    );
     let init = if accumulate {
         Init::Accumulate
     } else {
         Init::Zero
     };
-    kernel::run(ASrc::Strided(a, sa), b, sb, c, m, n, k, init);
+    matmul_init_bf16(ASrc::Strided(a, sa), b, sb, init, c, m, n, k);
 }
 
 /// AMX path of [`super::gemm::matmul_bias`] and [`super::gemm::matmul_cat`]: A one strided

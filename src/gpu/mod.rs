@@ -459,7 +459,7 @@ impl Gpu {
         }
         let mut enc = self.encoder.borrow_mut();
         let enc = enc.get_or_insert_with(|| self.new_encoder());
-        assert!(dst.offset % 4 == 0 && dst.bytes() % 4 == 0);
+        assert!(dst.offset.is_multiple_of(4) && dst.bytes().is_multiple_of(4));
         enc.clear_buffer(&dst.buffer, dst.offset, Some(dst.bytes()));
     }
 
