@@ -14,7 +14,7 @@
 //!
 //! [`matmul_bf16_naive`] is the plain-loop reference: the same rounding, the sum in f64.
 
-use super::gemm::Strides;
+use super::gemm::{Init, Strides};
 
 /// Rows of a panel (two A tiles) and columns of a C block pair (two B tiles).
 const MR: usize = 32;
@@ -197,17 +197,6 @@ pub fn matmul_init_bf16(
         );
     }
     kernel::run(a, b, sb, c, m, n, k, init);
-}
-
-/// How a product starts C.
-#[derive(Clone, Copy, Debug)]
-pub enum Init<'a> {
-    /// C = A·B.
-    Zero,
-    /// C += A·B.
-    Accumulate,
-    /// C[i, j] = bias[j] + (A·B)[i, j] (`bias` has n entries).
-    Bias(&'a [f32]),
 }
 
 /// Where the kernel's A [m, k] comes from.

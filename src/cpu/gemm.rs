@@ -151,7 +151,17 @@ pub fn matmul(
 }
 
 use super::amx::ASrc;
-pub use super::amx::Init;
+
+/// How a product starts C.
+#[derive(Clone, Copy, Debug)]
+pub enum Init<'a> {
+    /// C = A·B.
+    Zero,
+    /// C += A·B.
+    Accumulate,
+    /// C[i, j] = bias[j] + (A·B)[i, j] (`bias` has n entries).
+    Bias(&'a [f32]),
+}
 
 /// C [m, n] = 1·biasᵀ + A·B (`bias` [n] added to every row). In f32 C is seeded with the bias
 /// and [`matmul`] accumulates into it; in bf16 (under [`with_precision`]) the AMX accumulators

@@ -255,8 +255,8 @@ pub fn forward_cat(
 
 /// The backward of [`forward_cat`] over the same blocks: dxs[j] = dy · W[:, block j] (written,
 /// where given), dW += dyᵀ [x_0 | x_1 | …] (where given; block j into its columns through the
-/// scratch `tmp`, which grows to O × max I_j), db += Σ_r dy (where given). [`backward`] on the concatenation,
-/// without writing it or its gradient.
+/// scratch `tmp`, which grows to O × max I_j), db += Σ_r dy (where given). [`backward`] on the
+/// concatenation, without writing it or its gradient.
 #[allow(clippy::too_many_arguments)]
 pub fn backward_cat(
     xs: &[(&[f32], usize)],

@@ -113,8 +113,8 @@ pub trait Backend {
     }
     /// The backward of [`Backend::linear_forward_cat`] over the same blocks `xs` and `cat`
     /// (neither changed since): dxs[j] [R, I_j] = dy · W[:, block j] (written, where given),
-    /// dW += dyᵀ [x_0 | x_1 | …] and db += Σ_r dy (where given; db only with dW). This default reads the
-    /// concatenation the forward left in `cat` and goes through `dcat` [R, ΣI_j]
+    /// dW += dyᵀ [x_0 | x_1 | …] and db += Σ_r dy (where given; db only with dW). This default
+    /// reads the concatenation the forward left in `cat` and goes through `dcat` [R, ΣI_j]
     /// ([`Backend::linear_backward`], then [`Backend::split`]); the CPU backend multiplies the
     /// blocks in place and touches neither.
     #[allow(clippy::too_many_arguments)]

@@ -150,7 +150,10 @@ fn dispatch_matmul(
     let b_ok = (sbk == 1 && sbn % 4 == 0) || (sbn == 1 && sbk % 4 == 0);
     let variant = match variant {
         Variant::Register4
-            if !(a_ok && b_ok && a.byte_offset().is_multiple_of(16) && b.byte_offset().is_multiple_of(16)) =>
+            if !(a_ok
+                && b_ok
+                && a.byte_offset().is_multiple_of(16)
+                && b.byte_offset().is_multiple_of(16)) =>
         {
             Variant::Register
         }
