@@ -8,7 +8,8 @@
 mod common;
 use ac2c_gpu::cpu::amx::{bf16_bits, bf16_value, matmul_bf16, matmul_bf16_naive, to_bf16};
 use ac2c_gpu::cpu::gemm::{
-    matmul, matmul_bias, matmul_naive, row_major, transposed, with_precision, Precision, Strides,
+    matmul, matmul_init, matmul_naive, row_major, transposed, with_precision, ASrc, Init,
+    Precision, Strides,
 };
 use ac2c_gpu::engine::{Backend, CpuBackend};
 
@@ -107,7 +108,7 @@ fn operands(
 enum Start {
     Zero,
     Accumulate,
-    /// `gemm::matmul_bias` under bf16: the tiles start from the bias (C holds NaN before: it
+    /// `gemm::matmul_init` from a bias under bf16: the tiles start from the bias (C holds NaN before: it
     /// must not be read).
     Bias,
 }
@@ -141,7 +142,8 @@ fn matmul_bf16_matches_its_reference() {
                 if start == Start::Bias {
                     got.fill(f32::NAN);
                     with_precision(Precision::Bf16, || {
-                        matmul_bias(&a, sa, &b, sb, &bias, &mut got, m, n, k)
+                        let a = ASrc::Strided(&a, sa);
+                        matmul_init(a, &b, sb, Init::Bias(&bias), &mut got, m, n, k)
                     });
                     matmul_bf16_naive(&a, sa, &b, sb, &mut want, m, n, k, false);
                     for (e, w) in want.iter_mut().enumerate() {

@@ -14,7 +14,7 @@
 //!
 //! [`matmul_bf16_naive`] is the plain-loop reference: the same rounding, the sum in f64.
 
-use super::gemm::{Init, Strides};
+use super::gemm::{ASrc, Init, Strides};
 
 /// Rows of a panel (two A tiles) and columns of a C block pair (two B tiles).
 const MR: usize = 32;
@@ -164,10 +164,9 @@ pub fn matmul_bf16(
     matmul_init_bf16(ASrc::Strided(a, sa), b, sb, init, c, m, n, k);
 }
 
-/// AMX path of [`super::gemm::matmul_bias`] and [`super::gemm::matmul_cat`]: A one strided
-/// matrix or the column-wise concatenation of row-major blocks ((block [m, k_j], k_j); its
-/// panels are packed straight from the blocks, bit for bit the concatenation's), C started as
-/// `init` says. With [`Init::Bias`] the accumulator tiles start from the bias (a stride-0 tile
+/// AMX path of [`super::gemm::matmul_init`]: A one strided matrix or the column-wise
+/// concatenation of row-major blocks (its panels packed straight from the blocks, bit for bit the
+/// concatenation's), C started as `init` says. With [`Init::Bias`] the accumulator tiles start from the bias (a stride-0 tile
 /// load), so C is neither seeded nor read. Extents checked by the caller, m, n, k ≥ 1; panics
 /// where [`available`] is false.
 #[allow(clippy::too_many_arguments)]
@@ -197,15 +196,6 @@ pub fn matmul_init_bf16(
         );
     }
     kernel::run(a, b, sb, c, m, n, k, init);
-}
-
-/// Where the kernel's A [m, k] comes from.
-#[derive(Clone, Copy)]
-pub enum ASrc<'a> {
-    /// One matrix at the given strides.
-    Strided(&'a [f32], Strides),
-    /// The column-wise concatenation of row-major blocks ([m, k_j], k_j).
-    Cat(&'a [(&'a [f32], usize)]),
 }
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]

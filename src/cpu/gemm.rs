@@ -150,8 +150,6 @@ pub fn matmul(
     }
 }
 
-use super::amx::ASrc;
-
 /// How a product starts C.
 #[derive(Clone, Copy, Debug)]
 pub enum Init<'a> {
@@ -163,79 +161,80 @@ pub enum Init<'a> {
     Bias(&'a [f32]),
 }
 
-/// C [m, n] = 1·biasᵀ + A·B (`bias` [n] added to every row). In f32 C is seeded with the bias
-/// and [`matmul`] accumulates into it; in bf16 (under [`with_precision`]) the AMX accumulators
-/// start from the bias, so C is only written.
-#[allow(clippy::too_many_arguments)]
-pub fn matmul_bias(
-    a: &[f32],
-    sa: Strides,
-    b: &[f32],
-    sb: Strides,
-    bias: &[f32],
-    c: &mut [f32],
-    m: usize,
-    n: usize,
-    k: usize,
-) {
-    check_extent(a.len(), sa, m, k, "A");
-    check_extent(b.len(), sb, k, n, "B");
-    assert!(c.len() >= m * n, "matmul_bias: C has {} < {m}×{n}", c.len());
-    if m > 0 && n > 0 && k > 0 && PRECISION.with(Cell::get) == Precision::Bf16 {
-        super::amx::matmul_init_bf16(ASrc::Strided(a, sa), b, sb, Init::Bias(bias), c, m, n, k);
-        return;
-    }
-    seed_bias(bias, c, m, n);
-    matmul(a, sa, b, sb, c, m, n, k, true);
+/// Where a product's A [m, k] comes from.
+#[derive(Clone, Copy)]
+pub enum ASrc<'a> {
+    /// One matrix at the given strides.
+    Strided(&'a [f32], Strides),
+    /// The column-wise concatenation of row-major blocks ((block [m, k_j], k_j); Σk_j = k),
+    /// never written out.
+    Cat(&'a [(&'a [f32], usize)]),
 }
 
-/// C [m, n] = init + [A_0 | A_1 | …] · B without writing the concatenation: A is the
-/// column-wise concatenation of the row-major blocks `a` ((block [m, k_j], k_j)), B [Σk_j, n] at
-/// `sb`, C starting from 0, from itself or from a bias row (`init`). In f32 each block
-/// multiplies its own rows of B into C (one [`matmul`] per block, C accumulating); in bf16
-/// (under [`with_precision`]) the AMX kernel packs its A panels from the blocks and runs one
-/// product, bit for bit the product of the concatenation.
-pub fn matmul_cat(
-    a: &[(&[f32], usize)],
+/// C [m, n] = init + A·B, A from `a` (one strided matrix, or the concatenation of row-major
+/// blocks), B [k, n] at `sb`, C starting from 0, from itself or from a bias row. In f32 the bias
+/// is seeded into C and each block multiplies its own rows of B into C (one [`matmul`] per block,
+/// C accumulating); in bf16 (under [`with_precision`]) the AMX accumulators start from the bias
+/// (C only written) and the kernel packs its A panels from the blocks, one product bit for bit
+/// that of the concatenation.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_init(
+    a: ASrc,
     b: &[f32],
     sb: Strides,
     init: Init,
     c: &mut [f32],
     m: usize,
     n: usize,
+    k: usize,
 ) {
-    let k: usize = a.iter().map(|&(_, kj)| kj).sum();
-    for &(x, kj) in a {
-        check_extent(x.len(), row_major(kj), m, kj, "an A block");
+    match a {
+        ASrc::Strided(x, sa) => check_extent(x.len(), sa, m, k, "A"),
+        ASrc::Cat(blocks) => {
+            for &(x, kj) in blocks {
+                check_extent(x.len(), row_major(kj), m, kj, "an A block");
+            }
+            let sum: usize = blocks.iter().map(|&(_, kj)| kj).sum();
+            assert_eq!(
+                sum, k,
+                "matmul_init: the A blocks' widths sum to {sum}, not k = {k}"
+            );
+        }
     }
     check_extent(b.len(), sb, k, n, "B");
-    assert!(c.len() >= m * n, "matmul_cat: C has {} < {m}×{n}", c.len());
+    assert!(c.len() >= m * n, "matmul_init: C has {} < {m}×{n}", c.len());
     if m == 0 || n == 0 {
         return;
     }
     if k > 0 && PRECISION.with(Cell::get) == Precision::Bf16 {
-        super::amx::matmul_init_bf16(ASrc::Cat(a), b, sb, init, c, m, n, k);
+        super::amx::matmul_init_bf16(a, b, sb, init, c, m, n, k);
         return;
     }
-    let mut first = match init {
-        Init::Zero => true,
-        Init::Accumulate => false,
+    let accumulate = match init {
+        Init::Zero => false,
+        Init::Accumulate => true,
         Init::Bias(bias) => {
             seed_bias(bias, c, m, n);
-            false
+            true
         }
     };
-    let mut k0 = 0;
-    for &(x, kj) in a {
-        if kj > 0 {
-            matmul(x, row_major(kj), &b[k0 * sb.rs..], sb, c, m, n, kj, !first);
-            first = false;
+    match a {
+        ASrc::Strided(x, sa) => matmul(x, sa, b, sb, c, m, n, k, accumulate),
+        ASrc::Cat(blocks) => {
+            let mut first = !accumulate;
+            let mut k0 = 0;
+            for &(x, kj) in blocks {
+                if kj > 0 {
+                    matmul(x, row_major(kj), &b[k0 * sb.rs..], sb, c, m, n, kj, !first);
+                    first = false;
+                }
+                k0 += kj;
+            }
+            if first {
+                // Every block empty and C written: C = 0.
+                c[..m * n].fill(0.0);
+            }
         }
-        k0 += kj;
-    }
-    if first {
-        // Every block empty and C written: C = 0.
-        c[..m * n].fill(0.0);
     }
 }
 

@@ -1,7 +1,7 @@
 //! Linear layers, PyTorch convention: x [R, I], W [O, I], b [O], y [R, O]; y = x Wᵀ + b.
 //! Twin of `shaders/linear.wgsl` (`gpu::linear`).
 
-use super::gemm::{matmul, matmul_bias, matmul_cat, matmul_naive, row_major, transposed, Init};
+use super::gemm::{matmul, matmul_init, matmul_naive, row_major, transposed, ASrc, Init};
 use super::Real;
 
 /// Reference: y[r, o] = b[o] + Σ_i x[r, i] · W[o, i].
@@ -236,7 +236,7 @@ pub fn forward_rows(
 
 /// y [R, O] = b + [x_0 | x_1 | …] · Wᵀ for the blocks `xs` ((x_j [R, I_j], I_j)) and W [O, ΣI_j]
 /// (no bias where `b` is `None`): [`forward`] on the column-wise concatenation of the blocks,
-/// without writing it ([`matmul_cat`]).
+/// without writing it ([`matmul_init`] on [`ASrc::Cat`]).
 pub fn forward_cat(
     xs: &[(&[f32], usize)],
     w: &[f32],
@@ -250,7 +250,7 @@ pub fn forward_cat(
         Some(b) => Init::Bias(b),
         None => Init::Zero,
     };
-    matmul_cat(xs, w, transposed(din), init, y, rows, dout);
+    matmul_init(ASrc::Cat(xs), w, transposed(din), init, y, rows, dout, din);
 }
 
 /// The backward of [`forward_cat`] over the same blocks: dxs[j] = dy · W[:, block j] (written,
@@ -346,7 +346,8 @@ pub fn forward(
         "linear::forward: bias has {} entries, expected {dout}",
         b.len()
     );
-    matmul_bias(x, row_major(din), w, transposed(din), b, y, rows, dout, din);
+    let x = ASrc::Strided(x, row_major(din));
+    matmul_init(x, w, transposed(din), Init::Bias(b), y, rows, dout, din);
 }
 
 /// Fast f32 backward, same contract as [`backward_naive`].
