@@ -261,8 +261,8 @@ mod kernel {
         }
     }
 
-    // The packers are compiled for AVX-512 (every AMX CPU has it; `available` checks), so the
-    // conversions vectorise 16 wide.
+    // The packers are compiled for AVX-512 with BF16 (every AMX CPU has them; `available`
+    // checks): their conversions use `vcvtne2ps2bf16` ([`convert`], [`vnni_pairs`]).
 
     /// B [k, n] into VNNI tiles, one u32 per (k-pair, column): bf16(B[2p, j]) in the low half,
     /// bf16(B[2p + 1, j]) in the high half; pair p, column j of tile (nb, kb) at word
@@ -297,28 +297,14 @@ mod kernel {
         let at = |p: usize| (2 * p / KB) * (B_TILE / 2) + (p % (KB / 2)) * 16;
         if sb.cs == 1 {
             use std::arch::x86_64::*;
-            // Rows 2p and 2p + 1 side by side: 16 contiguous words per pair. A whole block's
-            // pair converts both rows in one `vcvtne2ps2bf16` (row 2p's 16 values in the low
-            // half) and interleaves the halves (`vpermw`) into the 16 words.
-            let mut idx = [0u16; 32];
-            for (w, v) in idx.iter_mut().enumerate() {
-                *v = ((w % 2) * 16 + w / 2) as u16;
-            }
-            let idx = _mm512_loadu_si512(idx.as_ptr().cast());
+            // Rows 2p and 2p + 1 side by side: 16 contiguous words per pair, a whole block's
+            // through `vnni_pairs`.
             for p in 0..k / 2 {
                 let r0 = &b[2 * p * sb.rs + j0..][..nv];
                 let r1 = &b[(2 * p + 1) * sb.rs + j0..][..nv];
                 let dst = &mut t[at(p)..][..nv];
                 if nv == 16 {
-                    let both = _mm512_cvtne2ps_pbh(
-                        _mm512_loadu_ps(r1.as_ptr()),
-                        _mm512_loadu_ps(r0.as_ptr()),
-                    );
-                    let words = _mm512_permutexvar_epi16(
-                        idx,
-                        std::mem::transmute::<__m512bh, __m512i>(both),
-                    );
-                    _mm512_storeu_si512(dst.as_mut_ptr().cast(), words);
+                    _mm512_storeu_si512(dst.as_mut_ptr().cast(), vnni_pairs(r0, r1));
                     continue;
                 }
                 for ((d, &lo), &hi) in dst.iter_mut().zip(r0).zip(r1) {
@@ -401,23 +387,13 @@ mod kernel {
         blk: &mut [u16],
     ) {
         use std::arch::x86_64::*;
-        let mut idx = [0u16; 32];
-        for (w, v) in idx.iter_mut().enumerate() {
-            *v = ((w % 2) * 16 + w / 2) as u16;
-        }
-        let idx = _mm512_loadu_si512(idx.as_ptr().cast());
-        let pairs = |x0: &[f32], x1: &[f32]| {
-            let both =
-                _mm512_cvtne2ps_pbh(_mm512_loadu_ps(x1.as_ptr()), _mm512_loadu_ps(x0.as_ptr()));
-            _mm512_permutexvar_epi16(idx, std::mem::transmute::<__m512bh, __m512i>(both))
-        };
         let mut lo = [_mm512_setzero_si512(); 16];
         let mut hi = [_mm512_setzero_si512(); 16];
         for q in 0..16 {
             let x0 = &a[(kk0 + 2 * q) * ld + i0..][..MR];
             let x1 = &a[(kk0 + 2 * q + 1) * ld + i0..][..MR];
-            lo[q] = pairs(&x0[..16], &x1[..16]);
-            hi[q] = pairs(&x0[16..], &x1[16..]);
+            lo[q] = vnni_pairs(&x0[..16], &x1[..16]);
+            hi[q] = vnni_pairs(&x0[16..], &x1[16..]);
         }
         transpose16(&mut lo);
         transpose16(&mut hi);
@@ -426,6 +402,34 @@ mod kernel {
             _mm512_storeu_si512(out.add(r), lo[r]);
             _mm512_storeu_si512(out.add(16 + r), hi[r]);
         }
+    }
+
+    /// Word j = bf16(lo[j]) | bf16(hi[j]) << 16 for j < 16 (a VNNI pair of k rows): both rows in
+    /// one `vcvtne2ps2bf16` (lo's 16 values in the low half), the halves interleaved by `vpermw`.
+    ///
+    /// # Safety
+    /// The CPU has AVX512-BF16 and AVX512BW; `lo` and `hi` hold at least 16 values.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    unsafe fn vnni_pairs(lo: &[f32], hi: &[f32]) -> std::arch::x86_64::__m512i {
+        use std::arch::x86_64::*;
+        /// Output u16 w takes input u16 (w odd: 16 + w / 2; w even: w / 2).
+        const INTERLEAVE: [u16; 32] = {
+            let mut idx = [0u16; 32];
+            let mut w = 0;
+            while w < 32 {
+                idx[w] = ((w % 2) * 16 + w / 2) as u16;
+                w += 1;
+            }
+            idx
+        };
+        assert!(
+            lo.len() >= 16 && hi.len() >= 16,
+            "vnni_pairs: 16 values per row"
+        );
+        let both = _mm512_cvtne2ps_pbh(_mm512_loadu_ps(hi.as_ptr()), _mm512_loadu_ps(lo.as_ptr()));
+        let idx = _mm512_loadu_si512(INTERLEAVE.as_ptr().cast());
+        _mm512_permutexvar_epi16(idx, std::mem::transmute::<__m512bh, __m512i>(both))
     }
 
     /// Transpose a 16 × 16 matrix of u32 held as 16 rows: unpack 32- and 64-bit pairs within
