@@ -456,12 +456,15 @@ fn linear_cat_matches_concat_then_linear() {
         let din: usize = widths.iter().sum();
         let bx: Vec<B::Buf> = c.xs.iter().map(|x| be.upload(x, "x")).collect();
         let blocks: Vec<(&B::Buf, usize)> = bx.iter().zip(widths).map(|(x, &w)| (x, w)).collect();
-        let cat_len = if !fused || be.materialises_cat() {
-            rows * din
-        } else {
-            0
+        // The fused ops get the scratch the models allocate; the composition a full one.
+        let scratch = |l: &str| {
+            if fused {
+                be.cat_scratch(rows * din, l)
+            } else {
+                be.zeros(rows * din, l)
+            }
         };
-        let (cat, dcat) = (be.zeros(cat_len, "cat"), be.zeros(cat_len, "dcat"));
+        let (cat, dcat) = (scratch("cat"), scratch("dcat"));
         let (bw, bdy) = (be.upload(c.w, "w"), be.upload(c.dy, "dy"));
         let bb = c.bias.map(|b| be.upload(b, "b"));
         let y = be.upload(&vec![7.0; rows * dout], "y");

@@ -90,7 +90,7 @@ pub trait Backend {
     /// concatenation into `cat` [R, ΣI_j] ([`Backend::concat`]) and runs
     /// [`Backend::linear_forward`] on it (the GPU); the CPU backend multiplies each block by its
     /// columns of W in place (`cpu::linear::forward_cat`) and never touches `cat`, which
-    /// [`Backend::materialises_cat`] lets it allocate empty. Its backward is
+    /// [`Backend::cat_scratch`] allocates empty there. Its backward is
     /// [`Backend::linear_backward_cat`] over the same blocks and `cat`.
     #[allow(clippy::too_many_arguments)]
     fn linear_forward_cat(
@@ -157,11 +157,11 @@ pub trait Backend {
             off += c;
         }
     }
-    /// Whether [`Backend::linear_forward_cat`] and [`Backend::linear_backward_cat`] use their
-    /// `cat` and `dcat` scratch (the default, which concatenates); where not (the CPU), callers
-    /// allocate them empty.
-    fn materialises_cat(&self) -> bool {
-        true
+    /// The `cat` / `dcat` scratch of [`Backend::linear_forward_cat`] and
+    /// [`Backend::linear_backward_cat`] for a concatenation of `len` values: `len` zeros where the
+    /// backend writes it (this default), an empty buffer where it never does (the CPU).
+    fn cat_scratch(&self, len: usize, label: &str) -> Self::Buf {
+        self.zeros(len, label)
     }
     /// dx [B, I] = dy [B, O] · W [O, I] (written) and nothing else: the input gradient of
     /// [`Backend::linear_forward`] where the parameter gradients are not wanted.
@@ -654,6 +654,12 @@ macro_rules! cpu_gemm {
     };
 }
 
+/// The borrowed slices of the blocks `xs` (in the order `CpuBuf::borrow_set` lent them) with
+/// their widths: the A of `cpu::linear::forward_cat` / `backward_cat`.
+fn cat_blocks<'a>(views: &[&'a [f32]], xs: &[(&CpuBuf, usize)]) -> Vec<(&'a [f32], usize)> {
+    views.iter().zip(xs).map(|(&x, &(_, c))| (x, c)).collect()
+}
+
 impl Backend for CpuBackend {
     type Buf = CpuBuf;
 
@@ -750,8 +756,7 @@ impl Backend for CpuBackend {
         let reads: Vec<&CpuBuf> = xs.iter().map(|&(x, _)| x).chain([w]).chain(b).collect();
         cpu::gemm::with_precision(self.precision, || {
             CpuBuf::borrow_set(&reads, &[y], |r, o| {
-                let blocks: Vec<(&[f32], usize)> =
-                    r[..n].iter().zip(xs).map(|(&x, &(_, c))| (x, c)).collect();
+                let blocks = cat_blocks(&r[..n], xs);
                 let b = b.map(|_| r[n + 1]);
                 cpu::linear::forward_cat(&blocks, r[n], b, o[0], rows, dout)
             })
@@ -785,8 +790,7 @@ impl Backend for CpuBackend {
         let mut tmp = self.cat_scratch.borrow_mut();
         cpu::gemm::with_precision(self.precision, || {
             CpuBuf::borrow_set(&reads, &writes, |r, o| {
-                let blocks: Vec<(&[f32], usize)> =
-                    r[..n].iter().zip(xs).map(|(&x, &(_, c))| (x, c)).collect();
+                let blocks = cat_blocks(&r[..n], xs);
                 // The views in the order of `writes`: dW, db, then the given dxs.
                 let mut views = o.iter_mut();
                 let mut next = || &mut **views.next().expect("one view per written buffer");
@@ -809,8 +813,8 @@ impl Backend for CpuBackend {
         })
     }
 
-    fn materialises_cat(&self) -> bool {
-        false
+    fn cat_scratch(&self, _len: usize, label: &str) -> CpuBuf {
+        self.zeros(0, label)
     }
 
     fn linear_backward_input(

@@ -661,14 +661,12 @@ impl<B: Backend> Actor<B> {
     pub fn alloc_acts(&self, be: &B, rows: usize) -> ActorActs<B> {
         let (d, ks, u) = (self.dims.hidden, self.dims.slots() + 1, self.dims.actions);
         let z = |n: usize, l: &str| be.zeros(n, l);
-        // The concatenations only where the backend writes them (`Backend::materialises_cat`).
-        let cat = |n: usize| if be.materialises_cat() { n } else { 0 };
         let round = |l: &str| RoundActs::alloc(be, rows, d, ks, l);
         let comm = match self.dims.comm {
             Comm::Ac2c => CommActs::Ac2c {
                 round1: round("actor.round1"),
                 round2: round("actor.round2"),
-                cat01: z(cat(rows * 2 * d), "actor.cat01"),
+                cat01: be.cat_scratch(rows * 2 * d, "actor.cat01"),
                 ctrl_h: z(rows * d, "actor.ctrl_h"),
                 logit: z(rows, "actor.logit"),
                 needed: z(rows, "actor.round2.needed"),
@@ -743,7 +741,7 @@ impl<B: Backend> Actor<B> {
             p: z(rows, "actor.p"),
             z: z(rows, "actor.z"),
             comm,
-            cat012: z(cat(rows * 3 * d), "actor.cat012"),
+            cat012: be.cat_scratch(rows * 3 * d, "actor.cat012"),
             hid: z(rows * d, "actor.hid"),
             y: z(rows * u, "actor.y"),
             value: self.dims.value_head.then(|| z(rows, "actor.value")),
@@ -993,8 +991,6 @@ impl<B: Backend> Actor<B> {
     pub fn alloc_label_scratch(&self, be: &B, rows: usize) -> LabelScratch<B> {
         let (d, ks, u) = (self.dims.hidden, self.dims.slots() + 1, self.dims.actions);
         let z = |n: usize, l: &str| be.zeros(n, l);
-        // The concatenations only where the backend writes them (`Backend::materialises_cat`).
-        let cat = |n: usize| if be.materialises_cat() { n } else { 0 };
         LabelScratch {
             qkv: [
                 z(rows * d, "label.q"),
@@ -1005,7 +1001,7 @@ impl<B: Backend> Actor<B> {
             c2_zero: z(rows * d, "label.c2_zero"),
             scores: z(rows * ks, "label.scores"),
             weights: z(rows * ks, "label.weights"),
-            cat: z(cat(rows * 3 * d), "label.cat"),
+            cat: be.cat_scratch(rows * 3 * d, "label.cat"),
             pre: z(rows * d, "label.pre"),
             hid: z(rows * d, "label.hid"),
             y: [z(rows * u, "label.y1"), z(rows * u, "label.y2")],

@@ -211,8 +211,6 @@ impl<B: Backend> Critic<B> {
     pub fn alloc_acts(&self, be: &B, rows: usize) -> CriticActs<B> {
         let (d, ks) = (self.dims.hidden, self.dims.slots() + 1);
         let z = |n: usize, l: &str| be.zeros(n, l);
-        // The concatenation only where the backend writes it (`Backend::materialises_cat`).
-        let cat = |n: usize| if be.materialises_cat() { n } else { 0 };
         CriticActs {
             rows,
             input: z(rows * self.dims.input(), "critic.input"),
@@ -234,7 +232,7 @@ impl<B: Backend> Critic<B> {
             g2: z(rows * d, "critic.g2"),
             scores2: z(rows * ks, "critic.scores2"),
             weights2: z(rows * ks, "critic.weights2"),
-            cat: z(cat(rows * 3 * d), "critic.cat"),
+            cat: be.cat_scratch(rows * 3 * d, "critic.cat"),
             hid: z(rows * d, "critic.hid"),
             q: z(rows, "critic.q"),
         }
@@ -244,12 +242,10 @@ impl<B: Backend> Critic<B> {
     pub fn alloc_grad_scratch(&self, be: &B, rows: usize) -> CriticGradScratch<B> {
         let (d, ks) = (self.dims.hidden, self.dims.slots() + 1);
         let z = |n: usize, l: &str| be.zeros(n, l);
-        // The concatenation only where the backend writes it (`Backend::materialises_cat`).
-        let cat = |n: usize| if be.materialises_cat() { n } else { 0 };
         CriticGradScratch {
             d_hid: z(rows * d, "critic.d_hid"),
             d_pre: z(rows * d, "critic.d_pre"),
-            d_cat: z(cat(rows * 3 * d), "critic.d_cat"),
+            d_cat: be.cat_scratch(rows * 3 * d, "critic.d_cat"),
             d_c: [
                 z(rows * d, "critic.d_e"),
                 z(rows * d, "critic.d_g1"),
