@@ -556,12 +556,31 @@ fn attention_rejects_self_in_list() {
     cpu_forward(&x, c, false);
 }
 
-/// The rayon/4-accumulator path keeps the plain loops' summation order exactly, so it agrees with
-/// them bit for bit, except `out` with tanh, where the fast path's rational tanh is within 4.1e-7
-/// of libm's (the tanh argument itself is bit-identical). Case ci draws from seed `seed0 + ci`.
+/// CPU-only shapes on top of [`cases`] (no GPU pipelines to compile): D = 37 (two whole 16-column
+/// blocks of the per-env transpose and a tail) with N = 17 and 16 (two lane blocks, one full).
+fn cpu_cases() -> Vec<Case> {
+    let mut v = cases();
+    for n in [17, 16] {
+        for gated in [false, true] {
+            v.push(Case {
+                e: 3,
+                n,
+                d: 37,
+                gated,
+                directed: n == 17,
+            });
+        }
+    }
+    v
+}
+
+/// The fast path (per-env dot products with lane j = agent j where the CPU has AVX-512F, else
+/// four accumulators) keeps the plain loops' summation order exactly, so it agrees with them bit
+/// for bit, except `out` with tanh, where the fast path's rational tanh is within 4.1e-7 of
+/// libm's (the tanh argument itself is bit-identical). Case ci draws from seed `seed0 + ci`.
 fn fast_path_matches_naive(opts: AttnOpts, seed0: u64) {
     let out_tol = if opts.tanh { 4.1e-7 } else { 0.0 };
-    for (ci, c) in cases().into_iter().enumerate() {
+    for (ci, c) in cpu_cases().into_iter().enumerate() {
         let x = inputs(seed0 + ci as u64, c);
         let (f0, f1) = (
             cpu_forward_with(opts, &x, c, true),

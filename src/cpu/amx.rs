@@ -395,8 +395,8 @@ mod kernel {
             lo[q] = vnni_pairs(&x0[..16], &x1[..16]);
             hi[q] = vnni_pairs(&x0[16..], &x1[16..]);
         }
-        transpose16(&mut lo);
-        transpose16(&mut hi);
+        crate::cpu::simd::transpose16(&mut lo);
+        crate::cpu::simd::transpose16(&mut hi);
         let out = blk[..A_BLOCK].as_mut_ptr().cast::<__m512i>();
         for r in 0..16 {
             _mm512_storeu_si512(out.add(r), lo[r]);
@@ -430,37 +430,6 @@ mod kernel {
         let both = _mm512_cvtne2ps_pbh(_mm512_loadu_ps(hi.as_ptr()), _mm512_loadu_ps(lo.as_ptr()));
         let idx = _mm512_loadu_si512(INTERLEAVE.as_ptr().cast());
         _mm512_permutexvar_epi16(idx, std::mem::transmute::<__m512bh, __m512i>(both))
-    }
-
-    /// Transpose a 16 × 16 matrix of u32 held as 16 rows: unpack 32- and 64-bit pairs within
-    /// 128-bit lanes, then exchange the lanes (two rounds of `vshufi32x4`).
-    #[inline]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn transpose16(r: &mut [std::arch::x86_64::__m512i; 16]) {
-        use std::arch::x86_64::*;
-        let mut t = [_mm512_setzero_si512(); 16];
-        for i in 0..8 {
-            t[2 * i] = _mm512_unpacklo_epi32(r[2 * i], r[2 * i + 1]);
-            t[2 * i + 1] = _mm512_unpackhi_epi32(r[2 * i], r[2 * i + 1]);
-        }
-        // r[4g + c] lane L: column 4L + c, rows 4g .. 4g + 3.
-        for g in 0..4 {
-            r[4 * g] = _mm512_unpacklo_epi64(t[4 * g], t[4 * g + 2]);
-            r[4 * g + 1] = _mm512_unpackhi_epi64(t[4 * g], t[4 * g + 2]);
-            r[4 * g + 2] = _mm512_unpacklo_epi64(t[4 * g + 1], t[4 * g + 3]);
-            r[4 * g + 3] = _mm512_unpackhi_epi64(t[4 * g + 1], t[4 * g + 3]);
-        }
-        // Then a 4 × 4 transpose of the 128-bit lanes among r[c], r[4 + c], r[8 + c], r[12 + c].
-        for b in [0, 8] {
-            for j in 0..4 {
-                t[b + j] = _mm512_shuffle_i32x4::<0x88>(r[b + j], r[b + 4 + j]);
-                t[b + 4 + j] = _mm512_shuffle_i32x4::<0xdd>(r[b + j], r[b + 4 + j]);
-            }
-        }
-        for j in 0..8 {
-            r[j] = _mm512_shuffle_i32x4::<0x88>(t[j], t[8 + j]);
-            r[8 + j] = _mm512_shuffle_i32x4::<0xdd>(t[j], t[8 + j]);
-        }
     }
 
     /// Rows i0 .. i0 + mv of the concatenation of row-major `blocks` ([m, k_j], k_j; Σk_j = k)

@@ -152,6 +152,7 @@ fn check<R: Real>(
     Dims { rows, n, k: kk, d }
 }
 
+#[inline(always)]
 fn leaky<R: Real>(x: R, slope: R) -> R {
     if x > R::zero() {
         x
@@ -161,6 +162,7 @@ fn leaky<R: Real>(x: R, slope: R) -> R {
 }
 
 /// Rows of the agents in S(i), slot order (self first).
+#[inline(always)]
 fn set_rows(i: usize, idx: &[u32], count: &[u32], dm: Dims, rows: &mut Vec<usize>) {
     let base = (i / dm.n) * dm.n;
     let c = (count[i] as usize).min(dm.k);
@@ -173,10 +175,12 @@ fn set_rows(i: usize, idx: &[u32], count: &[u32], dm: Dims, rows: &mut Vec<usize
     );
 }
 
+#[inline(always)]
 fn open<R: Real>(gate: Option<&[R]>, i: usize) -> bool {
     gate.is_none_or(|z| z[i] != R::zero())
 }
 
+#[inline(always)]
 fn gate_of<R: Real>(gate: Option<&[R]>, i: usize) -> R {
     gate.map_or(R::one(), |z| z[i])
 }
@@ -401,6 +405,7 @@ fn envs_per_task(n: usize) -> usize {
 
 /// acc[s] = Σ_c a[c] · b_s[c] for every row b_s in `bs`, c ascending (the shader's order). Four
 /// independent accumulators at a time keep the FMA pipes busy without reordering any sum.
+#[inline(always)]
 fn dots(a: &[f32], bs: &[&[f32]], acc: &mut [f32]) {
     let d = a.len();
     let mut s = 0;
@@ -432,11 +437,122 @@ fn dots(a: &[f32], bs: &[&[f32]], acc: &mut [f32]) {
     }
 }
 
+/// Every dot product a_i · b_j of one env's rows at once (i, j < N, c ascending, each lane's sum
+/// the plain loop's chain, so bit for bit [`dots`]): b's rows are transposed once per env into
+/// [D][L] (L = N rounded up to 16 lanes, zero padded), then each requested row i runs
+/// Σ_c a_i[c] · bᵀ[c][·] with lane j = agent j, four rows side by side. Built where the CPU has
+/// AVX-512F ([`EnvDots::new`] gives `None` elsewhere, and the callers use [`dots`]).
+struct EnvDots {
+    n: usize,
+    d: usize,
+    lanes: usize,
+    /// bᵀ [D][L]
+    bt: Vec<f32>,
+    /// a_i · b_j at [i·L + j]
+    all: Vec<f32>,
+}
+
+impl EnvDots {
+    fn new(n: usize, d: usize) -> Option<EnvDots> {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            let lanes = n.div_ceil(16) * 16;
+            return Some(EnvDots {
+                n,
+                d,
+                lanes,
+                bt: vec![0.0; d * lanes],
+                all: vec![0.0; n * lanes],
+            });
+        }
+        None
+    }
+
+    /// a_i · b_j for every row i of `a` [N, D] with `want(i)` and every j, from `b` [N, D].
+    #[inline(always)]
+    fn compute(&mut self, a: &[f32], b: &[f32], want: impl Fn(usize) -> bool) {
+        let (n, d, l) = (self.n, self.d, self.lanes);
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `new` built self only where AVX-512F is present; bt is [D][L].
+        unsafe {
+            transpose_rows(&b[..n * d], n, d, l, &mut self.bt)
+        };
+        let rows: Vec<usize> = (0..n).filter(|&i| want(i)).collect();
+        #[cfg(target_arch = "x86_64")]
+        for group in rows.chunks(4) {
+            // Short groups repeat their last row (computed twice, stored once per copy).
+            let g = |t: usize| group[t.min(group.len() - 1)];
+            // SAFETY: `new` built self only where AVX-512F is present; the rows are below N.
+            unsafe { env_dots4(a, &self.bt, &mut self.all, [g(0), g(1), g(2), g(3)], d, l) };
+        }
+    }
+
+    /// a_i · b_j (after [`EnvDots::compute`] with row i wanted).
+    #[inline(always)]
+    fn get(&self, i: usize, j: usize) -> f32 {
+        self.all[i * self.lanes + j]
+    }
+}
+
+/// bt[c·L + j] = b[j·D + c] for j < N (lanes N .. L stay 0): 16 × 16 blocks through registers
+/// ([`super::simd::transpose16`]), the columns past the last whole 16 one at a time.
+///
+/// # Safety
+/// The CPU has AVX-512F; `b` is [N, D], `bt` [D][L], N ≤ L, L a multiple of 16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transpose_rows(b: &[f32], n: usize, d: usize, l: usize, bt: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let whole = d / 16 * 16;
+    for j0 in (0..n).step_by(16) {
+        let jn = (n - j0).min(16);
+        for c0 in (0..whole).step_by(16) {
+            let mut r = [_mm512_setzero_si512(); 16];
+            for (t, x) in r[..jn].iter_mut().enumerate() {
+                *x = _mm512_loadu_si512(b[(j0 + t) * d + c0..][..16].as_ptr().cast());
+            }
+            super::simd::transpose16(&mut r);
+            for (cc, x) in r.iter().enumerate() {
+                _mm512_storeu_si512(bt[(c0 + cc) * l + j0..][..16].as_mut_ptr().cast(), *x);
+            }
+        }
+        for j in j0..j0 + jn {
+            for c in whole..d {
+                bt[c * l + j] = b[j * d + c];
+            }
+        }
+    }
+}
+
+/// all[i·L + j] = Σ_c a[i·D + c] · bt[c·L + j] for the four rows i in `rows`, every lane j
+/// (mul, then add: no FMA, the plain loop's rounding).
+///
+/// # Safety
+/// The CPU has AVX-512F; `a` has the rows, `bt` is [D][L], `all` [N][L], L a multiple of 16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn env_dots4(a: &[f32], bt: &[f32], all: &mut [f32], rows: [usize; 4], d: usize, l: usize) {
+    use std::arch::x86_64::*;
+    let a_rows: [&[f32]; 4] = rows.map(|i| &a[i * d..(i + 1) * d]);
+    for lb in (0..l).step_by(16) {
+        let mut acc = [_mm512_setzero_ps(); 4];
+        for c in 0..d {
+            let kv = _mm512_loadu_ps(bt[c * l + lb..][..16].as_ptr());
+            for t in 0..4 {
+                acc[t] = _mm512_add_ps(acc[t], _mm512_mul_ps(_mm512_set1_ps(a_rows[t][c]), kv));
+            }
+        }
+        for t in 0..4 {
+            _mm512_storeu_ps(all[rows[t] * l + lb..][..16].as_mut_ptr(), acc[t]);
+        }
+    }
+}
+
 /// tanh for f32 as an odd rational function (numerator degree 13, denominator 6, the input
 /// clamped to ±7.905, where it is 1 to f32 precision), so that a row of D values vectorises; libm's
 /// `tanhf` is a scalar call that dominated the forward. |tanh_fast(x) − tanh(x)| ≤ 4.1e-7 for every
 /// x (measured over [−20, 20] against f64; `attention_tanh_fast_is_accurate`).
-#[inline]
+#[inline(always)]
 pub fn tanh_fast(x: f32) -> f32 {
     let x = x.clamp(-7.905_311, 7.905_311);
     let x2 = x * x;
@@ -508,56 +624,73 @@ pub fn forward(
         .zip(weights.par_chunks_mut(tr * ks))
         .enumerate()
         .for_each(|(t, ((out, sc), wt))| {
-            let mut set = Vec::with_capacity(ks);
-            let mut krows: Vec<&[f32]> = Vec::with_capacity(ks);
-            for (r, ((o, e), a)) in out
-                .chunks_exact_mut(d)
-                .zip(sc.chunks_exact_mut(ks))
-                .zip(wt.chunks_exact_mut(ks))
-                .enumerate()
-            {
-                let i = t * tr + r;
-                e.fill(0.0);
-                a.fill(0.0);
-                if !open(gate, i) {
-                    o.fill(0.0);
-                    continue;
-                }
-                set_rows(i, idx, count, dm, &mut set);
-                let n = set.len();
-                krows.clear();
-                krows.extend(set.iter().map(|&j| &k[j * d..(j + 1) * d]));
-                dots(&q[i * d..(i + 1) * d], &krows, &mut e[..n]);
-                for x in &mut e[..n] {
-                    *x = leaky(*x * inv, slope);
-                }
-                let m = e[1..n].iter().fold(e[0], |m, &x| m.max(x));
-                let mut sum = 0.0f32;
-                for (w, &x) in a[..n].iter_mut().zip(&e[..n]) {
-                    *w = (x - m).exp();
-                    sum += *w;
-                }
-                for w in &mut a[..n] {
-                    *w /= sum;
-                }
-                o.fill(0.0);
-                for (s, &j) in set.iter().enumerate() {
-                    let w = a[s];
-                    for (h, &x) in o.iter_mut().zip(&v[j * d..(j + 1) * d]) {
-                        *h += w * x;
+            super::simd::with_simd(
+                #[inline(always)]
+                || {
+                    let mut set = Vec::with_capacity(ks);
+                    let mut krows: Vec<&[f32]> = Vec::with_capacity(ks);
+                    let mut env = EnvDots::new(dm.n, d);
+                    for (r, ((o, e), a)) in out
+                        .chunks_exact_mut(d)
+                        .zip(sc.chunks_exact_mut(ks))
+                        .zip(wt.chunks_exact_mut(ks))
+                        .enumerate()
+                    {
+                        let i = t * tr + r;
+                        let base = i - i % dm.n;
+                        if let Some(env) = env.as_mut().filter(|_| i == base) {
+                            let rows = base * d..(base + dm.n) * d;
+                            env.compute(&q[rows.clone()], &k[rows], |a| open(gate, base + a));
+                        }
+                        e.fill(0.0);
+                        a.fill(0.0);
+                        if !open(gate, i) {
+                            o.fill(0.0);
+                            continue;
+                        }
+                        set_rows(i, idx, count, dm, &mut set);
+                        let n = set.len();
+                        if let Some(env) = &env {
+                            for (x, &j) in e[..n].iter_mut().zip(&set) {
+                                *x = env.get(i - base, j - base);
+                            }
+                        } else {
+                            krows.clear();
+                            krows.extend(set.iter().map(|&j| &k[j * d..(j + 1) * d]));
+                            dots(&q[i * d..(i + 1) * d], &krows, &mut e[..n]);
+                        }
+                        for x in &mut e[..n] {
+                            *x = leaky(*x * inv, slope);
+                        }
+                        let m = e[1..n].iter().fold(e[0], |m, &x| m.max(x));
+                        let mut sum = 0.0f32;
+                        for (w, &x) in a[..n].iter_mut().zip(&e[..n]) {
+                            *w = (x - m).exp();
+                            sum += *w;
+                        }
+                        for w in &mut a[..n] {
+                            *w /= sum;
+                        }
+                        o.fill(0.0);
+                        for (s, &j) in set.iter().enumerate() {
+                            let w = a[s];
+                            for (h, &x) in o.iter_mut().zip(&v[j * d..(j + 1) * d]) {
+                                *h += w * x;
+                            }
+                        }
+                        let z = gate_of(gate, i);
+                        if opts.tanh {
+                            for h in o.iter_mut() {
+                                *h = z * tanh_fast(*h);
+                            }
+                        } else {
+                            for h in o.iter_mut() {
+                                *h *= z;
+                            }
+                        }
                     }
-                }
-                let z = gate_of(gate, i);
-                if opts.tanh {
-                    for h in o.iter_mut() {
-                        *h = z * tanh_fast(*h);
-                    }
-                } else {
-                    for h in o.iter_mut() {
-                        *h *= z;
-                    }
-                }
-            }
+                },
+            )
         });
 }
 
@@ -610,67 +743,96 @@ pub fn backward(
         .zip(dscores.par_chunks_mut(tr * ks))
         .enumerate()
         .for_each(|(t, (((dq, dk), dv), ds))| {
-            let r0 = t * tr;
-            let mut set = Vec::with_capacity(ks);
-            let mut dh = vec![0.0f32; d];
-            let mut da = vec![0.0f32; ks];
-            let mut vrows: Vec<&[f32]> = Vec::with_capacity(ks);
-            dk.fill(0.0);
-            dv.fill(0.0);
-            for (r, (dqi, dsi)) in dq
-                .chunks_exact_mut(d)
-                .zip(ds.chunks_exact_mut(ks))
-                .enumerate()
-            {
-                let i = r0 + r;
-                dsi.fill(0.0);
-                dqi.fill(0.0);
-                if !open(gate, i) {
-                    continue;
-                }
-                set_rows(i, idx, count, dm, &mut set);
-                let n = set.len();
-                let z = gate_of(gate, i);
-                let (ti, gi) = (&out[i * d..(i + 1) * d], &dout[i * d..(i + 1) * d]);
-                if opts.tanh {
-                    for ((h, &t), &g) in dh.iter_mut().zip(ti).zip(gi) {
-                        *h = z * g * (1.0 - t * t);
+            super::simd::with_simd(
+                #[inline(always)]
+                || {
+                    let r0 = t * tr;
+                    let mut set = Vec::with_capacity(ks);
+                    // dh of every row of the current env (0 on closed rows).
+                    let mut dh_env = vec![0.0f32; dm.n * d];
+                    let mut da = vec![0.0f32; ks];
+                    let mut vrows: Vec<&[f32]> = Vec::with_capacity(ks);
+                    let mut env = EnvDots::new(dm.n, d);
+                    dk.fill(0.0);
+                    dv.fill(0.0);
+                    for (r, (dqi, dsi)) in dq
+                        .chunks_exact_mut(d)
+                        .zip(ds.chunks_exact_mut(ks))
+                        .enumerate()
+                    {
+                        let i = r0 + r;
+                        let base = i - i % dm.n;
+                        if i == base {
+                            for (a, dh) in dh_env.chunks_exact_mut(d).enumerate() {
+                                let i = base + a;
+                                if !open(gate, i) {
+                                    dh.fill(0.0);
+                                    continue;
+                                }
+                                let z = gate_of(gate, i);
+                                let (ti, gi) =
+                                    (&out[i * d..(i + 1) * d], &dout[i * d..(i + 1) * d]);
+                                if opts.tanh {
+                                    for ((h, &t), &g) in dh.iter_mut().zip(ti).zip(gi) {
+                                        *h = z * g * (1.0 - t * t);
+                                    }
+                                } else {
+                                    for (h, &g) in dh.iter_mut().zip(gi) {
+                                        *h = z * g;
+                                    }
+                                }
+                            }
+                            if let Some(env) = env.as_mut() {
+                                let rows = base * d..(base + dm.n) * d;
+                                env.compute(&dh_env, &v[rows], |a| open(gate, base + a));
+                            }
+                        }
+                        dsi.fill(0.0);
+                        dqi.fill(0.0);
+                        if !open(gate, i) {
+                            continue;
+                        }
+                        set_rows(i, idx, count, dm, &mut set);
+                        let n = set.len();
+                        let dh = &dh_env[(i - base) * d..(i - base + 1) * d];
+                        if let Some(env) = &env {
+                            for (x, &j) in da[..n].iter_mut().zip(&set) {
+                                *x = env.get(i - base, j - base);
+                            }
+                        } else {
+                            vrows.clear();
+                            vrows.extend(set.iter().map(|&j| &v[j * d..(j + 1) * d]));
+                            dots(dh, &vrows, &mut da[..n]);
+                        }
+                        let (w, e) = (&weights[i * ks..i * ks + n], &scores[i * ks..i * ks + n]);
+                        let mut adot = 0.0f32;
+                        for s in 0..n {
+                            adot += w[s] * da[s];
+                        }
+                        for s in 0..n {
+                            let de = w[s] * (da[s] - adot);
+                            dsi[s] = if e[s] > 0.0 { de } else { slope * de };
+                        }
+                        for (s, &j) in set.iter().enumerate() {
+                            let c = dsi[s] * inv;
+                            for (g, &x) in dqi.iter_mut().zip(&k[j * d..(j + 1) * d]) {
+                                *g += c * x;
+                            }
+                        }
+                        // Scatter into this task's rows (j is in i's env, hence in this task).
+                        let qi = &q[i * d..(i + 1) * d];
+                        for (s, &j) in set.iter().enumerate() {
+                            let (ck, cv) = (dsi[s] * inv, w[s]);
+                            let jr = j - r0;
+                            for (g, &x) in dk[jr * d..(jr + 1) * d].iter_mut().zip(qi) {
+                                *g += ck * x;
+                            }
+                            for (g, &x) in dv[jr * d..(jr + 1) * d].iter_mut().zip(dh) {
+                                *g += cv * x;
+                            }
+                        }
                     }
-                } else {
-                    for (h, &g) in dh.iter_mut().zip(gi) {
-                        *h = z * g;
-                    }
-                }
-                vrows.clear();
-                vrows.extend(set.iter().map(|&j| &v[j * d..(j + 1) * d]));
-                dots(&dh, &vrows, &mut da[..n]);
-                let (w, e) = (&weights[i * ks..i * ks + n], &scores[i * ks..i * ks + n]);
-                let mut adot = 0.0f32;
-                for s in 0..n {
-                    adot += w[s] * da[s];
-                }
-                for s in 0..n {
-                    let de = w[s] * (da[s] - adot);
-                    dsi[s] = if e[s] > 0.0 { de } else { slope * de };
-                }
-                for (s, &j) in set.iter().enumerate() {
-                    let c = dsi[s] * inv;
-                    for (g, &x) in dqi.iter_mut().zip(&k[j * d..(j + 1) * d]) {
-                        *g += c * x;
-                    }
-                }
-                // Scatter into this task's rows (j is in i's env, hence in this task).
-                let qi = &q[i * d..(i + 1) * d];
-                for (s, &j) in set.iter().enumerate() {
-                    let (ck, cv) = (dsi[s] * inv, w[s]);
-                    let jr = j - r0;
-                    for (g, &x) in dk[jr * d..(jr + 1) * d].iter_mut().zip(qi) {
-                        *g += ck * x;
-                    }
-                    for (g, &x) in dv[jr * d..(jr + 1) * d].iter_mut().zip(&dh) {
-                        *g += cv * x;
-                    }
-                }
-            }
+                },
+            )
         });
 }

@@ -22,6 +22,7 @@ pub mod optim;
 pub mod reduce;
 pub mod rl;
 pub mod rng;
+pub mod simd;
 pub mod softmax;
 
 /// Scalar type of the reference kernels: f32 for the backend, f64 for gradient checks.
