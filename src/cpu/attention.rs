@@ -450,6 +450,8 @@ struct EnvDots {
     bt: Vec<f32>,
     /// a_i · b_j at [i·L + j]
     all: Vec<f32>,
+    /// The rows asked for.
+    rows: Vec<usize>,
 }
 
 impl EnvDots {
@@ -463,6 +465,7 @@ impl EnvDots {
                 lanes,
                 bt: vec![0.0; d * lanes],
                 all: vec![0.0; n * lanes],
+                rows: Vec::with_capacity(n),
             });
         }
         None
@@ -472,14 +475,19 @@ impl EnvDots {
     #[inline(always)]
     fn compute(&mut self, a: &[f32], b: &[f32], want: impl Fn(usize) -> bool) {
         let (n, d, l) = (self.n, self.d, self.lanes);
+        self.rows.clear();
+        self.rows.extend((0..n).filter(|&i| want(i)));
+        if self.rows.is_empty() {
+            // A gated round with the whole env closed: nothing to transpose.
+            return;
+        }
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `new` built self only where AVX-512F is present; bt is [D][L].
         unsafe {
             transpose_rows(&b[..n * d], n, d, l, &mut self.bt)
         };
-        let rows: Vec<usize> = (0..n).filter(|&i| want(i)).collect();
         #[cfg(target_arch = "x86_64")]
-        for group in rows.chunks(4) {
+        for group in self.rows.chunks(4) {
             // Short groups repeat their last row (computed twice, stored once per copy).
             let g = |t: usize| group[t.min(group.len() - 1)];
             // SAFETY: `new` built self only where AVX-512F is present; the rows are below N.
