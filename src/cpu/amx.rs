@@ -5,7 +5,9 @@
 //!
 //! Layout. A is packed per panel of 32 rows into blocks of 32 rows × 32 k (two 16 × 32 A tiles,
 //! row stride 64 bytes); B is packed once per call into VNNI tiles of 16 k-pairs × 16 columns
-//! (one u32 per pair and column: the two k side by side); zeros pad m, n and k up to the tiles.
+//! (one u32 per pair and column: the two k side by side), the column tiles of one k block side by
+//! side (packed a k block per task, so B's rows are read once, in order); zeros pad m, n and k up
+//! to the tiles.
 //! Each panel runs 2 × 2 accumulator tiles (32 × 32 of C) over the k blocks: a whole block is
 //! loaded from (when accumulating) and stored to C by the tile unit in place, an edge block goes
 //! through a stack tile and only its valid part is written. Panels are split over rayon's threads;
@@ -265,69 +267,80 @@ mod kernel {
     // checks): their conversions use `vcvtne2ps2bf16` ([`convert`], [`vnni_pairs`]).
 
     /// B [k, n] into VNNI tiles, one u32 per (k-pair, column): bf16(B[2p, j]) in the low half,
-    /// bf16(B[2p + 1, j]) in the high half; pair p, column j of tile (nb, kb) at word
-    /// (p % 16)·16 + j % 16, tiles ordered nb-major.
-    fn pack_b(b: &[f32], sb: Strides, n: usize, k: usize, kbn: usize, bp: &mut [u32], par: bool) {
-        let fill = |(nb, t): (usize, &mut [u32])| {
+    /// bf16(B[2p + 1, j]) in the high half; pair p, column j of tile (kb, nb) at word
+    /// (p % 16)·16 + j % 16, tiles ordered kb-major (the `nbn` column tiles of one k block side
+    /// by side), so each task packs whole rows of B: a long-k B (the weight gradients' x) is read
+    /// once, in order.
+    #[allow(clippy::too_many_arguments)]
+    fn pack_b(
+        b: &[f32],
+        sb: Strides,
+        n: usize,
+        k: usize,
+        nbn: usize,
+        bp: &mut [u32],
+        par: bool,
+    ) {
+        let fill = |(kb, t): (usize, &mut [u32])| {
             // SAFETY: AVX-512 is present wherever this runs (`available`).
-            unsafe { pack_b_tiles(b, sb, n, k, nb, t) }
+            unsafe { pack_b_kblock(b, sb, n, k, kb, t) }
         };
         if par {
-            bp.par_chunks_mut(kbn * B_TILE / 2)
+            bp.par_chunks_mut(nbn * B_TILE / 2)
                 .enumerate()
                 .for_each(fill);
         } else {
-            bp.chunks_mut(kbn * B_TILE / 2).enumerate().for_each(fill);
+            bp.chunks_mut(nbn * B_TILE / 2).enumerate().for_each(fill);
         }
     }
 
-    /// The k tiles of B's column block `nb` (16 columns) into `t`.
+    /// The column tiles of B's k block `kb` (rows 32·kb .. 32·kb + 32) into `t`.
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
-    unsafe fn pack_b_tiles(b: &[f32], sb: Strides, n: usize, k: usize, nb: usize, t: &mut [u32]) {
-        let j0 = nb * 16;
-        let nv = n.saturating_sub(j0).min(16);
-        if nv < 16 || !k.is_multiple_of(KB) {
+    unsafe fn pack_b_kblock(b: &[f32], sb: Strides, n: usize, k: usize, kb: usize, t: &mut [u32]) {
+        let (k0, kv) = (kb * KB, (k - kb * KB).min(KB));
+        // Zero padding: k past the end, columns past n (the tiles cover whole 32-column pairs).
+        if kv < KB || t.len() / (B_TILE / 2) * 16 > n {
             t.fill(0);
         }
-        if nv == 0 {
-            return;
-        }
         let pair = |lo: f32, hi: f32| bf16_bits(lo) as u32 | (bf16_bits(hi) as u32) << 16;
-        // The word of pair p (k = 2p, 2p + 1) and column 0 of the block.
-        let at = |p: usize| (2 * p / KB) * (B_TILE / 2) + (p % (KB / 2)) * 16;
+        // The word of pair q of this block (k = k0 + 2q, k0 + 2q + 1) and column j.
+        let at = |q: usize, j: usize| (j / 16) * (B_TILE / 2) + q * 16 + j % 16;
         if sb.cs == 1 {
             use std::arch::x86_64::*;
-            // Rows 2p and 2p + 1 side by side: 16 contiguous words per pair, a whole block's
-            // through `vnni_pairs`.
-            for p in 0..k / 2 {
-                let r0 = &b[2 * p * sb.rs + j0..][..nv];
-                let r1 = &b[(2 * p + 1) * sb.rs + j0..][..nv];
-                let dst = &mut t[at(p)..][..nv];
-                if nv == 16 {
-                    _mm512_storeu_si512(dst.as_mut_ptr().cast(), vnni_pairs(r0, r1));
-                    continue;
-                }
-                for ((d, &lo), &hi) in dst.iter_mut().zip(r0).zip(r1) {
-                    *d = pair(lo, hi);
-                }
-            }
-            if k % 2 == 1 {
-                let r0 = &b[(k - 1) * sb.rs + j0..][..nv];
-                for (d, &lo) in t[at(k / 2)..][..nv].iter_mut().zip(r0) {
-                    *d = pair(lo, 0.0);
+            // Rows k0 + 2q and k0 + 2q + 1 side by side: 16 contiguous words per pair and
+            // column tile, a whole tile's through `vnni_pairs`.
+            let whole = n / 16 * 16;
+            for q in 0..kv.div_ceil(2) {
+                let r0 = &b[(k0 + 2 * q) * sb.rs..][..n];
+                let r1 = (2 * q + 1 < kv).then(|| &b[(k0 + 2 * q + 1) * sb.rs..][..n]);
+                match r1 {
+                    Some(r1) => {
+                        for j0 in (0..whole).step_by(16) {
+                            let v = vnni_pairs(&r0[j0..], &r1[j0..]);
+                            _mm512_storeu_si512(t[at(q, j0)..][..16].as_mut_ptr().cast(), v);
+                        }
+                        for j in whole..n {
+                            t[at(q, j)] = pair(r0[j], r1[j]);
+                        }
+                    }
+                    None => {
+                        for j in 0..n {
+                            t[at(q, j)] = pair(r0[j], 0.0);
+                        }
+                    }
                 }
             }
         } else {
-            for jj in 0..nv {
-                let col = (j0 + jj) * sb.cs;
-                for p in 0..k.div_ceil(2) {
-                    let lo = b[col + 2 * p * sb.rs];
-                    let hi = if 2 * p + 1 < k {
-                        b[col + (2 * p + 1) * sb.rs]
+            for j in 0..n {
+                let col = j * sb.cs;
+                for q in 0..kv.div_ceil(2) {
+                    let lo = b[col + (k0 + 2 * q) * sb.rs];
+                    let hi = if 2 * q + 1 < kv {
+                        b[col + (k0 + 2 * q + 1) * sb.rs]
                     } else {
                         0.0
                     };
-                    t[at(p) + jj] = pair(lo, hi);
+                    t[at(q, j)] = pair(lo, hi);
                 }
             }
         }
@@ -470,12 +483,15 @@ mod kernel {
     ///
     /// # Safety
     /// The tile configuration is loaded on this thread; `ap` holds `kbn` A blocks, `b0` and
-    /// `b1` point at `kbn` B tiles each, `c` covers 32 rows of 32 floats at stride `ldc`.
+    /// `b1` point at the first of `kbn` B tiles each, `bstep` u16 words apart; `c` covers 32 rows
+    /// of 32 floats at stride `ldc`.
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     unsafe fn block(
         ap: *const u16,
         b0: *const u16,
         b1: *const u16,
+        bstep: usize,
         kbn: usize,
         c: *mut f32,
         ldc: usize,
@@ -521,8 +537,8 @@ mod kernel {
                 "tdpbf16ps tmm3, tmm5, tmm7",
                 a0 = in(reg) a,
                 a1 = in(reg) a.add(16 * KB),
-                b0 = in(reg) b0.add(kb * B_TILE),
-                b1 = in(reg) b1.add(kb * B_TILE),
+                b0 = in(reg) b0.add(kb * bstep),
+                b1 = in(reg) b1.add(kb * bstep),
                 s = in(reg) 64usize,
                 options(nostack, readonly)
             );
@@ -568,7 +584,7 @@ mod kernel {
         scratch(&B_PACKED, |bp| {
             bp.resize(bp.len().max(nbn * kbn * B_TILE / 2), 0);
             let bp = &mut bp[..nbn * kbn * B_TILE / 2];
-            pack_b(b, sb, n, k, kbn, bp, par);
+            pack_b(b, sb, n, k, nbn, bp, par);
             panels(
                 a,
                 bp,
@@ -636,9 +652,11 @@ mod kernel {
                 // of 32 columns lie in this panel's chunk of C, an edge block goes to tmp (32 × 32).
                 unsafe {
                     asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+                    // u16 words from one k block's tiles to the next's.
+                    let bstep = nbn * B_TILE;
                     for jp in 0..nbn / 2 {
-                        let b0 = bp.as_ptr().cast::<u16>().add(2 * jp * kbn * B_TILE);
-                        let b1 = b0.add(kbn * B_TILE);
+                        let b0 = bp.as_ptr().cast::<u16>().add(2 * jp * B_TILE);
+                        let b1 = b0.add(B_TILE);
                         let j0 = jp * NR;
                         let nv = (n - j0).min(NR);
                         let fresh = match bias {
@@ -649,11 +667,11 @@ mod kernel {
                             // A whole block: the tiles load and store C in place.
                             let c = cc.as_mut_ptr().add(j0);
                             let start = if accumulate { Start::Load } else { fresh };
-                            block(ap.as_ptr(), b0, b1, kbn, c, n, start);
+                            block(ap.as_ptr(), b0, b1, bstep, kbn, c, n, start);
                             continue;
                         }
                         // An edge block: through the stack tile, then its valid part.
-                        block(ap.as_ptr(), b0, b1, kbn, tmp.as_mut_ptr(), NR, fresh);
+                        block(ap.as_ptr(), b0, b1, bstep, kbn, tmp.as_mut_ptr(), NR, fresh);
                         for r in 0..mv {
                             let dst = &mut cc[r * n + j0..][..nv];
                             let src = &tmp[r * NR..][..nv];
