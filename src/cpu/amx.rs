@@ -272,15 +272,7 @@ mod kernel {
     /// by side), so each task packs whole rows of B: a long-k B (the weight gradients' x) is read
     /// once, in order.
     #[allow(clippy::too_many_arguments)]
-    fn pack_b(
-        b: &[f32],
-        sb: Strides,
-        n: usize,
-        k: usize,
-        nbn: usize,
-        bp: &mut [u32],
-        par: bool,
-    ) {
+    fn pack_b(b: &[f32], sb: Strides, n: usize, k: usize, nbn: usize, bp: &mut [u32], par: bool) {
         let fill = |(kb, t): (usize, &mut [u32])| {
             // SAFETY: AVX-512 is present wherever this runs (`available`).
             unsafe { pack_b_kblock(b, sb, n, k, kb, t) }
@@ -482,13 +474,15 @@ mod kernel {
     /// unit.
     ///
     /// # Safety
-    /// The tile configuration is loaded on this thread; `ap` holds `kbn` A blocks, `b0` and
-    /// `b1` point at the first of `kbn` B tiles each, `bstep` u16 words apart; `c` covers 32 rows
+    /// The tile configuration is loaded on this thread; `ap` points at the first of `kbn` A
+    /// blocks, `astep` u16 words apart, `b0` and `b1` at the first of `kbn` B tiles each, `bstep`
+    /// words apart; `c` covers 32 rows
     /// of 32 floats at stride `ldc`.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     unsafe fn block(
         ap: *const u16,
+        astep: usize,
         b0: *const u16,
         b1: *const u16,
         bstep: usize,
@@ -525,7 +519,7 @@ mod kernel {
             ),
         }
         for kb in 0..kbn {
-            let a = ap.add(kb * A_BLOCK);
+            let a = ap.add(kb * astep);
             asm!(
                 "tileloadd tmm4, [{a0} + {s}]",
                 "tileloadd tmm5, [{a1} + {s}]",
@@ -585,6 +579,12 @@ mod kernel {
             bp.resize(bp.len().max(nbn * kbn * B_TILE / 2), 0);
             let bp = &mut bp[..nbn * kbn * B_TILE / 2];
             pack_b(b, sb, n, k, nbn, bp, par);
+            if let ASrc::Strided(a, sa) = a {
+                if sa.rs == 1 && sa.cs != 1 && kbn > KC {
+                    long_k(a, sa.cs, bp, c, m, n, k, nbn, init, par);
+                    return;
+                }
+            }
             panels(
                 a,
                 bp,
@@ -604,6 +604,155 @@ mod kernel {
     thread_local! {
         static B_PACKED: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
         static A_PANEL: std::cell::RefCell<Vec<u16>> = const { std::cell::RefCell::new(Vec::new()) };
+        static A_WHOLE: std::cell::RefCell<Vec<u16>> = const { std::cell::RefCell::new(Vec::new()) };
+        static PARTIAL: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+
+    /// k blocks per chunk of [`long_k`] (1 024 k): a chunk's A and B tiles stay in L2 while all
+    /// of C's blocks use them.
+    const KC: usize = 32;
+
+    /// A transposed with a long k (the weight gradients: A = dyᵀ, k = the row count): the whole
+    /// of A is packed first, a k block per task (its rows of dy read once, in order; blocks
+    /// kb-major), then each task multiplies one 32-row panel over one chunk of [`KC`] k blocks
+    /// into that chunk's partial C, and C = start + the partials summed in chunk order. The
+    /// chunks are fixed by k, not by the thread count, so the result does not depend on it.
+    #[allow(clippy::too_many_arguments)]
+    fn long_k(
+        a: &[f32],
+        ld: usize,
+        bp: &[u32],
+        c: &mut [f32],
+        m: usize,
+        n: usize,
+        k: usize,
+        nbn: usize,
+        init: Init,
+        par: bool,
+    ) {
+        let kbn = k.div_ceil(KB);
+        let np = m.div_ceil(MR);
+        let nch = kbn.div_ceil(KC);
+        // A partial C has whole panels (np·32 rows) of n columns.
+        let pl = np * MR * n;
+        scratch(&A_WHOLE, |ap| {
+            ap.resize(ap.len().max(kbn * np * A_BLOCK), 0);
+            let ap = &mut ap[..kbn * np * A_BLOCK];
+            let pack = |(kb, dst): (usize, &mut [u16])| {
+                // SAFETY: AVX-512 is present wherever this runs (`available`).
+                unsafe { pack_a_transposed_kblock(a, ld, m, k, kb, dst) }
+            };
+            if par {
+                ap.par_chunks_mut(np * A_BLOCK).enumerate().for_each(pack);
+            } else {
+                ap.chunks_mut(np * A_BLOCK).enumerate().for_each(pack);
+            }
+            let ap = &*ap;
+            scratch(&PARTIAL, |part| {
+                part.resize(part.len().max(nch * pl), 0.0);
+                let part = &mut part[..nch * pl];
+                let task = |(t, cc): (usize, &mut [f32])| {
+                    let (ch, p) = (t / np, t % np);
+                    let kb0 = ch * KC;
+                    let kbc = (kbn - kb0).min(KC);
+                    let mut tmp = [0f32; MR * NR];
+                    // SAFETY: as in `panels`; the A blocks of panel p from k block kb0 on are
+                    // np·A_BLOCK words apart, the B tiles nbn·B_TILE; cc is this panel's 32 rows
+                    // of the chunk's partial C.
+                    unsafe {
+                        asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
+                        let a0 = ap.as_ptr().add((kb0 * np + p) * A_BLOCK);
+                        let bstep = nbn * B_TILE;
+                        for jp in 0..nbn / 2 {
+                            let b0 = bp.as_ptr().cast::<u16>().add(kb0 * bstep + 2 * jp * B_TILE);
+                            let b1 = b0.add(B_TILE);
+                            let j0 = jp * NR;
+                            let nv = (n - j0).min(NR);
+                            let astep = np * A_BLOCK;
+                            if nv == NR {
+                                let c = cc.as_mut_ptr().add(j0);
+                                block(a0, astep, b0, b1, bstep, kbc, c, n, Start::Zero);
+                                continue;
+                            }
+                            block(
+                                a0,
+                                astep,
+                                b0,
+                                b1,
+                                bstep,
+                                kbc,
+                                tmp.as_mut_ptr(),
+                                NR,
+                                Start::Zero,
+                            );
+                            for r in 0..MR {
+                                cc[r * n + j0..][..nv].copy_from_slice(&tmp[r * NR..][..nv]);
+                            }
+                        }
+                        asm!("tilerelease", options(nostack, nomem));
+                    }
+                };
+                if par {
+                    part.par_chunks_mut(MR * n).enumerate().for_each(task);
+                } else {
+                    part.chunks_mut(MR * n).enumerate().for_each(task);
+                }
+                let part = &*part;
+                let reduce = |(rb, cr): (usize, &mut [f32])| {
+                    let e0 = rb * MR * n;
+                    for (e, dst) in cr.iter_mut().enumerate() {
+                        let mut s = part[e0 + e];
+                        for ch in 1..nch {
+                            s += part[ch * pl + e0 + e];
+                        }
+                        *dst = match init {
+                            Init::Zero => s,
+                            Init::Accumulate => *dst + s,
+                            Init::Bias(b) => b[(e0 + e) % n] + s,
+                        };
+                    }
+                };
+                if par {
+                    c[..m * n]
+                        .par_chunks_mut(MR * n)
+                        .enumerate()
+                        .for_each(reduce);
+                } else {
+                    c[..m * n].chunks_mut(MR * n).enumerate().for_each(reduce);
+                }
+            });
+        });
+    }
+
+    /// k block `kb` of a transposed A (A[i, kk] at `a[kk·ld + i]`) for every 32-row panel into
+    /// `dst` (panel p's block at p·A_BLOCK, the layout of [`pack_a`]): whole blocks through
+    /// [`pack_a_transposed_block`], edge blocks (rows past m, k past the end zero) one k at a time.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
+    unsafe fn pack_a_transposed_kblock(
+        a: &[f32],
+        ld: usize,
+        m: usize,
+        k: usize,
+        kb: usize,
+        dst: &mut [u16],
+    ) {
+        let (k0, kv) = (kb * KB, (k - kb * KB).min(KB));
+        let mut h = [0u16; MR];
+        for (p, blk) in dst.chunks_exact_mut(A_BLOCK).enumerate() {
+            let i0 = p * MR;
+            let mv = (m - i0).min(MR);
+            if mv == MR && kv == KB {
+                pack_a_transposed_block(a, ld, i0, k0, blk);
+                continue;
+            }
+            blk.fill(0);
+            for kk in 0..kv {
+                convert(&a[(k0 + kk) * ld + i0..][..mv], &mut h[..mv]);
+                for (r, &v) in h[..mv].iter().enumerate() {
+                    blk[r * KB + kk] = v;
+                }
+            }
+        }
     }
 
     /// Run `f` on this thread's buffer `key`, or on a fresh one where it is in use (a rayon
@@ -667,11 +816,21 @@ mod kernel {
                             // A whole block: the tiles load and store C in place.
                             let c = cc.as_mut_ptr().add(j0);
                             let start = if accumulate { Start::Load } else { fresh };
-                            block(ap.as_ptr(), b0, b1, bstep, kbn, c, n, start);
+                            block(ap.as_ptr(), A_BLOCK, b0, b1, bstep, kbn, c, n, start);
                             continue;
                         }
                         // An edge block: through the stack tile, then its valid part.
-                        block(ap.as_ptr(), b0, b1, bstep, kbn, tmp.as_mut_ptr(), NR, fresh);
+                        block(
+                            ap.as_ptr(),
+                            A_BLOCK,
+                            b0,
+                            b1,
+                            bstep,
+                            kbn,
+                            tmp.as_mut_ptr(),
+                            NR,
+                            fresh,
+                        );
                         for r in 0..mv {
                             let dst = &mut cc[r * n + j0..][..nv];
                             let src = &tmp[r * NR..][..nv];
