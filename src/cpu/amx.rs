@@ -271,19 +271,12 @@ mod kernel {
     /// (p % 16)·16 + j % 16, tiles ordered kb-major (the `nbn` column tiles of one k block side
     /// by side), so each task packs whole rows of B: a long-k B (the weight gradients' x) is read
     /// once, in order.
-    #[allow(clippy::too_many_arguments)]
     fn pack_b(b: &[f32], sb: Strides, n: usize, k: usize, nbn: usize, bp: &mut [u32], par: bool) {
         let fill = |(kb, t): (usize, &mut [u32])| {
             // SAFETY: AVX-512 is present wherever this runs (`available`).
             unsafe { pack_b_kblock(b, sb, n, k, kb, t) }
         };
-        if par {
-            bp.par_chunks_mut(nbn * B_TILE / 2)
-                .enumerate()
-                .for_each(fill);
-        } else {
-            bp.chunks_mut(nbn * B_TILE / 2).enumerate().for_each(fill);
-        }
+        each_chunk(par, bp, nbn * B_TILE / 2, fill);
     }
 
     /// The column tiles of B's k block `kb` (rows 32·kb .. 32·kb + 32) into `t`.
@@ -601,6 +594,20 @@ mod kernel {
         });
     }
 
+    /// `f((i, chunk i))` over `v`'s chunks of `size`, split over rayon's threads where `par`.
+    fn each_chunk<T: Send>(
+        par: bool,
+        v: &mut [T],
+        size: usize,
+        f: impl Fn((usize, &mut [T])) + Sync + Send,
+    ) {
+        if par {
+            v.par_chunks_mut(size).enumerate().for_each(f);
+        } else {
+            v.chunks_mut(size).enumerate().for_each(f);
+        }
+    }
+
     thread_local! {
         static B_PACKED: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
         static A_PANEL: std::cell::RefCell<Vec<u16>> = const { std::cell::RefCell::new(Vec::new()) };
@@ -642,11 +649,7 @@ mod kernel {
                 // SAFETY: AVX-512 is present wherever this runs (`available`).
                 unsafe { pack_a_transposed_kblock(a, ld, m, k, kb, dst) }
             };
-            if par {
-                ap.par_chunks_mut(np * A_BLOCK).enumerate().for_each(pack);
-            } else {
-                ap.chunks_mut(np * A_BLOCK).enumerate().for_each(pack);
-            }
+            each_chunk(par, ap, np * A_BLOCK, pack);
             let ap = &*ap;
             scratch(&PARTIAL, |part| {
                 part.resize(part.len().max(nch * pl), 0.0);
@@ -692,11 +695,7 @@ mod kernel {
                         asm!("tilerelease", options(nostack, nomem));
                     }
                 };
-                if par {
-                    part.par_chunks_mut(MR * n).enumerate().for_each(task);
-                } else {
-                    part.chunks_mut(MR * n).enumerate().for_each(task);
-                }
+                each_chunk(par, part, MR * n, task);
                 let part = &*part;
                 let reduce = |(rb, cr): (usize, &mut [f32])| {
                     let e0 = rb * MR * n;
@@ -712,14 +711,7 @@ mod kernel {
                         };
                     }
                 };
-                if par {
-                    c[..m * n]
-                        .par_chunks_mut(MR * n)
-                        .enumerate()
-                        .for_each(reduce);
-                } else {
-                    c[..m * n].chunks_mut(MR * n).enumerate().for_each(reduce);
-                }
+                each_chunk(par, &mut c[..m * n], MR * n, reduce);
             });
         });
     }
@@ -845,14 +837,7 @@ mod kernel {
                 }
             })
         };
-        if par {
-            c[..m * n]
-                .par_chunks_mut(MR * n)
-                .enumerate()
-                .for_each(panel);
-        } else {
-            c[..m * n].chunks_mut(MR * n).enumerate().for_each(panel);
-        }
+        each_chunk(par, &mut c[..m * n], MR * n, panel);
     }
 }
 
