@@ -7,6 +7,7 @@
 
 mod common;
 use ac2c_gpu::cpu::attention as cpu_attn;
+use ac2c_gpu::cpu::simd::{with_level, Level};
 use ac2c_gpu::engine::AttnOpts;
 use ac2c_gpu::gpu::attention::{self as gpu_attn, Variant};
 use common::*;
@@ -577,57 +578,63 @@ fn cpu_cases() -> Vec<Case> {
 /// The fast path (per-env dot products with lane j = agent j where the CPU has AVX-512F, else
 /// four accumulators) keeps the plain loops' summation order exactly, so it agrees with them bit
 /// for bit, except `out` with tanh, where the fast path's rational tanh is within 4.1e-7 of
-/// libm's (the tanh argument itself is bit-identical). Case ci draws from seed `seed0 + ci`.
+/// libm's (the tanh argument itself is bit-identical). Checked at every vector level this CPU has
+/// (`simd::with_level`: the portable build and the AVX2 one too, not only the widest). Case ci
+/// draws from seed `seed0 + ci`.
 fn fast_path_matches_naive(opts: AttnOpts, seed0: u64) {
     let out_tol = if opts.tanh { 4.1e-7 } else { 0.0 };
+    let levels = Level::available();
+    eprintln!("  attention fast path {opts:?} checked at {levels:?}");
     for (ci, c) in cpu_cases().into_iter().enumerate() {
         let x = inputs(seed0 + ci as u64, c);
-        let (f0, f1) = (
-            cpu_forward_with(opts, &x, c, true),
-            cpu_forward_with(opts, &x, c, false),
-        );
-        let name = format!("{opts:?} {c:?}");
-        assert_close(
-            &format!("out {name}"),
-            &f1.out,
-            &f0.out,
-            &row_dims(c),
-            out_tol,
-            0.0,
-        );
-        let sd = slot_dims(c);
-        assert_close(
-            &format!("scores {name}"),
-            &f1.scores,
-            &f0.scores,
-            &sd,
-            0.0,
-            0.0,
-        );
-        assert_close(
-            &format!("weights {name}"),
-            &f1.weights,
-            &f0.weights,
-            &sd,
-            0.0,
-            0.0,
-        );
-        let (b0, b1) = (
-            cpu_backward_with(opts, &x, &f0, c, true),
-            cpu_backward_with(opts, &x, &f0, c, false),
-        );
-        let rd = row_dims(c);
-        assert_close(&format!("dq {name}"), &b1.dq, &b0.dq, &rd, 0.0, 0.0);
-        assert_close(&format!("dk {name}"), &b1.dk, &b0.dk, &rd, 0.0, 0.0);
-        assert_close(&format!("dv {name}"), &b1.dv, &b0.dv, &rd, 0.0, 0.0);
-        assert_close(
-            &format!("dscores {name}"),
-            &b1.dscores,
-            &b0.dscores,
-            &sd,
-            0.0,
-            0.0,
-        );
+        let f0 = cpu_forward_with(opts, &x, c, true);
+        let b0 = cpu_backward_with(opts, &x, &f0, c, true);
+        for &level in &levels {
+            let (f1, b1) = with_level(level, || {
+                (
+                    cpu_forward_with(opts, &x, c, false),
+                    cpu_backward_with(opts, &x, &f0, c, false),
+                )
+            });
+            let name = format!("{opts:?} {c:?} {level:?}");
+            assert_close(
+                &format!("out {name}"),
+                &f1.out,
+                &f0.out,
+                &row_dims(c),
+                out_tol,
+                0.0,
+            );
+            let sd = slot_dims(c);
+            assert_close(
+                &format!("scores {name}"),
+                &f1.scores,
+                &f0.scores,
+                &sd,
+                0.0,
+                0.0,
+            );
+            assert_close(
+                &format!("weights {name}"),
+                &f1.weights,
+                &f0.weights,
+                &sd,
+                0.0,
+                0.0,
+            );
+            let rd = row_dims(c);
+            assert_close(&format!("dq {name}"), &b1.dq, &b0.dq, &rd, 0.0, 0.0);
+            assert_close(&format!("dk {name}"), &b1.dk, &b0.dk, &rd, 0.0, 0.0);
+            assert_close(&format!("dv {name}"), &b1.dv, &b0.dv, &rd, 0.0, 0.0);
+            assert_close(
+                &format!("dscores {name}"),
+                &b1.dscores,
+                &b0.dscores,
+                &sd,
+                0.0,
+                0.0,
+            );
+        }
     }
 }
 

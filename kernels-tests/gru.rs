@@ -5,6 +5,7 @@
 
 mod common;
 use ac2c_gpu::cpu;
+use ac2c_gpu::cpu::simd::{with_level, Level};
 use ac2c_gpu::gpu;
 use common::*;
 
@@ -357,11 +358,37 @@ fn gru_fast_path_matches_naive() {
         let gi = uniform(&mut r, rows * 3 * d, -3.0, 3.0);
         let gh = uniform(&mut r, rows * 3 * d, -3.0, 3.0);
         let (mut ho0, mut sv0) = (vec![0.0; rows * d], vec![0.0; rows * 4 * d]);
-        let (mut ho1, mut sv1) = (vec![1.0; rows * d], vec![1.0; rows * 4 * d]);
         cpu::gru::gru_cell_forward_naive(&gi, &gh, &c.h, &mut ho0, &mut sv0, rows, d);
-        cpu::gru::gru_cell_forward(&gi, &gh, &c.h, &mut ho1, &mut sv1, rows, d);
-        assert_close(&format!("cell h' {name}"), &ho1, &ho0, &dims, ATOL, RTOL);
-        compare_saved(&format!("cell {name}"), &sv1, &sv0, rows, d, [ATOL; 4]);
+        // At every vector level this CPU has (the portable build too): within the tolerance of
+        // the plain cell, and bit for bit the same as each other (the same arithmetic).
+        let mut widest: Option<(Vec<f32>, Vec<f32>)> = None;
+        for level in Level::available().into_iter().rev() {
+            let (mut ho1, mut sv1) = (vec![1.0; rows * d], vec![1.0; rows * 4 * d]);
+            with_level(level, || {
+                cpu::gru::gru_cell_forward(&gi, &gh, &c.h, &mut ho1, &mut sv1, rows, d)
+            });
+            let name = format!("{name} {level:?}");
+            assert_close(&format!("cell h' {name}"), &ho1, &ho0, &dims, ATOL, RTOL);
+            compare_saved(&format!("cell {name}"), &sv1, &sv0, rows, d, [ATOL; 4]);
+            let (wh, ws) = widest.get_or_insert_with(|| (ho1.clone(), sv1.clone()));
+            assert_close(
+                &format!("cell h' vs widest {name}"),
+                &ho1,
+                wh,
+                &dims,
+                0.0,
+                0.0,
+            );
+            let sdims = [("row", rows), ("saved", 4 * d)];
+            assert_close(
+                &format!("saved vs widest {name}"),
+                &sv1,
+                ws,
+                &sdims,
+                0.0,
+                0.0,
+            );
+        }
         let n3 = rows * 3 * d;
         let (mut dgi0, mut dgh0, mut dh0) = (vec![0.0; n3], vec![0.0; n3], vec![0.0; rows * d]);
         let (mut dgi1, mut dgh1, mut dh1) = (vec![1.0; n3], vec![1.0; n3], vec![1.0; rows * d]);

@@ -27,6 +27,7 @@
 
 use rayon::prelude::*;
 
+use super::simd::Level;
 use super::{Real, ROW_CHUNK};
 
 /// How the attention scores and the output are shaped. AC2C (DESIGN §2) uses `AttnOpts::AC2C`.
@@ -441,7 +442,7 @@ fn dots(a: &[f32], bs: &[&[f32]], acc: &mut [f32]) {
 /// the plain loop's chain, so bit for bit [`dots`]): b's rows are transposed once per env into
 /// [D][L] (L = N rounded up to 16 lanes, zero padded), then each requested row i runs
 /// Σ_c a_i[c] · bᵀ[c][·] with lane j = agent j, four rows side by side. Built where the CPU has
-/// AVX-512F ([`EnvDots::new`] gives `None` elsewhere, and the callers use [`dots`]).
+/// AVX-512F ([`EnvDots::new`] gives `None` below [`Level::Avx512`], and the callers use [`dots`]).
 struct EnvDots {
     n: usize,
     d: usize,
@@ -455,9 +456,9 @@ struct EnvDots {
 }
 
 impl EnvDots {
-    fn new(n: usize, d: usize) -> Option<EnvDots> {
+    fn new(level: Level, n: usize, d: usize) -> Option<EnvDots> {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") {
+        if level.min(Level::detected()) == Level::Avx512 {
             let lanes = n.div_ceil(16) * 16;
             return Some(EnvDots {
                 n,
@@ -627,17 +628,20 @@ pub fn forward(
     let inv = 1.0 / (d as f32).sqrt();
     let slope = opts.slope;
     let tr = envs_per_task(dm.n) * dm.n;
+    // Read on this thread, used by the tasks on rayon's.
+    let level = super::simd::level();
     out.par_chunks_mut(tr * d)
         .zip(scores.par_chunks_mut(tr * ks))
         .zip(weights.par_chunks_mut(tr * ks))
         .enumerate()
         .for_each(|(t, ((out, sc), wt))| {
-            super::simd::with_simd(
+            super::simd::run_at(
+                level,
                 #[inline(always)]
                 || {
                     let mut set = Vec::with_capacity(ks);
                     let mut krows: Vec<&[f32]> = Vec::with_capacity(ks);
-                    let mut env = EnvDots::new(dm.n, d);
+                    let mut env = EnvDots::new(level, dm.n, d);
                     for (r, ((o, e), a)) in out
                         .chunks_exact_mut(d)
                         .zip(sc.chunks_exact_mut(ks))
@@ -745,13 +749,16 @@ pub fn backward(
     let inv = 1.0 / (d as f32).sqrt();
     let slope = opts.slope;
     let tr = envs_per_task(dm.n) * dm.n;
+    // Read on this thread, used by the tasks on rayon's.
+    let level = super::simd::level();
     dq.par_chunks_mut(tr * d)
         .zip(dk.par_chunks_mut(tr * d))
         .zip(dv.par_chunks_mut(tr * d))
         .zip(dscores.par_chunks_mut(tr * ks))
         .enumerate()
         .for_each(|(t, (((dq, dk), dv), ds))| {
-            super::simd::with_simd(
+            super::simd::run_at(
+                level,
                 #[inline(always)]
                 || {
                     let r0 = t * tr;
@@ -760,7 +767,7 @@ pub fn backward(
                     let mut dh_env = vec![0.0f32; dm.n * d];
                     let mut da = vec![0.0f32; ks];
                     let mut vrows: Vec<&[f32]> = Vec::with_capacity(ks);
-                    let mut env = EnvDots::new(dm.n, d);
+                    let mut env = EnvDots::new(level, dm.n, d);
                     dk.fill(0.0);
                     dv.fill(0.0);
                     for (r, (dqi, dsi)) in dq

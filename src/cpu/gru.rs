@@ -23,7 +23,7 @@ fn sigmoid<R: Real>(v: R) -> R {
 // Branch-free f32 exp / sigmoid / tanh for the fast cell: libm's `expf`/`tanhf` are scalar calls
 // that made the gate pass cost as much as the two GEMMs (B = 40 960, D = 128, release: ~175 ms on
 // one thread with libm, 16 ms on two with these); these inline into the row loop, which then
-// vectorises (AVX2 when the CPU has it, see `cell_forward_block`). Cephes-style range reduction
+// vectorises (AVX-512 or AVX2 where the CPU has it, see `cell_forward_biased`). Cephes-style range reduction
 // and minimax polynomials; the test `gru_fast_math_matches_f64` bounds their error (≤ 3 ulp for
 // exp, ≤ 4 for tanh; measured ≤ 1.2 ulp on its sweep).
 
@@ -184,67 +184,6 @@ fn cell_forward_rows_f32(
     }
 }
 
-/// [`cell_forward_rows_f32`] compiled for AVX-512 (16 lanes).
-///
-/// # Safety
-/// The CPU must support AVX-512F (checked by the caller).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn cell_forward_rows_avx512(
-    gi: &[f32],
-    gh: &[f32],
-    b: (&[f32], &[f32]),
-    h: &[f32],
-    h_out: &mut [f32],
-    saved: &mut [f32],
-    d: usize,
-) {
-    cell_forward_rows_f32(gi, gh, b, h, h_out, saved, d)
-}
-
-/// [`cell_forward_rows_f32`] compiled for AVX2 (8 lanes).
-///
-/// # Safety
-/// The CPU must support AVX2 (checked by the caller).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn cell_forward_rows_avx2(
-    gi: &[f32],
-    gh: &[f32],
-    b: (&[f32], &[f32]),
-    h: &[f32],
-    h_out: &mut [f32],
-    saved: &mut [f32],
-    d: usize,
-) {
-    cell_forward_rows_f32(gi, gh, b, h, h_out, saved, d)
-}
-
-/// The fast cell over a block of rows: the AVX-512 or AVX2 build when the CPU has it, else
-/// portable code (the same arithmetic in each).
-fn cell_forward_block(
-    gi: &[f32],
-    gh: &[f32],
-    b: (&[f32], &[f32]),
-    h: &[f32],
-    h_out: &mut [f32],
-    saved: &mut [f32],
-    d: usize,
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: AVX-512F support was just checked.
-            return unsafe { cell_forward_rows_avx512(gi, gh, b, h, h_out, saved, d) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: AVX2 support was just checked.
-            return unsafe { cell_forward_rows_avx2(gi, gh, b, h, h_out, saved, d) };
-        }
-    }
-    cell_forward_rows_f32(gi, gh, b, h, h_out, saved, d)
-}
-
 /// One row of the cell backward (forward lines inverted):
 ///   h' = (1 − z) ⊙ n + z ⊙ h   →  dn = dh'(1 − z),  dz = dh'(h − n),  dh = dh' z
 ///   n  = tanh(gi_n + r ⊙ gh_n) →  da_n = dn(1 − n²);  dgi_n = da_n;  dgh_n = da_n r;  dr = da_n gh_n
@@ -376,13 +315,22 @@ fn cell_forward_biased(
     }
     assert!(b.0.len() >= 3 * d && b.1.len() >= 3 * d, "gru: biases [3D]");
     let c = ROW_CHUNK;
+    // Read on this thread, used by the tasks on rayon's: the AVX-512 or AVX2 build of the row
+    // loop where the CPU has it (the same arithmetic in each).
+    let level = super::simd::level();
     h_out[..rows * d]
         .par_chunks_mut(c * d)
         .zip(saved[..rows * 4 * d].par_chunks_mut(c * 4 * d))
         .zip(gi[..rows * 3 * d].par_chunks(c * 3 * d))
         .zip(gh[..rows * 3 * d].par_chunks(c * 3 * d))
         .zip(h[..rows * d].par_chunks(c * d))
-        .for_each(|((((ho, sv), gi), gh), h)| cell_forward_block(gi, gh, b, h, ho, sv, d));
+        .for_each(|((((ho, sv), gi), gh), h)| {
+            super::simd::run_at(
+                level,
+                #[inline(always)]
+                || cell_forward_rows_f32(gi, gh, b, h, ho, sv, d),
+            )
+        });
 }
 
 /// Fast f32 cell backward, same contract as [`gru_cell_backward_naive`]: one fused pass, rows in

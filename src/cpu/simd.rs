@@ -1,13 +1,73 @@
 //! Vector-unit helpers shared by the CPU kernels.
 
-/// Run `f` compiled for the widest vector unit this CPU has: AVX-512F or AVX2 where detected
-/// (checked once per process by std's cache), else the baseline build. The crate targets
-/// baseline x86-64 (SSE2), so loops over D vectorise 4 wide unless they run inside such a
-/// function; `f` and what it calls must inline into it (`#[inline(always)]` on the closure and
-/// its helpers) to be compiled for the wider unit. The arithmetic is the same in every build
-/// (Rust never contracts a·b + c into an FMA), so the results are bit for bit the same.
+use std::cell::Cell;
+
+/// The vector unit a kernel's hot loops are compiled for ([`run_at`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Level {
+    /// Baseline x86-64 (SSE2) or the target's default: what the crate is compiled for.
+    Baseline,
+    Avx2,
+    Avx512,
+}
+
+impl Level {
+    /// The widest unit this CPU has (std caches the detection).
+    pub fn detected() -> Level {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Level::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                return Level::Avx2;
+            }
+        }
+        Level::Baseline
+    }
+
+    /// Every level this CPU can run, narrowest first.
+    pub fn available() -> Vec<Level> {
+        [Level::Baseline, Level::Avx2, Level::Avx512]
+            .into_iter()
+            .filter(|&l| l <= Level::detected())
+            .collect()
+    }
+}
+
+thread_local! {
+    static CAP: Cell<Option<Level>> = const { Cell::new(None) };
+}
+
+/// The level the kernels called on this thread use: the detected one, or narrower inside
+/// [`with_level`]. A kernel reads it once, on the calling thread, and hands it to its tasks (which
+/// run on rayon's threads).
+pub fn level() -> Level {
+    let d = Level::detected();
+    CAP.with(Cell::get).map_or(d, |c| c.min(d))
+}
+
+/// Run `f` with [`level`] capped at `cap` on this thread (restored afterwards, also on panic):
+/// the tests hold the portable paths to the wide ones this way.
+pub fn with_level<R>(cap: Level, f: impl FnOnce() -> R) -> R {
+    struct Restore(Option<Level>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            CAP.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(CAP.with(|c| c.replace(Some(cap))));
+    f()
+}
+
+/// Run `f` compiled for `level` (at most [`Level::detected`]: a wider one runs the widest
+/// detected). The crate targets baseline x86-64 (SSE2), so loops over D vectorise 4 wide unless
+/// they run inside such a function; `f` and what it calls must inline into it (`#[inline(always)]`
+/// on the closure and its helpers) to be compiled for the wider unit. The arithmetic is the same
+/// in every build (Rust never contracts a·b + c into an FMA), so the results are bit for bit the
+/// same.
 #[inline(always)]
-pub fn with_simd<R>(f: impl FnOnce() -> R) -> R {
+pub fn run_at<R>(level: Level, f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
     {
         /// # Safety
@@ -22,15 +82,15 @@ pub fn with_simd<R>(f: impl FnOnce() -> R) -> R {
         unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
             f()
         }
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: AVX-512F was just detected.
-            return unsafe { avx512(f) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: AVX2 was just detected.
-            return unsafe { avx2(f) };
+        match level.min(Level::detected()) {
+            // SAFETY: `detected` found AVX-512F.
+            Level::Avx512 => return unsafe { avx512(f) },
+            // SAFETY: `detected` found AVX2.
+            Level::Avx2 => return unsafe { avx2(f) },
+            Level::Baseline => {}
         }
     }
+    let _ = level;
     f()
 }
 
