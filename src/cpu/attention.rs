@@ -578,9 +578,10 @@ pub fn tanh_fast(x: f32) -> f32 {
 }
 
 /// Fast f32 forward (the CPU backend's), same contract and summation orders as
-/// [`forward_naive`]: envs in parallel, dot products four slots at a time, the weighted sum and
-/// [`tanh_fast`] vectorised over D. Only the tanh differs from the plain loops (≤ 4.1e-7; without
-/// tanh the two agree bit for bit).
+/// [`forward_naive`]: envs in parallel, the scores of a whole env at once ([`EnvDots`], with
+/// AVX-512F) or four slots at a time ([`dots`]), the weighted sum and [`tanh_fast`] vectorised
+/// over D in the widest build the CPU runs ([`super::simd::run_at`]). Only the tanh differs from
+/// the plain loops (≤ 4.1e-7; without tanh the two agree bit for bit).
 #[allow(clippy::too_many_arguments)]
 pub fn forward(
     opts: AttnOpts,
@@ -707,9 +708,10 @@ pub fn forward(
 }
 
 /// Fast f32 backward (the CPU backend's), same contract and summation orders as
-/// [`backward_naive`]. Envs in parallel; within an env, pass 1 (dscores, dq) for every row, then
-/// dk and dv scattered in (source agent, slot) ascending order, which is, for each j, the order
-/// of the shader's gather. dq, dk, dv [B, D] and dscores [B, K+1] are written.
+/// [`backward_naive`]. Envs in parallel; within an env, dh of every row first (and its dots with
+/// every v, as in the forward), then pass 1 (dscores, dq) for every row, with dk and dv scattered
+/// in (source agent, slot) ascending order, which is, for each j, the order of the shader's
+/// gather. dq, dk, dv [B, D] and dscores [B, K+1] are written.
 #[allow(clippy::too_many_arguments)]
 pub fn backward(
     opts: AttnOpts,
