@@ -578,8 +578,8 @@ pub fn tanh_fast(x: f32) -> f32 {
 }
 
 /// Fast f32 forward (the CPU backend's), same contract and summation orders as
-/// [`forward_naive`]: envs in parallel, the scores of a whole env at once ([`EnvDots`], with
-/// AVX-512F) or four slots at a time ([`dots`]), the weighted sum and [`tanh_fast`] vectorised
+/// [`forward_naive`]: envs in parallel, the scores of a whole env at once (`EnvDots`, with
+/// AVX-512F) or four slots at a time (`dots`), the weighted sum and [`tanh_fast`] vectorised
 /// over D in the widest build the CPU runs ([`super::simd::run_at`]). Only the tanh differs from
 /// the plain loops (≤ 4.1e-7; without tanh the two agree bit for bit).
 #[allow(clippy::too_many_arguments)]
