@@ -23,9 +23,9 @@ fn sigmoid<R: Real>(v: R) -> R {
 // Branch-free f32 exp / sigmoid / tanh for the fast cell: libm's `expf`/`tanhf` are scalar calls
 // that made the gate pass cost as much as the two GEMMs (B = 40 960, D = 128, release: ~175 ms on
 // one thread with libm, 16 ms on two with these); these inline into the row loop, which then
-// vectorises (AVX-512 or AVX2 where the CPU has it, see `cell_forward_biased`). Cephes-style range reduction
-// and minimax polynomials; the test `gru_fast_math_matches_f64` bounds their error (≤ 3 ulp for
-// exp, ≤ 4 for tanh; measured ≤ 1.2 ulp on its sweep).
+// vectorises (AVX-512 or AVX2 where the CPU has it, see `cell_forward_biased`). Cephes-style
+// range reduction and minimax polynomials; the test `gru_fast_math_matches_f64` bounds their
+// error (≤ 3 ulp for exp, ≤ 4 for tanh; measured ≤ 1.2 ulp on its sweep).
 
 /// e^x in f32 (within 1 ulp on the test sweep). Inputs are clamped to [−87.3, 88.3], where e^x is a normal f32.
 #[inline(always)]
