@@ -404,19 +404,16 @@ fn envs_per_task(n: usize) -> usize {
     (ROW_CHUNK / n).max(1)
 }
 
-/// acc[s] = Σ_c a[c] · b_s[c] for every row b_s in `bs`, c ascending (the shader's order). Four
-/// independent accumulators at a time keep the FMA pipes busy without reordering any sum.
+/// acc[s] = Σ_c a[c] · b_j[c] for every row j = `set[s]` of `b` [·, D] (D = a's length), c
+/// ascending (the shader's order). Four independent accumulators at a time keep the FMA pipes
+/// busy without reordering any sum.
 #[inline(always)]
-fn dots(a: &[f32], bs: &[&[f32]], acc: &mut [f32]) {
+fn dots(a: &[f32], b: &[f32], set: &[usize], acc: &mut [f32]) {
     let d = a.len();
+    let row = |s: usize| &b[set[s] * d..][..d];
     let mut s = 0;
-    while s + 4 <= bs.len() {
-        let (b0, b1, b2, b3) = (
-            &bs[s][..d],
-            &bs[s + 1][..d],
-            &bs[s + 2][..d],
-            &bs[s + 3][..d],
-        );
+    while s + 4 <= set.len() {
+        let (b0, b1, b2, b3) = (row(s), row(s + 1), row(s + 2), row(s + 3));
         let (mut x0, mut x1, mut x2, mut x3) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
         for c in 0..d {
             let ac = a[c];
@@ -428,13 +425,36 @@ fn dots(a: &[f32], bs: &[&[f32]], acc: &mut [f32]) {
         acc[s..s + 4].copy_from_slice(&[x0, x1, x2, x3]);
         s += 4;
     }
-    for t in s..bs.len() {
-        let b = &bs[t][..d];
+    for t in s..set.len() {
+        let b = row(t);
         let mut x = 0.0f32;
         for c in 0..d {
             x += a[c] * b[c];
         }
         acc[t] = x;
+    }
+}
+
+/// acc[s] = a · b_j for j = `set[s]`, where `a` is row `base + il` of the env whose rows start at
+/// `base`: read from `env` where it holds the env's dots (computed with that row wanted), else by
+/// [`dots`]; bit for bit the same either way.
+#[inline(always)]
+fn set_dots(
+    env: Option<&EnvDots>,
+    a: &[f32],
+    b: &[f32],
+    base: usize,
+    il: usize,
+    set: &[usize],
+    acc: &mut [f32],
+) {
+    match env {
+        Some(env) => {
+            for (x, &j) in acc.iter_mut().zip(set) {
+                *x = env.get(il, j - base);
+            }
+        }
+        None => dots(a, b, set, acc),
     }
 }
 
@@ -641,7 +661,6 @@ pub fn forward(
                 #[inline(always)]
                 || {
                     let mut set = Vec::with_capacity(ks);
-                    let mut krows: Vec<&[f32]> = Vec::with_capacity(ks);
                     let mut env = EnvDots::new(level, dm.n, d);
                     for (r, ((o, e), a)) in out
                         .chunks_exact_mut(d)
@@ -663,15 +682,8 @@ pub fn forward(
                         }
                         set_rows(i, idx, count, dm, &mut set);
                         let n = set.len();
-                        if let Some(env) = &env {
-                            for (x, &j) in e[..n].iter_mut().zip(&set) {
-                                *x = env.get(i - base, j - base);
-                            }
-                        } else {
-                            krows.clear();
-                            krows.extend(set.iter().map(|&j| &k[j * d..(j + 1) * d]));
-                            dots(&q[i * d..(i + 1) * d], &krows, &mut e[..n]);
-                        }
+                        let qi = &q[i * d..(i + 1) * d];
+                        set_dots(env.as_ref(), qi, k, base, i - base, &set, &mut e[..n]);
                         for x in &mut e[..n] {
                             *x = leaky(*x * inv, slope);
                         }
@@ -768,7 +780,6 @@ pub fn backward(
                     // dh of every row of the current env (0 on closed rows).
                     let mut dh_env = vec![0.0f32; dm.n * d];
                     let mut da = vec![0.0f32; ks];
-                    let mut vrows: Vec<&[f32]> = Vec::with_capacity(ks);
                     let mut env = EnvDots::new(level, dm.n, d);
                     dk.fill(0.0);
                     dv.fill(0.0);
@@ -812,15 +823,7 @@ pub fn backward(
                         set_rows(i, idx, count, dm, &mut set);
                         let n = set.len();
                         let dh = &dh_env[(i - base) * d..(i - base + 1) * d];
-                        if let Some(env) = &env {
-                            for (x, &j) in da[..n].iter_mut().zip(&set) {
-                                *x = env.get(i - base, j - base);
-                            }
-                        } else {
-                            vrows.clear();
-                            vrows.extend(set.iter().map(|&j| &v[j * d..(j + 1) * d]));
-                            dots(dh, &vrows, &mut da[..n]);
-                        }
+                        set_dots(env.as_ref(), dh, v, base, i - base, &set, &mut da[..n]);
                         let (w, e) = (&weights[i * ks..i * ks + n], &scores[i * ks..i * ks + n]);
                         let mut adot = 0.0f32;
                         for s in 0..n {
