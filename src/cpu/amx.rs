@@ -168,8 +168,8 @@ pub fn matmul_bf16(
 
 /// AMX path of [`super::gemm::matmul_init`]: A one strided matrix or the column-wise
 /// concatenation of row-major blocks (its panels packed straight from the blocks, bit for bit the
-/// concatenation's), C started as `init` says. With [`Init::Bias`] the accumulator tiles start from the bias (a stride-0 tile
-/// load), so C is neither seeded nor read. Extents checked by the caller, m, n, k ≥ 1; panics
+/// concatenation's), C started as `init` says. With [`Init::Bias`] the accumulator tiles start
+/// from the bias (a stride-0 tile load), so C is neither seeded nor read. Extents checked by the caller, m, n, k ≥ 1; panics
 /// where [`available`] is false.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_init_bf16(
@@ -334,6 +334,13 @@ mod kernel {
     /// Rows i0 .. i0 + mv of A into k blocks of 32 rows × 32 k (row stride 32 words).
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
     unsafe fn pack_a(a: &[f32], sa: Strides, i0: usize, mv: usize, k: usize, ap: &mut [u16]) {
+        if sa.rs == 1 && sa.cs != 1 {
+            // A transposed (dW's dyᵀ): block by block, each padding itself.
+            for (kb, blk) in ap.chunks_exact_mut(A_BLOCK).enumerate() {
+                pack_a_transposed_one(a, sa.cs, i0, mv, k, kb, blk);
+            }
+            return;
+        }
         if mv < MR || !k.is_multiple_of(KB) {
             ap.fill(0);
         }
@@ -344,22 +351,6 @@ mod kernel {
                     convert(src, &mut ap[kb * A_BLOCK + r * KB..][..src.len()]);
                 }
             }
-        } else if sa.rs == 1 {
-            // A transposed (dW's dyᵀ): the panel's 32 rows of one k are contiguous. Whole
-            // 32 × 32 blocks go through registers (`pack_a_transposed_block`); the rest converts
-            // one k at a time and scatters down the block's rows.
-            let whole = if mv == MR { k / KB } else { 0 };
-            for kb in 0..whole {
-                pack_a_transposed_block(a, sa.cs, i0, kb * KB, &mut ap[kb * A_BLOCK..][..A_BLOCK]);
-            }
-            let mut h = [0u16; MR];
-            for kk in whole * KB..k {
-                convert(&a[kk * sa.cs + i0..][..mv], &mut h[..mv]);
-                let blk = (kk / KB) * A_BLOCK + kk % KB;
-                for (r, &v) in h[..mv].iter().enumerate() {
-                    ap[blk + r * KB] = v;
-                }
-            }
         } else {
             for kk in 0..k {
                 let base = kk * sa.cs + i0 * sa.rs;
@@ -367,6 +358,36 @@ mod kernel {
                 for r in 0..mv {
                     ap[blk + r * KB] = bf16_bits(a[base + r * sa.rs]);
                 }
+            }
+        }
+    }
+
+    /// Block `kb` (k 32·kb .. 32·kb + 32) of the panel at rows i0 .. i0 + mv of a transposed A
+    /// (A[i, kk] at `a[kk·ld + i]`) into `blk`, the layout of [`pack_a`]: a whole block through
+    /// [`pack_a_transposed_block`]; an edge block (mv < 32 or k past the end, both zero) one k at
+    /// a time, the panel's rows of one k contiguous, converted together and scattered down the
+    /// block's rows.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
+    unsafe fn pack_a_transposed_one(
+        a: &[f32],
+        ld: usize,
+        i0: usize,
+        mv: usize,
+        k: usize,
+        kb: usize,
+        blk: &mut [u16],
+    ) {
+        let (k0, kv) = (kb * KB, (k - kb * KB).min(KB));
+        if mv == MR && kv == KB {
+            pack_a_transposed_block(a, ld, i0, k0, blk);
+            return;
+        }
+        blk.fill(0);
+        let mut h = [0u16; MR];
+        for kk in 0..kv {
+            convert(&a[(k0 + kk) * ld + i0..][..mv], &mut h[..mv]);
+            for (r, &v) in h[..mv].iter().enumerate() {
+                blk[r * KB + kk] = v;
             }
         }
     }
@@ -469,8 +490,7 @@ mod kernel {
     /// # Safety
     /// The tile configuration is loaded on this thread; `ap` points at the first of `kbn` A
     /// blocks, `astep` u16 words apart, `b0` and `b1` at the first of `kbn` B tiles each, `bstep`
-    /// words apart; `c` covers 32 rows
-    /// of 32 floats at stride `ldc`.
+    /// words apart; `c` covers 32 rows of 32 floats at stride `ldc`.
     #[inline(always)]
     #[allow(clippy::too_many_arguments)]
     unsafe fn block(
@@ -553,16 +573,6 @@ mod kernel {
     ) {
         let kbn = k.div_ceil(KB);
         let nbn = n.div_ceil(NR) * 2;
-        // The bias padded to whole 32-column blocks (the tiles load 32 at a time).
-        let bias: Option<Vec<f32>> = match init {
-            Init::Bias(b) => {
-                let mut v = vec![0.0; nbn / 2 * NR];
-                v[..n].copy_from_slice(&b[..n]);
-                Some(v)
-            }
-            _ => None,
-        };
-        let accumulate = matches!(init, Init::Accumulate);
         // Small problems: threads cost more than they save (as the f32 path).
         let par = 2 * m * n * k >= 1 << 20;
         // Packed B and each thread's A panel live in thread-local buffers that only grow:
@@ -578,6 +588,16 @@ mod kernel {
                     return;
                 }
             }
+            // The bias padded to whole 32-column blocks (the tiles load 32 at a time).
+            let bias: Option<Vec<f32>> = match init {
+                Init::Bias(b) => {
+                    let mut v = vec![0.0; nbn / 2 * NR];
+                    v[..n].copy_from_slice(&b[..n]);
+                    Some(v)
+                }
+                _ => None,
+            };
+            let accumulate = matches!(init, Init::Accumulate);
             panels(
                 a,
                 bp,
@@ -645,9 +665,13 @@ mod kernel {
         scratch(&A_WHOLE, |ap| {
             ap.resize(ap.len().max(kbn * np * A_BLOCK), 0);
             let ap = &mut ap[..kbn * np * A_BLOCK];
+            // k block kb of every panel (panel p's block at p·A_BLOCK).
             let pack = |(kb, dst): (usize, &mut [u16])| {
-                // SAFETY: AVX-512 is present wherever this runs (`available`).
-                unsafe { pack_a_transposed_kblock(a, ld, m, k, kb, dst) }
+                for (p, blk) in dst.chunks_exact_mut(A_BLOCK).enumerate() {
+                    let mv = (m - p * MR).min(MR);
+                    // SAFETY: AVX-512 is present wherever this runs (`available`).
+                    unsafe { pack_a_transposed_one(a, ld, p * MR, mv, k, kb, blk) }
+                }
             };
             each_chunk(par, ap, np * A_BLOCK, pack);
             let ap = &*ap;
@@ -665,13 +689,12 @@ mod kernel {
                     unsafe {
                         asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
                         let a0 = ap.as_ptr().add((kb0 * np + p) * A_BLOCK);
-                        let bstep = nbn * B_TILE;
+                        let (astep, bstep) = (np * A_BLOCK, nbn * B_TILE);
                         for jp in 0..nbn / 2 {
                             let b0 = bp.as_ptr().cast::<u16>().add(kb0 * bstep + 2 * jp * B_TILE);
                             let b1 = b0.add(B_TILE);
                             let j0 = jp * NR;
                             let nv = (n - j0).min(NR);
-                            let astep = np * A_BLOCK;
                             if nv == NR {
                                 let c = cc.as_mut_ptr().add(j0);
                                 block(a0, astep, b0, b1, bstep, kbc, c, n, Start::Zero);
@@ -714,37 +737,6 @@ mod kernel {
                 each_chunk(par, &mut c[..m * n], MR * n, reduce);
             });
         });
-    }
-
-    /// k block `kb` of a transposed A (A[i, kk] at `a[kk·ld + i]`) for every 32-row panel into
-    /// `dst` (panel p's block at p·A_BLOCK, the layout of [`pack_a`]): whole blocks through
-    /// [`pack_a_transposed_block`], edge blocks (rows past m, k past the end zero) one k at a time.
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512bf16")]
-    unsafe fn pack_a_transposed_kblock(
-        a: &[f32],
-        ld: usize,
-        m: usize,
-        k: usize,
-        kb: usize,
-        dst: &mut [u16],
-    ) {
-        let (k0, kv) = (kb * KB, (k - kb * KB).min(KB));
-        let mut h = [0u16; MR];
-        for (p, blk) in dst.chunks_exact_mut(A_BLOCK).enumerate() {
-            let i0 = p * MR;
-            let mv = (m - i0).min(MR);
-            if mv == MR && kv == KB {
-                pack_a_transposed_block(a, ld, i0, k0, blk);
-                continue;
-            }
-            blk.fill(0);
-            for kk in 0..kv {
-                convert(&a[(k0 + kk) * ld + i0..][..mv], &mut h[..mv]);
-                for (r, &v) in h[..mv].iter().enumerate() {
-                    blk[r * KB + kk] = v;
-                }
-            }
-        }
     }
 
     /// Run `f` on this thread's buffer `key`, or on a fresh one where it is in use (a rayon
