@@ -108,8 +108,8 @@ fn operands(
 enum Start {
     Zero,
     Accumulate,
-    /// `gemm::matmul_init` from a bias under bf16: the tiles start from the bias (C holds NaN before: it
-    /// must not be read).
+    /// `gemm::matmul_init` from a bias under bf16: the tiles start from the bias (C holds NaN
+    /// before: it must not be read).
     Bias,
 }
 
