@@ -425,13 +425,13 @@ fn dots(a: &[f32], b: &[f32], set: &[usize], acc: &mut [f32]) {
         acc[s..s + 4].copy_from_slice(&[x0, x1, x2, x3]);
         s += 4;
     }
-    for t in s..set.len() {
+    for (t, out) in acc[..set.len()].iter_mut().enumerate().skip(s) {
         let b = row(t);
         let mut x = 0.0f32;
         for c in 0..d {
             x += a[c] * b[c];
         }
-        acc[t] = x;
+        *out = x;
     }
 }
 
