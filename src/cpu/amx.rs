@@ -315,6 +315,34 @@ mod kernel {
                     }
                 }
             }
+        } else if sb.rs == 1 && kv == KB {
+            use std::arch::x86_64::*;
+            // B transposed (the forward's Wᵀ): column j's 32 k of this block are contiguous, and
+            // as bf16s side by side they are its 16 pair words in order. 16 columns' words form
+            // a 16 × 16 matrix [column][pair], transposed in registers into the tile's
+            // [pair][column]; the columns past the last whole 16 go word by word.
+            let whole = n / 16 * 16;
+            for j0 in (0..whole).step_by(16) {
+                let mut w = [_mm512_setzero_si512(); 16];
+                for (jj, wj) in w.iter_mut().enumerate() {
+                    let col = &b[(j0 + jj) * sb.cs + k0..][..KB];
+                    let lo = _mm512_loadu_ps(col.as_ptr());
+                    let hi = _mm512_loadu_ps(col.as_ptr().add(16));
+                    // u16 i is bf16(col[i]): pair word q holds k 2q low and 2q + 1 high.
+                    *wj = std::mem::transmute::<__m512bh, __m512i>(_mm512_cvtne2ps_pbh(hi, lo));
+                }
+                crate::cpu::simd::transpose16(&mut w);
+                let tile = t[(j0 / 16) * (B_TILE / 2)..][..B_TILE / 2].as_mut_ptr();
+                for (q, wq) in w.iter().enumerate() {
+                    _mm512_storeu_si512(tile.add(q * 16).cast(), *wq);
+                }
+            }
+            for j in whole..n {
+                let col = &b[j * sb.cs + k0..][..KB];
+                for q in 0..KB / 2 {
+                    t[at(q, j)] = pair(col[2 * q], col[2 * q + 1]);
+                }
+            }
         } else {
             for j in 0..n {
                 let col = j * sb.cs;
@@ -579,8 +607,7 @@ mod kernel {
         // fresh allocations of this size are fresh pages (the kernel zeroes them) every call.
         // The packers write every word they use (padding included).
         scratch(&B_PACKED, |bp| {
-            bp.resize(bp.len().max(nbn * kbn * B_TILE / 2), 0);
-            let bp = &mut bp[..nbn * kbn * B_TILE / 2];
+            let bp = aligned(bp, nbn * kbn * B_TILE / 2);
             pack_b(b, sb, n, k, nbn, bp, par);
             if let ASrc::Strided(a, sa) = a {
                 if sa.rs == 1 && sa.cs != 1 && kbn > KC {
@@ -663,8 +690,7 @@ mod kernel {
         // A partial C has whole panels (np·32 rows) of n columns.
         let pl = np * MR * n;
         scratch(&A_WHOLE, |ap| {
-            ap.resize(ap.len().max(kbn * np * A_BLOCK), 0);
-            let ap = &mut ap[..kbn * np * A_BLOCK];
+            let ap = aligned(ap, kbn * np * A_BLOCK);
             // k block kb of every panel (panel p's block at p·A_BLOCK).
             let pack = |(kb, dst): (usize, &mut [u16])| {
                 for (p, blk) in dst.chunks_exact_mut(A_BLOCK).enumerate() {
@@ -676,13 +702,12 @@ mod kernel {
             each_chunk(par, ap, np * A_BLOCK, pack);
             let ap = &*ap;
             scratch(&PARTIAL, |part| {
-                part.resize(part.len().max(nch * pl), 0.0);
-                let part = &mut part[..nch * pl];
+                let part = aligned(part, nch * pl);
                 let task = |(t, cc): (usize, &mut [f32])| {
                     let (ch, p) = (t / np, t % np);
                     let kb0 = ch * KC;
                     let kbc = (kbn - kb0).min(KC);
-                    let mut tmp = [0f32; MR * NR];
+                    let mut tmp = EdgeTile([0.0; MR * NR]);
                     // SAFETY: as in `panels`; the A blocks of panel p from k block kb0 on are
                     // np·A_BLOCK words apart, the B tiles nbn·B_TILE; cc is this panel's 32 rows
                     // of the chunk's partial C.
@@ -707,12 +732,12 @@ mod kernel {
                                 b1,
                                 bstep,
                                 kbc,
-                                tmp.as_mut_ptr(),
+                                tmp.0.as_mut_ptr(),
                                 NR,
                                 Start::Zero,
                             );
                             for r in 0..MR {
-                                cc[r * n + j0..][..nv].copy_from_slice(&tmp[r * NR..][..nv]);
+                                cc[r * n + j0..][..nv].copy_from_slice(&tmp.0[r * NR..][..nv]);
                             }
                         }
                         asm!("tilerelease", options(nostack, nomem));
@@ -751,6 +776,22 @@ mod kernel {
         })
     }
 
+    /// The stack tile an edge block goes through, aligned as [`aligned`] says.
+    #[repr(C, align(64))]
+    struct EdgeTile([f32; MR * NR]);
+
+    /// `len` elements of `v` from its first 64-byte boundary on, `v` grown (zeros) to hold them.
+    /// A tile row is 64 bytes: loaded from an address that is not a multiple of 64, each row
+    /// spans two cache lines, and the tile loads run ≈ 2.5 times slower (measured here).
+    fn aligned<T: Copy + Default>(v: &mut Vec<T>, len: usize) -> &mut [T] {
+        let slack = 64 / std::mem::size_of::<T>();
+        if v.len() < len + slack {
+            v.resize(len + slack, T::default());
+        }
+        let skip = v.as_ptr().align_offset(64);
+        &mut v[skip..skip + len]
+    }
+
     /// Every 32-row panel of C against the packed B.
     #[allow(clippy::too_many_arguments)]
     fn panels(
@@ -770,8 +811,7 @@ mod kernel {
             scratch(&A_PANEL, |ap| {
                 let i0 = p * MR;
                 let mv = (m - i0).min(MR);
-                ap.resize(ap.len().max(kbn * A_BLOCK), 0);
-                let ap = &mut ap[..kbn * A_BLOCK];
+                let ap = aligned(ap, kbn * A_BLOCK);
                 // SAFETY: AVX-512 is present wherever this runs (`available`).
                 unsafe {
                     match a {
@@ -779,7 +819,7 @@ mod kernel {
                         ASrc::Cat(blocks) => pack_a_cat(blocks, i0, mv, k, ap),
                     }
                 };
-                let mut tmp = [0f32; MR * NR];
+                let mut tmp = EdgeTile([0.0; MR * NR]);
                 // SAFETY: the configuration is loaded before the tiles are used and released
                 // after; the pointers cover kbn blocks/tiles (sizes above); a whole block's 32 rows
                 // of 32 columns lie in this panel's chunk of C, an edge block goes to tmp (32 × 32).
@@ -811,13 +851,13 @@ mod kernel {
                             b1,
                             bstep,
                             kbn,
-                            tmp.as_mut_ptr(),
+                            tmp.0.as_mut_ptr(),
                             NR,
                             fresh,
                         );
                         for r in 0..mv {
                             let dst = &mut cc[r * n + j0..][..nv];
-                            let src = &tmp[r * NR..][..nv];
+                            let src = &tmp.0[r * NR..][..nv];
                             if accumulate {
                                 dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
                             } else {
