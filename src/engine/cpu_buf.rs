@@ -10,7 +10,7 @@ use std::rc::Rc;
 /// counts, actions) lives in the same storage, reinterpreted with `bytemuck`.
 #[derive(Clone)]
 pub struct CpuBuf {
-    data: Rc<[UnsafeCell<u32>]>,
+    data: Rc<[Line]>,
     off: usize,
     len: usize,
 }
@@ -21,14 +21,36 @@ impl std::fmt::Debug for CpuBuf {
     }
 }
 
+/// 16 words on a 64-byte boundary, the unit of the storage: every buffer starts on a cache line,
+/// so the rows of a matrix with a multiple of 16 columns do too (the AMX tile loads and stores run
+/// ≈ 2.5 times slower on rows that straddle two lines; see `cpu::amx`).
+#[repr(C, align(64))]
+struct Line([UnsafeCell<u32>; 16]);
+
+/// `len` words, word i = `word(i)` (the padding of the last line 0).
+fn storage(len: usize, word: impl Fn(usize) -> u32) -> Rc<[Line]> {
+    (0..len.div_ceil(16))
+        .map(|l| {
+            Line(std::array::from_fn(|i| {
+                let w = l * 16 + i;
+                UnsafeCell::new(if w < len { word(w) } else { 0 })
+            }))
+        })
+        .collect()
+}
+
 impl CpuBuf {
     pub fn zeros(len: usize) -> Self {
-        Self::from_f32(&vec![0.0; len])
+        CpuBuf {
+            data: storage(len, |_| 0),
+            off: 0,
+            len,
+        }
     }
 
     pub fn from_f32(v: &[f32]) -> Self {
         CpuBuf {
-            data: v.iter().map(|&x| UnsafeCell::new(x.to_bits())).collect(),
+            data: storage(v.len(), |i| v[i].to_bits()),
             off: 0,
             len: v.len(),
         }
@@ -37,7 +59,7 @@ impl CpuBuf {
     /// Words are stored as raw bits, so u32 data (and any NaN payload) round-trips exactly.
     pub fn from_u32(v: &[u32]) -> Self {
         CpuBuf {
-            data: v.iter().map(|&x| UnsafeCell::new(x)).collect(),
+            data: storage(v.len(), |i| v[i]),
             off: 0,
             len: v.len(),
         }
@@ -67,7 +89,8 @@ impl CpuBuf {
 
     /// Pointer to the first word of the view. Writing through it is allowed (UnsafeCell).
     fn ptr(&self) -> *mut f32 {
-        // SAFETY: off ≤ storage length (checked by `slice`), so the offset stays in bounds.
+        // SAFETY: off ≤ storage length (checked by `slice`), so the offset stays in bounds; the
+        // lines are plain words (repr(C), no padding between them).
         unsafe { (self.data.as_ptr() as *mut f32).add(self.off) }
     }
 
