@@ -4,7 +4,7 @@
 
 mod common;
 use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
-use ac2c_gpu::model::actor::{self, Actor, ActorActs, ActorDims, Comm, Gate, Lists};
+use ac2c_gpu::model::actor::{self, Actor, ActorActs, ActorDims, Comm, Gate, LabelAct, Lists};
 use ac2c_gpu::model::init::init_uniform;
 use common::*;
 
@@ -520,5 +520,101 @@ fn learned_gate_projects_only_the_rows_round_two_reads() {
     check_learned_gate_rows(&CpuBackend::new(), 31);
     if let Some(g) = gpu("learned_gate_projects_only_the_rows_round_two_reads") {
         check_learned_gate_rows(&GpuBackend::new(g), 31);
+    }
+}
+
+/// The controller's labels against their definition: a_II from the forward with every gate
+/// open, a_I from the forward with every gate shut, label = 1[‖a_I − a_II‖ > t], whatever gate
+/// the forward the labels read ran with (the labels compute only the pass that forward did not
+/// run), for both action maps.
+fn check_labels<B: Backend>(be: &B, seed: u64) {
+    let dims = ActorDims {
+        agents: 6,
+        obs: 9,
+        hidden: 20,
+        actions: 3,
+        value_head: false,
+        comm: Comm::Ac2c,
+    };
+    let (n, d, u) = (dims.agents, dims.hidden, dims.actions);
+    let rows = E * n;
+    let layout = actor::layout("actor", &dims);
+    // Weights past their init range, so that round two moves the actions.
+    let params = init_uniform(&layout, seed as u32, |name, _| {
+        3.0 * actor::init_bound("actor", &dims, name)
+    });
+    let mut r = rng(seed);
+    let obs = uniform(&mut r, rows * dims.obs, -1.0, 1.0);
+    let h = uniform(&mut r, rows * d, -1.0, 1.0);
+    let l = lists(n, 0.7, seed + 1);
+    let flat = be.upload(&params, "params");
+    let a = Actor::new(be, "actor", dims, &flat);
+    let (ob, hb) = (be.upload(&obs, "obs"), be.upload(&h, "h"));
+    let lb = upload_lists(be, &l);
+    let lists = lists_of::<B>(&lb);
+    let mut acts = a.alloc_acts(be, rows);
+    let ls = a.alloc_label_scratch(be, rows);
+    a.forward(be, &ob, &hb, &lists, Gate::Open, &mut acts);
+    let (y_open, p) = (be.read(&acts.y), be.read(&acts.p));
+    a.forward(be, &ob, &hb, &lists, Gate::Closed, &mut acts);
+    let y_shut = be.read(&acts.y);
+    // A gate threshold that opens about half the rows, in a gap of the p values.
+    let t_gate = threshold_in_gap(&p);
+    let gates = [
+        Gate::Open,
+        Gate::Closed,
+        Gate::Learned { threshold: t_gate },
+    ];
+    for act in [LabelAct::Tanh, LabelAct::Softmax] {
+        let map = |y: &[f32]| -> Vec<f64> {
+            y.chunks_exact(u)
+                .flat_map(|row| {
+                    let row: Vec<f64> = row.iter().map(|&x| x as f64).collect();
+                    match act {
+                        LabelAct::Tanh => row.iter().map(|x| x.tanh()).collect::<Vec<_>>(),
+                        LabelAct::Softmax => {
+                            let m = row.iter().cloned().fold(f64::MIN, f64::max);
+                            let e: Vec<f64> = row.iter().map(|x| (x - m).exp()).collect();
+                            let s: f64 = e.iter().sum();
+                            e.iter().map(|x| x / s).collect()
+                        }
+                    }
+                })
+                .collect()
+        };
+        let (a2, a1) = (map(&y_open), map(&y_shut));
+        let dist: Vec<f32> = (0..rows)
+            .map(|r| {
+                let s: f64 = (0..u)
+                    .map(|c| (a2[r * u + c] - a1[r * u + c]).powi(2))
+                    .sum();
+                s.sqrt() as f32
+            })
+            .collect();
+        // A label threshold in a gap of the distances, so rounding cannot flip a label.
+        let t = threshold_in_gap(&dist);
+        let want: Vec<f32> = dist.iter().map(|&x| (x > t) as u8 as f32).collect();
+        let ones = want.iter().filter(|&&x| x == 1.0).count();
+        assert!(
+            0 < ones && ones < rows,
+            "labels all alike: {ones} of {rows}"
+        );
+        for gate in gates {
+            a.forward(be, &ob, &hb, &lists, gate, &mut acts);
+            if let Gate::Learned { .. } = gate {
+                let open = be.read(&acts.z).iter().filter(|&&z| z == 1.0).count();
+                assert!(0 < open && open < rows, "{open} of {rows} rows open");
+            }
+            a.controller_labels(be, &lists, &acts, act, t, &ls);
+            assert_eq!(be.read(&ls.label), want, "labels, {act:?}, {gate:?}");
+        }
+    }
+}
+
+#[test]
+fn controller_labels_compare_the_policy_with_and_without_round_two() {
+    check_labels(&CpuBackend::new(), 41);
+    if let Some(g) = gpu("controller_labels_compare_the_policy_with_and_without_round_two") {
+        check_labels(&GpuBackend::new(g), 41);
     }
 }

@@ -593,14 +593,19 @@ pub enum LabelAct {
 /// Scratch of [`Actor::controller_labels`]; `label` [B] is its output.
 pub struct LabelScratch<B: Backend> {
     qkv: [B::Buf; 3],
-    c2_open: B::Buf,
-    c2_zero: B::Buf,
+    /// 1 − z [B], and which rows round two reads for the closed rows (mean, then 0/1) [B].
+    closed: B::Buf,
+    closed_mean: B::Buf,
+    closed_needed: B::Buf,
+    /// c2 of the pass the forward did not run [B, D].
+    c2_other: B::Buf,
     scores: B::Buf,
     weights: B::Buf,
     cat: B::Buf,
     pre: B::Buf,
     hid: B::Buf,
-    y: [B::Buf; 2],
+    y_other: B::Buf,
+    /// act of the forward's y and of y_other [B, U].
     a: [B::Buf; 2],
     /// label [B] f32 (0 or 1).
     pub label: B::Buf,
@@ -997,24 +1002,32 @@ impl<B: Backend> Actor<B> {
                 z(rows * d, "label.k"),
                 z(rows * d, "label.v"),
             ],
-            c2_open: z(rows * d, "label.c2_open"),
-            c2_zero: z(rows * d, "label.c2_zero"),
+            closed: z(rows, "label.closed"),
+            closed_mean: z(rows, "label.closed_mean"),
+            closed_needed: z(rows, "label.closed_needed"),
+            c2_other: z(rows * d, "label.c2_other"),
             scores: z(rows * ks, "label.scores"),
             weights: z(rows * ks, "label.weights"),
             cat: be.cat_scratch(rows * 3 * d, "label.cat"),
             pre: z(rows * d, "label.pre"),
             hid: z(rows * d, "label.hid"),
-            y: [z(rows * u, "label.y1"), z(rows * u, "label.y2")],
+            y_other: z(rows * u, "label.y_other"),
             a: [z(rows * u, "label.a1"), z(rows * u, "label.a2")],
             label: z(rows, "label"),
         }
     }
 
     /// The controller's self-supervised labels (DESIGN §2, paper eq. 10–13) for the rows of the
-    /// forward `a`: a_I = act(policy(c0, c1, 0)), a_II = act(policy(c0, c1, c2)) with c2
-    /// computed for every agent (gate open), label = 1[‖a_I − a_II‖₂ > t] in `s.label`.
+    /// forward `a`: a_I = act(policy(c0, c1, 0)), a_II = act(policy(c0, c1, c2)) with c2 round
+    /// two over N2 ∪ self (every agent's, gate open), label = 1[‖a_I − a_II‖₂ > t] in `s.label`.
     /// `act` maps the policy output to the action the agent takes: tanh (forces) or softmax.
     /// AC2C only (the baselines have no controller).
+    ///
+    /// The forward already ran one of the two passes on each row: a_II where z = 1, a_I where
+    /// z = 0 (its c2 is z · round two). Only the other pass is computed: its c2 is 0 on the open
+    /// rows and round two on the closed ones, that is round two gated by 1 − z, which projects
+    /// and attends only for the closed rows (as the forward's gate does for the open ones).
+    /// The label is symmetric in a_I and a_II, so the two need no sorting out.
     pub fn controller_labels(
         &self,
         be: &B,
@@ -1026,33 +1039,75 @@ impl<B: Backend> Actor<B> {
     ) {
         let (rows, d, u) = (a.rows, self.dims.hidden, self.dims.actions);
         let (n, k) = (self.dims.agents, self.dims.slots());
-        let CommTensors::Ac2c { round2, .. } = &self.params.comm else {
+        let (CommTensors::Ac2c { round2, .. }, CommActs::Ac2c { zero1, .. }) =
+            (&self.params.comm, &a.comm)
+        else {
             panic!("actor: controller labels need AC2C's controller")
         };
-        for (w, q) in round2.iter().zip(&s.qkv) {
-            be.linear_forward(&a.c1, w, None, q, rows, d, d);
-        }
         let [q2, k2, v2] = &s.qkv;
-        be.attention_forward(
-            q2,
-            k2,
-            v2,
-            lists.n2_idx,
-            lists.n2_count,
-            None,
-            &s.c2_open,
-            &s.scores,
-            &s.weights,
-            n,
-            k,
-            d,
+        if a.gate == Gate::Open {
+            // Every row ran round two: the other pass has c2 = 0.
+            be.clear(&s.c2_other);
+        } else {
+            let gate = if a.gate == Gate::Closed {
+                // No row did: the other pass is round two everywhere.
+                for (w, q) in round2.iter().zip(&s.qkv) {
+                    be.linear_forward(&a.c1, w, None, q, rows, d, d);
+                }
+                None
+            } else {
+                // closed = 1 − z; the rows round two reads for them as in `ac2c_forward`.
+                be.fill(&s.closed, rows, 1.0);
+                be.add(&a.z, &s.closed, rows, -1.0);
+                be.attention_forward_with(
+                    AttnOpts::PLAIN,
+                    zero1,
+                    zero1,
+                    &s.closed,
+                    lists.n2_idx,
+                    lists.n2_count,
+                    None,
+                    &s.closed_mean,
+                    &s.scores,
+                    &s.weights,
+                    n,
+                    k,
+                    1,
+                );
+                be.threshold(&s.closed_mean, &s.closed_needed, rows, 0.0);
+                let [wq, wk, wv] = round2;
+                let closed = &s.closed;
+                be.linear_forward_rows(&a.c1, &[wq], closed, &[q2], &s.pre, rows, d, d);
+                let kv = [k2, v2];
+                let needed = &s.closed_needed;
+                be.linear_forward_rows(&a.c1, &[wk, wv], needed, &kv, &s.pre, rows, d, d);
+                Some(closed)
+            };
+            be.attention_forward(
+                q2,
+                k2,
+                v2,
+                lists.n2_idx,
+                lists.n2_count,
+                gate,
+                &s.c2_other,
+                &s.scores,
+                &s.weights,
+                n,
+                k,
+                d,
+            );
+        }
+        self.head(
+            be,
+            rows,
+            [&a.c0, &a.c1, &s.c2_other],
+            &s.cat,
+            &s.pre,
+            &s.hid,
+            &s.y_other,
         );
-        be.clear(&s.c2_zero);
-        for (c2, (y, ai)) in [&s.c2_zero, &s.c2_open]
-            .into_iter()
-            .zip(s.y.iter().zip(&s.a))
-        {
-            self.head(be, rows, [&a.c0, &a.c1, c2], &s.cat, &s.pre, &s.hid, y);
+        for (y, ai) in [&a.y, &s.y_other].into_iter().zip(&s.a) {
             match act {
                 LabelAct::Tanh => be.act_forward(Act::Tanh, y, ai, rows * u),
                 LabelAct::Softmax => be.softmax_forward(y, ai, rows, u),
