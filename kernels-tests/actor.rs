@@ -553,7 +553,6 @@ fn check_labels<B: Backend>(be: &B, seed: u64) {
     let lb = upload_lists(be, &l);
     let lists = lists_of::<B>(&lb);
     let mut acts = a.alloc_acts(be, rows);
-    let ls = a.alloc_label_scratch(be, rows);
     a.forward(be, &ob, &hb, &lists, Gate::Open, &mut acts);
     let (y_open, p) = (be.read(&acts.y), be.read(&acts.p));
     a.forward(be, &ob, &hb, &lists, Gate::Closed, &mut acts);
@@ -605,8 +604,39 @@ fn check_labels<B: Backend>(be: &B, seed: u64) {
                 let open = be.read(&acts.z).iter().filter(|&&z| z == 1.0).count();
                 assert!(0 < open && open < rows, "{open} of {rows} rows open");
             }
+            // Fresh scratch: nothing left over from another gate's labels.
+            let ls = a.alloc_label_scratch(be, rows);
             a.controller_labels(be, &lists, &acts, act, t, &ls);
             assert_eq!(be.read(&ls.label), want, "labels, {act:?}, {gate:?}");
+            // The actions compared: the forward's own pass and the other, row by row.
+            let z = be.read(&acts.z);
+            let [own, other] = ls.actions().map(|b| be.read(b));
+            let pick = |open: bool| -> Vec<f32> {
+                (0..rows * u)
+                    .map(|e| {
+                        let two = (z[e / u] == 1.0) == open;
+                        (if two { a2[e] } else { a1[e] }) as f32
+                    })
+                    .collect()
+            };
+            let dims = [("row", rows), ("action", u)];
+            let what = format!("{act:?}, {gate:?}");
+            assert_close(
+                &format!("own, {what}"),
+                &own,
+                &pick(true),
+                &dims,
+                ATOL,
+                RTOL,
+            );
+            assert_close(
+                &format!("other, {what}"),
+                &other,
+                &pick(false),
+                &dims,
+                ATOL,
+                RTOL,
+            );
         }
     }
 }

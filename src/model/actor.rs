@@ -611,6 +611,14 @@ pub struct LabelScratch<B: Backend> {
     pub label: B::Buf,
 }
 
+impl<B: Backend> LabelScratch<B> {
+    /// The actions [B, U] the labels compared: of the forward's own pass (a_II where z = 1,
+    /// a_I where z = 0), and of the other pass.
+    pub fn actions(&self) -> [&B::Buf; 2] {
+        [&self.a[0], &self.a[1]]
+    }
+}
+
 /// Neighbour lists of one step: idx [B, K] u32 and count [B] u32 for one and two hops.
 pub struct Lists<'a, T> {
     pub n1_idx: &'a T,
