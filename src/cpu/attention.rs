@@ -562,13 +562,18 @@ unsafe fn transpose_rows(b: &[f32], n: usize, d: usize, l: usize, bt: &mut [f32]
 #[target_feature(enable = "avx512f")]
 unsafe fn env_dots4(a: &[f32], bt: &[f32], all: &mut [f32], rows: [usize; 4], d: usize, l: usize) {
     use std::arch::x86_64::*;
-    let a_rows: [&[f32]; 4] = rows.map(|i| &a[i * d..(i + 1) * d]);
+    // Row pointers, bounds checked once here: indexing the four rows inside the c loop kept
+    // four compares and branches per step, a third of the loop's instructions.
+    let a_rows: [*const f32; 4] = rows.map(|i| a[i * d..(i + 1) * d].as_ptr());
+    assert!(bt.len() >= d * l, "env_dots4: bt is not [D][L]");
     for lb in (0..l).step_by(16) {
         let mut acc = [_mm512_setzero_ps(); 4];
+        let col = bt.as_ptr().add(lb);
         for c in 0..d {
-            let kv = _mm512_loadu_ps(bt[c * l + lb..][..16].as_ptr());
+            let kv = _mm512_loadu_ps(col.add(c * l));
             for t in 0..4 {
-                acc[t] = _mm512_add_ps(acc[t], _mm512_mul_ps(_mm512_set1_ps(a_rows[t][c]), kv));
+                let x = _mm512_set1_ps(*a_rows[t].add(c));
+                acc[t] = _mm512_add_ps(acc[t], _mm512_mul_ps(x, kv));
             }
         }
         for t in 0..4 {
