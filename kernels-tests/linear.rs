@@ -236,14 +236,15 @@ fn linear_backward_gradcheck_f64() {
 }
 
 /// The input-only backward (the critic in the actor's step): GPU (every variant) = CPU on the
-/// awkward shapes, CPU fast = plain loops, and equal to `backward`'s dx.
+/// awkward shapes, CPU fast = plain loops, and equal to `backward`'s dx; accumulated (dx += dy·W,
+/// the q, k and v of one input) = the written one added to the start, on both backends.
 #[test]
 fn linear_backward_input_matches_cpu() {
     let g = gpu("linear_backward_input_matches_cpu");
     for (si, &(rows, din, dout)) in SHAPES.iter().enumerate() {
         let (x, w, _, dy) = inputs(400 + si as u64, rows, din, dout);
         let mut want = vec![0.0; rows * din];
-        cpu::linear::backward_input(&w, &dy, &mut want, rows, din, dout);
+        cpu::linear::backward_input(&w, &dy, &mut want, rows, din, dout, false);
         // The dx of the full backward is computed the same way: bit-equal.
         let (mut dx, mut dw, mut db) = (
             vec![0.0; rows * din],
@@ -267,7 +268,7 @@ fn linear_backward_input_matches_cpu() {
         );
         if rows * din * dout <= 50_000_000 {
             let mut naive = vec![0.0; rows * din];
-            cpu::linear::backward_input_naive(&w, &dy, &mut naive, rows, din, dout);
+            cpu::linear::backward_input_naive(&w, &dy, &mut naive, rows, din, dout, false);
             assert_close(
                 &format!("linear dx (input only) fast vs naive {rows}x{din}->{dout}"),
                 &want,
@@ -277,18 +278,42 @@ fn linear_backward_input_matches_cpu() {
                 RTOL,
             );
         }
+        // Accumulated (dx += dy·W): dx0 + the written dx, fast and plain loops.
+        let dx0 = uniform(&mut rng(450 + si as u64), rows * din, -1.0, 1.0);
+        let mut acc = dx0.clone();
+        cpu::linear::backward_input(&w, &dy, &mut acc, rows, din, dout, true);
+        let sum: Vec<f32> = dx0.iter().zip(&want).map(|(a, b)| a + b).collect();
+        let dims = [("row", rows), ("in", din)];
+        let tol = atol_for_sum(dout);
+        let what = format!("linear dx += (input only) {rows}x{din}->{dout}");
+        assert_close(&what, &acc, &sum, &dims, tol, RTOL);
+        if rows * din * dout <= 50_000_000 {
+            let mut naive = dx0.clone();
+            cpu::linear::backward_input_naive(&w, &dy, &mut naive, rows, din, dout, true);
+            assert_close(&format!("{what} naive"), &naive, &sum, &dims, tol, RTOL);
+        }
         let Some(g) = &g else { continue };
         for v in [Variant::Register4, Variant::Register, Variant::Shared] {
             let (gw, gdy) = (g.upload(&w, "w"), g.upload(&dy, "dy"));
             // Written, not accumulated: start from garbage.
             let gdx = g.upload(&vec![7.0f32; rows * din], "dx");
-            gpu::linear::backward_input_with(g, v, &gw, &gdy, &gdx, rows, din, dout);
+            gpu::linear::backward_input_with(g, v, &gw, &gdy, &gdx, rows, din, dout, false);
             assert_close(
                 &format!("linear dx (input only) {v:?} {rows}x{din}->{dout}"),
                 &g.read(&gdx),
                 &want,
-                &[("row", rows), ("in", din)],
-                atol_for_sum(dout),
+                &dims,
+                tol,
+                RTOL,
+            );
+            let gdx = g.upload(&dx0, "dx0");
+            gpu::linear::backward_input_with(g, v, &gw, &gdy, &gdx, rows, din, dout, true);
+            assert_close(
+                &format!("{what} {v:?}"),
+                &g.read(&gdx),
+                &acc,
+                &dims,
+                tol,
                 RTOL,
             );
         }
@@ -304,7 +329,7 @@ fn linear_backward_input_gradcheck_f64() {
     let b = uniform64(&mut r, dout, -1.0, 1.0);
     let gy = uniform64(&mut r, rows * dout, -1.0, 1.0);
     let mut dx = vec![0.0; rows * din];
-    cpu::linear::backward_input_naive(&w, &gy, &mut dx, rows, din, dout);
+    cpu::linear::backward_input_naive(&w, &gy, &mut dx, rows, din, dout, false);
     let loss = |x: &[f64]| {
         let mut y = vec![0.0; rows * dout];
         cpu::linear::forward_naive(x, &w, &b, &mut y, rows, din, dout);

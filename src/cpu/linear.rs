@@ -49,7 +49,7 @@ pub fn backward_naive<R: Real>(
     dout: usize,
 ) {
     if let Some(dx) = dx {
-        backward_input_naive(w, dy, dx, rows, din, dout);
+        backward_input_naive(w, dy, dx, rows, din, dout, false);
     }
     matmul_naive(
         dy,
@@ -70,8 +70,9 @@ pub fn backward_naive<R: Real>(
 }
 
 /// Reference input gradient of `y = x Wᵀ + b` alone, for callers that need ∂L/∂x but not the
-/// parameter gradients (the critic in the actor's step): dx[r, i] = Σ_o dy[r, o] · W[o, i]
-/// (written). The same line as [`backward_naive`]'s `dx`.
+/// parameter gradients (the critic in the actor's step): dx[r, i] = Σ_o dy[r, o] · W[o, i],
+/// written, or added to dx with `accumulate` (an input that feeds several layers, such as q, k and
+/// v of one attention round). The same line as [`backward_naive`]'s `dx`.
 pub fn backward_input_naive<R: Real>(
     w: &[R],
     dy: &[R],
@@ -79,6 +80,7 @@ pub fn backward_input_naive<R: Real>(
     rows: usize,
     din: usize,
     dout: usize,
+    accumulate: bool,
 ) {
     matmul_naive(
         dy,
@@ -89,12 +91,20 @@ pub fn backward_input_naive<R: Real>(
         rows,
         din,
         dout,
-        false,
+        accumulate,
     );
 }
 
 /// Fast f32 input gradient, same contract as [`backward_input_naive`].
-pub fn backward_input(w: &[f32], dy: &[f32], dx: &mut [f32], rows: usize, din: usize, dout: usize) {
+pub fn backward_input(
+    w: &[f32],
+    dy: &[f32],
+    dx: &mut [f32],
+    rows: usize,
+    din: usize,
+    dout: usize,
+    accumulate: bool,
+) {
     matmul(
         dy,
         row_major(dout),
@@ -104,7 +114,7 @@ pub fn backward_input(w: &[f32], dy: &[f32], dx: &mut [f32], rows: usize, din: u
         rows,
         din,
         dout,
-        false,
+        accumulate,
     );
 }
 
@@ -364,7 +374,7 @@ pub fn backward(
     dout: usize,
 ) {
     if let Some(dx) = dx {
-        backward_input(w, dy, dx, rows, din, dout);
+        backward_input(w, dy, dx, rows, din, dout, false);
     }
     matmul(
         dy,

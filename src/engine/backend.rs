@@ -174,6 +174,18 @@ pub trait Backend {
         din: usize,
         dout: usize,
     );
+    /// dx [B, I] += dy [B, O] · W [O, I]: [`Backend::linear_backward_input`] added to dx, for an
+    /// input that feeds several layers (q, k and v of one attention round read the same x), in
+    /// place of writing a scratch and adding it.
+    fn linear_backward_input_add(
+        &self,
+        w: &Self::Buf,
+        dy: &Self::Buf,
+        dx: &Self::Buf,
+        rows: usize,
+        din: usize,
+        dout: usize,
+    );
     /// dx = dy·W (written, if given); dW += dyᵀx; db += Σ_r dy (if given).
     fn linear_backward(
         &self,
@@ -827,7 +839,21 @@ impl Backend for CpuBackend {
         dout: usize,
     ) {
         cpu_gemm!(self, [w, dy], [dx], |r, o| cpu::linear::backward_input(
-            r[0], r[1], o[0], rows, din, dout
+            r[0], r[1], o[0], rows, din, dout, false
+        ))
+    }
+
+    fn linear_backward_input_add(
+        &self,
+        w: &CpuBuf,
+        dy: &CpuBuf,
+        dx: &CpuBuf,
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        cpu_gemm!(self, [w, dy], [dx], |r, o| cpu::linear::backward_input(
+            r[0], r[1], o[0], rows, din, dout, true
         ))
     }
 
@@ -1560,7 +1586,19 @@ impl Backend for GpuBackend {
         din: usize,
         dout: usize,
     ) {
-        gpu::linear::backward_input(&self.gpu, w, dy, dx, rows, din, dout)
+        gpu::linear::backward_input(&self.gpu, w, dy, dx, rows, din, dout, false)
+    }
+
+    fn linear_backward_input_add(
+        &self,
+        w: &GpuBuf,
+        dy: &GpuBuf,
+        dx: &GpuBuf,
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        gpu::linear::backward_input(&self.gpu, w, dy, dx, rows, din, dout, true)
     }
 
     fn linear_backward(
@@ -1581,7 +1619,7 @@ impl Backend for GpuBackend {
             None => {
                 let v = gpu::linear::default_variant(g);
                 if let Some(dx) = dx {
-                    gpu::linear::backward_input_with(g, v, w, dy, dx, rows, din, dout);
+                    gpu::linear::backward_input_with(g, v, w, dy, dx, rows, din, dout, false);
                 }
                 gpu::linear::matmul(
                     g,

@@ -243,6 +243,7 @@ pub fn backward(
 
 /// dx [B, I] = dy [B, O] · W [O, I] (written), no parameter gradients: the CPU twin is
 /// `cpu::linear::backward_input`.
+#[allow(clippy::too_many_arguments)]
 pub fn backward_input(
     g: &Gpu,
     w: &GpuBuf,
@@ -251,8 +252,19 @@ pub fn backward_input(
     rows: usize,
     din: usize,
     dout: usize,
+    accumulate: bool,
 ) {
-    backward_input_with(g, default_variant(g), w, dy, dx, rows, din, dout)
+    backward_input_with(
+        g,
+        default_variant(g),
+        w,
+        dy,
+        dx,
+        rows,
+        din,
+        dout,
+        accumulate,
+    )
 }
 
 /// [`backward_input`] with an explicit variant.
@@ -266,6 +278,7 @@ pub fn backward_input_with(
     rows: usize,
     din: usize,
     dout: usize,
+    accumulate: bool,
 ) {
     matmul(
         g,
@@ -277,7 +290,7 @@ pub fn backward_input_with(
         None,
         dx,
         (rows, din, dout),
-        false,
+        accumulate,
     );
 }
 
@@ -297,7 +310,7 @@ pub fn backward_with(
     dout: usize,
 ) {
     if let Some(dx) = dx {
-        backward_input_with(g, v, w, dy, dx, rows, din, dout);
+        backward_input_with(g, v, w, dy, dx, rows, din, dout, false);
     }
     matmul(
         g,

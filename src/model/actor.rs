@@ -1178,8 +1178,8 @@ impl<B: Backend> Actor<B> {
             u,
         );
         if let (Some((w, _)), Some((gw, gb)), Some(dval)) = (&p.value, &g.value, dvalue) {
-            be.linear_backward(&a.hid, w, dval, Some(&s.tmp), gw, Some(gb), rows, d, 1);
-            be.add(&s.tmp, &s.d_hid, rows * d, 1.0);
+            be.linear_backward(&a.hid, w, dval, None, gw, Some(gb), rows, d, 1);
+            be.linear_backward_input_add(w, dval, &s.d_hid, rows, d, 1);
         }
         be.act_backward(Act::Relu, &a.hid, &s.d_hid, &s.d_pre, rows * d);
         let [d_c0w, d_c1w, d_c2w] = &s.d_c;
@@ -1289,8 +1289,8 @@ impl<B: Backend> Actor<B> {
                 d,
             );
             for ((w, gw), dt) in w2.iter().zip(g2).zip([dq, dk, dv]) {
-                be.linear_backward(&a.c1, w, dt, Some(&s.tmp), gw, None, rows, d, d);
-                be.add(&s.tmp, d_c1, rows * d, 1.0);
+                be.linear_backward(&a.c1, w, dt, None, gw, None, rows, d, d);
+                be.linear_backward_input_add(w, dt, d_c1, rows, d, d);
             }
         }
         // 3. c1 = tanh(att(Wq1 c0, Wk1 c0, Wv1 c0)): into d_c0.
@@ -1315,8 +1315,8 @@ impl<B: Backend> Actor<B> {
             d,
         );
         for ((w, gw), dt) in w1.iter().zip(g1).zip([dq, dk, dv]) {
-            be.linear_backward(&a.c0, w, dt, Some(&s.tmp), gw, None, rows, d, d);
-            be.add(&s.tmp, d_c0, rows * d, 1.0);
+            be.linear_backward(&a.c0, w, dt, None, gw, None, rows, d, d);
+            be.linear_backward_input_add(w, dt, d_c0, rows, d, d);
         }
     }
 

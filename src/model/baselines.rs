@@ -115,8 +115,8 @@ impl<B: Backend> Actor<B> {
     ) {
         let d = self.dims.hidden;
         for ((w, gw), dt) in w.iter().zip(gw).zip(&s.d_qkv) {
-            be.linear_backward(x, w, dt, Some(&s.tmp), gw, None, rows, d, d);
-            be.add(&s.tmp, dx, rows * d, 1.0);
+            be.linear_backward(x, w, dt, None, gw, None, rows, d, d);
+            be.linear_backward_input_add(w, dt, dx, rows, d, d);
         }
     }
 
@@ -459,12 +459,12 @@ impl<B: Backend> Actor<B> {
                     }
                     let (gw, _) = &gcn[r];
                     let (ggw, ggb) = &ggcn[r];
-                    be.linear_backward(ins[r], gw, dv, Some(&s.tmp), ggw, Some(ggb), rows, d, d);
-                    be.add(&s.tmp, d_in[r], rows * d, 1.0);
+                    be.linear_backward(ins[r], gw, dv, None, ggw, Some(ggb), rows, d, d);
+                    be.linear_backward_input_add(gw, dv, d_in[r], rows, d, d);
                 }
                 // q = W_a e.
-                be.linear_backward(&a.c0, attn_w, &s.d_msg, Some(&s.tmp), gaw, None, rows, d, d);
-                be.add(&s.tmp, d_c0, rows * d, 1.0);
+                be.linear_backward(&a.c0, attn_w, &s.d_msg, None, gaw, None, rows, d, d);
+                be.linear_backward_input_add(attn_w, &s.d_msg, d_c0, rows, d, d);
             }
             (
                 CommTensors::Dgn { layers: w, out },

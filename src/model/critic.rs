@@ -173,7 +173,6 @@ pub struct CriticGradScratch<B: Backend> {
     d_c: [B::Buf; 3],
     d_qkv: [B::Buf; 3],
     d_scores: B::Buf,
-    tmp: B::Buf,
     d_in: B::Buf,
 }
 
@@ -257,7 +256,6 @@ impl<B: Backend> Critic<B> {
                 z(rows * d, "critic.dv"),
             ],
             d_scores: z(rows * ks, "critic.d_scores"),
-            tmp: z(rows * d, "critic.tmp"),
             d_in: z(rows * self.dims.input(), "critic.d_in"),
         }
     }
@@ -451,8 +449,10 @@ impl<B: Backend> Critic<B> {
                 d,
             );
             for (j, (wt, dt)) in ws.iter().zip([dqq, dk, dv]).enumerate() {
-                linear(x, wt, dt, &s.tmp, gws.map(|gw| (&gw[j], None)), d, d);
-                be.add(&s.tmp, dx, rows * d, 1.0);
+                if let Some(gw) = gws {
+                    be.linear_backward(x, wt, dt, None, &gw[j], None, rows, d, d);
+                }
+                be.linear_backward_input_add(wt, dt, dx, rows, d, d);
             }
         }
         // e = relu(W_e in + b_e); in = [o; a; h]: ∂L/∂a is columns O..O+U of ∂L/∂in.
