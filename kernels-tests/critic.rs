@@ -61,6 +61,14 @@ struct Forwarded<B: Backend> {
     acts: CriticActs<B>,
     scratch: critic::CriticGradScratch<B>,
     dq: B::Buf,
+    /// The forward's obs, act, h (the backward reads them again).
+    inputs: [B::Buf; 3],
+}
+
+impl<B: Backend> Forwarded<B> {
+    fn inputs(&self) -> [&B::Buf; 3] {
+        [&self.inputs[0], &self.inputs[1], &self.inputs[2]]
+    }
 }
 
 fn forward<B: Backend>(be: &B, c: &Case, params: &[f32], act: &[f32]) -> Forwarded<B> {
@@ -83,6 +91,7 @@ fn forward<B: Backend>(be: &B, c: &Case, params: &[f32], act: &[f32]) -> Forward
         acts,
         scratch,
         dq: be.upload(&c.w, "dq"),
+        inputs: [obs, a, h],
     }
 }
 
@@ -93,8 +102,17 @@ fn run<B: Backend>(be: &B, c: &Case, params: &[f32], act: &[f32]) -> Run<B> {
     let gv = f.net.grad_views(be, &grads);
     // Prefilled with NaN: the backward must write every entry.
     let da = be.upload(&vec![f32::NAN; c.rows() * c.dims.actions], "d_action");
-    f.net
-        .backward(be, &f.lists, &f.acts, &f.dq, &gv, &f.scratch, Some(&da));
+    let (net, inputs) = (&f.net, f.inputs());
+    net.backward(
+        be,
+        inputs,
+        &f.lists,
+        &f.acts,
+        &f.dq,
+        &gv,
+        &f.scratch,
+        Some(&da),
+    );
     Run {
         acts: f.acts,
         grads: be.read(&grads),
@@ -104,7 +122,6 @@ fn run<B: Backend>(be: &B, c: &Case, params: &[f32], act: &[f32]) -> Run<B> {
 
 fn named_acts<B: Backend>(be: &B, a: &CriticActs<B>) -> Vec<(&'static str, Vec<f32>)> {
     vec![
-        ("input", be.read(&a.input)),
         ("enc", be.read(&a.enc)),
         ("q1", be.read(&a.qkv1[0])),
         ("k1", be.read(&a.qkv1[1])),
@@ -254,6 +271,8 @@ fn critic_backward_accumulates_parameters_and_writes_d_action() {
     };
     let c = Case::new(dims, 3, 34, 2.0);
     let be = CpuBackend::new();
+    let f = forward(&be, &c, &c.params, &c.act);
+    let inputs = f.inputs();
     let Forwarded {
         net,
         lists,
@@ -261,18 +280,18 @@ fn critic_backward_accumulates_parameters_and_writes_d_action() {
         scratch: s,
         dq,
         ..
-    } = forward(&be, &c, &c.params, &c.act);
+    } = &f;
     let grads = be.zeros(c.params.len(), "grads");
     let gv = net.grad_views(&be, &grads);
     let da = be.zeros(c.rows() * dims.actions, "d_action");
-    net.backward(&be, &lists, &acts, &dq, &gv, &s, Some(&da));
+    net.backward(&be, inputs, lists, acts, dq, &gv, s, Some(&da));
     let (g1, d1) = (be.read(&grads), be.read(&da));
-    net.backward(&be, &lists, &acts, &dq, &gv, &s, Some(&da));
+    net.backward(&be, inputs, lists, acts, dq, &gv, s, Some(&da));
     let (g2, d2) = (be.read(&grads), be.read(&da));
     let twice: Vec<f32> = g1.iter().map(|&x| 2.0 * x).collect();
     assert_close("grads after two backwards", &g2, &twice, &[], ATOL, RTOL);
     assert_eq!(d1, d2, "d_action is written, not accumulated");
-    net.backward(&be, &lists, &acts, &dq, &gv, &s, None);
+    net.backward(&be, inputs, lists, acts, dq, &gv, s, None);
     let thrice: Vec<f32> = g1.iter().map(|&x| 3.0 * x).collect();
     assert_close(
         "grads without d_action",
@@ -427,8 +446,8 @@ fn check_backward_action<B: Backend>(be: &B) {
     let want = run(be, &c, &c.params, &c.act);
     let f = forward(be, &c, &c.params, &c.act);
     let da = be.upload(&vec![f32::NAN; c.rows() * dims.actions], "d_action");
-    f.net
-        .backward_action(be, &f.lists, &f.acts, &f.dq, &f.scratch, &da);
+    let (net, inputs) = (&f.net, f.inputs());
+    net.backward_action(be, inputs, &f.lists, &f.acts, &f.dq, &f.scratch, &da);
     let got = be.read(&da);
     assert!(
         got == want.d_action,

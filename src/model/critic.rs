@@ -142,7 +142,8 @@ pub fn full_lists<B: Backend>(be: &B, num_envs: usize, n: usize) -> FullLists<B:
 /// Activations of one forward over `rows` rows, kept for the backward.
 pub struct CriticActs<B: Backend> {
     pub rows: usize,
-    /// in = [o; a; h] [B, O+U+D].
+    /// The `cat` scratch of the encoder over in = [o; a; h] [B, O+U+D] (written by the GPU
+    /// only; see [`Backend::linear_forward_cat`]).
     pub input: B::Buf,
     /// Pre-activation scratch [B, D] (shared by the two relu layers; the backwards read outputs).
     pub pre: B::Buf,
@@ -212,7 +213,7 @@ impl<B: Backend> Critic<B> {
         let z = |n: usize, l: &str| be.zeros(n, l);
         CriticActs {
             rows,
-            input: z(rows * self.dims.input(), "critic.input"),
+            input: be.cat_scratch(rows * self.dims.input(), "critic.input"),
             pre: z(rows * d, "critic.pre"),
             enc: z(rows * d, "critic.enc"),
             qkv1: [
@@ -256,7 +257,7 @@ impl<B: Backend> Critic<B> {
                 z(rows * d, "critic.dv"),
             ],
             d_scores: z(rows * ks, "critic.d_scores"),
-            d_in: z(rows * self.dims.input(), "critic.d_in"),
+            d_in: be.cat_scratch(rows * self.dims.input(), "critic.d_in"),
         }
     }
 
@@ -272,7 +273,7 @@ impl<B: Backend> Critic<B> {
         a: &mut CriticActs<B>,
     ) {
         let (rows, d, o, u) = (a.rows, self.dims.hidden, self.dims.obs, self.dims.actions);
-        let (n, k, w) = (self.dims.agents, self.dims.slots(), self.dims.input());
+        let (n, k) = (self.dims.agents, self.dims.slots());
         assert_eq!(
             rows % n.max(1),
             0,
@@ -280,11 +281,9 @@ impl<B: Backend> Critic<B> {
         );
         let p = &self.params;
 
-        // in = [o; a; h]; e = relu(W_e in + b_e).
-        be.concat(obs, &a.input, rows, o, w, 0);
-        be.concat(act, &a.input, rows, u, w, o);
-        be.concat(h, &a.input, rows, d, w, o + u);
-        be.linear_forward(&a.input, &p.enc_w, Some(&p.enc_b), &a.pre, rows, w, d);
+        // e = relu(W_e [o; a; h] + b_e), over the three blocks as they are.
+        let input = [(obs, o), (act, u), (h, d)];
+        be.linear_forward_cat(&input, &a.input, &p.enc_w, Some(&p.enc_b), &a.pre, rows, d);
         be.act_forward(Act::Relu, &a.pre, &a.enc, rows * d);
         // Round one on e, round two on g1, both over every agent of the env.
         for (x, ws, qkv, out, scores, weights) in [
@@ -319,11 +318,12 @@ impl<B: Backend> Critic<B> {
 
     /// Backward: given dq = ∂L/∂Q [B], accumulate (`+=`) every parameter gradient into `g`
     /// (views from [`Critic::grad_views`]) and, if `d_action` [B, U] is given, write ∂L/∂a
-    /// into it. `a` and `lists` are the forward's (the input [o; a; h] is saved in `a`).
+    /// into it. `obs`, `act`, `h`, `lists` and `a` are the forward's (the inputs unchanged since).
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
         be: &B,
+        [obs, act, h]: [&B::Buf; 3],
         lists: &FullLists<B::Buf>,
         a: &CriticActs<B>,
         dq: &B::Buf,
@@ -331,22 +331,24 @@ impl<B: Backend> Critic<B> {
         s: &CriticGradScratch<B>,
         d_action: Option<&B::Buf>,
     ) {
-        self.backward_impl(be, lists, a, dq, Some(g), s, d_action);
+        self.backward_impl(be, [obs, act, h], lists, a, dq, Some(g), s, d_action);
     }
 
     /// ∂L/∂a [B, U] alone (written into `d_action`), no parameter gradients: the actor's step
     /// moves the actor along ∂Q/∂a and leaves the critic as it is, so the critic's dW/db GEMMs
     /// of that pass are not computed. Same ∂L/∂a as [`Critic::backward`] (the same calls).
+    #[allow(clippy::too_many_arguments)]
     pub fn backward_action(
         &self,
         be: &B,
+        [obs, act, h]: [&B::Buf; 3],
         lists: &FullLists<B::Buf>,
         a: &CriticActs<B>,
         dq: &B::Buf,
         s: &CriticGradScratch<B>,
         d_action: &B::Buf,
     ) {
-        self.backward_impl(be, lists, a, dq, None, s, Some(d_action));
+        self.backward_impl(be, [obs, act, h], lists, a, dq, None, s, Some(d_action));
     }
 
     /// [`Critic::backward`] with the parameter gradients optional (`g = None`: only the input
@@ -355,6 +357,7 @@ impl<B: Backend> Critic<B> {
     fn backward_impl(
         &self,
         be: &B,
+        [obs, act, h]: [&B::Buf; 3],
         lists: &FullLists<B::Buf>,
         a: &CriticActs<B>,
         dq: &B::Buf,
@@ -363,7 +366,7 @@ impl<B: Backend> Critic<B> {
         d_action: Option<&B::Buf>,
     ) {
         let (rows, d, o, u) = (a.rows, self.dims.hidden, self.dims.obs, self.dims.actions);
-        let (n, k, w) = (self.dims.agents, self.dims.slots(), self.dims.input());
+        let (n, k) = (self.dims.agents, self.dims.slots());
         let p = &self.params;
         let [d_e, d_g1, d_g2] = &s.d_c;
         let [dqq, dk, dv] = &s.d_qkv;
@@ -455,24 +458,20 @@ impl<B: Backend> Critic<B> {
                 be.linear_backward_input_add(wt, dt, dx, rows, d, d);
             }
         }
-        // e = relu(W_e in + b_e); in = [o; a; h]: ∂L/∂a is columns O..O+U of ∂L/∂in.
+        // e = relu(W_e [o; a; h] + b_e): ∂L/∂a is the action block's input gradient (the
+        // observation's and h's are not wanted).
         be.act_backward(Act::Relu, &a.enc, d_e, &s.d_pre, rows * d);
-        match g {
-            Some(g) => be.linear_backward(
-                &a.input,
-                &p.enc_w,
-                &s.d_pre,
-                d_action.map(|_| &s.d_in),
-                &g.enc_w,
-                Some(&g.enc_b),
-                rows,
-                w,
-                d,
-            ),
-            None => be.linear_backward_input(&p.enc_w, &s.d_pre, &s.d_in, rows, w, d),
-        }
-        if let Some(da) = d_action {
-            be.split(&s.d_in, da, rows, w, o, u, false);
-        }
+        be.linear_backward_cat(
+            &[(obs, o), (act, u), (h, d)],
+            &a.input,
+            &p.enc_w,
+            &s.d_pre,
+            &[None, d_action, None],
+            &s.d_in,
+            g.map(|g| &g.enc_w),
+            g.map(|g| &g.enc_b),
+            rows,
+            d,
+        );
     }
 }

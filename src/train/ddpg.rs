@@ -654,7 +654,16 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be.sum_rows(&loss, &loss_one, r, 1);
             be.add(&loss_one, &be.slice(&loss_acc, 0, 1), 1, 1.0);
             be.mse_backward(&ca.q, &y_td, None, &dq, r, scale);
-            critic.backward(be, &full, &ca, &dq, &cg, &cs, None);
+            critic.backward(
+                be,
+                [&mb.obs, &mb.act, &mb.h],
+                &full,
+                &ca,
+                &dq,
+                &cg,
+                &cs,
+                None,
+            );
             cnet.adam(be);
             // Actor: maximise Q(o, tanh(μ(o)), h) (all agents' actions from the current policy).
             actor.forward(be, &mb.obs, &mb.h, &l_t, gate, &mut ua);
@@ -664,7 +673,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be.add(&loss_one, &be.slice(&loss_acc, ALIGN, 1), 1, 1.0);
             be.fill(&dq, r, -scale);
             // ∂Q/∂a only: the critic's parameters are not trained by this pass.
-            critic.backward_action(be, &full, &ca, &dq, &cs, &d_act);
+            critic.backward_action(be, [&mb.obs, &pi_act, &mb.h], &full, &ca, &dq, &cs, &d_act);
             be.act_backward(Act::Tanh, &pi_act, &d_act, &dy, r * u);
             // + action_reg · mean over rows of Σ_u y²: ∂/∂y = 2 · action_reg · y / R.
             be.add(&ua.y, &dy, r * u, 2.0 * tc.action_reg * scale);
