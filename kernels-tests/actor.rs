@@ -3,7 +3,7 @@
 //! gate modes; and the gate really gates (closed rows have c2 = 0, their round two is skipped).
 
 mod common;
-use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
+use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend, ParamLayout};
 use ac2c_gpu::model::actor::{self, Actor, ActorActs, ActorDims, Comm, Gate, LabelAct, Lists};
 use ac2c_gpu::model::init::init_uniform;
 use common::*;
@@ -387,29 +387,64 @@ fn actor_backward_is_the_gradient_of_forward() {
 /// over the brute-force lists: this also checks that the two-hop relation is symmetric, which
 /// the actor relies on), zeros elsewhere; the kept rows, c2 and y equal a dense round two
 /// (every row projected, then gated attention) on the same c1.
-fn check_learned_gate_rows<B: Backend>(be: &B, seed: u64) {
+/// A small AC2C actor with weights at 3× their init bound (so the gate and round two move the
+/// outputs) on random inputs, with [`lists`] at range 0.7: what the gate and label tests share.
+struct GateCase<B: Backend> {
+    dims: ActorDims,
+    layout: ParamLayout,
+    params: Vec<f32>,
+    /// The host lists ([`lists`]) and their device copies.
+    l: [Vec<u32>; 4],
+    lb: Vec<B::Buf>,
+    a: Actor<B>,
+    obs: B::Buf,
+    h: B::Buf,
+}
+
+fn gate_case<B: Backend>(be: &B, actions: usize, seed: u64) -> GateCase<B> {
     let dims = ActorDims {
         agents: 6,
         obs: 9,
         hidden: 20,
-        actions: 2,
+        actions,
         value_head: false,
         comm: Comm::Ac2c,
     };
-    let (n, d, k) = (dims.agents, dims.hidden, dims.agents - 1);
-    let rows = E * n;
+    let rows = E * dims.agents;
     let layout = actor::layout("actor", &dims);
     let params = init_uniform(&layout, seed as u32, |name, _| {
         3.0 * actor::init_bound("actor", &dims, name)
     });
     let mut r = rng(seed);
     let obs = uniform(&mut r, rows * dims.obs, -1.0, 1.0);
-    let h = uniform(&mut r, rows * d, -1.0, 1.0);
-    let l = lists(n, 0.7, seed + 1);
+    let h = uniform(&mut r, rows * dims.hidden, -1.0, 1.0);
+    let l = lists(dims.agents, 0.7, seed + 1);
     let flat = be.upload(&params, "params");
-    let a = Actor::new(be, "actor", dims, &flat);
-    let (ob, hb) = (be.upload(&obs, "obs"), be.upload(&h, "h"));
-    let lb = upload_lists(be, &l);
+    GateCase {
+        dims,
+        layout,
+        params,
+        lb: upload_lists(be, &l),
+        l,
+        a: Actor::new(be, "actor", dims, &flat),
+        obs: be.upload(&obs, "obs"),
+        h: be.upload(&h, "h"),
+    }
+}
+
+fn check_learned_gate_rows<B: Backend>(be: &B, seed: u64) {
+    let GateCase {
+        dims,
+        layout,
+        params,
+        l,
+        lb,
+        a,
+        obs: ob,
+        h: hb,
+    } = gate_case(be, 2, seed);
+    let (n, d, k) = (dims.agents, dims.hidden, dims.agents - 1);
+    let rows = E * n;
     let lists = lists_of::<B>(&lb);
     let mut acts = a.alloc_acts(be, rows);
     a.forward(be, &ob, &hb, &lists, Gate::Open, &mut acts);
@@ -528,29 +563,16 @@ fn learned_gate_projects_only_the_rows_round_two_reads() {
 /// the forward the labels read ran with (the labels compute only the pass that forward did not
 /// run), for both action maps.
 fn check_labels<B: Backend>(be: &B, seed: u64) {
-    let dims = ActorDims {
-        agents: 6,
-        obs: 9,
-        hidden: 20,
-        actions: 3,
-        value_head: false,
-        comm: Comm::Ac2c,
-    };
-    let (n, d, u) = (dims.agents, dims.hidden, dims.actions);
+    let GateCase {
+        dims,
+        lb,
+        a,
+        obs: ob,
+        h: hb,
+        ..
+    } = gate_case(be, 3, seed);
+    let (n, u) = (dims.agents, dims.actions);
     let rows = E * n;
-    let layout = actor::layout("actor", &dims);
-    // Weights past their init range, so that round two moves the actions.
-    let params = init_uniform(&layout, seed as u32, |name, _| {
-        3.0 * actor::init_bound("actor", &dims, name)
-    });
-    let mut r = rng(seed);
-    let obs = uniform(&mut r, rows * dims.obs, -1.0, 1.0);
-    let h = uniform(&mut r, rows * d, -1.0, 1.0);
-    let l = lists(n, 0.7, seed + 1);
-    let flat = be.upload(&params, "params");
-    let a = Actor::new(be, "actor", dims, &flat);
-    let (ob, hb) = (be.upload(&obs, "obs"), be.upload(&h, "h"));
-    let lb = upload_lists(be, &l);
     let lists = lists_of::<B>(&lb);
     let mut acts = a.alloc_acts(be, rows);
     a.forward(be, &ob, &hb, &lists, Gate::Open, &mut acts);

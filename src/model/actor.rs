@@ -933,33 +933,20 @@ impl<B: Backend> Actor<B> {
                     be.linear_forward(&a.c1, w, None, t, rows, d, d);
                 }
             } else {
-                // Only the rows round two reads are projected (the others are 0): q of the
-                // open rows; k, v of the rows in S2 ∪ self of an open row. The two-hop relation
-                // is symmetric (DESIGN §5: j ∈ N2(i) ⇔ i ∈ N2(j)), so those are the rows with an
-                // open row in their own S2 ∪ self: mean(z) over it > 0, which the attention
-                // kernel computes with zero scores (uniform weights) and v = z, D = 1. Its
-                // scores and weights go to round two's buffers, which the real round two then
-                // overwrites. `a.pre` is free between the controller and the head: the tmp.
-                be.attention_forward_with(
-                    AttnOpts::PLAIN,
-                    zero1,
-                    zero1,
+                // Only the rows round two reads are projected; `a.pre` is free between the
+                // controller and the head: the tmp.
+                self.project_round_two(
+                    be,
+                    lists,
+                    &a.c1,
                     &a.z,
-                    lists.n2_idx,
-                    lists.n2_count,
-                    None,
-                    needed_mean,
-                    &round2.scores,
-                    &round2.weights,
-                    n,
-                    k,
-                    1,
+                    [q2, k2, v2],
+                    [needed_mean, needed],
+                    [&round2.scores, &round2.weights],
+                    zero1,
+                    &a.pre,
+                    rows,
                 );
-                be.threshold(needed_mean, needed, rows, 0.0);
-                let [wq, wk, wv] = w2;
-                be.linear_forward_rows(&a.c1, &[wq], &a.z, &[q2], &a.pre, rows, d, d);
-                // k and v share their rows (one selection for both).
-                be.linear_forward_rows(&a.c1, &[wk, wv], needed, &[k2, v2], &a.pre, rows, d, d);
             }
             let z = (gate != Gate::Open).then_some(&a.z);
             be.attention_forward(
@@ -977,6 +964,57 @@ impl<B: Backend> Actor<B> {
                 d,
             );
         }
+    }
+
+    /// Round two's q, k, v [B, D] (written) from c1 for only the rows round two reads when the
+    /// rows with `open` = 1 attend: q of the open rows; k, v of the rows in S2 ∪ self of an open
+    /// row; the others 0. The two-hop relation is symmetric (DESIGN §5: j ∈ N2(i) ⇔ i ∈ N2(j)),
+    /// so the k, v rows are those with an open row in their own S2 ∪ self: mean(open) over it > 0
+    /// (into `mean`, then 0/1 into `needed`), which the attention kernel computes with zero
+    /// scores (uniform weights), v = open and D = 1, into `scores` and `weights` (round two's,
+    /// which the real round two then overwrites). `tmp` [B, D] is the row-masked projections'
+    /// scratch.
+    #[allow(clippy::too_many_arguments)]
+    fn project_round_two(
+        &self,
+        be: &B,
+        lists: &Lists<B::Buf>,
+        c1: &B::Buf,
+        open: &B::Buf,
+        [q2, k2, v2]: [&B::Buf; 3],
+        [mean, needed]: [&B::Buf; 2],
+        [scores, weights]: [&B::Buf; 2],
+        zero1: &B::Buf,
+        tmp: &B::Buf,
+        rows: usize,
+    ) {
+        let (d, n, k) = (self.dims.hidden, self.dims.agents, self.dims.slots());
+        let CommTensors::Ac2c {
+            round2: [wq, wk, wv],
+            ..
+        } = &self.params.comm
+        else {
+            unreachable!("AC2C parameters")
+        };
+        be.attention_forward_with(
+            AttnOpts::PLAIN,
+            zero1,
+            zero1,
+            open,
+            lists.n2_idx,
+            lists.n2_count,
+            None,
+            mean,
+            scores,
+            weights,
+            n,
+            k,
+            1,
+        );
+        be.threshold(mean, needed, rows, 0.0);
+        be.linear_forward_rows(c1, &[wq], open, &[q2], tmp, rows, d, d);
+        // k and v share their rows (one selection for both).
+        be.linear_forward_rows(c1, &[wk, wv], needed, &[k2, v2], tmp, rows, d, d);
     }
 
     /// The policy head: y [B, U] = W_p2 relu(W_p1 [c0; c1; c2] + b_p1) + b_p2, through the
@@ -1064,31 +1102,22 @@ impl<B: Backend> Actor<B> {
                 }
                 None
             } else {
-                // closed = 1 − z; the rows round two reads for them as in `ac2c_forward`.
+                // closed = 1 − z, and round two's projections for those rows.
                 be.fill(&s.closed, rows, 1.0);
                 be.add(&a.z, &s.closed, rows, -1.0);
-                be.attention_forward_with(
-                    AttnOpts::PLAIN,
-                    zero1,
-                    zero1,
+                self.project_round_two(
+                    be,
+                    lists,
+                    &a.c1,
                     &s.closed,
-                    lists.n2_idx,
-                    lists.n2_count,
-                    None,
-                    &s.closed_mean,
-                    &s.scores,
-                    &s.weights,
-                    n,
-                    k,
-                    1,
+                    [q2, k2, v2],
+                    [&s.closed_mean, &s.closed_needed],
+                    [&s.scores, &s.weights],
+                    zero1,
+                    &s.pre,
+                    rows,
                 );
-                be.threshold(&s.closed_mean, &s.closed_needed, rows, 0.0);
-                let [wq, wk, wv] = round2;
                 let closed = &s.closed;
-                be.linear_forward_rows(&a.c1, &[wq], closed, &[q2], &s.pre, rows, d, d);
-                let kv = [k2, v2];
-                let needed = &s.closed_needed;
-                be.linear_forward_rows(&a.c1, &[wk, wv], needed, &kv, &s.pre, rows, d, d);
                 Some(closed)
             };
             be.attention_forward(
