@@ -1117,8 +1117,7 @@ impl<B: Backend> Actor<B> {
                     &s.pre,
                     rows,
                 );
-                let closed = &s.closed;
-                Some(closed)
+                Some(&s.closed)
             };
             be.attention_forward(
                 q2,
