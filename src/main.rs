@@ -395,8 +395,8 @@ fn main() -> Result<()> {
                     println!("{}", serde_json::to_string(&r)?);
                 } else {
                     println!(
-                        "{} B = {} ({} agent rows): {:.0} agent-samples/s, {:.2} updates/s, updates {:.0}% of the loop ({})",
-                        r.env, r.batch, r.rows, r.agent_samples_per_s, r.updates_per_s, 100.0 * r.update_share, r.backend
+                        "{} B = {} ({} agent rows): {:.0} agent-samples/s, {:.2} updates/s, updates {:.0}% of the loop, opening rate {:.2} ({})",
+                        r.env, r.batch, r.rows, r.agent_samples_per_s, r.updates_per_s, 100.0 * r.update_share, r.opening_rate, r.backend
                     );
                 }
                 Ok(())

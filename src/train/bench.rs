@@ -137,6 +137,10 @@ pub struct UpdateBench {
     pub updates_per_s: f64,
     /// Share of the training loop's time spent in updates (the rest: acting and storing).
     pub update_share: f64,
+    /// The acting steps' opening rate in the run's last log window (the learned gate's share of
+    /// rows with round two open; the updates' forwards gate the same way, so their round two and
+    /// the controller's labels cost more or less with it).
+    pub opening_rate: f64,
 }
 
 /// Time `updates` DDPG updates of B = `batch` env transitions on `cfg`'s task (CN or PP), inside
@@ -188,5 +192,6 @@ pub fn update<B: EnvBackend>(
         agent_samples_per_s: sps,
         updates_per_s: sps / (batch * n) as f64,
         update_share: get("perf/update_share"),
+        opening_rate: get("comm/opening_rate"),
     })
 }
