@@ -581,6 +581,14 @@ impl<B: Backend> ActorGradScratch<B> {
     }
 }
 
+/// Which rows [`Actor`]'s round two runs for: none, every row, or the rows whose mask [B] is 1.
+#[derive(Clone, Copy)]
+enum RoundTwoRows<'a, T> {
+    None,
+    All,
+    Masked(&'a T),
+}
+
 /// How [`Actor::controller_labels`] turns a policy output into an action.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum LabelAct {
@@ -871,11 +879,11 @@ impl<B: Backend> Actor<B> {
         let (n, k) = (self.dims.agents, self.dims.slots());
         let CommTensors::Ac2c {
             round1: w1,
-            round2: w2,
             ctrl0_w,
             ctrl0_b,
             ctrl1_w,
             ctrl1_b,
+            ..
         } = &self.params.comm
         else {
             unreachable!("AC2C parameters")
@@ -923,69 +931,50 @@ impl<B: Backend> Actor<B> {
             Gate::Open => be.fill(&a.z, rows, 1.0),
             Gate::Closed => be.fill(&a.z, rows, 0.0),
         }
-        // 5. Round two over N2 ∪ self, gated (rows with z = 0 do no work).
-        if gate == Gate::Closed {
-            be.clear(&a.c2);
-        } else {
-            let [q2, k2, v2] = &round2.qkv;
-            if gate == Gate::Open {
-                for (w, t) in w2.iter().zip(&round2.qkv) {
-                    be.linear_forward(&a.c1, w, None, t, rows, d, d);
-                }
-            } else {
-                // Only the rows round two reads are projected; `a.pre` is free between the
-                // controller and the head: the tmp.
-                self.project_round_two(
-                    be,
-                    lists,
-                    &a.c1,
-                    &a.z,
-                    [q2, k2, v2],
-                    [needed_mean, needed],
-                    [&round2.scores, &round2.weights],
-                    zero1,
-                    &a.pre,
-                    rows,
-                );
-            }
-            let z = (gate != Gate::Open).then_some(&a.z);
-            be.attention_forward(
-                q2,
-                k2,
-                v2,
-                lists.n2_idx,
-                lists.n2_count,
-                z,
-                &a.c2,
-                &round2.scores,
-                &round2.weights,
-                n,
-                k,
-                d,
-            );
-        }
+        // 5. Round two over N2 ∪ self, gated (rows with z = 0 do no work). `a.pre` is free
+        // between the controller and the head: the tmp.
+        let open = match gate {
+            Gate::Closed => RoundTwoRows::None,
+            Gate::Open => RoundTwoRows::All,
+            Gate::Learned { .. } => RoundTwoRows::Masked(&a.z),
+        };
+        let [q2, k2, v2] = &round2.qkv;
+        self.round_two(
+            be,
+            lists,
+            &a.c1,
+            open,
+            [q2, k2, v2],
+            [needed_mean, needed],
+            [&round2.scores, &round2.weights],
+            zero1,
+            &a.pre,
+            &a.c2,
+            rows,
+        );
     }
 
-    /// Round two's q, k, v [B, D] (written) from c1 for only the rows round two reads when the
-    /// rows with `open` = 1 attend: q of the open rows; k, v of the rows in S2 ∪ self of an open
-    /// row; the others 0. The two-hop relation is symmetric (DESIGN §5: j ∈ N2(i) ⇔ i ∈ N2(j)),
-    /// so the k, v rows are those with an open row in their own S2 ∪ self: mean(open) over it > 0
-    /// (into `mean`, then 0/1 into `needed`), which the attention kernel computes with zero
-    /// scores (uniform weights), v = open and D = 1, into `scores` and `weights` (round two's,
-    /// which the real round two then overwrites). `tmp` [B, D] is the row-masked projections'
-    /// scratch.
+    /// Round two over N2 ∪ self from c1 into `c2` [B, D] for the rows `open` names, 0 on the
+    /// others (which do no work). Under a mask only the rows round two reads are projected
+    /// into q, k, v (the others 0): q of the open rows; k, v of the rows in S2 ∪ self of an open
+    /// row. The two-hop relation is symmetric (DESIGN §5: j ∈ N2(i) ⇔ i ∈ N2(j)), so the k, v
+    /// rows are those with an open row in their own S2 ∪ self: mean(open) over it > 0 (into
+    /// `mean`, then 0/1 into `needed`), which the attention kernel computes with zero scores
+    /// (uniform weights), v = open and D = 1, into `scores` and `weights`, which the real round
+    /// two then overwrites. `tmp` [B, D] is the row-masked projections' scratch.
     #[allow(clippy::too_many_arguments)]
-    fn project_round_two(
+    fn round_two(
         &self,
         be: &B,
         lists: &Lists<B::Buf>,
         c1: &B::Buf,
-        open: &B::Buf,
+        open: RoundTwoRows<'_, B::Buf>,
         [q2, k2, v2]: [&B::Buf; 3],
         [mean, needed]: [&B::Buf; 2],
         [scores, weights]: [&B::Buf; 2],
         zero1: &B::Buf,
         tmp: &B::Buf,
+        c2: &B::Buf,
         rows: usize,
     ) {
         let (d, n, k) = (self.dims.hidden, self.dims.agents, self.dims.slots());
@@ -996,25 +985,54 @@ impl<B: Backend> Actor<B> {
         else {
             unreachable!("AC2C parameters")
         };
-        be.attention_forward_with(
-            AttnOpts::PLAIN,
-            zero1,
-            zero1,
-            open,
+        let gate = match open {
+            RoundTwoRows::None => {
+                be.clear(c2);
+                return;
+            }
+            RoundTwoRows::All => {
+                for (w, t) in [wq, wk, wv].into_iter().zip([q2, k2, v2]) {
+                    be.linear_forward(c1, w, None, t, rows, d, d);
+                }
+                None
+            }
+            RoundTwoRows::Masked(open) => {
+                be.attention_forward_with(
+                    AttnOpts::PLAIN,
+                    zero1,
+                    zero1,
+                    open,
+                    lists.n2_idx,
+                    lists.n2_count,
+                    None,
+                    mean,
+                    scores,
+                    weights,
+                    n,
+                    k,
+                    1,
+                );
+                be.threshold(mean, needed, rows, 0.0);
+                be.linear_forward_rows(c1, &[wq], open, &[q2], tmp, rows, d, d);
+                // k and v share their rows (one selection for both).
+                be.linear_forward_rows(c1, &[wk, wv], needed, &[k2, v2], tmp, rows, d, d);
+                Some(open)
+            }
+        };
+        be.attention_forward(
+            q2,
+            k2,
+            v2,
             lists.n2_idx,
             lists.n2_count,
-            None,
-            mean,
+            gate,
+            c2,
             scores,
             weights,
             n,
             k,
-            1,
+            d,
         );
-        be.threshold(mean, needed, rows, 0.0);
-        be.linear_forward_rows(c1, &[wq], open, &[q2], tmp, rows, d, d);
-        // k and v share their rows (one selection for both).
-        be.linear_forward_rows(c1, &[wk, wv], needed, &[k2, v2], tmp, rows, d, d);
     }
 
     /// The policy head: y [B, U] = W_p2 relu(W_p1 [c0; c1; c2] + b_p1) + b_p2, through the
@@ -1083,57 +1101,34 @@ impl<B: Backend> Actor<B> {
         t: f32,
         s: &LabelScratch<B>,
     ) {
-        let (rows, d, u) = (a.rows, self.dims.hidden, self.dims.actions);
-        let (n, k) = (self.dims.agents, self.dims.slots());
-        let (CommTensors::Ac2c { round2, .. }, CommActs::Ac2c { zero1, .. }) =
-            (&self.params.comm, &a.comm)
-        else {
+        let (rows, u) = (a.rows, self.dims.actions);
+        let CommActs::Ac2c { zero1, .. } = &a.comm else {
             panic!("actor: controller labels need AC2C's controller")
         };
-        let [q2, k2, v2] = &s.qkv;
-        if a.gate == Gate::Open {
-            // Every row ran round two: the other pass has c2 = 0.
-            be.clear(&s.c2_other);
-        } else {
-            let gate = if a.gate == Gate::Closed {
-                // No row did: the other pass is round two everywhere.
-                for (w, q) in round2.iter().zip(&s.qkv) {
-                    be.linear_forward(&a.c1, w, None, q, rows, d, d);
-                }
-                None
-            } else {
-                // closed = 1 − z, and round two's projections for those rows.
+        // The other pass: round two for the rows the forward shut (closed = 1 − z).
+        let open = match a.gate {
+            Gate::Open => RoundTwoRows::None,
+            Gate::Closed => RoundTwoRows::All,
+            Gate::Learned { .. } => {
                 be.fill(&s.closed, rows, 1.0);
                 be.add(&a.z, &s.closed, rows, -1.0);
-                self.project_round_two(
-                    be,
-                    lists,
-                    &a.c1,
-                    &s.closed,
-                    [q2, k2, v2],
-                    [&s.closed_mean, &s.closed_needed],
-                    [&s.scores, &s.weights],
-                    zero1,
-                    &s.pre,
-                    rows,
-                );
-                Some(&s.closed)
-            };
-            be.attention_forward(
-                q2,
-                k2,
-                v2,
-                lists.n2_idx,
-                lists.n2_count,
-                gate,
-                &s.c2_other,
-                &s.scores,
-                &s.weights,
-                n,
-                k,
-                d,
-            );
-        }
+                RoundTwoRows::Masked(&s.closed)
+            }
+        };
+        let [q2, k2, v2] = &s.qkv;
+        self.round_two(
+            be,
+            lists,
+            &a.c1,
+            open,
+            [q2, k2, v2],
+            [&s.closed_mean, &s.closed_needed],
+            [&s.scores, &s.weights],
+            zero1,
+            &s.pre,
+            &s.c2_other,
+            rows,
+        );
         self.head(
             be,
             rows,
