@@ -6,11 +6,10 @@
 //! /proc/cpuinfo lists amx_bf16), which turns the skip into a failure.
 
 mod common;
-use ac2c_gpu::cpu::amx::{bf16_bits, bf16_value, matmul_bf16, matmul_bf16_naive, to_bf16};
-use ac2c_gpu::cpu::gemm::{
-    matmul, matmul_init, matmul_naive, row_major, transposed, with_precision, ASrc, Init,
-    Precision, Strides,
+use ac2c_gpu::cpu::amx::{
+    bf16_bits, bf16_value, matmul_bf16, matmul_bf16_naive, matmul_init_bf16, to_bf16,
 };
+use ac2c_gpu::cpu::gemm::{matmul, matmul_naive, row_major, transposed, ASrc, Init, Strides};
 use ac2c_gpu::engine::{Backend, CpuBackend};
 
 #[test]
@@ -108,8 +107,8 @@ fn operands(
 enum Start {
     Zero,
     Accumulate,
-    /// `gemm::matmul_init` from a bias under bf16: the tiles start from the bias (C holds NaN
-    /// before: it must not be read).
+    /// `amx::matmul_init_bf16` from a bias: the tiles start from the bias (C holds NaN before: it
+    /// must not be read).
     Bias,
 }
 
@@ -141,10 +140,9 @@ fn matmul_bf16_matches_its_reference() {
                 let (mut got, mut want) = (c0.clone(), c0.clone());
                 if start == Start::Bias {
                     got.fill(f32::NAN);
-                    with_precision(Precision::Bf16, || {
-                        let a = ASrc::Strided(&a, sa);
-                        matmul_init(a, &b, sb, Init::Bias(&bias), &mut got, m, n, k)
-                    });
+                    // The AMX entry itself: gemm::matmul_init sends the thin shapes to cpu::thin.
+                    let asrc = ASrc::Strided(&a, sa);
+                    matmul_init_bf16(asrc, &b, sb, Init::Bias(&bias), &mut got, m, n, k);
                     matmul_bf16_naive(&a, sa, &b, sb, &mut want, m, n, k, false);
                     for (e, w) in want.iter_mut().enumerate() {
                         *w += bias[e % n];

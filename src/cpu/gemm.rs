@@ -88,7 +88,8 @@ fn check_extent(len: usize, s: Strides, rows: usize, cols: usize, what: &str) {
     );
 }
 
-/// Fast path: same contract as [`matmul_naive`], in f32 or (under [`with_precision`]) bf16.
+/// Fast path: same contract as [`matmul_naive`], in f32 or (under [`with_precision`]) bf16. Thin
+/// shapes (one of m, n, k ≤ 4) go to [`super::thin`], the rest to the gemm crate or AMX.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul(
     a: &[f32],
@@ -113,7 +114,16 @@ pub fn matmul(
         }
         return;
     }
-    if PRECISION.with(Cell::get) == Precision::Bf16 {
+    let bf16 = PRECISION.with(Cell::get) == Precision::Bf16;
+    let init = if accumulate {
+        Init::Accumulate
+    } else {
+        Init::Zero
+    };
+    if super::thin::matmul(a, sa, b, sb, init, c, m, n, k, bf16) {
+        return;
+    }
+    if bf16 {
         super::amx::matmul_bf16(a, sa, b, sb, c, m, n, k, accumulate);
         return;
     }
@@ -176,7 +186,8 @@ pub enum ASrc<'a> {
 /// is seeded into C and each block multiplies its own rows of B into C (one [`matmul`] per block,
 /// C accumulating); in bf16 (under [`with_precision`]) the AMX accumulators start from the bias
 /// (C only written) and the kernel packs its A panels from the blocks, one product bit for bit
-/// that of the concatenation.
+/// that of the concatenation. One strided A of a thin shape goes to [`super::thin`] at either
+/// precision.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_init(
     a: ASrc,
@@ -205,6 +216,12 @@ pub fn matmul_init(
     assert!(c.len() >= m * n, "matmul_init: C has {} < {m}×{n}", c.len());
     if m == 0 || n == 0 {
         return;
+    }
+    if let (ASrc::Strided(x, sa), true) = (a, k > 0) {
+        let bf16 = PRECISION.with(Cell::get) == Precision::Bf16;
+        if super::thin::matmul(x, sa, b, sb, init, c, m, n, k, bf16) {
+            return;
+        }
     }
     if k > 0 && PRECISION.with(Cell::get) == Precision::Bf16 {
         super::amx::matmul_init_bf16(a, b, sb, init, c, m, n, k);
