@@ -401,3 +401,57 @@ fn cpu_bf16_backend_runs_every_gemm_kernel_in_bf16() {
         assert!(g16 != g32, "{name}: and differs from the f32 backend");
     }
 }
+
+/// `gemm::matmul_init_relu` is `matmul_init` followed by relu, bit for bit, in bf16 (the AMX
+/// kernel's fused relu on whole and edge blocks, and in the long-k path's final sum) and in f32
+/// (a pass after the product); thin shapes too. Starts zero, accumulate and bias; about half of C
+/// is cut.
+#[test]
+fn matmul_init_relu_is_the_product_then_relu() {
+    use ac2c_gpu::cpu::activation::relu_in_place;
+    use ac2c_gpu::cpu::gemm::{matmul_init, matmul_init_relu, with_precision, Precision};
+    let bf16 = common::amx("matmul_init_relu_is_the_product_then_relu");
+    // (m, n, k, A transposed): whole blocks, edges, a long k with A transposed (the long-k path
+    // in bf16), a thin n.
+    let shapes = [
+        (64, 64, 64, false),
+        (67, 33, 29, false),
+        (300, 128, 128, false),
+        (45, 20, 4500, true),
+        (40, 3, 100, false),
+    ];
+    let mut precisions = vec![Precision::F32];
+    if bf16 {
+        precisions.push(Precision::Bf16);
+    }
+    for (i, &(m, n, k, ta)) in shapes.iter().enumerate() {
+        let (a, sa, b, sb) = operands(m, n, k, ta, true, 300 + i as u64);
+        let c0 = common::uniform(&mut common::rng(9), m * n, -1.0, 1.0);
+        let bias = common::uniform(&mut common::rng(10), n, -1.0, 1.0);
+        for &p in &precisions {
+            for init in [Init::Zero, Init::Accumulate, Init::Bias(&bias)] {
+                let name = format!("m={m} n={n} k={k} ta={ta} {p:?} {init:?}");
+                let (mut got, mut want) = (c0.clone(), c0.clone());
+                with_precision(p, || {
+                    matmul_init_relu(ASrc::Strided(&a, sa), &b, sb, init, &mut got, m, n, k);
+                    matmul_init(ASrc::Strided(&a, sa), &b, sb, init, &mut want, m, n, k);
+                });
+                relu_in_place(&mut want);
+                let same = got
+                    .iter()
+                    .zip(&want)
+                    .all(|(x, y)| x.to_bits() == y.to_bits());
+                assert!(
+                    same,
+                    "{name}: fused relu differs from the product then relu"
+                );
+                let cut = got.iter().filter(|&&v| v == 0.0).count();
+                assert!(
+                    cut > m * n / 5 && cut < m * n * 4 / 5,
+                    "{name}: cut {cut} of {}",
+                    m * n
+                );
+            }
+        }
+    }
+}

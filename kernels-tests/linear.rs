@@ -649,3 +649,118 @@ fn linear_cat_matches_concat_then_linear() {
         }
     }
 }
+
+/// `linear_forward_relu` and `linear_forward_cat_relu` are the layer followed by relu, the same
+/// bits on the CPU in f32 and in bf16 (where AMX exists; the relu is applied to each block of C
+/// as the AMX kernel stores it: whole 32 × 32 blocks and edge blocks here), and the GPU's (the
+/// trait's composition through `pre`) within the linear tolerance of the CPU's. The CPU must
+/// leave `pre` alone. Shapes with whole and edge blocks, a thin one (3 outputs), bias and none;
+/// inputs centred so that about half the outputs are negative (relu really cuts).
+#[test]
+fn linear_relu_is_the_layer_then_relu() {
+    use ac2c_gpu::engine::{Act, Backend, CpuBackend, GpuBackend};
+    const CASES: &[(usize, &[usize], usize)] = &[
+        (641, &[128], 128),
+        (67, &[29, 3], 33),
+        (130, &[128, 128, 128], 128),
+        (5, &[512], 3),
+        (97, &[40, 1], 65),
+    ];
+    /// (fused, composed) outputs of one case; the fused op's `pre` comes back too.
+    fn run<B: Backend>(
+        be: &B,
+        xs: &[Vec<f32>],
+        widths: &[usize],
+        w: &[f32],
+        bias: Option<&[f32]>,
+        rows: usize,
+        dout: usize,
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let din: usize = widths.iter().sum();
+        let bx: Vec<B::Buf> = xs.iter().map(|x| be.upload(x, "x")).collect();
+        let blocks: Vec<(&B::Buf, usize)> = bx.iter().zip(widths).map(|(x, &w)| (x, w)).collect();
+        let bw = be.upload(w, "w");
+        let bb = bias.map(|b| be.upload(b, "b"));
+        let pre = be.upload(&vec![7.0; rows * dout], "pre");
+        let y = be.upload(&vec![f32::NAN; rows * dout], "y");
+        let (want_pre, want) = (be.zeros(rows * dout, "pre0"), be.zeros(rows * dout, "y0"));
+        if blocks.len() == 1 {
+            be.linear_forward_relu(blocks[0].0, &bw, bb.as_ref(), &pre, &y, rows, din, dout);
+            be.linear_forward(blocks[0].0, &bw, bb.as_ref(), &want_pre, rows, din, dout);
+        } else {
+            let cat = be.cat_scratch(rows * din, "cat");
+            be.linear_forward_cat_relu(&blocks, &cat, &bw, bb.as_ref(), &pre, &y, rows, dout);
+            be.linear_forward_cat(&blocks, &cat, &bw, bb.as_ref(), &want_pre, rows, dout);
+        }
+        be.act_forward(Act::Relu, &want_pre, &want, rows * dout);
+        (be.read(&y), be.read(&want), be.read(&pre))
+    }
+    let cpu = CpuBackend::new();
+    let bf16 = common::amx("linear_relu_is_the_layer_then_relu (bf16)")
+        .then(|| CpuBackend::bf16().expect("AMX is available"));
+    let g = gpu("linear_relu_is_the_layer_then_relu").map(GpuBackend::new);
+    for (ci, &(rows, widths, dout)) in CASES.iter().enumerate() {
+        let din: usize = widths.iter().sum();
+        let mut r = rng(950 + ci as u64);
+        let xs: Vec<Vec<f32>> = widths
+            .iter()
+            .map(|&w| uniform(&mut r, rows * w, -1.0, 1.0))
+            .collect();
+        let w = uniform(&mut r, dout * din, -1.0, 1.0);
+        let b = uniform(&mut r, dout, -1.0, 1.0);
+        for bias in [Some(&b[..]), None] {
+            let name = format!(
+                "rows={rows} widths={widths:?} dout={dout} bias={}",
+                bias.is_some()
+            );
+            let dims = [("row", rows), ("out", dout)];
+            let (y, want, pre) = run(&cpu, &xs, widths, &w, bias, rows, dout);
+            assert_close(
+                &format!("relu fused f32 {name}"),
+                &y,
+                &want,
+                &dims,
+                0.0,
+                0.0,
+            );
+            assert!(pre.iter().all(|&v| v == 7.0), "{name}: the CPU wrote pre");
+            let cut = y.iter().filter(|&&v| v == 0.0).count();
+            assert!(
+                cut > y.len() / 5 && cut < y.len() * 4 / 5,
+                "{name}: relu cut {cut} of {}",
+                y.len()
+            );
+            if let Some(be) = &bf16 {
+                let (y16, want16, pre16) = run(be, &xs, widths, &w, bias, rows, dout);
+                assert_close(
+                    &format!("relu fused bf16 {name}"),
+                    &y16,
+                    &want16,
+                    &dims,
+                    0.0,
+                    0.0,
+                );
+                assert!(pre16.iter().all(|&v| v == 7.0), "{name}: bf16 wrote pre");
+            }
+            if let Some(g) = &g {
+                let (yg, wantg, _) = run(g, &xs, widths, &w, bias, rows, dout);
+                assert_close(
+                    &format!("relu GPU composed {name}"),
+                    &yg,
+                    &wantg,
+                    &dims,
+                    0.0,
+                    0.0,
+                );
+                assert_close(
+                    &format!("relu GPU vs CPU {name}"),
+                    &yg,
+                    &y,
+                    &dims,
+                    atol_for_sum(din),
+                    RTOL,
+                );
+            }
+        }
+    }
+}

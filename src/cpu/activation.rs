@@ -330,6 +330,15 @@ pub fn scale_rows<R: Real>(
     }
 }
 
+/// y = relu(y) in place, as [`forward_f32`]'s relu (the fused relu of
+/// [`super::gemm::matmul_init_relu`] where the GEMM cannot apply it itself).
+pub fn relu_in_place(y: &mut [f32]) {
+    y.par_chunks_mut(CHUNK).for_each(|yb| {
+        yb.iter_mut()
+            .for_each(|v| *v = if *v > 0.0 { *v } else { 0.0 })
+    });
+}
+
 /// Fast f32 forward, the CPU backend's: tanh and sigmoid through the vectorisable polynomial
 /// `exp` of [`crate::cpu::gru`] (≤ 2 ulp; libm's scalar calls dominated the pass), relu and
 /// leaky relu exact. Same contract as [`forward`]; tested against it.

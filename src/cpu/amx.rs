@@ -182,6 +182,38 @@ pub fn matmul_init_bf16(
     n: usize,
     k: usize,
 ) {
+    matmul_init_then_bf16(a, b, sb, init, false, c, m, n, k)
+}
+
+/// [`matmul_init_bf16`], then C = relu(C) (`max(x, 0)`, −0 and NaN to 0, as
+/// [`super::activation`]'s relu): applied to each 32 × 32 block of C right after the tiles store
+/// it, while it is in L1, instead of another pass over C.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_init_relu_bf16(
+    a: ASrc,
+    b: &[f32],
+    sb: Strides,
+    init: Init,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+) {
+    matmul_init_then_bf16(a, b, sb, init, true, c, m, n, k)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn matmul_init_then_bf16(
+    a: ASrc,
+    b: &[f32],
+    sb: Strides,
+    init: Init,
+    relu: bool,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+) {
     assert!(
         available(),
         "the bf16 matmul needs Intel AMX (amx-tile, amx-bf16) on Linux ≥ 5.16"
@@ -197,7 +229,7 @@ pub fn matmul_init_bf16(
             bias.len()
         );
     }
-    kernel::run(a, b, sb, c, m, n, k, init);
+    kernel::run(a, b, sb, c, m, n, k, init, relu);
 }
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
@@ -598,6 +630,7 @@ mod kernel {
         n: usize,
         k: usize,
         init: Init,
+        relu: bool,
     ) {
         let kbn = k.div_ceil(KB);
         let nbn = n.div_ceil(NR) * 2;
@@ -611,7 +644,7 @@ mod kernel {
             pack_b(b, sb, n, k, nbn, bp, par);
             if let ASrc::Strided(a, sa) = a {
                 if sa.rs == 1 && sa.cs != 1 && kbn > KC {
-                    long_k(a, sa.cs, bp, c, m, n, k, nbn, init, par);
+                    long_k(a, sa.cs, bp, c, m, n, k, nbn, init, relu, par);
                     return;
                 }
             }
@@ -636,6 +669,7 @@ mod kernel {
                 nbn,
                 accumulate,
                 bias.as_deref(),
+                relu,
                 par,
             );
         });
@@ -682,6 +716,7 @@ mod kernel {
         k: usize,
         nbn: usize,
         init: Init,
+        relu: bool,
         par: bool,
     ) {
         let kbn = k.div_ceil(KB);
@@ -752,11 +787,12 @@ mod kernel {
                         for ch in 1..nch {
                             s += part[ch * pl + e0 + e];
                         }
-                        *dst = match init {
+                        let v = match init {
                             Init::Zero => s,
                             Init::Accumulate => *dst + s,
                             Init::Bias(b) => b[(e0 + e) % n] + s,
                         };
+                        *dst = if relu { relu_of(v) } else { v };
                     }
                 };
                 each_chunk(par, &mut c[..m * n], MR * n, reduce);
@@ -792,6 +828,35 @@ mod kernel {
         &mut v[skip..skip + len]
     }
 
+    /// relu as [`crate::cpu::activation`] computes it: `x > 0 ? x : 0` (−0 and NaN give 0).
+    #[inline(always)]
+    fn relu_of(x: f32) -> f32 {
+        if x > 0.0 {
+            x
+        } else {
+            0.0
+        }
+    }
+
+    /// relu on a whole 32 × 32 block of C in place (row stride `ld`), just stored by the tiles.
+    /// `vmaxps(x, 0)` gives its second operand for a NaN and for two zeros, so it is
+    /// [`relu_of`] lane by lane.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F (every AMX CPU: `available` checks it); c has 32 rows of 32 floats
+    /// at stride ld.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn relu_block(c: *mut f32, ld: usize) {
+        use std::arch::x86_64::*;
+        let zero = _mm512_setzero_ps();
+        for r in 0..MR {
+            for h in 0..NR / 16 {
+                let p = c.add(r * ld + 16 * h);
+                _mm512_storeu_ps(p, _mm512_max_ps(_mm512_loadu_ps(p), zero));
+            }
+        }
+    }
+
     /// Every 32-row panel of C against the packed B.
     #[allow(clippy::too_many_arguments)]
     fn panels(
@@ -805,6 +870,7 @@ mod kernel {
         nbn: usize,
         accumulate: bool,
         bias: Option<&[f32]>,
+        relu: bool,
         par: bool,
     ) {
         let panel = |(p, cc): (usize, &mut [f32])| {
@@ -841,6 +907,9 @@ mod kernel {
                             let c = cc.as_mut_ptr().add(j0);
                             let start = if accumulate { Start::Load } else { fresh };
                             block(ap.as_ptr(), A_BLOCK, b0, b1, bstep, kbn, c, n, start);
+                            if relu {
+                                relu_block(c, n);
+                            }
                             continue;
                         }
                         // An edge block: through the stack tile, then its valid part.
@@ -862,6 +931,9 @@ mod kernel {
                                 dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
                             } else {
                                 dst.copy_from_slice(src);
+                            }
+                            if relu {
+                                dst.iter_mut().for_each(|d| *d = relu_of(*d));
                             }
                         }
                     }
@@ -886,6 +958,7 @@ mod kernel {
         _: usize,
         _: usize,
         _: Init,
+        _: bool,
     ) {
         unreachable!("matmul_bf16 checks `available()` first")
     }

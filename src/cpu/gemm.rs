@@ -199,6 +199,39 @@ pub fn matmul_init(
     n: usize,
     k: usize,
 ) {
+    matmul_init_then(a, b, sb, init, false, c, m, n, k)
+}
+
+/// [`matmul_init`], then C = relu(C) (as [`super::activation`]'s relu: `x > 0 ? x : 0`, so the
+/// same bits as the product followed by that relu). In bf16 the AMX kernel applies it to each
+/// block of C as it stores it, while the block is in L1; in f32 and on the thin shapes it is a
+/// pass over C after the product.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_init_relu(
+    a: ASrc,
+    b: &[f32],
+    sb: Strides,
+    init: Init,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+) {
+    matmul_init_then(a, b, sb, init, true, c, m, n, k)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn matmul_init_then(
+    a: ASrc,
+    b: &[f32],
+    sb: Strides,
+    init: Init,
+    relu: bool,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+) {
     match a {
         ASrc::Strided(x, sa) => check_extent(x.len(), sa, m, k, "A"),
         ASrc::Cat(blocks) => {
@@ -220,11 +253,18 @@ pub fn matmul_init(
     if let (ASrc::Strided(x, sa), true) = (a, k > 0) {
         let bf16 = PRECISION.with(Cell::get) == Precision::Bf16;
         if super::thin::matmul(x, sa, b, sb, init, c, m, n, k, bf16) {
+            if relu {
+                super::activation::relu_in_place(&mut c[..m * n]);
+            }
             return;
         }
     }
     if k > 0 && PRECISION.with(Cell::get) == Precision::Bf16 {
-        super::amx::matmul_init_bf16(a, b, sb, init, c, m, n, k);
+        if relu {
+            super::amx::matmul_init_relu_bf16(a, b, sb, init, c, m, n, k);
+        } else {
+            super::amx::matmul_init_bf16(a, b, sb, init, c, m, n, k);
+        }
         return;
     }
     let accumulate = match init {
@@ -252,6 +292,9 @@ pub fn matmul_init(
                 c[..m * n].fill(0.0);
             }
         }
+    }
+    if relu {
+        super::activation::relu_in_place(&mut c[..m * n]);
     }
 }
 

@@ -1,7 +1,9 @@
 //! Linear layers, PyTorch convention: x [R, I], W [O, I], b [O], y [R, O]; y = x Wᵀ + b.
 //! Twin of `shaders/linear.wgsl` (`gpu::linear`).
 
-use super::gemm::{matmul, matmul_init, matmul_naive, row_major, transposed, ASrc, Init};
+use super::gemm::{
+    matmul, matmul_init, matmul_init_relu, matmul_naive, row_major, transposed, ASrc, Init,
+};
 use super::Real;
 
 /// Reference: y[r, o] = b[o] + Σ_i x[r, i] · W[o, i].
@@ -246,7 +248,8 @@ pub fn forward_rows(
 
 /// y [R, O] = b + [x_0 | x_1 | …] · Wᵀ for the blocks `xs` ((x_j [R, I_j], I_j)) and W [O, ΣI_j]
 /// (no bias where `b` is `None`): [`forward`] on the column-wise concatenation of the blocks,
-/// without writing it ([`matmul_init`] on [`ASrc::Cat`]).
+/// without writing it ([`matmul_init`] on [`ASrc::Cat`]); with `relu`, y = relu(that)
+/// ([`matmul_init_relu`], the same bits as the relu after).
 pub fn forward_cat(
     xs: &[(&[f32], usize)],
     w: &[f32],
@@ -254,13 +257,53 @@ pub fn forward_cat(
     y: &mut [f32],
     rows: usize,
     dout: usize,
+    relu: bool,
 ) {
     let din: usize = xs.iter().map(|&(_, c)| c).sum();
-    let init = match b {
+    let gemm = if relu { matmul_init_relu } else { matmul_init };
+    gemm(
+        ASrc::Cat(xs),
+        w,
+        transposed(din),
+        bias_init(b),
+        y,
+        rows,
+        dout,
+        din,
+    );
+}
+
+/// How a layer's output starts: from its bias, or from 0.
+fn bias_init(b: Option<&[f32]>) -> Init<'_> {
+    match b {
         Some(b) => Init::Bias(b),
         None => Init::Zero,
-    };
-    matmul_init(ASrc::Cat(xs), w, transposed(din), init, y, rows, dout, din);
+    }
+}
+
+/// y [R, O] = relu(x · Wᵀ (+ b)): [`forward`] (or [`project`] without a bias) and then relu, in
+/// one call ([`matmul_init_relu`]: in bf16 the relu is applied to each block of y as the AMX
+/// kernel stores it), the same bits as the two.
+#[allow(clippy::too_many_arguments)]
+pub fn forward_relu(
+    x: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    y: &mut [f32],
+    rows: usize,
+    din: usize,
+    dout: usize,
+) {
+    if let Some(b) = b {
+        assert_eq!(
+            b.len(),
+            dout,
+            "linear::forward_relu: bias has {} entries, expected {dout}",
+            b.len()
+        );
+    }
+    let x = ASrc::Strided(x, row_major(din));
+    matmul_init_relu(x, w, transposed(din), bias_init(b), y, rows, dout, din);
 }
 
 /// The backward of [`forward_cat`] over the same blocks: dxs[j] = dy · W[:, block j] (written,

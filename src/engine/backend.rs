@@ -111,6 +111,43 @@ pub trait Backend {
         }
         self.linear_forward(cat, w, b, y, rows, din, dout);
     }
+    /// y [R, O] = relu(x · Wᵀ (+ b)): [`Backend::linear_forward`] followed by
+    /// [`Backend::act_forward`]'s relu, the same bits. This default runs the two through `pre`
+    /// [R, O] (the GPU); the CPU backend applies the relu to the GEMM's output as it writes it
+    /// (`cpu::linear::forward_relu`) and leaves `pre` alone. The backward reads y only (relu's
+    /// gradient is [y > 0]).
+    #[allow(clippy::too_many_arguments)]
+    fn linear_forward_relu(
+        &self,
+        x: &Self::Buf,
+        w: &Self::Buf,
+        b: Option<&Self::Buf>,
+        pre: &Self::Buf,
+        y: &Self::Buf,
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        self.linear_forward(x, w, b, pre, rows, din, dout);
+        self.act_forward(Act::Relu, pre, y, rows * dout);
+    }
+    /// y [R, O] = relu([x_0 | x_1 | …] · Wᵀ (+ b)): [`Backend::linear_forward_cat`] then relu,
+    /// as [`Backend::linear_forward_relu`] (this default through `pre`; the CPU fused).
+    #[allow(clippy::too_many_arguments)]
+    fn linear_forward_cat_relu(
+        &self,
+        xs: &[(&Self::Buf, usize)],
+        cat: &Self::Buf,
+        w: &Self::Buf,
+        b: Option<&Self::Buf>,
+        pre: &Self::Buf,
+        y: &Self::Buf,
+        rows: usize,
+        dout: usize,
+    ) {
+        self.linear_forward_cat(xs, cat, w, b, pre, rows, dout);
+        self.act_forward(Act::Relu, pre, y, rows * dout);
+    }
     /// The backward of [`Backend::linear_forward_cat`] over the same blocks `xs` and `cat`
     /// (neither changed since): dxs[j] [R, I_j] = dy · W[:, block j] (written, where given),
     /// dW += dyᵀ [x_0 | x_1 | …] and db += Σ_r dy (where given; db only with dW). This default
@@ -770,7 +807,56 @@ impl Backend for CpuBackend {
             CpuBuf::borrow_set(&reads, &[y], |r, o| {
                 let blocks = cat_blocks(&r[..n], xs);
                 let b = b.map(|_| r[n + 1]);
-                cpu::linear::forward_cat(&blocks, r[n], b, o[0], rows, dout)
+                cpu::linear::forward_cat(&blocks, r[n], b, o[0], rows, dout, false)
+            })
+        })
+    }
+
+    fn linear_forward_relu(
+        &self,
+        x: &CpuBuf,
+        w: &CpuBuf,
+        b: Option<&CpuBuf>,
+        _pre: &CpuBuf,
+        y: &CpuBuf,
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        match b {
+            Some(b) => cpu_gemm!(self, [x, w, b], [y], |r, o| cpu::linear::forward_relu(
+                r[0],
+                r[1],
+                Some(r[2]),
+                o[0],
+                rows,
+                din,
+                dout
+            )),
+            None => cpu_gemm!(self, [x, w], [y], |r, o| cpu::linear::forward_relu(
+                r[0], r[1], None, o[0], rows, din, dout
+            )),
+        }
+    }
+
+    fn linear_forward_cat_relu(
+        &self,
+        xs: &[(&CpuBuf, usize)],
+        _cat: &CpuBuf,
+        w: &CpuBuf,
+        b: Option<&CpuBuf>,
+        _pre: &CpuBuf,
+        y: &CpuBuf,
+        rows: usize,
+        dout: usize,
+    ) {
+        let n = xs.len();
+        let reads: Vec<&CpuBuf> = xs.iter().map(|&(x, _)| x).chain([w]).chain(b).collect();
+        cpu::gemm::with_precision(self.precision, || {
+            CpuBuf::borrow_set(&reads, &[y], |r, o| {
+                let blocks = cat_blocks(&r[..n], xs);
+                let b = b.map(|_| r[n + 1]);
+                cpu::linear::forward_cat(&blocks, r[n], b, o[0], rows, dout, true)
             })
         })
     }

@@ -834,8 +834,7 @@ impl<B: Backend> Actor<B> {
         a.gate = gate;
 
         // 1. Encoder.
-        be.linear_forward(obs, &p.enc_w, Some(&p.enc_b), &a.pre, rows, o, d);
-        be.act_forward(Act::Relu, &a.pre, &a.enc, rows * d);
+        be.linear_forward_relu(obs, &p.enc_w, Some(&p.enc_b), &a.pre, &a.enc, rows, o, d);
         // 2. GRU: c0 = h'.
         be.gru_forward(
             &a.enc,
@@ -922,8 +921,7 @@ impl<B: Backend> Actor<B> {
         );
         // 4. Controller: p = sigmoid(W_c2 relu(W_c1 [c0; c1] + b) + b), z.
         let c01 = [(&a.c0, d), (&a.c1, d)];
-        be.linear_forward_cat(&c01, cat01, ctrl0_w, Some(ctrl0_b), &a.pre, rows, d);
-        be.act_forward(Act::Relu, &a.pre, ctrl_h, rows * d);
+        be.linear_forward_cat_relu(&c01, cat01, ctrl0_w, Some(ctrl0_b), &a.pre, ctrl_h, rows, d);
         be.linear_forward(ctrl_h, ctrl1_w, Some(ctrl1_b), logit, rows, d, 1);
         be.act_forward(Act::Sigmoid, logit, &a.p, rows);
         match gate {
@@ -1051,8 +1049,7 @@ impl<B: Backend> Actor<B> {
         let (d, u) = (self.dims.hidden, self.dims.actions);
         let p = &self.params;
         let c = c.map(|ci| (ci, d));
-        be.linear_forward_cat(&c, cat, &p.pol0_w, Some(&p.pol0_b), pre, rows, d);
-        be.act_forward(Act::Relu, pre, hid, rows * d);
+        be.linear_forward_cat_relu(&c, cat, &p.pol0_w, Some(&p.pol0_b), pre, hid, rows, d);
         be.linear_forward(hid, &p.pol1_w, Some(&p.pol1_b), y, rows, d, u);
     }
 

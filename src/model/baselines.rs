@@ -301,8 +301,7 @@ impl<B: Backend> Actor<B> {
                         be.concat(ho, &cat[r], rows, dh, d, hd * dh);
                     }
                     let (ow, ob) = &out[r];
-                    be.linear_forward(&cat[r], ow, Some(ob), &a.pre, rows, d, d);
-                    be.act_forward(Act::Relu, &a.pre, outs[r], rows * d);
+                    be.linear_forward_relu(&cat[r], ow, Some(ob), &a.pre, outs[r], rows, d, d);
                     prev = outs[r];
                 }
             }

@@ -283,8 +283,16 @@ impl<B: Backend> Critic<B> {
 
         // e = relu(W_e [o; a; h] + b_e), over the three blocks as they are.
         let input = [(obs, o), (act, u), (h, d)];
-        be.linear_forward_cat(&input, &a.input, &p.enc_w, Some(&p.enc_b), &a.pre, rows, d);
-        be.act_forward(Act::Relu, &a.pre, &a.enc, rows * d);
+        be.linear_forward_cat_relu(
+            &input,
+            &a.input,
+            &p.enc_w,
+            Some(&p.enc_b),
+            &a.pre,
+            &a.enc,
+            rows,
+            d,
+        );
         // Round one on e, round two on g1, both over every agent of the env.
         for (x, ws, qkv, out, scores, weights) in [
             (&a.enc, &p.round1, &a.qkv1, &a.g1, &a.scores1, &a.weights1),
@@ -311,8 +319,16 @@ impl<B: Backend> Critic<B> {
         }
         // hid = relu(W_1 [e; g1; g2] + b_1); Q = W_2 hid + b_2.
         let c = [(&a.enc, d), (&a.g1, d), (&a.g2, d)];
-        be.linear_forward_cat(&c, &a.cat, &p.head0_w, Some(&p.head0_b), &a.pre, rows, d);
-        be.act_forward(Act::Relu, &a.pre, &a.hid, rows * d);
+        be.linear_forward_cat_relu(
+            &c,
+            &a.cat,
+            &p.head0_w,
+            Some(&p.head0_b),
+            &a.pre,
+            &a.hid,
+            rows,
+            d,
+        );
         be.linear_forward(&a.hid, &p.head1_w, Some(&p.head1_b), &a.q, rows, d, 1);
     }
 
