@@ -455,3 +455,57 @@ fn matmul_init_relu_is_the_product_then_relu() {
         }
     }
 }
+
+/// `matmul_many_bf16` (each panel of A packed once for several B) gives every C exactly what
+/// `matmul_bf16` gives it alone, and `gemm::matmul_many` is `matmul` per output at both
+/// precisions (thin shapes included, which it sends to `matmul`). Whole and edge blocks, two
+/// and three outputs, B transposed (the projections' Wᵀ) and not; C starts as NaN (written, not
+/// read).
+#[test]
+fn matmul_many_is_each_matmul() {
+    use ac2c_gpu::cpu::amx::matmul_many_bf16;
+    use ac2c_gpu::cpu::gemm::{matmul_many, with_precision, Precision};
+    let amx = common::amx("matmul_many_is_each_matmul");
+    let shapes = [
+        (641, 128, 128, 3),
+        (67, 33, 29, 3),
+        (300, 17, 384, 2),
+        (64, 64, 64, 3),
+        (40, 3, 100, 3),
+    ];
+    let bits = |v: &[f32]| -> Vec<u32> { v.iter().map(|x| x.to_bits()).collect() };
+    for (i, &(m, n, k, outs)) in shapes.iter().enumerate() {
+        for tb in [true, false] {
+            let (a, sa, _, sb) = operands(m, n, k, false, tb, 600 + i as u64);
+            let bs: Vec<Vec<f32>> = (0..outs)
+                .map(|j| operands(m, n, k, false, tb, 650 + (i * 4 + j) as u64).2)
+                .collect();
+            let brefs: Vec<&[f32]> = bs.iter().map(|b| &b[..]).collect();
+            let name = format!("m={m} n={n} k={k} outs={outs} tb={tb}");
+            let mut precisions = vec![Precision::F32];
+            if amx {
+                precisions.push(Precision::Bf16);
+            }
+            for p in precisions {
+                let mut got: Vec<Vec<f32>> = vec![vec![f32::NAN; m * n]; outs];
+                let mut views: Vec<&mut [f32]> = got.iter_mut().map(|c| &mut c[..]).collect();
+                with_precision(p, || matmul_many(&a, sa, &brefs, sb, &mut views, m, n, k));
+                for (j, b) in bs.iter().enumerate() {
+                    let mut want = vec![0f32; m * n];
+                    with_precision(p, || matmul(&a, sa, b, sb, &mut want, m, n, k, false));
+                    assert_eq!(bits(&got[j]), bits(&want), "{name} {p:?}: output {j}");
+                }
+            }
+            if amx && m.min(n).min(k) > 4 {
+                let mut got: Vec<Vec<f32>> = vec![vec![f32::NAN; m * n]; outs];
+                let mut views: Vec<&mut [f32]> = got.iter_mut().map(|c| &mut c[..]).collect();
+                matmul_many_bf16(&a, sa, &brefs, sb, &mut views, m, n, k);
+                for (j, b) in bs.iter().enumerate() {
+                    let mut want = vec![0f32; m * n];
+                    matmul_bf16(&a, sa, b, sb, &mut want, m, n, k, false);
+                    assert_eq!(bits(&got[j]), bits(&want), "{name} AMX: output {j}");
+                }
+            }
+        }
+    }
+}

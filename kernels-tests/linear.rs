@@ -764,3 +764,49 @@ fn linear_relu_is_the_layer_then_relu() {
         }
     }
 }
+
+/// `linear_project_many` is `linear_forward` (no bias) per weight, the same bits on the CPU in
+/// f32 and in bf16 (where AMX exists: x packed once for all the weights) and on the GPU (the
+/// trait's loop).
+#[test]
+fn linear_project_many_is_each_projection() {
+    use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
+    fn check<B: Backend>(be: &B, name: &str) {
+        for (ci, &(rows, din, dout)) in [(641, 128, 128), (67, 29, 33), (5, 512, 3)]
+            .iter()
+            .enumerate()
+        {
+            let mut r = rng(980 + ci as u64);
+            let x = be.upload(&uniform(&mut r, rows * din, -1.0, 1.0), "x");
+            let ws: Vec<B::Buf> = (0..3)
+                .map(|_| be.upload(&uniform(&mut r, dout * din, -1.0, 1.0), "w"))
+                .collect();
+            let ys: Vec<B::Buf> = (0..3)
+                .map(|_| be.upload(&vec![f32::NAN; rows * dout], "y"))
+                .collect();
+            let wr: Vec<&B::Buf> = ws.iter().collect();
+            let yr: Vec<&B::Buf> = ys.iter().collect();
+            be.linear_project_many(&x, &wr, &yr, rows, din, dout);
+            for (j, (w, y)) in ws.iter().zip(&ys).enumerate() {
+                let want = be.zeros(rows * dout, "want");
+                be.linear_forward(&x, w, None, &want, rows, din, dout);
+                let dims = [("row", rows), ("out", dout)];
+                assert_close(
+                    &format!("{name} rows={rows} din={din} dout={dout} output {j}"),
+                    &be.read(y),
+                    &be.read(&want),
+                    &dims,
+                    0.0,
+                    0.0,
+                );
+            }
+        }
+    }
+    check(&CpuBackend::new(), "cpu");
+    if common::amx("linear_project_many_is_each_projection (bf16)") {
+        check(&CpuBackend::bf16().expect("AMX is available"), "cpu-bf16");
+    }
+    if let Some(g) = gpu("linear_project_many_is_each_projection") {
+        check(&GpuBackend::new(g), "gpu");
+    }
+}

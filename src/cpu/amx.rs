@@ -202,6 +202,30 @@ pub fn matmul_init_relu_bf16(
     matmul_init_then_bf16(a, b, sb, init, true, c, m, n, k)
 }
 
+/// C_j = bf16(A)·bf16(B_j) (written) for each B_j of `bs` [k, n] at `sb` and C_j of `cs`: the
+/// projections of one input (q, k, v), each of A's 32-row panels packed once for all of them,
+/// every C_j bit for bit [`matmul_bf16`]'s. A must not be transposed (`sa.cs == 1`); extents
+/// checked by the caller, m, n, k ≥ 1; panics where [`available`] is false.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_many_bf16(
+    a: &[f32],
+    sa: Strides,
+    bs: &[&[f32]],
+    sb: Strides,
+    cs: &mut [&mut [f32]],
+    m: usize,
+    n: usize,
+    k: usize,
+) {
+    assert!(
+        available(),
+        "the bf16 matmul needs Intel AMX (amx-tile, amx-bf16) on Linux ≥ 5.16"
+    );
+    assert_eq!(bs.len(), cs.len(), "matmul_many_bf16: one C per B");
+    assert_eq!(sa.cs, 1, "matmul_many_bf16: A's rows must be contiguous");
+    kernel::run_many(a, sa, bs, sb, cs, m, n, k);
+}
+
 #[allow(clippy::too_many_arguments)]
 fn matmul_init_then_bf16(
     a: ASrc,
@@ -657,21 +681,57 @@ mod kernel {
                 }
                 _ => None,
             };
-            let accumulate = matches!(init, Init::Accumulate);
-            panels(
-                a,
+            let out = Out {
                 bp,
-                c,
-                m,
+                c: CPtr(c[..m * n].as_mut_ptr()),
                 n,
-                k,
-                kbn,
                 nbn,
-                accumulate,
-                bias.as_deref(),
+                accumulate: matches!(init, Init::Accumulate),
+                bias: bias.as_deref(),
                 relu,
-                par,
-            );
+            };
+            panels(a, &[out], m, k, kbn, par);
+        });
+    }
+
+    /// C_j = A·B_j (written) for every B_j of `bs` [k, n] at `sb`: each of A's panels is packed
+    /// once for all of them (the projections of one input: q, k, v). A is not transposed with a
+    /// long k (that is [`long_k`]'s case, never a projection's).
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn run_many(
+        a: &[f32],
+        sa: Strides,
+        bs: &[&[f32]],
+        sb: Strides,
+        cs: &mut [&mut [f32]],
+        m: usize,
+        n: usize,
+        k: usize,
+    ) {
+        let kbn = k.div_ceil(KB);
+        let nbn = n.div_ceil(NR) * 2;
+        let par = 2 * m * n * k * bs.len() >= 1 << 20;
+        let size = nbn * kbn * B_TILE / 2;
+        scratch(&B_PACKED, |bp| {
+            let bp = aligned(bp, size * bs.len());
+            for (b, dst) in bs.iter().zip(bp.chunks_exact_mut(size)) {
+                pack_b(b, sb, n, k, nbn, dst, par);
+            }
+            let bp = &*bp;
+            let outs: Vec<Out> = cs
+                .iter_mut()
+                .zip(bp.chunks_exact(size))
+                .map(|(c, bp)| Out {
+                    bp,
+                    c: CPtr(c[..m * n].as_mut_ptr()),
+                    n,
+                    nbn,
+                    accumulate: false,
+                    bias: None,
+                    relu: false,
+                })
+                .collect();
+            panels(ASrc::Strided(a, sa), &outs, m, k, kbn, par);
         });
     }
 
@@ -857,23 +917,31 @@ mod kernel {
         }
     }
 
-    /// Every 32-row panel of C against the packed B.
-    #[allow(clippy::too_many_arguments)]
-    fn panels(
-        a: ASrc,
-        bp: &[u32],
-        c: &mut [f32],
-        m: usize,
+    /// One product of [`panels`]: its packed B (`nbn` column tiles per k block), its C [m, n]
+    /// (row-major, by pointer: the panels write disjoint rows of it from rayon's threads), how C
+    /// starts, and whether relu follows.
+    struct Out<'a> {
+        bp: &'a [u32],
+        c: CPtr,
         n: usize,
-        k: usize,
-        kbn: usize,
         nbn: usize,
         accumulate: bool,
-        bias: Option<&[f32]>,
+        bias: Option<&'a [f32]>,
         relu: bool,
-        par: bool,
-    ) {
-        let panel = |(p, cc): (usize, &mut [f32])| {
+    }
+
+    /// C's first element, sent to the panel tasks.
+    #[derive(Clone, Copy)]
+    struct CPtr(*mut f32);
+    // SAFETY: each panel task writes only its own 32 rows of C (`panels`).
+    unsafe impl Send for CPtr {}
+    unsafe impl Sync for CPtr {}
+
+    /// Every 32-row panel of A, packed once, against each output's packed B (one output for a
+    /// plain product; several for [`run_many`]'s projections of one input).
+    #[allow(clippy::too_many_arguments)]
+    fn panels(a: ASrc, outs: &[Out], m: usize, k: usize, kbn: usize, par: bool) {
+        let panel = |p: usize| {
             scratch(&A_PANEL, |ap| {
                 let i0 = p * MR;
                 let mv = (m - i0).min(MR);
@@ -887,53 +955,58 @@ mod kernel {
                 };
                 let mut tmp = EdgeTile([0.0; MR * NR]);
                 // SAFETY: the configuration is loaded before the tiles are used and released
-                // after; the pointers cover kbn blocks/tiles (sizes above); a whole block's 32 rows
-                // of 32 columns lie in this panel's chunk of C, an edge block goes to tmp (32 × 32).
+                // after; the pointers cover kbn blocks/tiles (sizes above); this task owns rows
+                // i0 .. i0 + mv of every C (the panels split the rows), a whole block's 32 rows
+                // of 32 columns lie in them, an edge block goes to tmp (32 × 32).
                 unsafe {
                     asm!("ldtilecfg [{}]", in(reg) &CONFIG, options(nostack, readonly));
-                    // u16 words from one k block's tiles to the next's.
-                    let bstep = nbn * B_TILE;
-                    for jp in 0..nbn / 2 {
-                        let b0 = bp.as_ptr().cast::<u16>().add(2 * jp * B_TILE);
-                        let b1 = b0.add(B_TILE);
-                        let j0 = jp * NR;
-                        let nv = (n - j0).min(NR);
-                        let fresh = match bias {
-                            Some(b) => Start::Bias(b.as_ptr().add(j0)),
-                            None => Start::Zero,
-                        };
-                        if mv == MR && nv == NR {
-                            // A whole block: the tiles load and store C in place.
-                            let c = cc.as_mut_ptr().add(j0);
-                            let start = if accumulate { Start::Load } else { fresh };
-                            block(ap.as_ptr(), A_BLOCK, b0, b1, bstep, kbn, c, n, start);
-                            if relu {
-                                relu_block(c, n);
+                    for o in outs {
+                        let (n, nbn) = (o.n, o.nbn);
+                        let cc = std::slice::from_raw_parts_mut(o.c.0.add(i0 * n), mv * n);
+                        // u16 words from one k block's tiles to the next's.
+                        let bstep = nbn * B_TILE;
+                        for jp in 0..nbn / 2 {
+                            let b0 = o.bp.as_ptr().cast::<u16>().add(2 * jp * B_TILE);
+                            let b1 = b0.add(B_TILE);
+                            let j0 = jp * NR;
+                            let nv = (n - j0).min(NR);
+                            let fresh = match o.bias {
+                                Some(b) => Start::Bias(b.as_ptr().add(j0)),
+                                None => Start::Zero,
+                            };
+                            if mv == MR && nv == NR {
+                                // A whole block: the tiles load and store C in place.
+                                let c = cc.as_mut_ptr().add(j0);
+                                let start = if o.accumulate { Start::Load } else { fresh };
+                                block(ap.as_ptr(), A_BLOCK, b0, b1, bstep, kbn, c, n, start);
+                                if o.relu {
+                                    relu_block(c, n);
+                                }
+                                continue;
                             }
-                            continue;
-                        }
-                        // An edge block: through the stack tile, then its valid part.
-                        block(
-                            ap.as_ptr(),
-                            A_BLOCK,
-                            b0,
-                            b1,
-                            bstep,
-                            kbn,
-                            tmp.0.as_mut_ptr(),
-                            NR,
-                            fresh,
-                        );
-                        for r in 0..mv {
-                            let dst = &mut cc[r * n + j0..][..nv];
-                            let src = &tmp.0[r * NR..][..nv];
-                            if accumulate {
-                                dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
-                            } else {
-                                dst.copy_from_slice(src);
-                            }
-                            if relu {
-                                dst.iter_mut().for_each(|d| *d = relu_of(*d));
+                            // An edge block: through the stack tile, then its valid part.
+                            block(
+                                ap.as_ptr(),
+                                A_BLOCK,
+                                b0,
+                                b1,
+                                bstep,
+                                kbn,
+                                tmp.0.as_mut_ptr(),
+                                NR,
+                                fresh,
+                            );
+                            for r in 0..mv {
+                                let dst = &mut cc[r * n + j0..][..nv];
+                                let src = &tmp.0[r * NR..][..nv];
+                                if o.accumulate {
+                                    dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
+                                } else {
+                                    dst.copy_from_slice(src);
+                                }
+                                if o.relu {
+                                    dst.iter_mut().for_each(|d| *d = relu_of(*d));
+                                }
                             }
                         }
                     }
@@ -941,7 +1014,12 @@ mod kernel {
                 }
             })
         };
-        each_chunk(par, &mut c[..m * n], MR * n, panel);
+        let np = m.div_ceil(MR);
+        if par {
+            (0..np).into_par_iter().for_each(panel);
+        } else {
+            (0..np).for_each(panel);
+        }
     }
 }
 
@@ -961,5 +1039,18 @@ mod kernel {
         _: bool,
     ) {
         unreachable!("matmul_bf16 checks `available()` first")
+    }
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn run_many(
+        _: &[f32],
+        _: Strides,
+        _: &[&[f32]],
+        _: Strides,
+        _: &mut [&mut [f32]],
+        _: usize,
+        _: usize,
+        _: usize,
+    ) {
+        unreachable!("matmul_many_bf16 checks `available()` first")
     }
 }

@@ -298,6 +298,38 @@ fn matmul_init_then(
     }
 }
 
+/// C_j = A·B_j (written) for each B_j of `bs` [k, n] at `sb` and C_j of `cs` [m, n]: the
+/// projections of one input (q, k and v of one h), each C_j exactly [`matmul`]'s. In bf16 on
+/// AMX (shapes that are not thin, A's rows contiguous) each 32-row panel of A is packed once for
+/// all of them; otherwise one [`matmul`] each.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_many(
+    a: &[f32],
+    sa: Strides,
+    bs: &[&[f32]],
+    sb: Strides,
+    cs: &mut [&mut [f32]],
+    m: usize,
+    n: usize,
+    k: usize,
+) {
+    assert_eq!(bs.len(), cs.len(), "matmul_many: one C per B");
+    check_extent(a.len(), sa, m, k, "A");
+    for (b, c) in bs.iter().zip(cs.iter()) {
+        check_extent(b.len(), sb, k, n, "B");
+        assert!(c.len() >= m * n, "matmul_many: C has {} < {m}×{n}", c.len());
+    }
+    let bf16 = PRECISION.with(Cell::get) == Precision::Bf16;
+    let thin = m.min(n).min(k) <= super::thin::THIN;
+    if bf16 && !thin && sa.cs == 1 && bs.len() > 1 {
+        super::amx::matmul_many_bf16(a, sa, bs, sb, cs, m, n, k);
+        return;
+    }
+    for (b, c) in bs.iter().zip(cs.iter_mut()) {
+        matmul(a, sa, b, sb, c, m, n, k, false);
+    }
+}
+
 /// Every row of C [m, n] = bias (row blocks in parallel).
 fn seed_bias(bias: &[f32], c: &mut [f32], m: usize, n: usize) {
     use rayon::prelude::*;

@@ -281,6 +281,19 @@ fn bias_init(b: Option<&[f32]>) -> Init<'_> {
     }
 }
 
+/// ys[j] [R, O] = x · W_jᵀ (written, no bias) for each W_j of `ws` [O, I]: [`project`] for each,
+/// the same bits, with x's rows packed once for all of them in bf16 ([`super::gemm::matmul_many`]).
+pub fn project_many(
+    x: &[f32],
+    ws: &[&[f32]],
+    ys: &mut [&mut [f32]],
+    rows: usize,
+    din: usize,
+    dout: usize,
+) {
+    super::gemm::matmul_many(x, row_major(din), ws, transposed(din), ys, rows, dout, din);
+}
+
 /// y [R, O] = relu(x · Wᵀ (+ b)): [`forward`] (or [`project`] without a bias) and then relu, in
 /// one call ([`matmul_init_relu`]: in bf16 the relu is applied to each block of y as the AMX
 /// kernel stores it), the same bits as the two.

@@ -63,6 +63,28 @@ pub trait Backend {
         din: usize,
         dout: usize,
     );
+    /// ys[j] [R, O] = x [R, I] · W_jᵀ (written, no bias) for each W_j of `ws`: the projections
+    /// of one input (q, k and v), each exactly [`Backend::linear_forward`]'s. This default runs
+    /// them one by one (the GPU); the CPU backend in bf16 packs x's rows once for all of them
+    /// (`cpu::linear::project_many`).
+    fn linear_project_many(
+        &self,
+        x: &Self::Buf,
+        ws: &[&Self::Buf],
+        ys: &[&Self::Buf],
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        assert_eq!(
+            ws.len(),
+            ys.len(),
+            "linear_project_many: one output per weight"
+        );
+        for (w, y) in ws.iter().zip(ys) {
+            self.linear_forward(x, w, None, y, rows, din, dout);
+        }
+    }
     /// ys[j] [B, O] = x [B, I] W_jᵀ for each W_j of `ws` on the rows where mask [B] ≠ 0, and 0
     /// on the others (written; no bias): layers whose masked-out rows nobody reads (AC2C's
     /// round-two q, and k with v, under the learned gate). Projections of one input under one
@@ -769,6 +791,28 @@ impl Backend for CpuBackend {
                 r[0], r[1], o[0], rows, din, dout
             )),
         }
+    }
+
+    fn linear_project_many(
+        &self,
+        x: &CpuBuf,
+        ws: &[&CpuBuf],
+        ys: &[&CpuBuf],
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        assert_eq!(
+            ws.len(),
+            ys.len(),
+            "linear_project_many: one output per weight"
+        );
+        let reads: Vec<&CpuBuf> = [x].into_iter().chain(ws.iter().copied()).collect();
+        cpu::gemm::with_precision(self.precision, || {
+            CpuBuf::borrow_set(&reads, ys, |r, o| {
+                cpu::linear::project_many(r[0], &r[1..], o, rows, din, dout)
+            })
+        })
     }
 
     fn linear_forward_rows(

@@ -901,10 +901,9 @@ impl<B: Backend> Actor<B> {
             unreachable!("AC2C activations")
         };
         // 3. Round one over N1 ∪ self.
-        for (w, t) in w1.iter().zip(&round1.qkv) {
-            be.linear_forward(&a.c0, w, None, t, rows, d, d);
-        }
         let [q1, k1, v1] = &round1.qkv;
+        let [wq1, wk1, wv1] = w1;
+        be.linear_project_many(&a.c0, &[wq1, wk1, wv1], &[q1, k1, v1], rows, d, d);
         be.attention_forward(
             q1,
             k1,
@@ -989,9 +988,7 @@ impl<B: Backend> Actor<B> {
                 return;
             }
             RoundTwoRows::All => {
-                for (w, t) in [wq, wk, wv].into_iter().zip([q2, k2, v2]) {
-                    be.linear_forward(c1, w, None, t, rows, d, d);
-                }
+                be.linear_project_many(c1, &[wq, wk, wv], &[q2, k2, v2], rows, d, d);
                 None
             }
             RoundTwoRows::Masked(open) => {

@@ -298,10 +298,9 @@ impl<B: Backend> Critic<B> {
             (&a.enc, &p.round1, &a.qkv1, &a.g1, &a.scores1, &a.weights1),
             (&a.g1, &p.round2, &a.qkv2, &a.g2, &a.scores2, &a.weights2),
         ] {
-            for (wt, t) in ws.iter().zip(qkv) {
-                be.linear_forward(x, wt, None, t, rows, d, d);
-            }
             let [q, kk, v] = qkv;
+            let [wq, wk, wv] = ws;
+            be.linear_project_many(x, &[wq, wk, wv], &[q, kk, v], rows, d, d);
             be.attention_forward(
                 q,
                 kk,
