@@ -185,23 +185,6 @@ pub fn matmul_init_bf16(
     matmul_init_then_bf16(a, b, sb, init, false, c, m, n, k)
 }
 
-/// [`matmul_init_bf16`], then C = relu(C) (`max(x, 0)`, −0 and NaN to 0, as
-/// [`super::activation`]'s relu): applied to each 32 × 32 block of C right after the tiles store
-/// it, while it is in L1, instead of another pass over C.
-#[allow(clippy::too_many_arguments)]
-pub fn matmul_init_relu_bf16(
-    a: ASrc,
-    b: &[f32],
-    sb: Strides,
-    init: Init,
-    c: &mut [f32],
-    m: usize,
-    n: usize,
-    k: usize,
-) {
-    matmul_init_then_bf16(a, b, sb, init, true, c, m, n, k)
-}
-
 /// C_j = bf16(A)·bf16(B_j) (written) for each B_j of `bs` [k, n] at `sb` and C_j of `cs`: the
 /// projections of one input (q, k, v), each of A's 32-row panels packed once for all of them,
 /// every C_j bit for bit [`matmul_bf16`]'s. A must not be transposed (`sa.cs == 1`); extents
@@ -226,8 +209,11 @@ pub fn matmul_many_bf16(
     kernel::run_many(a, sa, bs, sb, cs, m, n, k);
 }
 
+/// [`matmul_init_bf16`], then, where `relu`, C = relu(C) (`max(x, 0)`, −0 and NaN to 0, as
+/// [`super::activation`]'s relu): applied to each 32 × 32 block of C right after the tiles store
+/// it, while it is in L1, instead of another pass over C.
 #[allow(clippy::too_many_arguments)]
-fn matmul_init_then_bf16(
+pub fn matmul_init_then_bf16(
     a: ASrc,
     b: &[f32],
     sb: Strides,

@@ -260,11 +260,7 @@ fn matmul_init_then(
         }
     }
     if k > 0 && PRECISION.with(Cell::get) == Precision::Bf16 {
-        if relu {
-            super::amx::matmul_init_relu_bf16(a, b, sb, init, c, m, n, k);
-        } else {
-            super::amx::matmul_init_bf16(a, b, sb, init, c, m, n, k);
-        }
+        super::amx::matmul_init_then_bf16(a, b, sb, init, relu, c, m, n, k);
         return;
     }
     let accumulate = match init {
