@@ -509,3 +509,67 @@ fn matmul_many_is_each_matmul() {
         }
     }
 }
+
+/// `matmul_shared_b_bf16` (one B packed once for several A) gives every C exactly what
+/// `matmul_bf16` gives it alone, and `gemm::matmul_shared_b` is `matmul` per output at both
+/// precisions: the weight gradients' shape (A = dyᵀ transposed with a long k, the long-k path),
+/// short k (the panels), thin (sent to `matmul`), accumulating onto nonzero C and written.
+#[test]
+fn matmul_shared_b_is_each_matmul() {
+    use ac2c_gpu::cpu::amx::matmul_shared_b_bf16;
+    use ac2c_gpu::cpu::gemm::{matmul_shared_b, with_precision, Precision};
+    let amx = common::amx("matmul_shared_b_is_each_matmul");
+    // (m, n, k, A transposed, outputs)
+    let shapes = [
+        (128, 128, 10240, true, 3),
+        (45, 20, 4500, true, 2),
+        (67, 33, 29, false, 3),
+        (3, 128, 5000, true, 3),
+    ];
+    let bits = |v: &[f32]| -> Vec<u32> { v.iter().map(|x| x.to_bits()).collect() };
+    for (i, &(m, n, k, ta, outs)) in shapes.iter().enumerate() {
+        let (_, sa, b, sb) = operands(m, n, k, ta, false, 700 + i as u64);
+        let as_: Vec<Vec<f32>> = (0..outs)
+            .map(|j| operands(m, n, k, ta, false, 750 + (i * 4 + j) as u64).0)
+            .collect();
+        let arefs: Vec<&[f32]> = as_.iter().map(|a| &a[..]).collect();
+        let c0 = common::uniform(&mut common::rng(12), m * n, -1.0, 1.0);
+        let mut precisions = vec![Precision::F32];
+        if amx {
+            precisions.push(Precision::Bf16);
+        }
+        for accumulate in [true, false] {
+            let name = format!("m={m} n={n} k={k} ta={ta} outs={outs} accumulate={accumulate}");
+            let start = |o: usize| -> Vec<Vec<f32>> {
+                let c = if accumulate {
+                    c0.clone()
+                } else {
+                    vec![f32::NAN; m * n]
+                };
+                vec![c; o]
+            };
+            for &p in &precisions {
+                let mut got = start(outs);
+                let mut views: Vec<&mut [f32]> = got.iter_mut().map(|c| &mut c[..]).collect();
+                with_precision(p, || {
+                    matmul_shared_b(&arefs, sa, &b, sb, &mut views, m, n, k, accumulate)
+                });
+                for (j, a) in as_.iter().enumerate() {
+                    let mut want = c0.clone();
+                    with_precision(p, || matmul(a, sa, &b, sb, &mut want, m, n, k, accumulate));
+                    assert_eq!(bits(&got[j]), bits(&want), "{name} {p:?}: output {j}");
+                }
+            }
+            if amx && m.min(n).min(k) > 4 {
+                let mut got = start(outs);
+                let mut views: Vec<&mut [f32]> = got.iter_mut().map(|c| &mut c[..]).collect();
+                matmul_shared_b_bf16(&arefs, sa, &b, sb, &mut views, m, n, k, accumulate);
+                for (j, a) in as_.iter().enumerate() {
+                    let mut want = c0.clone();
+                    matmul_bf16(a, sa, &b, sb, &mut want, m, n, k, accumulate);
+                    assert_eq!(bits(&got[j]), bits(&want), "{name} AMX: output {j}");
+                }
+            }
+        }
+    }
+}

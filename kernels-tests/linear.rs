@@ -810,3 +810,105 @@ fn linear_project_many_is_each_projection() {
         check(&GpuBackend::new(g), "gpu");
     }
 }
+
+/// `linear_backward_many` is `linear_backward` (dW only) per weight followed by
+/// `linear_backward_input_add` per weight, the same bits on the CPU in f32 and in bf16 (where
+/// AMX exists: x packed once for all the dW) and on the GPU (the trait's loops); with and
+/// without weight gradients; dW and dx accumulate onto nonzero values.
+#[test]
+fn linear_backward_many_is_each_backward() {
+    use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
+    fn check<B: Backend>(be: &B, name: &str) {
+        for (ci, &(rows, din, dout)) in [(641, 128, 128), (67, 29, 33), (5, 512, 3)]
+            .iter()
+            .enumerate()
+        {
+            let mut r = rng(990 + ci as u64);
+            let x = be.upload(&uniform(&mut r, rows * din, -1.0, 1.0), "x");
+            let ws: Vec<B::Buf> = (0..3)
+                .map(|_| be.upload(&uniform(&mut r, dout * din, -1.0, 1.0), "w"))
+                .collect();
+            let dys: Vec<B::Buf> = (0..3)
+                .map(|_| be.upload(&uniform(&mut r, rows * dout, -1.0, 1.0), "dy"))
+                .collect();
+            let dx0 = uniform(&mut r, rows * din, -1.0, 1.0);
+            let dw0: Vec<Vec<f32>> = (0..3)
+                .map(|_| uniform(&mut r, dout * din, -1.0, 1.0))
+                .collect();
+            let wr: Vec<&B::Buf> = ws.iter().collect();
+            let dyr: Vec<&B::Buf> = dys.iter().collect();
+            for grads in [true, false] {
+                let (dx, dws) = (
+                    be.upload(&dx0, "dx"),
+                    dw0.iter().map(|w| be.upload(w, "dw")).collect::<Vec<_>>(),
+                );
+                let (want_dx, want_dws) = (
+                    be.upload(&dx0, "dx0"),
+                    dw0.iter().map(|w| be.upload(w, "dw0")).collect::<Vec<_>>(),
+                );
+                let dwr: Vec<&B::Buf> = dws.iter().collect();
+                be.linear_backward_many(
+                    &x,
+                    &wr,
+                    &dyr,
+                    &dx,
+                    grads.then_some(&dwr[..]),
+                    rows,
+                    din,
+                    dout,
+                );
+                for j in 0..3 {
+                    if grads {
+                        be.linear_backward(
+                            &x,
+                            &ws[j],
+                            &dys[j],
+                            None,
+                            &want_dws[j],
+                            None,
+                            rows,
+                            din,
+                            dout,
+                        );
+                    }
+                }
+                for j in 0..3 {
+                    be.linear_backward_input_add(&ws[j], &dys[j], &want_dx, rows, din, dout);
+                }
+                let tag = format!("{name} rows={rows} din={din} dout={dout} grads={grads}");
+                assert_close(
+                    &format!("{tag} dx"),
+                    &be.read(&dx),
+                    &be.read(&want_dx),
+                    &[("row", rows), ("in", din)],
+                    0.0,
+                    0.0,
+                );
+                for j in 0..3 {
+                    let got = be.read(&dws[j]);
+                    assert_close(
+                        &format!("{tag} dW {j}"),
+                        &got,
+                        &be.read(&want_dws[j]),
+                        &[("out", dout), ("in", din)],
+                        0.0,
+                        0.0,
+                    );
+                    assert_eq!(
+                        got == dw0[j],
+                        !grads,
+                        "{tag}: dW {j} changed {}",
+                        if grads { "too little" } else { "without grads" }
+                    );
+                }
+            }
+        }
+    }
+    check(&CpuBackend::new(), "cpu");
+    if common::amx("linear_backward_many_is_each_backward (bf16)") {
+        check(&CpuBackend::bf16().expect("AMX is available"), "cpu-bf16");
+    }
+    if let Some(g) = gpu("linear_backward_many_is_each_backward") {
+        check(&GpuBackend::new(g), "gpu");
+    }
+}

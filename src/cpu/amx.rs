@@ -212,6 +212,35 @@ pub fn matmul_many_bf16(
 /// [`matmul_init_bf16`], then, where `relu`, C = relu(C) (`max(x, 0)`, −0 and NaN to 0, as
 /// [`super::activation`]'s relu): applied to each 32 × 32 block of C right after the tiles store
 /// it, while it is in L1, instead of another pass over C.
+/// C_j = beta·C_j + bf16(A_j)·bf16(B) for each A_j of `as_` [m, k] at `sa` and C_j of `cs`: one
+/// B for all (the weight gradients of one input's projections, dW_j += dy_jᵀ x), packed once;
+/// every C_j bit for bit [`matmul_bf16`]'s. Extents checked by the caller, m, n, k ≥ 1; panics
+/// where [`available`] is false.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_shared_b_bf16(
+    as_: &[&[f32]],
+    sa: Strides,
+    b: &[f32],
+    sb: Strides,
+    cs: &mut [&mut [f32]],
+    m: usize,
+    n: usize,
+    k: usize,
+    accumulate: bool,
+) {
+    assert!(
+        available(),
+        "the bf16 matmul needs Intel AMX (amx-tile, amx-bf16) on Linux ≥ 5.16"
+    );
+    assert_eq!(as_.len(), cs.len(), "matmul_shared_b_bf16: one C per A");
+    let init = if accumulate {
+        Init::Accumulate
+    } else {
+        Init::Zero
+    };
+    kernel::run_shared_b(as_, sa, b, sb, cs, m, n, k, init);
+}
+
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_init_then_bf16(
     a: ASrc,
@@ -652,31 +681,77 @@ mod kernel {
         scratch(&B_PACKED, |bp| {
             let bp = aligned(bp, nbn * kbn * B_TILE / 2);
             pack_b(b, sb, n, k, nbn, bp, par);
-            if let ASrc::Strided(a, sa) = a {
-                if sa.rs == 1 && sa.cs != 1 && kbn > KC {
-                    long_k(a, sa.cs, bp, c, m, n, k, nbn, init, relu, par);
-                    return;
-                }
+            product(a, bp, c, m, n, k, init, relu, par);
+        });
+    }
+
+    /// C = init + A·B against B packed by [`pack_b`] into `bp`: the long-k path for a transposed
+    /// A with a long k, else the panels.
+    #[allow(clippy::too_many_arguments)]
+    fn product(
+        a: ASrc,
+        bp: &[u32],
+        c: &mut [f32],
+        m: usize,
+        n: usize,
+        k: usize,
+        init: Init,
+        relu: bool,
+        par: bool,
+    ) {
+        let kbn = k.div_ceil(KB);
+        let nbn = n.div_ceil(NR) * 2;
+        if let ASrc::Strided(a, sa) = a {
+            if sa.rs == 1 && sa.cs != 1 && kbn > KC {
+                long_k(a, sa.cs, bp, c, m, n, k, nbn, init, relu, par);
+                return;
             }
-            // The bias padded to whole 32-column blocks (the tiles load 32 at a time).
-            let bias: Option<Vec<f32>> = match init {
-                Init::Bias(b) => {
-                    let mut v = vec![0.0; nbn / 2 * NR];
-                    v[..n].copy_from_slice(&b[..n]);
-                    Some(v)
-                }
-                _ => None,
-            };
-            let out = Out {
-                bp,
-                c: CPtr(c[..m * n].as_mut_ptr()),
-                n,
-                nbn,
-                accumulate: matches!(init, Init::Accumulate),
-                bias: bias.as_deref(),
-                relu,
-            };
-            panels(a, &[out], m, k, kbn, par);
+        }
+        // The bias padded to whole 32-column blocks (the tiles load 32 at a time).
+        let bias: Option<Vec<f32>> = match init {
+            Init::Bias(b) => {
+                let mut v = vec![0.0; nbn / 2 * NR];
+                v[..n].copy_from_slice(&b[..n]);
+                Some(v)
+            }
+            _ => None,
+        };
+        let out = Out {
+            bp,
+            c: CPtr(c[..m * n].as_mut_ptr()),
+            n,
+            nbn,
+            accumulate: matches!(init, Init::Accumulate),
+            bias: bias.as_deref(),
+            relu,
+        };
+        panels(a, &[out], m, k, kbn, par);
+    }
+
+    /// C_j = init + A_j·B for every A_j of `as_` [m, k] at `sa`, B packed once for all of them
+    /// (the weight gradients of one input's projections: dW_j += dy_jᵀ x, B = x).
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn run_shared_b(
+        as_: &[&[f32]],
+        sa: Strides,
+        b: &[f32],
+        sb: Strides,
+        cs: &mut [&mut [f32]],
+        m: usize,
+        n: usize,
+        k: usize,
+        init: Init,
+    ) {
+        let kbn = k.div_ceil(KB);
+        let nbn = n.div_ceil(NR) * 2;
+        let par = 2 * m * n * k >= 1 << 20;
+        scratch(&B_PACKED, |bp| {
+            let bp = aligned(bp, nbn * kbn * B_TILE / 2);
+            pack_b(b, sb, n, k, nbn, bp, par);
+            let bp = &*bp;
+            for (a, c) in as_.iter().zip(cs.iter_mut()) {
+                product(ASrc::Strided(a, sa), bp, c, m, n, k, init, false, par);
+            }
         });
     }
 
@@ -1038,5 +1113,19 @@ mod kernel {
         _: usize,
     ) {
         unreachable!("matmul_many_bf16 checks `available()` first")
+    }
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn run_shared_b(
+        _: &[&[f32]],
+        _: Strides,
+        _: &[f32],
+        _: Strides,
+        _: &mut [&mut [f32]],
+        _: usize,
+        _: usize,
+        _: usize,
+        _: Init,
+    ) {
+        unreachable!("matmul_shared_b_bf16 checks `available()` first")
     }
 }

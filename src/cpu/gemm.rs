@@ -326,6 +326,43 @@ pub fn matmul_many(
     }
 }
 
+/// C_j = beta·C_j + A_j·B for each A_j of `as_` [m, k] at `sa` and C_j of `cs` [m, n]: one B
+/// for all (the weight gradients of one input's projections: dW_j += dy_jᵀ x), each C_j exactly
+/// [`matmul`]'s. In bf16 on AMX (shapes that are not thin) B is packed once for all of them;
+/// otherwise one [`matmul`] each.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_shared_b(
+    as_: &[&[f32]],
+    sa: Strides,
+    b: &[f32],
+    sb: Strides,
+    cs: &mut [&mut [f32]],
+    m: usize,
+    n: usize,
+    k: usize,
+    accumulate: bool,
+) {
+    assert_eq!(as_.len(), cs.len(), "matmul_shared_b: one C per A");
+    check_extent(b.len(), sb, k, n, "B");
+    for (a, c) in as_.iter().zip(cs.iter()) {
+        check_extent(a.len(), sa, m, k, "A");
+        assert!(
+            c.len() >= m * n,
+            "matmul_shared_b: C has {} < {m}×{n}",
+            c.len()
+        );
+    }
+    let bf16 = PRECISION.with(Cell::get) == Precision::Bf16;
+    let thin = m.min(n).min(k) <= super::thin::THIN;
+    if bf16 && !thin && as_.len() > 1 {
+        super::amx::matmul_shared_b_bf16(as_, sa, b, sb, cs, m, n, k, accumulate);
+        return;
+    }
+    for (a, c) in as_.iter().zip(cs.iter_mut()) {
+        matmul(a, sa, b, sb, c, m, n, k, accumulate);
+    }
+}
+
 /// Every row of C [m, n] = bias (row blocks in parallel).
 fn seed_bias(bias: &[f32], c: &mut [f32], m: usize, n: usize) {
     use rayon::prelude::*;

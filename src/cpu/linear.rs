@@ -294,6 +294,30 @@ pub fn project_many(
     super::gemm::matmul_many(x, row_major(din), ws, transposed(din), ys, rows, dout, din);
 }
 
+/// dws[j] += dys[j]ᵀ · x for each dy_j [R, O] (the weight gradients of [`project_many`]'s
+/// projections, as [`backward`] computes each), x packed once for all of them in bf16
+/// ([`super::gemm::matmul_shared_b`]).
+pub fn weight_grads_many(
+    x: &[f32],
+    dys: &[&[f32]],
+    dws: &mut [&mut [f32]],
+    rows: usize,
+    din: usize,
+    dout: usize,
+) {
+    super::gemm::matmul_shared_b(
+        dys,
+        transposed(dout),
+        x,
+        row_major(din),
+        dws,
+        dout,
+        din,
+        rows,
+        true,
+    );
+}
+
 /// y [R, O] = relu(x · Wᵀ (+ b)): [`forward`] (or [`project`] without a bias) and then relu, in
 /// one call ([`matmul_init_relu`]: in bf16 the relu is applied to each block of y as the AMX
 /// kernel stores it), the same bits as the two.

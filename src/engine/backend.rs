@@ -85,6 +85,42 @@ pub trait Backend {
             self.linear_forward(x, w, None, y, rows, din, dout);
         }
     }
+    /// The backward of [`Backend::linear_project_many`]: dW_j += dy_jᵀ x for each weight
+    /// (where `dws` is given) and dx += Σ_j dy_j · W_j (accumulated, j ascending), each exactly
+    /// [`Backend::linear_backward`]'s and [`Backend::linear_backward_input_add`]'s. This default
+    /// runs them one by one (the GPU); the CPU backend in bf16 packs x once for all the dW_j
+    /// (`cpu::linear::weight_grads_many`).
+    #[allow(clippy::too_many_arguments)]
+    fn linear_backward_many(
+        &self,
+        x: &Self::Buf,
+        ws: &[&Self::Buf],
+        dys: &[&Self::Buf],
+        dx: &Self::Buf,
+        dws: Option<&[&Self::Buf]>,
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        assert_eq!(
+            ws.len(),
+            dys.len(),
+            "linear_backward_many: one dy per weight"
+        );
+        if let Some(dws) = dws {
+            assert_eq!(
+                ws.len(),
+                dws.len(),
+                "linear_backward_many: one dW per weight"
+            );
+            for ((w, dy), dw) in ws.iter().zip(dys).zip(dws) {
+                self.linear_backward(x, w, dy, None, dw, None, rows, din, dout);
+            }
+        }
+        for (w, dy) in ws.iter().zip(dys) {
+            self.linear_backward_input_add(w, dy, dx, rows, din, dout);
+        }
+    }
     /// ys[j] [B, O] = x [B, I] W_jᵀ for each W_j of `ws` on the rows where mask [B] ≠ 0, and 0
     /// on the others (written; no bias): layers whose masked-out rows nobody reads (AC2C's
     /// round-two q, and k with v, under the learned gate). Projections of one input under one
@@ -813,6 +849,40 @@ impl Backend for CpuBackend {
                 cpu::linear::project_many(r[0], &r[1..], o, rows, din, dout)
             })
         })
+    }
+
+    fn linear_backward_many(
+        &self,
+        x: &CpuBuf,
+        ws: &[&CpuBuf],
+        dys: &[&CpuBuf],
+        dx: &CpuBuf,
+        dws: Option<&[&CpuBuf]>,
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        assert_eq!(
+            ws.len(),
+            dys.len(),
+            "linear_backward_many: one dy per weight"
+        );
+        if let Some(dws) = dws {
+            assert_eq!(
+                ws.len(),
+                dws.len(),
+                "linear_backward_many: one dW per weight"
+            );
+            let reads: Vec<&CpuBuf> = [x].into_iter().chain(dys.iter().copied()).collect();
+            cpu::gemm::with_precision(self.precision, || {
+                CpuBuf::borrow_set(&reads, dws, |r, o| {
+                    cpu::linear::weight_grads_many(r[0], &r[1..], o, rows, din, dout)
+                })
+            });
+        }
+        for (w, dy) in ws.iter().zip(dys) {
+            self.linear_backward_input_add(w, dy, dx, rows, din, dout);
+        }
     }
 
     fn linear_forward_rows(

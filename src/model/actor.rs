@@ -1305,10 +1305,8 @@ impl<B: Backend> Actor<B> {
                 k,
                 d,
             );
-            for ((w, gw), dt) in w2.iter().zip(g2).zip([dq, dk, dv]) {
-                be.linear_backward(&a.c1, w, dt, None, gw, None, rows, d, d);
-                be.linear_backward_input_add(w, dt, d_c1, rows, d, d);
-            }
+            let (ws, gws) = (w2.each_ref(), g2.each_ref());
+            be.linear_backward_many(&a.c1, &ws, &[dq, dk, dv], d_c1, Some(&gws), rows, d, d);
         }
         // 3. c1 = tanh(att(Wq1 c0, Wk1 c0, Wv1 c0)): into d_c0.
         let [q1, k1, v1] = &round1.qkv;
@@ -1331,10 +1329,8 @@ impl<B: Backend> Actor<B> {
             k,
             d,
         );
-        for ((w, gw), dt) in w1.iter().zip(g1).zip([dq, dk, dv]) {
-            be.linear_backward(&a.c0, w, dt, None, gw, None, rows, d, d);
-            be.linear_backward_input_add(w, dt, d_c0, rows, d, d);
-        }
+        let (ws, gws) = (w1.each_ref(), g1.each_ref());
+        be.linear_backward_many(&a.c0, &ws, &[dq, dk, dv], d_c0, Some(&gws), rows, d, d);
     }
 
     /// Backward of the controller's own loss: given ∂L/∂logit [B] (from the BCE on p), accumulate

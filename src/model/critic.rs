@@ -466,12 +466,9 @@ impl<B: Backend> Critic<B> {
                 k,
                 d,
             );
-            for (j, (wt, dt)) in ws.iter().zip([dqq, dk, dv]).enumerate() {
-                if let Some(gw) = gws {
-                    be.linear_backward(x, wt, dt, None, &gw[j], None, rows, d, d);
-                }
-                be.linear_backward_input_add(wt, dt, dx, rows, d, d);
-            }
+            let gr = gws.map(|g| g.each_ref());
+            let gr = gr.as_ref().map(|g| &g[..]);
+            be.linear_backward_many(x, &ws.each_ref(), &[dqq, dk, dv], dx, gr, rows, d, d);
         }
         // e = relu(W_e [o; a; h] + b_e): ∂L/∂a is the action block's input gradient (the
         // observation's and h's are not wanted).
