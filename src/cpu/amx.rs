@@ -238,7 +238,8 @@ pub fn matmul_shared_b_bf16(
     } else {
         Init::Zero
     };
-    kernel::run_shared_b(as_, sa, b, sb, cs, m, n, k, init);
+    let as_: Vec<ASrc> = as_.iter().map(|&a| ASrc::Strided(a, sa)).collect();
+    kernel::run(&as_, b, sb, cs, m, n, k, init, false);
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -268,7 +269,7 @@ pub fn matmul_init_then_bf16(
             bias.len()
         );
     }
-    kernel::run(a, b, sb, c, m, n, k, init, relu);
+    kernel::run(&[a], b, sb, &mut [c], m, n, k, init, relu);
 }
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
@@ -659,12 +660,14 @@ mod kernel {
         );
     }
 
+    /// C_j = init + A_j·B for each A_j of `as_` and C_j of `cs`, B packed once for all of them:
+    /// one product, or the weight gradients of one input's projections (dW_j += dy_jᵀ x, B = x).
     #[allow(clippy::too_many_arguments)]
     pub(super) fn run(
-        a: ASrc,
+        as_: &[ASrc],
         b: &[f32],
         sb: Strides,
-        c: &mut [f32],
+        cs: &mut [&mut [f32]],
         m: usize,
         n: usize,
         k: usize,
@@ -681,7 +684,10 @@ mod kernel {
         scratch(&B_PACKED, |bp| {
             let bp = aligned(bp, nbn * kbn * B_TILE / 2);
             pack_b(b, sb, n, k, nbn, bp, par);
-            product(a, bp, c, m, n, k, init, relu, par);
+            let bp = &*bp;
+            for (&a, c) in as_.iter().zip(cs.iter_mut()) {
+                product(a, bp, c, m, n, k, init, relu, par);
+            }
         });
     }
 
@@ -726,33 +732,6 @@ mod kernel {
             relu,
         };
         panels(a, &[out], m, k, kbn, par);
-    }
-
-    /// C_j = init + A_j·B for every A_j of `as_` [m, k] at `sa`, B packed once for all of them
-    /// (the weight gradients of one input's projections: dW_j += dy_jᵀ x, B = x).
-    #[allow(clippy::too_many_arguments)]
-    pub(super) fn run_shared_b(
-        as_: &[&[f32]],
-        sa: Strides,
-        b: &[f32],
-        sb: Strides,
-        cs: &mut [&mut [f32]],
-        m: usize,
-        n: usize,
-        k: usize,
-        init: Init,
-    ) {
-        let kbn = k.div_ceil(KB);
-        let nbn = n.div_ceil(NR) * 2;
-        let par = 2 * m * n * k >= 1 << 20;
-        scratch(&B_PACKED, |bp| {
-            let bp = aligned(bp, nbn * kbn * B_TILE / 2);
-            pack_b(b, sb, n, k, nbn, bp, par);
-            let bp = &*bp;
-            for (a, c) in as_.iter().zip(cs.iter_mut()) {
-                product(ASrc::Strided(a, sa), bp, c, m, n, k, init, false, par);
-            }
-        });
     }
 
     /// C_j = A·B_j (written) for every B_j of `bs` [k, n] at `sb`: each of A's panels is packed
@@ -1089,10 +1068,10 @@ mod kernel {
     use super::*;
     #[allow(clippy::too_many_arguments)]
     pub(super) fn run(
-        _: ASrc,
+        _: &[ASrc],
         _: &[f32],
         _: Strides,
-        _: &mut [f32],
+        _: &mut [&mut [f32]],
         _: usize,
         _: usize,
         _: usize,
@@ -1113,19 +1092,5 @@ mod kernel {
         _: usize,
     ) {
         unreachable!("matmul_many_bf16 checks `available()` first")
-    }
-    #[allow(clippy::too_many_arguments)]
-    pub(super) fn run_shared_b(
-        _: &[&[f32]],
-        _: Strides,
-        _: &[f32],
-        _: Strides,
-        _: &mut [&mut [f32]],
-        _: usize,
-        _: usize,
-        _: usize,
-        _: Init,
-    ) {
-        unreachable!("matmul_shared_b_bf16 checks `available()` first")
     }
 }
