@@ -330,13 +330,22 @@ pub fn scale_rows<R: Real>(
     }
 }
 
+/// relu in f32 as every fast path computes it: `x > 0 ? x : 0` (−0 and NaN give 0, as
+/// `Act::f`'s branch does). `max(x, 0)` in this form vectorises.
+#[inline(always)]
+pub fn relu_f32(x: f32) -> f32 {
+    if x > 0.0 {
+        x
+    } else {
+        0.0
+    }
+}
+
 /// y = relu(y) in place, as [`forward_f32`]'s relu (the fused relu of
 /// [`super::gemm::matmul_init_relu`] where the GEMM cannot apply it itself).
 pub fn relu_in_place(y: &mut [f32]) {
-    y.par_chunks_mut(CHUNK).for_each(|yb| {
-        yb.iter_mut()
-            .for_each(|v| *v = if *v > 0.0 { *v } else { 0.0 })
-    });
+    y.par_chunks_mut(CHUNK)
+        .for_each(|yb| yb.iter_mut().for_each(|v| *v = relu_f32(*v)));
 }
 
 /// Fast f32 forward, the CPU backend's: tanh and sigmoid through the vectorisable polynomial
@@ -355,10 +364,7 @@ pub fn forward_f32(act: Act, x: &[f32], y: &mut [f32]) {
         .for_each(|(yb, xb)| match act {
             // max(x, 0) vectorises; `Act::f`'s branch is the same function (−0 and NaN
             // included: both give 0 for them).
-            Act::Relu => yb
-                .iter_mut()
-                .zip(xb)
-                .for_each(|(o, &v)| *o = if v > 0.0 { v } else { 0.0 }),
+            Act::Relu => yb.iter_mut().zip(xb).for_each(|(o, &v)| *o = relu_f32(v)),
             Act::Tanh => yb.iter_mut().zip(xb).for_each(|(o, &v)| *o = tanh_f32(v)),
             Act::Sigmoid => yb
                 .iter_mut()

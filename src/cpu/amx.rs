@@ -166,6 +166,14 @@ pub fn matmul_bf16(
     matmul_init_bf16(ASrc::Strided(a, sa), b, sb, init, c, m, n, k);
 }
 
+/// The AMX entries' precondition, checked on every call (`available` caches it).
+fn require_amx() {
+    assert!(
+        available(),
+        "the bf16 matmul needs Intel AMX (amx-tile, amx-bf16) on Linux ≥ 5.16"
+    );
+}
+
 /// AMX path of [`super::gemm::matmul_init`]: A one strided matrix or the column-wise
 /// concatenation of row-major blocks (its panels packed straight from the blocks, bit for bit the
 /// concatenation's), C started as `init` says. With [`Init::Bias`] the accumulator tiles start
@@ -200,18 +208,12 @@ pub fn matmul_many_bf16(
     n: usize,
     k: usize,
 ) {
-    assert!(
-        available(),
-        "the bf16 matmul needs Intel AMX (amx-tile, amx-bf16) on Linux ≥ 5.16"
-    );
+    require_amx();
     assert_eq!(bs.len(), cs.len(), "matmul_many_bf16: one C per B");
     assert_eq!(sa.cs, 1, "matmul_many_bf16: A's rows must be contiguous");
     kernel::run_many(a, sa, bs, sb, cs, m, n, k);
 }
 
-/// [`matmul_init_bf16`], then, where `relu`, C = relu(C) (`max(x, 0)`, −0 and NaN to 0, as
-/// [`super::activation`]'s relu): applied to each 32 × 32 block of C right after the tiles store
-/// it, while it is in L1, instead of another pass over C.
 /// C_j = beta·C_j + bf16(A_j)·bf16(B) for each A_j of `as_` [m, k] at `sa` and C_j of `cs`: one
 /// B for all (the weight gradients of one input's projections, dW_j += dy_jᵀ x), packed once;
 /// every C_j bit for bit [`matmul_bf16`]'s. Extents checked by the caller, m, n, k ≥ 1; panics
@@ -228,10 +230,7 @@ pub fn matmul_shared_b_bf16(
     k: usize,
     accumulate: bool,
 ) {
-    assert!(
-        available(),
-        "the bf16 matmul needs Intel AMX (amx-tile, amx-bf16) on Linux ≥ 5.16"
-    );
+    require_amx();
     assert_eq!(as_.len(), cs.len(), "matmul_shared_b_bf16: one C per A");
     let init = if accumulate {
         Init::Accumulate
@@ -242,6 +241,9 @@ pub fn matmul_shared_b_bf16(
     kernel::run(&as_, b, sb, cs, m, n, k, init, false);
 }
 
+/// [`matmul_init_bf16`], then, where `relu`, C = relu(C) (`max(x, 0)`, −0 and NaN to 0, as
+/// [`super::activation`]'s relu): applied to each 32 × 32 block of C right after the tiles store
+/// it, while it is in L1, instead of another pass over C.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul_init_then_bf16(
     a: ASrc,
@@ -254,10 +256,7 @@ pub fn matmul_init_then_bf16(
     n: usize,
     k: usize,
 ) {
-    assert!(
-        available(),
-        "the bf16 matmul needs Intel AMX (amx-tile, amx-bf16) on Linux ≥ 5.16"
-    );
+    require_amx();
     if let ASrc::Cat(blocks) = a {
         debug_assert_eq!(blocks.iter().map(|&(_, kj)| kj).sum::<usize>(), k);
     }
@@ -275,6 +274,8 @@ pub fn matmul_init_then_bf16(
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 mod kernel {
     use super::*;
+    use crate::cpu::activation::relu_f32;
+    use crate::cpu::each_chunk;
     use rayon::prelude::*;
     use std::arch::asm;
 
@@ -775,20 +776,6 @@ mod kernel {
         });
     }
 
-    /// `f((i, chunk i))` over `v`'s chunks of `size`, split over rayon's threads where `par`.
-    fn each_chunk<T: Send>(
-        par: bool,
-        v: &mut [T],
-        size: usize,
-        f: impl Fn((usize, &mut [T])) + Sync + Send,
-    ) {
-        if par {
-            v.par_chunks_mut(size).enumerate().for_each(f);
-        } else {
-            v.chunks_mut(size).enumerate().for_each(f);
-        }
-    }
-
     thread_local! {
         static B_PACKED: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
         static A_PANEL: std::cell::RefCell<Vec<u16>> = const { std::cell::RefCell::new(Vec::new()) };
@@ -892,7 +879,7 @@ mod kernel {
                             Init::Accumulate => *dst + s,
                             Init::Bias(b) => b[(e0 + e) % n] + s,
                         };
-                        *dst = if relu { relu_of(v) } else { v };
+                        *dst = if relu { relu_f32(v) } else { v };
                     }
                 };
                 each_chunk(par, &mut c[..m * n], MR * n, reduce);
@@ -928,19 +915,9 @@ mod kernel {
         &mut v[skip..skip + len]
     }
 
-    /// relu as [`crate::cpu::activation`] computes it: `x > 0 ? x : 0` (−0 and NaN give 0).
-    #[inline(always)]
-    fn relu_of(x: f32) -> f32 {
-        if x > 0.0 {
-            x
-        } else {
-            0.0
-        }
-    }
-
     /// relu on a whole 32 × 32 block of C in place (row stride `ld`), just stored by the tiles.
     /// `vmaxps(x, 0)` gives its second operand for a NaN and for two zeros, so it is
-    /// [`relu_of`] lane by lane.
+    /// [`relu_f32`] lane by lane.
     ///
     /// # Safety
     /// The CPU has AVX-512F (every AMX CPU: `available` checks it); c has 32 rows of 32 floats
@@ -1045,7 +1022,7 @@ mod kernel {
                                     dst.copy_from_slice(src);
                                 }
                                 if o.relu {
-                                    dst.iter_mut().for_each(|d| *d = relu_of(*d));
+                                    dst.iter_mut().for_each(|d| *d = relu_f32(*d));
                                 }
                             }
                         }

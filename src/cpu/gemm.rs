@@ -250,19 +250,36 @@ fn matmul_init_then(
     if m == 0 || n == 0 {
         return;
     }
-    if let (ASrc::Strided(x, sa), true) = (a, k > 0) {
-        let bf16 = PRECISION.with(Cell::get) == Precision::Bf16;
-        if super::thin::matmul(x, sa, b, sb, init, c, m, n, k, bf16) {
-            if relu {
-                super::activation::relu_in_place(&mut c[..m * n]);
-            }
+    let bf16 = PRECISION.with(Cell::get) == Precision::Bf16;
+    let thin = match a {
+        ASrc::Strided(x, sa) => k > 0 && super::thin::matmul(x, sa, b, sb, init, c, m, n, k, bf16),
+        ASrc::Cat(_) => false,
+    };
+    if !thin {
+        if k > 0 && bf16 {
+            // The AMX kernel applies the relu itself.
+            super::amx::matmul_init_then_bf16(a, b, sb, init, relu, c, m, n, k);
             return;
         }
+        matmul_init_f32(a, b, sb, init, c, m, n, k);
     }
-    if k > 0 && PRECISION.with(Cell::get) == Precision::Bf16 {
-        super::amx::matmul_init_then_bf16(a, b, sb, init, relu, c, m, n, k);
-        return;
+    if relu {
+        super::activation::relu_in_place(&mut c[..m * n]);
     }
+}
+
+/// The f32 path of [`matmul_init`] (the gemm crate), past the thin shapes.
+#[allow(clippy::too_many_arguments)]
+fn matmul_init_f32(
+    a: ASrc,
+    b: &[f32],
+    sb: Strides,
+    init: Init,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+) {
     let accumulate = match init {
         Init::Zero => false,
         Init::Accumulate => true,
@@ -288,9 +305,6 @@ fn matmul_init_then(
                 c[..m * n].fill(0.0);
             }
         }
-    }
-    if relu {
-        super::activation::relu_in_place(&mut c[..m * n]);
     }
 }
 

@@ -295,8 +295,8 @@ pub fn project_many(
 }
 
 /// dws[j] += dys[j]ᵀ · x for each dy_j [R, O] (the weight gradients of [`project_many`]'s
-/// projections, as [`backward`] computes each), x packed once for all of them in bf16
-/// ([`super::gemm::matmul_shared_b`]).
+/// projections, each [`weight_grad`]'s), x packed once for all of them in bf16
+/// ([`super::gemm::matmul_shared_b`]; one dy is one [`matmul`]).
 pub fn weight_grads_many(
     x: &[f32],
     dys: &[&[f32]],
@@ -456,18 +456,13 @@ pub fn backward(
     if let Some(dx) = dx {
         backward_input(w, dy, dx, rows, din, dout, false);
     }
-    matmul(
-        dy,
-        transposed(dout),
-        x,
-        row_major(din),
-        dw,
-        dout,
-        din,
-        rows,
-        true,
-    );
+    weight_grad(x, dy, dw, rows, din, dout);
     bias_backward(dy, db, rows, dout);
+}
+
+/// dW [O, I] += dyᵀ · x: a layer's weight gradient (one [`matmul`], A = dyᵀ).
+pub fn weight_grad(x: &[f32], dy: &[f32], dw: &mut [f32], rows: usize, din: usize, dout: usize) {
+    weight_grads_many(x, &[dy], &mut [dw], rows, din, dout);
 }
 
 /// db[o] += Σ_r dy[r, o], rows split across threads, partial sums added in a fixed order.

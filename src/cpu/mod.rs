@@ -40,3 +40,18 @@ impl Real for f64 {}
 
 /// Rows per rayon task for row-parallel kernels: big enough to amortise scheduling.
 pub const ROW_CHUNK: usize = 256;
+
+/// `f((i, chunk i))` over `v`'s chunks of `size`, split over rayon's threads where `par`.
+pub(crate) fn each_chunk<T: Send>(
+    par: bool,
+    v: &mut [T],
+    size: usize,
+    f: impl Fn((usize, &mut [T])) + Sync + Send,
+) {
+    use rayon::prelude::*;
+    if par {
+        v.par_chunks_mut(size).enumerate().for_each(f);
+    } else {
+        v.chunks_mut(size).enumerate().for_each(f);
+    }
+}

@@ -134,16 +134,11 @@ fn wide() -> bool {
     cfg!(target_arch = "x86_64") && super::simd::level() == super::simd::Level::Avx512
 }
 
-/// `f((first row, C's rows))` over blocks of [`super::ROW_CHUNK`] rows of C, in parallel where
-/// `par`.
+/// `f(first row, C's rows)` over blocks of [`super::ROW_CHUNK`] rows of C (n columns), in
+/// parallel where `par`.
 fn row_blocks(par: bool, c: &mut [f32], n: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) {
     let rows = super::ROW_CHUNK;
-    let f = |(t, blk): (usize, &mut [f32])| f(t * rows, blk);
-    if par {
-        c.par_chunks_mut(rows * n).enumerate().for_each(f);
-    } else {
-        c.chunks_mut(rows * n).enumerate().for_each(f);
-    }
+    super::each_chunk(par, c, rows * n, |(t, blk)| f(t * rows, blk));
 }
 
 /// n ≤ THIN: C[i, j] = init + Σ_k A[i, k]·B[k, j], each sum in [`LANES`] lanes (lane k mod 16,

@@ -86,10 +86,8 @@ pub trait Backend {
         }
     }
     /// The backward of [`Backend::linear_project_many`]: dW_j += dy_jᵀ x for each weight
-    /// (where `dws` is given) and dx += Σ_j dy_j · W_j (accumulated, j ascending), each exactly
-    /// [`Backend::linear_backward`]'s and [`Backend::linear_backward_input_add`]'s. This default
-    /// runs them one by one (the GPU); the CPU backend in bf16 packs x once for all the dW_j
-    /// (`cpu::linear::weight_grads_many`).
+    /// (where `dws` is given, [`Backend::linear_weight_grads_many`]) and dx += Σ_j dy_j · W_j
+    /// (accumulated, j ascending, [`Backend::linear_backward_input_add`]).
     #[allow(clippy::too_many_arguments)]
     fn linear_backward_many(
         &self,
@@ -108,17 +106,34 @@ pub trait Backend {
             "linear_backward_many: one dy per weight"
         );
         if let Some(dws) = dws {
-            assert_eq!(
-                ws.len(),
-                dws.len(),
-                "linear_backward_many: one dW per weight"
-            );
-            for ((w, dy), dw) in ws.iter().zip(dys).zip(dws) {
-                self.linear_backward(x, w, dy, None, dw, None, rows, din, dout);
-            }
+            self.linear_weight_grads_many(x, ws, dys, dws, rows, din, dout);
         }
         for (w, dy) in ws.iter().zip(dys) {
             self.linear_backward_input_add(w, dy, dx, rows, din, dout);
+        }
+    }
+    /// dW_j += dy_jᵀ x for each dy_j of `dys` (the weight gradients of one input's projections
+    /// W_j of `ws`), each exactly [`Backend::linear_backward`]'s. This default runs them one by
+    /// one (the GPU); the CPU backend in bf16 packs x once for all of them
+    /// (`cpu::linear::weight_grads_many`).
+    #[allow(clippy::too_many_arguments)]
+    fn linear_weight_grads_many(
+        &self,
+        x: &Self::Buf,
+        ws: &[&Self::Buf],
+        dys: &[&Self::Buf],
+        dws: &[&Self::Buf],
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        assert_eq!(
+            dys.len(),
+            dws.len(),
+            "linear_weight_grads_many: one dW per dy"
+        );
+        for ((w, dy), dw) in ws.iter().zip(dys).zip(dws) {
+            self.linear_backward(x, w, dy, None, dw, None, rows, din, dout);
         }
     }
     /// ys[j] [B, O] = x [B, I] W_jᵀ for each W_j of `ws` on the rows where mask [B] ≠ 0, and 0
@@ -698,6 +713,30 @@ impl CpuBackend {
         }
     }
 
+    /// `cpu::linear::forward_cat` over the blocks' views (then relu where `relu`): the CPU's
+    /// [`Backend::linear_forward_cat`] and [`Backend::linear_forward_cat_relu`].
+    #[allow(clippy::too_many_arguments)]
+    fn forward_cat(
+        &self,
+        xs: &[(&CpuBuf, usize)],
+        w: &CpuBuf,
+        b: Option<&CpuBuf>,
+        y: &CpuBuf,
+        rows: usize,
+        dout: usize,
+        relu: bool,
+    ) {
+        let n = xs.len();
+        let reads: Vec<&CpuBuf> = xs.iter().map(|&(x, _)| x).chain([w]).chain(b).collect();
+        cpu::gemm::with_precision(self.precision, || {
+            CpuBuf::borrow_set(&reads, &[y], |r, o| {
+                let blocks = cat_blocks(&r[..n], xs);
+                let b = b.map(|_| r[n + 1]);
+                cpu::linear::forward_cat(&blocks, r[n], b, o[0], rows, dout, relu)
+            })
+        })
+    }
+
     /// Every matrix product with bf16 inputs and f32 sums on Intel AMX (`cpu::amx`); the other
     /// kernels stay f32. An error on a machine without AMX.
     pub fn bf16() -> anyhow::Result<Self> {
@@ -851,38 +890,27 @@ impl Backend for CpuBackend {
         })
     }
 
-    fn linear_backward_many(
+    fn linear_weight_grads_many(
         &self,
         x: &CpuBuf,
-        ws: &[&CpuBuf],
+        _ws: &[&CpuBuf],
         dys: &[&CpuBuf],
-        dx: &CpuBuf,
-        dws: Option<&[&CpuBuf]>,
+        dws: &[&CpuBuf],
         rows: usize,
         din: usize,
         dout: usize,
     ) {
         assert_eq!(
-            ws.len(),
             dys.len(),
-            "linear_backward_many: one dy per weight"
+            dws.len(),
+            "linear_weight_grads_many: one dW per dy"
         );
-        if let Some(dws) = dws {
-            assert_eq!(
-                ws.len(),
-                dws.len(),
-                "linear_backward_many: one dW per weight"
-            );
-            let reads: Vec<&CpuBuf> = [x].into_iter().chain(dys.iter().copied()).collect();
-            cpu::gemm::with_precision(self.precision, || {
-                CpuBuf::borrow_set(&reads, dws, |r, o| {
-                    cpu::linear::weight_grads_many(r[0], &r[1..], o, rows, din, dout)
-                })
-            });
-        }
-        for (w, dy) in ws.iter().zip(dys) {
-            self.linear_backward_input_add(w, dy, dx, rows, din, dout);
-        }
+        let reads: Vec<&CpuBuf> = [x].into_iter().chain(dys.iter().copied()).collect();
+        cpu::gemm::with_precision(self.precision, || {
+            CpuBuf::borrow_set(&reads, dws, |r, o| {
+                cpu::linear::weight_grads_many(r[0], &r[1..], o, rows, din, dout)
+            })
+        })
     }
 
     fn linear_forward_rows(
@@ -915,15 +943,7 @@ impl Backend for CpuBackend {
         rows: usize,
         dout: usize,
     ) {
-        let n = xs.len();
-        let reads: Vec<&CpuBuf> = xs.iter().map(|&(x, _)| x).chain([w]).chain(b).collect();
-        cpu::gemm::with_precision(self.precision, || {
-            CpuBuf::borrow_set(&reads, &[y], |r, o| {
-                let blocks = cat_blocks(&r[..n], xs);
-                let b = b.map(|_| r[n + 1]);
-                cpu::linear::forward_cat(&blocks, r[n], b, o[0], rows, dout, false)
-            })
-        })
+        self.forward_cat(xs, w, b, y, rows, dout, false)
     }
 
     fn linear_forward_relu(
@@ -964,15 +984,7 @@ impl Backend for CpuBackend {
         rows: usize,
         dout: usize,
     ) {
-        let n = xs.len();
-        let reads: Vec<&CpuBuf> = xs.iter().map(|&(x, _)| x).chain([w]).chain(b).collect();
-        cpu::gemm::with_precision(self.precision, || {
-            CpuBuf::borrow_set(&reads, &[y], |r, o| {
-                let blocks = cat_blocks(&r[..n], xs);
-                let b = b.map(|_| r[n + 1]);
-                cpu::linear::forward_cat(&blocks, r[n], b, o[0], rows, dout, true)
-            })
-        })
+        self.forward_cat(xs, w, b, y, rows, dout, true)
     }
 
     fn linear_backward_cat(
@@ -1069,20 +1081,11 @@ impl Backend for CpuBackend {
         din: usize,
         dout: usize,
     ) {
-        use cpu::gemm::{matmul, row_major, transposed};
         if let Some(dx) = dx {
             self.linear_backward_input(w, dy, dx, rows, din, dout);
         }
-        cpu_gemm!(self, [dy, x], [dw], |r, o| matmul(
-            r[0],
-            transposed(dout),
-            r[1],
-            row_major(din),
-            o[0],
-            dout,
-            din,
-            rows,
-            true
+        cpu_gemm!(self, [x, dy], [dw], |r, o| cpu::linear::weight_grad(
+            r[0], r[1], o[0], rows, din, dout
         ));
         if let Some(db) = db {
             cpu_call!([dy], [db], |r, o| cpu::linear::bias_backward(

@@ -902,8 +902,7 @@ impl<B: Backend> Actor<B> {
         };
         // 3. Round one over N1 ∪ self.
         let [q1, k1, v1] = &round1.qkv;
-        let [wq1, wk1, wv1] = w1;
-        be.linear_project_many(&a.c0, &[wq1, wk1, wv1], &[q1, k1, v1], rows, d, d);
+        be.linear_project_many(&a.c0, &w1.each_ref(), &[q1, k1, v1], rows, d, d);
         be.attention_forward(
             q1,
             k1,

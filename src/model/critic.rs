@@ -299,8 +299,7 @@ impl<B: Backend> Critic<B> {
             (&a.g1, &p.round2, &a.qkv2, &a.g2, &a.scores2, &a.weights2),
         ] {
             let [q, kk, v] = qkv;
-            let [wq, wk, wv] = ws;
-            be.linear_project_many(x, &[wq, wk, wv], &[q, kk, v], rows, d, d);
+            be.linear_project_many(x, &ws.each_ref(), &[q, kk, v], rows, d, d);
             be.attention_forward(
                 q,
                 kk,
