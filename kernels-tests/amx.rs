@@ -307,11 +307,11 @@ fn cpu_bf16_backend_runs_every_gemm_kernel_in_bf16() {
     // Reference: the CPU functions under bf16 on this thread.
     let want = with_precision(Precision::Bf16, || {
         let (mut ho, mut saved) = (vec![0f32; rows * d], vec![0f32; rows * 4 * d]);
-        let mut s = gru::Scratch::default();
         gru::forward(
-            &x, &h, &w_ih, &w_hh, &b_ih, &b_hh, &mut ho, &mut saved, &mut s, rows, din, d,
+            &x, &h, &w_ih, &w_hh, &b_ih, &b_hh, &mut ho, &mut saved, rows, din, d,
         );
         let (mut dx, mut dh) = (vec![0f32; rows * din], vec![0f32; rows * d]);
+        let mut s = gru::Scratch::default();
         let mut g = [
             vec![0f32; 3 * d * din],
             vec![0f32; 3 * d * d],
@@ -569,6 +569,90 @@ fn matmul_shared_b_is_each_matmul() {
                     matmul_bf16(a, sa, &b, sb, &mut want, m, n, k, accumulate);
                     assert_eq!(bits(&got[j]), bits(&want), "{name} AMX: output {j}");
                 }
+            }
+        }
+    }
+}
+
+/// `gemm::Prepared` (B made ready once, products over blocks of A's rows on the calling thread):
+/// in bf16 the blocks give exactly the rows of `matmul`'s product of the whole A; in f32 they are
+/// within f32's rounding of the exact product (the gemm crate picks its kernels by the block's
+/// shape, so the last bits may differ from the whole product's). A row-major and transposed, B in
+/// either layout, blocks of awkward sizes (1 row, 77, the fused GRU's 128, the rest). The
+/// precision is the preparing thread's: blocks multiplied on a pool's workers (whose own
+/// precision is f32) are still bf16 where B was prepared under bf16.
+#[test]
+fn prepared_matmul_is_matmul_by_row_blocks() {
+    use ac2c_gpu::cpu::gemm::{with_precision, Precision, Prepared};
+    let amx = common::amx("prepared_matmul_is_matmul_by_row_blocks");
+    let bits = |v: &[f32]| -> Vec<u32> { v.iter().map(|x| x.to_bits()).collect() };
+    let mut precisions = vec![Precision::F32];
+    if amx {
+        precisions.push(Precision::Bf16);
+    }
+    // (m, n, k): the GRU's gates, edge blocks in n and k, a long k.
+    let shapes = [(300, 384, 128), (206, 99, 28), (129, 15, 37), (64, 40, 700)];
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    for (i, &(m, n, k)) in shapes.iter().enumerate() {
+        for (ta, tb) in [(false, true), (false, false), (true, true)] {
+            let (a, sa, b, sb) = operands(m, n, k, ta, tb, 800 + i as u64);
+            // The exact product and Σ|a||b| per entry, in f64.
+            let f64s = |v: &[f32]| v.iter().map(|&x| x as f64).collect::<Vec<f64>>();
+            let (a64, b64) = (f64s(&a), f64s(&b));
+            let abs = |v: &[f64]| v.iter().map(|x| x.abs()).collect::<Vec<f64>>();
+            let (mut exact, mut mag) = (vec![0f64; m * n], vec![0f64; m * n]);
+            matmul_naive(&a64, sa, &b64, sb, &mut exact, m, n, k, false);
+            matmul_naive(&abs(&a64), sa, &abs(&b64), sb, &mut mag, m, n, k, false);
+            for &p in &precisions {
+                let name = format!("m={m} n={n} k={k} ta={ta} tb={tb} {p:?}");
+                let check = |got: &[f32], how: &str| {
+                    if p == Precision::Bf16 {
+                        let mut want = vec![0f32; m * n];
+                        with_precision(p, || matmul(&a, sa, &b, sb, &mut want, m, n, k, false));
+                        assert_eq!(bits(got), bits(&want), "{name}: {how}");
+                        return;
+                    }
+                    // f32: the standard bound k·ε·Σ|a||b| of any summation order.
+                    for (e, (&g, (&x, &s))) in got.iter().zip(exact.iter().zip(&mag)).enumerate() {
+                        let bound = k as f64 * f32::EPSILON as f64 * s;
+                        assert!(
+                            (g as f64 - x).abs() <= bound,
+                            "{name}: {how}: C[{}, {}] = {g} against {x} (bound {bound:e})",
+                            e / n,
+                            e % n
+                        );
+                    }
+                };
+                // Blocks of 1, 77 and 128 rows, then the rest, on this thread.
+                let mut got = vec![f32::NAN; m * n];
+                with_precision(p, || {
+                    let prepared = Prepared::new(&b, sb, k, n);
+                    let mut i0 = 0;
+                    for rows in [1, 77, 128, m] {
+                        let rows = rows.min(m - i0);
+                        // Row i0 of A starts at element i0·rs.
+                        prepared.matmul(&a[i0 * sa.rs..], sa, &mut got[i0 * n..], rows);
+                        i0 += rows;
+                    }
+                    assert_eq!(i0, m);
+                });
+                check(&got, "blocks on this thread");
+                // 128-row blocks on a pool's workers, B prepared here.
+                let mut got = vec![f32::NAN; m * n];
+                with_precision(p, || {
+                    let prepared = Prepared::new(&b, sb, k, n);
+                    pool.install(|| {
+                        use rayon::prelude::*;
+                        got.par_chunks_mut(128 * n).enumerate().for_each(|(j, c)| {
+                            let rows = c.len() / n;
+                            prepared.matmul(&a[j * 128 * sa.rs..], sa, c, rows);
+                        });
+                    });
+                });
+                check(&got, "blocks on a pool");
             }
         }
     }

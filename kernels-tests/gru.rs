@@ -58,17 +58,34 @@ impl Case {
         format!("B={} I={} D={}", self.rows, self.din, self.d)
     }
 
-    /// CPU fast forward: (h', saved, scratch holding gi and gh).
-    fn cpu_forward(&self) -> (Vec<f32>, Vec<f32>, cpu::gru::Scratch) {
+    /// CPU fast forward: (h', saved).
+    fn cpu_forward(&self) -> (Vec<f32>, Vec<f32>) {
         let (rows, d) = (self.rows, self.d);
         let mut h_out = vec![0.0; rows * d];
         let mut saved = vec![0.0; rows * 4 * d];
-        let mut s = cpu::gru::Scratch::new(rows, d);
         cpu::gru::forward(
             &self.x, &self.h, &self.w_ih, &self.w_hh, &self.b_ih, &self.b_hh, &mut h_out,
-            &mut saved, &mut s, rows, self.din, d,
+            &mut saved, rows, self.din, d,
         );
-        (h_out, saved, s)
+        (h_out, saved)
+    }
+
+    /// The CPU's gate pre-activations gi = x W_ihᵀ + b_ih and gh = h W_hhᵀ + b_hh [B, 3D] (the
+    /// fused forward never writes them out).
+    fn cpu_gates(&self) -> (Vec<f32>, Vec<f32>) {
+        let (rows, d) = (self.rows, self.d);
+        let (mut gi, mut gh) = (vec![0.0; rows * 3 * d], vec![0.0; rows * 3 * d]);
+        cpu::linear::forward(
+            &self.x,
+            &self.w_ih,
+            &self.b_ih,
+            &mut gi,
+            rows,
+            self.din,
+            3 * d,
+        );
+        cpu::linear::forward(&self.h, &self.w_hh, &self.b_hh, &mut gh, rows, d, 3 * d);
+        (gi, gh)
     }
 }
 
@@ -200,7 +217,8 @@ fn gru_forward_matches_cpu() {
             for &d in HIDS {
                 seed += 1;
                 let c = Case::new(seed, rows, din, d);
-                let (h_out, saved, s) = c.cpu_forward();
+                let (h_out, saved) = c.cpu_forward();
+                let (want_gi, want_gh) = c.cpu_gates();
                 let gx = g.upload(&c.x, "x");
                 let gh = g.upload(&c.h, "h");
                 let (gwi, gwh) = (g.upload(&c.w_ih, "w_ih"), g.upload(&c.w_hh, "w_hh"));
@@ -215,19 +233,11 @@ fn gru_forward_matches_cpu() {
                 // gi: sums of I products; gh: of D products; the gates and h' see both.
                 let (ai, ah, ag) = (atol_for_sum(din), atol_for_sum(d), atol_for_sum(din + d));
                 let dims3 = [("row", rows), ("gate", 3), ("ch", d)];
-                // The GPU's scratch holds x W_ihᵀ + b_ih (and h W_hhᵀ + b_hh); the CPU's holds
-                // the products alone (its cell pass adds the biases): compare the biased sums.
-                let biased = |prod: &[f32], b: &[f32]| -> Vec<f32> {
-                    prod[..rows * 3 * d]
-                        .iter()
-                        .enumerate()
-                        .map(|(i, &v)| v + b[i % (3 * d)])
-                        .collect()
-                };
+                // The GPU's scratch holds x W_ihᵀ + b_ih (and h W_hhᵀ + b_hh).
                 assert_close(
                     &format!("{name} gi"),
                     &g.read(&gs.gi),
-                    &biased(&s.gi, &c.b_ih),
+                    &want_gi,
                     &dims3,
                     ai,
                     RTOL,
@@ -235,7 +245,7 @@ fn gru_forward_matches_cpu() {
                 assert_close(
                     &format!("{name} gh"),
                     &g.read(&gs.gh),
-                    &biased(&s.gh, &c.b_hh),
+                    &want_gh,
                     &dims3,
                     ah,
                     RTOL,
@@ -268,7 +278,7 @@ fn gru_backward_matches_cpu() {
                 let c = Case::new(seed, rows, din, d);
                 // Both sides start from the same saved gates (the CPU's), so only the backward
                 // is compared here.
-                let (_, saved, _) = c.cpu_forward();
+                let (_, saved) = c.cpu_forward();
                 // Once per (I, D) also without dx, as for a first layer.
                 let with_dx = rows != 3;
                 let (want, s) = cpu_backward(&c, &saved, with_dx);
@@ -404,7 +414,7 @@ fn gru_fast_path_matches_naive() {
         assert_close(&format!("cell dh {name}"), &dh1, &dh0, &dims, 0.0, 0.0);
 
         // The whole layer: GEMM + fused cell vs the naive linear loops + plain cell.
-        let (h_out, saved, _) = c.cpu_forward();
+        let (h_out, saved) = c.cpu_forward();
         let (mut ho_n, mut sv_n) = (vec![0.0; rows * d], vec![0.0; rows * 4 * d]);
         cpu::gru::forward_naive(
             &c.x, &c.h, &c.w_ih, &c.w_hh, &c.b_ih, &c.b_hh, &mut ho_n, &mut sv_n, rows, din, d,
@@ -728,10 +738,7 @@ fn gru_matches_hand_computed_1x1x1() {
     let want32 = f(&want_g);
     let (x, h, wi, wh, bi, bh) = (f(&[X]), f(&[H]), f(&W_IH), f(&W_HH), f(&B_IH), f(&B_HH));
     let (mut y32, mut s32) = (vec![0.0f32; 1], vec![0.0f32; 4]);
-    let mut sc = cpu::gru::Scratch::default();
-    cpu::gru::forward(
-        &x, &h, &wi, &wh, &bi, &bh, &mut y32, &mut s32, &mut sc, 1, 1, 1,
-    );
+    cpu::gru::forward(&x, &h, &wi, &wh, &bi, &bh, &mut y32, &mut s32, 1, 1, 1);
     assert_close("cpu f32 h'", &y32, &f(&[H_OUT]), &[], ATOL, RTOL);
     assert_close(
         "cpu f32 saved",
@@ -749,6 +756,7 @@ fn gru_matches_hand_computed_1x1x1() {
         db_ih: vec![0.0; 3],
         db_hh: vec![0.0; 3],
     };
+    let mut sc = cpu::gru::Scratch::default();
     cpu::gru::backward(
         &x,
         &h,
@@ -906,4 +914,110 @@ fn gru_cell_large_batch_matches_cpu() {
         RTOL,
     );
     assert_close(&format!("{name} dh"), &g.read(&gdh), &dh, &dims, ATOL, RTOL);
+}
+
+/// The fused forward (per block of rows: both products into a thread-local buffer, then the
+/// cell) against the unfused one it replaced: the two whole products, the biases added, then the
+/// cell pass. In bf16 (where AMX runs) bit for bit; in f32 within the products' rounding (the gemm
+/// crate's kernels depend on the block's shape). At either precision one thread and two give the
+/// same bits (the blocks are fixed by the row count). Row counts around the 128-row block.
+#[test]
+fn gru_forward_fused_is_the_products_then_the_cell() {
+    use ac2c_gpu::cpu::gemm::{matmul, row_major, transposed, with_precision, Precision};
+    let amx = common::amx("gru_forward_fused_is_the_products_then_the_cell");
+    let mut precisions = vec![Precision::F32];
+    if amx {
+        precisions.push(Precision::Bf16);
+    }
+    let bits = |v: &[f32]| -> Vec<u32> { v.iter().map(|x| x.to_bits()).collect() };
+    let pools: Vec<rayon::ThreadPool> = [1, 2]
+        .iter()
+        .map(|&t| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .build()
+                .unwrap()
+        })
+        .collect();
+    for (si, &(rows, din, d)) in [(5, 29, 5), (129, 128, 128), (300, 28, 33), (1000, 7, 16)]
+        .iter()
+        .enumerate()
+    {
+        let c = Case::new(900 + si as u64, rows, din, d);
+        for &p in &precisions {
+            let name = format!("{} {p:?}", c.name());
+            // Unfused: gi = x W_ihᵀ + b_ih and gh = h W_hhᵀ + b_hh whole, then the cell (which
+            // adds zero biases: the same sums).
+            let (want_h, want_s) = with_precision(p, || {
+                let (mut gi, mut gh) = (vec![0.0; rows * 3 * d], vec![0.0; rows * 3 * d]);
+                matmul(
+                    &c.x,
+                    row_major(din),
+                    &c.w_ih,
+                    transposed(din),
+                    &mut gi,
+                    rows,
+                    3 * d,
+                    din,
+                    false,
+                );
+                matmul(
+                    &c.h,
+                    row_major(d),
+                    &c.w_hh,
+                    transposed(d),
+                    &mut gh,
+                    rows,
+                    3 * d,
+                    d,
+                    false,
+                );
+                for (row_i, row_h) in gi.chunks_exact_mut(3 * d).zip(gh.chunks_exact_mut(3 * d)) {
+                    row_i.iter_mut().zip(&c.b_ih).for_each(|(v, b)| *v += b);
+                    row_h.iter_mut().zip(&c.b_hh).for_each(|(v, b)| *v += b);
+                }
+                let (mut ho, mut sv) = (vec![0.0; rows * d], vec![0.0; rows * 4 * d]);
+                cpu::gru::gru_cell_forward(&gi, &gh, &c.h, &mut ho, &mut sv, rows, d);
+                (ho, sv)
+            });
+            let runs: Vec<(Vec<f32>, Vec<f32>)> = pools
+                .iter()
+                .map(|pool| {
+                    let (mut ho, mut sv) = (vec![f32::NAN; rows * d], vec![f32::NAN; rows * 4 * d]);
+                    // The precision is set on the pool's thread (the caller), as the backend does.
+                    pool.install(|| {
+                        with_precision(p, || {
+                            cpu::gru::forward(
+                                &c.x, &c.h, &c.w_ih, &c.w_hh, &c.b_ih, &c.b_hh, &mut ho, &mut sv,
+                                rows, din, d,
+                            )
+                        })
+                    });
+                    (ho, sv)
+                })
+                .collect();
+            let (ho, sv) = &runs[0];
+            assert_eq!(bits(ho), bits(&runs[1].0), "{name}: h' on 1 and 2 threads");
+            assert_eq!(
+                bits(sv),
+                bits(&runs[1].1),
+                "{name}: saved on 1 and 2 threads"
+            );
+            if p == Precision::Bf16 {
+                assert_eq!(bits(ho), bits(&want_h), "{name}: h'");
+                assert_eq!(bits(sv), bits(&want_s), "{name}: saved");
+            } else {
+                let (ah, ag) = (atol_for_sum(d), atol_for_sum(din + d));
+                assert_close(
+                    &format!("{name} h'"),
+                    ho,
+                    &want_h,
+                    &[("row", rows), ("ch", d)],
+                    ag,
+                    RTOL,
+                );
+                compare_saved(&name, sv, &want_s, rows, d, [ag, ag, ag, ah]);
+            }
+        }
+    }
 }

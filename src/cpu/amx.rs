@@ -241,6 +241,40 @@ pub fn matmul_shared_b_bf16(
     kernel::run(&as_, b, sb, cs, m, n, k, init, false);
 }
 
+/// B [k, n] packed once into AMX tiles for [`matmul_packed_bf16`]: the right-hand side of many
+/// products over row blocks of A (the fused GRU forward), packed once instead of per product.
+pub struct PackedB {
+    words: Vec<u32>,
+    /// Where the 64-byte aligned tiles start in `words`.
+    skip: usize,
+    k: usize,
+    n: usize,
+}
+
+impl PackedB {
+    /// The packed tiles.
+    fn tiles(&self) -> &[u32] {
+        let len = self.n.div_ceil(NR) * 2 * self.k.div_ceil(KB) * B_TILE / 2;
+        &self.words[self.skip..self.skip + len]
+    }
+}
+
+/// B [k, n] at `sb` packed for [`matmul_packed_bf16`], on this thread. Extents checked by the
+/// caller, n, k ≥ 1; panics where [`available`] is false.
+pub fn pack_bf16(b: &[f32], sb: Strides, k: usize, n: usize) -> PackedB {
+    require_amx();
+    kernel::pack(b, sb, k, n)
+}
+
+/// C [m, n] = init + bf16(A)·B against B packed by [`pack_bf16`], on this thread only (no rayon
+/// tasks): bit for bit [`matmul_init_bf16`]'s product (each row of C depends on its own row of A
+/// alone, so a product over a block of rows gives those rows of the whole product). Extents
+/// checked by the caller, m ≥ 1; panics where [`available`] is false.
+pub fn matmul_packed_bf16(a: ASrc, b: &PackedB, init: Init, c: &mut [f32], m: usize) {
+    require_amx();
+    kernel::run_packed(a, b, init, c, m);
+}
+
 /// [`matmul_init_bf16`], then, where `relu`, C = relu(C) (`max(x, 0)`, −0 and NaN to 0, as
 /// [`super::activation`]'s relu): applied to each 32 × 32 block of C right after the tiles store
 /// it, while it is in L1, instead of another pass over C.
@@ -692,6 +726,21 @@ mod kernel {
         });
     }
 
+    /// [`super::pack_bf16`]: B packed into its own buffer, aligned as the thread-local one.
+    pub(super) fn pack(b: &[f32], sb: Strides, k: usize, n: usize) -> PackedB {
+        let (kbn, nbn) = (k.div_ceil(KB), n.div_ceil(NR) * 2);
+        let mut words = Vec::new();
+        let tiles = aligned(&mut words, nbn * kbn * B_TILE / 2);
+        pack_b(b, sb, n, k, nbn, tiles, false);
+        let skip = words.as_ptr().align_offset(64);
+        PackedB { words, skip, k, n }
+    }
+
+    /// [`super::matmul_packed_bf16`]: [`product`] on this thread.
+    pub(super) fn run_packed(a: ASrc, b: &PackedB, init: Init, c: &mut [f32], m: usize) {
+        product(a, b.tiles(), c, m, b.n, b.k, init, false, false);
+    }
+
     /// C = init + A·B against B packed by [`pack_b`] into `bp`: the long-k path for a transposed
     /// A with a long k, else the panels.
     #[allow(clippy::too_many_arguments)]
@@ -1069,5 +1118,11 @@ mod kernel {
         _: usize,
     ) {
         unreachable!("matmul_many_bf16 checks `available()` first")
+    }
+    pub(super) fn pack(_: &[f32], _: Strides, _: usize, _: usize) -> PackedB {
+        unreachable!("pack_bf16 checks `available()` first")
+    }
+    pub(super) fn run_packed(_: ASrc, _: &PackedB, _: Init, _: &mut [f32], _: usize) {
+        unreachable!("matmul_packed_bf16 checks `available()` first")
     }
 }

@@ -128,13 +128,30 @@ pub fn matmul(
         return;
     }
     // Small problems: threads cost more than they save.
-    let flops = 2 * m * n * k;
-    let par = if flops < 1 << 20 {
-        gemm::Parallelism::None
-    } else {
+    let par = 2 * m * n * k >= 1 << 20;
+    matmul_f32(a, sa, b, sb, c, m, n, k, accumulate, par);
+}
+
+/// The gemm crate's product (extents checked, m, n, k ≥ 1), over rayon's threads where `par`.
+#[allow(clippy::too_many_arguments)]
+fn matmul_f32(
+    a: &[f32],
+    sa: Strides,
+    b: &[f32],
+    sb: Strides,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    accumulate: bool,
+    par: bool,
+) {
+    let par = if par {
         gemm::Parallelism::Rayon(rayon::current_num_threads())
+    } else {
+        gemm::Parallelism::None
     };
-    // SAFETY: extents checked above; C does not alias A or B (distinct borrows).
+    // SAFETY: extents checked by the callers; C does not alias A or B (distinct borrows).
     unsafe {
         gemm::gemm(
             m,
@@ -157,6 +174,54 @@ pub fn matmul(
             false,
             par,
         );
+    }
+}
+
+/// B [k, n] made ready once for many products over blocks of A's rows, each on the thread that
+/// asks for it (no rayon tasks inside): the fused GRU forward runs one product per block of rows
+/// in its own rayon task and uses the output while it is in cache. In bf16 B is packed for AMX
+/// here, once; the precision is the preparing thread's (a rayon worker's own is f32, so it is
+/// read here, not in the tasks).
+pub struct Prepared<'a> {
+    b: &'a [f32],
+    sb: Strides,
+    k: usize,
+    n: usize,
+    amx: Option<super::amx::PackedB>,
+}
+
+impl<'a> Prepared<'a> {
+    /// B [k, n] at `sb`, at this thread's precision.
+    pub fn new(b: &'a [f32], sb: Strides, k: usize, n: usize) -> Prepared<'a> {
+        check_extent(b.len(), sb, k, n, "B");
+        let bf16 = PRECISION.with(Cell::get) == Precision::Bf16;
+        let amx = (bf16 && k > 0 && n > 0).then(|| super::amx::pack_bf16(b, sb, k, n));
+        Prepared { b, sb, k, n, amx }
+    }
+
+    /// C [m, n] = A·B (written) on this thread only. In bf16 each row of C depends on its own row
+    /// of A alone, so the products over blocks of rows are, bit for bit, those rows of
+    /// [`matmul`]'s product of the whole A (for shapes it does not send to [`super::thin`], which
+    /// this never uses). In f32 the gemm crate picks its kernels by the block's shape, so a row's
+    /// last bits depend on the block it is in (not on the thread count): the same blocks give the
+    /// same bits.
+    pub fn matmul(&self, a: &[f32], sa: Strides, c: &mut [f32], m: usize) {
+        let (n, k) = (self.n, self.k);
+        check_extent(a.len(), sa, m, k, "A");
+        assert!(c.len() >= m * n, "matmul: C has {} < {m}×{n}", c.len());
+        if m == 0 || n == 0 {
+            return;
+        }
+        if k == 0 {
+            c[..m * n].fill(0.0);
+            return;
+        }
+        match &self.amx {
+            Some(packed) => {
+                super::amx::matmul_packed_bf16(ASrc::Strided(a, sa), packed, Init::Zero, c, m);
+            }
+            None => matmul_f32(a, sa, self.b, self.sb, c, m, n, k, false, false),
+        }
     }
 }
 

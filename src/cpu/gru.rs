@@ -440,8 +440,24 @@ pub fn backward_naive<R: Real>(
     }
 }
 
-/// Fast f32 GRU forward, same contract as [`forward_naive`]: two GEMMs into `scratch` (no bias
-/// seed), then the fused cell, which adds the biases.
+/// Rows per task of the fused [`forward`]: its gi and gh ([rows, 3D] each, 384 KiB at D = 128)
+/// stay in the core's L2 between the two products and the cell.
+const FUSED_ROWS: usize = 128;
+
+thread_local! {
+    /// Each thread's gi | gh of one block of [`forward`] (grown only).
+    static GATES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Fast f32 GRU forward, same contract as [`forward_naive`], fused by blocks of [`FUSED_ROWS`]
+/// rows in parallel: each task multiplies its rows into gi = x W_ihᵀ and gh = h W_hhᵀ (no bias
+/// seed) in a thread-local buffer, then runs the cell over them, which adds the biases. The
+/// [B, 3D] products are never written out to memory and read back (at D = 128 and 40 960 rows,
+/// 250 MB of traffic per call). The weights are made ready once for every block
+/// ([`Prepared`](super::gemm::Prepared): packed for AMX in bf16). In bf16 every output is bit for
+/// bit that of the two whole products followed by the cell; in f32 within the products'
+/// rounding of it. Either way the blocks are fixed by the row count, so the result does not
+/// depend on the thread count.
 #[allow(clippy::too_many_arguments)]
 pub fn forward(
     x: &[f32],
@@ -452,37 +468,52 @@ pub fn forward(
     b_hh: &[f32],
     h_out: &mut [f32],
     saved: &mut [f32],
-    scratch: &mut Scratch,
     rows: usize,
     din: usize,
     d: usize,
 ) {
-    use super::gemm::{matmul, row_major, transposed};
-    let (gi, gh) = scratch.views(rows, d);
-    // gi = x W_ihᵀ, gh = h W_hhᵀ written (no bias seed); the cell pass adds the biases.
-    matmul(
-        x,
-        row_major(din),
-        w_ih,
-        transposed(din),
-        gi,
-        rows,
-        3 * d,
-        din,
-        false,
+    use super::gemm::{row_major, transposed, Prepared};
+    if rows == 0 || d == 0 {
+        return;
+    }
+    assert!(din > 0, "gru: the input has no columns (I = 0)");
+    assert!(
+        b_ih.len() >= 3 * d && b_hh.len() >= 3 * d,
+        "gru: biases [3D]"
     );
-    matmul(
-        h,
-        row_major(d),
-        w_hh,
-        transposed(d),
-        gh,
-        rows,
-        3 * d,
-        d,
-        false,
-    );
-    cell_forward_biased(gi, gh, (b_ih, b_hh), h, h_out, saved, rows, d);
+    let wi = Prepared::new(w_ih, transposed(din), din, 3 * d);
+    let wh = Prepared::new(w_hh, transposed(d), d, 3 * d);
+    let (c, g) = (FUSED_ROWS, 3 * d);
+    // Read on this thread, used by the tasks on rayon's (as in `cell_forward_biased`).
+    let level = super::simd::level();
+    h_out[..rows * d]
+        .par_chunks_mut(c * d)
+        .zip(saved[..rows * 4 * d].par_chunks_mut(c * 4 * d))
+        .zip(x[..rows * din].par_chunks(c * din))
+        .zip(h[..rows * d].par_chunks(c * d))
+        .for_each(|(((ho, sv), x), h)| {
+            let m = ho.len() / d;
+            let mut block = |buf: &mut Vec<f32>| {
+                if buf.len() < 2 * c * g {
+                    buf.resize(2 * c * g, 0.0);
+                }
+                let (gi, gh) = buf.split_at_mut(c * g);
+                wi.matmul(x, row_major(din), gi, m);
+                wh.matmul(h, row_major(d), gh, m);
+                let (gi, gh) = (&gi[..m * g], &gh[..m * g]);
+                super::simd::run_at(
+                    level,
+                    #[inline(always)]
+                    || cell_forward_rows_f32(gi, gh, (b_ih, b_hh), h, ho, sv, d),
+                )
+            };
+            // A fresh buffer where this thread's is in use (never, as the products spawn no
+            // tasks; kept safe anyway).
+            GATES.with(|cell| match cell.try_borrow_mut() {
+                Ok(mut v) => block(&mut v),
+                Err(_) => block(&mut Vec::new()),
+            })
+        });
 }
 
 /// Fast f32 GRU backward, same contract as [`backward_naive`]: the fused cell backward into

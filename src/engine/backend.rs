@@ -1182,7 +1182,6 @@ impl Backend for CpuBackend {
         din: usize,
         d: usize,
     ) {
-        let mut s = self.gru_scratch.borrow_mut();
         cpu_gemm!(
             self,
             [x, h, w_ih, w_hh, b_ih, b_hh],
@@ -1190,7 +1189,7 @@ impl Backend for CpuBackend {
             |r, o| {
                 let (ho, rest) = o.split_at_mut(1);
                 cpu::gru::forward(
-                    r[0], r[1], r[2], r[3], r[4], r[5], ho[0], rest[0], &mut s, rows, din, d,
+                    r[0], r[1], r[2], r[3], r[4], r[5], ho[0], rest[0], rows, din, d,
                 )
             }
         )
