@@ -561,6 +561,16 @@ fn attention_rejects_self_in_list() {
 /// blocks of the per-env transpose and a tail) with N = 17 and 16 (two lane blocks, one full).
 fn cpu_cases() -> Vec<Case> {
     let mut v = cases();
+    // D with whole 64-column blocks and a remainder (the fast sums' two paths).
+    for gated in [false, true] {
+        v.push(Case {
+            e: 5,
+            n: 10,
+            d: 100,
+            gated,
+            directed: false,
+        });
+    }
     for n in [17, 16] {
         for gated in [false, true] {
             v.push(Case {

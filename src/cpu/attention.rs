@@ -602,6 +602,43 @@ pub fn tanh_fast(x: f32) -> f32 {
     x * p / q
 }
 
+/// Columns of [`sum_rows`]'s accumulators: four AVX-512 registers.
+const SUM_LANES: usize = 64;
+
+/// o = finish(Σ_t c_t · src_{r_t}) for the terms (c_t, r_t) of `terms` (rows of `src` [·, D],
+/// D = o's length), each column's sum from 0 over the terms in order, as the plain loops; a
+/// block of [`SUM_LANES`] columns at a time is summed in registers over every term and written
+/// once (accumulating into o loads and stores the whole row per term).
+#[inline(always)]
+fn sum_rows(terms: &[(f32, usize)], src: &[f32], o: &mut [f32], finish: impl Fn(f32) -> f32) {
+    let d = o.len();
+    let mut blocks = o.chunks_exact_mut(SUM_LANES);
+    for (b, ob) in (&mut blocks).enumerate() {
+        let c0 = b * SUM_LANES;
+        let mut acc = [0.0f32; SUM_LANES];
+        for &(c, r) in terms {
+            let x: &[f32; SUM_LANES] = src[r * d + c0..][..SUM_LANES].try_into().unwrap();
+            for (h, &x) in acc.iter_mut().zip(x) {
+                *h += c * x;
+            }
+        }
+        for (dst, &x) in ob.iter_mut().zip(&acc) {
+            *dst = finish(x);
+        }
+    }
+    let rest = blocks.into_remainder();
+    let c0 = d - rest.len();
+    rest.fill(0.0);
+    for &(c, r) in terms {
+        for (h, &x) in rest.iter_mut().zip(&src[r * d + c0..(r + 1) * d]) {
+            *h += c * x;
+        }
+    }
+    for h in rest.iter_mut() {
+        *h = finish(*h);
+    }
+}
+
 /// Fast f32 forward (the CPU backend's), same contract and summation orders as
 /// [`forward_naive`]: envs in parallel, the scores of a whole env at once (`EnvDots`, with
 /// AVX-512F) or four slots at a time (`dots`), the weighted sum and [`tanh_fast`] vectorised
@@ -666,6 +703,7 @@ pub fn forward(
                 #[inline(always)]
                 || {
                     let mut set = Vec::with_capacity(ks);
+                    let mut terms = Vec::with_capacity(ks);
                     let mut env = EnvDots::new(level, dm.n, d);
                     for (r, ((o, e), a)) in out
                         .chunks_exact_mut(d)
@@ -701,22 +739,13 @@ pub fn forward(
                         for w in &mut a[..n] {
                             *w /= sum;
                         }
-                        o.fill(0.0);
-                        for (s, &j) in set.iter().enumerate() {
-                            let w = a[s];
-                            for (h, &x) in o.iter_mut().zip(&v[j * d..(j + 1) * d]) {
-                                *h += w * x;
-                            }
-                        }
+                        terms.clear();
+                        terms.extend(a[..n].iter().zip(&set).map(|(&w, &j)| (w, j)));
                         let z = gate_of(gate, i);
                         if opts.tanh {
-                            for h in o.iter_mut() {
-                                *h = z * tanh_fast(*h);
-                            }
+                            sum_rows(&terms, v, o, |x| z * tanh_fast(x));
                         } else {
-                            for h in o.iter_mut() {
-                                *h *= z;
-                            }
+                            sum_rows(&terms, v, o, |x| z * x);
                         }
                     }
                 },
@@ -726,9 +755,10 @@ pub fn forward(
 
 /// Fast f32 backward (the CPU backend's), same contract and summation orders as
 /// [`backward_naive`]. Envs in parallel; within an env, dh of every row first (and its dots with
-/// every v, as in the forward), then pass 1 (dscores, dq) for every row, with dk and dv scattered
-/// in (source agent, slot) ascending order, which is, for each j, the order of the shader's
-/// gather. dq, dk, dv [B, D] and dscores [B, K+1] are written.
+/// every v, as in the forward), then pass 1 (dscores, dq) for every row, then dk and dv of every
+/// row gathered over the source agents ascending (each agent is at most once in a set), the
+/// order of the shader's gather. Every row's sums run in registers ([`sum_rows`]). dq, dk, dv
+/// [B, D] and dscores [B, K+1] are written.
 #[allow(clippy::too_many_arguments)]
 pub fn backward(
     opts: AttnOpts,
@@ -781,80 +811,94 @@ pub fn backward(
                 #[inline(always)]
                 || {
                     let r0 = t * tr;
+                    let n_env = dm.n;
                     let mut set = Vec::with_capacity(ks);
+                    let mut terms = Vec::with_capacity(ks.max(n_env));
                     // dh of every row of the current env (0 on closed rows).
-                    let mut dh_env = vec![0.0f32; dm.n * d];
+                    let mut dh_env = vec![0.0f32; n_env * d];
                     let mut da = vec![0.0f32; ks];
-                    let mut env = EnvDots::new(level, dm.n, d);
-                    dk.fill(0.0);
-                    dv.fill(0.0);
-                    for (r, (dqi, dsi)) in dq
-                        .chunks_exact_mut(d)
-                        .zip(ds.chunks_exact_mut(ks))
-                        .enumerate()
-                    {
-                        let i = r0 + r;
-                        let base = i - i % dm.n;
-                        if i == base {
-                            for (a, dh) in dh_env.chunks_exact_mut(d).enumerate() {
-                                let i = base + a;
-                                if !open(gate, i) {
-                                    dh.fill(0.0);
-                                    continue;
+                    // slot[il·N + jl]: agent jl's slot in the set of the env's row il (NONE
+                    // where it is not in it, or row il is closed).
+                    const NONE: usize = usize::MAX;
+                    let mut slot = vec![NONE; n_env * n_env];
+                    let mut env = EnvDots::new(level, n_env, d);
+                    for e0 in (0..dq.len() / d).step_by(n_env) {
+                        let base = r0 + e0;
+                        for (a, dh) in dh_env.chunks_exact_mut(d).enumerate() {
+                            let i = base + a;
+                            if !open(gate, i) {
+                                dh.fill(0.0);
+                                continue;
+                            }
+                            let z = gate_of(gate, i);
+                            let (ti, gi) = (&out[i * d..(i + 1) * d], &dout[i * d..(i + 1) * d]);
+                            if opts.tanh {
+                                for ((h, &t), &g) in dh.iter_mut().zip(ti).zip(gi) {
+                                    *h = z * g * (1.0 - t * t);
                                 }
-                                let z = gate_of(gate, i);
-                                let (ti, gi) =
-                                    (&out[i * d..(i + 1) * d], &dout[i * d..(i + 1) * d]);
-                                if opts.tanh {
-                                    for ((h, &t), &g) in dh.iter_mut().zip(ti).zip(gi) {
-                                        *h = z * g * (1.0 - t * t);
-                                    }
-                                } else {
-                                    for (h, &g) in dh.iter_mut().zip(gi) {
-                                        *h = z * g;
-                                    }
+                            } else {
+                                for (h, &g) in dh.iter_mut().zip(gi) {
+                                    *h = z * g;
                                 }
                             }
-                            if let Some(env) = env.as_mut() {
-                                let rows = base * d..(base + dm.n) * d;
-                                env.compute(&dh_env, &v[rows], |a| open(gate, base + a));
+                        }
+                        if let Some(env) = env.as_mut() {
+                            let rows = base * d..(base + n_env) * d;
+                            env.compute(&dh_env, &v[rows], |a| open(gate, base + a));
+                        }
+                        slot.fill(NONE);
+                        // Pass 1, each row: dscores, dq.
+                        for il in 0..n_env {
+                            let (i, r) = (base + il, e0 + il);
+                            let dqi = &mut dq[r * d..(r + 1) * d];
+                            let dsi = &mut ds[r * ks..(r + 1) * ks];
+                            dsi.fill(0.0);
+                            if !open(gate, i) {
+                                dqi.fill(0.0);
+                                continue;
                             }
-                        }
-                        dsi.fill(0.0);
-                        dqi.fill(0.0);
-                        if !open(gate, i) {
-                            continue;
-                        }
-                        set_rows(i, idx, count, dm, &mut set);
-                        let n = set.len();
-                        let dh = &dh_env[(i - base) * d..(i - base + 1) * d];
-                        set_dots(env.as_ref(), dh, v, base, i - base, &set, &mut da[..n]);
-                        let (w, e) = (&weights[i * ks..i * ks + n], &scores[i * ks..i * ks + n]);
-                        let mut adot = 0.0f32;
-                        for s in 0..n {
-                            adot += w[s] * da[s];
-                        }
-                        for s in 0..n {
-                            let de = w[s] * (da[s] - adot);
-                            dsi[s] = if e[s] > 0.0 { de } else { slope * de };
-                        }
-                        for (s, &j) in set.iter().enumerate() {
-                            let c = dsi[s] * inv;
-                            for (g, &x) in dqi.iter_mut().zip(&k[j * d..(j + 1) * d]) {
-                                *g += c * x;
+                            set_rows(i, idx, count, dm, &mut set);
+                            let n = set.len();
+                            for (s, &j) in set.iter().enumerate() {
+                                slot[il * n_env + (j - base)] = s;
                             }
+                            let dh = &dh_env[il * d..(il + 1) * d];
+                            set_dots(env.as_ref(), dh, v, base, il, &set, &mut da[..n]);
+                            let (w, e) =
+                                (&weights[i * ks..i * ks + n], &scores[i * ks..i * ks + n]);
+                            let mut adot = 0.0f32;
+                            for s in 0..n {
+                                adot += w[s] * da[s];
+                            }
+                            for s in 0..n {
+                                let de = w[s] * (da[s] - adot);
+                                dsi[s] = if e[s] > 0.0 { de } else { slope * de };
+                            }
+                            terms.clear();
+                            terms.extend(dsi[..n].iter().zip(&set).map(|(&x, &j)| (x * inv, j)));
+                            sum_rows(&terms, k, dqi, |x| x);
                         }
-                        // Scatter into this task's rows (j is in i's env, hence in this task).
-                        let qi = &q[i * d..(i + 1) * d];
-                        for (s, &j) in set.iter().enumerate() {
-                            let (ck, cv) = (dsi[s] * inv, w[s]);
-                            let jr = j - r0;
-                            for (g, &x) in dk[jr * d..(jr + 1) * d].iter_mut().zip(qi) {
-                                *g += ck * x;
+                        // dk_j = Σ_i (dscores_is / √D) q_i and dv_j = Σ_i α_is dh_i over the
+                        // rows i whose set holds j (in slot s), i ascending: gathered, each
+                        // written once, the order of a scatter over i ascending.
+                        for jl in 0..n_env {
+                            let r = e0 + jl;
+                            terms.clear();
+                            for il in 0..n_env {
+                                let s = slot[il * n_env + jl];
+                                if s != NONE {
+                                    terms.push((ds[(e0 + il) * ks + s] * inv, base + il));
+                                }
                             }
-                            for (g, &x) in dv[jr * d..(jr + 1) * d].iter_mut().zip(dh) {
-                                *g += cv * x;
+                            sum_rows(&terms, q, &mut dk[r * d..(r + 1) * d], |x| x);
+                            terms.clear();
+                            for il in 0..n_env {
+                                let s = slot[il * n_env + jl];
+                                if s != NONE {
+                                    terms.push((weights[(base + il) * ks + s], il));
+                                }
                             }
+                            sum_rows(&terms, &dh_env, &mut dv[r * d..(r + 1) * d], |x| x);
                         }
                     }
                 },
