@@ -920,7 +920,8 @@ fn gru_cell_large_batch_matches_cpu() {
 /// cell) against the unfused one it replaced: the two whole products, the biases added, then the
 /// cell pass. In bf16 (where AMX runs) bit for bit; in f32 within the products' rounding (the gemm
 /// crate's kernels depend on the block's shape). At either precision one thread and two give the
-/// same bits (the blocks are fixed by the row count). Row counts around the 128-row block.
+/// same bits (the blocks are fixed by the row count). Row counts around the blocks (128 rows in
+/// bf16, 512 in f32).
 #[test]
 fn gru_forward_fused_is_the_products_then_the_cell() {
     use ac2c_gpu::cpu::gemm::{matmul, row_major, transposed, with_precision, Precision};

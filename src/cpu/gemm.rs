@@ -191,6 +191,11 @@ pub struct Prepared<'a> {
 }
 
 impl<'a> Prepared<'a> {
+    /// Whether the products run in bf16 on AMX (B packed), else f32.
+    pub fn bf16(&self) -> bool {
+        self.amx.is_some()
+    }
+
     /// B [k, n] at `sb`, at this thread's precision.
     pub fn new(b: &'a [f32], sb: Strides, k: usize, n: usize) -> Prepared<'a> {
         check_extent(b.len(), sb, k, n, "B");

@@ -440,17 +440,21 @@ pub fn backward_naive<R: Real>(
     }
 }
 
-/// Rows per task of the fused [`forward`]: its gi and gh ([rows, 3D] each, 384 KiB at D = 128)
-/// stay in the core's L2 between the two products and the cell.
-const FUSED_ROWS: usize = 128;
+/// Rows per task of the fused [`forward`] in bf16: its gi and gh ([rows, 3D] each, 192 KiB at
+/// D = 128) stay in the core's L2 between the two products and the cell.
+const FUSED_ROWS_BF16: usize = 128;
+/// The same in f32, larger: the gemm crate packs B on every call and runs ≈ 15 % slower on
+/// 128-row blocks than on the whole product, ≈ 3 % on 512 (40 960 × 128 → 384, 2 threads); the
+/// two blocks are 1.5 MiB at D = 128, within the 2 MiB L2.
+const FUSED_ROWS_F32: usize = 512;
 
 thread_local! {
     /// Each thread's gi | gh of one block of [`forward`] (grown only).
     static GATES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-/// Fast f32 GRU forward, same contract as [`forward_naive`], fused by blocks of [`FUSED_ROWS`]
-/// rows in parallel: each task multiplies its rows into gi = x W_ihᵀ and gh = h W_hhᵀ (no bias
+/// Fast f32 GRU forward, same contract as [`forward_naive`], fused by blocks of rows in parallel
+/// ([`FUSED_ROWS_BF16`], [`FUSED_ROWS_F32`]): each task multiplies its rows into gi = x W_ihᵀ and gh = h W_hhᵀ (no bias
 /// seed) in a thread-local buffer, then runs the cell over them, which adds the biases. The
 /// [B, 3D] products are never written out to memory and read back (at D = 128 and 40 960 rows,
 /// 250 MB of traffic per call). The weights are made ready once for every block
@@ -483,7 +487,12 @@ pub fn forward(
     );
     let wi = Prepared::new(w_ih, transposed(din), din, 3 * d);
     let wh = Prepared::new(w_hh, transposed(d), d, 3 * d);
-    let (c, g) = (FUSED_ROWS, 3 * d);
+    let c = if wi.bf16() {
+        FUSED_ROWS_BF16
+    } else {
+        FUSED_ROWS_F32
+    };
+    let g = 3 * d;
     // Read on this thread, used by the tasks on rayon's (as in `cell_forward_biased`).
     let level = super::simd::level();
     h_out[..rows * d]
