@@ -1254,3 +1254,69 @@ fn attention_backward_options_gradcheck_f64() {
         backward_gradcheck_f64(opts, 77 + 10 * oi as u64);
     }
 }
+
+/// `reach` (out_i = 1 where row i or a row of its list is flagged) on every case's random lists
+/// (directed ones included, N = 1 and 2, empty lists) with about one row in five flagged, all and
+/// none: the CPU against the definition written out here, against the formulation it replaced in
+/// the actor (the plain attention with q = k = 0, v = flags and D = 1 gives the mean of the flags
+/// over S(i), which is > 0 exactly where a flag is set), and the GPU against the CPU exactly
+/// (0/1 values; NaN-prefilled output, so every row must be written).
+#[test]
+fn attention_reach_matches_its_definition() {
+    let g = gpu("attention_reach_matches_its_definition");
+    for (ci, c) in cpu_cases().into_iter().enumerate() {
+        let mut r = rng(20_000 + ci as u64);
+        let (idx, count) = random_lists(&mut r, c.e, c.n, c.directed);
+        let (b, k) = (c.b(), c.k());
+        for p in [0.2, 1.0, 0.0] {
+            let flags: Vec<f32> = (0..b).map(|_| r.random_bool(p) as u8 as f32).collect();
+            let name = format!("{c:?} p={p}");
+            let want: Vec<f32> = (0..b)
+                .map(|i| {
+                    let base = i - i % c.n;
+                    let list = &idx[i * k..i * k + count[i] as usize];
+                    let hit =
+                        flags[i] == 1.0 || list.iter().any(|&j| flags[base + j as usize] == 1.0);
+                    hit as u8 as f32
+                })
+                .collect();
+            let mut got = vec![f32::NAN; b];
+            cpu_attn::reach(&flags, &idx, &count, &mut got, c.n, k);
+            assert_eq!(got, want, "{name}: CPU against the definition");
+            // The mean pass it replaced.
+            let zero = vec![0.0f32; b];
+            let (mut mean, mut sc, mut wt) =
+                (vec![0.0; b], vec![0.0; b * c.ks()], vec![0.0; b * c.ks()]);
+            cpu_attn::forward(
+                AttnOpts::PLAIN,
+                &zero,
+                &zero,
+                &flags,
+                &idx,
+                &count,
+                None,
+                &mut mean,
+                &mut sc,
+                &mut wt,
+                c.n,
+                k,
+                1,
+            );
+            let old: Vec<f32> = mean.iter().map(|&m| (m > 0.0) as u8 as f32).collect();
+            assert_eq!(
+                got, old,
+                "{name}: CPU against the attention-mean formulation"
+            );
+            if let Some(g) = &g {
+                let (gf, gi, gc) = (
+                    g.upload(&flags, "flags"),
+                    g.upload(&idx, "idx"),
+                    g.upload(&count, "count"),
+                );
+                let out = nan_buf(g, b, "reach");
+                gpu_attn::reach(g, &gf, &gi, &gc, &out, c.n, k);
+                assert_eq!(g.read(&out), want, "{name}: GPU against the CPU");
+            }
+        }
+    }
+}

@@ -25,7 +25,7 @@
 //! backward are in `model::baselines`). Their parameters live under `actor.<module>.…`.
 
 use crate::cpu::activation::Act;
-use crate::engine::{AttnOpts, Backend, ParamLayout};
+use crate::engine::{Backend, ParamLayout};
 
 /// Sizes of one actor.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -354,11 +354,8 @@ pub enum CommActs<B: Backend> {
         /// Controller logit [B] (p = sigmoid(logit) is [`ActorActs::p`]).
         logit: B::Buf,
         /// Under the learned gate, the rows whose round-two k, v some open row reads [B]
-        /// (1/0), the mean of z over S2 ∪ self it is computed from [B], and zeros [B] (the
-        /// zero q and k of that pass).
+        /// (1/0).
         needed: B::Buf,
-        needed_mean: B::Buf,
-        zero1: B::Buf,
     },
     Tarmac {
         rounds: [RoundActs<B>; 2],
@@ -483,7 +480,6 @@ impl<B: Backend> ActorActs<B> {
                 ctrl_h,
                 logit,
                 needed,
-                needed_mean,
                 ..
             } => {
                 // (cat01 and cat012 are scratch only some backends write: not listed.)
@@ -493,7 +489,6 @@ impl<B: Backend> ActorActs<B> {
                 }
                 if matches!(self.gate, Gate::Learned { .. }) {
                     v.push(("round2.needed".into(), needed));
-                    v.push(("round2.needed_mean".into(), needed_mean));
                 }
                 v.push(("ctrl_h".into(), ctrl_h));
                 v.push(("logit".into(), logit));
@@ -601,9 +596,8 @@ pub enum LabelAct {
 /// Scratch of [`Actor::controller_labels`]; `label` [B] is its output.
 pub struct LabelScratch<B: Backend> {
     qkv: [B::Buf; 3],
-    /// 1 − z [B], and which rows round two reads for the closed rows (mean, then 0/1) [B].
+    /// 1 − z [B], and which rows round two reads for the closed rows (0/1) [B].
     closed: B::Buf,
-    closed_mean: B::Buf,
     closed_needed: B::Buf,
     /// c2 of the pass the forward did not run [B, D].
     c2_other: B::Buf,
@@ -691,8 +685,6 @@ impl<B: Backend> Actor<B> {
                 ctrl_h: z(rows * d, "actor.ctrl_h"),
                 logit: z(rows, "actor.logit"),
                 needed: z(rows, "actor.round2.needed"),
-                needed_mean: z(rows, "actor.round2.needed_mean"),
-                zero1: z(rows, "actor.round2.zero1"),
             },
             Comm::Tarmac => CommActs::Tarmac {
                 rounds: [round("actor.tarmac.round1"), round("actor.tarmac.round2")],
@@ -894,8 +886,6 @@ impl<B: Backend> Actor<B> {
             ctrl_h,
             logit,
             needed,
-            needed_mean,
-            zero1,
         } = &a.comm
         else {
             unreachable!("AC2C activations")
@@ -941,9 +931,8 @@ impl<B: Backend> Actor<B> {
             &a.c1,
             open,
             [q2, k2, v2],
-            [needed_mean, needed],
+            needed,
             [&round2.scores, &round2.weights],
-            zero1,
             &a.pre,
             &a.c2,
             rows,
@@ -954,10 +943,8 @@ impl<B: Backend> Actor<B> {
     /// others (which do no work). Under a mask only the rows round two reads are projected
     /// into q, k, v (the others 0): q of the open rows; k, v of the rows in S2 ∪ self of an open
     /// row. The two-hop relation is symmetric (DESIGN §5: j ∈ N2(i) ⇔ i ∈ N2(j)), so the k, v
-    /// rows are those with an open row in their own S2 ∪ self: mean(open) over it > 0 (into
-    /// `mean`, then 0/1 into `needed`), which the attention kernel computes with zero scores
-    /// (uniform weights), v = open and D = 1, into `scores` and `weights`, which the real round
-    /// two then overwrites. `tmp` [B, D] is the row-masked projections' scratch.
+    /// rows are those with an open row in their own S2 ∪ self ([`Backend::attention_reach`],
+    /// 0/1 into `needed`). `tmp` [B, D] is the row-masked projections' scratch.
     #[allow(clippy::too_many_arguments)]
     fn round_two(
         &self,
@@ -966,9 +953,8 @@ impl<B: Backend> Actor<B> {
         c1: &B::Buf,
         open: RoundTwoRows<'_, B::Buf>,
         [q2, k2, v2]: [&B::Buf; 3],
-        [mean, needed]: [&B::Buf; 2],
+        needed: &B::Buf,
         [scores, weights]: [&B::Buf; 2],
-        zero1: &B::Buf,
         tmp: &B::Buf,
         c2: &B::Buf,
         rows: usize,
@@ -991,22 +977,7 @@ impl<B: Backend> Actor<B> {
                 None
             }
             RoundTwoRows::Masked(open) => {
-                be.attention_forward_with(
-                    AttnOpts::PLAIN,
-                    zero1,
-                    zero1,
-                    open,
-                    lists.n2_idx,
-                    lists.n2_count,
-                    None,
-                    mean,
-                    scores,
-                    weights,
-                    n,
-                    k,
-                    1,
-                );
-                be.threshold(mean, needed, rows, 0.0);
+                be.attention_reach(open, lists.n2_idx, lists.n2_count, needed, n, k);
                 be.linear_forward_rows(c1, &[wq], open, &[q2], tmp, rows, d, d);
                 // k and v share their rows (one selection for both).
                 be.linear_forward_rows(c1, &[wk, wv], needed, &[k2, v2], tmp, rows, d, d);
@@ -1060,7 +1031,6 @@ impl<B: Backend> Actor<B> {
                 z(rows * d, "label.v"),
             ],
             closed: z(rows, "label.closed"),
-            closed_mean: z(rows, "label.closed_mean"),
             closed_needed: z(rows, "label.closed_needed"),
             c2_other: z(rows * d, "label.c2_other"),
             scores: z(rows * ks, "label.scores"),
@@ -1095,9 +1065,9 @@ impl<B: Backend> Actor<B> {
         s: &LabelScratch<B>,
     ) {
         let (rows, u) = (a.rows, self.dims.actions);
-        let CommActs::Ac2c { zero1, .. } = &a.comm else {
+        if !matches!(&a.comm, CommActs::Ac2c { .. }) {
             panic!("actor: controller labels need AC2C's controller")
-        };
+        }
         // The other pass: round two for the rows the forward shut (closed = 1 − z).
         let open = match a.gate {
             Gate::Open => RoundTwoRows::None,
@@ -1115,9 +1085,8 @@ impl<B: Backend> Actor<B> {
             &a.c1,
             open,
             [q2, k2, v2],
-            [&s.closed_mean, &s.closed_needed],
+            &s.closed_needed,
             [&s.scores, &s.weights],
-            zero1,
             &s.pre,
             &s.c2_other,
             rows,
