@@ -744,6 +744,14 @@ pub fn forward(
                     let mut set = Vec::with_capacity(ks);
                     let mut terms = Vec::with_capacity(ks);
                     let mut env = EnvDots::new(level, dm.n, d);
+                    if gate.is_some() {
+                        // Closed rows are all 0: one fill of the task's rows, then only the open
+                        // ones are touched (a gated round two opens few: three small fills per
+                        // closed row cost more than its skip).
+                        out.fill(0.0);
+                        sc.fill(0.0);
+                        wt.fill(0.0);
+                    }
                     for (r, ((o, e), a)) in out
                         .chunks_exact_mut(d)
                         .zip(sc.chunks_exact_mut(ks))
@@ -756,11 +764,12 @@ pub fn forward(
                             let rows = base * d..(base + dm.n) * d;
                             env.compute(&q[rows.clone()], &k[rows], |a| open(gate, base + a));
                         }
-                        e.fill(0.0);
-                        a.fill(0.0);
                         if !open(gate, i) {
-                            o.fill(0.0);
                             continue;
+                        }
+                        if gate.is_none() {
+                            e.fill(0.0);
+                            a.fill(0.0);
                         }
                         set_rows(i, idx, count, dm, &mut set);
                         let n = set.len();
