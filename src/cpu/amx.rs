@@ -158,11 +158,7 @@ pub fn matmul_bf16(
     k: usize,
     accumulate: bool,
 ) {
-    let init = if accumulate {
-        Init::Accumulate
-    } else {
-        Init::Zero
-    };
+    let init = Init::accumulating(accumulate);
     matmul_init_bf16(ASrc::Strided(a, sa), b, sb, init, c, m, n, k);
 }
 
@@ -232,11 +228,7 @@ pub fn matmul_shared_b_bf16(
 ) {
     require_amx();
     assert_eq!(as_.len(), cs.len(), "matmul_shared_b_bf16: one C per A");
-    let init = if accumulate {
-        Init::Accumulate
-    } else {
-        Init::Zero
-    };
+    let init = Init::accumulating(accumulate);
     let as_: Vec<ASrc> = as_.iter().map(|&a| ASrc::Strided(a, sa)).collect();
     kernel::run(&as_, b, sb, cs, m, n, k, init, false);
 }
@@ -309,7 +301,7 @@ pub fn matmul_init_then_bf16(
 mod kernel {
     use super::*;
     use crate::cpu::activation::relu_f32;
-    use crate::cpu::each_chunk;
+    use crate::cpu::{each_chunk, scratch};
     use rayon::prelude::*;
     use std::arch::asm;
 
@@ -934,18 +926,6 @@ mod kernel {
                 each_chunk(par, &mut c[..m * n], MR * n, reduce);
             });
         });
-    }
-
-    /// Run `f` on this thread's buffer `key`, or on a fresh one where it is in use (a rayon
-    /// worker waiting inside one matmul may run another's job).
-    fn scratch<T: 'static, R>(
-        key: &'static std::thread::LocalKey<std::cell::RefCell<Vec<T>>>,
-        f: impl FnOnce(&mut Vec<T>) -> R,
-    ) -> R {
-        key.with(|cell| match cell.try_borrow_mut() {
-            Ok(mut v) => f(&mut v),
-            Err(_) => f(&mut Vec::new()),
-        })
     }
 
     /// The stack tile an edge block goes through, aligned as [`aligned`] says.

@@ -744,13 +744,14 @@ pub fn forward(
                     let mut set = Vec::with_capacity(ks);
                     let mut terms = Vec::with_capacity(ks);
                     let mut env = EnvDots::new(level, dm.n, d);
+                    // Slots past a row's set and closed rows are 0: one fill of the task's
+                    // rows, then only the open rows' sets are written (a gated round two opens
+                    // few: three small fills per closed row cost more than its skip). An
+                    // ungated task writes every out row itself.
+                    sc.fill(0.0);
+                    wt.fill(0.0);
                     if gate.is_some() {
-                        // Closed rows are all 0: one fill of the task's rows, then only the open
-                        // ones are touched (a gated round two opens few: three small fills per
-                        // closed row cost more than its skip).
                         out.fill(0.0);
-                        sc.fill(0.0);
-                        wt.fill(0.0);
                     }
                     for (r, ((o, e), a)) in out
                         .chunks_exact_mut(d)
@@ -766,10 +767,6 @@ pub fn forward(
                         }
                         if !open(gate, i) {
                             continue;
-                        }
-                        if gate.is_none() {
-                            e.fill(0.0);
-                            a.fill(0.0);
                         }
                         set_rows(i, idx, count, dm, &mut set);
                         let n = set.len();
@@ -931,21 +928,21 @@ pub fn backward(
                         // written once, the order of a scatter over i ascending.
                         for jl in 0..n_env {
                             let r = e0 + jl;
-                            terms.clear();
-                            for il in 0..n_env {
+                            // (source row il, j's slot in its set), il ascending.
+                            let sources = (0..n_env).filter_map(|il| {
                                 let s = slot[il * n_env + jl];
-                                if s != NONE {
-                                    terms.push((ds[(e0 + il) * ks + s] * inv, base + il));
-                                }
-                            }
+                                (s != NONE).then_some((il, s))
+                            });
+                            terms.clear();
+                            terms.extend(
+                                sources
+                                    .clone()
+                                    .map(|(il, s)| (ds[(e0 + il) * ks + s] * inv, base + il)),
+                            );
                             sum_rows(&terms, q, &mut dk[r * d..(r + 1) * d], |x| x);
                             terms.clear();
-                            for il in 0..n_env {
-                                let s = slot[il * n_env + jl];
-                                if s != NONE {
-                                    terms.push((weights[(base + il) * ks + s], il));
-                                }
-                            }
+                            terms
+                                .extend(sources.map(|(il, s)| (weights[(base + il) * ks + s], il)));
                             sum_rows(&terms, &dh_env, &mut dv[r * d..(r + 1) * d], |x| x);
                         }
                     }

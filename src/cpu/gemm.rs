@@ -115,12 +115,18 @@ pub fn matmul(
         return;
     }
     let bf16 = PRECISION.with(Cell::get) == Precision::Bf16;
-    let init = if accumulate {
-        Init::Accumulate
-    } else {
-        Init::Zero
-    };
-    if super::thin::matmul(a, sa, b, sb, init, c, m, n, k, bf16) {
+    if super::thin::matmul(
+        a,
+        sa,
+        b,
+        sb,
+        Init::accumulating(accumulate),
+        c,
+        m,
+        n,
+        k,
+        bf16,
+    ) {
         return;
     }
     if bf16 {
@@ -239,6 +245,17 @@ pub enum Init<'a> {
     Accumulate,
     /// C[i, j] = bias[j] + (A·B)[i, j] (`bias` has n entries).
     Bias(&'a [f32]),
+}
+
+impl Init<'static> {
+    /// C += A·B where `accumulate`, else C = A·B: [`matmul`]'s flag as a start.
+    pub fn accumulating(accumulate: bool) -> Init<'static> {
+        if accumulate {
+            Init::Accumulate
+        } else {
+            Init::Zero
+        }
+    }
 }
 
 /// Where a product's A [m, k] comes from.

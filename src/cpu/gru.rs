@@ -502,7 +502,7 @@ pub fn forward(
         .zip(h[..rows * d].par_chunks(c * d))
         .for_each(|(((ho, sv), x), h)| {
             let m = ho.len() / d;
-            let mut block = |buf: &mut Vec<f32>| {
+            super::scratch(&GATES, |buf| {
                 if buf.len() < 2 * c * g {
                     buf.resize(2 * c * g, 0.0);
                 }
@@ -515,12 +515,6 @@ pub fn forward(
                     #[inline(always)]
                     || cell_forward_rows_f32(gi, gh, (b_ih, b_hh), h, ho, sv, d),
                 )
-            };
-            // A fresh buffer where this thread's is in use (never, as the products spawn no
-            // tasks; kept safe anyway).
-            GATES.with(|cell| match cell.try_borrow_mut() {
-                Ok(mut v) => block(&mut v),
-                Err(_) => block(&mut Vec::new()),
             })
         });
 }

@@ -55,3 +55,15 @@ pub(crate) fn each_chunk<T: Send>(
         v.chunks_mut(size).enumerate().for_each(f);
     }
 }
+
+/// Run `f` on this thread's buffer `key` (a thread-local scratch that only grows), or on a fresh
+/// one where it is in use (a rayon worker waiting inside one kernel may run another's job).
+pub(crate) fn scratch<T: 'static, R>(
+    key: &'static std::thread::LocalKey<std::cell::RefCell<Vec<T>>>,
+    f: impl FnOnce(&mut Vec<T>) -> R,
+) -> R {
+    key.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut v) => f(&mut v),
+        Err(_) => f(&mut Vec::new()),
+    })
+}

@@ -749,6 +749,22 @@ impl CpuBackend {
         })
     }
 
+    /// `f(x, ins, outs)` over the views of one input, a list of inputs and a list of outputs, at
+    /// the backend's GEMM precision: the CPU's [`Backend::linear_project_many`] (ins = the
+    /// weights) and [`Backend::linear_weight_grads_many`] (ins = the dy's).
+    fn one_input_many(
+        &self,
+        x: &CpuBuf,
+        ins: &[&CpuBuf],
+        outs: &[&CpuBuf],
+        f: impl FnOnce(&[f32], &[&[f32]], &mut [&mut [f32]]),
+    ) {
+        let reads: Vec<&CpuBuf> = [x].into_iter().chain(ins.iter().copied()).collect();
+        cpu::gemm::with_precision(self.precision, || {
+            CpuBuf::borrow_set(&reads, outs, |r, o| f(r[0], &r[1..], o))
+        })
+    }
+
     /// Every matrix product with bf16 inputs and f32 sums on Intel AMX (`cpu::amx`); the other
     /// kernels stay f32. An error on a machine without AMX.
     pub fn bf16() -> anyhow::Result<Self> {
@@ -894,11 +910,8 @@ impl Backend for CpuBackend {
             ys.len(),
             "linear_project_many: one output per weight"
         );
-        let reads: Vec<&CpuBuf> = [x].into_iter().chain(ws.iter().copied()).collect();
-        cpu::gemm::with_precision(self.precision, || {
-            CpuBuf::borrow_set(&reads, ys, |r, o| {
-                cpu::linear::project_many(r[0], &r[1..], o, rows, din, dout)
-            })
+        self.one_input_many(x, ws, ys, |x, ws, ys| {
+            cpu::linear::project_many(x, ws, ys, rows, din, dout)
         })
     }
 
@@ -917,11 +930,8 @@ impl Backend for CpuBackend {
             dws.len(),
             "linear_weight_grads_many: one dW per dy"
         );
-        let reads: Vec<&CpuBuf> = [x].into_iter().chain(dys.iter().copied()).collect();
-        cpu::gemm::with_precision(self.precision, || {
-            CpuBuf::borrow_set(&reads, dws, |r, o| {
-                cpu::linear::weight_grads_many(r[0], &r[1..], o, rows, din, dout)
-            })
+        self.one_input_many(x, dys, dws, |x, dys, dws| {
+            cpu::linear::weight_grads_many(x, dys, dws, rows, din, dout)
         })
     }
 
