@@ -670,3 +670,208 @@ fn controller_labels_compare_the_policy_with_and_without_round_two() {
         check_labels(&GpuBackend::new(g), 41);
     }
 }
+
+/// The outputs of a forward that the acting code reads (and c1, c2, hid between them).
+fn acting_outputs<B: Backend>(be: &B, a: &ActorActs<B>) -> Vec<(&'static str, Vec<f32>)> {
+    let mut v = vec![
+        ("c0", be.read(&a.c0)),
+        ("c1", be.read(&a.c1)),
+        ("p", be.read(&a.p)),
+        ("z", be.read(&a.z)),
+        ("c2", be.read(&a.c2)),
+        ("hid", be.read(&a.hid)),
+        ("y", be.read(&a.y)),
+    ];
+    if let Some(value) = &a.value {
+        v.push(("value", be.read(value)));
+    }
+    v
+}
+
+/// `forward_inference` (q and k folded into Wkᵀ Wq, round two's Wv2 after the sum, the head
+/// skipping c2 where it is 0) against `forward` on one backend, for the three gate modes: every
+/// output within `tol` (atol, rtol) and z equal, closed rows' c2 exactly 0. The inference acts
+/// first run on other inputs, so a buffer it failed to write would hold stale values.
+fn check_inference<B: Backend>(be: &B, name: &str, dims: ActorDims, seed: u64, tol: (f32, f32)) {
+    let rows = E * dims.agents;
+    let layout = actor::layout("actor", &dims);
+    let params = init_uniform(&layout, seed as u32, |name, _| {
+        3.0 * actor::init_bound("actor", &dims, name)
+    });
+    let mut r = rng(seed);
+    let obs = uniform(&mut r, rows * dims.obs, -1.0, 1.0);
+    let h = uniform(&mut r, rows * dims.hidden, -1.0, 1.0);
+    let other_obs = uniform(&mut r, rows * dims.obs, -1.0, 1.0);
+    let l = lists(dims.agents, 0.8, seed + 1);
+    let flat = be.upload(&params, "params");
+    let a = Actor::new(be, "actor", dims, &flat);
+    let lb = upload_lists(be, &l);
+    let lists = lists_of::<B>(&lb);
+    let (obs, other_obs, h) = (
+        be.upload(&obs, "obs"),
+        be.upload(&other_obs, "other_obs"),
+        be.upload(&h, "h"),
+    );
+    let mut probe = a.alloc_acts(be, rows);
+    a.forward(be, &obs, &h, &lists, Gate::Open, &mut probe);
+    let t = threshold_in_gap(&be.read(&probe.p));
+    for gate in [Gate::Learned { threshold: t }, Gate::Open, Gate::Closed] {
+        let mut f = a.alloc_acts(be, rows);
+        a.forward(be, &obs, &h, &lists, gate, &mut f);
+        let mut i = a.alloc_acts(be, rows);
+        a.forward_inference(be, &other_obs, &h, &lists, Gate::Open, &mut i);
+        a.forward_inference(be, &obs, &h, &lists, gate, &mut i);
+        let (want, got) = (acting_outputs(be, &f), acting_outputs(be, &i));
+        for ((what, w), (_, g)) in want.iter().zip(&got) {
+            let label = format!("{name} {gate:?} {what}: inference vs forward");
+            if *what == "z" || *what == "c0" {
+                // c0 is the same GRU call; z the same threshold of p, placed in p's widest gap.
+                assert_eq!(g, w, "{label}");
+                continue;
+            }
+            let err = assert_close(&label, g, w, &[], tol.0, tol.1);
+            eprintln!("  {label}: max err {err:e}");
+        }
+        let (z, c2) = (be.read(&i.z), be.read(&i.c2));
+        let open = z.iter().filter(|&&v| v == 1.0).count();
+        match gate {
+            Gate::Learned { .. } => assert!(open > 0 && open < rows, "{name}: gate all one way"),
+            Gate::Open => assert_eq!(open, rows),
+            Gate::Closed => assert_eq!(open, 0),
+        }
+        for (row, &zv) in z.iter().enumerate() {
+            let c2r = &c2[row * dims.hidden..(row + 1) * dims.hidden];
+            if zv == 0.0 {
+                assert!(
+                    c2r.iter().all(|&v| v == 0.0),
+                    "{name}: closed row {row} has c2 ≠ 0"
+                );
+            } else {
+                assert!(
+                    c2r.iter().any(|&v| v != 0.0),
+                    "{name}: open row {row} has c2 = 0"
+                );
+            }
+        }
+    }
+}
+
+/// The two actor shapes of these tests: DDPG-style off the 4-wide tiles, REINFORCE-style at
+/// the model's D = 128 with the value head.
+fn inference_dims() -> [ActorDims; 2] {
+    [
+        ActorDims {
+            agents: 5,
+            obs: 13,
+            hidden: 30,
+            actions: 2,
+            value_head: false,
+            comm: Comm::Ac2c,
+        },
+        ActorDims {
+            agents: 6,
+            obs: 29,
+            hidden: 128,
+            actions: 2,
+            value_head: true,
+            comm: Comm::Ac2c,
+        },
+    ]
+}
+
+#[test]
+fn forward_inference_is_forward() {
+    let cpu_be = CpuBackend::new();
+    let g = gpu("forward_inference_is_forward").map(GpuBackend::new);
+    for (j, dims) in inference_dims().into_iter().enumerate() {
+        let seed = 40 + j as u64;
+        check_inference(&cpu_be, "cpu", dims, seed, (ATOL, RTOL));
+        if let Some(g) = &g {
+            check_inference(g, "gpu", dims, seed, (ATOL, RTOL));
+        }
+    }
+}
+
+/// In bf16 the folded products round differently from the forward's (Wkᵀ Wq is rounded to
+/// bf16 once, q and k are not): the inference outputs must be as close to the f32 forward as
+/// the bf16 forward's are (within twice its error, plus an f32-sized slack).
+#[test]
+fn forward_inference_in_bf16_is_as_close_to_f32_as_forward() {
+    if !amx("forward_inference_in_bf16_is_as_close_to_f32_as_forward") {
+        return;
+    }
+    let (f32_be, bf16_be) = (CpuBackend::new(), CpuBackend::bf16().expect("AMX"));
+    for (j, dims) in inference_dims().into_iter().enumerate() {
+        let seed = 40 + j as u64;
+        let rows = E * dims.agents;
+        let layout = actor::layout("actor", &dims);
+        let params = init_uniform(&layout, seed as u32, |name, _| {
+            3.0 * actor::init_bound("actor", &dims, name)
+        });
+        let mut r = rng(seed);
+        let obs = uniform(&mut r, rows * dims.obs, -1.0, 1.0);
+        let h = uniform(&mut r, rows * dims.hidden, -1.0, 1.0);
+        let l = lists(dims.agents, 0.8, seed + 1);
+        let run = |be: &CpuBackend, inference: bool, gate: Gate| {
+            let flat = be.upload(&params, "params");
+            let a = Actor::new(be, "actor", dims, &flat);
+            let lb = upload_lists(be, &l);
+            let lists = lists_of::<CpuBackend>(&lb);
+            let (o, hb) = (be.upload(&obs, "obs"), be.upload(&h, "h"));
+            let mut acts = a.alloc_acts(be, rows);
+            if inference {
+                a.forward_inference(be, &o, &hb, &lists, gate, &mut acts);
+            } else {
+                a.forward(be, &o, &hb, &lists, gate, &mut acts);
+            }
+            acting_outputs(be, &acts)
+        };
+        // Gates shut or open everywhere, so that bf16's p cannot flip a z.
+        for gate in [Gate::Open, Gate::Closed] {
+            let truth = run(&f32_be, false, gate);
+            let fwd = run(&bf16_be, false, gate);
+            let inf = run(&bf16_be, true, gate);
+            for ((what, t), ((_, f), (_, i))) in truth.iter().zip(fwd.iter().zip(&inf)) {
+                let max_err = |x: &[f32]| {
+                    x.iter()
+                        .zip(t)
+                        .map(|(a, b)| (a - b).abs())
+                        .fold(0f32, f32::max)
+                };
+                let (ef, ei) = (max_err(f), max_err(i));
+                eprintln!("  {dims:?} {gate:?} {what}: bf16 forward {ef:e}, inference {ei:e}");
+                assert!(
+                    ei <= 2.0 * ef + 1e-5,
+                    "{gate:?} {what}: the bf16 inference is {ei:e} from f32, the bf16 forward {ef:e}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+#[should_panic(expected = "forward_inference")]
+fn inference_activations_refuse_a_backward() {
+    let be = CpuBackend::new();
+    let dims = inference_dims()[0];
+    let rows = E * dims.agents;
+    let layout = actor::layout("actor", &dims);
+    let params = init_uniform(&layout, 3, |name, _| {
+        actor::init_bound("actor", &dims, name)
+    });
+    let flat = be.upload(&params, "params");
+    let a = Actor::new(&be, "actor", dims, &flat);
+    let lb = upload_lists(&be, &lists(dims.agents, 0.8, 4));
+    let lists = lists_of::<CpuBackend>(&lb);
+    let (obs, h) = (
+        be.zeros(rows * dims.obs, "obs"),
+        be.zeros(rows * dims.hidden, "h"),
+    );
+    let mut acts = a.alloc_acts(&be, rows);
+    a.forward_inference(&be, &obs, &h, &lists, Gate::Open, &mut acts);
+    let grads = be.zeros(params.len(), "grads");
+    let gv = a.grad_views(&be, &grads);
+    let s = a.alloc_grad_scratch(&be, rows);
+    let dy = be.zeros(rows * dims.actions, "dy");
+    a.backward(&be, &obs, &h, &lists, &acts, &dy, None, &gv, &s);
+}

@@ -348,6 +348,7 @@ fn cpu_bf16_backend_runs_every_gemm_kernel_in_bf16() {
             rows,
             din,
             3 * d,
+            false,
         );
         [ho, saved, dx, dh, g[0].clone(), g[1].clone(), y]
     });

@@ -912,3 +912,236 @@ fn linear_backward_many_is_each_backward() {
         check(&GpuBackend::new(g), "gpu");
     }
 }
+
+/// A mask keeping no row, every row, and a random third (seeded).
+fn masks(rows: usize, seed: u64) -> [Vec<f32>; 3] {
+    let mut r = rng(seed);
+    let third = uniform(&mut r, rows, 0.0, 1.0)
+        .into_iter()
+        .map(|u| if u < 0.33 { 1.0 } else { 0.0 })
+        .collect();
+    [vec![0.0; rows], vec![1.0; rows], third]
+}
+
+/// `linear_forward_rows_tanh` is `linear_forward_rows` then tanh: the same bits on the CPU in
+/// f32 and bf16 (the tanh applied to the kept rows as they are scattered; `pre` left alone),
+/// the GPU's (the trait's composition through `pre`) within the linear tolerance of the CPU's.
+/// Masked rows are exactly 0 and their inputs are NaN (no backend may read them).
+#[test]
+fn linear_forward_rows_tanh_is_the_rows_then_tanh() {
+    use ac2c_gpu::engine::{Act, Backend, CpuBackend, GpuBackend};
+    /// (fused y, composed y, the fused call's pre).
+    fn run<B: Backend>(
+        be: &B,
+        x: &[f32],
+        w: &[f32],
+        mask: &[f32],
+        (rows, din, dout): (usize, usize, usize),
+    ) -> [Vec<f32>; 3] {
+        let (bx, bw, bm) = (be.upload(x, "x"), be.upload(w, "w"), be.upload(mask, "m"));
+        let pre = be.upload(&vec![7.0; rows * dout], "pre");
+        let y = be.upload(&vec![f32::NAN; rows * dout], "y");
+        let tmp = be.zeros(rows * dout, "tmp");
+        be.linear_forward_rows_tanh(&bx, &bw, &bm, &pre, &tmp, &y, rows, din, dout);
+        let (lin, want) = (be.zeros(rows * dout, "lin"), be.zeros(rows * dout, "want"));
+        be.linear_forward_rows(&bx, &[&bw], &bm, &[&lin], &tmp, rows, din, dout);
+        be.act_forward(Act::Tanh, &lin, &want, rows * dout);
+        [be.read(&y), be.read(&want), be.read(&pre)]
+    }
+    let cpu = CpuBackend::new();
+    let bf16 = common::amx("linear_forward_rows_tanh_is_the_rows_then_tanh (bf16)")
+        .then(|| CpuBackend::bf16().expect("AMX is available"));
+    let g = gpu("linear_forward_rows_tanh_is_the_rows_then_tanh").map(GpuBackend::new);
+    for (si, &(rows, din, dout)) in SHAPES.iter().enumerate() {
+        if rows * din * dout > 50_000_000 {
+            continue;
+        }
+        let (x, w, _, _) = inputs(800 + si as u64, rows, din, dout);
+        for (mi, mask) in masks(rows, 810 + si as u64).iter().enumerate() {
+            let mut x = x.clone();
+            for (row, &m) in mask.iter().enumerate() {
+                if m == 0.0 {
+                    x[row * din..(row + 1) * din].fill(f32::NAN);
+                }
+            }
+            let shape = (rows, din, dout);
+            let name = format!("{rows}x{din}->{dout} mask {mi}");
+            let [y, want, pre] = run(&cpu, &x, &w, mask, shape);
+            assert_eq!(
+                y, want,
+                "rows_tanh cpu f32 {name}: not the composition's bits"
+            );
+            assert!(
+                pre.iter().all(|&v| v == 7.0),
+                "rows_tanh cpu {name}: pre written"
+            );
+            for (row, &m) in mask.iter().enumerate() {
+                if m == 0.0 {
+                    assert!(
+                        y[row * dout..(row + 1) * dout].iter().all(|&v| v == 0.0),
+                        "rows_tanh cpu {name}: masked row {row} is not 0"
+                    );
+                }
+            }
+            if let Some(bf) = &bf16 {
+                let [yb, wantb, _] = run(bf, &x, &w, mask, shape);
+                assert_eq!(
+                    yb, wantb,
+                    "rows_tanh cpu bf16 {name}: not the composition's bits"
+                );
+            }
+            if let Some(gb) = &g {
+                let [yg, _, _] = run(gb, &x, &w, mask, shape);
+                assert_close(
+                    &format!("rows_tanh gpu vs cpu {name}"),
+                    &yg,
+                    &y,
+                    &[("row", rows), ("out", dout)],
+                    atol_for_sum(din),
+                    RTOL,
+                );
+            }
+        }
+    }
+}
+
+/// `linear_forward_cat_relu_rows` (the last block 0 on the masked rows, its product formed on
+/// the kept rows only) against the f64 layer on the same inputs, and against the full
+/// `linear_forward_cat_relu` of the same backend: on the CPU in f32 and bf16 the masked rows of
+/// the last block are NaN (the CPU must skip them), and with every row kept the result is the
+/// full layer's bits; the GPU (the trait's default: the full layer) gets the zeros the caller
+/// guarantees. Cases: the head's three blocks, two, one (no first blocks: bias only, then the
+/// kept rows), a thin output; bias and none; masks none, all, a third.
+#[test]
+fn linear_forward_cat_relu_rows_skips_the_zero_rows() {
+    use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
+    const CASES: &[(usize, &[usize], usize)] = &[
+        (641, &[128, 128, 128], 128),
+        (67, &[29, 3], 33),
+        (130, &[40], 65),
+        (97, &[40, 1, 17], 3),
+    ];
+    /// (masked op, full op) outputs.
+    #[allow(clippy::too_many_arguments)]
+    fn run<B: Backend>(
+        be: &B,
+        xs: &[Vec<f32>],
+        widths: &[usize],
+        mask: &[f32],
+        w: &[f32],
+        bias: Option<&[f32]>,
+        rows: usize,
+        dout: usize,
+    ) -> [Vec<f32>; 2] {
+        let din: usize = widths.iter().sum();
+        let bx: Vec<B::Buf> = xs.iter().map(|x| be.upload(x, "x")).collect();
+        let blocks: Vec<(&B::Buf, usize)> = bx.iter().zip(widths).map(|(x, &w)| (x, w)).collect();
+        let (bw, bm) = (be.upload(w, "w"), be.upload(mask, "mask"));
+        let bb = bias.map(|b| be.upload(b, "b"));
+        let cat = be.cat_scratch(rows * din, "cat");
+        let pre = be.zeros(rows * dout, "pre");
+        let y = be.upload(&vec![f32::NAN; rows * dout], "y");
+        be.linear_forward_cat_relu_rows(&blocks, &bm, &cat, &bw, bb.as_ref(), &pre, &y, rows, dout);
+        let full = be.zeros(rows * dout, "full");
+        be.linear_forward_cat_relu(&blocks, &cat, &bw, bb.as_ref(), &pre, &full, rows, dout);
+        [be.read(&y), be.read(&full)]
+    }
+    let cpu = CpuBackend::new();
+    let bf16 = common::amx("linear_forward_cat_relu_rows_skips_the_zero_rows (bf16)")
+        .then(|| CpuBackend::bf16().expect("AMX is available"));
+    let g = gpu("linear_forward_cat_relu_rows_skips_the_zero_rows").map(GpuBackend::new);
+    for (ci, &(rows, widths, dout)) in CASES.iter().enumerate() {
+        let din: usize = widths.iter().sum();
+        let kl = *widths.last().expect("a block");
+        let mut r = rng(900 + ci as u64);
+        let xs: Vec<Vec<f32>> = widths
+            .iter()
+            .map(|&w| uniform(&mut r, rows * w, -1.0, 1.0))
+            .collect();
+        let w = uniform(&mut r, dout * din, -1.0, 1.0);
+        let b = uniform(&mut r, dout, -1.0, 1.0);
+        for (mi, mask) in masks(rows, 910 + ci as u64).iter().enumerate() {
+            // The guarantee: the last block is 0 on the masked rows (NaN for the CPU, which
+            // must not read them).
+            let with = |fill: f32| {
+                let mut xs = xs.clone();
+                let last = xs.last_mut().expect("a block");
+                for (row, &m) in mask.iter().enumerate() {
+                    if m == 0.0 {
+                        last[row * kl..(row + 1) * kl].fill(fill);
+                    }
+                }
+                xs
+            };
+            let (zeroed, poisoned) = (with(0.0), with(f32::NAN));
+            for bias in [Some(&b[..]), None] {
+                let name = format!(
+                    "rows={rows} widths={widths:?} dout={dout} mask {mi} bias={}",
+                    bias.is_some()
+                );
+                let dims = [("row", rows), ("out", dout)];
+                // The f64 layer on the zeroed blocks.
+                let mut want = vec![0f64; rows * dout];
+                for row in 0..rows {
+                    for o in 0..dout {
+                        let mut acc = bias.map_or(0.0, |b| b[o] as f64);
+                        let mut k0 = 0;
+                        for (x, &kj) in zeroed.iter().zip(widths) {
+                            for i in 0..kj {
+                                acc += x[row * kj + i] as f64 * w[o * din + k0 + i] as f64;
+                            }
+                            k0 += kj;
+                        }
+                        want[row * dout + o] = acc.max(0.0);
+                    }
+                }
+                let want: Vec<f32> = want.iter().map(|&v| v as f32).collect();
+                let [y, full] = run(&cpu, &poisoned, widths, mask, &w, bias, rows, dout);
+                assert_close(
+                    &format!("cat_rows cpu f32 {name}"),
+                    &y,
+                    &want,
+                    &dims,
+                    atol_for_sum(din),
+                    RTOL,
+                );
+                if mi == 1 {
+                    assert_eq!(
+                        y, full,
+                        "cat_rows cpu f32 {name}: every row kept is the full layer"
+                    );
+                }
+                if let Some(bf) = &bf16 {
+                    let [yb, _] = run(bf, &poisoned, widths, mask, &w, bias, rows, dout);
+                    let [_, fullb] = run(bf, &zeroed, widths, mask, &w, bias, rows, dout);
+                    // The same bf16 products, the last block's sum added as one f32 term.
+                    assert_close(
+                        &format!("cat_rows cpu bf16 {name}"),
+                        &yb,
+                        &fullb,
+                        &dims,
+                        atol_for_sum(din),
+                        RTOL,
+                    );
+                    if mi == 1 {
+                        assert_eq!(
+                            yb, fullb,
+                            "cat_rows cpu bf16 {name}: every row kept is the full layer"
+                        );
+                    }
+                }
+                if let Some(gb) = &g {
+                    let [yg, _] = run(gb, &zeroed, widths, mask, &w, bias, rows, dout);
+                    assert_close(
+                        &format!("cat_rows gpu {name}"),
+                        &yg,
+                        &want,
+                        &dims,
+                        atol_for_sum(din),
+                        RTOL,
+                    );
+                }
+            }
+        }
+    }
+}

@@ -348,6 +348,13 @@ pub fn relu_in_place(y: &mut [f32]) {
         .for_each(|yb| yb.iter_mut().for_each(|v| *v = relu_f32(*v)));
 }
 
+/// y = tanh(y) in place, by [`forward_f32`]'s tanh (`gru::tanh_f32`), the same bits.
+pub fn tanh_in_place(y: &mut [f32]) {
+    use crate::cpu::gru::tanh_f32;
+    y.par_chunks_mut(CHUNK)
+        .for_each(|yb| yb.iter_mut().for_each(|v| *v = tanh_f32(*v)));
+}
+
 /// Fast f32 forward, the CPU backend's: tanh and sigmoid through the vectorisable polynomial
 /// `exp` of [`crate::cpu::gru`] (≤ 2 ulp; libm's scalar calls dominated the pass), relu and
 /// leaky relu exact. Same contract as [`forward`]; tested against it.

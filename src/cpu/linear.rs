@@ -174,9 +174,11 @@ pub struct RowsScratch {
 }
 
 /// Fast f32 row-masked forward of several projections that share their input and mask:
-/// ys[j] = [`forward_rows_naive`] of (x, ws[j], mask) for each j. The kept rows are listed and
-/// gathered once, then each weight is one GEMM whose result is scattered back, so the cost
-/// follows the kept rows (round two's k and v share the list).
+/// ys[j] = [`forward_rows_naive`] of (x, ws[j], mask) for each j, and with `tanh` that through
+/// the tanh (`gru::tanh_f32`, applied to the kept rows as they are scattered; the others stay 0
+/// = tanh 0). The kept rows are listed and gathered once, then each weight is one GEMM whose
+/// result is scattered back, so the cost follows the kept rows (round two's k and v share the
+/// list).
 #[allow(clippy::too_many_arguments)]
 pub fn forward_rows(
     x: &[f32],
@@ -187,32 +189,65 @@ pub fn forward_rows(
     rows: usize,
     din: usize,
     dout: usize,
+    tanh: bool,
 ) {
-    use rayon::prelude::*;
     assert_eq!(
         ws.len(),
         ys.len(),
         "linear::forward_rows: one output per weight"
     );
-    let RowsScratch { idx, xs, ys: yk } = scratch;
-    idx.clear();
-    idx.extend((0..rows).filter(|&r| mask[r] != 0.0));
-    let m = idx.len();
+    let m = scratch.list(mask, rows);
     if m == rows {
         // Every row kept: the plain GEMMs (no copies).
         for (w, y) in ws.iter().zip(ys.iter_mut()) {
             project(x, w, y, rows, din, dout);
+            if tanh {
+                super::activation::tanh_in_place(&mut y[..rows * dout]);
+            }
         }
         return;
     }
     if dout == 0 {
         return;
     }
-    let rb = crate::cpu::ROW_CHUNK;
-    xs.resize(m * din.max(1), 0.0);
+    scratch.gather(x, din);
+    let RowsScratch { idx, xs, ys: yk } = scratch;
     yk.resize(m * dout, 0.0);
-    if m > 0 {
-        xs[..m * din]
+    for (w, y) in ws.iter().zip(ys.iter_mut()) {
+        if m > 0 {
+            project(&xs[..m * din], w, &mut yk[..m * dout], m, din, dout);
+        }
+        // Scatter and zero in one pass over blocks of y.
+        for_kept_rows(idx, &mut y[..rows * dout], dout, |yr, kept| match kept {
+            Some(s) if tanh => {
+                let src = &yk[s * dout..(s + 1) * dout];
+                yr.iter_mut()
+                    .zip(src)
+                    .for_each(|(o, &v)| *o = super::gru::tanh_f32(v));
+            }
+            Some(s) => yr.copy_from_slice(&yk[s * dout..(s + 1) * dout]),
+            None => yr.fill(0.0),
+        });
+    }
+}
+
+impl RowsScratch {
+    /// Lists the rows where `mask` ≠ 0 (ascending) into `idx`; their count.
+    fn list(&mut self, mask: &[f32], rows: usize) -> usize {
+        self.idx.clear();
+        self.idx.extend((0..rows).filter(|&r| mask[r] != 0.0));
+        self.idx.len()
+    }
+
+    /// Copies the listed rows of x [R, I] into `xs` [m, I], in parallel.
+    fn gather(&mut self, x: &[f32], din: usize) {
+        use rayon::prelude::*;
+        let (idx, m, rb) = (&self.idx, self.idx.len(), crate::cpu::ROW_CHUNK);
+        self.xs.resize(m * din.max(1), 0.0);
+        if m == 0 {
+            return;
+        }
+        self.xs[..m * din]
             .par_chunks_mut(rb * din.max(1))
             .zip(idx.par_chunks(rb))
             .for_each(|(xb, ib)| {
@@ -221,29 +256,107 @@ pub fn forward_rows(
                 }
             });
     }
-    for (w, y) in ws.iter().zip(ys.iter_mut()) {
-        if m > 0 {
-            project(&xs[..m * din], w, &mut yk[..m * dout], m, din, dout);
-        }
-        // Scatter and zero in one pass over blocks of y: `idx` is ascending, so a block's kept
-        // rows are one run of it.
-        let (idx, yk) = (&idx[..], &yk[..m * dout]);
-        y[..rows * dout]
-            .par_chunks_mut(rb * dout)
-            .enumerate()
-            .for_each(|(c, blk)| {
-                let r0 = c * rb;
-                let mut s = idx.partition_point(|&r| r < r0);
-                for (i, yr) in blk.chunks_exact_mut(dout).enumerate() {
-                    if s < m && idx[s] == r0 + i {
-                        yr.copy_from_slice(&yk[s * dout..(s + 1) * dout]);
-                        s += 1;
-                    } else {
-                        yr.fill(0.0);
-                    }
+}
+
+/// `f(row of y, Some(s))` for the row listed s-th in `idx` (ascending), `f(row, None)` for the
+/// others, over blocks of y [R, width] in parallel: a block's listed rows are one run of `idx`.
+fn for_kept_rows(
+    idx: &[usize],
+    y: &mut [f32],
+    width: usize,
+    f: impl Fn(&mut [f32], Option<usize>) + Sync,
+) {
+    use rayon::prelude::*;
+    let (rb, m) = (crate::cpu::ROW_CHUNK, idx.len());
+    y.par_chunks_mut(rb * width)
+        .enumerate()
+        .for_each(|(c, blk)| {
+            let r0 = c * rb;
+            let mut s = idx.partition_point(|&r| r < r0);
+            for (i, yr) in blk.chunks_exact_mut(width).enumerate() {
+                if s < m && idx[s] == r0 + i {
+                    f(yr, Some(s));
+                    s += 1;
+                } else {
+                    f(yr, None);
                 }
-            });
+            }
+        });
+}
+
+/// [`forward_cat`] where the last block is 0 on the rows where `mask` is 0 (the caller's
+/// guarantee: the head's c2 on the agents whose gate stayed shut), so that its product is
+/// formed for the kept rows only: y = b + [x_0 | … | x_{n−2}] · W[:, first]ᵀ over every row,
+/// then + x_{n−1}[r] · W[:, last]ᵀ on the kept rows (gathered, one GEMM, added back in one
+/// pass that also applies the relu). Every row kept is [`forward_cat`] itself. Not the same
+/// bits as [`forward_cat`] on the kept rows (the last block's sum is added as one term), within
+/// the products' rounding.
+#[allow(clippy::too_many_arguments)]
+pub fn forward_cat_rows(
+    xs: &[(&[f32], usize)],
+    mask: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    y: &mut [f32],
+    scratch: &mut RowsScratch,
+    rows: usize,
+    dout: usize,
+    relu: bool,
+) {
+    let din: usize = xs.iter().map(|&(_, c)| c).sum();
+    let (&(last, kl), first) = xs
+        .split_last()
+        .expect("linear::forward_cat_rows: no blocks");
+    let m = scratch.list(mask, rows);
+    if m == rows {
+        return forward_cat(xs, w, b, y, rows, dout, relu);
     }
+    let k0 = din - kl;
+    matmul_init(
+        ASrc::Cat(first),
+        w,
+        transposed(din),
+        bias_init(b),
+        y,
+        rows,
+        dout,
+        k0,
+    );
+    if dout == 0 {
+        return;
+    }
+    scratch.gather(last, kl);
+    let RowsScratch {
+        idx,
+        xs: xk,
+        ys: yk,
+    } = scratch;
+    yk.resize(m * dout, 0.0);
+    if m > 0 {
+        let wl = &w[k0.min(w.len())..];
+        matmul(
+            &xk[..m * kl],
+            row_major(kl),
+            wl,
+            transposed(din),
+            &mut yk[..m * dout],
+            m,
+            dout,
+            kl,
+            false,
+        );
+    }
+    for_kept_rows(idx, &mut y[..rows * dout], dout, |yr, kept| {
+        if let Some(s) = kept {
+            yr.iter_mut()
+                .zip(&yk[s * dout..(s + 1) * dout])
+                .for_each(|(o, &v)| *o += v);
+        }
+        if relu {
+            yr.iter_mut()
+                .for_each(|v| *v = super::activation::relu_f32(*v));
+        }
+    });
 }
 
 /// y [R, O] = b + [x_0 | x_1 | …] · Wᵀ for the blocks `xs` ((x_j [R, I_j], I_j)) and W [O, ΣI_j]

@@ -158,6 +158,26 @@ pub trait Backend {
     ) {
         project_every_row(self, x, ws, mask, ys, tmp, rows, din, dout)
     }
+    /// y [R, O] = tanh of [`Backend::linear_forward_rows`] for one weight: tanh(x[r] · Wᵀ) where
+    /// mask[r] ≠ 0, 0 (= tanh 0) elsewhere. This default runs the two through `pre` [R, O] (`tmp`
+    /// is the rows' scratch); the CPU applies the tanh to the kept rows as it scatters them and
+    /// leaves `pre` alone, the same bits.
+    #[allow(clippy::too_many_arguments)]
+    fn linear_forward_rows_tanh(
+        &self,
+        x: &Self::Buf,
+        w: &Self::Buf,
+        mask: &Self::Buf,
+        pre: &Self::Buf,
+        tmp: &Self::Buf,
+        y: &Self::Buf,
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        self.linear_forward_rows(x, &[w], mask, &[pre], tmp, rows, din, dout);
+        self.act_forward(Act::Tanh, pre, y, rows * dout);
+    }
     /// y [R, O] = [x_0 | x_1 | …] · Wᵀ (+ b): a linear layer over the column-wise concatenation
     /// of the blocks `xs` ((x_j [R, I_j], I_j)), W [O, ΣI_j]. This default writes the
     /// concatenation into `cat` [R, ΣI_j] ([`Backend::concat`]) and runs
@@ -220,6 +240,27 @@ pub trait Backend {
     ) {
         self.linear_forward_cat(xs, cat, w, b, pre, rows, dout);
         self.act_forward(Act::Relu, pre, y, rows * dout);
+    }
+    /// [`Backend::linear_forward_cat_relu`] for blocks whose last one is 0 on the rows where
+    /// `mask` [R] is 0 (the caller's guarantee; AC2C's head, whose c2 is 0 where the gate stayed
+    /// shut): a backend may skip those rows' products with it. This default does not (the GPU:
+    /// the same result); the CPU forms the last block's product on the kept rows only
+    /// (`cpu::linear::forward_cat_rows`; within rounding of the full product).
+    #[allow(clippy::too_many_arguments)]
+    fn linear_forward_cat_relu_rows(
+        &self,
+        xs: &[(&Self::Buf, usize)],
+        mask: &Self::Buf,
+        cat: &Self::Buf,
+        w: &Self::Buf,
+        b: Option<&Self::Buf>,
+        pre: &Self::Buf,
+        y: &Self::Buf,
+        rows: usize,
+        dout: usize,
+    ) {
+        let _ = mask;
+        self.linear_forward_cat_relu(xs, cat, w, b, pre, y, rows, dout)
     }
     /// The backward of [`Backend::linear_forward_cat`] over the same blocks `xs` and `cat`
     /// (neither changed since): dxs[j] [R, I_j] = dy · W[:, block j] (written, where given),
@@ -749,6 +790,28 @@ impl CpuBackend {
         })
     }
 
+    /// The CPU's [`Backend::linear_forward_rows`] (and, with `tanh`, `_rows_tanh`).
+    #[allow(clippy::too_many_arguments)]
+    fn forward_rows(
+        &self,
+        x: &CpuBuf,
+        ws: &[&CpuBuf],
+        mask: &CpuBuf,
+        ys: &[&CpuBuf],
+        rows: usize,
+        din: usize,
+        dout: usize,
+        tanh: bool,
+    ) {
+        let mut s = self.rows_scratch.borrow_mut();
+        let reads: Vec<&CpuBuf> = [x, mask].into_iter().chain(ws.iter().copied()).collect();
+        cpu::gemm::with_precision(self.precision, || {
+            CpuBuf::borrow_set(&reads, ys, |r, o| {
+                cpu::linear::forward_rows(r[0], &r[2..], r[1], o, &mut s, rows, din, dout, tanh)
+            })
+        })
+    }
+
     /// `f(x, ins, outs)` over the views of one input, a list of inputs and a list of outputs, at
     /// the backend's GEMM precision: the CPU's [`Backend::linear_project_many`] (ins = the
     /// weights) and [`Backend::linear_weight_grads_many`] (ins = the dy's).
@@ -946,13 +1009,22 @@ impl Backend for CpuBackend {
         din: usize,
         dout: usize,
     ) {
-        let mut s = self.rows_scratch.borrow_mut();
-        let reads: Vec<&CpuBuf> = [x, mask].into_iter().chain(ws.iter().copied()).collect();
-        cpu::gemm::with_precision(self.precision, || {
-            CpuBuf::borrow_set(&reads, ys, |r, o| {
-                cpu::linear::forward_rows(r[0], &r[2..], r[1], o, &mut s, rows, din, dout)
-            })
-        })
+        self.forward_rows(x, ws, mask, ys, rows, din, dout, false)
+    }
+
+    fn linear_forward_rows_tanh(
+        &self,
+        x: &CpuBuf,
+        w: &CpuBuf,
+        mask: &CpuBuf,
+        _pre: &CpuBuf,
+        _tmp: &CpuBuf,
+        y: &CpuBuf,
+        rows: usize,
+        din: usize,
+        dout: usize,
+    ) {
+        self.forward_rows(x, &[w], mask, &[y], rows, din, dout, true)
     }
 
     fn linear_forward_cat(
@@ -1007,6 +1079,45 @@ impl Backend for CpuBackend {
         dout: usize,
     ) {
         self.forward_cat(xs, w, b, y, rows, dout, true)
+    }
+
+    fn linear_forward_cat_relu_rows(
+        &self,
+        xs: &[(&CpuBuf, usize)],
+        mask: &CpuBuf,
+        _cat: &CpuBuf,
+        w: &CpuBuf,
+        b: Option<&CpuBuf>,
+        _pre: &CpuBuf,
+        y: &CpuBuf,
+        rows: usize,
+        dout: usize,
+    ) {
+        let n = xs.len();
+        let mut s = self.rows_scratch.borrow_mut();
+        let reads: Vec<&CpuBuf> = xs
+            .iter()
+            .map(|&(x, _)| x)
+            .chain([mask, w])
+            .chain(b)
+            .collect();
+        cpu::gemm::with_precision(self.precision, || {
+            CpuBuf::borrow_set(&reads, &[y], |r, o| {
+                let blocks = cat_blocks(&r[..n], xs);
+                let b = b.map(|_| r[n + 2]);
+                cpu::linear::forward_cat_rows(
+                    &blocks,
+                    r[n],
+                    r[n + 1],
+                    b,
+                    o[0],
+                    &mut s,
+                    rows,
+                    dout,
+                    true,
+                )
+            })
+        })
     }
 
     fn linear_backward_cat(

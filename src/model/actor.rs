@@ -25,7 +25,7 @@
 //! backward are in `model::baselines`). Their parameters live under `actor.<module>.…`.
 
 use crate::cpu::activation::Act;
-use crate::engine::{Backend, ParamLayout};
+use crate::engine::{AttnOpts, Backend, ParamLayout};
 
 /// Sizes of one actor.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -356,6 +356,9 @@ pub enum CommActs<B: Backend> {
         /// Under the learned gate, the rows whose round-two k, v some open row reads [B]
         /// (1/0).
         needed: B::Buf,
+        /// [Wk1ᵀ Wq1, Wk2ᵀ Wq2] [D, D]: each round's q and k folded into one matrix, written by
+        /// [`Actor::forward_inference`] (q' = (Wkᵀ Wq) c scores against c itself).
+        folded: [B::Buf; 2],
     },
     Tarmac {
         rounds: [RoundActs<B>; 2],
@@ -424,6 +427,8 @@ pub struct ActorActs<B: Backend> {
     pub gate: Gate,
     /// Whether the carried state is c2 ([`Comm::carries_messages`]).
     carries: bool,
+    /// Written by [`Actor::forward_inference`]: no backward or labels can follow.
+    inference: bool,
 }
 
 impl<B: Backend> ActorActs<B> {
@@ -435,6 +440,16 @@ impl<B: Backend> ActorActs<B> {
         } else {
             &self.c0
         }
+    }
+
+    /// Panics for the activations of [`Actor::forward_inference`], which keep nothing a
+    /// backward or the controller's labels could read.
+    fn check_not_inference(&self) {
+        assert!(
+            !self.inference,
+            "actor: these activations are from forward_inference (q and k folded, no round-two \
+             k, v); a backward or the controller labels need Actor::forward's"
+        );
     }
 
     /// The controller's logit [B] (AC2C only).
@@ -685,6 +700,10 @@ impl<B: Backend> Actor<B> {
                 ctrl_h: z(rows * d, "actor.ctrl_h"),
                 logit: z(rows, "actor.logit"),
                 needed: z(rows, "actor.round2.needed"),
+                folded: [
+                    z(d * d, "actor.round1.folded"),
+                    z(d * d, "actor.round2.folded"),
+                ],
             },
             Comm::Tarmac => CommActs::Tarmac {
                 rounds: [round("actor.tarmac.round1"), round("actor.tarmac.round2")],
@@ -760,6 +779,7 @@ impl<B: Backend> Actor<B> {
             value: self.dims.value_head.then(|| z(rows, "actor.value")),
             gate: Gate::Closed,
             carries: self.dims.comm.carries_messages(),
+            inference: false,
         };
         if self.dims.comm != Comm::Ac2c {
             // The baselines never write p or z: no controller, the second round for everyone.
@@ -815,6 +835,45 @@ impl<B: Backend> Actor<B> {
         gate: Gate,
         a: &mut ActorActs<B>,
     ) {
+        self.forward_mode(be, obs, h, lists, gate, a, false);
+    }
+
+    /// The forward for acting, where no backward follows (rollouts, evaluation, the target
+    /// actor): the same function as [`Actor::forward`], computed with less work, its y, value,
+    /// p, z, c0, c1, c2 within the products' rounding of the forward's. AC2C's attention is
+    /// linear in q and k and in v (DESIGN §2: no bias), so
+    /// - each round scores q'_i = (Wkᵀ Wq) c_i against c_j itself (q'_i · c_j = q_i · k_j): one
+    ///   [D, D] product per round ([`CommActs::Ac2c`]'s `folded`) instead of the k projection;
+    /// - round two sums the c1 of S2 ∪ self and applies Wv2 to the sum on the open rows only:
+    ///   c2 = z · tanh(Wv2 Σ_j α_ij c1_j), so no row outside the open ones is projected (the
+    ///   forward projects k, v on every row an open row reads);
+    /// - the head skips c2's product on the rows where it is 0
+    ///   ([`Backend::linear_forward_cat_relu_rows`]).
+    ///
+    /// The baselines run [`Actor::forward`]. `a` can go to no backward or label pass.
+    pub fn forward_inference(
+        &self,
+        be: &B,
+        obs: &B::Buf,
+        h: &B::Buf,
+        lists: &Lists<B::Buf>,
+        gate: Gate,
+        a: &mut ActorActs<B>,
+    ) {
+        self.forward_mode(be, obs, h, lists, gate, a, true);
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn forward_mode(
+        &self,
+        be: &B,
+        obs: &B::Buf,
+        h: &B::Buf,
+        lists: &Lists<B::Buf>,
+        gate: Gate,
+        a: &mut ActorActs<B>,
+        inference: bool,
+    ) {
         let (rows, d, o) = (a.rows, self.dims.hidden, self.dims.obs);
         let n = self.dims.agents;
         assert_eq!(
@@ -824,6 +883,8 @@ impl<B: Backend> Actor<B> {
         );
         let p = &self.params;
         a.gate = gate;
+        let folded = inference && self.dims.comm == Comm::Ac2c;
+        a.inference = inference;
 
         // 1. Encoder.
         be.linear_forward_relu(obs, &p.enc_w, Some(&p.enc_b), &a.pre, &a.enc, rows, o, d);
@@ -842,7 +903,9 @@ impl<B: Backend> Actor<B> {
             d,
         );
         // 3–5. Communication: c1, c2 (and p, z).
-        if self.dims.comm == Comm::Ac2c {
+        if folded {
+            self.ac2c_inference(be, lists, gate, a);
+        } else if self.dims.comm == Comm::Ac2c {
             self.ac2c_forward(be, lists, gate, a);
         } else {
             // p and z are ones from the allocation on (no controller, both rounds always).
@@ -850,15 +913,26 @@ impl<B: Backend> Actor<B> {
             self.baseline_forward(be, lists, a);
         }
         // 6. Policy (and value) head on [c0; c1; c2].
-        self.head(
-            be,
-            rows,
-            [&a.c0, &a.c1, &a.c2],
-            &a.cat012,
-            &a.pre,
-            &a.hid,
-            &a.y,
-        );
+        let c = [&a.c0, &a.c1, &a.c2];
+        if folded && a.gate != Gate::Open {
+            // c2 = 0 where z = 0.
+            let (d, u) = (self.dims.hidden, self.dims.actions);
+            let c = c.map(|ci| (ci, d));
+            be.linear_forward_cat_relu_rows(
+                &c,
+                &a.z,
+                &a.cat012,
+                &p.pol0_w,
+                Some(&p.pol0_b),
+                &a.pre,
+                &a.hid,
+                rows,
+                d,
+            );
+            be.linear_forward(&a.hid, &p.pol1_w, Some(&p.pol1_b), &a.y, rows, d, u);
+        } else {
+            self.head(be, rows, c, &a.cat012, &a.pre, &a.hid, &a.y);
+        }
         if let (Some((w, b)), Some(v)) = (&p.value, &a.value) {
             be.linear_forward(&a.hid, w, Some(b), v, rows, d, 1);
         }
@@ -868,24 +942,14 @@ impl<B: Backend> Actor<B> {
     fn ac2c_forward(&self, be: &B, lists: &Lists<B::Buf>, gate: Gate, a: &mut ActorActs<B>) {
         let (rows, d) = (a.rows, self.dims.hidden);
         let (n, k) = (self.dims.agents, self.dims.slots());
-        let CommTensors::Ac2c {
-            round1: w1,
-            ctrl0_w,
-            ctrl0_b,
-            ctrl1_w,
-            ctrl1_b,
-            ..
-        } = &self.params.comm
-        else {
+        let CommTensors::Ac2c { round1: w1, .. } = &self.params.comm else {
             unreachable!("AC2C parameters")
         };
         let CommActs::Ac2c {
             round1,
             round2,
-            cat01,
-            ctrl_h,
-            logit,
             needed,
+            ..
         } = &a.comm
         else {
             unreachable!("AC2C activations")
@@ -907,16 +971,8 @@ impl<B: Backend> Actor<B> {
             k,
             d,
         );
-        // 4. Controller: p = sigmoid(W_c2 relu(W_c1 [c0; c1] + b) + b), z.
-        let c01 = [(&a.c0, d), (&a.c1, d)];
-        be.linear_forward_cat_relu(&c01, cat01, ctrl0_w, Some(ctrl0_b), &a.pre, ctrl_h, rows, d);
-        be.linear_forward(ctrl_h, ctrl1_w, Some(ctrl1_b), logit, rows, d, 1);
-        be.act_forward(Act::Sigmoid, logit, &a.p, rows);
-        match gate {
-            Gate::Learned { threshold } => be.threshold(&a.p, &a.z, rows, threshold),
-            Gate::Open => be.fill(&a.z, rows, 1.0),
-            Gate::Closed => be.fill(&a.z, rows, 0.0),
-        }
+        // 4. Controller: p, z.
+        self.controller(be, gate, a);
         // 5. Round two over N2 ∪ self, gated (rows with z = 0 do no work). `a.pre` is free
         // between the controller and the head: the tmp.
         let open = match gate {
@@ -937,6 +993,131 @@ impl<B: Backend> Actor<B> {
             &a.c2,
             rows,
         );
+    }
+
+    /// AC2C's step 4: p = sigmoid(W_c2 relu(W_c1 [c0; c1] + b) + b) and z by `gate`.
+    fn controller(&self, be: &B, gate: Gate, a: &ActorActs<B>) {
+        let (rows, d) = (a.rows, self.dims.hidden);
+        let CommTensors::Ac2c {
+            ctrl0_w,
+            ctrl0_b,
+            ctrl1_w,
+            ctrl1_b,
+            ..
+        } = &self.params.comm
+        else {
+            unreachable!("AC2C parameters")
+        };
+        let CommActs::Ac2c {
+            cat01,
+            ctrl_h,
+            logit,
+            ..
+        } = &a.comm
+        else {
+            unreachable!("AC2C activations")
+        };
+        let c01 = [(&a.c0, d), (&a.c1, d)];
+        be.linear_forward_cat_relu(&c01, cat01, ctrl0_w, Some(ctrl0_b), &a.pre, ctrl_h, rows, d);
+        be.linear_forward(ctrl_h, ctrl1_w, Some(ctrl1_b), logit, rows, d, 1);
+        be.act_forward(Act::Sigmoid, logit, &a.p, rows);
+        match gate {
+            Gate::Learned { threshold } => be.threshold(&a.p, &a.z, rows, threshold),
+            Gate::Open => be.fill(&a.z, rows, 1.0),
+            Gate::Closed => be.fill(&a.z, rows, 0.0),
+        }
+    }
+
+    /// [`Actor::forward_inference`]'s steps 3–5 (AC2C), q and k folded. The q, k, v buffers of
+    /// the rounds hold: round one q' and v (k unused: the keys are c0); round two q' (0 off the
+    /// open rows), the attention's linear output Σ α c1 in v, and Wv2 of it in k (the default
+    /// tanh's input on the GPU).
+    fn ac2c_inference(&self, be: &B, lists: &Lists<B::Buf>, gate: Gate, a: &ActorActs<B>) {
+        let (rows, d) = (a.rows, self.dims.hidden);
+        let (n, k) = (self.dims.agents, self.dims.slots());
+        let CommTensors::Ac2c {
+            round1: [wq1, wk1, wv1],
+            round2: [wq2, wk2, wv2],
+            ..
+        } = &self.params.comm
+        else {
+            unreachable!("AC2C parameters")
+        };
+        let CommActs::Ac2c {
+            round1,
+            round2,
+            folded,
+            ..
+        } = &a.comm
+        else {
+            unreachable!("AC2C activations")
+        };
+        // (Wkᵀ Wq)[o, i] = Σ_r Wk[r, o] Wq[r, i]: the weight gradient of rows Wq, dy Wk.
+        let fold = |wq: &B::Buf, wk: &B::Buf, m: &B::Buf| {
+            be.clear(m);
+            be.linear_weight_grads_many(wq, &[m], &[wk], &[m], d, d, d);
+        };
+        // 3. Round one over N1 ∪ self: keys c0.
+        fold(wq1, wk1, &folded[0]);
+        let [q1, _, v1] = &round1.qkv;
+        be.linear_project_many(&a.c0, &[&folded[0], wv1], &[q1, v1], rows, d, d);
+        be.attention_forward(
+            q1,
+            &a.c0,
+            v1,
+            lists.n1_idx,
+            lists.n1_count,
+            None,
+            &a.c1,
+            &round1.scores,
+            &round1.weights,
+            n,
+            k,
+            d,
+        );
+        // 4. Controller.
+        self.controller(be, gate, a);
+        // 5. Round two over N2 ∪ self: keys and values c1, Wv2 and the tanh after the sum.
+        let gate_rows = match gate {
+            Gate::Closed => {
+                be.clear(&a.c2);
+                return;
+            }
+            Gate::Open => None,
+            Gate::Learned { .. } => Some(&a.z),
+        };
+        fold(wq2, wk2, &folded[1]);
+        let [q2, wv_sum, sum] = &round2.qkv;
+        let linear = AttnOpts {
+            tanh: false,
+            ..AttnOpts::AC2C
+        };
+        match gate_rows {
+            None => be.linear_forward(&a.c1, &folded[1], None, q2, rows, d, d),
+            Some(z) => be.linear_forward_rows(&a.c1, &[&folded[1]], z, &[q2], &a.pre, rows, d, d),
+        }
+        be.attention_forward_with(
+            linear,
+            q2,
+            &a.c1,
+            &a.c1,
+            lists.n2_idx,
+            lists.n2_count,
+            gate_rows,
+            sum,
+            &round2.scores,
+            &round2.weights,
+            n,
+            k,
+            d,
+        );
+        match gate_rows {
+            None => {
+                be.linear_forward(sum, wv2, None, wv_sum, rows, d, d);
+                be.act_forward(Act::Tanh, wv_sum, &a.c2, rows * d);
+            }
+            Some(z) => be.linear_forward_rows_tanh(sum, wv2, z, wv_sum, &a.pre, &a.c2, rows, d, d),
+        }
     }
 
     /// Round two over N2 ∪ self from c1 into `c2` [B, D] for the rows `open` names, 0 on the
@@ -1064,6 +1245,7 @@ impl<B: Backend> Actor<B> {
         t: f32,
         s: &LabelScratch<B>,
     ) {
+        a.check_not_inference();
         let (rows, u) = (a.rows, self.dims.actions);
         if !matches!(&a.comm, CommActs::Ac2c { .. }) {
             panic!("actor: controller labels need AC2C's controller")
@@ -1146,6 +1328,7 @@ impl<B: Backend> Actor<B> {
         g: &ActorTensors<B::Buf>,
         s: &ActorGradScratch<B>,
     ) {
+        a.check_not_inference();
         let (rows, d, o, u) = (a.rows, self.dims.hidden, self.dims.obs, self.dims.actions);
         let p = &self.params;
         let [d_c0, _, d_c2] = &s.d_c;
@@ -1312,6 +1495,7 @@ impl<B: Backend> Actor<B> {
         g: &ActorTensors<B::Buf>,
         s: &ActorGradScratch<B>,
     ) {
+        a.check_not_inference();
         let (rows, d) = (a.rows, self.dims.hidden);
         let (
             CommTensors::Ac2c {

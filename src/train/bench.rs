@@ -87,7 +87,7 @@ pub fn rollout<B: EnvBackend>(
         env.build_lists(be);
         be.sync();
         let t1 = Instant::now();
-        actor.forward(be, &obs, &h, &env.lists(), gate, &mut acts);
+        actor.forward_inference(be, &obs, &h, &env.lists(), gate, &mut acts);
         if discrete {
             be.argmax_rows(&acts.y, &act, rows, u);
         } else {

@@ -567,7 +567,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         let gate = tc.gate_at(st.env_steps, learned);
         {
             let lists = method_lists(method, env.lists(), empty_roll.lists());
-            actor.forward(be, &cur.obs, &cur.h, &lists, gate, &mut roll);
+            actor.forward_inference(be, &cur.obs, &cur.h, &lists, gate, &mut roll);
         }
         be.act_forward(Act::Tanh, &roll.y, &cur.act, rows * u);
         let step_no = (st.env_steps / e as u64) as u32;
@@ -642,7 +642,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 method_lists(method, lists_of::<B>(&mb.lists2), empty_mb.lists()),
             );
             // Critic: Q(o, a, h) → r + γ keep' Q'(o', μ'(o'), h').
-            t_actor.forward(be, &mb.obs2, &mb.h2, &l_t2, gate, &mut ta);
+            t_actor.forward_inference(be, &mb.obs2, &mb.h2, &l_t2, gate, &mut ta);
             be.act_forward(Act::Tanh, &ta.y, &t_act, r * u);
             t_critic.forward(be, &mb.obs2, &t_act, &mb.h2, &full, &mut tca);
             be.copy(&tca.q, &tmp);

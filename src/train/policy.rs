@@ -137,7 +137,7 @@ impl<B: Backend> RolloutPolicy<B> for ActorPolicy<B> {
         be.scale_rows(h_prev, keep, h_t, rows, d, false);
         let l = &crate::train::method_lists(self.method, *lists, self.empty.lists());
         self.actor
-            .forward(be, obs, h_t, l, self.gate, &mut self.acts);
+            .forward_inference(be, obs, h_t, l, self.gate, &mut self.acts);
         be.copy(self.acts.h_next(), h_t);
         self.step += 1;
         if self.discrete {

@@ -184,7 +184,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be.scale_rows(h_prev, &keep_t, h_t, rows, d, false);
             {
                 let lists = method_lists(method, env.lists(), empty_roll.lists());
-                actor.forward(be, &obs_t, h_t, &lists, gate, &mut roll);
+                actor.forward_inference(be, &obs_t, h_t, &lists, gate, &mut roll);
             }
             let act_t = at(&acts, 1);
             let key = [tc.seed, stream::POLICY, iter, t as u32];
