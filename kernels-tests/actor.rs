@@ -139,6 +139,20 @@ fn threshold_in_gap(p: &[f32]) -> f32 {
     t
 }
 
+/// Parameters (PyTorch's init scaled ×3 so activations and gates are far from trivially small),
+/// obs and h in [−1, 1] for E envs of `dims`, and the RNG to draw more from.
+fn actor_inputs(dims: ActorDims, seed: u64) -> (Vec<f32>, Vec<f32>, Vec<f32>, rand::rngs::StdRng) {
+    let rows = E * dims.agents;
+    let layout = actor::layout("actor", &dims);
+    let params = init_uniform(&layout, seed as u32, |name, _| {
+        3.0 * actor::init_bound("actor", &dims, name)
+    });
+    let mut r = rng(seed);
+    let obs = uniform(&mut r, rows * dims.obs, -1.0, 1.0);
+    let h = uniform(&mut r, rows * dims.hidden, -1.0, 1.0);
+    (params, obs, h, r)
+}
+
 fn check(dims: ActorDims, seed: u64) {
     let Some(g) = gpu("actor_forward_backward_matches_cpu") else {
         return;
@@ -147,13 +161,7 @@ fn check(dims: ActorDims, seed: u64) {
     let cpu_be = CpuBackend::new();
     let rows = E * dims.agents;
     let layout = actor::layout("actor", &dims);
-    // PyTorch's init scaled ×3 so activations and gates are far from trivially small.
-    let params = init_uniform(&layout, seed as u32, |name, _| {
-        3.0 * actor::init_bound("actor", &dims, name)
-    });
-    let mut r = rng(seed);
-    let obs = uniform(&mut r, rows * dims.obs, -1.0, 1.0);
-    let h = uniform(&mut r, rows * dims.hidden, -1.0, 1.0);
+    let (params, obs, h, mut r) = actor_inputs(dims, seed);
     let dy = uniform(&mut r, rows * dims.actions, -1.0, 1.0);
     let dv = uniform(&mut r, rows, -1.0, 1.0);
     let dl = uniform(&mut r, rows, -1.0, 1.0);
@@ -694,13 +702,7 @@ fn acting_outputs<B: Backend>(be: &B, a: &ActorActs<B>) -> Vec<(&'static str, Ve
 /// first run on other inputs, so a buffer it failed to write would hold stale values.
 fn check_inference<B: Backend>(be: &B, name: &str, dims: ActorDims, seed: u64, tol: (f32, f32)) {
     let rows = E * dims.agents;
-    let layout = actor::layout("actor", &dims);
-    let params = init_uniform(&layout, seed as u32, |name, _| {
-        3.0 * actor::init_bound("actor", &dims, name)
-    });
-    let mut r = rng(seed);
-    let obs = uniform(&mut r, rows * dims.obs, -1.0, 1.0);
-    let h = uniform(&mut r, rows * dims.hidden, -1.0, 1.0);
+    let (params, obs, h, mut r) = actor_inputs(dims, seed);
     let other_obs = uniform(&mut r, rows * dims.obs, -1.0, 1.0);
     let l = lists(dims.agents, 0.8, seed + 1);
     let flat = be.upload(&params, "params");
@@ -804,13 +806,7 @@ fn forward_inference_in_bf16_is_as_close_to_f32_as_forward() {
     for (j, dims) in inference_dims().into_iter().enumerate() {
         let seed = 40 + j as u64;
         let rows = E * dims.agents;
-        let layout = actor::layout("actor", &dims);
-        let params = init_uniform(&layout, seed as u32, |name, _| {
-            3.0 * actor::init_bound("actor", &dims, name)
-        });
-        let mut r = rng(seed);
-        let obs = uniform(&mut r, rows * dims.obs, -1.0, 1.0);
-        let h = uniform(&mut r, rows * dims.hidden, -1.0, 1.0);
+        let (params, obs, h, _) = actor_inputs(dims, seed);
         let l = lists(dims.agents, 0.8, seed + 1);
         let run = |be: &CpuBackend, inference: bool, gate: Gate| {
             let flat = be.upload(&params, "params");

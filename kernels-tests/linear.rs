@@ -1096,39 +1096,21 @@ fn linear_forward_cat_relu_rows_skips_the_zero_rows() {
                     }
                 }
                 let want: Vec<f32> = want.iter().map(|&v| v as f32).collect();
+                // Within the sum's rounding of `want`; with every row kept, `full`'s bits.
+                let check = |tag: &str, got: &[f32], want: &[f32], full: &[f32]| {
+                    let name = format!("cat_rows {tag} {name}");
+                    assert_close(&name, got, want, &dims, atol_for_sum(din), RTOL);
+                    if mi == 1 {
+                        assert_eq!(got, full, "{name}: every row kept is the full layer");
+                    }
+                };
                 let [y, full] = run(&cpu, &poisoned, widths, mask, &w, bias, rows, dout);
-                assert_close(
-                    &format!("cat_rows cpu f32 {name}"),
-                    &y,
-                    &want,
-                    &dims,
-                    atol_for_sum(din),
-                    RTOL,
-                );
-                if mi == 1 {
-                    assert_eq!(
-                        y, full,
-                        "cat_rows cpu f32 {name}: every row kept is the full layer"
-                    );
-                }
+                check("cpu f32", &y, &want, &full);
                 if let Some(bf) = &bf16 {
                     let [yb, _] = run(bf, &poisoned, widths, mask, &w, bias, rows, dout);
                     let [_, fullb] = run(bf, &zeroed, widths, mask, &w, bias, rows, dout);
                     // The same bf16 products, the last block's sum added as one f32 term.
-                    assert_close(
-                        &format!("cat_rows cpu bf16 {name}"),
-                        &yb,
-                        &fullb,
-                        &dims,
-                        atol_for_sum(din),
-                        RTOL,
-                    );
-                    if mi == 1 {
-                        assert_eq!(
-                            yb, fullb,
-                            "cat_rows cpu bf16 {name}: every row kept is the full layer"
-                        );
-                    }
+                    check("cpu bf16", &yb, &fullb, &fullb);
                 }
                 if let Some(gb) = &g {
                     let [yg, _] = run(gb, &zeroed, widths, mask, &w, bias, rows, dout);

@@ -941,7 +941,6 @@ impl<B: Backend> Actor<B> {
     /// AC2C's steps 3–5: round one, the controller, round two gated by z.
     fn ac2c_forward(&self, be: &B, lists: &Lists<B::Buf>, gate: Gate, a: &mut ActorActs<B>) {
         let (rows, d) = (a.rows, self.dims.hidden);
-        let (n, k) = (self.dims.agents, self.dims.slots());
         let CommTensors::Ac2c { round1: w1, .. } = &self.params.comm else {
             unreachable!("AC2C parameters")
         };
@@ -957,20 +956,7 @@ impl<B: Backend> Actor<B> {
         // 3. Round one over N1 ∪ self.
         let [q1, k1, v1] = &round1.qkv;
         be.linear_project_many(&a.c0, &w1.each_ref(), &[q1, k1, v1], rows, d, d);
-        be.attention_forward(
-            q1,
-            k1,
-            v1,
-            lists.n1_idx,
-            lists.n1_count,
-            None,
-            &a.c1,
-            &round1.scores,
-            &round1.weights,
-            n,
-            k,
-            d,
-        );
+        self.round_one(be, lists, [q1, k1, v1], a);
         // 4. Controller: p, z.
         self.controller(be, gate, a);
         // 5. Round two over N2 ∪ self, gated (rows with z = 0 do no work). `a.pre` is free
@@ -992,6 +978,28 @@ impl<B: Backend> Actor<B> {
             &a.pre,
             &a.c2,
             rows,
+        );
+    }
+
+    /// AC2C's step 3, round one's attention over N1 ∪ self from the projections `q, k, v` into
+    /// c1 (scores and weights into the round's buffers).
+    fn round_one(&self, be: &B, lists: &Lists<B::Buf>, [q, k, v]: [&B::Buf; 3], a: &ActorActs<B>) {
+        let CommActs::Ac2c { round1, .. } = &a.comm else {
+            unreachable!("AC2C activations")
+        };
+        be.attention_forward(
+            q,
+            k,
+            v,
+            lists.n1_idx,
+            lists.n1_count,
+            None,
+            &a.c1,
+            &round1.scores,
+            &round1.weights,
+            self.dims.agents,
+            self.dims.slots(),
+            self.dims.hidden,
         );
     }
 
@@ -1061,20 +1069,7 @@ impl<B: Backend> Actor<B> {
         fold(wq1, wk1, &folded[0]);
         let [q1, _, v1] = &round1.qkv;
         be.linear_project_many(&a.c0, &[&folded[0], wv1], &[q1, v1], rows, d, d);
-        be.attention_forward(
-            q1,
-            &a.c0,
-            v1,
-            lists.n1_idx,
-            lists.n1_count,
-            None,
-            &a.c1,
-            &round1.scores,
-            &round1.weights,
-            n,
-            k,
-            d,
-        );
+        self.round_one(be, lists, [q1, &a.c0, v1], a);
         // 4. Controller.
         self.controller(be, gate, a);
         // 5. Round two over N2 ∪ self: keys and values c1, Wv2 and the tanh after the sum.
