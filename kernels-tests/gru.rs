@@ -1022,3 +1022,101 @@ fn gru_forward_fused_is_the_products_then_the_cell() {
         }
     }
 }
+
+/// `encoder_gru_forward` (the actor's encoder and GRU in one call; the CPU fuses them by blocks
+/// of rows) against the same backend's `linear_forward_relu` then `gru_forward`: x, h' and every
+/// saved gate. In bf16 (where AMX runs) bit for bit (the encoder's bias starts the accumulators
+/// in both); in f32 within the encoder product's rounding (the gemm crate's kernel depends on
+/// the block's shape) carried through the GRU; the GPU (the trait's composition) equal to
+/// itself run as the two ops. Row counts around the blocks (128 in bf16, 512 in f32), about half
+/// the encoder outputs negative (the relu cuts). Outputs start as NaN (each is written).
+#[test]
+fn encoder_gru_forward_is_the_encoder_then_the_gru() {
+    use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
+    /// [x, h', saved] of the fused call and of the two ops.
+    fn run<B: Backend>(
+        be: &B,
+        c: &Case,
+        obs: &[f32],
+        w_enc: &[f32],
+        b_enc: &[f32],
+        o: usize,
+    ) -> [[Vec<f32>; 3]; 2] {
+        let (rows, din, d) = (c.rows, c.din, c.d);
+        let up = |v: &[f32]| be.upload(v, "in");
+        let (bo, bw, bb, h) = (up(obs), up(w_enc), up(b_enc), up(&c.h));
+        let gru = [up(&c.w_ih), up(&c.w_hh), up(&c.b_ih), up(&c.b_hh)];
+        let nan = |n: usize| be.upload(&vec![f32::NAN; n], "out");
+        let outs = |x: &B::Buf, ho: &B::Buf, sv: &B::Buf| [be.read(x), be.read(ho), be.read(sv)];
+        let pre = be.zeros(rows * din, "pre");
+        let (x, ho, sv) = (nan(rows * din), nan(rows * d), nan(rows * 4 * d));
+        be.encoder_gru_forward(
+            [&bo, &bw, &bb],
+            &pre,
+            &x,
+            &h,
+            gru.each_ref(),
+            &ho,
+            &sv,
+            rows,
+            o,
+            din,
+            d,
+        );
+        let fused = outs(&x, &ho, &sv);
+        let (x2, ho2, sv2) = (nan(rows * din), nan(rows * d), nan(rows * 4 * d));
+        be.linear_forward_relu(&bo, &bw, Some(&bb), &pre, &x2, rows, o, din);
+        let [wi, wh, bi, bh] = &gru;
+        be.gru_forward(&x2, &h, wi, wh, bi, bh, &ho2, &sv2, rows, din, d);
+        [fused, outs(&x2, &ho2, &sv2)]
+    }
+    let cpu = CpuBackend::new();
+    let bf16 = common::amx("encoder_gru_forward_is_the_encoder_then_the_gru (bf16)")
+        .then(|| CpuBackend::bf16().expect("AMX is available"));
+    let g = gpu("encoder_gru_forward_is_the_encoder_then_the_gru").map(GpuBackend::new);
+    for (si, &(rows, o, din, d)) in [
+        (5, 13, 29, 5),
+        (129, 28, 128, 128),
+        (600, 29, 30, 33),
+        (1100, 7, 16, 16),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let c = Case::new(950 + si as u64, rows, din, d);
+        let mut r = rng(960 + si as u64);
+        let obs = uniform(&mut r, rows * o, -1.0, 1.0);
+        let w_enc = uniform(&mut r, din * o, -1.0, 1.0);
+        let b_enc = uniform(&mut r, din, -0.5, 0.5);
+        let names = ["x", "h'", "saved"];
+        let [fused, two] = run(&cpu, &c, &obs, &w_enc, &b_enc, o);
+        assert!(
+            fused[0].iter().filter(|&&v| v == 0.0).count() > rows * din / 4,
+            "the relu should cut"
+        );
+        for ((name, got), want) in names.iter().zip(&fused).zip(&two) {
+            // x within the encoder sum's rounding; h' and the gates carry it through the GRU.
+            let atol = atol_for_sum(o + din + d);
+            assert_close(
+                &format!("{} f32 {name}", c.name()),
+                got,
+                want,
+                &[],
+                atol,
+                RTOL,
+            );
+        }
+        if let Some(bf) = &bf16 {
+            let [fused, two] = run(bf, &c, &obs, &w_enc, &b_enc, o);
+            for ((name, got), want) in names.iter().zip(&fused).zip(&two) {
+                assert_eq!(got, want, "{} bf16 {name}: not the two ops' bits", c.name());
+            }
+        }
+        if let Some(gb) = &g {
+            let [fused, two] = run(gb, &c, &obs, &w_enc, &b_enc, o);
+            for ((name, got), want) in names.iter().zip(&fused).zip(&two) {
+                assert_eq!(got, want, "{} gpu {name}: not the two ops' bits", c.name());
+            }
+        }
+    }
+}

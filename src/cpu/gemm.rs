@@ -217,22 +217,46 @@ impl<'a> Prepared<'a> {
     /// last bits depend on the block it is in (not on the thread count): the same blocks give the
     /// same bits.
     pub fn matmul(&self, a: &[f32], sa: Strides, c: &mut [f32], m: usize) {
+        self.matmul_init(a, sa, Init::Zero, c, m)
+    }
+
+    /// [`Prepared::matmul`] with C starting as `init` says (in bf16 a bias is the AMX
+    /// accumulators' start, as in [`matmul_init`]; in f32 it is seeded into C first), so a block
+    /// of rows of a biased layer is, in bf16, bit for bit those rows of [`matmul_init`]'s.
+    pub fn matmul_init(&self, a: &[f32], sa: Strides, init: Init, c: &mut [f32], m: usize) {
         let (n, k) = (self.n, self.k);
         check_extent(a.len(), sa, m, k, "A");
         assert!(c.len() >= m * n, "matmul: C has {} < {m}×{n}", c.len());
         if m == 0 || n == 0 {
             return;
         }
+        if let (Some(packed), true) = (&self.amx, k > 0) {
+            return super::amx::matmul_packed_bf16(ASrc::Strided(a, sa), packed, init, c, m);
+        }
+        let accumulate = match init {
+            Init::Zero => false,
+            Init::Accumulate => true,
+            Init::Bias(bias) => {
+                // On this thread (seed_bias would hand the rows to rayon).
+                assert_eq!(
+                    bias.len(),
+                    n,
+                    "matmul: bias has {} entries, expected {n}",
+                    bias.len()
+                );
+                c[..m * n]
+                    .chunks_exact_mut(n)
+                    .for_each(|row| row.copy_from_slice(bias));
+                true
+            }
+        };
         if k == 0 {
-            c[..m * n].fill(0.0);
+            if !accumulate {
+                c[..m * n].fill(0.0);
+            }
             return;
         }
-        match &self.amx {
-            Some(packed) => {
-                super::amx::matmul_packed_bf16(ASrc::Strided(a, sa), packed, Init::Zero, c, m);
-            }
-            None => matmul_f32(a, sa, self.b, self.sb, c, m, n, k, false, false),
-        }
+        matmul_f32(a, sa, self.b, self.sb, c, m, n, k, accumulate, false)
     }
 }
 

@@ -476,7 +476,85 @@ pub fn forward(
     din: usize,
     d: usize,
 ) {
-    use super::gemm::{row_major, transposed, Prepared};
+    fused(
+        None,
+        x,
+        h,
+        (w_ih, w_hh, b_ih, b_hh),
+        h_out,
+        saved,
+        rows,
+        din,
+        d,
+    );
+}
+
+/// The encoder in front of [`forward_encoded`]'s GRU: x = relu(obs W_encᵀ + b_enc).
+pub struct Encoder<'a> {
+    /// obs [B, O].
+    pub obs: &'a [f32],
+    /// W_enc [I, O] (I = the GRU's input width).
+    pub w: &'a [f32],
+    /// b_enc [I].
+    pub b: &'a [f32],
+    /// O.
+    pub o: usize,
+}
+
+/// [`forward`] with the encoder layer in front, fused into the same blocks of rows: each task
+/// writes its rows of x = relu(obs W_encᵀ + b_enc) into `x` [B, I] (the backward's input) and
+/// multiplies them into gi while they are still in cache, so x is not read back from memory and
+/// the relu is no pass of its own. The same result as `linear::forward_relu` then [`forward`]:
+/// in bf16 bit for bit (the encoder's bias starts the AMX accumulators, as in the whole
+/// product); in f32 within the encoder product's rounding (the gemm crate picks its kernel by the
+/// block's shape).
+#[allow(clippy::too_many_arguments)]
+pub fn forward_encoded(
+    enc: Encoder,
+    x: &mut [f32],
+    h: &[f32],
+    w_ih: &[f32],
+    w_hh: &[f32],
+    b_ih: &[f32],
+    b_hh: &[f32],
+    h_out: &mut [f32],
+    saved: &mut [f32],
+    rows: usize,
+    din: usize,
+    d: usize,
+) {
+    assert!(
+        enc.obs.len() >= rows * enc.o && enc.w.len() >= din * enc.o && enc.b.len() >= din,
+        "gru::forward_encoded: obs [B, O], W_enc [I, O], b_enc [I]"
+    );
+    fused(
+        Some((enc, x)),
+        &[],
+        h,
+        (w_ih, w_hh, b_ih, b_hh),
+        h_out,
+        saved,
+        rows,
+        din,
+        d,
+    );
+}
+
+/// [`forward`] and [`forward_encoded`]: with `enc`, x is computed per block into its given
+/// buffer (and `x` is unused).
+#[allow(clippy::too_many_arguments)]
+fn fused(
+    enc: Option<(Encoder, &mut [f32])>,
+    x: &[f32],
+    h: &[f32],
+    (w_ih, w_hh, b_ih, b_hh): (&[f32], &[f32], &[f32], &[f32]),
+    h_out: &mut [f32],
+    saved: &mut [f32],
+    rows: usize,
+    din: usize,
+    d: usize,
+) {
+    use super::gemm::{row_major, transposed, Init, Prepared};
     if rows == 0 || d == 0 {
         return;
     }
@@ -487,6 +565,9 @@ pub fn forward(
     );
     let wi = Prepared::new(w_ih, transposed(din), din, 3 * d);
     let wh = Prepared::new(w_hh, transposed(d), d, 3 * d);
+    let we = enc
+        .as_ref()
+        .map(|(e, _)| Prepared::new(e.w, transposed(e.o), e.o, din));
     let c = if wi.bf16() {
         FUSED_ROWS_BF16
     } else {
@@ -495,28 +576,43 @@ pub fn forward(
     let g = 3 * d;
     // Read on this thread, used by the tasks on rayon's (as in `cell_forward_biased`).
     let level = super::simd::level();
-    h_out[..rows * d]
+    // One block: gi, gh of its rows, then the cell.
+    let block = |x: &[f32], h: &[f32], ho: &mut [f32], sv: &mut [f32]| {
+        let m = ho.len() / d;
+        super::scratch(&GATES, |buf| {
+            if buf.len() < 2 * c * g {
+                buf.resize(2 * c * g, 0.0);
+            }
+            let (gi, gh) = buf.split_at_mut(c * g);
+            wi.matmul(x, row_major(din), gi, m);
+            wh.matmul(h, row_major(d), gh, m);
+            let (gi, gh) = (&gi[..m * g], &gh[..m * g]);
+            super::simd::run_at(
+                level,
+                #[inline(always)]
+                || cell_forward_rows_f32(gi, gh, (b_ih, b_hh), h, ho, sv, d),
+            )
+        })
+    };
+    let outs = h_out[..rows * d]
         .par_chunks_mut(c * d)
         .zip(saved[..rows * 4 * d].par_chunks_mut(c * 4 * d))
-        .zip(x[..rows * din].par_chunks(c * din))
-        .zip(h[..rows * d].par_chunks(c * d))
-        .for_each(|(((ho, sv), x), h)| {
-            let m = ho.len() / d;
-            super::scratch(&GATES, |buf| {
-                if buf.len() < 2 * c * g {
-                    buf.resize(2 * c * g, 0.0);
-                }
-                let (gi, gh) = buf.split_at_mut(c * g);
-                wi.matmul(x, row_major(din), gi, m);
-                wh.matmul(h, row_major(d), gh, m);
-                let (gi, gh) = (&gi[..m * g], &gh[..m * g]);
-                super::simd::run_at(
-                    level,
-                    #[inline(always)]
-                    || cell_forward_rows_f32(gi, gh, (b_ih, b_hh), h, ho, sv, d),
-                )
-            })
-        });
+        .zip(h[..rows * d].par_chunks(c * d));
+    match (enc, we) {
+        (Some((e, xo)), Some(we)) => outs
+            .zip(xo[..rows * din].par_chunks_mut(c * din))
+            .zip(e.obs[..rows * e.o].par_chunks(c * e.o))
+            .for_each(|((((ho, sv), h), xb), ob)| {
+                let bias = Init::Bias(&e.b[..din]);
+                we.matmul_init(ob, row_major(e.o), bias, xb, ho.len() / d);
+                xb.iter_mut()
+                    .for_each(|v| *v = super::activation::relu_f32(*v));
+                block(xb, h, ho, sv)
+            }),
+        _ => outs
+            .zip(x[..rows * din].par_chunks(c * din))
+            .for_each(|(((ho, sv), h), xb)| block(xb, h, ho, sv)),
+    }
 }
 
 /// Fast f32 GRU backward, same contract as [`backward_naive`]: the fused cell backward into

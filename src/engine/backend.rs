@@ -411,6 +411,30 @@ pub trait Backend {
         din: usize,
         d: usize,
     );
+    /// The actor's encoder and GRU in one call: x [B, I] = relu(obs W_encᵀ + b_enc) (`enc` =
+    /// [obs [B, O], W_enc [I, O], b_enc [I]]; [`Backend::linear_forward_relu`] through `pre`
+    /// [B, I]), then [`Backend::gru_forward`] of x with `gru` = [W_ih, W_hh, b_ih, b_hh]. This
+    /// default runs the two (the GPU); the CPU fuses them by blocks of rows, x multiplied into
+    /// the gates while in cache (`cpu::gru::forward_encoded`; within the encoder product's
+    /// rounding of the two).
+    #[allow(clippy::too_many_arguments)]
+    fn encoder_gru_forward(
+        &self,
+        [obs, w_enc, b_enc]: [&Self::Buf; 3],
+        pre: &Self::Buf,
+        x: &Self::Buf,
+        h: &Self::Buf,
+        [w_ih, w_hh, b_ih, b_hh]: [&Self::Buf; 4],
+        h_out: &Self::Buf,
+        saved: &Self::Buf,
+        rows: usize,
+        o: usize,
+        din: usize,
+        d: usize,
+    ) {
+        self.linear_forward_relu(obs, w_enc, Some(b_enc), pre, x, rows, o, din);
+        self.gru_forward(x, h, w_ih, w_hh, b_ih, b_hh, h_out, saved, rows, din, d);
+    }
     /// dx (written, if given), dh (written); dW_ih, dW_hh, db_ih, db_hh (accumulated).
     fn gru_backward(
         &self,
@@ -1323,6 +1347,39 @@ impl Backend for CpuBackend {
                 let (ho, rest) = o.split_at_mut(1);
                 cpu::gru::forward(
                     r[0], r[1], r[2], r[3], r[4], r[5], ho[0], rest[0], rows, din, d,
+                )
+            }
+        )
+    }
+
+    fn encoder_gru_forward(
+        &self,
+        [obs, w_enc, b_enc]: [&CpuBuf; 3],
+        _pre: &CpuBuf,
+        x: &CpuBuf,
+        h: &CpuBuf,
+        [w_ih, w_hh, b_ih, b_hh]: [&CpuBuf; 4],
+        h_out: &CpuBuf,
+        saved: &CpuBuf,
+        rows: usize,
+        o: usize,
+        din: usize,
+        d: usize,
+    ) {
+        cpu_gemm!(
+            self,
+            [obs, w_enc, b_enc, h, w_ih, w_hh, b_ih, b_hh],
+            [x, h_out, saved],
+            |r, w| {
+                let [x, ho, sv] = w else { unreachable!() };
+                let enc = cpu::gru::Encoder {
+                    obs: r[0],
+                    w: r[1],
+                    b: r[2],
+                    o,
+                };
+                cpu::gru::forward_encoded(
+                    enc, x, r[3], r[4], r[5], r[6], r[7], ho, sv, rows, din, d,
                 )
             }
         )

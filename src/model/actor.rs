@@ -886,19 +886,17 @@ impl<B: Backend> Actor<B> {
         let folded = inference && self.dims.comm == Comm::Ac2c;
         a.inference = inference;
 
-        // 1. Encoder.
-        be.linear_forward_relu(obs, &p.enc_w, Some(&p.enc_b), &a.pre, &a.enc, rows, o, d);
-        // 2. GRU: c0 = h'.
-        be.gru_forward(
+        // 1–2. Encoder and GRU: c0 = h'.
+        be.encoder_gru_forward(
+            [obs, &p.enc_w, &p.enc_b],
+            &a.pre,
             &a.enc,
             h,
-            &p.gru_wih,
-            &p.gru_whh,
-            &p.gru_bih,
-            &p.gru_bhh,
+            [&p.gru_wih, &p.gru_whh, &p.gru_bih, &p.gru_bhh],
             &a.c0,
             &a.gru_saved,
             rows,
+            o,
             d,
             d,
         );
