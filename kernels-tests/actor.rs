@@ -845,29 +845,56 @@ fn forward_inference_in_bf16_is_as_close_to_f32_as_forward() {
     }
 }
 
+/// Activations of `forward_inference` refuse the backward, the controller's labels and its
+/// backward (each a panic naming forward_inference); a `forward` into the same buffers afterwards
+/// makes them usable again.
 #[test]
-#[should_panic(expected = "forward_inference")]
 fn inference_activations_refuse_a_backward() {
+    use std::panic::{catch_unwind, AssertUnwindSafe};
     let be = CpuBackend::new();
     let dims = inference_dims()[0];
     let rows = E * dims.agents;
-    let layout = actor::layout("actor", &dims);
-    let params = init_uniform(&layout, 3, |name, _| {
-        actor::init_bound("actor", &dims, name)
-    });
+    let (params, obs, h, _) = actor_inputs(dims, 3);
     let flat = be.upload(&params, "params");
     let a = Actor::new(&be, "actor", dims, &flat);
     let lb = upload_lists(&be, &lists(dims.agents, 0.8, 4));
     let lists = lists_of::<CpuBackend>(&lb);
-    let (obs, h) = (
-        be.zeros(rows * dims.obs, "obs"),
-        be.zeros(rows * dims.hidden, "h"),
-    );
-    let mut acts = a.alloc_acts(&be, rows);
-    a.forward_inference(&be, &obs, &h, &lists, Gate::Open, &mut acts);
+    let (obs, h) = (be.upload(&obs, "obs"), be.upload(&h, "h"));
     let grads = be.zeros(params.len(), "grads");
     let gv = a.grad_views(&be, &grads);
     let s = a.alloc_grad_scratch(&be, rows);
+    let ls = a.alloc_label_scratch(&be, rows);
     let dy = be.zeros(rows * dims.actions, "dy");
-    a.backward(&be, &obs, &h, &lists, &acts, &dy, None, &gv, &s);
+    let dlogit = be.zeros(rows, "dlogit");
+    let mut acts = a.alloc_acts(&be, rows);
+    a.forward_inference(&be, &obs, &h, &lists, Gate::Open, &mut acts);
+    type Pass<'a> = &'a dyn Fn(&ActorActs<CpuBackend>);
+    let passes: [(&str, Pass); 3] = [
+        ("backward", &|acts| {
+            a.backward(&be, &obs, &h, &lists, acts, &dy, None, &gv, &s)
+        }),
+        ("controller_labels", &|acts| {
+            a.controller_labels(&be, &lists, acts, LabelAct::Tanh, 0.1, &ls)
+        }),
+        ("controller_backward", &|acts| {
+            a.controller_backward(&be, acts, &dlogit, &gv, &s)
+        }),
+    ];
+    for (name, pass) in &passes {
+        let err = catch_unwind(AssertUnwindSafe(|| pass(&acts)))
+            .expect_err(&format!("{name} ran on forward_inference's activations"));
+        let msg = err
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| err.downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        assert!(
+            msg.contains("forward_inference"),
+            "{name}: panicked with {msg:?}"
+        );
+    }
+    a.forward(&be, &obs, &h, &lists, Gate::Open, &mut acts);
+    for (_, pass) in &passes {
+        pass(&acts);
+    }
 }

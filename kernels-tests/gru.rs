@@ -1027,8 +1027,8 @@ fn gru_forward_fused_is_the_products_then_the_cell() {
 /// of rows) against the same backend's `linear_forward_relu` then `gru_forward`: x, h' and every
 /// saved gate. In bf16 (where AMX runs) bit for bit (the encoder's bias starts the accumulators
 /// in both); in f32 within the encoder product's rounding (the gemm crate's kernel depends on
-/// the block's shape) carried through the GRU; the GPU (the trait's composition) equal to
-/// itself run as the two ops. Row counts around the blocks (128 in bf16, 512 in f32), about half
+/// the block's shape) carried through the GRU; the GPU (the trait's composition) within that
+/// tolerance of the CPU's fused call. Row counts around the blocks (128 in bf16, 512 in f32), about half
 /// the encoder outputs negative (the relu cuts). Outputs start as NaN (each is written).
 #[test]
 fn encoder_gru_forward_is_the_encoder_then_the_gru() {
@@ -1113,9 +1113,12 @@ fn encoder_gru_forward_is_the_encoder_then_the_gru() {
             }
         }
         if let Some(gb) = &g {
-            let [fused, two] = run(gb, &c, &obs, &w_enc, &b_enc, o);
-            for ((name, got), want) in names.iter().zip(&fused).zip(&two) {
-                assert_eq!(got, want, "{} gpu {name}: not the two ops' bits", c.name());
+            // The GPU runs the two ops; against the CPU's fused call.
+            let [gpu_fused, _] = run(gb, &c, &obs, &w_enc, &b_enc, o);
+            for ((name, got), want) in names.iter().zip(&gpu_fused).zip(&fused) {
+                let atol = atol_for_sum(o + din + d);
+                let what = format!("{} gpu vs cpu {name}", c.name());
+                assert_close(&what, got, want, &[], atol, RTOL);
             }
         }
     }

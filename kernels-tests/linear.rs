@@ -971,6 +971,18 @@ fn linear_forward_rows_tanh_is_the_rows_then_tanh() {
                 y, want,
                 "rows_tanh cpu f32 {name}: not the composition's bits"
             );
+            // And against the plain loops through std's tanh (the scatter checked on its own).
+            let mut plain = vec![0.0; rows * dout];
+            cpu::linear::forward_rows_naive(&x, &w, mask, &mut plain, rows, din, dout);
+            plain.iter_mut().for_each(|v| *v = v.tanh());
+            assert_close(
+                &format!("rows_tanh cpu f32 {name} vs the plain loops"),
+                &y,
+                &plain,
+                &[("row", rows), ("out", dout)],
+                atol_for_sum(din),
+                RTOL,
+            );
             assert!(
                 pre.iter().all(|&v| v == 7.0),
                 "rows_tanh cpu {name}: pre written"

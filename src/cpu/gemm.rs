@@ -222,7 +222,8 @@ impl<'a> Prepared<'a> {
 
     /// [`Prepared::matmul`] with C starting as `init` says (in bf16 a bias is the AMX
     /// accumulators' start, as in [`matmul_init`]; in f32 it is seeded into C first), so a block
-    /// of rows of a biased layer is, in bf16, bit for bit those rows of [`matmul_init`]'s.
+    /// of rows of a biased layer is, in bf16, bit for bit those rows of [`matmul_init`]'s (for
+    /// the shapes it does not send to [`super::thin`]).
     pub fn matmul_init(&self, a: &[f32], sa: Strides, init: Init, c: &mut [f32], m: usize) {
         let (n, k) = (self.n, self.k);
         check_extent(a.len(), sa, m, k, "A");

@@ -505,9 +505,10 @@ pub struct Encoder<'a> {
 /// writes its rows of x = relu(obs W_encᵀ + b_enc) into `x` [B, I] (the backward's input) and
 /// multiplies them into gi while they are still in cache, so x is not read back from memory and
 /// the relu is no pass of its own. The same result as `linear::forward_relu` then [`forward`]:
-/// in bf16 bit for bit (the encoder's bias starts the AMX accumulators, as in the whole
-/// product); in f32 within the encoder product's rounding (the gemm crate picks its kernel by the
-/// block's shape).
+/// in bf16 bit for bit where O and I are above 4 (the encoder's bias starts the AMX
+/// accumulators, as in the whole product; thinner layers go to `cpu::thin` unfused); in f32
+/// within the encoder product's rounding (the gemm crate picks its kernel by the block's
+/// shape).
 #[allow(clippy::too_many_arguments)]
 pub fn forward_encoded(
     enc: Encoder,
@@ -523,6 +524,10 @@ pub fn forward_encoded(
     din: usize,
     d: usize,
 ) {
+    assert!(
+        enc.o > 0,
+        "gru::forward_encoded: the observation has no columns (O = 0)"
+    );
     assert!(
         enc.obs.len() >= rows * enc.o && enc.w.len() >= din * enc.o && enc.b.len() >= din,
         "gru::forward_encoded: obs [B, O], W_enc [I, O], b_enc [I]"

@@ -416,7 +416,7 @@ pub trait Backend {
     /// [B, I]), then [`Backend::gru_forward`] of x with `gru` = [W_ih, W_hh, b_ih, b_hh]. This
     /// default runs the two (the GPU); the CPU fuses them by blocks of rows, x multiplied into
     /// the gates while in cache (`cpu::gru::forward_encoded`; within the encoder product's
-    /// rounding of the two).
+    /// rounding of the two, in bf16 their bits) and leaves `pre` alone.
     #[allow(clippy::too_many_arguments)]
     fn encoder_gru_forward(
         &self,

@@ -357,7 +357,8 @@ pub enum CommActs<B: Backend> {
         /// (1/0).
         needed: B::Buf,
         /// [Wk1ᵀ Wq1, Wk2ᵀ Wq2] [D, D]: each round's q and k folded into one matrix, written by
-        /// [`Actor::forward_inference`] (q' = (Wkᵀ Wq) c scores against c itself).
+        /// [`Actor::forward_inference`] (q' = (Wkᵀ Wq) c scores against c itself; round two's
+        /// only when its gate is not shut).
         folded: [B::Buf; 2],
     },
     Tarmac {
@@ -447,8 +448,8 @@ impl<B: Backend> ActorActs<B> {
     fn check_not_inference(&self) {
         assert!(
             !self.inference,
-            "actor: these activations are from forward_inference (q and k folded, no round-two \
-             k, v); a backward or the controller labels need Actor::forward's"
+            "actor: these activations are from forward_inference, which keeps nothing a backward \
+             or the controller labels read; run Actor::forward for those"
         );
     }
 
@@ -840,7 +841,9 @@ impl<B: Backend> Actor<B> {
 
     /// The forward for acting, where no backward follows (rollouts, evaluation, the target
     /// actor): the same function as [`Actor::forward`], computed with less work, its y, value,
-    /// p, z, c0, c1, c2 within the products' rounding of the forward's. AC2C's attention is
+    /// p, c0, c1, c2 within the products' rounding of the forward's. z is the threshold of p, so
+    /// it can differ where p is within that rounding of T (and that row's c2 and y with it), as
+    /// it already can between forwards over different row counts. AC2C's attention is
     /// linear in q and k and in v (DESIGN §2: no bias), so
     /// - each round scores q'_i = (Wkᵀ Wq) c_i against c_j itself (q'_i · c_j = q_i · k_j): one
     ///   [D, D] product per round ([`CommActs::Ac2c`]'s `folded`) instead of the k projection;
@@ -1061,7 +1064,7 @@ impl<B: Backend> Actor<B> {
         // (Wkᵀ Wq)[o, i] = Σ_r Wk[r, o] Wq[r, i]: the weight gradient of rows Wq, dy Wk.
         let fold = |wq: &B::Buf, wk: &B::Buf, m: &B::Buf| {
             be.clear(m);
-            be.linear_weight_grads_many(wq, &[m], &[wk], &[m], d, d, d);
+            be.linear_weight_grads_many(wq, &[wk], &[wk], &[m], d, d, d);
         };
         // 3. Round one over N1 ∪ self: keys c0.
         fold(wq1, wk1, &folded[0]);
