@@ -796,7 +796,8 @@ fn forward_inference_is_forward() {
 
 /// In bf16 the folded products round differently from the forward's (Wkᵀ Wq is rounded to
 /// bf16 once, q and k are not): the inference outputs must be as close to the f32 forward as
-/// the bf16 forward's are (within twice its error, plus an f32-sized slack).
+/// the bf16 forward's are (within twice its error, plus an f32-sized slack), in all three gate
+/// modes.
 #[test]
 fn forward_inference_in_bf16_is_as_close_to_f32_as_forward() {
     if !amx("forward_inference_in_bf16_is_as_close_to_f32_as_forward") {
@@ -822,11 +823,31 @@ fn forward_inference_in_bf16_is_as_close_to_f32_as_forward() {
             }
             acting_outputs(be, &acts)
         };
-        // Gates shut or open everywhere, so that bf16's p cannot flip a z.
-        for gate in [Gate::Open, Gate::Closed] {
+        // The learned gate's threshold in the widest gap of the f32 p, asserted wider than
+        // bf16's error on p (so no z flips between the three runs), and the gates open or shut
+        // everywhere.
+        let p_of =
+            |out: &[(&str, Vec<f32>)]| out.iter().find(|(w, _)| *w == "p").expect("p").1.clone();
+        let p32 = p_of(&run(&f32_be, false, Gate::Open));
+        let t = threshold_in_gap(&p32);
+        for gate in [Gate::Learned { threshold: t }, Gate::Open, Gate::Closed] {
             let truth = run(&f32_be, false, gate);
             let fwd = run(&bf16_be, false, gate);
             let inf = run(&bf16_be, true, gate);
+            if let Gate::Learned { .. } = gate {
+                let margin = p32.iter().map(|&p| (p - t).abs()).fold(f32::MAX, f32::min);
+                for (name, out) in [("forward", &fwd), ("inference", &inf)] {
+                    let err = p_of(out)
+                        .iter()
+                        .zip(&p32)
+                        .map(|(a, b)| (a - b).abs())
+                        .fold(0f32, f32::max);
+                    assert!(
+                        err < margin,
+                        "bf16 {name}'s p is {err:e} from f32's, more than the threshold's margin {margin:e}"
+                    );
+                }
+            }
             for ((what, t), ((_, f), (_, i))) in truth.iter().zip(fwd.iter().zip(&inf)) {
                 let max_err = |x: &[f32]| {
                     x.iter()
