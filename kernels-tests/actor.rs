@@ -256,33 +256,13 @@ fn check(dims: ActorDims, seed: u64) {
 #[test]
 fn actor_forward_backward_matches_cpu() {
     // DDPG-style actor (U = 2 forces), hidden size off the 4-wide tiles.
-    check(
-        ActorDims {
-            agents: 5,
-            obs: 13,
-            hidden: 30,
-            actions: 2,
-            value_head: false,
-            comm: Comm::Ac2c,
-        },
-        11,
-    );
+    check(actor_shapes()[0], 11);
 }
 
 #[test]
 fn actor_with_value_head_matches_cpu() {
     // REINFORCE-style actor (gas/brake logits + value), the model's D = 128, vec4 matmul paths.
-    check(
-        ActorDims {
-            agents: 6,
-            obs: 29,
-            hidden: 128,
-            actions: 2,
-            value_head: true,
-            comm: Comm::Ac2c,
-        },
-        12,
-    );
+    check(actor_shapes()[1], 12);
 }
 
 /// Σ dy ⊙ y + Σ dv ⊙ value (the policy-path loss whose gradient `backward` computes) and
@@ -760,7 +740,7 @@ fn check_inference<B: Backend>(be: &B, name: &str, dims: ActorDims, seed: u64, t
 
 /// The two actor shapes of these tests: DDPG-style off the 4-wide tiles, REINFORCE-style at
 /// the model's D = 128 with the value head.
-fn inference_dims() -> [ActorDims; 2] {
+fn actor_shapes() -> [ActorDims; 2] {
     [
         ActorDims {
             agents: 5,
@@ -785,7 +765,7 @@ fn inference_dims() -> [ActorDims; 2] {
 fn forward_inference_is_forward() {
     let cpu_be = CpuBackend::new();
     let g = gpu("forward_inference_is_forward").map(GpuBackend::new);
-    for (j, dims) in inference_dims().into_iter().enumerate() {
+    for (j, dims) in actor_shapes().into_iter().enumerate() {
         let seed = 40 + j as u64;
         check_inference(&cpu_be, "cpu", dims, seed, (ATOL, RTOL));
         if let Some(g) = &g {
@@ -804,7 +784,7 @@ fn forward_inference_in_bf16_is_as_close_to_f32_as_forward() {
         return;
     }
     let (f32_be, bf16_be) = (CpuBackend::new(), CpuBackend::bf16().expect("AMX"));
-    for (j, dims) in inference_dims().into_iter().enumerate() {
+    for (j, dims) in actor_shapes().into_iter().enumerate() {
         let seed = 40 + j as u64;
         let rows = E * dims.agents;
         let (params, obs, h, _) = actor_inputs(dims, seed);
@@ -873,7 +853,7 @@ fn forward_inference_in_bf16_is_as_close_to_f32_as_forward() {
 fn inference_activations_refuse_a_backward() {
     use std::panic::{catch_unwind, AssertUnwindSafe};
     let be = CpuBackend::new();
-    let dims = inference_dims()[0];
+    let dims = actor_shapes()[0];
     let rows = E * dims.agents;
     let (params, obs, h, _) = actor_inputs(dims, 3);
     let flat = be.upload(&params, "params");

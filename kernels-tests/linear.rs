@@ -31,6 +31,25 @@ fn inputs(
     (x, w, b, dy)
 }
 
+/// Seeded inputs of a layer over blocks of `widths` columns: each block [rows, width], W
+/// [dout, Σ widths] and b [dout], all U(−1, 1), and the RNG to draw more from.
+fn cat_inputs(
+    seed: u64,
+    rows: usize,
+    widths: &[usize],
+    dout: usize,
+) -> (Vec<Vec<f32>>, Vec<f32>, Vec<f32>, rand::rngs::StdRng) {
+    let mut r = rng(seed);
+    let xs = widths
+        .iter()
+        .map(|&c| uniform(&mut r, rows * c, -1.0, 1.0))
+        .collect();
+    let din: usize = widths.iter().sum();
+    let w = uniform(&mut r, dout * din, -1.0, 1.0);
+    let b = uniform(&mut r, dout, -1.0, 1.0);
+    (xs, w, b, r)
+}
+
 #[test]
 fn linear_forward_matches_cpu() {
     let Some(g) = gpu("linear_forward_matches_cpu") else {
@@ -556,13 +575,7 @@ fn linear_cat_matches_concat_then_linear() {
     let g = gpu("linear_cat_matches_concat_then_linear").map(GpuBackend::new);
     for (ci, &(rows, widths, dout)) in CASES.iter().enumerate() {
         let din: usize = widths.iter().sum();
-        let mut r = rng(900 + ci as u64);
-        let xs: Vec<Vec<f32>> = widths
-            .iter()
-            .map(|&c| uniform(&mut r, rows * c, -1.0, 1.0))
-            .collect();
-        let w = uniform(&mut r, dout * din, -1.0, 1.0);
-        let b = uniform(&mut r, dout, -1.0, 1.0);
+        let (xs, w, b, mut r) = cat_inputs(900 + ci as u64, rows, widths, dout);
         let dy = uniform(&mut r, rows * dout, -1.0, 1.0);
         let (dw0, db0) = (
             uniform(&mut r, dout * din, -1.0, 1.0),
@@ -701,13 +714,7 @@ fn linear_relu_is_the_layer_then_relu() {
     let g = gpu("linear_relu_is_the_layer_then_relu").map(GpuBackend::new);
     for (ci, &(rows, widths, dout)) in CASES.iter().enumerate() {
         let din: usize = widths.iter().sum();
-        let mut r = rng(950 + ci as u64);
-        let xs: Vec<Vec<f32>> = widths
-            .iter()
-            .map(|&w| uniform(&mut r, rows * w, -1.0, 1.0))
-            .collect();
-        let w = uniform(&mut r, dout * din, -1.0, 1.0);
-        let b = uniform(&mut r, dout, -1.0, 1.0);
+        let (xs, w, b, _) = cat_inputs(950 + ci as u64, rows, widths, dout);
         for bias in [Some(&b[..]), None] {
             let name = format!(
                 "rows={rows} widths={widths:?} dout={dout} bias={}",
@@ -1065,13 +1072,7 @@ fn linear_forward_cat_relu_rows_skips_the_zero_rows() {
     for (ci, &(rows, widths, dout)) in CASES.iter().enumerate() {
         let din: usize = widths.iter().sum();
         let kl = *widths.last().expect("a block");
-        let mut r = rng(900 + ci as u64);
-        let xs: Vec<Vec<f32>> = widths
-            .iter()
-            .map(|&w| uniform(&mut r, rows * w, -1.0, 1.0))
-            .collect();
-        let w = uniform(&mut r, dout * din, -1.0, 1.0);
-        let b = uniform(&mut r, dout, -1.0, 1.0);
+        let (xs, w, b, _) = cat_inputs(900 + ci as u64, rows, widths, dout);
         for (mi, mask) in masks(rows, 910 + ci as u64).iter().enumerate() {
             // The guarantee: the last block is 0 on the masked rows (NaN for the CPU, which
             // must not read them).

@@ -238,16 +238,8 @@ impl<'a> Prepared<'a> {
             Init::Zero => false,
             Init::Accumulate => true,
             Init::Bias(bias) => {
-                // On this thread (seed_bias would hand the rows to rayon).
-                assert_eq!(
-                    bias.len(),
-                    n,
-                    "matmul: bias has {} entries, expected {n}",
-                    bias.len()
-                );
-                c[..m * n]
-                    .chunks_exact_mut(n)
-                    .for_each(|row| row.copy_from_slice(bias));
+                // On this thread (seed_bias hands the rows to rayon).
+                seed_rows(bias, &mut c[..m * n], n);
                 true
             }
         };
@@ -492,16 +484,20 @@ pub fn matmul_shared_b(
 /// Every row of C [m, n] = bias (row blocks in parallel).
 fn seed_bias(bias: &[f32], c: &mut [f32], m: usize, n: usize) {
     use rayon::prelude::*;
+    let rb = crate::cpu::ROW_CHUNK;
+    c[..m * n]
+        .par_chunks_mut(rb * n.max(1))
+        .for_each(|blk| seed_rows(bias, blk, n));
+}
+
+/// Every row of `c` [·, n] = bias, on this thread (n ≥ 1).
+fn seed_rows(bias: &[f32], c: &mut [f32], n: usize) {
     assert_eq!(
         bias.len(),
         n,
         "matmul: bias has {} entries, expected {n}",
         bias.len()
     );
-    let rb = crate::cpu::ROW_CHUNK;
-    c[..m * n].par_chunks_mut(rb * n.max(1)).for_each(|blk| {
-        for row in blk.chunks_exact_mut(n) {
-            row.copy_from_slice(bias);
-        }
-    });
+    c.chunks_exact_mut(n)
+        .for_each(|row| row.copy_from_slice(bias));
 }

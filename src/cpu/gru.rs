@@ -570,9 +570,6 @@ fn fused(
     );
     let wi = Prepared::new(w_ih, transposed(din), din, 3 * d);
     let wh = Prepared::new(w_hh, transposed(d), d, 3 * d);
-    let we = enc
-        .as_ref()
-        .map(|(e, _)| Prepared::new(e.w, transposed(e.o), e.o, din));
     let c = if wi.bf16() {
         FUSED_ROWS_BF16
     } else {
@@ -603,18 +600,21 @@ fn fused(
         .par_chunks_mut(c * d)
         .zip(saved[..rows * 4 * d].par_chunks_mut(c * 4 * d))
         .zip(h[..rows * d].par_chunks(c * d));
-    match (enc, we) {
-        (Some((e, xo)), Some(we)) => outs
-            .zip(xo[..rows * din].par_chunks_mut(c * din))
-            .zip(e.obs[..rows * e.o].par_chunks(c * e.o))
-            .for_each(|((((ho, sv), h), xb), ob)| {
-                let bias = Init::Bias(&e.b[..din]);
-                we.matmul_init(ob, row_major(e.o), bias, xb, ho.len() / d);
-                xb.iter_mut()
-                    .for_each(|v| *v = super::activation::relu_f32(*v));
-                block(xb, h, ho, sv)
-            }),
-        _ => outs
+    match enc {
+        Some((e, xo)) => {
+            // Prepared here, on the calling thread (the precision is its).
+            let we = Prepared::new(e.w, transposed(e.o), e.o, din);
+            outs.zip(xo[..rows * din].par_chunks_mut(c * din))
+                .zip(e.obs[..rows * e.o].par_chunks(c * e.o))
+                .for_each(|((((ho, sv), h), xb), ob)| {
+                    let bias = Init::Bias(&e.b[..din]);
+                    we.matmul_init(ob, row_major(e.o), bias, xb, ho.len() / d);
+                    xb.iter_mut()
+                        .for_each(|v| *v = super::activation::relu_f32(*v));
+                    block(xb, h, ho, sv)
+                })
+        }
+        None => outs
             .zip(x[..rows * din].par_chunks(c * din))
             .for_each(|(((ho, sv), h), xb)| block(xb, h, ho, sv)),
     }

@@ -791,11 +791,14 @@ impl CpuBackend {
     }
 
     /// `cpu::linear::forward_cat` over the blocks' views (then relu where `relu`): the CPU's
-    /// [`Backend::linear_forward_cat`] and [`Backend::linear_forward_cat_relu`].
+    /// [`Backend::linear_forward_cat`] and [`Backend::linear_forward_cat_relu`]; with
+    /// `last_rows`, `cpu::linear::forward_cat_rows` (the last block's product on the rows it
+    /// keeps: [`Backend::linear_forward_cat_relu_rows`]).
     #[allow(clippy::too_many_arguments)]
     fn forward_cat(
         &self,
         xs: &[(&CpuBuf, usize)],
+        last_rows: Option<&CpuBuf>,
         w: &CpuBuf,
         b: Option<&CpuBuf>,
         y: &CpuBuf,
@@ -804,12 +807,24 @@ impl CpuBackend {
         relu: bool,
     ) {
         let n = xs.len();
-        let reads: Vec<&CpuBuf> = xs.iter().map(|&(x, _)| x).chain([w]).chain(b).collect();
+        let reads: Vec<&CpuBuf> = xs
+            .iter()
+            .map(|&(x, _)| x)
+            .chain([w])
+            .chain(b)
+            .chain(last_rows)
+            .collect();
+        let mut s = self.rows_scratch.borrow_mut();
         cpu::gemm::with_precision(self.precision, || {
             CpuBuf::borrow_set(&reads, &[y], |r, o| {
                 let blocks = cat_blocks(&r[..n], xs);
                 let b = b.map(|_| r[n + 1]);
-                cpu::linear::forward_cat(&blocks, r[n], b, o[0], rows, dout, relu)
+                match last_rows.map(|_| r[r.len() - 1]) {
+                    Some(mask) => cpu::linear::forward_cat_rows(
+                        &blocks, mask, r[n], b, o[0], &mut s, rows, dout, relu,
+                    ),
+                    None => cpu::linear::forward_cat(&blocks, r[n], b, o[0], rows, dout, relu),
+                }
             })
         })
     }
@@ -1061,7 +1076,7 @@ impl Backend for CpuBackend {
         rows: usize,
         dout: usize,
     ) {
-        self.forward_cat(xs, w, b, y, rows, dout, false)
+        self.forward_cat(xs, None, w, b, y, rows, dout, false)
     }
 
     fn linear_forward_relu(
@@ -1102,7 +1117,7 @@ impl Backend for CpuBackend {
         rows: usize,
         dout: usize,
     ) {
-        self.forward_cat(xs, w, b, y, rows, dout, true)
+        self.forward_cat(xs, None, w, b, y, rows, dout, true)
     }
 
     fn linear_forward_cat_relu_rows(
@@ -1117,31 +1132,7 @@ impl Backend for CpuBackend {
         rows: usize,
         dout: usize,
     ) {
-        let n = xs.len();
-        let mut s = self.rows_scratch.borrow_mut();
-        let reads: Vec<&CpuBuf> = xs
-            .iter()
-            .map(|&(x, _)| x)
-            .chain([mask, w])
-            .chain(b)
-            .collect();
-        cpu::gemm::with_precision(self.precision, || {
-            CpuBuf::borrow_set(&reads, &[y], |r, o| {
-                let blocks = cat_blocks(&r[..n], xs);
-                let b = b.map(|_| r[n + 2]);
-                cpu::linear::forward_cat_rows(
-                    &blocks,
-                    r[n],
-                    r[n + 1],
-                    b,
-                    o[0],
-                    &mut s,
-                    rows,
-                    dout,
-                    true,
-                )
-            })
-        })
+        self.forward_cat(xs, Some(mask), w, b, y, rows, dout, true)
     }
 
     fn linear_backward_cat(

@@ -913,27 +913,10 @@ impl<B: Backend> Actor<B> {
             a.gate = Gate::Open;
             self.baseline_forward(be, lists, a);
         }
-        // 6. Policy (and value) head on [c0; c1; c2].
+        // 6. Policy (and value) head on [c0; c1; c2]; acting skips c2 where z = 0 (it is 0).
+        let c2_rows = (folded && a.gate != Gate::Open).then_some(&a.z);
         let c = [&a.c0, &a.c1, &a.c2];
-        if folded && a.gate != Gate::Open {
-            // c2 = 0 where z = 0.
-            let (d, u) = (self.dims.hidden, self.dims.actions);
-            let c = c.map(|ci| (ci, d));
-            be.linear_forward_cat_relu_rows(
-                &c,
-                &a.z,
-                &a.cat012,
-                &p.pol0_w,
-                Some(&p.pol0_b),
-                &a.pre,
-                &a.hid,
-                rows,
-                d,
-            );
-            be.linear_forward(&a.hid, &p.pol1_w, Some(&p.pol1_b), &a.y, rows, d, u);
-        } else {
-            self.head(be, rows, c, &a.cat012, &a.pre, &a.hid, &a.y);
-        }
+        self.head(be, rows, c, c2_rows, &a.cat012, &a.pre, &a.hid, &a.y);
         if let (Some((w, b)), Some(v)) = (&p.value, &a.value) {
             be.linear_forward(&a.hid, w, Some(b), v, rows, d, 1);
         }
@@ -1178,13 +1161,15 @@ impl<B: Backend> Actor<B> {
     }
 
     /// The policy head: y [B, U] = W_p2 relu(W_p1 [c0; c1; c2] + b_p1) + b_p2, through the
-    /// scratch cat [B, 3D], pre [B, D] and hid [B, D].
+    /// scratch cat [B, 3D], pre [B, D] and hid [B, D]. With `c2_rows` (c2 is 0 where it is 0),
+    /// c2's product is formed on its kept rows only ([`Backend::linear_forward_cat_relu_rows`]).
     #[allow(clippy::too_many_arguments)]
     fn head(
         &self,
         be: &B,
         rows: usize,
         c: [&B::Buf; 3],
+        c2_rows: Option<&B::Buf>,
         cat: &B::Buf,
         pre: &B::Buf,
         hid: &B::Buf,
@@ -1193,7 +1178,11 @@ impl<B: Backend> Actor<B> {
         let (d, u) = (self.dims.hidden, self.dims.actions);
         let p = &self.params;
         let c = c.map(|ci| (ci, d));
-        be.linear_forward_cat_relu(&c, cat, &p.pol0_w, Some(&p.pol0_b), pre, hid, rows, d);
+        let (w, b) = (&p.pol0_w, Some(&p.pol0_b));
+        match c2_rows {
+            Some(m) => be.linear_forward_cat_relu_rows(&c, m, cat, w, b, pre, hid, rows, d),
+            None => be.linear_forward_cat_relu(&c, cat, w, b, pre, hid, rows, d),
+        }
         be.linear_forward(hid, &p.pol1_w, Some(&p.pol1_b), y, rows, d, u);
     }
 
@@ -1273,6 +1262,7 @@ impl<B: Backend> Actor<B> {
             be,
             rows,
             [&a.c0, &a.c1, &s.c2_other],
+            None,
             &s.cat,
             &s.pre,
             &s.hid,
