@@ -585,7 +585,7 @@ fn cpu_cases() -> Vec<Case> {
     v
 }
 
-/// The fast path (per-env dot products with lane j = agent j where the CPU has AVX-512F, else
+/// The fast path (per-env dot products with lane j = agent j where the CPU has AVX2 or AVX-512F, else
 /// four accumulators) keeps the plain loops' summation order exactly, so it agrees with them bit
 /// for bit, except `out` with tanh, where the fast path's rational tanh is within 4.1e-7 of
 /// libm's (the tanh argument itself is bit-identical). Checked at every vector level this CPU has

@@ -462,11 +462,16 @@ fn set_dots(
 /// the plain loop's chain, so bit for bit [`dots`]): b's rows are transposed once per env into
 /// [D][L] (L = N rounded up to 16 lanes, zero padded), then each requested row i runs
 /// Σ_c a_i[c] · bᵀ[c][·] with lane j = agent j, four rows side by side. Built where the CPU has
-/// AVX-512F ([`EnvDots::new`] gives `None` below [`Level::Avx512`], and the callers use [`dots`]).
+/// AVX2 or AVX-512F ([`EnvDots::new`] gives `None` below [`Level::Avx2`], and the callers use
+/// [`dots`]): with AVX-512F through the intrinsics below, with AVX2 through the same loops
+/// transposed in 8 × 8 blocks ([`transpose_rows_avx2`]) and the dots written portably
+/// ([`env_dots4_portable`]), which the caller's [`super::simd::run_at`] compiles 8 lanes wide.
 struct EnvDots {
     n: usize,
     d: usize,
     lanes: usize,
+    /// The AVX-512F intrinsics (else the portable loops).
+    wide: bool,
     /// bᵀ [D][L]
     bt: Vec<f32>,
     /// a_i · b_j at [i·L + j]
@@ -477,13 +482,14 @@ struct EnvDots {
 
 impl EnvDots {
     fn new(level: Level, n: usize, d: usize) -> Option<EnvDots> {
-        #[cfg(target_arch = "x86_64")]
-        if level.min(Level::detected()) == Level::Avx512 {
+        let level = level.min(Level::detected());
+        if level >= Level::Avx2 {
             let lanes = n.div_ceil(16) * 16;
             return Some(EnvDots {
                 n,
                 d,
                 lanes,
+                wide: cfg!(target_arch = "x86_64") && level == Level::Avx512,
                 bt: vec![0.0; d * lanes],
                 all: vec![0.0; n * lanes],
                 rows: Vec::with_capacity(n),
@@ -502,17 +508,32 @@ impl EnvDots {
             // A gated round with the whole env closed: nothing to transpose.
             return;
         }
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: `new` built self only where AVX-512F is present; bt is [D][L].
-        unsafe {
-            transpose_rows(&b[..n * d], n, d, l, &mut self.bt)
-        };
-        #[cfg(target_arch = "x86_64")]
+        if self.wide {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `wide` is set only where AVX-512F is present; bt is [D][L].
+            unsafe {
+                transpose_rows(&b[..n * d], n, d, l, &mut self.bt)
+            };
+        } else {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `new` built self only where AVX2 is present; bt is [D][L].
+            unsafe {
+                transpose_rows_avx2(&b[..n * d], n, d, l, &mut self.bt)
+            };
+        }
         for group in self.rows.chunks(4) {
             // Short groups repeat their last row (computed twice, stored once per copy).
             let g = |t: usize| group[t.min(group.len() - 1)];
-            // SAFETY: `new` built self only where AVX-512F is present; the rows are below N.
-            unsafe { env_dots4(a, &self.bt, &mut self.all, [g(0), g(1), g(2), g(3)], d, l) };
+            let rows = [g(0), g(1), g(2), g(3)];
+            if self.wide {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: `wide` is set only where AVX-512F is present; the rows are below N.
+                unsafe {
+                    env_dots4(a, &self.bt, &mut self.all, rows, d, l)
+                };
+            } else {
+                env_dots4_portable(a, &self.bt, &mut self.all, rows, d, l);
+            }
         }
     }
 
@@ -578,6 +599,94 @@ unsafe fn env_dots4(a: &[f32], bt: &[f32], all: &mut [f32], rows: [usize; 4], d:
         }
         for t in 0..4 {
             _mm512_storeu_ps(all[rows[t] * l + lb..][..16].as_mut_ptr(), acc[t]);
+        }
+    }
+}
+
+/// [`transpose_rows`] with AVX2: bt[c·L + j] = b[j·D + c] for j < N (lanes N .. L stay 0), 8 × 8
+/// blocks through registers, the columns past the last whole 8 one at a time.
+///
+/// # Safety
+/// The CPU has AVX2; `b` is [N, D], `bt` [D][L], N ≤ L, L a multiple of 8.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn transpose_rows_avx2(b: &[f32], n: usize, d: usize, l: usize, bt: &mut [f32]) {
+    use std::arch::x86_64::*;
+    assert!(b.len() >= n * d && bt.len() >= d * l && n <= l);
+    let whole = d / 8 * 8;
+    for j0 in (0..n).step_by(8) {
+        let jn = (n - j0).min(8);
+        for c0 in (0..whole).step_by(8) {
+            let mut r = [_mm256_setzero_ps(); 8];
+            for (t, x) in r[..jn].iter_mut().enumerate() {
+                *x = _mm256_loadu_ps(b.as_ptr().add((j0 + t) * d + c0));
+            }
+            // Pairs of rows interleaved, then pairs of pairs, then the 128-bit halves.
+            let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+            let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+            let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+            let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+            let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+            let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+            let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+            let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+            let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+            let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+            let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+            let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+            let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+            let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+            let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+            let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+            let cols = [
+                _mm256_permute2f128_ps::<0x20>(u0, u4),
+                _mm256_permute2f128_ps::<0x20>(u1, u5),
+                _mm256_permute2f128_ps::<0x20>(u2, u6),
+                _mm256_permute2f128_ps::<0x20>(u3, u7),
+                _mm256_permute2f128_ps::<0x31>(u0, u4),
+                _mm256_permute2f128_ps::<0x31>(u1, u5),
+                _mm256_permute2f128_ps::<0x31>(u2, u6),
+                _mm256_permute2f128_ps::<0x31>(u3, u7),
+            ];
+            for (cc, x) in cols.iter().enumerate() {
+                _mm256_storeu_ps(bt.as_mut_ptr().add((c0 + cc) * l + j0), *x);
+            }
+        }
+        for j in j0..j0 + jn {
+            for c in whole..d {
+                bt[c * l + j] = b[j * d + c];
+            }
+        }
+    }
+}
+
+/// [`env_dots4`] as plain loops over 16-lane arrays (mul, then add, per lane, c ascending: the
+/// same operations in the same order, so the same bits), vectorised by the caller's
+/// [`super::simd::run_at`].
+#[inline(always)]
+fn env_dots4_portable(
+    a: &[f32],
+    bt: &[f32],
+    all: &mut [f32],
+    rows: [usize; 4],
+    d: usize,
+    l: usize,
+) {
+    let a_rows: [&[f32]; 4] = rows.map(|i| &a[i * d..(i + 1) * d]);
+    let bt = &bt[..d * l];
+    for lb in (0..l).step_by(16) {
+        let mut acc = [[0.0f32; 16]; 4];
+        for c in 0..d {
+            let kv: &[f32; 16] = bt[c * l + lb..][..16].try_into().unwrap();
+            for (acc, row) in acc.iter_mut().zip(&a_rows) {
+                let x = row[c];
+                for (h, &k) in acc.iter_mut().zip(kv) {
+                    *h += x * k;
+                }
+            }
+        }
+        for (t, acc) in acc.iter().enumerate() {
+            all[rows[t] * l + lb..][..16].copy_from_slice(acc);
         }
     }
 }

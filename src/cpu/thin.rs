@@ -129,7 +129,8 @@ fn start(init: Init, old: f32, j: usize, s: f32) -> f32 {
 
 /// Whether this thread's kernels take the AVX-512 loops (the CPU has AVX-512F and
 /// [`super::simd::with_level`] does not cap it). Both paths do the same operations in the same
-/// order, lane by lane, so they agree bit for bit.
+/// order, lane by lane, so they agree bit for bit. The portable loops run under
+/// [`super::simd::run_at`] at this thread's level, so with AVX2 they are compiled 8 lanes wide.
 fn wide() -> bool {
     cfg!(target_arch = "x86_64") && super::simd::level() == super::simd::Level::Avx512
 }
@@ -163,30 +164,37 @@ fn few_columns_n<const BF16: bool, const N: usize>(p: Problem, c: &mut [f32]) {
             bt[j * kp + kk] = input::<BF16>(p.b[kk * p.sb.rs + j * p.sb.cs]);
         }
     }
-    let wide = wide();
+    let (wide, level) = (wide(), super::simd::level());
     row_blocks(p.par, c, N, |i0, blk| {
-        for (r, cr) in blk.chunks_exact_mut(N).enumerate() {
-            let row = &p.a[(i0 + r) * p.sa.rs..][..k];
-            let mut acc = [[0f32; LANES]; N];
-            if wide {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: `wide` holds only where the CPU has AVX-512F; bt is [N][kp].
-                unsafe {
-                    avx512::dots::<BF16, N>(row, &bt, kp, &mut acc)
-                };
-            } else {
-                dots::<BF16, N>(row, &bt, kp, &mut acc);
-            }
-            for (j, out) in cr.iter_mut().enumerate() {
-                let s = acc[j].iter().fold(0f32, |s, &v| s + v);
-                *out = start(p.init, *out, j, s);
-            }
-        }
+        super::simd::run_at(
+            level,
+            #[inline(always)]
+            || {
+                for (r, cr) in blk.chunks_exact_mut(N).enumerate() {
+                    let row = &p.a[(i0 + r) * p.sa.rs..][..k];
+                    let mut acc = [[0f32; LANES]; N];
+                    if wide {
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: `wide` holds only where the CPU has AVX-512F; bt is [N][kp].
+                        unsafe {
+                            avx512::dots::<BF16, N>(row, &bt, kp, &mut acc)
+                        };
+                    } else {
+                        dots::<BF16, N>(row, &bt, kp, &mut acc);
+                    }
+                    for (j, out) in cr.iter_mut().enumerate() {
+                        let s = acc[j].iter().fold(0f32, |s, &v| s + v);
+                        *out = start(p.init, *out, j, s);
+                    }
+                }
+            },
+        )
     });
 }
 
 /// acc[j][l] = Σ over the k ≡ l (mod 16), ascending, of A's row at k times bt[j][k] (the row
 /// zero-padded to kp: the padding adds +0 products, as the masked vector loads do).
+#[inline(always)]
 fn dots<const BF16: bool, const N: usize>(
     row: &[f32],
     bt: &[f32],
@@ -194,10 +202,14 @@ fn dots<const BF16: bool, const N: usize>(
     acc: &mut [[f32; LANES]; N],
 ) {
     for c0 in (0..kp).step_by(LANES) {
-        for l in 0..LANES {
-            let x = row.get(c0 + l).map_or(0.0, |&v| input::<BF16>(v));
-            for (j, aj) in acc.iter_mut().enumerate() {
-                aj[l] += x * bt[j * kp + c0 + l];
+        let mut x = [0f32; LANES];
+        for (x, &v) in x.iter_mut().zip(&row[c0.min(row.len())..]) {
+            *x = input::<BF16>(v);
+        }
+        for (j, aj) in acc.iter_mut().enumerate() {
+            let b: &[f32; LANES] = bt[j * kp + c0..][..LANES].try_into().unwrap();
+            for ((a, &x), &b) in aj.iter_mut().zip(&x).zip(b) {
+                *a += x * b;
             }
         }
     }
@@ -213,28 +225,35 @@ fn short_k<const BF16: bool>(p: Problem, c: &mut [f32]) {
             br[kk * n + j] = input::<BF16>(p.b[kk * p.sb.rs + j]);
         }
     }
-    let wide = wide();
+    let (wide, level) = (wide(), super::simd::level());
     row_blocks(p.par, c, n, |i0, blk| {
-        for (r, cr) in blk.chunks_exact_mut(n).enumerate() {
-            let i = i0 + r;
-            let mut x = [0f32; THIN];
-            for (kk, v) in x[..k].iter_mut().enumerate() {
-                *v = input::<BF16>(p.a[i * p.sa.rs + kk * p.sa.cs]);
-            }
-            if wide {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: `wide` holds only where the CPU has AVX-512F; br is [k][n], cr [n].
-                unsafe {
-                    avx512::scaled_rows(&x[..k], &br, p.init, cr)
-                };
-            } else {
-                scaled_rows(&x[..k], &br, p.init, cr);
-            }
-        }
+        super::simd::run_at(
+            level,
+            #[inline(always)]
+            || {
+                for (r, cr) in blk.chunks_exact_mut(n).enumerate() {
+                    let i = i0 + r;
+                    let mut x = [0f32; THIN];
+                    for (kk, v) in x[..k].iter_mut().enumerate() {
+                        *v = input::<BF16>(p.a[i * p.sa.rs + kk * p.sa.cs]);
+                    }
+                    if wide {
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: `wide` holds only where the CPU has AVX-512F; br is [k][n], cr [n].
+                        unsafe {
+                            avx512::scaled_rows(&x[..k], &br, p.init, cr)
+                        };
+                    } else {
+                        scaled_rows(&x[..k], &br, p.init, cr);
+                    }
+                }
+            },
+        )
     });
 }
 
 /// cr[j] = init + Σ_k x[k]·br[k][j] (k ascending; br is [k][n], n = cr's length).
+#[inline(always)]
 fn scaled_rows(x: &[f32], br: &[f32], init: Init, cr: &mut [f32]) {
     let n = cr.len();
     for (j, out) in cr.iter_mut().enumerate() {
@@ -250,26 +269,32 @@ fn scaled_rows(x: &[f32], br: &[f32], init: Init, cr: &mut [f32]) {
 /// ascending, in parallel where large), the chunks' sums added in order.
 fn few_rows<const BF16: bool>(p: Problem, c: &mut [f32]) {
     let (m, n, k) = (p.m, p.n, p.k);
-    let wide = wide();
+    let (wide, level) = (wide(), super::simd::level());
     let chunk = |ch: usize| -> Vec<f32> {
-        let mut s = vec![0f32; m * n];
-        for kk in ch * K_CHUNK..((ch + 1) * K_CHUNK).min(k) {
-            let mut x = [0f32; THIN];
-            for (i, v) in x[..m].iter_mut().enumerate() {
-                *v = input::<BF16>(p.a[i * p.sa.rs + kk * p.sa.cs]);
-            }
-            let brow = &p.b[kk * p.sb.rs..][..n];
-            if wide {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: `wide` holds only where the CPU has AVX-512F; s is [m][n], brow [n].
-                unsafe {
-                    avx512::add_scaled_row::<BF16>(&x[..m], brow, &mut s)
-                };
-            } else {
-                add_scaled_row::<BF16>(&x[..m], brow, &mut s);
-            }
-        }
-        s
+        super::simd::run_at(
+            level,
+            #[inline(always)]
+            || {
+                let mut s = vec![0f32; m * n];
+                for kk in ch * K_CHUNK..((ch + 1) * K_CHUNK).min(k) {
+                    let mut x = [0f32; THIN];
+                    for (i, v) in x[..m].iter_mut().enumerate() {
+                        *v = input::<BF16>(p.a[i * p.sa.rs + kk * p.sa.cs]);
+                    }
+                    let brow = &p.b[kk * p.sb.rs..][..n];
+                    if wide {
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: `wide` holds only where the CPU has AVX-512F; s is [m][n], brow [n].
+                        unsafe {
+                            avx512::add_scaled_row::<BF16>(&x[..m], brow, &mut s)
+                        };
+                    } else {
+                        add_scaled_row::<BF16>(&x[..m], brow, &mut s);
+                    }
+                }
+                s
+            },
+        )
     };
     let chunks = k.div_ceil(K_CHUNK);
     let parts: Vec<Vec<f32>> = if p.par {
@@ -284,6 +309,7 @@ fn few_rows<const BF16: bool>(p: Problem, c: &mut [f32]) {
 }
 
 /// s[i][j] += x[i]·B's row at j (rounded), for i < x's length (s is [m][n], n = brow's length).
+#[inline(always)]
 fn add_scaled_row<const BF16: bool>(x: &[f32], brow: &[f32], s: &mut [f32]) {
     let n = brow.len();
     for (j, &b) in brow.iter().enumerate() {
