@@ -774,6 +774,87 @@ fn forward_inference_is_forward() {
     }
 }
 
+/// The CPU runs an acting forward over more rows than [`CpuBackend::with_inference_rows`] as
+/// chunks of whole envs (here 2 of E = 7 envs: chunks of 2, 2, 2 and 1), each written into the
+/// whole batch's activations: for every method and gate mode, z must be the one call's and every
+/// other output within f32 rounding of it (the rows of one env never meet another's, but the
+/// matrix products may pick other kernels at a chunk's row count, or at the row-masked products'
+/// kept rows: measured ≤ 4.8e-7, and bit for bit where the shapes pick the same kernels). The
+/// chunked acts first run on other inputs, so a chunk left unwritten would hold stale values.
+#[test]
+fn forward_inference_in_chunks_is_one_call() {
+    let whole = CpuBackend::new().with_inference_rows(usize::MAX);
+    let [small, d128] = actor_shapes();
+    let mut shapes = vec![small];
+    for comm in [
+        Comm::Ac2c,
+        Comm::Tarmac,
+        Comm::Sarnet,
+        Comm::Dicg,
+        Comm::Dgn,
+    ] {
+        shapes.push(ActorDims { comm, ..d128 });
+    }
+    for (j, dims) in shapes.into_iter().enumerate() {
+        let n = dims.agents;
+        let chunked = CpuBackend::new().with_inference_rows(2 * n + 1);
+        let rows = E * n;
+        let (params, obs, h, mut r) = actor_inputs(dims, 60 + j as u64);
+        let other_obs = uniform(&mut r, rows * dims.obs, -1.0, 1.0);
+        let l = lists(n, 0.8, 61 + j as u64);
+        let run = |be: &CpuBackend, gate: Gate, stale: bool| {
+            let flat = be.upload(&params, "params");
+            let a = Actor::new(be, "actor", dims, &flat);
+            let lb = upload_lists(be, &l);
+            let lists = lists_of::<CpuBackend>(&lb);
+            let (o, other, hb) = (
+                be.upload(&obs, "obs"),
+                be.upload(&other_obs, "other_obs"),
+                be.upload(&h, "h"),
+            );
+            let mut acts = a.alloc_acts(be, rows);
+            if stale {
+                a.forward_inference(be, &other, &hb, &lists, Gate::Open, &mut acts);
+            }
+            a.forward_inference(be, &o, &hb, &lists, gate, &mut acts);
+            acting_outputs(be, &acts)
+        };
+        let p = run(&whole, Gate::Open, false)
+            .into_iter()
+            .find(|(w, _)| *w == "p")
+            .expect("p")
+            .1;
+        let gates = if dims.comm == Comm::Ac2c {
+            vec![
+                Gate::Learned {
+                    threshold: threshold_in_gap(&p),
+                },
+                Gate::Open,
+                Gate::Closed,
+            ]
+        } else {
+            vec![Gate::Open]
+        };
+        for gate in gates {
+            let want = run(&whole, gate, false);
+            let got = run(&chunked, gate, true);
+            for ((what, w), (_, g)) in want.iter().zip(&got) {
+                let label = format!("{:?} {gate:?} {what}: chunked vs one call", dims.comm);
+                if *what == "z" {
+                    assert_eq!(g, w, "{label}");
+                } else {
+                    assert_close(&label, g, w, &[], 2e-6, 1e-5);
+                }
+            }
+            let z = &want.iter().find(|(w, _)| *w == "z").expect("z").1;
+            if let Gate::Learned { .. } = gate {
+                let open = z.iter().filter(|&&v| v == 1.0).count();
+                assert!(open > 0 && open < rows, "gate all one way");
+            }
+        }
+    }
+}
+
 /// In bf16 the folded products round differently from the forward's (Wkᵀ Wq is rounded to
 /// bf16 once, q and k are not): the inference outputs must be as close to the f32 forward as
 /// the bf16 forward's are (within twice its error, plus an f32-sized slack), in all three gate

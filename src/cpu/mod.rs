@@ -41,6 +41,11 @@ impl Real for f64 {}
 /// Rows per rayon task for row-parallel kernels: big enough to amortise scheduling.
 pub const ROW_CHUNK: usize = 256;
 
+/// Rows per chunk of an acting forward ([`crate::engine::Backend::inference_rows`]): a
+/// [rows, 128] f32 activation is 2.5 MiB, so a layer's input and output stay in the L2/L3
+/// caches for the next layer; at 40 960 rows each is 20 MiB and every layer streams from memory.
+pub const INFERENCE_ROWS: usize = 5120;
+
 /// `f((i, chunk i))` over `v`'s chunks of `size`, split over rayon's threads where `par`.
 pub(crate) fn each_chunk<T: Send>(
     par: bool,

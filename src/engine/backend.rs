@@ -308,6 +308,13 @@ pub trait Backend {
             off += c;
         }
     }
+    /// Rows per call that [`crate::model::actor::Actor::forward_inference`] splits a larger
+    /// batch into (rounded down to whole envs), so that one layer's output is still in cache
+    /// when the next reads it: no split (this default) where a device wants the largest
+    /// dispatches.
+    fn inference_rows(&self) -> usize {
+        usize::MAX
+    }
     /// The `cat` / `dcat` scratch of [`Backend::linear_forward_cat`] and
     /// [`Backend::linear_backward_cat`] for a concatenation of `len` values: `len` zeros where the
     /// backend writes it (this default), an empty buffer where it never does (the CPU).
@@ -774,12 +781,22 @@ pub struct CpuBackend {
     cat_scratch: RefCell<Vec<f32>>,
     /// How its matrix products multiply (`--device cpu-bf16`: bf16 on AMX).
     precision: cpu::gemm::Precision,
+    /// [`Backend::inference_rows`] (`None`: [`cpu::INFERENCE_ROWS`]).
+    inference_rows: Option<usize>,
 }
 
 impl CpuBackend {
     /// The f32 backend (the default, and the reference the GPU is tested against).
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// This backend with acting forwards split into chunks of `rows` rows (whole envs; at least
+    /// one env) instead of [`cpu::INFERENCE_ROWS`]; `usize::MAX` never splits. The tests compare
+    /// the chunked forward with the whole one this way.
+    pub fn with_inference_rows(mut self, rows: usize) -> Self {
+        self.inference_rows = Some(rows);
+        self
     }
 
     /// The label benches give it: "cpu", or "cpu-bf16" (the `--device` that makes it).
@@ -1187,6 +1204,10 @@ impl Backend for CpuBackend {
 
     fn cat_scratch(&self, _len: usize, label: &str) -> CpuBuf {
         self.zeros(0, label)
+    }
+
+    fn inference_rows(&self) -> usize {
+        self.inference_rows.unwrap_or(cpu::INFERENCE_ROWS)
     }
 
     fn linear_backward_input(

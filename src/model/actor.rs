@@ -432,7 +432,122 @@ pub struct ActorActs<B: Backend> {
     inference: bool,
 }
 
+/// Rows r0 .. r0 + len of `b`, a per-row buffer of `rows` rows (its width is its length over
+/// `rows`); an empty buffer (the CPU's [`Backend::cat_scratch`]) stays itself.
+fn rows_of<B: Backend>(be: &B, b: &B::Buf, rows: usize, r0: usize, len: usize) -> B::Buf {
+    let n = B::len(b);
+    if n == 0 {
+        return b.clone();
+    }
+    assert!(
+        n.is_multiple_of(rows),
+        "actor: a buffer of {n} values is not per row of {rows} rows"
+    );
+    let w = n / rows;
+    be.slice(b, r0 * w, len * w)
+}
+
+impl<B: Backend> RoundActs<B> {
+    /// The views of rows r0 .. r0 + len of every buffer (`rows` rows in all).
+    fn rows_view(&self, be: &B, rows: usize, r0: usize, len: usize) -> Self {
+        let cut = |b: &B::Buf| rows_of(be, b, rows, r0, len);
+        RoundActs {
+            qkv: self.qkv.each_ref().map(cut),
+            scores: cut(&self.scores),
+            weights: cut(&self.weights),
+        }
+    }
+}
+
 impl<B: Backend> ActorActs<B> {
+    /// Activations for rows r0 .. r0 + len alone, as views into these (the same memory): what a
+    /// forward over those rows writes lands in this one's rows. The [D, D] folds are shared.
+    fn rows_view(&self, be: &B, r0: usize, len: usize) -> Self {
+        let rows = self.rows;
+        let cut = |b: &B::Buf| rows_of(be, b, rows, r0, len);
+        let round = |r: &RoundActs<B>| r.rows_view(be, rows, r0, len);
+        let comm = match &self.comm {
+            CommActs::Ac2c {
+                round1,
+                round2,
+                cat01,
+                ctrl_h,
+                logit,
+                needed,
+                folded,
+            } => CommActs::Ac2c {
+                round1: round(round1),
+                round2: round(round2),
+                cat01: cut(cat01),
+                ctrl_h: cut(ctrl_h),
+                logit: cut(logit),
+                needed: cut(needed),
+                folded: folded.clone(),
+            },
+            CommActs::Tarmac {
+                rounds,
+                msg,
+                update_saved,
+            } => CommActs::Tarmac {
+                rounds: rounds.each_ref().map(round),
+                msg: msg.each_ref().map(cut),
+                update_saved: update_saved.each_ref().map(cut),
+            },
+            CommActs::Sarnet {
+                rounds,
+                read,
+                write_in,
+            } => CommActs::Sarnet {
+                rounds: rounds.each_ref().map(round),
+                read: read.each_ref().map(cut),
+                write_in: write_in.each_ref().map(cut),
+            },
+            CommActs::Dicg {
+                q,
+                v,
+                scores,
+                weights,
+                e2,
+            } => CommActs::Dicg {
+                q: cut(q),
+                v: v.each_ref().map(cut),
+                scores: scores.each_ref().map(cut),
+                weights: weights.each_ref().map(cut),
+                e2: cut(e2),
+            },
+            CommActs::Dgn {
+                qkv,
+                heads,
+                head_out,
+                cat,
+            } => CommActs::Dgn {
+                qkv: qkv.each_ref().map(|l| l.each_ref().map(cut)),
+                heads: heads.each_ref().map(|l| l.iter().map(round).collect()),
+                head_out: head_out.each_ref().map(|l| l.iter().map(cut).collect()),
+                cat: cat.each_ref().map(cut),
+            },
+        };
+        ActorActs {
+            rows: len,
+            pre: cut(&self.pre),
+            enc: cut(&self.enc),
+            c0: cut(&self.c0),
+            gru_saved: cut(&self.gru_saved),
+            c1: cut(&self.c1),
+            c2: cut(&self.c2),
+            p: cut(&self.p),
+            z: cut(&self.z),
+            comm,
+            cat012: cut(&self.cat012),
+            hid: cut(&self.hid),
+            y: cut(&self.y),
+            value: self.value.as_ref().map(cut),
+            gate: self.gate,
+            carries: self.carries,
+            inference: self.inference,
+        }
+    }
+
     /// The recurrent state to carry to the next step [B, D]: c0, or c2 for the modules whose
     /// messages feed the state ([`Comm::carries_messages`]).
     pub fn h_next(&self) -> &B::Buf {
@@ -854,6 +969,12 @@ impl<B: Backend> Actor<B> {
     ///   ([`Backend::linear_forward_cat_relu_rows`]).
     ///
     /// The baselines run [`Actor::forward`]. `a` can go to no backward or label pass.
+    ///
+    /// Where the backend asks for it ([`Backend::inference_rows`]: the CPU), a batch larger than
+    /// that runs as consecutive chunks of whole envs, each through every layer before the next
+    /// starts, so that one layer's output is still in cache when the next reads it. Rows never
+    /// meet across envs, so the chunks compute the same function as one call; the products may
+    /// round differently at a chunk's row count (the GEMM's kernels depend on the shape).
     pub fn forward_inference(
         &self,
         be: &B,
@@ -863,7 +984,33 @@ impl<B: Backend> Actor<B> {
         gate: Gate,
         a: &mut ActorActs<B>,
     ) {
-        self.forward_mode(be, obs, h, lists, gate, a, true);
+        let n = self.dims.agents.max(1);
+        let chunk = (be.inference_rows() / n).max(1) * n;
+        if a.rows <= chunk {
+            self.forward_mode(be, obs, h, lists, gate, a, true);
+            return;
+        }
+        let rows = a.rows;
+        for r0 in (0..rows).step_by(chunk) {
+            let len = chunk.min(rows - r0);
+            let cut = |b: &B::Buf| rows_of(be, b, rows, r0, len);
+            let (i1, c1, i2, c2) = (
+                cut(lists.n1_idx),
+                cut(lists.n1_count),
+                cut(lists.n2_idx),
+                cut(lists.n2_count),
+            );
+            let l = Lists {
+                n1_idx: &i1,
+                n1_count: &c1,
+                n2_idx: &i2,
+                n2_count: &c2,
+            };
+            let mut part = a.rows_view(be, r0, len);
+            self.forward_mode(be, &cut(obs), &cut(h), &l, gate, &mut part, true);
+            a.gate = part.gate;
+        }
+        a.inference = true;
     }
 
     #[allow(clippy::too_many_arguments)]
