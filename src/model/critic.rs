@@ -12,7 +12,15 @@
 //!   Q    = W_2 hid + b_2                                          [B]
 //! ```
 //! The attention is the actor's (q·k/√D, leaky relu 0.01, softmax over the set, self included),
-//! with no range limit and no gate: the critic exists only in training. [`Critic::backward`]
+//! with no range limit and no gate: the critic exists only in training.
+//!
+//! q and k have no bias, so each round is computed with the two folded (as the actor's acting
+//! forward does): q'_i = M x_i with M = Wkᵀ Wq [D, D] scores against x_j itself
+//! (q'_i · x_j = q_i · k_j), one [D, D] product per round instead of the k projection of every
+//! row. The backward follows the fold: the attention gives ∂L/∂q' and ∂L/∂x_j through the keys;
+//! ∂L/∂M = Σ_i (∂L/∂q'_i) x_iᵀ, and from it ∂L/∂Wq = Wk ∂L/∂M and ∂L/∂Wk = Wq (∂L/∂M)ᵀ, both
+//! [D, D] products. Per round that is one row GEMM fewer in the forward and two fewer in the
+//! backward (∂L/∂x from q' alone, one weight gradient for q and k). [`Critic::backward`]
 //! takes ∂L/∂Q, accumulates (`+=`) every parameter gradient and, when asked, writes (`=`)
 //! ∂L/∂a [B, U] — the DDPG actor loss −mean Q(o, μ(o)) flows into the actor through it.
 //! Parameter names follow DESIGN §8 (PyTorch conventions, weight [out, in]): `critic.encoder`,
@@ -149,12 +157,13 @@ pub struct CriticActs<B: Backend> {
     pub pre: B::Buf,
     /// e [B, D].
     pub enc: B::Buf,
-    /// q, k, v of round one [B, D] each.
-    pub qkv1: [B::Buf; 3],
+    /// q' = M e and v of round one [B, D] each (the keys are e itself).
+    pub qv1: [B::Buf; 2],
     pub g1: B::Buf,
     pub scores1: B::Buf,
     pub weights1: B::Buf,
-    pub qkv2: [B::Buf; 3],
+    /// q' = M g1 and v of round two (the keys are g1).
+    pub qv2: [B::Buf; 2],
     pub g2: B::Buf,
     pub scores2: B::Buf,
     pub weights2: B::Buf,
@@ -163,6 +172,8 @@ pub struct CriticActs<B: Backend> {
     pub hid: B::Buf,
     /// Q [B].
     pub q: B::Buf,
+    /// Each round's M = Wkᵀ Wq [D, D], folded by the forward from the parameters it ran with.
+    pub folded: [B::Buf; 2],
 }
 
 /// Gradient scratch of one backward over `rows` rows.
@@ -172,9 +183,12 @@ pub struct CriticGradScratch<B: Backend> {
     d_cat: B::Buf,
     /// ∂L/∂e, ∂L/∂g1, ∂L/∂g2.
     d_c: [B::Buf; 3],
+    /// ∂L/∂q', ∂L/∂(keys), ∂L/∂v of one round [B, D] each.
     d_qkv: [B::Buf; 3],
     d_scores: B::Buf,
     d_in: B::Buf,
+    /// ∂L/∂M and Wq (∂L/∂M)ᵀ [D, D] (the fold's backward).
+    d_fold: [B::Buf; 2],
 }
 
 /// The critic: dims, layout and the views of its parameters in a flat buffer.
@@ -216,25 +230,21 @@ impl<B: Backend> Critic<B> {
             input: be.cat_scratch(rows * self.dims.input(), "critic.input"),
             pre: z(rows * d, "critic.pre"),
             enc: z(rows * d, "critic.enc"),
-            qkv1: [
-                z(rows * d, "critic.q1"),
-                z(rows * d, "critic.k1"),
-                z(rows * d, "critic.v1"),
-            ],
+            qv1: [z(rows * d, "critic.q1"), z(rows * d, "critic.v1")],
             g1: z(rows * d, "critic.g1"),
             scores1: z(rows * ks, "critic.scores1"),
             weights1: z(rows * ks, "critic.weights1"),
-            qkv2: [
-                z(rows * d, "critic.q2"),
-                z(rows * d, "critic.k2"),
-                z(rows * d, "critic.v2"),
-            ],
+            qv2: [z(rows * d, "critic.q2"), z(rows * d, "critic.v2")],
             g2: z(rows * d, "critic.g2"),
             scores2: z(rows * ks, "critic.scores2"),
             weights2: z(rows * ks, "critic.weights2"),
             cat: be.cat_scratch(rows * 3 * d, "critic.cat"),
             hid: z(rows * d, "critic.hid"),
             q: z(rows, "critic.q"),
+            folded: [
+                z(d * d, "critic.round1.folded"),
+                z(d * d, "critic.round2.folded"),
+            ],
         }
     }
 
@@ -258,6 +268,7 @@ impl<B: Backend> Critic<B> {
             ],
             d_scores: z(rows * ks, "critic.d_scores"),
             d_in: be.cat_scratch(rows * self.dims.input(), "critic.d_in"),
+            d_fold: [z(d * d, "critic.d_fold"), z(d * d, "critic.d_fold_t")],
         }
     }
 
@@ -293,16 +304,34 @@ impl<B: Backend> Critic<B> {
             rows,
             d,
         );
-        // Round one on e, round two on g1, both over every agent of the env.
-        for (x, ws, qkv, out, scores, weights) in [
-            (&a.enc, &p.round1, &a.qkv1, &a.g1, &a.scores1, &a.weights1),
-            (&a.g1, &p.round2, &a.qkv2, &a.g2, &a.scores2, &a.weights2),
+        // Round one on e, round two on g1, both over every agent of the env; q and k folded
+        // (M = Wkᵀ Wq: the weight gradient of rows Wq with dy Wk), the keys x itself.
+        for (x, [wq, wk, wv], m, [q, v], out, scores, weights) in [
+            (
+                &a.enc,
+                &p.round1,
+                &a.folded[0],
+                &a.qv1,
+                &a.g1,
+                &a.scores1,
+                &a.weights1,
+            ),
+            (
+                &a.g1,
+                &p.round2,
+                &a.folded[1],
+                &a.qv2,
+                &a.g2,
+                &a.scores2,
+                &a.weights2,
+            ),
         ] {
-            let [q, kk, v] = qkv;
-            be.linear_project_many(x, &ws.each_ref(), &[q, kk, v], rows, d, d);
+            be.clear(m);
+            be.linear_weight_grads_many(wq, &[wk], &[wk], &[m], d, d, d);
+            be.linear_project_many(x, &[m, wv], &[q, v], rows, d, d);
             be.attention_forward(
                 q,
-                kk,
+                x,
                 v,
                 &lists.idx,
                 &lists.count,
@@ -384,6 +413,7 @@ impl<B: Backend> Critic<B> {
         let p = &self.params;
         let [d_e, d_g1, d_g2] = &s.d_c;
         let [dqq, dk, dv] = &s.d_qkv;
+        let [d_m, d_wk] = &s.d_fold;
 
         // A linear layer's backward: dx written; dW, db accumulated only when `g` is given.
         let linear = |x: &B::Buf,
@@ -421,12 +451,13 @@ impl<B: Backend> Critic<B> {
         );
         // g2 = tanh(att(Wq2 g1, Wk2 g1, Wv2 g1)) into d_g1, then
         // g1 = tanh(att(Wq1 e, Wk1 e, Wv1 e)) into d_e.
-        for (x, ws, gws, qkv, out, scores, weights, dout, dx) in [
+        for (x, ws, gws, m, [q, v], out, scores, weights, dout, dx) in [
             (
                 &a.g1,
                 &p.round2,
                 g.map(|g| &g.round2),
-                &a.qkv2,
+                &a.folded[1],
+                &a.qv2,
                 &a.g2,
                 &a.scores2,
                 &a.weights2,
@@ -437,7 +468,8 @@ impl<B: Backend> Critic<B> {
                 &a.enc,
                 &p.round1,
                 g.map(|g| &g.round1),
-                &a.qkv1,
+                &a.folded[0],
+                &a.qv1,
                 &a.g1,
                 &a.scores1,
                 &a.weights1,
@@ -445,10 +477,10 @@ impl<B: Backend> Critic<B> {
                 d_e,
             ),
         ] {
-            let [q, kk, v] = qkv;
+            let [wq, wk, wv] = ws;
             be.attention_backward(
                 q,
-                kk,
+                x,
                 v,
                 &lists.idx,
                 &lists.count,
@@ -465,9 +497,28 @@ impl<B: Backend> Critic<B> {
                 k,
                 d,
             );
-            let gr = gws.map(|g| g.each_ref());
-            let gr = gr.as_ref().map(|g| &g[..]);
-            be.linear_backward_many(x, &ws.each_ref(), &[dqq, dk, dv], dx, gr, rows, d, d);
+            // dx = dq'·M + dv·Wv (+ dk below: the keys are x itself); ∂L/∂M, ∂L/∂Wv.
+            match gws {
+                Some([gq, gk, gv]) => {
+                    be.clear(d_m);
+                    be.linear_backward_many(
+                        x,
+                        &[m, wv],
+                        &[dqq, dv],
+                        dx,
+                        Some(&[d_m, gv]),
+                        rows,
+                        d,
+                        d,
+                    );
+                    // M = Wkᵀ Wq: ∂L/∂Wq += Wk·∂L/∂M, ∂L/∂Wk += Wq·(∂L/∂M)ᵀ.
+                    be.linear_backward_input_add(d_m, wk, gq, d, d, d);
+                    be.linear_forward(wq, d_m, None, d_wk, d, d, d);
+                    be.add(d_wk, gk, d * d, 1.0);
+                }
+                None => be.linear_backward_many(x, &[m, wv], &[dqq, dv], dx, None, rows, d, d),
+            }
+            be.add(dk, dx, rows * d, 1.0);
         }
         // e = relu(W_e [o; a; h] + b_e): ∂L/∂a is the action block's input gradient (the
         // observation's and h's are not wanted).
