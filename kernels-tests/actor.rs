@@ -324,9 +324,24 @@ fn actor_backward_is_the_gradient_of_forward() {
         let n = v.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-30);
         v.into_iter().map(|x| x / n).collect::<Vec<f64>>()
     };
-    for gate in [Gate::Open, Gate::Closed] {
+    // Third case: round one's Wq, Wk at 4× (sharp attention), so that its scores' gradient
+    // (through q' and through the keys, which are c0 itself) weighs in the encoder's and the
+    // GRU's gradients.
+    let mut sharp = params.clone();
+    for e in layout.entries() {
+        if e.name.ends_with("round1.wq") || e.name.ends_with("round1.wk") {
+            for x in &mut sharp[e.offset..e.offset + e.len] {
+                *x *= 4.0;
+            }
+        }
+    }
+    for (gate, params) in [
+        (Gate::Open, &params),
+        (Gate::Closed, &params),
+        (Gate::Open, &sharp),
+    ] {
         let be = CpuBackend::new();
-        let grads = run(&be, dims, &params, &obs, &h, &l, gate, &dy, &dv, &dl).grads;
+        let grads = run(&be, dims, params, &obs, &h, &l, gate, &dy, &dv, &dl).grads;
         for e in layout.entries() {
             if gate == Gate::Closed && e.name.contains("round2") {
                 continue;

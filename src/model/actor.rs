@@ -356,9 +356,11 @@ pub enum CommActs<B: Backend> {
         /// Under the learned gate, the rows whose round-two k, v some open row reads [B]
         /// (1/0).
         needed: B::Buf,
-        /// [Wk1ᵀ Wq1, Wk2ᵀ Wq2] [D, D]: each round's q and k folded into one matrix, written by
-        /// [`Actor::forward_inference`] (q' = (Wkᵀ Wq) c scores against c itself; round two's
-        /// only when its gate is not shut).
+        /// [Wk1ᵀ Wq1, Wk2ᵀ Wq2] [D, D]: each round's q and k folded into one matrix
+        /// ([`fold_qk`]: q' = (Wkᵀ Wq) c scores against c itself). Round one's is written by
+        /// both forwards (its k buffer in `round1` is unused), round two's by
+        /// [`Actor::forward_inference`] only when its gate is not shut (the training forward
+        /// projects round two's q, k, v: its rows are masked, and the labels reuse it).
         folded: [B::Buf; 2],
     },
     Tarmac {
@@ -430,6 +432,29 @@ pub struct ActorActs<B: Backend> {
     carries: bool,
     /// Written by [`Actor::forward_inference`]: no backward or labels can follow.
     inference: bool,
+}
+
+/// m = Wkᵀ Wq [D, D] (m[o, i] = Σ_r Wk[r, o] Wq[r, i]: the weight gradient of rows Wq with dy
+/// Wk): an attention round's q and k folded, q' = m x scoring against x itself
+/// (q'_i · x_j = (Wq x_i) · (Wk x_j)). Shared by the actor and the critic.
+pub fn fold_qk<B: Backend>(be: &B, wq: &B::Buf, wk: &B::Buf, m: &B::Buf, d: usize) {
+    be.clear(m);
+    be.linear_weight_grads_many(wq, &[wk], &[wk], &[m], d, d, d);
+}
+
+/// The backward of [`fold_qk`]: given ∂L/∂m [D, D], accumulate ∂L/∂Wq += Wk·∂L/∂m and
+/// ∂L/∂Wk += Wq·(∂L/∂m)ᵀ (`tmp` [D, D] holds the second before it is added).
+pub fn fold_qk_backward<B: Backend>(
+    be: &B,
+    [wq, wk]: [&B::Buf; 2],
+    dm: &B::Buf,
+    [gq, gk]: [&B::Buf; 2],
+    tmp: &B::Buf,
+    d: usize,
+) {
+    be.linear_backward_input_add(dm, wk, gq, d, d, d);
+    be.linear_forward(wq, dm, None, tmp, d, d, d);
+    be.add(tmp, gk, d * d, 1.0);
 }
 
 /// Rows r0 .. r0 + len of `b`, a per-row buffer of `rows` rows (its width is its length over
@@ -698,6 +723,8 @@ pub struct ActorGradScratch<B: Backend> {
     pub(super) d_head: Vec<B::Buf>,
     pub(super) d_enc: B::Buf,
     pub(super) d_h: B::Buf,
+    /// AC2C round one's ∂L/∂M and Wq1 (∂L/∂M)ᵀ [D, D] (the fold's backward).
+    pub(super) d_fold: [B::Buf; 2],
 }
 
 impl<B: Backend> ActorGradScratch<B> {
@@ -937,6 +964,7 @@ impl<B: Backend> Actor<B> {
             d_head,
             d_enc: z(rows * d, "actor.d_enc"),
             d_h: z(rows * d, "actor.d_h"),
+            d_fold: [z(d * d, "actor.d_fold"), z(d * d, "actor.d_fold_t")],
         }
     }
 
@@ -1072,22 +1100,29 @@ impl<B: Backend> Actor<B> {
     /// AC2C's steps 3–5: round one, the controller, round two gated by z.
     fn ac2c_forward(&self, be: &B, lists: &Lists<B::Buf>, gate: Gate, a: &mut ActorActs<B>) {
         let (rows, d) = (a.rows, self.dims.hidden);
-        let CommTensors::Ac2c { round1: w1, .. } = &self.params.comm else {
+        let CommTensors::Ac2c {
+            round1: [wq1, wk1, wv1],
+            ..
+        } = &self.params.comm
+        else {
             unreachable!("AC2C parameters")
         };
         let CommActs::Ac2c {
             round1,
             round2,
             needed,
+            folded,
             ..
         } = &a.comm
         else {
             unreachable!("AC2C activations")
         };
-        // 3. Round one over N1 ∪ self.
-        let [q1, k1, v1] = &round1.qkv;
-        be.linear_project_many(&a.c0, &w1.each_ref(), &[q1, k1, v1], rows, d, d);
-        self.round_one(be, lists, [q1, k1, v1], a);
+        // 3. Round one over N1 ∪ self, q and k folded as in the acting forward: q' = (Wk1ᵀ
+        // Wq1) c0 scores against c0 itself (the backward follows the fold).
+        fold_qk(be, wq1, wk1, &folded[0], d);
+        let [q1, _, v1] = &round1.qkv;
+        be.linear_project_many(&a.c0, &[&folded[0], wv1], &[q1, v1], rows, d, d);
+        self.round_one(be, lists, [q1, &a.c0, v1], a);
         // 4. Controller: p, z.
         self.controller(be, gate, a);
         // 5. Round two over N2 ∪ self, gated (rows with z = 0 do no work). `a.pre` is free
@@ -1191,11 +1226,7 @@ impl<B: Backend> Actor<B> {
         else {
             unreachable!("AC2C activations")
         };
-        // (Wkᵀ Wq)[o, i] = Σ_r Wk[r, o] Wq[r, i]: the weight gradient of rows Wq, dy Wk.
-        let fold = |wq: &B::Buf, wk: &B::Buf, m: &B::Buf| {
-            be.clear(m);
-            be.linear_weight_grads_many(wq, &[wk], &[wk], &[m], d, d, d);
-        };
+        let fold = |wq: &B::Buf, wk: &B::Buf, m: &B::Buf| fold_qk(be, wq, wk, m, d);
         // 3. Round one over N1 ∪ self: keys c0.
         fold(wq1, wk1, &folded[0]);
         let [q1, _, v1] = &round1.qkv;
@@ -1561,7 +1592,12 @@ impl<B: Backend> Actor<B> {
                 round2: g2,
                 ..
             },
-            CommActs::Ac2c { round1, round2, .. },
+            CommActs::Ac2c {
+                round1,
+                round2,
+                folded,
+                ..
+            },
         ) = (&self.params.comm, &g.comm, &a.comm)
         else {
             unreachable!("AC2C tensors")
@@ -1592,11 +1628,12 @@ impl<B: Backend> Actor<B> {
             let (ws, gws) = (w2.each_ref(), g2.each_ref());
             be.linear_backward_many(&a.c1, &ws, &[dq, dk, dv], d_c1, Some(&gws), rows, d, d);
         }
-        // 3. c1 = tanh(att(Wq1 c0, Wk1 c0, Wv1 c0)): into d_c0.
-        let [q1, k1, v1] = &round1.qkv;
+        // 3. c1 = tanh(att(Wq1 c0, Wk1 c0, Wv1 c0)), run folded (q' = M c0, keys c0): into
+        // d_c0 through q', v and the keys; ∂L/∂M into ∂L/∂Wq1, ∂L/∂Wk1.
+        let [q1, _, v1] = &round1.qkv;
         be.attention_backward(
             q1,
-            k1,
+            &a.c0,
             v1,
             lists.n1_idx,
             lists.n1_count,
@@ -1613,8 +1650,21 @@ impl<B: Backend> Actor<B> {
             k,
             d,
         );
-        let (ws, gws) = (w1.each_ref(), g1.each_ref());
-        be.linear_backward_many(&a.c0, &ws, &[dq, dk, dv], d_c0, Some(&gws), rows, d, d);
+        let ([wq1, wk1, wv1], [gq1, gk1, gv1]) = (w1, g1);
+        let [d_m, d_wk] = &s.d_fold;
+        be.clear(d_m);
+        be.linear_backward_many(
+            &a.c0,
+            &[&folded[0], wv1],
+            &[dq, dv],
+            d_c0,
+            Some(&[d_m, gv1]),
+            rows,
+            d,
+            d,
+        );
+        fold_qk_backward(be, [wq1, wk1], d_m, [gq1, gk1], d_wk, d);
+        be.add(dk, d_c0, rows * d, 1.0);
     }
 
     /// Backward of the controller's own loss: given ∂L/∂logit [B] (from the BCE on p), accumulate

@@ -28,6 +28,7 @@
 
 use crate::cpu::activation::Act;
 use crate::engine::{Backend, ParamLayout};
+use crate::model::actor::{fold_qk, fold_qk_backward};
 
 /// Sizes of one critic.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -326,8 +327,7 @@ impl<B: Backend> Critic<B> {
                 &a.weights2,
             ),
         ] {
-            be.clear(m);
-            be.linear_weight_grads_many(wq, &[wk], &[wk], &[m], d, d, d);
+            fold_qk(be, wq, wk, m, d);
             be.linear_project_many(x, &[m, wv], &[q, v], rows, d, d);
             be.attention_forward(
                 q,
@@ -511,10 +511,7 @@ impl<B: Backend> Critic<B> {
                         d,
                         d,
                     );
-                    // M = Wkᵀ Wq: ∂L/∂Wq += Wk·∂L/∂M, ∂L/∂Wk += Wq·(∂L/∂M)ᵀ.
-                    be.linear_backward_input_add(d_m, wk, gq, d, d, d);
-                    be.linear_forward(wq, d_m, None, d_wk, d, d, d);
-                    be.add(d_wk, gk, d * d, 1.0);
+                    fold_qk_backward(be, [wq, wk], d_m, [gq, gk], d_wk, d);
                 }
                 None => be.linear_backward_many(x, &[m, wv], &[dqq, dv], dx, None, rows, d, d),
             }
