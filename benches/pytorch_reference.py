@@ -118,30 +118,37 @@ class Actor(torch.nn.Module):
         """obs [E, N, O], h [E, N, D] → y, value, p, z, c0 (flat rows). z given: use it as the
         gate (the check replays the dump's gate), else z = 1[p > T]. skip: round two only for
         the open rows (the gate skipping it, as acting does), else for all rows times z.
-        labels: also return y with c2 = round two on every row (a_II of the controller)."""
+        labels: also return the policy with c2 = round two on every row (a_II of the
+        controller) and with c2 = 0 (a_I); y is then the one of the two its gate picks (two head
+        passes, not three)."""
         e, n, _ = obs.shape
         c0 = self.encode(obs.reshape(e * n, -1), h.reshape(e * n, -1))
         c1 = self.round(c0.reshape(e, n, -1), m1, 1)
-        hid = F.relu(self.linear(torch.cat([c0, c1], -1), "controller.0"))
+        # The controller's inputs are detached (DESIGN §2): only it learns from its loss.
+        hid = F.relu(self.linear(torch.cat([c0, c1], -1).detach(), "controller.0"))
         p = torch.sigmoid(self.linear(hid, "controller.1")).squeeze(-1)
         if z is None:
             z = (p > threshold).to(c0.dtype)
         c1e = c1.reshape(e, n, -1)
-        if skip and not labels:
+        logit = self.linear(hid, "controller.1")
+        if labels:
+            full = self.round(c1e, m2, 2)
+            y_full, v_full = self.head(c0, c1, full)
+            y_none, v_none = self.head(c0, c1, torch.zeros_like(c1))
+            open_ = z.unsqueeze(1) > 0
+            y = torch.where(open_, y_full, y_none)
+            value = None if v_full is None else torch.where(z > 0, v_full, v_none)
+            return dict(y=y, value=value, p=p, z=z, c0=c0, c1=c1, logit=logit,
+                        y_full=y_full, y_none=y_none)
+        if skip:
             rows = torch.nonzero(z).squeeze(1)
             c2 = torch.zeros_like(c1)
             if rows.numel():
                 c2[rows] = self.round(c1e, m2, 2, rows)
-            full = None
         else:
-            full = self.round(c1e, m2, 2)
-            c2 = z.unsqueeze(1) * full
+            c2 = z.unsqueeze(1) * self.round(c1e, m2, 2)
         y, value = self.head(c0, c1, c2)
-        out = dict(y=y, value=value, p=p, z=z, c0=c0, c1=c1, logit=self.linear(hid, "controller.1"))
-        if labels:
-            out["y_full"], _ = self.head(c0, c1, full)
-            out["y_none"], _ = self.head(c0, c1, torch.zeros_like(c1))
-        return out
+        return dict(y=y, value=value, p=p, z=z, c0=c0, c1=c1, logit=logit)
 
 
 def check(args):
@@ -236,7 +243,9 @@ def bench(args):
     torch.set_num_interop_threads(1)
     t, config = load_run(args.run)
     threshold = config["model"]["threshold"]
-    train = config.get("train", {})
+    label_t = config["model"]["label_threshold"]
+    label_t = threshold if label_t < 0 else label_t
+    train = config["train"]
     gamma, tau, clip = train["gamma"], train["tau"], train["grad_clip"]
     action_reg = train["action_reg"]
     dump = load_file(args.dump)
@@ -244,6 +253,7 @@ def bench(args):
     actor = Actor(t, "actor.value.weight" in t)
     d = actor.d
     s = min(1, steps - 1)
+    s2 = min(s + 1, steps - 1)  # the transitions' next step
     obs = torch.from_numpy(dump["obs"][s])
     m1 = masks(dump["n1_idx"][s], dump["n1_count"][s])
     m2 = masks(dump["n2_idx"][s], dump["n2_count"][s])
@@ -274,14 +284,18 @@ def bench(args):
         c_opt = torch.optim.Adam(critic.parameters(), lr=train["lr_critic"])
         u = dump["y"].shape[-1]
         pick = torch.randint(0, e, (b,), generator=g)
-        mb = dict(obs=obs[pick], obs2=torch.from_numpy(dump["obs"][s + 1 if steps > 1 else s])[pick],
+        mb = dict(obs=obs[pick], obs2=torch.from_numpy(dump["obs"][s2])[pick],
                   h=h[pick], h2=torch.randn(b, n, d, generator=g).tanh(),
                   act=torch.rand(b, n, u, generator=g) * 2 - 1, rew=torch.randn(b, n, generator=g),
-                  keep2=torch.ones(b, n), m1=m1[pick], m2=m2[pick])
+                  keep2=torch.ones(b, n), m1=m1[pick], m2=m2[pick],
+                  m1_2=masks(dump["n1_idx"][s2], dump["n1_count"][s2])[pick],
+                  m2_2=masks(dump["n2_idx"][s2], dump["n2_count"][s2])[pick])
+        period = train["target_update_period"]
+        count = [0]
 
         def update():
             with torch.no_grad():
-                ta = t_actor(mb["obs2"], mb["h2"], mb["m1"], mb["m2"], threshold)
+                ta = t_actor(mb["obs2"], mb["h2"], mb["m1_2"], mb["m2_2"], threshold)
                 q2 = t_critic(mb["obs2"], torch.tanh(ta["y"]).reshape(b, n, u), mb["h2"])
                 y_td = mb["rew"] + gamma * mb["keep2"] * q2
             c_loss = F.mse_loss(critic(mb["obs"], mb["act"], mb["h"]), y_td)
@@ -297,16 +311,18 @@ def bench(args):
             for p in critic.parameters():
                 p.requires_grad_(True)
             with torch.no_grad():
-                label = (torch.tanh(out["y_full"]) - torch.tanh(out["y_none"])).norm(dim=-1) > threshold
+                label = (torch.tanh(out["y_full"]) - torch.tanh(out["y_none"])).norm(dim=-1) > label_t
             ctrl = F.binary_cross_entropy_with_logits(out["logit"].squeeze(-1), label.float())
             a_opt.zero_grad(set_to_none=True)
             (a_loss + ctrl).backward()
             torch.nn.utils.clip_grad_norm_(actor.parameters(), clip)
             a_opt.step()
-            with torch.no_grad():
-                for net, targ in ((actor, t_actor), (critic, t_critic)):
-                    for p, q in zip(net.parameters(), targ.parameters()):
-                        q.lerp_(p, tau)
+            count[0] += 1
+            if count[0] % period == 0:
+                with torch.no_grad():
+                    for net, targ in ((actor, t_actor), (critic, t_critic)):
+                        for p, q in zip(net.parameters(), targ.parameters()):
+                            q.lerp_(p, tau)
 
         sec = timed(update, args.min_time)
         results.append(dict(suite="pytorch", name="ddpg_update", threads=args.threads, batch=b,

@@ -800,7 +800,8 @@ fn forward_inference_is_forward() {
 fn forward_inference_in_chunks_is_one_call() {
     let whole = CpuBackend::new().with_inference_rows(usize::MAX);
     let [small, d128] = actor_shapes();
-    let mut shapes = vec![small];
+    // N = 1 too: K = 0 slots, lists of width 0.
+    let mut shapes = vec![small, ActorDims { agents: 1, ..small }];
     for comm in [
         Comm::Ac2c,
         Comm::Tarmac,

@@ -612,7 +612,7 @@ unsafe fn env_dots4(a: &[f32], bt: &[f32], all: &mut [f32], rows: [usize; 4], d:
 #[target_feature(enable = "avx2")]
 unsafe fn transpose_rows_avx2(b: &[f32], n: usize, d: usize, l: usize, bt: &mut [f32]) {
     use std::arch::x86_64::*;
-    assert!(b.len() >= n * d && bt.len() >= d * l && n <= l);
+    assert!(b.len() >= n * d && bt.len() >= d * l && n <= l && l.is_multiple_of(8));
     let whole = d / 8 * 8;
     for j0 in (0..n).step_by(8) {
         let jn = (n - j0).min(8);

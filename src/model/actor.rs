@@ -458,10 +458,15 @@ pub fn fold_qk_backward<B: Backend>(
 }
 
 /// Rows r0 .. r0 + len of `b`, a per-row buffer of `rows` rows (its width is its length over
-/// `rows`); an empty buffer (the CPU's [`Backend::cat_scratch`]) stays itself.
+/// `rows`). A buffer of width 0 stays itself: empty (the CPU's [`Backend::cat_scratch`]) or a
+/// one-word placeholder (the lists of K = 0 slots, as [`crate::train::EmptyLists`] makes them).
 fn rows_of<B: Backend>(be: &B, b: &B::Buf, rows: usize, r0: usize, len: usize) -> B::Buf {
     let n = B::len(b);
-    if n == 0 {
+    if n < rows {
+        assert!(
+            n <= 1,
+            "actor: a buffer of {n} values is not per row of {rows} rows"
+        );
         return b.clone();
     }
     assert!(
@@ -968,7 +973,9 @@ impl<B: Backend> Actor<B> {
         }
     }
 
-    /// The forward of the module docs. `obs` [B, O], `h` [B, D]; writes every buffer of `a`.
+    /// The forward of the module docs. `obs` [B, O], `h` [B, D]; writes every buffer of `a`
+    /// (AC2C's round one runs folded, as [`Actor::forward_inference`] does, so its k buffer is
+    /// not written).
     /// The baselines run both rounds for every agent whatever `gate` says (z ≡ 1, p ≡ 1).
     pub fn forward(
         &self,
