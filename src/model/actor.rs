@@ -442,19 +442,36 @@ pub fn fold_qk<B: Backend>(be: &B, wq: &B::Buf, wk: &B::Buf, m: &B::Buf, d: usiz
     be.linear_weight_grads_many(wq, &[wk], &[wk], &[m], d, d, d);
 }
 
-/// The backward of [`fold_qk`]: given ∂L/∂m [D, D], accumulate ∂L/∂Wq += Wk·∂L/∂m and
-/// ∂L/∂Wk += Wq·(∂L/∂m)ᵀ (`tmp` [D, D] holds the second before it is added).
-pub fn fold_qk_backward<B: Backend>(
+/// The backward of a folded round's projections (q' = m x with m = [`fold_qk`]'s, v = Wv x,
+/// the keys x itself), after the attention's backward wrote dq' (for q'), dk (for the keys) and
+/// dv: dx += dq'·m + dv·Wv + dk. With `grads` = [∂Wq, ∂Wk, ∂Wv], also ∂L/∂Wv += dvᵀ x and,
+/// through ∂L/∂m = dq'ᵀ x (into `d_m`), ∂L/∂Wq += Wk·∂L/∂m and ∂L/∂Wk += Wq·(∂L/∂m)ᵀ (`tmp`
+/// holds the second before it is added). `d_m`, `tmp` [D, D]. Shared by the actor's round one
+/// and the critic's rounds.
+#[allow(clippy::too_many_arguments)]
+pub fn folded_projections_backward<B: Backend>(
     be: &B,
-    [wq, wk]: [&B::Buf; 2],
-    dm: &B::Buf,
-    [gq, gk]: [&B::Buf; 2],
-    tmp: &B::Buf,
+    x: &B::Buf,
+    [wq, wk, wv]: [&B::Buf; 3],
+    m: &B::Buf,
+    [dq, dk, dv]: [&B::Buf; 3],
+    dx: &B::Buf,
+    grads: Option<[&B::Buf; 3]>,
+    [d_m, tmp]: [&B::Buf; 2],
+    rows: usize,
     d: usize,
 ) {
-    be.linear_backward_input_add(dm, wk, gq, d, d, d);
-    be.linear_forward(wq, dm, None, tmp, d, d, d);
-    be.add(tmp, gk, d * d, 1.0);
+    match grads {
+        Some([gq, gk, gv]) => {
+            be.clear(d_m);
+            be.linear_backward_many(x, &[m, wv], &[dq, dv], dx, Some(&[d_m, gv]), rows, d, d);
+            be.linear_backward_input_add(d_m, wk, gq, d, d, d);
+            be.linear_forward(wq, d_m, None, tmp, d, d, d);
+            be.add(tmp, gk, d * d, 1.0);
+        }
+        None => be.linear_backward_many(x, &[m, wv], &[dq, dv], dx, None, rows, d, d),
+    }
+    be.add(dk, dx, rows * d, 1.0);
 }
 
 /// Rows r0 .. r0 + len of `b`, a per-row buffer of `rows` rows (its width is its length over
@@ -1019,6 +1036,8 @@ impl<B: Backend> Actor<B> {
         gate: Gate,
         a: &mut ActorActs<B>,
     ) {
+        // The folds once for the whole batch (the chunks' views share them).
+        self.fold_for_inference(be, gate, a);
         let n = self.dims.agents.max(1);
         let chunk = (be.inference_rows() / n).max(1) * n;
         if a.rows <= chunk {
@@ -1046,6 +1065,26 @@ impl<B: Backend> Actor<B> {
             a.gate = part.gate;
         }
         a.inference = true;
+    }
+
+    /// AC2C's folds for [`Actor::forward_inference`] into `a`'s `folded`: round one's, and round
+    /// two's unless its gate is shut (no-op for the baselines).
+    fn fold_for_inference(&self, be: &B, gate: Gate, a: &ActorActs<B>) {
+        if let (
+            CommTensors::Ac2c {
+                round1: [wq1, wk1, _],
+                round2: [wq2, wk2, _],
+                ..
+            },
+            CommActs::Ac2c { folded, .. },
+        ) = (&self.params.comm, &a.comm)
+        {
+            let d = self.dims.hidden;
+            fold_qk(be, wq1, wk1, &folded[0], d);
+            if gate != Gate::Closed {
+                fold_qk(be, wq2, wk2, &folded[1], d);
+            }
+        }
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -1108,14 +1147,13 @@ impl<B: Backend> Actor<B> {
     fn ac2c_forward(&self, be: &B, lists: &Lists<B::Buf>, gate: Gate, a: &mut ActorActs<B>) {
         let (rows, d) = (a.rows, self.dims.hidden);
         let CommTensors::Ac2c {
-            round1: [wq1, wk1, wv1],
+            round1: [wq1, wk1, _],
             ..
         } = &self.params.comm
         else {
             unreachable!("AC2C parameters")
         };
         let CommActs::Ac2c {
-            round1,
             round2,
             needed,
             folded,
@@ -1127,9 +1165,7 @@ impl<B: Backend> Actor<B> {
         // 3. Round one over N1 ∪ self, q and k folded as in the acting forward: q' = (Wk1ᵀ
         // Wq1) c0 scores against c0 itself (the backward follows the fold).
         fold_qk(be, wq1, wk1, &folded[0], d);
-        let [q1, _, v1] = &round1.qkv;
-        be.linear_project_many(&a.c0, &[&folded[0], wv1], &[q1, v1], rows, d, d);
-        self.round_one(be, lists, [q1, &a.c0, v1], a);
+        self.round_one(be, lists, a);
         // 4. Controller: p, z.
         self.controller(be, gate, a);
         // 5. Round two over N2 ∪ self, gated (rows with z = 0 do no work). `a.pre` is free
@@ -1154,15 +1190,21 @@ impl<B: Backend> Actor<B> {
         );
     }
 
-    /// AC2C's step 3, round one's attention over N1 ∪ self from the projections `q, k, v` into
-    /// c1 (scores and weights into the round's buffers).
-    fn round_one(&self, be: &B, lists: &Lists<B::Buf>, [q, k, v]: [&B::Buf; 3], a: &ActorActs<B>) {
-        let CommActs::Ac2c { round1, .. } = &a.comm else {
-            unreachable!("AC2C activations")
+    /// AC2C's step 3, folded: q' = M1 c0 and v = Wv1 c0 from the round's fold M1 = Wk1ᵀ Wq1
+    /// (`folded[0]`, written by the caller), then the attention over N1 ∪ self with c0 as the keys
+    /// into c1 (scores and weights into the round's buffers). Both forwards.
+    fn round_one(&self, be: &B, lists: &Lists<B::Buf>, a: &ActorActs<B>) {
+        let (CommTensors::Ac2c { round1: w1, .. }, CommActs::Ac2c { round1, folded, .. }) =
+            (&self.params.comm, &a.comm)
+        else {
+            unreachable!("AC2C tensors")
         };
+        let (rows, d) = (a.rows, self.dims.hidden);
+        let [q, _, v] = &round1.qkv;
+        be.linear_project_many(&a.c0, &[&folded[0], &w1[2]], &[q, v], rows, d, d);
         be.attention_forward(
             q,
-            k,
+            &a.c0,
             v,
             lists.n1_idx,
             lists.n1_count,
@@ -1217,28 +1259,17 @@ impl<B: Backend> Actor<B> {
         let (rows, d) = (a.rows, self.dims.hidden);
         let (n, k) = (self.dims.agents, self.dims.slots());
         let CommTensors::Ac2c {
-            round1: [wq1, wk1, wv1],
-            round2: [wq2, wk2, wv2],
+            round2: [_, _, wv2],
             ..
         } = &self.params.comm
         else {
             unreachable!("AC2C parameters")
         };
-        let CommActs::Ac2c {
-            round1,
-            round2,
-            folded,
-            ..
-        } = &a.comm
-        else {
+        let CommActs::Ac2c { round2, folded, .. } = &a.comm else {
             unreachable!("AC2C activations")
         };
-        let fold = |wq: &B::Buf, wk: &B::Buf, m: &B::Buf| fold_qk(be, wq, wk, m, d);
-        // 3. Round one over N1 ∪ self: keys c0.
-        fold(wq1, wk1, &folded[0]);
-        let [q1, _, v1] = &round1.qkv;
-        be.linear_project_many(&a.c0, &[&folded[0], wv1], &[q1, v1], rows, d, d);
-        self.round_one(be, lists, [q1, &a.c0, v1], a);
+        // 3. Round one over N1 ∪ self: keys c0 (the folds are [`Actor::fold_for_inference`]'s).
+        self.round_one(be, lists, a);
         // 4. Controller.
         self.controller(be, gate, a);
         // 5. Round two over N2 ∪ self: keys and values c1, Wv2 and the tanh after the sum.
@@ -1250,7 +1281,6 @@ impl<B: Backend> Actor<B> {
             Gate::Open => None,
             Gate::Learned { .. } => Some(&a.z),
         };
-        fold(wq2, wk2, &folded[1]);
         let [q2, wv_sum, sum] = &round2.qkv;
         let linear = AttnOpts {
             tanh: false,
@@ -1657,21 +1687,18 @@ impl<B: Backend> Actor<B> {
             k,
             d,
         );
-        let ([wq1, wk1, wv1], [gq1, gk1, gv1]) = (w1, g1);
-        let [d_m, d_wk] = &s.d_fold;
-        be.clear(d_m);
-        be.linear_backward_many(
+        folded_projections_backward(
+            be,
             &a.c0,
-            &[&folded[0], wv1],
-            &[dq, dv],
+            w1.each_ref(),
+            &folded[0],
+            [dq, dk, dv],
             d_c0,
-            Some(&[d_m, gv1]),
+            Some(g1.each_ref()),
+            s.d_fold.each_ref(),
             rows,
             d,
-            d,
         );
-        fold_qk_backward(be, [wq1, wk1], d_m, [gq1, gk1], d_wk, d);
-        be.add(dk, d_c0, rows * d, 1.0);
     }
 
     /// Backward of the controller's own loss: given ∂L/∂logit [B] (from the BCE on p), accumulate

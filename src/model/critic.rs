@@ -28,7 +28,7 @@
 
 use crate::cpu::activation::Act;
 use crate::engine::{Backend, ParamLayout};
-use crate::model::actor::{fold_qk, fold_qk_backward};
+use crate::model::actor::{fold_qk, folded_projections_backward};
 
 /// Sizes of one critic.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -413,7 +413,6 @@ impl<B: Backend> Critic<B> {
         let p = &self.params;
         let [d_e, d_g1, d_g2] = &s.d_c;
         let [dqq, dk, dv] = &s.d_qkv;
-        let [d_m, d_wk] = &s.d_fold;
 
         // A linear layer's backward: dx written; dW, db accumulated only when `g` is given.
         let linear = |x: &B::Buf,
@@ -477,7 +476,6 @@ impl<B: Backend> Critic<B> {
                 d_e,
             ),
         ] {
-            let [wq, wk, wv] = ws;
             be.attention_backward(
                 q,
                 x,
@@ -497,25 +495,18 @@ impl<B: Backend> Critic<B> {
                 k,
                 d,
             );
-            // dx = dq'·M + dv·Wv (+ dk below: the keys are x itself); ∂L/∂M, ∂L/∂Wv.
-            match gws {
-                Some([gq, gk, gv]) => {
-                    be.clear(d_m);
-                    be.linear_backward_many(
-                        x,
-                        &[m, wv],
-                        &[dqq, dv],
-                        dx,
-                        Some(&[d_m, gv]),
-                        rows,
-                        d,
-                        d,
-                    );
-                    fold_qk_backward(be, [wq, wk], d_m, [gq, gk], d_wk, d);
-                }
-                None => be.linear_backward_many(x, &[m, wv], &[dqq, dv], dx, None, rows, d, d),
-            }
-            be.add(dk, dx, rows * d, 1.0);
+            folded_projections_backward(
+                be,
+                x,
+                ws.each_ref(),
+                m,
+                [dqq, dk, dv],
+                dx,
+                gws.map(|g| g.each_ref()),
+                s.d_fold.each_ref(),
+                rows,
+                d,
+            );
         }
         // e = relu(W_e [o; a; h] + b_e): ∂L/∂a is the action block's input gradient (the
         // observation's and h's are not wanted).
