@@ -99,7 +99,12 @@ struct Grads {
     db_hh: Vec<f32>,
 }
 
-fn cpu_backward(c: &Case, saved: &[f32], with_dx: bool) -> (Grads, cpu::gru::Scratch) {
+fn cpu_backward(
+    c: &Case,
+    saved: &[f32],
+    with_dx: bool,
+    with_dh: bool,
+) -> (Grads, cpu::gru::Scratch) {
     let (rows, din, d) = (c.rows, c.din, c.d);
     let mut gr = Grads {
         dx: vec![0.0; rows * din],
@@ -118,7 +123,7 @@ fn cpu_backward(c: &Case, saved: &[f32], with_dx: bool) -> (Grads, cpu::gru::Scr
         saved,
         &c.dh_out,
         if with_dx { Some(&mut gr.dx) } else { None },
-        &mut gr.dh,
+        if with_dh { Some(&mut gr.dh) } else { None },
         &mut gr.dw_ih,
         &mut gr.dw_hh,
         &mut gr.db_ih,
@@ -133,7 +138,7 @@ fn cpu_backward(c: &Case, saved: &[f32], with_dx: bool) -> (Grads, cpu::gru::Scr
 
 /// Compare every gradient. Tolerances: dx is a sum over 3D products, dh over 3D plus the direct
 /// term, parameter gradients sums over the B rows (plus the O(1) starting value).
-fn compare_grads(what: &str, c: &Case, got: &Grads, want: &Grads, with_dx: bool) {
+fn compare_grads(what: &str, c: &Case, got: &Grads, want: &Grads, [with_dx, with_dh]: [bool; 2]) {
     let (rows, din, d) = (c.rows, c.din, c.d);
     if with_dx {
         assert_close(
@@ -145,14 +150,16 @@ fn compare_grads(what: &str, c: &Case, got: &Grads, want: &Grads, with_dx: bool)
             RTOL,
         );
     }
-    assert_close(
-        &format!("{what} dh"),
-        &got.dh,
-        &want.dh,
-        &[("row", rows), ("ch", d)],
-        atol_for_sum(3 * d + 1),
-        RTOL,
-    );
+    if with_dh {
+        assert_close(
+            &format!("{what} dh"),
+            &got.dh,
+            &want.dh,
+            &[("row", rows), ("ch", d)],
+            atol_for_sum(3 * d + 1),
+            RTOL,
+        );
+    }
     assert_close(
         &format!("{what} dW_ih"),
         &got.dw_ih,
@@ -279,9 +286,10 @@ fn gru_backward_matches_cpu() {
                 // Both sides start from the same saved gates (the CPU's), so only the backward
                 // is compared here.
                 let (_, saved) = c.cpu_forward();
-                // Once per (I, D) also without dx, as for a first layer.
-                let with_dx = rows != 3;
-                let (want, s) = cpu_backward(&c, &saved, with_dx);
+                // Once per (I, D) also without dx, as for a first layer, and once without dh,
+                // as in DDPG (h is data).
+                let (with_dx, with_dh) = (rows != 3, rows != 1);
+                let (want, s) = cpu_backward(&c, &saved, with_dx, with_dh);
                 let gx = g.upload(&c.x, "x");
                 let gh = g.upload(&c.h, "h");
                 let (gwi, gwh) = (g.upload(&c.w_ih, "w_ih"), g.upload(&c.w_hh, "w_hh"));
@@ -302,7 +310,7 @@ fn gru_backward_matches_cpu() {
                     &gsaved,
                     &gdho,
                     with_dx.then_some(&gdx),
-                    &gdh,
+                    with_dh.then_some(&gdh),
                     &gdwi,
                     &gdwh,
                     &gdbi,
@@ -338,14 +346,12 @@ fn gru_backward_matches_cpu() {
                     ATOL,
                     RTOL,
                 );
-                compare_grads(&name, &c, &got, &want, with_dx);
+                compare_grads(&name, &c, &got, &want, [with_dx, with_dh]);
                 if !with_dx {
                     assert!(got.dx.iter().all(|&v| v == 0.0), "{name}: dx None wrote dx");
                 }
-                eprintln!(
-                    "  {name}: ok (dx {})",
-                    if with_dx { "written" } else { "None" }
-                );
+                let said = |w: bool| if w { "written" } else { "None" };
+                eprintln!("  {name}: ok (dx {}, dh {})", said(with_dx), said(with_dh));
             }
         }
     }
@@ -437,7 +443,19 @@ fn gru_fast_path_matches_naive() {
             d,
             [ag, ag, ag, ah],
         );
-        let (fast, _) = cpu_backward(&c, &sv_n, true);
+        let (fast, _) = cpu_backward(&c, &sv_n, true, true);
+        // Without dh (DDPG): every other gradient bit for bit the same, dh not touched.
+        let (fast_no_dh, _) = cpu_backward(&c, &sv_n, true, false);
+        for (what, got, want) in [
+            ("dx", &fast_no_dh.dx, &fast.dx),
+            ("dW_ih", &fast_no_dh.dw_ih, &fast.dw_ih),
+            ("dW_hh", &fast_no_dh.dw_hh, &fast.dw_hh),
+            ("db_ih", &fast_no_dh.db_ih, &fast.db_ih),
+            ("db_hh", &fast_no_dh.db_hh, &fast.db_hh),
+        ] {
+            assert_close(&format!("no dh {what} {name}"), got, want, &[], 0.0, 0.0);
+        }
+
         let mut naive = Grads {
             dx: vec![0.0; rows * din],
             dh: vec![0.0; rows * d],
@@ -454,7 +472,7 @@ fn gru_fast_path_matches_naive() {
             &sv_n,
             &c.dh_out,
             Some(&mut naive.dx),
-            &mut naive.dh,
+            Some(&mut naive.dh),
             &mut naive.dw_ih,
             &mut naive.dw_hh,
             &mut naive.db_ih,
@@ -463,7 +481,55 @@ fn gru_fast_path_matches_naive() {
             din,
             d,
         );
-        compare_grads(&format!("fast vs naive {name}"), &c, &fast, &naive, true);
+        compare_grads(
+            &format!("fast vs naive {name}"),
+            &c,
+            &fast,
+            &naive,
+            [true, true],
+        );
+        // The plain loops without dh: the same as with it, bit for bit.
+        let mut naive_no_dh = Grads {
+            dh: Vec::new(),
+            dw_ih: c.dw_ih0.clone(),
+            dw_hh: c.dw_hh0.clone(),
+            db_ih: c.db_ih0.clone(),
+            db_hh: c.db_hh0.clone(),
+            dx: vec![0.0; rows * din],
+        };
+        cpu::gru::backward_naive(
+            &c.x,
+            &c.h,
+            &c.w_ih,
+            &c.w_hh,
+            &sv_n,
+            &c.dh_out,
+            Some(&mut naive_no_dh.dx),
+            None,
+            &mut naive_no_dh.dw_ih,
+            &mut naive_no_dh.dw_hh,
+            &mut naive_no_dh.db_ih,
+            &mut naive_no_dh.db_hh,
+            rows,
+            din,
+            d,
+        );
+        for (what, got, want) in [
+            ("dx", &naive_no_dh.dx, &naive.dx),
+            ("dW_ih", &naive_no_dh.dw_ih, &naive.dw_ih),
+            ("dW_hh", &naive_no_dh.dw_hh, &naive.dw_hh),
+            ("db_ih", &naive_no_dh.db_ih, &naive.db_ih),
+            ("db_hh", &naive_no_dh.db_hh, &naive.db_hh),
+        ] {
+            assert_close(
+                &format!("naive no dh {what} {name}"),
+                got,
+                want,
+                &[],
+                0.0,
+                0.0,
+            );
+        }
     }
 }
 
@@ -572,7 +638,7 @@ fn gru_backward_gradcheck_f64() {
         &saved,
         &gy,
         Some(&mut dx),
-        &mut dh,
+        Some(&mut dh),
         &mut dw_ih,
         &mut dw_hh,
         &mut db_ih,
@@ -713,7 +779,7 @@ fn gru_matches_hand_computed_1x1x1() {
         &saved,
         &[1.0],
         Some(&mut dx),
-        &mut dh,
+        Some(&mut dh),
         &mut dwi,
         &mut dwh,
         &mut dbi,
@@ -765,7 +831,7 @@ fn gru_matches_hand_computed_1x1x1() {
         &s32,
         &[1.0],
         Some(&mut g32.dx),
-        &mut g32.dh,
+        Some(&mut g32.dh),
         &mut g32.dw_ih,
         &mut g32.dw_hh,
         &mut g32.db_ih,
@@ -827,7 +893,7 @@ fn gru_matches_hand_computed_1x1x1() {
         &gsaved,
         &gdho,
         Some(&gdx),
-        &gdh,
+        Some(&gdh),
         &gdwi,
         &gdwh,
         &gdbi,

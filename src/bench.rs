@@ -319,7 +319,7 @@ fn cases_for<'a, B: Backend>(
                     &saved,
                     &dho,
                     Some(&dx),
-                    &dh,
+                    Some(&dh),
                     [a, b, c, d],
                     rows,
                     D,

@@ -81,6 +81,9 @@ pub fn tanh_f32(x: f32) -> f32 {
 pub struct Scratch {
     pub gi: Vec<f32>,
     pub gh: Vec<f32>,
+    /// The cell's direct term of dh [B, D] when the caller does not want dh ([`backward`]
+    /// with `dh = None`).
+    pub dh: Vec<f32>,
 }
 
 impl Scratch {
@@ -89,10 +92,12 @@ impl Scratch {
         Scratch {
             gi: vec![0.0; rows * 3 * d],
             gh: vec![0.0; rows * 3 * d],
+            dh: Vec::new(),
         }
     }
 
-    fn views(&mut self, rows: usize, d: usize) -> (&mut [f32], &mut [f32]) {
+    /// Grow gi and gh to [rows, 3D] and, with `direct`, dh to [rows, D].
+    fn grow(&mut self, rows: usize, d: usize, direct: bool) {
         let n = rows * 3 * d;
         if self.gi.len() < n {
             self.gi.resize(n, 0.0);
@@ -100,7 +105,9 @@ impl Scratch {
         if self.gh.len() < n {
             self.gh.resize(n, 0.0);
         }
-        (&mut self.gi[..n], &mut self.gh[..n])
+        if direct && self.dh.len() < rows * d {
+            self.dh.resize(rows * d, 0.0);
+        }
     }
 }
 
@@ -398,7 +405,9 @@ pub fn forward_naive<R: Real>(
 
 /// Reference GRU backward of [`forward_naive`], given dh_out = ∂L/∂h' [B, D]:
 ///   dx [B, I]      = dgi · W_ih                      (written, when given)
-///   dh [B, D]      = dh' ⊙ z + dgh · W_hh            (written)
+///   dh [B, D]      = dh' ⊙ z + dgh · W_hh            (written, when given: DDPG drops it,
+///                                                     so its [B, 3D] × [3D, D] product is
+///                                                     not formed)
 ///   dW_ih [3D, I] += dgiᵀ · x,   db_ih [3D] += Σ_b dgi  (accumulated)
 ///   dW_hh [3D, D] += dghᵀ · h,   db_hh [3D] += Σ_b dgh  (accumulated)
 #[allow(clippy::too_many_arguments)]
@@ -410,7 +419,7 @@ pub fn backward_naive<R: Real>(
     saved: &[R],
     dh_out: &[R],
     dx: Option<&mut [R]>,
-    dh: &mut [R],
+    dh: Option<&mut [R]>,
     dw_ih: &mut [R],
     dw_hh: &mut [R],
     db_ih: &mut [R],
@@ -421,22 +430,25 @@ pub fn backward_naive<R: Real>(
 ) {
     let mut dgi = vec![R::zero(); rows * 3 * d];
     let mut dgh = vec![R::zero(); rows * 3 * d];
-    let mut dh_gh = vec![R::zero(); rows * d];
-    gru_cell_backward_naive(saved, h, dh_out, &mut dgi, &mut dgh, dh, rows, d);
+    let mut direct = vec![R::zero(); rows * d];
+    gru_cell_backward_naive(saved, h, dh_out, &mut dgi, &mut dgh, &mut direct, rows, d);
     linear::backward_naive(x, w_ih, &dgi, dx, dw_ih, db_ih, rows, din, 3 * d);
+    let mut dh_gh = dh.as_ref().map(|_| vec![R::zero(); rows * d]);
     linear::backward_naive(
         h,
         w_hh,
         &dgh,
-        Some(&mut dh_gh),
+        dh_gh.as_deref_mut(),
         dw_hh,
         db_hh,
         rows,
         d,
         3 * d,
     );
-    for (a, b) in dh[..rows * d].iter_mut().zip(&dh_gh) {
-        *a = *a + *b;
+    if let (Some(dh), Some(dh_gh)) = (dh, dh_gh) {
+        for ((a, &b), &c) in dh[..rows * d].iter_mut().zip(&direct).zip(&dh_gh) {
+            *a = b + c;
+        }
     }
 }
 
@@ -621,8 +633,8 @@ fn fused(
 }
 
 /// Fast f32 GRU backward, same contract as [`backward_naive`]: the fused cell backward into
-/// `scratch` (dgi, dgh) and `dh` (direct term), then the linear backwards, with dgh · W_hh
-/// accumulated onto dh by the GEMM.
+/// `scratch` (dgi, dgh) and `dh` (direct term; `scratch.dh` when dh is not wanted), then the
+/// linear backwards, with dgh · W_hh accumulated onto dh by the GEMM (skipped without dh).
 #[allow(clippy::too_many_arguments)]
 pub fn backward(
     x: &[f32],
@@ -632,7 +644,7 @@ pub fn backward(
     saved: &[f32],
     dh_out: &[f32],
     dx: Option<&mut [f32]>,
-    dh: &mut [f32],
+    dh: Option<&mut [f32]>,
     dw_ih: &mut [f32],
     dw_hh: &mut [f32],
     db_ih: &mut [f32],
@@ -643,10 +655,20 @@ pub fn backward(
     d: usize,
 ) {
     use super::gemm::{matmul, row_major};
-    let (dgi, dgh) = scratch.views(rows, d);
+    let wanted = dh.is_some();
+    scratch.grow(rows, d, !wanted);
+    let Scratch { gi, gh, dh: direct } = scratch;
+    let (dgi, dgh) = (&mut gi[..rows * 3 * d], &mut gh[..rows * 3 * d]);
+    let dh = match dh {
+        Some(dh) => dh,
+        None => &mut direct[..rows * d],
+    };
     gru_cell_backward(saved, h, dh_out, dgi, dgh, dh, rows, d);
     linear::backward(x, w_ih, dgi, dx, dw_ih, db_ih, rows, din, 3 * d);
     linear::backward(h, w_hh, dgh, None, dw_hh, db_hh, rows, d, 3 * d);
+    if !wanted {
+        return;
+    }
     // dh += dgh [B, 3D] · W_hh [3D, D] (the dx product of the linear family, accumulated).
     matmul(
         dgh,

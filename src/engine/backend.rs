@@ -442,7 +442,8 @@ pub trait Backend {
         self.linear_forward_relu(obs, w_enc, Some(b_enc), pre, x, rows, o, din);
         self.gru_forward(x, h, w_ih, w_hh, b_ih, b_hh, h_out, saved, rows, din, d);
     }
-    /// dx (written, if given), dh (written); dW_ih, dW_hh, db_ih, db_hh (accumulated).
+    /// dx (written, if given), dh (written, if given: without it, as in DDPG where h is data,
+    /// its [B, 3D] × [3D, D] product is not formed); dW_ih, dW_hh, db_ih, db_hh (accumulated).
     fn gru_backward(
         &self,
         x: &Self::Buf,
@@ -452,7 +453,7 @@ pub trait Backend {
         saved: &Self::Buf,
         dh_out: &Self::Buf,
         dx: Option<&Self::Buf>,
-        dh: &Self::Buf,
+        dh: Option<&Self::Buf>,
         grads: [&Self::Buf; 4],
         rows: usize,
         din: usize,
@@ -1406,56 +1407,44 @@ impl Backend for CpuBackend {
         saved: &CpuBuf,
         dh_out: &CpuBuf,
         dx: Option<&CpuBuf>,
-        dh: &CpuBuf,
+        dh: Option<&CpuBuf>,
         grads: [&CpuBuf; 4],
         rows: usize,
         din: usize,
         d: usize,
     ) {
         let mut s = self.gru_scratch.borrow_mut();
-        let [dw_ih, dw_hh, db_ih, db_hh] = grads;
-        match dx {
-            Some(dx) => cpu_gemm!(
-                self,
-                [x, h, w_ih, w_hh, saved, dh_out],
-                [dx, dh, dw_ih, dw_hh, db_ih, db_hh],
-                |r, o| {
-                    let [dx, dh, a, b, c, e] = o else {
-                        unreachable!()
-                    };
-                    cpu::gru::backward(
-                        r[0],
-                        r[1],
-                        r[2],
-                        r[3],
-                        r[4],
-                        r[5],
-                        Some(dx),
-                        dh,
-                        a,
-                        b,
-                        c,
-                        e,
-                        &mut s,
-                        rows,
-                        din,
-                        d,
-                    )
-                }
-            ),
-            None => cpu_gemm!(
-                self,
-                [x, h, w_ih, w_hh, saved, dh_out],
-                [dh, dw_ih, dw_hh, db_ih, db_hh],
-                |r, o| {
-                    let [dh, a, b, c, e] = o else { unreachable!() };
-                    cpu::gru::backward(
-                        r[0], r[1], r[2], r[3], r[4], r[5], None, dh, a, b, c, e, &mut s, rows,
-                        din, d,
-                    )
-                }
-            ),
-        }
+        // The written views: dx and dh where given, then the four gradients.
+        let mut writes: Vec<&CpuBuf> = dx.into_iter().chain(dh).collect();
+        writes.extend(grads);
+        let (has_dx, has_dh) = (dx.is_some(), dh.is_some());
+        cpu::gemm::with_precision(self.precision, || {
+            CpuBuf::borrow_set(&[x, h, w_ih, w_hh, saved, dh_out], &writes, |r, o| {
+                let (opt, grads) = o.split_at_mut(o.len() - 4);
+                let mut opt = opt.iter_mut();
+                let dx = if has_dx { opt.next() } else { None };
+                let dh = if has_dh { opt.next() } else { None };
+                let [a, b, c, e] = grads else { unreachable!() };
+                cpu::gru::backward(
+                    r[0],
+                    r[1],
+                    r[2],
+                    r[3],
+                    r[4],
+                    r[5],
+                    dx.map(|v| &mut **v),
+                    dh.map(|v| &mut **v),
+                    a,
+                    b,
+                    c,
+                    e,
+                    &mut s,
+                    rows,
+                    din,
+                    d,
+                )
+            })
+        })
     }
 
     fn cast_u32_f32(&self, x: &CpuBuf, y: &CpuBuf, n: usize) {
@@ -2132,7 +2121,7 @@ impl Backend for GpuBackend {
         saved: &GpuBuf,
         dh_out: &GpuBuf,
         dx: Option<&GpuBuf>,
-        dh: &GpuBuf,
+        dh: Option<&GpuBuf>,
         grads: [&GpuBuf; 4],
         rows: usize,
         din: usize,

@@ -25,6 +25,8 @@ pub struct Scratch {
     pub gi: GpuBuf,
     /// gh [B, 3D] in the forward, dgh [B, 3D] in the backward.
     pub gh: GpuBuf,
+    /// The cell's direct term of dh [B, D] when the backward's caller does not want dh.
+    pub dh: GpuBuf,
 }
 
 impl Scratch {
@@ -33,6 +35,7 @@ impl Scratch {
         Scratch {
             gi: g.zeros(rows * 3 * d, "gru scratch gi/dgi"),
             gh: g.zeros(rows * 3 * d, "gru scratch gh/dgh"),
+            dh: g.zeros(rows * d, "gru scratch dh"),
         }
     }
 
@@ -169,7 +172,7 @@ pub fn forward(
 
 /// GRU cell backward of [`forward`], given dh_out = ∂L/∂h' [B, D]:
 ///   dx [B, I]      = dgi · W_ih                      (written; skipped when `dx` is None)
-///   dh [B, D]      = dh' ⊙ z + dgh · W_hh            (written)
+///   dh [B, D]      = dh' ⊙ z + dgh · W_hh            (written; skipped when `dh` is None)
 ///   dW_ih [3D, I] += dgiᵀ · x,   db_ih [3D] += Σ_b dgi  (accumulated)
 ///   dW_hh [3D, D] += dghᵀ · h,   db_hh [3D] += Σ_b dgh  (accumulated)
 /// with dgi, dgh [B, 3D] from the fused cell backward (held in `scratch`, overwriting gi/gh).
@@ -184,7 +187,7 @@ pub fn backward(
     saved: &GpuBuf,
     dh_out: &GpuBuf,
     dx: Option<&GpuBuf>,
-    dh: &GpuBuf,
+    dh: Option<&GpuBuf>,
     dw_ih: &GpuBuf,
     dw_hh: &GpuBuf,
     db_ih: &GpuBuf,
@@ -195,9 +198,22 @@ pub fn backward(
     d: usize,
 ) {
     let (dgi, dgh) = scratch.views(rows, d);
-    gru_cell_backward(g, saved, h, dh_out, &dgi, &dgh, dh, rows, d);
+    // Without dh the cell's direct term goes to the scratch and the dh product is not formed.
+    let direct = scratch.dh.slice(0, rows * d);
+    gru_cell_backward(
+        g,
+        saved,
+        h,
+        dh_out,
+        &dgi,
+        &dgh,
+        dh.unwrap_or(&direct),
+        rows,
+        d,
+    );
     linear::backward(g, x, w_ih, &dgi, dx, dw_ih, db_ih, rows, din, 3 * d);
     linear::backward(g, h, w_hh, &dgh, None, dw_hh, db_hh, rows, d, 3 * d);
+    let Some(dh) = dh else { return };
     // dh += dgh [B, 3D] · W_hh [3D, D]: the dx product of the linear family, accumulated onto
     // the direct term the cell wrote.
     linear::matmul(

@@ -1494,7 +1494,9 @@ impl<B: Backend> Actor<B> {
 
     /// Backward of the policy path: given dy = ∂L/∂y [B, U] (and ∂L/∂value [B] when the value
     /// head exists), accumulate (`+=`) the gradients of every parameter except the controller's
-    /// into `g` (views from [`Actor::grad_views`]). `obs`, `h` are the forward's inputs.
+    /// into `g` (views from [`Actor::grad_views`]). `obs`, `h` are the forward's inputs. ∂L/∂h
+    /// is not formed (DDPG stores h with each transition, DESIGN §4):
+    /// [`ActorGradScratch::d_h`] is left as it was.
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
@@ -1508,7 +1510,7 @@ impl<B: Backend> Actor<B> {
         g: &ActorTensors<B::Buf>,
         s: &ActorGradScratch<B>,
     ) {
-        self.backward_through_time(be, obs, h, lists, a, dy, dvalue, None, g, s);
+        self.backward_impl(be, obs, h, lists, a, dy, dvalue, None, false, g, s);
     }
 
     /// [`Actor::backward`] for backprop through time: `dh_next` [B, D] (if given) is ∂L/∂ of the
@@ -1526,6 +1528,25 @@ impl<B: Backend> Actor<B> {
         dy: &B::Buf,
         dvalue: Option<&B::Buf>,
         dh_next: Option<&B::Buf>,
+        g: &ActorTensors<B::Buf>,
+        s: &ActorGradScratch<B>,
+    ) {
+        self.backward_impl(be, obs, h, lists, a, dy, dvalue, dh_next, true, g, s);
+    }
+
+    /// The backward of both: with `want_dh`, ∂L/∂h into [`ActorGradScratch::d_h`].
+    #[allow(clippy::too_many_arguments)]
+    fn backward_impl(
+        &self,
+        be: &B,
+        obs: &B::Buf,
+        h: &B::Buf,
+        lists: &Lists<B::Buf>,
+        a: &ActorActs<B>,
+        dy: &B::Buf,
+        dvalue: Option<&B::Buf>,
+        dh_next: Option<&B::Buf>,
+        want_dh: bool,
         g: &ActorTensors<B::Buf>,
         s: &ActorGradScratch<B>,
     ) {
@@ -1575,7 +1596,7 @@ impl<B: Backend> Actor<B> {
         } else {
             self.baseline_backward(be, lists, a, g, s);
         }
-        // 2. c0 = GRUCell(enc, h). d_h goes to the caller (BPTT) or is dropped (DDPG, DESIGN §4).
+        // 2. c0 = GRUCell(enc, h). d_h goes to the caller (BPTT) or is not formed (DDPG, DESIGN §4).
         be.gru_backward(
             &a.enc,
             h,
@@ -1584,7 +1605,7 @@ impl<B: Backend> Actor<B> {
             &a.gru_saved,
             d_c0,
             Some(&s.d_enc),
-            &s.d_h,
+            want_dh.then_some(&s.d_h),
             [&g.gru_wih, &g.gru_whh, &g.gru_bih, &g.gru_bhh],
             rows,
             d,

@@ -353,7 +353,7 @@ impl<B: Backend> Actor<B> {
                         &update_saved[r],
                         d_out[r],
                         Some(&s.d_msg),
-                        &s.tmp,
+                        Some(&s.tmp),
                         [&gu[0], &gu[1], &gu[2], &gu[3]],
                         rows,
                         d,
