@@ -385,19 +385,17 @@ fn actor_backward_is_the_gradient_of_forward() {
     }
 }
 
-/// Under the learned gate round two projects only the rows it reads: q of the open rows, k and
-/// v of the rows in S2 ∪ self of an open row (`round2.needed`, checked against its definition
-/// over the brute-force lists: this also checks that the two-hop relation is symmetric, which
-/// the actor relies on), zeros elsewhere; the kept rows, c2 and y equal a dense round two
-/// (every row projected, then gated attention) on the same c1.
+/// Under the learned gate round two projects only the open rows: q' = (Wk2ᵀ Wq2) c1 there
+/// (against its definition in f64) and 0 elsewhere, the sum Σ α c1 0 on the shut rows; c2
+/// equals a dense unfolded round two (q, k, v projected on every row, then the gated attention)
+/// on the same c1.
 /// A small AC2C actor with weights at 3× their init bound (so the gate and round two move the
 /// outputs) on random inputs, with [`lists`] at range 0.7: what the gate and label tests share.
 struct GateCase<B: Backend> {
     dims: ActorDims,
     layout: ParamLayout,
     params: Vec<f32>,
-    /// The host lists ([`lists`]) and their device copies.
-    l: [Vec<u32>; 4],
+    /// The device copies of the lists ([`lists`]).
     lb: Vec<B::Buf>,
     a: Actor<B>,
     obs: B::Buf,
@@ -428,7 +426,6 @@ fn gate_case<B: Backend>(be: &B, actions: usize, seed: u64) -> GateCase<B> {
         layout,
         params,
         lb: upload_lists(be, &l),
-        l,
         a: Actor::new(be, "actor", dims, &flat),
         obs: be.upload(&obs, "obs"),
         h: be.upload(&h, "h"),
@@ -440,7 +437,6 @@ fn check_learned_gate_rows<B: Backend>(be: &B, seed: u64) {
         dims,
         layout,
         params,
-        l,
         lb,
         a,
         obs: ob,
@@ -470,25 +466,13 @@ fn check_learned_gate_rows<B: Backend>(be: &B, seed: u64) {
         .into_iter()
         .map(|(name, b)| (name, be.read(b)))
         .collect();
-    let (z, needed) = (&named["z"], &named["round2.needed"]);
-    // needed[j] = z_j or some open i has j in N2(i), from the lists themselves.
-    let mut want = z.clone();
-    for row in 0..rows {
-        if z[row] == 1.0 {
-            let e = row / n;
-            for s in 0..l[3][row] as usize {
-                want[e * n + l[2][row * k + s] as usize] = 1.0;
-            }
-        }
-    }
-    assert_eq!(needed, &want, "round2.needed");
+    let z = &named["z"];
     let open = z.iter().filter(|&&v| v == 1.0).count();
-    let kept = needed.iter().filter(|&&v| v == 1.0).count();
     assert!(
-        0 < open && open < kept && kept < rows,
-        "want open rows, k/v-only rows and skipped rows: {open} open, {kept} kept of {rows}"
+        0 < open && open < rows,
+        "want open and shut rows: {open} of {rows}"
     );
-    // The dense round two on the same c1.
+    // The dense round two on the same c1 (every row projected, the unfolded q, k, v).
     let c1 = be.upload(&named["c1"], "c1");
     let w = |name: &str| {
         let e = layout.entry(&format!("actor.round2.{name}"));
@@ -502,24 +486,39 @@ fn check_learned_gate_rows<B: Backend>(be: &B, seed: u64) {
             y
         })
         .collect();
-    for (i, (t, mask)) in ["q", "k", "v"].iter().zip([z, needed, needed]).enumerate() {
-        let got = &named[&format!("round2.{t}")];
-        let full = be.read(&dense[i]);
-        let kept_rows: Vec<f32> = (0..rows * d)
-            .map(|x| if mask[x / d] == 1.0 { full[x] } else { 0.0 })
-            .collect();
-        assert_close(
-            &format!("round2.{t}"),
-            got,
-            &kept_rows,
-            &[("row", rows), ("ch", d)],
-            ATOL,
-            RTOL,
-        );
-        for row in (0..rows).filter(|&row| mask[row] == 0.0) {
+    // q' = (Wk2ᵀ Wq2) c1 on the open rows, 0 elsewhere: q'_i · c1_j = q_i · k_j.
+    let (wq, wk) = (be.read(&w("wq")), be.read(&w("wk")));
+    let c1h = &named["c1"];
+    let want_q: Vec<f32> = (0..rows * d)
+        .map(|x| {
+            let (row, o) = (x / d, x % d);
+            if z[row] == 0.0 {
+                return 0.0;
+            }
+            (0..d)
+                .map(|i| {
+                    let m: f64 = (0..d)
+                        .map(|r| wk[r * d + o] as f64 * wq[r * d + i] as f64)
+                        .sum();
+                    m * c1h[row * d + i] as f64
+                })
+                .sum::<f64>() as f32
+        })
+        .collect();
+    let got_q = &named["round2.q"];
+    assert_close(
+        "round2.q",
+        got_q,
+        &want_q,
+        &[("row", rows), ("ch", d)],
+        ATOL,
+        RTOL,
+    );
+    for (t, got) in [("q", got_q), ("sum", &named["round2.sum"])] {
+        for row in (0..rows).filter(|&row| z[row] == 0.0) {
             assert!(
                 got[row * d..(row + 1) * d].iter().all(|&v| v == 0.0),
-                "{t} row {row}"
+                "round2.{t} row {row}: not 0 on a shut row"
             );
         }
     }
@@ -554,9 +553,9 @@ fn check_learned_gate_rows<B: Backend>(be: &B, seed: u64) {
 }
 
 #[test]
-fn learned_gate_projects_only_the_rows_round_two_reads() {
+fn learned_gate_projects_only_the_open_rows() {
     check_learned_gate_rows(&CpuBackend::new(), 31);
-    if let Some(g) = gpu("learned_gate_projects_only_the_rows_round_two_reads") {
+    if let Some(g) = gpu("learned_gate_projects_only_the_open_rows") {
         check_learned_gate_rows(&GpuBackend::new(g), 31);
     }
 }

@@ -416,21 +416,3 @@ fn attention_backward_grads(@builtin(global_invocation_id) gid: vec3<u32>,
     }
 }
 
-// ---------------------------------------------------------------- reach (no gradient)
-
-// out[i] = 1 where gate[i] ≠ 0 or gate[j] ≠ 0 for a row j of i's list, else 0: with the
-// two-hop lists and the round-two gate, the rows whose k and v a gated round two reads
-// (cpu::attention::reach). One invocation per row; bindings 1–3 are bound but not read.
-@compute @workgroup_size(64)
-fn attention_reach(@builtin(global_invocation_id) gid: vec3<u32>,
-                   @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = row_index(gid, nwg);
-    if (i >= p.rows) { return; }
-    let base = (i / p.n_agents) * p.n_agents;
-    var hit = gate[i] != 0.0;
-    let c = n_valid(i);
-    for (var s = 1u; s <= c; s += 1u) {
-        hit = hit || gate[slot_row(i, base, s)] != 0.0;
-    }
-    out[i] = select(0.0, 1.0, hit);
-}

@@ -711,45 +711,6 @@ pub fn tanh_fast(x: f32) -> f32 {
     x * p / q
 }
 
-/// The reach of the flagged rows over the lists (no gradient): out[i] = 1 where row i or a row
-/// of its list S(i) is flagged, else 0. With the two-hop lists and the round-two gate as the
-/// flags, these are the rows whose k and v a gated round two reads (the two-hop relation is
-/// symmetric, DESIGN §5: j ∈ N2(i) ⇔ i ∈ N2(j)). flags [B] (0 or 1), idx [B, K], count [B] →
-/// out [B]. Envs in parallel; the twin of the shader's `attention_reach`.
-pub fn reach(
-    flags: &[f32],
-    idx: &[u32],
-    count: &[u32],
-    out: &mut [f32],
-    n_agents: usize,
-    k_slots: usize,
-) {
-    let dm = check(
-        "attention::reach",
-        flags,
-        flags,
-        flags,
-        idx,
-        count,
-        Some(flags),
-        n_agents,
-        k_slots,
-        1,
-    );
-    assert_eq!(out.len(), dm.rows, "attention::reach: out is not [B]");
-    let tr = envs_per_task(dm.n) * dm.n;
-    out.par_chunks_mut(tr).enumerate().for_each(|(t, o)| {
-        for (r, y) in o.iter_mut().enumerate() {
-            let i = t * tr + r;
-            let base = i - i % dm.n;
-            let c = (count[i] as usize).min(dm.k);
-            let list = &idx[i * dm.k..i * dm.k + c];
-            let hit = flags[i] != 0.0 || list.iter().any(|&j| flags[base + j as usize] != 0.0);
-            *y = if hit { 1.0 } else { 0.0 };
-        }
-    });
-}
-
 /// Columns of [`sum_rows`]'s accumulators: four AVX-512 registers.
 const SUM_LANES: usize = 64;
 

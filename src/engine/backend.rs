@@ -490,18 +490,6 @@ pub trait Backend {
     );
 
     // ------------------------------------------------------------------ attention
-    /// out [B] = 1 where row i or a row of its list (idx [B, K] u32, count [B] u32) has flag 1,
-    /// else 0; flags [B] are 0 or 1 (`cpu::attention::reach`; no gradient). With the two-hop
-    /// lists and a round-two gate: the rows whose k and v that round reads.
-    fn attention_reach(
-        &self,
-        flags: &Self::Buf,
-        idx: &Self::Buf,
-        count: &Self::Buf,
-        out: &Self::Buf,
-        n_agents: usize,
-        k_slots: usize,
-    );
     /// Masked attention over padded neighbour lists (see `cpu::attention`): q, k, v [B, D],
     /// idx [B, K] u32, count [B] u32, gate [B] → out [B, D], scores, weights [B, K+1]; the score
     /// slope and the output tanh as `opts` says.
@@ -1494,25 +1482,6 @@ impl Backend for CpuBackend {
         ))
     }
 
-    fn attention_reach(
-        &self,
-        flags: &CpuBuf,
-        idx: &CpuBuf,
-        count: &CpuBuf,
-        out: &CpuBuf,
-        n_agents: usize,
-        k_slots: usize,
-    ) {
-        cpu_call!([flags, idx, count], [out], |r, o| cpu::attention::reach(
-            r[0],
-            bytemuck::cast_slice(r[1]),
-            bytemuck::cast_slice(r[2]),
-            o[0],
-            n_agents,
-            k_slots
-        ))
-    }
-
     fn attention_forward_with(
         &self,
         opts: AttnOpts,
@@ -2166,18 +2135,6 @@ impl Backend for GpuBackend {
         accumulate: bool,
     ) {
         gpu::activation::scale_rows(&self.gpu, x, s, y, rows, cols, accumulate)
-    }
-
-    fn attention_reach(
-        &self,
-        flags: &GpuBuf,
-        idx: &GpuBuf,
-        count: &GpuBuf,
-        out: &GpuBuf,
-        n_agents: usize,
-        k_slots: usize,
-    ) {
-        gpu::attention::reach(&self.gpu, flags, idx, count, out, n_agents, k_slots)
     }
 
     fn attention_forward_with(

@@ -340,55 +340,6 @@ pub fn backward_with(
 }
 
 /// The uniform block; D also goes in as the pipeline constant `D` (one pipeline per width).
-/// out [B] = 1 where flags[i] ≠ 0 or flags[j] ≠ 0 for a row j of row i's list, else 0 (no
-/// gradient): [`crate::cpu::attention::reach`]'s contract, the shader's `attention_reach`. flags
-/// [B] (0 or 1), idx [B, K], count [B] → out [B]. B is `count.len()`.
-pub fn reach(
-    g: &Gpu,
-    flags: &GpuBuf,
-    idx: &GpuBuf,
-    count: &GpuBuf,
-    out: &GpuBuf,
-    n_agents: usize,
-    k_slots: usize,
-) {
-    let rows = count.len();
-    let shapes = [
-        ("flags", flags, rows),
-        ("idx", idx, rows * k_slots),
-        ("out", out, rows),
-    ];
-    check("attention::reach", &shapes, rows, n_agents);
-    for (r0, nr) in chunks(g, rows, n_agents, k_slots, 1) {
-        let p = params(AttnOpts::PLAIN, nr, n_agents, k_slots, 1, true);
-        let cv = Views {
-            r0,
-            nr,
-            k: k_slots,
-            d: 1,
-        };
-        let (flags, idx, count, out) = (cv.b(flags), cv.bk0(idx), cv.b(count), cv.b(out));
-        // The layout's q, k, v slots (1–3) take the flags too; the entry reads only 4–7.
-        let bufs = [
-            r(&flags),
-            r(&flags),
-            r(&flags),
-            r(&idx),
-            r(&count),
-            r(&flags),
-            rw(&out),
-        ];
-        g.dispatch(
-            "attention",
-            "attention_reach",
-            &[("D", 1)],
-            &p,
-            &bufs,
-            grid_for(nr, 64),
-        );
-    }
-}
-
 fn params(opts: AttnOpts, rows: usize, n: usize, k: usize, d: usize, gated: bool) -> Params {
     Params {
         rows: rows as u32,

@@ -353,14 +353,13 @@ pub enum CommActs<B: Backend> {
         ctrl_h: B::Buf,
         /// Controller logit [B] (p = sigmoid(logit) is [`ActorActs::p`]).
         logit: B::Buf,
-        /// Under the learned gate, the rows whose round-two k, v some open row reads [B]
-        /// (1/0).
-        needed: B::Buf,
         /// [Wk1ᵀ Wq1, Wk2ᵀ Wq2] [D, D]: each round's q and k folded into one matrix
-        /// ([`fold_qk`]: q' = (Wkᵀ Wq) c scores against c itself). Round one's is written by
-        /// both forwards (its k buffer in `round1` is unused), round two's by
-        /// [`Actor::forward_inference`] only when its gate is not shut (the training forward
-        /// projects round two's q, k, v: its rows are masked, and the labels reuse it).
+        /// ([`fold_qk`]: q' = (Wkᵀ Wq) c scores against c itself). Both are written by
+        /// [`Actor::forward`] (round two's also for the labels' pass when the gate is shut),
+        /// by [`Actor::forward_inference`] round two's only when its gate is not shut. The
+        /// rounds' q, k, v buffers hold: round one q' and v (k unused: the keys are c0);
+        /// round two q', Wv2 s (tanh's input, written by the GPU only under a mask) and
+        /// s = Σ α c1 (see [`Actor::forward_inference`]).
         folded: [B::Buf; 2],
     },
     Tarmac {
@@ -465,13 +464,26 @@ pub fn folded_projections_backward<B: Backend>(
         Some([gq, gk, gv]) => {
             be.clear(d_m);
             be.linear_backward_many(x, &[m, wv], &[dq, dv], dx, Some(&[d_m, gv]), rows, d, d);
-            be.linear_backward_input_add(d_m, wk, gq, d, d, d);
-            be.linear_forward(wq, d_m, None, tmp, d, d, d);
-            be.add(tmp, gk, d * d, 1.0);
+            fold_qk_backward(be, d_m, [wq, wk], [gq, gk], tmp, d);
         }
         None => be.linear_backward_many(x, &[m, wv], &[dq, dv], dx, None, rows, d, d),
     }
     be.add(dk, dx, rows * d, 1.0);
+}
+
+/// The backward of [`fold_qk`]: given ∂L/∂m `d_m` [D, D], ∂L/∂Wq += Wk·∂L/∂m and
+/// ∂L/∂Wk += Wq·(∂L/∂m)ᵀ (through `tmp` [D, D]).
+fn fold_qk_backward<B: Backend>(
+    be: &B,
+    d_m: &B::Buf,
+    [wq, wk]: [&B::Buf; 2],
+    [gq, gk]: [&B::Buf; 2],
+    tmp: &B::Buf,
+    d: usize,
+) {
+    be.linear_backward_input_add(d_m, wk, gq, d, d, d);
+    be.linear_forward(wq, d_m, None, tmp, d, d, d);
+    be.add(tmp, gk, d * d, 1.0);
 }
 
 /// Rows r0 .. r0 + len of `b`, a per-row buffer of `rows` rows (its width is its length over
@@ -520,7 +532,6 @@ impl<B: Backend> ActorActs<B> {
                 cat01,
                 ctrl_h,
                 logit,
-                needed,
                 folded,
             } => CommActs::Ac2c {
                 round1: round(round1),
@@ -528,7 +539,6 @@ impl<B: Backend> ActorActs<B> {
                 cat01: cut(cat01),
                 ctrl_h: cut(ctrl_h),
                 logit: cut(logit),
-                needed: cut(needed),
                 folded: folded.clone(),
             },
             CommActs::Tarmac {
@@ -657,16 +667,20 @@ impl<B: Backend> ActorActs<B> {
                 round2,
                 ctrl_h,
                 logit,
-                needed,
+                folded,
                 ..
             } => {
-                // (cat01 and cat012 are scratch only some backends write: not listed.)
+                // (cat01 and cat012 are scratch only some backends write: not listed; nor
+                // round two's Wv2 s, which the CPU leaves alone under a mask.)
                 round(&mut v, "round1", round1);
+                v.push(("round1.folded".into(), &folded[0]));
                 if open {
-                    round(&mut v, "round2", round2);
-                }
-                if matches!(self.gate, Gate::Learned { .. }) {
-                    v.push(("round2.needed".into(), needed));
+                    let [q, _, sum] = &round2.qkv;
+                    v.push(("round2.q".into(), q));
+                    v.push(("round2.sum".into(), sum));
+                    v.push(("round2.scores".into(), &round2.scores));
+                    v.push(("round2.weights".into(), &round2.weights));
+                    v.push(("round2.folded".into(), &folded[1]));
                 }
                 v.push(("ctrl_h".into(), ctrl_h));
                 v.push(("logit".into(), logit));
@@ -756,6 +770,13 @@ impl<B: Backend> ActorGradScratch<B> {
     }
 }
 
+/// Round two's attention in the folded form ([`Actor::round_two`]): AC2C's scores, the plain
+/// sum Σ α c1 out (its tanh comes after Wv2).
+const ROUND_TWO_SUM: AttnOpts = AttnOpts {
+    tanh: false,
+    ..AttnOpts::AC2C
+};
+
 /// Which rows [`Actor`]'s round two runs for: none, every row, or the rows whose mask [B] is 1.
 #[derive(Clone, Copy)]
 enum RoundTwoRows<'a, T> {
@@ -776,9 +797,8 @@ pub enum LabelAct {
 /// Scratch of [`Actor::controller_labels`]; `label` [B] is its output.
 pub struct LabelScratch<B: Backend> {
     qkv: [B::Buf; 3],
-    /// 1 − z [B], and which rows round two reads for the closed rows (0/1) [B].
+    /// 1 − z [B]: the rows of the other pass's round two.
     closed: B::Buf,
-    closed_needed: B::Buf,
     /// c2 of the pass the forward did not run [B, D].
     c2_other: B::Buf,
     scores: B::Buf,
@@ -864,7 +884,6 @@ impl<B: Backend> Actor<B> {
                 cat01: be.cat_scratch(rows * 2 * d, "actor.cat01"),
                 ctrl_h: z(rows * d, "actor.ctrl_h"),
                 logit: z(rows, "actor.logit"),
-                needed: z(rows, "actor.round2.needed"),
                 folded: [
                     z(d * d, "actor.round1.folded"),
                     z(d * d, "actor.round2.folded"),
@@ -1003,6 +1022,9 @@ impl<B: Backend> Actor<B> {
         gate: Gate,
         a: &mut ActorActs<B>,
     ) {
+        // Round two's fold whatever the gate: the labels' pass runs round two for the rows the
+        // gate shut.
+        self.fold(be, true, a);
         self.forward_mode(be, obs, h, lists, gate, a, false);
     }
 
@@ -1037,7 +1059,7 @@ impl<B: Backend> Actor<B> {
         a: &mut ActorActs<B>,
     ) {
         // The folds once for the whole batch (the chunks' views share them).
-        self.fold_for_inference(be, gate, a);
+        self.fold(be, gate != Gate::Closed, a);
         let n = self.dims.agents.max(1);
         let chunk = (be.inference_rows() / n).max(1) * n;
         if a.rows <= chunk {
@@ -1067,9 +1089,9 @@ impl<B: Backend> Actor<B> {
         a.inference = true;
     }
 
-    /// AC2C's folds for [`Actor::forward_inference`] into `a`'s `folded`: round one's, and round
-    /// two's unless its gate is shut (no-op for the baselines).
-    fn fold_for_inference(&self, be: &B, gate: Gate, a: &ActorActs<B>) {
+    /// AC2C's folds into `a`'s `folded`: round one's, and with `round_two` round two's (no-op
+    /// for the baselines).
+    fn fold(&self, be: &B, round_two: bool, a: &ActorActs<B>) {
         if let (
             CommTensors::Ac2c {
                 round1: [wq1, wk1, _],
@@ -1081,7 +1103,7 @@ impl<B: Backend> Actor<B> {
         {
             let d = self.dims.hidden;
             fold_qk(be, wq1, wk1, &folded[0], d);
-            if gate != Gate::Closed {
+            if round_two {
                 fold_qk(be, wq2, wk2, &folded[1], d);
             }
         }
@@ -1107,7 +1129,6 @@ impl<B: Backend> Actor<B> {
         );
         let p = &self.params;
         a.gate = gate;
-        let folded = inference && self.dims.comm == Comm::Ac2c;
         a.inference = inference;
 
         // 1–2. Encoder and GRU: c0 = h'.
@@ -1125,69 +1146,21 @@ impl<B: Backend> Actor<B> {
             d,
         );
         // 3–5. Communication: c1, c2 (and p, z).
-        if folded {
-            self.ac2c_inference(be, lists, gate, a);
-        } else if self.dims.comm == Comm::Ac2c {
+        if self.dims.comm == Comm::Ac2c {
             self.ac2c_forward(be, lists, gate, a);
         } else {
             // p and z are ones from the allocation on (no controller, both rounds always).
             a.gate = Gate::Open;
             self.baseline_forward(be, lists, a);
         }
-        // 6. Policy (and value) head on [c0; c1; c2]; acting skips c2 where z = 0 (it is 0).
-        let c2_rows = (folded && a.gate != Gate::Open).then_some(&a.z);
+        // 6. Policy (and value) head on [c0; c1; c2], c2's product skipped where z = 0 (c2 is
+        // 0 there).
+        let c2_rows = (a.gate != Gate::Open).then_some(&a.z);
         let c = [&a.c0, &a.c1, &a.c2];
         self.head(be, rows, c, c2_rows, &a.cat012, &a.pre, &a.hid, &a.y);
         if let (Some((w, b)), Some(v)) = (&p.value, &a.value) {
             be.linear_forward(&a.hid, w, Some(b), v, rows, d, 1);
         }
-    }
-
-    /// AC2C's steps 3–5: round one, the controller, round two gated by z.
-    fn ac2c_forward(&self, be: &B, lists: &Lists<B::Buf>, gate: Gate, a: &mut ActorActs<B>) {
-        let (rows, d) = (a.rows, self.dims.hidden);
-        let CommTensors::Ac2c {
-            round1: [wq1, wk1, _],
-            ..
-        } = &self.params.comm
-        else {
-            unreachable!("AC2C parameters")
-        };
-        let CommActs::Ac2c {
-            round2,
-            needed,
-            folded,
-            ..
-        } = &a.comm
-        else {
-            unreachable!("AC2C activations")
-        };
-        // 3. Round one over N1 ∪ self, q and k folded as in the acting forward: q' = (Wk1ᵀ
-        // Wq1) c0 scores against c0 itself (the backward follows the fold).
-        fold_qk(be, wq1, wk1, &folded[0], d);
-        self.round_one(be, lists, a);
-        // 4. Controller: p, z.
-        self.controller(be, gate, a);
-        // 5. Round two over N2 ∪ self, gated (rows with z = 0 do no work). `a.pre` is free
-        // between the controller and the head: the tmp.
-        let open = match gate {
-            Gate::Closed => RoundTwoRows::None,
-            Gate::Open => RoundTwoRows::All,
-            Gate::Learned { .. } => RoundTwoRows::Masked(&a.z),
-        };
-        let [q2, k2, v2] = &round2.qkv;
-        self.round_two(
-            be,
-            lists,
-            &a.c1,
-            open,
-            [q2, k2, v2],
-            needed,
-            [&round2.scores, &round2.weights],
-            &a.pre,
-            &a.c2,
-            rows,
-        );
     }
 
     /// AC2C's step 3, folded: q' = M1 c0 and v = Wv1 c0 from the round's fold M1 = Wk1ᵀ Wq1
@@ -1251,75 +1224,44 @@ impl<B: Backend> Actor<B> {
         }
     }
 
-    /// [`Actor::forward_inference`]'s steps 3–5 (AC2C), q and k folded. The q, k, v buffers of
-    /// the rounds hold: round one q' and v (k unused: the keys are c0); round two q' (0 off the
-    /// open rows), the attention's linear output Σ α c1 in v, and Wv2 of it in k (the default
-    /// tanh's input on the GPU).
-    fn ac2c_inference(&self, be: &B, lists: &Lists<B::Buf>, gate: Gate, a: &ActorActs<B>) {
-        let (rows, d) = (a.rows, self.dims.hidden);
-        let (n, k) = (self.dims.agents, self.dims.slots());
-        let CommTensors::Ac2c {
-            round2: [_, _, wv2],
-            ..
-        } = &self.params.comm
-        else {
-            unreachable!("AC2C parameters")
-        };
+    /// AC2C's steps 3–5 (both forwards; the folds are the caller's, [`Actor::fold`]): round
+    /// one, the controller, round two gated by z.
+    fn ac2c_forward(&self, be: &B, lists: &Lists<B::Buf>, gate: Gate, a: &ActorActs<B>) {
         let CommActs::Ac2c { round2, folded, .. } = &a.comm else {
             unreachable!("AC2C activations")
         };
-        // 3. Round one over N1 ∪ self: keys c0 (the folds are [`Actor::fold_for_inference`]'s).
+        // 3. Round one over N1 ∪ self: keys c0.
         self.round_one(be, lists, a);
         // 4. Controller.
         self.controller(be, gate, a);
-        // 5. Round two over N2 ∪ self: keys and values c1, Wv2 and the tanh after the sum.
-        let gate_rows = match gate {
-            Gate::Closed => {
-                be.clear(&a.c2);
-                return;
-            }
-            Gate::Open => None,
-            Gate::Learned { .. } => Some(&a.z),
+        // 5. Round two over N2 ∪ self. `a.pre` is free between the controller and the head.
+        let open = match gate {
+            Gate::Closed => RoundTwoRows::None,
+            Gate::Open => RoundTwoRows::All,
+            Gate::Learned { .. } => RoundTwoRows::Masked(&a.z),
         };
-        let [q2, wv_sum, sum] = &round2.qkv;
-        let linear = AttnOpts {
-            tanh: false,
-            ..AttnOpts::AC2C
-        };
-        match gate_rows {
-            None => be.linear_forward(&a.c1, &folded[1], None, q2, rows, d, d),
-            Some(z) => be.linear_forward_rows(&a.c1, &[&folded[1]], z, &[q2], &a.pre, rows, d, d),
-        }
-        be.attention_forward_with(
-            linear,
-            q2,
+        self.round_two(
+            be,
+            lists,
             &a.c1,
-            &a.c1,
-            lists.n2_idx,
-            lists.n2_count,
-            gate_rows,
-            sum,
-            &round2.scores,
-            &round2.weights,
-            n,
-            k,
-            d,
+            open,
+            &folded[1],
+            round2.qkv.each_ref(),
+            [&round2.scores, &round2.weights],
+            &a.pre,
+            &a.c2,
+            a.rows,
         );
-        match gate_rows {
-            None => {
-                be.linear_forward(sum, wv2, None, wv_sum, rows, d, d);
-                be.act_forward(Act::Tanh, wv_sum, &a.c2, rows * d);
-            }
-            Some(z) => be.linear_forward_rows_tanh(sum, wv2, z, wv_sum, &a.pre, &a.c2, rows, d, d),
-        }
     }
 
-    /// Round two over N2 ∪ self from c1 into `c2` [B, D] for the rows `open` names, 0 on the
-    /// others (which do no work). Under a mask only the rows round two reads are projected
-    /// into q, k, v (the others 0): q of the open rows; k, v of the rows in S2 ∪ self of an open
-    /// row. The two-hop relation is symmetric (DESIGN §5: j ∈ N2(i) ⇔ i ∈ N2(j)), so the k, v
-    /// rows are those with an open row in their own S2 ∪ self ([`Backend::attention_reach`],
-    /// 0/1 into `needed`). `tmp` [B, D] is the row-masked projections' scratch.
+    /// AC2C's step 5, folded: round two over N2 ∪ self from c1 into `c2` [B, D] for the rows
+    /// `open` names, 0 on the others, which do no work. It scores q' = M2 c1 (`m2` =
+    /// [`fold_qk`] of Wq2, Wk2) against c1 itself and sums c1 itself, then applies Wv2 to the
+    /// sum: c2 = tanh(Wv2 s), s = Σ_j α_ij c1_j = the round with v = Wv2 c1, as the attention is
+    /// linear in v (DESIGN §2: no bias). So only the open rows are projected (q' and Wv2 s),
+    /// not the rows their lists read. Writes `q2` (q', 0 off the open rows), `sum` (s), `wv_sum`
+    /// (Wv2 s: on the GPU, or every row open), `scores`, `weights`; `tmp` [B, D] is the
+    /// row-masked products' scratch.
     #[allow(clippy::too_many_arguments)]
     fn round_two(
         &self,
@@ -1327,8 +1269,8 @@ impl<B: Backend> Actor<B> {
         lists: &Lists<B::Buf>,
         c1: &B::Buf,
         open: RoundTwoRows<'_, B::Buf>,
-        [q2, k2, v2]: [&B::Buf; 3],
-        needed: &B::Buf,
+        m2: &B::Buf,
+        [q2, wv_sum, sum]: [&B::Buf; 3],
         [scores, weights]: [&B::Buf; 2],
         tmp: &B::Buf,
         c2: &B::Buf,
@@ -1336,7 +1278,7 @@ impl<B: Backend> Actor<B> {
     ) {
         let (d, n, k) = (self.dims.hidden, self.dims.agents, self.dims.slots());
         let CommTensors::Ac2c {
-            round2: [wq, wk, wv],
+            round2: [_, _, wv2],
             ..
         } = &self.params.comm
         else {
@@ -1347,32 +1289,35 @@ impl<B: Backend> Actor<B> {
                 be.clear(c2);
                 return;
             }
-            RoundTwoRows::All => {
-                be.linear_project_many(c1, &[wq, wk, wv], &[q2, k2, v2], rows, d, d);
-                None
-            }
-            RoundTwoRows::Masked(open) => {
-                be.attention_reach(open, lists.n2_idx, lists.n2_count, needed, n, k);
-                be.linear_forward_rows(c1, &[wq], open, &[q2], tmp, rows, d, d);
-                // k and v share their rows (one selection for both).
-                be.linear_forward_rows(c1, &[wk, wv], needed, &[k2, v2], tmp, rows, d, d);
-                Some(open)
-            }
+            RoundTwoRows::All => None,
+            RoundTwoRows::Masked(m) => Some(m),
         };
-        be.attention_forward(
+        match gate {
+            None => be.linear_forward(c1, m2, None, q2, rows, d, d),
+            Some(z) => be.linear_forward_rows(c1, &[m2], z, &[q2], tmp, rows, d, d),
+        }
+        be.attention_forward_with(
+            ROUND_TWO_SUM,
             q2,
-            k2,
-            v2,
+            c1,
+            c1,
             lists.n2_idx,
             lists.n2_count,
             gate,
-            c2,
+            sum,
             scores,
             weights,
             n,
             k,
             d,
         );
+        match gate {
+            None => {
+                be.linear_forward(sum, wv2, None, wv_sum, rows, d, d);
+                be.act_forward(Act::Tanh, wv_sum, c2, rows * d);
+            }
+            Some(z) => be.linear_forward_rows_tanh(sum, wv2, z, wv_sum, tmp, c2, rows, d, d),
+        }
     }
 
     /// The policy head: y [B, U] = W_p2 relu(W_p1 [c0; c1; c2] + b_p1) + b_p2, through the
@@ -1408,11 +1353,10 @@ impl<B: Backend> Actor<B> {
         LabelScratch {
             qkv: [
                 z(rows * d, "label.q"),
-                z(rows * d, "label.k"),
-                z(rows * d, "label.v"),
+                z(rows * d, "label.wv_sum"),
+                z(rows * d, "label.sum"),
             ],
             closed: z(rows, "label.closed"),
-            closed_needed: z(rows, "label.closed_needed"),
             c2_other: z(rows * d, "label.c2_other"),
             scores: z(rows * ks, "label.scores"),
             weights: z(rows * ks, "label.weights"),
@@ -1447,9 +1391,9 @@ impl<B: Backend> Actor<B> {
     ) {
         a.check_not_inference();
         let (rows, u) = (a.rows, self.dims.actions);
-        if !matches!(&a.comm, CommActs::Ac2c { .. }) {
+        let CommActs::Ac2c { folded, .. } = &a.comm else {
             panic!("actor: controller labels need AC2C's controller")
-        }
+        };
         // The other pass: round two for the rows the forward shut (closed = 1 − z).
         let open = match a.gate {
             Gate::Open => RoundTwoRows::None,
@@ -1460,14 +1404,13 @@ impl<B: Backend> Actor<B> {
                 RoundTwoRows::Masked(&s.closed)
             }
         };
-        let [q2, k2, v2] = &s.qkv;
         self.round_two(
             be,
             lists,
             &a.c1,
             open,
-            [q2, k2, v2],
-            &s.closed_needed,
+            &folded[1],
+            s.qkv.each_ref(),
             [&s.scores, &s.weights],
             &s.pre,
             &s.c2_other,
@@ -1660,21 +1603,30 @@ impl<B: Backend> Actor<B> {
         else {
             unreachable!("AC2C tensors")
         };
-        // 5. c2 = z · tanh(att(Wq2 c1, Wk2 c1, Wv2 c1)): into d_c1.
+        // 5. c2 = z · tanh(u), u = Wv2 s, s = Σ_j α_ij c1_j scored by q' = M2 c1 against c1
+        // ([`Actor::round_two`]): into d_c1.
         if a.gate != Gate::Closed {
-            let [q2, k2, v2] = &round2.qkv;
+            let [wq2, wk2, wv2] = w2.each_ref();
+            let [gq2, gk2, gv2] = g2.each_ref();
+            let [q2, _, sum] = &round2.qkv;
             let z = (a.gate != Gate::Open).then_some(&a.z);
-            be.attention_backward(
+            // du = dc2 ⊙ (1 − c2²): not masked by z, as s is 0 on the closed rows (so is their
+            // share of ∂L/∂Wv2) and the attention's backward drops their ds.
+            let (du, ds) = (&s.d_pre, &s.tmp);
+            be.act_backward(Act::Tanh, &a.c2, d_c2, du, rows * d);
+            be.linear_backward(sum, wv2, du, Some(ds), gv2, None, rows, d, d);
+            be.attention_backward_with(
+                ROUND_TWO_SUM,
                 q2,
-                k2,
-                v2,
+                &a.c1,
+                &a.c1,
                 lists.n2_idx,
                 lists.n2_count,
                 z,
-                &a.c2,
+                sum,
                 &round2.scores,
                 &round2.weights,
-                d_c2,
+                ds,
                 dq,
                 dk,
                 dv,
@@ -1683,8 +1635,14 @@ impl<B: Backend> Actor<B> {
                 k,
                 d,
             );
-            let (ws, gws) = (w2.each_ref(), g2.each_ref());
-            be.linear_backward_many(&a.c1, &ws, &[dq, dk, dv], d_c1, Some(&gws), rows, d, d);
+            // c1 is q's input, the keys and the values: d_c1 += dq' M2 + dk + dv; ∂L/∂M2 into
+            // ∂L/∂Wq2, ∂L/∂Wk2.
+            let [d_m, tmp] = s.d_fold.each_ref();
+            be.clear(d_m);
+            be.linear_backward_many(&a.c1, &[&folded[1]], &[dq], d_c1, Some(&[d_m]), rows, d, d);
+            fold_qk_backward(be, d_m, [wq2, wk2], [gq2, gk2], tmp, d);
+            be.add(dk, d_c1, rows * d, 1.0);
+            be.add(dv, d_c1, rows * d, 1.0);
         }
         // 3. c1 = tanh(att(Wq1 c0, Wk1 c0, Wv1 c0)), run folded (q' = M c0, keys c0): into
         // d_c0 through q', v and the keys; ∂L/∂M into ∂L/∂Wq1, ∂L/∂Wk1.
