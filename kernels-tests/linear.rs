@@ -1140,3 +1140,167 @@ fn linear_forward_cat_relu_rows_skips_the_zero_rows() {
         }
     }
 }
+
+/// `linear_forward_cat_relu_keep` then `linear_forward_cat_relu_again` with another last block
+/// (AC2C's head, then the controller labels' pass that differs in c2 alone): each output
+/// against the f64 layer on its own blocks, on the CPU (which keeps the first blocks' share and
+/// forms the last block's product on its rows only: the others are NaN) and the GPU (the
+/// trait's defaults: the whole layer each time). Masks for either pass: none, every row, no
+/// row, a third; the cases and bias as `linear_forward_cat_relu_rows_skips_the_zero_rows`.
+#[test]
+fn linear_forward_cat_relu_keep_then_again_is_the_layer() {
+    use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
+    const CASES: &[(usize, &[usize], usize)] = &[
+        (641, &[128, 128, 128], 128),
+        (67, &[29, 3], 33),
+        (130, &[40], 65),
+        (97, &[40, 1, 17], 3),
+    ];
+    /// The two passes' outputs: over `xs`, then over `xs` with `other` for the last block.
+    #[allow(clippy::too_many_arguments)]
+    fn run<B: Backend>(
+        be: &B,
+        (xs, other): (&[Vec<f32>], &[f32]),
+        widths: &[usize],
+        (m1, m2): (Option<&[f32]>, Option<&[f32]>),
+        w: &[f32],
+        bias: Option<&[f32]>,
+        rows: usize,
+        dout: usize,
+    ) -> [Vec<f32>; 2] {
+        let din: usize = widths.iter().sum();
+        let bx: Vec<B::Buf> = xs.iter().map(|x| be.upload(x, "x")).collect();
+        let bo = be.upload(other, "other");
+        let mut blocks: Vec<(&B::Buf, usize)> =
+            bx.iter().zip(widths).map(|(x, &w)| (x, w)).collect();
+        let bw = be.upload(w, "w");
+        let (b1, b2) = (
+            m1.map(|m| be.upload(m, "m1")),
+            m2.map(|m| be.upload(m, "m2")),
+        );
+        let bb = bias.map(|b| be.upload(b, "b"));
+        let cat = be.cat_scratch(rows * din, "cat");
+        let pre = be.zeros(rows * dout, "pre");
+        let part = be.zeros(rows * dout, "part");
+        let y1 = be.upload(&vec![f32::NAN; rows * dout], "y1");
+        let y2 = be.upload(&vec![f32::NAN; rows * dout], "y2");
+        be.linear_forward_cat_relu_keep(
+            &blocks,
+            b1.as_ref(),
+            &cat,
+            &bw,
+            bb.as_ref(),
+            &pre,
+            &part,
+            &y1,
+            rows,
+            dout,
+        );
+        let last = blocks.len() - 1;
+        blocks[last].0 = &bo;
+        be.linear_forward_cat_relu_again(
+            &blocks,
+            b2.as_ref(),
+            &part,
+            &cat,
+            &bw,
+            bb.as_ref(),
+            &pre,
+            &y2,
+            rows,
+            dout,
+        );
+        [be.read(&y1), be.read(&y2)]
+    }
+    let cpu = CpuBackend::new();
+    let g = gpu("linear_forward_cat_relu_keep_then_again_is_the_layer").map(GpuBackend::new);
+    for (ci, &(rows, widths, dout)) in CASES.iter().enumerate() {
+        let din: usize = widths.iter().sum();
+        let kl = *widths.last().expect("a block");
+        let (xs, w, b, mut r) = cat_inputs(1900 + ci as u64, rows, widths, dout);
+        let other = uniform(&mut r, rows * kl, -1.0, 1.0);
+        let ms = masks(rows, 1910 + ci as u64);
+        let choices: Vec<Option<&[f32]>> = std::iter::once(None)
+            .chain(ms.iter().map(|m| Some(&m[..])))
+            .collect();
+        // The last block 0 off its mask's rows (NaN for the CPU, which must not read them).
+        let off = |x: &[f32], m: Option<&[f32]>, fill: f32| -> Vec<f32> {
+            let mut x = x.to_vec();
+            if let Some(m) = m {
+                for (row, &keep) in m.iter().enumerate() {
+                    if keep == 0.0 {
+                        x[row * kl..(row + 1) * kl].fill(fill);
+                    }
+                }
+            }
+            x
+        };
+        // The f64 layer over the first blocks and `last`.
+        let layer = |last: &[f32], bias: Option<&[f32]>| -> Vec<f32> {
+            (0..rows * dout)
+                .map(|x| {
+                    let (row, o) = (x / dout, x % dout);
+                    let mut acc = bias.map_or(0.0, |b| b[o] as f64);
+                    let mut k0 = 0;
+                    for (j, &kj) in widths.iter().enumerate() {
+                        let blk = if j + 1 == widths.len() {
+                            last
+                        } else {
+                            &xs[j][..]
+                        };
+                        for i in 0..kj {
+                            acc += blk[row * kj + i] as f64 * w[o * din + k0 + i] as f64;
+                        }
+                        k0 += kj;
+                    }
+                    acc.max(0.0) as f32
+                })
+                .collect()
+        };
+        for (i1, &m1) in choices.iter().enumerate() {
+            for (i2, &m2) in choices.iter().enumerate() {
+                for bias in [Some(&b[..]), None] {
+                    let name = format!(
+                        "rows={rows} widths={widths:?} dout={dout} masks {i1},{i2} bias={}",
+                        bias.is_some()
+                    );
+                    let (l1, l2) = (off(&xs[xs.len() - 1], m1, 0.0), off(&other, m2, 0.0));
+                    let want = [layer(&l1, bias), layer(&l2, bias)];
+                    let dims = [("row", rows), ("out", dout)];
+                    let mut poisoned = xs.clone();
+                    *poisoned.last_mut().expect("a block") = off(&xs[xs.len() - 1], m1, f32::NAN);
+                    let cpu_out = run(
+                        &cpu,
+                        (&poisoned, &off(&other, m2, f32::NAN)),
+                        widths,
+                        (m1, m2),
+                        &w,
+                        bias,
+                        rows,
+                        dout,
+                    );
+                    let mut zeroed = xs.clone();
+                    *zeroed.last_mut().expect("a block") = l1.clone();
+                    let gpu_out = g
+                        .as_ref()
+                        .map(|gb| run(gb, (&zeroed, &l2), widths, (m1, m2), &w, bias, rows, dout));
+                    for (tag, out) in [("cpu", Some(cpu_out)), ("gpu", gpu_out)] {
+                        let Some(out) = out else { continue };
+                        for (pass, (got, want)) in
+                            ["keep", "again"].iter().zip(out.iter().zip(&want))
+                        {
+                            assert_close(
+                                &format!("{tag} {pass} {name}"),
+                                got,
+                                want,
+                                &dims,
+                                atol_for_sum(din),
+                                RTOL,
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+}

@@ -359,6 +359,144 @@ pub fn forward_cat_rows(
     });
 }
 
+/// [`forward_cat_rows`] (or, without `mask`, [`forward_cat`]) in two steps that leave the first
+/// one's result in `part` [R, O]: part = b + [x_0 | … | x_{n−2}] · W[:, first]ᵀ over every row,
+/// then y = [`forward_cat_again`] of the last block. A second pass over the same first blocks
+/// (and W, b) with another last block starts from `part` ([`forward_cat_again`]): AC2C's head,
+/// whose controller-label pass differs from the forward in c2 alone. Within the products'
+/// rounding of [`forward_cat`] (the last block's sum is added as one term).
+#[allow(clippy::too_many_arguments)]
+pub fn forward_cat_keep(
+    xs: &[(&[f32], usize)],
+    mask: Option<&[f32]>,
+    w: &[f32],
+    b: Option<&[f32]>,
+    part: &mut [f32],
+    y: &mut [f32],
+    scratch: &mut RowsScratch,
+    rows: usize,
+    dout: usize,
+    relu: bool,
+) {
+    let din: usize = xs.iter().map(|&(_, c)| c).sum();
+    let (&last, first) = xs
+        .split_last()
+        .expect("linear::forward_cat_keep: no blocks");
+    matmul_init(
+        ASrc::Cat(first),
+        w,
+        transposed(din),
+        bias_init(b),
+        part,
+        rows,
+        dout,
+        din - last.1,
+    );
+    forward_cat_again(last, mask, w, din, part, y, scratch, rows, dout, relu);
+}
+
+/// The last block's share on top of [`forward_cat_keep`]'s `part`: y = part + x_{n−1} ·
+/// W[:, last]ᵀ (then the relu, with `relu`), the product formed on the rows where `mask` is not
+/// 0 only (the caller's guarantee: the block is 0 on the others, where y = part); every row
+/// without `mask`. W [O, din] is the whole weight (the last block's columns are its last I).
+#[allow(clippy::too_many_arguments)]
+pub fn forward_cat_again(
+    (last, kl): (&[f32], usize),
+    mask: Option<&[f32]>,
+    w: &[f32],
+    din: usize,
+    part: &[f32],
+    y: &mut [f32],
+    scratch: &mut RowsScratch,
+    rows: usize,
+    dout: usize,
+    relu: bool,
+) {
+    let n = rows * dout;
+    if n == 0 {
+        return;
+    }
+    let wl = &w[(din - kl).min(w.len())..];
+    let m = match mask {
+        Some(mask) => scratch.list(mask, rows),
+        None => rows,
+    };
+    let finish = |v: &mut f32| {
+        if relu {
+            *v = super::activation::relu_f32(*v)
+        }
+    };
+    if m == rows {
+        y[..n].copy_from_slice(&part[..n]);
+        if kl > 0 {
+            matmul(
+                last,
+                row_major(kl),
+                wl,
+                transposed(din),
+                &mut y[..n],
+                rows,
+                dout,
+                kl,
+                true,
+            );
+        }
+        y[..n].iter_mut().for_each(finish);
+        return;
+    }
+    scratch.gather(last, kl);
+    let RowsScratch {
+        idx,
+        xs: xk,
+        ys: yk,
+    } = scratch;
+    yk.resize(m * dout, 0.0);
+    if m > 0 && kl > 0 {
+        matmul(
+            &xk[..m * kl],
+            row_major(kl),
+            wl,
+            transposed(din),
+            &mut yk[..m * dout],
+            m,
+            dout,
+            kl,
+            false,
+        );
+    } else {
+        yk.fill(0.0);
+    }
+    // y = part + the kept rows' product, row blocks in parallel (as `for_kept_rows`, with
+    // part's rows beside y's).
+    use rayon::prelude::*;
+    let rb = crate::cpu::ROW_CHUNK;
+    let idx = &*idx;
+    y[..n]
+        .par_chunks_mut(rb * dout)
+        .zip(part[..n].par_chunks(rb * dout))
+        .enumerate()
+        .for_each(|(c, (yb, pb))| {
+            let r0 = c * rb;
+            let mut s = idx.partition_point(|&r| r < r0);
+            for (i, (yr, pr)) in yb
+                .chunks_exact_mut(dout)
+                .zip(pb.chunks_exact(dout))
+                .enumerate()
+            {
+                if s < idx.len() && idx[s] == r0 + i {
+                    let kr = &yk[s * dout..(s + 1) * dout];
+                    yr.iter_mut()
+                        .zip(pr.iter().zip(kr))
+                        .for_each(|(o, (&p, &k))| *o = p + k);
+                    s += 1;
+                } else {
+                    yr.copy_from_slice(pr);
+                }
+                yr.iter_mut().for_each(finish);
+            }
+        });
+}
+
 /// y [R, O] = b + [x_0 | x_1 | …] · Wᵀ for the blocks `xs` ((x_j [R, I_j], I_j)) and W [O, ΣI_j]
 /// (no bias where `b` is `None`): [`forward`] on the column-wise concatenation of the blocks,
 /// without writing it ([`matmul_init`] on [`ASrc::Cat`]); with `relu`, y = relu(that)

@@ -262,6 +262,59 @@ pub trait Backend {
         let _ = mask;
         self.linear_forward_cat_relu(xs, cat, w, b, pre, y, rows, dout)
     }
+    /// [`Backend::linear_forward_cat_relu_rows`] (with `mask`; without it
+    /// [`Backend::linear_forward_cat_relu`]) that leaves in `part` [R, O] what
+    /// [`Backend::linear_forward_cat_relu_again`] starts from: a second pass over the same
+    /// blocks but the last, with the same W and b (AC2C's head: the controller labels' pass
+    /// differs from the forward in c2 alone). This default leaves `part` alone, and its
+    /// `_again` forms the whole product (the GPU); the CPU keeps b + [x_0 | … | x_{n−2}] ·
+    /// W[:, first]ᵀ there (`cpu::linear::forward_cat_keep`; within the products' rounding of
+    /// the one product).
+    #[allow(clippy::too_many_arguments)]
+    fn linear_forward_cat_relu_keep(
+        &self,
+        xs: &[(&Self::Buf, usize)],
+        mask: Option<&Self::Buf>,
+        cat: &Self::Buf,
+        w: &Self::Buf,
+        b: Option<&Self::Buf>,
+        pre: &Self::Buf,
+        part: &Self::Buf,
+        y: &Self::Buf,
+        rows: usize,
+        dout: usize,
+    ) {
+        let _ = part;
+        match mask {
+            Some(m) => self.linear_forward_cat_relu_rows(xs, m, cat, w, b, pre, y, rows, dout),
+            None => self.linear_forward_cat_relu(xs, cat, w, b, pre, y, rows, dout),
+        }
+    }
+    /// y [R, O] = relu(b + [x_0 | … | x_{n−1}] · Wᵀ) after
+    /// [`Backend::linear_forward_cat_relu_keep`] over the same blocks but the last (`part` as
+    /// it left it, the same W and b), where the last block is 0 on the rows where `mask` is 0
+    /// (the caller's guarantee). The CPU adds the last block's product on the other rows to
+    /// `part` (`cpu::linear::forward_cat_again`); this default forms the whole product.
+    #[allow(clippy::too_many_arguments)]
+    fn linear_forward_cat_relu_again(
+        &self,
+        xs: &[(&Self::Buf, usize)],
+        mask: Option<&Self::Buf>,
+        part: &Self::Buf,
+        cat: &Self::Buf,
+        w: &Self::Buf,
+        b: Option<&Self::Buf>,
+        pre: &Self::Buf,
+        y: &Self::Buf,
+        rows: usize,
+        dout: usize,
+    ) {
+        let _ = part;
+        match mask {
+            Some(m) => self.linear_forward_cat_relu_rows(xs, m, cat, w, b, pre, y, rows, dout),
+            None => self.linear_forward_cat_relu(xs, cat, w, b, pre, y, rows, dout),
+        }
+    }
     /// The backward of [`Backend::linear_forward_cat`] over the same blocks `xs` and `cat`
     /// (neither changed since): dxs[j] [R, I_j] = dy · W[:, block j] (written, where given),
     /// dW += dyᵀ [x_0 | x_1 | …] and db += Σ_r dy (where given; db only with dW). This default
@@ -1139,6 +1192,77 @@ impl Backend for CpuBackend {
         dout: usize,
     ) {
         self.forward_cat(xs, Some(mask), w, b, y, rows, dout, true)
+    }
+
+    fn linear_forward_cat_relu_keep(
+        &self,
+        xs: &[(&CpuBuf, usize)],
+        mask: Option<&CpuBuf>,
+        _cat: &CpuBuf,
+        w: &CpuBuf,
+        b: Option<&CpuBuf>,
+        _pre: &CpuBuf,
+        part: &CpuBuf,
+        y: &CpuBuf,
+        rows: usize,
+        dout: usize,
+    ) {
+        let n = xs.len();
+        let reads: Vec<&CpuBuf> = xs
+            .iter()
+            .map(|&(x, _)| x)
+            .chain([w])
+            .chain(b)
+            .chain(mask)
+            .collect();
+        let mut s = self.rows_scratch.borrow_mut();
+        cpu::gemm::with_precision(self.precision, || {
+            CpuBuf::borrow_set(&reads, &[part, y], |r, o| {
+                let blocks = cat_blocks(&r[..n], xs);
+                let b = b.map(|_| r[n + 1]);
+                let mask = mask.map(|_| r[r.len() - 1]);
+                let [part, y] = o else { unreachable!() };
+                cpu::linear::forward_cat_keep(
+                    &blocks, mask, r[n], b, part, y, &mut s, rows, dout, true,
+                )
+            })
+        })
+    }
+
+    fn linear_forward_cat_relu_again(
+        &self,
+        xs: &[(&CpuBuf, usize)],
+        mask: Option<&CpuBuf>,
+        part: &CpuBuf,
+        _cat: &CpuBuf,
+        w: &CpuBuf,
+        _b: Option<&CpuBuf>,
+        _pre: &CpuBuf,
+        y: &CpuBuf,
+        rows: usize,
+        dout: usize,
+    ) {
+        let &(last, kl) = xs.last().expect("linear_forward_cat_relu_again: no blocks");
+        let din = xs.iter().map(|&(_, c)| c).sum();
+        let reads: Vec<&CpuBuf> = [last, w, part].into_iter().chain(mask).collect();
+        let mut s = self.rows_scratch.borrow_mut();
+        cpu::gemm::with_precision(self.precision, || {
+            CpuBuf::borrow_set(&reads, &[y], |r, o| {
+                let mask = mask.map(|_| r[3]);
+                cpu::linear::forward_cat_again(
+                    (r[0], kl),
+                    mask,
+                    r[1],
+                    din,
+                    r[2],
+                    o[0],
+                    &mut s,
+                    rows,
+                    dout,
+                    true,
+                )
+            })
+        })
     }
 
     fn linear_backward_cat(

@@ -420,6 +420,9 @@ pub struct ActorActs<B: Backend> {
     pub comm: CommActs<B>,
     /// [c0; c1; c2] [B, 3D].
     pub cat012: B::Buf,
+    /// The share of [c0; c1] in the head's first layer [B, D], kept by AC2C's training forward
+    /// for the labels' pass ([`Backend::linear_forward_cat_relu_keep`]; the CPU writes it).
+    head_part: B::Buf,
     pub hid: B::Buf,
     /// Policy output y [B, U] (before tanh / softmax).
     pub y: B::Buf,
@@ -596,6 +599,7 @@ impl<B: Backend> ActorActs<B> {
             z: cut(&self.z),
             comm,
             cat012: cut(&self.cat012),
+            head_part: cut(&self.head_part),
             hid: cut(&self.hid),
             y: cut(&self.y),
             value: self.value.as_ref().map(cut),
@@ -785,6 +789,15 @@ enum RoundTwoRows<'a, T> {
     Masked(&'a T),
 }
 
+/// Whether [`Actor`]'s policy head keeps the share of [c0; c1] of its first layer (the training
+/// forward, for the labels), starts from it (the labels' pass: only c2 differs), or neither.
+#[derive(Clone, Copy)]
+enum HeadPart<'a, T> {
+    Once,
+    Keep(&'a T),
+    Again(&'a T),
+}
+
 /// How [`Actor::controller_labels`] turns a policy output into an action.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum LabelAct {
@@ -958,6 +971,7 @@ impl<B: Backend> Actor<B> {
             z: z(rows, "actor.z"),
             comm,
             cat012: be.cat_scratch(rows * 3 * d, "actor.cat012"),
+            head_part: z(rows * d, "actor.head_part"),
             hid: z(rows * d, "actor.hid"),
             y: z(rows * u, "actor.y"),
             value: self.dims.value_head.then(|| z(rows, "actor.value")),
@@ -1155,9 +1169,14 @@ impl<B: Backend> Actor<B> {
         }
         // 6. Policy (and value) head on [c0; c1; c2], c2's product skipped where z = 0 (c2 is
         // 0 there).
+        // AC2C's training forward keeps the share of [c0; c1] for the labels' pass.
         let c2_rows = (a.gate != Gate::Open).then_some(&a.z);
         let c = [&a.c0, &a.c1, &a.c2];
-        self.head(be, rows, c, c2_rows, &a.cat012, &a.pre, &a.hid, &a.y);
+        let part = match self.dims.comm {
+            Comm::Ac2c if !inference => HeadPart::Keep(&a.head_part),
+            _ => HeadPart::Once,
+        };
+        self.head(be, rows, c, c2_rows, part, &a.cat012, &a.pre, &a.hid, &a.y);
         if let (Some((w, b)), Some(v)) = (&p.value, &a.value) {
             be.linear_forward(&a.hid, w, Some(b), v, rows, d, 1);
         }
@@ -1323,6 +1342,8 @@ impl<B: Backend> Actor<B> {
     /// The policy head: y [B, U] = W_p2 relu(W_p1 [c0; c1; c2] + b_p1) + b_p2, through the
     /// scratch cat [B, 3D], pre [B, D] and hid [B, D]. With `c2_rows` (c2 is 0 where it is 0),
     /// c2's product is formed on its kept rows only ([`Backend::linear_forward_cat_relu_rows`]).
+    /// `part` keeps the share of [c0; c1] for a second pass that differs in c2 alone, or starts
+    /// from it ([`Backend::linear_forward_cat_relu_keep`], `_again`).
     #[allow(clippy::too_many_arguments)]
     fn head(
         &self,
@@ -1330,6 +1351,7 @@ impl<B: Backend> Actor<B> {
         rows: usize,
         c: [&B::Buf; 3],
         c2_rows: Option<&B::Buf>,
+        part: HeadPart<'_, B::Buf>,
         cat: &B::Buf,
         pre: &B::Buf,
         hid: &B::Buf,
@@ -1339,9 +1361,17 @@ impl<B: Backend> Actor<B> {
         let p = &self.params;
         let c = c.map(|ci| (ci, d));
         let (w, b) = (&p.pol0_w, Some(&p.pol0_b));
-        match c2_rows {
-            Some(m) => be.linear_forward_cat_relu_rows(&c, m, cat, w, b, pre, hid, rows, d),
-            None => be.linear_forward_cat_relu(&c, cat, w, b, pre, hid, rows, d),
+        match (part, c2_rows) {
+            (HeadPart::Once, Some(m)) => {
+                be.linear_forward_cat_relu_rows(&c, m, cat, w, b, pre, hid, rows, d)
+            }
+            (HeadPart::Once, None) => be.linear_forward_cat_relu(&c, cat, w, b, pre, hid, rows, d),
+            (HeadPart::Keep(k), m) => {
+                be.linear_forward_cat_relu_keep(&c, m, cat, w, b, pre, k, hid, rows, d)
+            }
+            (HeadPart::Again(k), m) => {
+                be.linear_forward_cat_relu_again(&c, m, k, cat, w, b, pre, hid, rows, d)
+            }
         }
         be.linear_forward(hid, &p.pol1_w, Some(&p.pol1_b), y, rows, d, u);
     }
@@ -1394,14 +1424,18 @@ impl<B: Backend> Actor<B> {
         let CommActs::Ac2c { folded, .. } = &a.comm else {
             panic!("actor: controller labels need AC2C's controller")
         };
-        // The other pass: round two for the rows the forward shut (closed = 1 − z).
-        let open = match a.gate {
-            Gate::Open => RoundTwoRows::None,
-            Gate::Closed => RoundTwoRows::All,
+        // The other pass: round two for the rows the forward shut (closed = 1 − z), and the
+        // head from the forward's share of [c0; c1] plus this pass's c2 where it is not 0.
+        let (open, c2_rows) = match a.gate {
+            Gate::Open => {
+                be.fill(&s.closed, rows, 0.0);
+                (RoundTwoRows::None, Some(&s.closed))
+            }
+            Gate::Closed => (RoundTwoRows::All, None),
             Gate::Learned { .. } => {
                 be.fill(&s.closed, rows, 1.0);
                 be.add(&a.z, &s.closed, rows, -1.0);
-                RoundTwoRows::Masked(&s.closed)
+                (RoundTwoRows::Masked(&s.closed), Some(&s.closed))
             }
         };
         self.round_two(
@@ -1420,7 +1454,8 @@ impl<B: Backend> Actor<B> {
             be,
             rows,
             [&a.c0, &a.c1, &s.c2_other],
-            None,
+            c2_rows,
+            HeadPart::Again(&a.head_part),
             &s.cat,
             &s.pre,
             &s.hid,
