@@ -1043,18 +1043,14 @@ impl<B: Backend> Actor<B> {
     }
 
     /// The forward for acting, where no backward follows (rollouts, evaluation, the target
-    /// actor): the same function as [`Actor::forward`], computed with less work, its y, value,
-    /// p, c0, c1, c2 within the products' rounding of the forward's. z is the threshold of p, so
-    /// it can differ where p is within that rounding of T (and that row's c2 and y with it), as
-    /// it already can between forwards over different row counts. AC2C's attention is
-    /// linear in q and k and in v (DESIGN §2: no bias), so
-    /// - each round scores q'_i = (Wkᵀ Wq) c_i against c_j itself (q'_i · c_j = q_i · k_j): one
-    ///   [D, D] product per round ([`CommActs::Ac2c`]'s `folded`) instead of the k projection;
-    /// - round two sums the c1 of S2 ∪ self and applies Wv2 to the sum on the open rows only:
-    ///   c2 = z · tanh(Wv2 Σ_j α_ij c1_j), so no row outside the open ones is projected (the
-    ///   forward projects k, v on every row an open row reads);
-    /// - the head skips c2's product on the rows where it is 0
-    ///   ([`Backend::linear_forward_cat_relu_rows`]).
+    /// actor): the same computation as [`Actor::forward`] (AC2C's attention is linear in q and k
+    /// and in v, DESIGN §2: no bias, so both score q'_i = (Wkᵀ Wq) c_i against c_j itself and
+    /// apply Wv2 after round two's sum, on the open rows only, and the head skips c2's product
+    /// where it is 0), keeping nothing for a backward or the labels: no round-two fold when its
+    /// gate is shut, no share of the head kept. Its y, value, p, c0, c1, c2 are the forward's
+    /// within the products' rounding (the chunks below). z is the threshold of p, so it can
+    /// differ where p is within that rounding of T (and that row's c2 and y with it), as it
+    /// already can between forwards over different row counts.
     ///
     /// The baselines run [`Actor::forward`]. `a` can go to no backward or label pass.
     ///
