@@ -266,7 +266,8 @@ fn actor_with_value_head_matches_cpu() {
 }
 
 /// Σ dy ⊙ y + Σ dv ⊙ value (the policy-path loss whose gradient `backward` computes) and
-/// Σ dl ⊙ logit (the controller's), for given parameters, on the CPU backend.
+/// Σ dl ⊙ logit (the controller's), for given parameters, on the CPU backend, with the gate z
+/// the forward ran with.
 fn losses(
     dims: ActorDims,
     params: &[f32],
@@ -277,7 +278,7 @@ fn losses(
     dy: &[f32],
     dv: &[f32],
     dl: &[f32],
-) -> (f64, f64) {
+) -> (f64, f64, Vec<f32>) {
     let be = CpuBackend::new();
     let r = run(&be, dims, params, obs, h, l, gate, dy, dv, dl);
     let dot32 = |a: &[f32], b: &[f32]| {
@@ -290,7 +291,7 @@ fn losses(
     if let Some(v) = &r.acts.value {
         lp += dot32(&be.read(v), dv);
     }
-    (lp, dot32(&be.read(r.acts.logit()), dl))
+    (lp, dot32(&be.read(r.acts.logit()), dl), be.read(&r.acts.z))
 }
 
 /// The composition is right, not only equal on both backends: for each parameter tensor, the
@@ -298,6 +299,8 @@ fn losses(
 /// tensor's own gradient and a random one — matches ⟨gradient, direction⟩ from the hand-written
 /// backward to 2 % of ‖gradient‖ (the largest any unit direction can give). The f32 loss has
 /// noise ~1e-5 and ReLU kinks bound how small and how large ε can be; ε = 1e-3 sits between.
+/// Under the learned gate (threshold in a gap of p: some rows open, some shut) a policy-path
+/// direction whose ±ε moves a gate is skipped (the loss jumps there), and most must not be.
 #[test]
 fn actor_backward_is_the_gradient_of_forward() {
     let dims = ActorDims {
@@ -335,13 +338,30 @@ fn actor_backward_is_the_gradient_of_forward() {
             }
         }
     }
+    let learned = {
+        let be = CpuBackend::new();
+        let r = run(&be, dims, &params, &obs, &h, &l, Gate::Open, &dy, &dv, &dl);
+        Gate::Learned {
+            threshold: threshold_in_gap(&be.read(&r.acts.p)),
+        }
+    };
+    let (mut checked, mut skipped) = (0, 0);
     for (gate, params) in [
         (Gate::Open, &params),
         (Gate::Closed, &params),
         (Gate::Open, &sharp),
+        (learned, &params),
     ] {
         let be = CpuBackend::new();
-        let grads = run(&be, dims, params, &obs, &h, &l, gate, &dy, &dv, &dl).grads;
+        let base = run(&be, dims, params, &obs, &h, &l, gate, &dy, &dv, &dl);
+        let (grads, z0) = (base.grads, be.read(&base.acts.z));
+        if let Gate::Learned { .. } = gate {
+            let open = z0.iter().filter(|&&z| z == 1.0).count();
+            assert!(
+                0 < open && open < rows,
+                "learned gate: {open} of {rows} open"
+            );
+        }
         for e in layout.entries() {
             if gate == Gate::Closed && e.name.contains("round2") {
                 continue;
@@ -365,13 +385,13 @@ fn actor_backward_is_the_gradient_of_forward() {
                     losses(dims, &p, &obs, &h, &l, gate, &dy, &dv, &dl)
                 };
                 let (plus, minus) = (shifted(1.0), shifted(-1.0));
-                let pick = |v: (f64, f64)| {
-                    if e.name.contains("controller") {
-                        v.1
-                    } else {
-                        v.0
-                    }
-                };
+                let controller = e.name.contains("controller");
+                if !controller && (plus.2 != z0 || minus.2 != z0) {
+                    skipped += 1;
+                    continue;
+                }
+                checked += 1;
+                let pick = |v: (f64, f64, Vec<f32>)| if controller { v.1 } else { v.0 };
                 let numeric = (pick(plus) - pick(minus)) / (2.0 * eps);
                 let analytic: f64 = g.iter().zip(&dir).map(|(a, b)| a * b).sum();
                 let err = (numeric - analytic).abs() / gnorm.max(1e-3);
@@ -383,6 +403,11 @@ fn actor_backward_is_the_gradient_of_forward() {
             }
         }
     }
+    assert!(
+        skipped * 10 <= checked,
+        "{skipped} directions moved a gate, {checked} checked: the threshold's gap is too small"
+    );
+    eprintln!("  {checked} directions checked, {skipped} skipped (a gate moved)");
 }
 
 /// Under the learned gate round two projects only the open rows: q' = (Wk2ᵀ Wq2) c1 there
@@ -623,6 +648,9 @@ fn check_labels<B: Backend>(be: &B, seed: u64) {
             "labels all alike: {ones} of {rows}"
         );
         for gate in gates {
+            // Fresh activations: nothing (a fold, a kept head share) left over from another
+            // gate's forward.
+            let mut acts = a.alloc_acts(be, rows);
             a.forward(be, &ob, &hb, &lists, gate, &mut acts);
             if let Gate::Learned { .. } = gate {
                 let open = be.read(&acts.z).iter().filter(|&&z| z == 1.0).count();

@@ -444,7 +444,7 @@ fn gru_fast_path_matches_naive() {
             [ag, ag, ag, ah],
         );
         let (fast, _) = cpu_backward(&c, &sv_n, true, true);
-        // Without dh (DDPG): every other gradient bit for bit the same, dh not touched.
+        // Without dh (DDPG): every other gradient bit for bit the same.
         let (fast_no_dh, _) = cpu_backward(&c, &sv_n, true, false);
         for (what, got, want) in [
             ("dx", &fast_no_dh.dx, &fast.dx),

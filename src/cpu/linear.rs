@@ -177,8 +177,7 @@ pub struct RowsScratch {
 /// ys[j] = [`forward_rows_naive`] of (x, ws[j], mask) for each j, and with `tanh` that through
 /// the tanh (`gru::tanh_f32`, applied to the kept rows as they are scattered; the others stay 0
 /// = tanh 0). The kept rows are listed and gathered once, then each weight is one GEMM whose
-/// result is scattered back, so the cost follows the kept rows (round two's k and v share the
-/// list).
+/// result is scattered back, so the cost follows the kept rows.
 #[allow(clippy::too_many_arguments)]
 pub fn forward_rows(
     x: &[f32],
@@ -466,35 +465,15 @@ pub fn forward_cat_again(
     } else {
         yk.fill(0.0);
     }
-    // y = part + the kept rows' product, row blocks in parallel (as `for_kept_rows`, with
-    // part's rows beside y's).
-    use rayon::prelude::*;
-    let rb = crate::cpu::ROW_CHUNK;
-    let idx = &*idx;
-    y[..n]
-        .par_chunks_mut(rb * dout)
-        .zip(part[..n].par_chunks(rb * dout))
-        .enumerate()
-        .for_each(|(c, (yb, pb))| {
-            let r0 = c * rb;
-            let mut s = idx.partition_point(|&r| r < r0);
-            for (i, (yr, pr)) in yb
-                .chunks_exact_mut(dout)
-                .zip(pb.chunks_exact(dout))
-                .enumerate()
-            {
-                if s < idx.len() && idx[s] == r0 + i {
-                    let kr = &yk[s * dout..(s + 1) * dout];
-                    yr.iter_mut()
-                        .zip(pr.iter().zip(kr))
-                        .for_each(|(o, (&p, &k))| *o = p + k);
-                    s += 1;
-                } else {
-                    yr.copy_from_slice(pr);
-                }
-                yr.iter_mut().for_each(finish);
-            }
-        });
+    y[..n].copy_from_slice(&part[..n]);
+    for_kept_rows(idx, &mut y[..n], dout, |yr, kept| {
+        if let Some(s) = kept {
+            yr.iter_mut()
+                .zip(&yk[s * dout..(s + 1) * dout])
+                .for_each(|(o, &v)| *o += v);
+        }
+        yr.iter_mut().for_each(finish);
+    });
 }
 
 /// y [R, O] = b + [x_0 | x_1 | …] · Wᵀ for the blocks `xs` ((x_j [R, I_j], I_j)) and W [O, ΣI_j]

@@ -138,8 +138,8 @@ pub trait Backend {
     }
     /// ys[j] [B, O] = x [B, I] W_jᵀ for each W_j of `ws` on the rows where mask [B] ≠ 0, and 0
     /// on the others (written; no bias): layers whose masked-out rows nobody reads (AC2C's
-    /// round-two q, and k with v, under the learned gate). Projections of one input under one
-    /// mask share the row selection. Both backends multiply only the kept rows
+    /// round-two q' and, through [`Backend::linear_forward_rows_tanh`], Wv2 of its sum, under
+    /// the learned gate). Projections of one input under one mask share the row selection. Both backends multiply only the kept rows
     /// (`cpu::linear::forward_rows` gathers them once; `gpu::linear::forward_rows` lists them
     /// once on the device), so the cost follows the kept rows. This default projects every row
     /// ([`project_every_row`], `tmp` [B, O] scratch); the GPU falls back to it past one

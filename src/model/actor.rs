@@ -320,8 +320,9 @@ impl<T> ActorTensors<T> {
     }
 }
 
-/// The saved activations of one attention round: q, k, v (the inputs the attention read),
-/// scores and weights [B, K+1], and its output.
+/// The saved activations of one attention round: q, k, v (the inputs the attention read; AC2C's
+/// folded rounds keep other tensors in the slots, see [`CommActs::Ac2c`]'s `folded`), scores
+/// and weights [B, K+1].
 pub struct RoundActs<B: Backend> {
     pub qkv: [B::Buf; 3],
     pub scores: B::Buf,
@@ -763,12 +764,14 @@ pub struct ActorGradScratch<B: Backend> {
     pub(super) d_head: Vec<B::Buf>,
     pub(super) d_enc: B::Buf,
     pub(super) d_h: B::Buf,
-    /// AC2C round one's ∂L/∂M and Wq1 (∂L/∂M)ᵀ [D, D] (the fold's backward).
+    /// AC2C: one round's ∂L/∂M and Wq (∂L/∂M)ᵀ [D, D] (its fold's backward; round two's,
+    /// then round one's).
     pub(super) d_fold: [B::Buf; 2],
 }
 
 impl<B: Backend> ActorGradScratch<B> {
-    /// ∂L/∂h [B, D] of the last backward (the previous step's carried state, for BPTT).
+    /// ∂L/∂h [B, D] of the last [`Actor::backward_through_time`] (the previous step's carried
+    /// state; [`Actor::backward`] does not write it).
     pub fn d_h(&self) -> &B::Buf {
         &self.d_h
     }
@@ -971,7 +974,14 @@ impl<B: Backend> Actor<B> {
             z: z(rows, "actor.z"),
             comm,
             cat012: be.cat_scratch(rows * 3 * d, "actor.cat012"),
-            head_part: z(rows * d, "actor.head_part"),
+            head_part: z(
+                if self.dims.comm == Comm::Ac2c {
+                    rows * d
+                } else {
+                    0
+                },
+                "actor.head_part",
+            ),
             hid: z(rows * d, "actor.hid"),
             y: z(rows * u, "actor.y"),
             value: self.dims.value_head.then(|| z(rows, "actor.value")),
@@ -1023,9 +1033,10 @@ impl<B: Backend> Actor<B> {
         }
     }
 
-    /// The forward of the module docs. `obs` [B, O], `h` [B, D]; writes every buffer of `a`
-    /// (AC2C's round one runs folded, as [`Actor::forward_inference`] does, so its k buffer is
-    /// not written).
+    /// The forward of the module docs. `obs` [B, O], `h` [B, D]; writes the buffers of `a` a
+    /// backward and the labels read (AC2C runs both rounds folded, as
+    /// [`Actor::forward_inference`] does: round one's k buffer is not written, nor round two's
+    /// Wv2 s on the CPU under a mask, nor the head's kept share on the GPU).
     /// The baselines run both rounds for every agent whatever `gate` says (z ≡ 1, p ≡ 1).
     pub fn forward(
         &self,
