@@ -238,6 +238,12 @@ impl RowsScratch {
         self.idx.len()
     }
 
+    /// Lists every row.
+    fn all(&mut self, rows: usize) {
+        self.idx.clear();
+        self.idx.extend(0..rows);
+    }
+
     /// Copies the listed rows of x [R, I] into `xs` [m, I], in parallel.
     fn gather(&mut self, x: &[f32], din: usize) {
         use rayon::prelude::*;
@@ -321,41 +327,7 @@ pub fn forward_cat_rows(
         dout,
         k0,
     );
-    if dout == 0 {
-        return;
-    }
-    scratch.gather(last, kl);
-    let RowsScratch {
-        idx,
-        xs: xk,
-        ys: yk,
-    } = scratch;
-    yk.resize(m * dout, 0.0);
-    if m > 0 {
-        let wl = &w[k0.min(w.len())..];
-        matmul(
-            &xk[..m * kl],
-            row_major(kl),
-            wl,
-            transposed(din),
-            &mut yk[..m * dout],
-            m,
-            dout,
-            kl,
-            false,
-        );
-    }
-    for_kept_rows(idx, &mut y[..rows * dout], dout, |yr, kept| {
-        if let Some(s) = kept {
-            yr.iter_mut()
-                .zip(&yk[s * dout..(s + 1) * dout])
-                .for_each(|(o, &v)| *o += v);
-        }
-        if relu {
-            yr.iter_mut()
-                .for_each(|v| *v = super::activation::relu_f32(*v));
-        }
-    });
+    add_last_block((last, kl), w, din, y, scratch, rows, dout, relu);
 }
 
 /// [`forward_cat_rows`] (or, without `mask`, [`forward_cat`]) in two steps that leave the first
@@ -415,18 +387,43 @@ pub fn forward_cat_again(
     if n == 0 {
         return;
     }
+    y[..n].copy_from_slice(&part[..n]);
+    match mask {
+        Some(mask) => {
+            scratch.list(mask, rows);
+        }
+        None => scratch.all(rows),
+    }
+    add_last_block((last, kl), w, din, y, scratch, rows, dout, relu);
+}
+
+/// y += x_last[r] · W[:, last]ᵀ on the rows `scratch` lists (all rows: one accumulating GEMM;
+/// else gathered, one GEMM, added back), then the relu on every row with `relu`. W [O, din];
+/// the last block's columns are its last `kl`. The tail of [`forward_cat_rows`] and
+/// [`forward_cat_again`].
+#[allow(clippy::too_many_arguments)]
+fn add_last_block(
+    (last, kl): (&[f32], usize),
+    w: &[f32],
+    din: usize,
+    y: &mut [f32],
+    scratch: &mut RowsScratch,
+    rows: usize,
+    dout: usize,
+    relu: bool,
+) {
+    let n = rows * dout;
+    if n == 0 {
+        return;
+    }
+    let m = scratch.idx.len();
     let wl = &w[(din - kl).min(w.len())..];
-    let m = match mask {
-        Some(mask) => scratch.list(mask, rows),
-        None => rows,
-    };
     let finish = |v: &mut f32| {
         if relu {
             *v = super::activation::relu_f32(*v)
         }
     };
     if m == rows {
-        y[..n].copy_from_slice(&part[..n]);
         if kl > 0 {
             matmul(
                 last,
@@ -465,7 +462,6 @@ pub fn forward_cat_again(
     } else {
         yk.fill(0.0);
     }
-    y[..n].copy_from_slice(&part[..n]);
     for_kept_rows(idx, &mut y[..n], dout, |yr, kept| {
         if let Some(s) = kept {
             yr.iter_mut()

@@ -309,11 +309,8 @@ pub trait Backend {
         rows: usize,
         dout: usize,
     ) {
-        let _ = part;
-        match mask {
-            Some(m) => self.linear_forward_cat_relu_rows(xs, m, cat, w, b, pre, y, rows, dout),
-            None => self.linear_forward_cat_relu(xs, cat, w, b, pre, y, rows, dout),
-        }
+        // The default's `_keep` keeps nothing: it is the whole layer too.
+        self.linear_forward_cat_relu_keep(xs, mask, cat, w, b, pre, part, y, rows, dout)
     }
     /// The backward of [`Backend::linear_forward_cat`] over the same blocks `xs` and `cat`
     /// (neither changed since): dxs[j] [R, I_j] = dy · W[:, block j] (written, where given),
