@@ -1009,6 +1009,35 @@ fn bench_rollout_uses_the_runs_weights() {
     let _ = std::fs::remove_dir_all(&run);
 }
 
+/// `bench update --policy RUN` starts from the run's networks: with the controller's output
+/// bias pushed to −100 the acting steps never open round two, at +100 always, and fresh
+/// networks (no run) open it everywhere on this config.
+#[test]
+fn bench_update_starts_from_the_runs_networks() {
+    use ac2c_gpu::train::bench::update;
+    let be = CpuBackend::new();
+    let run = tmp("bench-update-policy");
+    train(&be, &args("configs/smoke/coop_nav.toml", &run, Some(0))).unwrap();
+    let cfg = RunConfig::from_file(&run.join("config.toml")).unwrap();
+    let fresh = update(&be, &cfg, 16, 3, None).unwrap();
+    assert_eq!(fresh.opening_rate, 1.0);
+    assert!(fresh.agent_samples_per_s > 0.0);
+    let ck_path = checkpoint_path(&run);
+    for (bias, want) in [(-100.0f32, 0.0), (100.0, 1.0)] {
+        let mut ck = Checkpoint::read(&ck_path).unwrap();
+        let t = ck
+            .tensors
+            .iter_mut()
+            .find(|t| t.0 == "actor.controller.1.bias")
+            .expect("the controller's output bias");
+        t.2.iter_mut().for_each(|b| *b = bias);
+        let r = update(&be, &cfg, 16, 3, Some((&run, &ck))).unwrap();
+        assert_eq!(r.opening_rate, want, "controller bias {bias}");
+        assert_eq!(r.updates, 3, "controller bias {bias}");
+    }
+    let _ = std::fs::remove_dir_all(&run);
+}
+
 /// `train --stop-at-env-steps N` stops where asked with a final checkpoint and says how to
 /// continue; a `--resume` without it then finishes the run (and says nothing of continuing).
 #[test]

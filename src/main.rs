@@ -260,9 +260,14 @@ enum BenchSuite {
     },
     /// DDPG updates (CN/PP): agent-samples/s at B env transitions per update.
     Update {
-        /// Run configuration (a CN or PP config).
-        #[arg(long, default_value = "configs/coop_nav.toml")]
-        config: PathBuf,
+        /// Run configuration (a CN or PP config; default configs/coop_nav.toml).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// A trained DDPG run folder (runs/NAME): start from its actor, critic, targets and
+        /// Adam moments, so the controller opens round two as trained (fresh networks open it
+        /// for every agent). Replaces --config.
+        #[arg(long)]
+        policy: Option<PathBuf>,
         /// Env transitions per update (comma-separated).
         #[arg(long, value_delimiter = ',', default_values_t = [1024usize])]
         batch: Vec<usize>,
@@ -397,13 +402,28 @@ fn run_cli(cli: Cli) -> Result<()> {
             suite:
                 BenchSuite::Update {
                     config,
+                    policy,
                     batch,
                     updates,
                     device,
                     json,
                 },
         } => {
-            let cfg = train::config::RunConfig::from_file(&config)?;
+            anyhow::ensure!(
+                policy.is_none() || config.is_none(),
+                "bench update: give --policy runs/NAME (its own config) or --config, not both"
+            );
+            let trained = match &policy {
+                Some(run) => Some((run.clone(), train::eval::load_run(run)?)),
+                None => None,
+            };
+            let cfg = match &trained {
+                Some((_, (cfg, _))) => cfg.clone(),
+                None => train::config::RunConfig::from_file(
+                    &config.unwrap_or_else(|| PathBuf::from("configs/coop_nav.toml")),
+                )?,
+            };
+            let weights = trained.as_ref().map(|(run, (_, ck))| (run.as_path(), ck));
             let show = |r: train::bench::UpdateBench| -> Result<()> {
                 if json {
                     println!("{}", serde_json::to_string(&r)?);
@@ -418,14 +438,14 @@ fn run_cli(cli: Cli) -> Result<()> {
             on_backend(
                 device.into(),
                 |be| {
-                    batch
-                        .iter()
-                        .try_for_each(|&b| show(train::bench::update(be, &cfg, b, updates)?))
+                    batch.iter().try_for_each(|&b| {
+                        show(train::bench::update(be, &cfg, b, updates, weights)?)
+                    })
                 },
                 |be| {
-                    batch
-                        .iter()
-                        .try_for_each(|&b| show(train::bench::update(be, &cfg, b, updates)?))
+                    batch.iter().try_for_each(|&b| {
+                        show(train::bench::update(be, &cfg, b, updates, weights)?)
+                    })
                 },
             )
         }

@@ -146,11 +146,15 @@ pub struct UpdateBench {
 /// Time `updates` DDPG updates of B = `batch` env transitions on `cfg`'s task (CN or PP), inside
 /// a real training run (temporary run folder): target actor and critic, critic step, actor step
 /// through the critic, controller step, Polyak; E = 64 envs feed the replay, one update per step.
+/// From fresh networks (the untrained controller opens every gate), or with `trained` (a run
+/// folder and its checkpoint, whose config `cfg` is) from that run's actor, critic, their
+/// targets and Adam moments, so the gates open as trained; the replay fills anew either way.
 pub fn update<B: EnvBackend>(
     be: &B,
     cfg: &RunConfig,
     batch: usize,
     updates: u64,
+    trained: Option<(&std::path::Path, &Checkpoint)>,
 ) -> anyhow::Result<UpdateBench> {
     anyhow::ensure!(
         cfg.algo() == "ddpg",
@@ -173,7 +177,36 @@ pub fn update<B: EnvBackend>(
     let dir = std::env::temp_dir().join(format!("ac2c-bench-update-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir)?;
-    crate::train::run_in(be, c.clone(), &dir, None, false, true)?;
+    let start = match trained {
+        Some((run, ck)) => {
+            let path = checkpoint_path(run);
+            let state: crate::train::RunState = serde_json::from_str(
+                ck.metadata
+                    .get("state")
+                    .ok_or_else(|| anyhow::anyhow!("{}: no `state` metadata", path.display()))?,
+            )
+            .map_err(|e| anyhow::anyhow!("{}: bad `state` metadata: {e}", path.display()))?;
+            // The run's networks and Adam steps; the counters (noise schedule, logs) from 0.
+            let state = crate::train::RunState {
+                env_steps: 0,
+                updates: 0,
+                ..state
+            };
+            let copy = Checkpoint {
+                tensors: ck.tensors.clone(),
+                metadata: ck.metadata.clone(),
+            };
+            Some((copy, state))
+        }
+        None => None,
+    };
+    let opts = crate::train::RunOptions {
+        progress: false,
+        timing: true,
+        stop_at: None,
+        warm_start: trained.is_some(),
+    };
+    crate::train::run_with(be, c.clone(), &dir, start, opts)?;
     let rows = crate::train::metrics::read_jsonl(&dir.join("metrics.jsonl"))?;
     let _ = std::fs::remove_dir_all(&dir);
     let last = rows

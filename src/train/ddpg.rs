@@ -501,7 +501,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         ReplayStatus::Matches => lc = load_carry(be, &ctx.dir, env, &carry, cap)?,
         ReplayStatus::Stale(msg) => anyhow::bail!("{msg}"),
         why => {
-            if resuming {
+            if resuming && !ctx.warm_start {
                 let why = match why {
                     ReplayStatus::Off => "[train] save_replay = false".to_string(),
                     _ => format!("no {}", crate::train::replay_path(&ctx.dir).display()),

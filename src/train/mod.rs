@@ -248,6 +248,10 @@ pub struct RunCtx {
     pub resume_from: Option<(Checkpoint, RunState)>,
     /// Sync the device at phase boundaries so `perf/update_share` is real on a GPU (bench only).
     pub timing: bool,
+    /// `resume_from` holds another run's networks to start from, with the counters the caller
+    /// chose, in a folder with no replay file (`bench update --policy`): the replay fills
+    /// anew, which is what is meant, so it is not warned about.
+    pub warm_start: bool,
 }
 
 /// The checkpoint file of a run folder.
@@ -342,6 +346,7 @@ pub fn train<B: EnvBackend>(be: &B, args: &TrainArgs) -> Result<PathBuf> {
         progress: args.progress,
         timing: false,
         stop_at: args.stop_at_env_steps,
+        warm_start: false,
     };
     run_with(be, cfg, &dir, resume_from, opts)?;
     Ok(dir)
@@ -360,6 +365,7 @@ pub fn run_in<B: EnvBackend>(
         progress,
         timing,
         stop_at: None,
+        warm_start: false,
     };
     run_with(be, cfg, dir, resume_from, opts)
 }
@@ -373,6 +379,8 @@ pub struct RunOptions {
     pub timing: bool,
     /// [`RunCtx::stop_at`].
     pub stop_at: Option<u64>,
+    /// [`RunCtx::warm_start`].
+    pub warm_start: bool,
 }
 
 /// [`run_in`] with all its options.
@@ -387,6 +395,7 @@ pub fn run_with<B: EnvBackend>(
         progress,
         timing,
         stop_at,
+        warm_start,
     } = opts;
     let mut env: Box<dyn EnvBatch<B>> = be.make_env(&cfg.env, cfg.train.envs, cfg.train.seed)?;
     let bar = if progress {
@@ -414,6 +423,7 @@ pub fn run_with<B: EnvBackend>(
         start: Instant::now(),
         resume_from,
         timing,
+        warm_start,
     };
     match ctx.cfg.algo() {
         "ddpg" => ddpg::run(be, env.as_mut(), &mut ctx)?,
