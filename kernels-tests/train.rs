@@ -982,6 +982,18 @@ fn gate_open_until_holds_round_two_open_then_hands_over() {
     }
 }
 
+/// The checkpoint at `path` with the actor's controller output bias set to `bias` (p ≈ 0 or 1).
+fn with_controller_bias(path: &std::path::Path, bias: f32) -> Checkpoint {
+    let mut ck = Checkpoint::read(path).unwrap();
+    let t = ck
+        .tensors
+        .iter_mut()
+        .find(|t| t.0 == "actor.controller.1.bias")
+        .expect("the controller's output bias");
+    t.2.iter_mut().for_each(|b| *b = bias);
+    ck
+}
+
 /// `bench rollout --policy RUN` measures with the run's actor weights: a checkpoint whose
 /// controller bias is pushed to −100 (p ≈ 0) never opens round two, +100 always does, and
 /// random weights (no run) open it everywhere on this config.
@@ -996,13 +1008,7 @@ fn bench_rollout_uses_the_runs_weights() {
     assert_eq!(random.opening_rate, 1.0);
     let ck_path = checkpoint_path(&run);
     for (bias, want) in [(-100.0f32, 0.0), (100.0, 1.0)] {
-        let mut ck = Checkpoint::read(&ck_path).unwrap();
-        let t = ck
-            .tensors
-            .iter_mut()
-            .find(|t| t.0 == "actor.controller.1.bias")
-            .expect("the controller's output bias");
-        t.2.iter_mut().for_each(|b| *b = bias);
+        let ck = with_controller_bias(&ck_path, bias);
         let r = rollout(&be, &cfg, 8, 4, Some((&run, &ck))).unwrap();
         assert_eq!(r.opening_rate, want, "controller bias {bias}");
     }
@@ -1024,13 +1030,7 @@ fn bench_update_starts_from_the_runs_networks() {
     assert!(fresh.agent_samples_per_s > 0.0);
     let ck_path = checkpoint_path(&run);
     for (bias, want) in [(-100.0f32, 0.0), (100.0, 1.0)] {
-        let mut ck = Checkpoint::read(&ck_path).unwrap();
-        let t = ck
-            .tensors
-            .iter_mut()
-            .find(|t| t.0 == "actor.controller.1.bias")
-            .expect("the controller's output bias");
-        t.2.iter_mut().for_each(|b| *b = bias);
+        let ck = with_controller_bias(&ck_path, bias);
         let r = update(&be, &cfg, 16, 3, Some((&run, &ck))).unwrap();
         assert_eq!(r.opening_rate, want, "controller bias {bias}");
         assert_eq!(r.updates, 3, "controller bias {bias}");
