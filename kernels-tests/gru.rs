@@ -99,6 +99,20 @@ struct Grads {
     db_hh: Vec<f32>,
 }
 
+impl Grads {
+    /// dx, dh zero, the parameter gradients at the case's starting values.
+    fn start(c: &Case) -> Grads {
+        Grads {
+            dx: vec![0.0; c.rows * c.din],
+            dh: vec![0.0; c.rows * c.d],
+            dw_ih: c.dw_ih0.clone(),
+            dw_hh: c.dw_hh0.clone(),
+            db_ih: c.db_ih0.clone(),
+            db_hh: c.db_hh0.clone(),
+        }
+    }
+}
+
 fn cpu_backward(
     c: &Case,
     saved: &[f32],
@@ -106,14 +120,7 @@ fn cpu_backward(
     with_dh: bool,
 ) -> (Grads, cpu::gru::Scratch) {
     let (rows, din, d) = (c.rows, c.din, c.d);
-    let mut gr = Grads {
-        dx: vec![0.0; rows * din],
-        dh: vec![0.0; rows * d],
-        dw_ih: c.dw_ih0.clone(),
-        dw_hh: c.dw_hh0.clone(),
-        db_ih: c.db_ih0.clone(),
-        db_hh: c.db_hh0.clone(),
-    };
+    let mut gr = Grads::start(c);
     let mut s = cpu::gru::Scratch::new(rows, d);
     cpu::gru::backward(
         &c.x,
@@ -446,41 +453,8 @@ fn gru_fast_path_matches_naive() {
         let (fast, _) = cpu_backward(&c, &sv_n, true, true);
         // Without dh (DDPG): every other gradient bit for bit the same.
         let (fast_no_dh, _) = cpu_backward(&c, &sv_n, true, false);
-        for (what, got, want) in [
-            ("dx", &fast_no_dh.dx, &fast.dx),
-            ("dW_ih", &fast_no_dh.dw_ih, &fast.dw_ih),
-            ("dW_hh", &fast_no_dh.dw_hh, &fast.dw_hh),
-            ("db_ih", &fast_no_dh.db_ih, &fast.db_ih),
-            ("db_hh", &fast_no_dh.db_hh, &fast.db_hh),
-        ] {
-            assert_close(&format!("no dh {what} {name}"), got, want, &[], 0.0, 0.0);
-        }
-
-        let mut naive = Grads {
-            dx: vec![0.0; rows * din],
-            dh: vec![0.0; rows * d],
-            dw_ih: c.dw_ih0.clone(),
-            dw_hh: c.dw_hh0.clone(),
-            db_ih: c.db_ih0.clone(),
-            db_hh: c.db_hh0.clone(),
-        };
-        cpu::gru::backward_naive(
-            &c.x,
-            &c.h,
-            &c.w_ih,
-            &c.w_hh,
-            &sv_n,
-            &c.dh_out,
-            Some(&mut naive.dx),
-            Some(&mut naive.dh),
-            &mut naive.dw_ih,
-            &mut naive.dw_hh,
-            &mut naive.db_ih,
-            &mut naive.db_hh,
-            rows,
-            din,
-            d,
-        );
+        same_but_dh(&format!("no dh {name}"), &fast_no_dh, &fast);
+        let naive = naive_backward(&c, &sv_n, true);
         compare_grads(
             &format!("fast vs naive {name}"),
             &c,
@@ -489,47 +463,48 @@ fn gru_fast_path_matches_naive() {
             [true, true],
         );
         // The plain loops without dh: the same as with it, bit for bit.
-        let mut naive_no_dh = Grads {
-            dh: Vec::new(),
-            dw_ih: c.dw_ih0.clone(),
-            dw_hh: c.dw_hh0.clone(),
-            db_ih: c.db_ih0.clone(),
-            db_hh: c.db_hh0.clone(),
-            dx: vec![0.0; rows * din],
-        };
-        cpu::gru::backward_naive(
-            &c.x,
-            &c.h,
-            &c.w_ih,
-            &c.w_hh,
-            &sv_n,
-            &c.dh_out,
-            Some(&mut naive_no_dh.dx),
-            None,
-            &mut naive_no_dh.dw_ih,
-            &mut naive_no_dh.dw_hh,
-            &mut naive_no_dh.db_ih,
-            &mut naive_no_dh.db_hh,
-            rows,
-            din,
-            d,
+        same_but_dh(
+            &format!("naive no dh {name}"),
+            &naive_backward(&c, &sv_n, false),
+            &naive,
         );
-        for (what, got, want) in [
-            ("dx", &naive_no_dh.dx, &naive.dx),
-            ("dW_ih", &naive_no_dh.dw_ih, &naive.dw_ih),
-            ("dW_hh", &naive_no_dh.dw_hh, &naive.dw_hh),
-            ("db_ih", &naive_no_dh.db_ih, &naive.db_ih),
-            ("db_hh", &naive_no_dh.db_hh, &naive.db_hh),
-        ] {
-            assert_close(
-                &format!("naive no dh {what} {name}"),
-                got,
-                want,
-                &[],
-                0.0,
-                0.0,
-            );
-        }
+    }
+}
+
+/// [`cpu_backward`] through the plain loops (`backward_naive`), dx written.
+fn naive_backward(c: &Case, saved: &[f32], with_dh: bool) -> Grads {
+    let (rows, din, d) = (c.rows, c.din, c.d);
+    let mut gr = Grads::start(c);
+    cpu::gru::backward_naive(
+        &c.x,
+        &c.h,
+        &c.w_ih,
+        &c.w_hh,
+        saved,
+        &c.dh_out,
+        Some(&mut gr.dx),
+        if with_dh { Some(&mut gr.dh) } else { None },
+        &mut gr.dw_ih,
+        &mut gr.dw_hh,
+        &mut gr.db_ih,
+        &mut gr.db_hh,
+        rows,
+        din,
+        d,
+    );
+    gr
+}
+
+/// Every gradient but dh of `got` bit for bit `want`'s.
+fn same_but_dh(what: &str, got: &Grads, want: &Grads) {
+    for (t, g, w) in [
+        ("dx", &got.dx, &want.dx),
+        ("dW_ih", &got.dw_ih, &want.dw_ih),
+        ("dW_hh", &got.dw_hh, &want.dw_hh),
+        ("db_ih", &got.db_ih, &want.db_ih),
+        ("db_hh", &got.db_hh, &want.db_hh),
+    ] {
+        assert_close(&format!("{what} {t}"), g, w, &[], 0.0, 0.0);
     }
 }
 

@@ -1024,6 +1024,15 @@ fn linear_forward_rows_tanh_is_the_rows_then_tanh() {
     }
 }
 
+/// (rows, block widths, outputs) of the row-masked cat layers' tests: the head's three blocks,
+/// two, one (no first blocks: bias only, then the kept rows), a thin output.
+const ROWS_CASES: &[(usize, &[usize], usize)] = &[
+    (641, &[128, 128, 128], 128),
+    (67, &[29, 3], 33),
+    (130, &[40], 65),
+    (97, &[40, 1, 17], 3),
+];
+
 /// `linear_forward_cat_relu_rows` (the last block 0 on the masked rows, its product formed on
 /// the kept rows only) against the f64 layer on the same inputs, and against the full
 /// `linear_forward_cat_relu` of the same backend: on the CPU in f32 and bf16 the masked rows of
@@ -1034,12 +1043,6 @@ fn linear_forward_rows_tanh_is_the_rows_then_tanh() {
 #[test]
 fn linear_forward_cat_relu_rows_skips_the_zero_rows() {
     use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
-    const CASES: &[(usize, &[usize], usize)] = &[
-        (641, &[128, 128, 128], 128),
-        (67, &[29, 3], 33),
-        (130, &[40], 65),
-        (97, &[40, 1, 17], 3),
-    ];
     /// (masked op, full op) outputs.
     #[allow(clippy::too_many_arguments)]
     fn run<B: Backend>(
@@ -1069,7 +1072,7 @@ fn linear_forward_cat_relu_rows_skips_the_zero_rows() {
     let bf16 = common::amx("linear_forward_cat_relu_rows_skips_the_zero_rows (bf16)")
         .then(|| CpuBackend::bf16().expect("AMX is available"));
     let g = gpu("linear_forward_cat_relu_rows_skips_the_zero_rows").map(GpuBackend::new);
-    for (ci, &(rows, widths, dout)) in CASES.iter().enumerate() {
+    for (ci, &(rows, widths, dout)) in ROWS_CASES.iter().enumerate() {
         let din: usize = widths.iter().sum();
         let kl = *widths.last().expect("a block");
         let (xs, w, b, _) = cat_inputs(900 + ci as u64, rows, widths, dout);
@@ -1146,16 +1149,11 @@ fn linear_forward_cat_relu_rows_skips_the_zero_rows() {
 /// against the f64 layer on its own blocks, on the CPU (which keeps the first blocks' share and
 /// forms the last block's product on its rows only: the others are NaN) and the GPU (the
 /// trait's defaults: the whole layer each time). Masks for either pass: none, every row, no
-/// row, a third; the cases and bias as `linear_forward_cat_relu_rows_skips_the_zero_rows`.
+/// row, a third; the cases ([`ROWS_CASES`]) and bias as
+/// `linear_forward_cat_relu_rows_skips_the_zero_rows`.
 #[test]
 fn linear_forward_cat_relu_keep_then_again_is_the_layer() {
     use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
-    const CASES: &[(usize, &[usize], usize)] = &[
-        (641, &[128, 128, 128], 128),
-        (67, &[29, 3], 33),
-        (130, &[40], 65),
-        (97, &[40, 1, 17], 3),
-    ];
     /// The two passes' outputs: over `xs`, then over `xs` with `other` for the last block.
     #[allow(clippy::too_many_arguments)]
     fn run<B: Backend>(
@@ -1214,7 +1212,7 @@ fn linear_forward_cat_relu_keep_then_again_is_the_layer() {
     }
     let cpu = CpuBackend::new();
     let g = gpu("linear_forward_cat_relu_keep_then_again_is_the_layer").map(GpuBackend::new);
-    for (ci, &(rows, widths, dout)) in CASES.iter().enumerate() {
+    for (ci, &(rows, widths, dout)) in ROWS_CASES.iter().enumerate() {
         let din: usize = widths.iter().sum();
         let kl = *widths.last().expect("a block");
         let (xs, w, b, mut r) = cat_inputs(1900 + ci as u64, rows, widths, dout);

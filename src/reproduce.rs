@@ -40,7 +40,7 @@ use crate::env::batch::EnvBackend;
 use crate::train::checkpoint::{write_file_atomic, Checkpoint};
 use crate::train::config::{Method, RunConfig};
 use crate::train::eval::{eval, EvalArgs};
-use crate::train::{checkpoint_path, mean_std, RunState, TrainArgs};
+use crate::train::{checkpoint_path, checkpoint_state, mean_std, RunState, TrainArgs};
 
 /// A task of the paper's tables.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -796,14 +796,7 @@ fn run_state(run: &Path) -> Result<Option<RunState>> {
     if !p.exists() {
         return Ok(None);
     }
-    let ck = Checkpoint::read(&p)?;
-    let s = ck
-        .metadata
-        .get("state")
-        .with_context(|| format!("{}: no `state` metadata", p.display()))?;
-    Ok(Some(serde_json::from_str(s).with_context(|| {
-        format!("{}: bad `state` metadata", p.display())
-    })?))
+    Ok(Some(checkpoint_state(&Checkpoint::read(&p)?, &p)?))
 }
 
 /// Drop the metrics rows logged after update `updates` (what a run wrote between its last

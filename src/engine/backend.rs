@@ -139,7 +139,8 @@ pub trait Backend {
     /// ys[j] [B, O] = x [B, I] W_jᵀ for each W_j of `ws` on the rows where mask [B] ≠ 0, and 0
     /// on the others (written; no bias): layers whose masked-out rows nobody reads (AC2C's
     /// round-two q' and, through [`Backend::linear_forward_rows_tanh`], Wv2 of its sum, under
-    /// the learned gate). Projections of one input under one mask share the row selection. Both backends multiply only the kept rows
+    /// the learned gate). Projections of one input under one mask share the row selection.
+    /// Both backends multiply only the kept rows
     /// (`cpu::linear::forward_rows` gathers them once; `gpu::linear::forward_rows` lists them
     /// once on the device), so the cost follows the kept rows. This default projects every row
     /// ([`project_every_row`], `tmp` [B, O] scratch); the GPU falls back to it past one
@@ -849,7 +850,8 @@ impl CpuBackend {
     /// `cpu::linear::forward_cat` over the blocks' views (then relu where `relu`): the CPU's
     /// [`Backend::linear_forward_cat`] and [`Backend::linear_forward_cat_relu`]; with
     /// `last_rows`, `cpu::linear::forward_cat_rows` (the last block's product on the rows it
-    /// keeps: [`Backend::linear_forward_cat_relu_rows`]).
+    /// keeps: [`Backend::linear_forward_cat_relu_rows`]); with `part`,
+    /// `cpu::linear::forward_cat_keep` ([`Backend::linear_forward_cat_relu_keep`]).
     #[allow(clippy::too_many_arguments)]
     fn forward_cat(
         &self,
@@ -857,6 +859,7 @@ impl CpuBackend {
         last_rows: Option<&CpuBuf>,
         w: &CpuBuf,
         b: Option<&CpuBuf>,
+        part: Option<&CpuBuf>,
         y: &CpuBuf,
         rows: usize,
         dout: usize,
@@ -870,16 +873,24 @@ impl CpuBackend {
             .chain(b)
             .chain(last_rows)
             .collect();
+        let writes: Vec<&CpuBuf> = part.into_iter().chain([y]).collect();
         let mut s = self.rows_scratch.borrow_mut();
         cpu::gemm::with_precision(self.precision, || {
-            CpuBuf::borrow_set(&reads, &[y], |r, o| {
+            CpuBuf::borrow_set(&reads, &writes, |r, o| {
                 let blocks = cat_blocks(&r[..n], xs);
                 let b = b.map(|_| r[n + 1]);
-                match last_rows.map(|_| r[r.len() - 1]) {
-                    Some(mask) => cpu::linear::forward_cat_rows(
-                        &blocks, mask, r[n], b, o[0], &mut s, rows, dout, relu,
+                let mask = last_rows.map(|_| r[r.len() - 1]);
+                match o {
+                    [part, y] => cpu::linear::forward_cat_keep(
+                        &blocks, mask, r[n], b, part, y, &mut s, rows, dout, relu,
                     ),
-                    None => cpu::linear::forward_cat(&blocks, r[n], b, o[0], rows, dout, relu),
+                    [y] => match mask {
+                        Some(mask) => cpu::linear::forward_cat_rows(
+                            &blocks, mask, r[n], b, y, &mut s, rows, dout, relu,
+                        ),
+                        None => cpu::linear::forward_cat(&blocks, r[n], b, y, rows, dout, relu),
+                    },
+                    _ => unreachable!("forward_cat: y, or part and y"),
                 }
             })
         })
@@ -1132,7 +1143,7 @@ impl Backend for CpuBackend {
         rows: usize,
         dout: usize,
     ) {
-        self.forward_cat(xs, None, w, b, y, rows, dout, false)
+        self.forward_cat(xs, None, w, b, None, y, rows, dout, false)
     }
 
     fn linear_forward_relu(
@@ -1173,7 +1184,7 @@ impl Backend for CpuBackend {
         rows: usize,
         dout: usize,
     ) {
-        self.forward_cat(xs, None, w, b, y, rows, dout, true)
+        self.forward_cat(xs, None, w, b, None, y, rows, dout, true)
     }
 
     fn linear_forward_cat_relu_rows(
@@ -1188,7 +1199,7 @@ impl Backend for CpuBackend {
         rows: usize,
         dout: usize,
     ) {
-        self.forward_cat(xs, Some(mask), w, b, y, rows, dout, true)
+        self.forward_cat(xs, Some(mask), w, b, None, y, rows, dout, true)
     }
 
     fn linear_forward_cat_relu_keep(
@@ -1204,26 +1215,7 @@ impl Backend for CpuBackend {
         rows: usize,
         dout: usize,
     ) {
-        let n = xs.len();
-        let reads: Vec<&CpuBuf> = xs
-            .iter()
-            .map(|&(x, _)| x)
-            .chain([w])
-            .chain(b)
-            .chain(mask)
-            .collect();
-        let mut s = self.rows_scratch.borrow_mut();
-        cpu::gemm::with_precision(self.precision, || {
-            CpuBuf::borrow_set(&reads, &[part, y], |r, o| {
-                let blocks = cat_blocks(&r[..n], xs);
-                let b = b.map(|_| r[n + 1]);
-                let mask = mask.map(|_| r[r.len() - 1]);
-                let [part, y] = o else { unreachable!() };
-                cpu::linear::forward_cat_keep(
-                    &blocks, mask, r[n], b, part, y, &mut s, rows, dout, true,
-                )
-            })
-        })
+        self.forward_cat(xs, mask, w, b, Some(part), y, rows, dout, true)
     }
 
     fn linear_forward_cat_relu_again(

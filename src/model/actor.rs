@@ -445,49 +445,58 @@ pub fn fold_qk<B: Backend>(be: &B, wq: &B::Buf, wk: &B::Buf, m: &B::Buf, d: usiz
     be.linear_weight_grads_many(wq, &[wk], &[wk], &[m], d, d, d);
 }
 
-/// The backward of a folded round's projections (q' = m x with m = [`fold_qk`]'s, v = Wv x,
-/// the keys x itself), after the attention's backward wrote dq' (for q'), dk (for the keys) and
-/// dv: dx += dq'·m + dv·Wv + dk. With `grads` = [∂Wq, ∂Wk, ∂Wv], also ∂L/∂Wv += dvᵀ x and,
-/// through ∂L/∂m = dq'ᵀ x (into `d_m`), ∂L/∂Wq += Wk·∂L/∂m and ∂L/∂Wk += Wq·(∂L/∂m)ᵀ (`tmp`
-/// holds the second before it is added). `d_m`, `tmp` [D, D]. Shared by the actor's round one
-/// and the critic's rounds.
+/// Where a folded round's values come from ([`folded_projections_backward`]).
+#[derive(Clone, Copy)]
+pub enum FoldedValues<'a, T> {
+    /// v = Wv x; `gv` is ∂L/∂Wv, given whenever the other weights' gradients are.
+    Projected { wv: &'a T, gv: Option<&'a T> },
+    /// v = x itself (AC2C's round two, whose Wv2 comes after the sum: its gradient is the
+    /// caller's).
+    Input,
+}
+
+/// The backward of a folded round's projections (q' = m x with m = [`fold_qk`]'s, the keys x
+/// itself, the values as `values` says), after the attention's backward wrote dq' (for q'), dk
+/// (for the keys) and dv: dx += dq'·m + dv·Wv + dk (dv itself for values x). With `grads` =
+/// [∂Wq, ∂Wk], also ∂L/∂Wv += dvᵀ x (projected values) and, through ∂L/∂m = dq'ᵀ x (into
+/// `d_m`), ∂L/∂Wq += Wk·∂L/∂m and ∂L/∂Wk += Wq·(∂L/∂m)ᵀ (`tmp` holds the second before it is
+/// added). `d_m`, `tmp` [D, D]. Shared by the actor's rounds and the critic's.
 #[allow(clippy::too_many_arguments)]
 pub fn folded_projections_backward<B: Backend>(
     be: &B,
     x: &B::Buf,
-    [wq, wk, wv]: [&B::Buf; 3],
+    [wq, wk]: [&B::Buf; 2],
     m: &B::Buf,
+    values: FoldedValues<'_, B::Buf>,
     [dq, dk, dv]: [&B::Buf; 3],
     dx: &B::Buf,
-    grads: Option<[&B::Buf; 3]>,
+    grads: Option<[&B::Buf; 2]>,
     [d_m, tmp]: [&B::Buf; 2],
     rows: usize,
     d: usize,
 ) {
-    match grads {
-        Some([gq, gk, gv]) => {
-            be.clear(d_m);
-            be.linear_backward_many(x, &[m, wv], &[dq, dv], dx, Some(&[d_m, gv]), rows, d, d);
-            fold_qk_backward(be, d_m, [wq, wk], [gq, gk], tmp, d);
+    let (mut ws, mut dys, mut dws) = (vec![m], vec![dq], vec![d_m]);
+    if let FoldedValues::Projected { wv, gv } = values {
+        ws.push(wv);
+        dys.push(dv);
+        if grads.is_some() {
+            dws.push(gv.expect("folded_projections_backward: ∂L/∂Wv with the other gradients"));
         }
-        None => be.linear_backward_many(x, &[m, wv], &[dq, dv], dx, None, rows, d, d),
+    }
+    match grads {
+        Some([gq, gk]) => {
+            be.clear(d_m);
+            be.linear_backward_many(x, &ws, &dys, dx, Some(&dws), rows, d, d);
+            be.linear_backward_input_add(d_m, wk, gq, d, d, d);
+            be.linear_forward(wq, d_m, None, tmp, d, d, d);
+            be.add(tmp, gk, d * d, 1.0);
+        }
+        None => be.linear_backward_many(x, &ws, &dys, dx, None, rows, d, d),
     }
     be.add(dk, dx, rows * d, 1.0);
-}
-
-/// The backward of [`fold_qk`]: given ∂L/∂m `d_m` [D, D], ∂L/∂Wq += Wk·∂L/∂m and
-/// ∂L/∂Wk += Wq·(∂L/∂m)ᵀ (through `tmp` [D, D]).
-fn fold_qk_backward<B: Backend>(
-    be: &B,
-    d_m: &B::Buf,
-    [wq, wk]: [&B::Buf; 2],
-    [gq, gk]: [&B::Buf; 2],
-    tmp: &B::Buf,
-    d: usize,
-) {
-    be.linear_backward_input_add(d_m, wk, gq, d, d, d);
-    be.linear_forward(wq, d_m, None, tmp, d, d, d);
-    be.add(tmp, gk, d * d, 1.0);
+    if let FoldedValues::Input = values {
+        be.add(dv, dx, rows * d, 1.0);
+    }
 }
 
 /// Rows r0 .. r0 + len of `b`, a per-row buffer of `rows` rows (its width is its length over
@@ -1679,12 +1688,19 @@ impl<B: Backend> Actor<B> {
             );
             // c1 is q's input, the keys and the values: d_c1 += dq' M2 + dk + dv; ∂L/∂M2 into
             // ∂L/∂Wq2, ∂L/∂Wk2.
-            let [d_m, tmp] = s.d_fold.each_ref();
-            be.clear(d_m);
-            be.linear_backward_many(&a.c1, &[&folded[1]], &[dq], d_c1, Some(&[d_m]), rows, d, d);
-            fold_qk_backward(be, d_m, [wq2, wk2], [gq2, gk2], tmp, d);
-            be.add(dk, d_c1, rows * d, 1.0);
-            be.add(dv, d_c1, rows * d, 1.0);
+            folded_projections_backward(
+                be,
+                &a.c1,
+                [wq2, wk2],
+                &folded[1],
+                FoldedValues::Input,
+                [dq, dk, dv],
+                d_c1,
+                Some([gq2, gk2]),
+                s.d_fold.each_ref(),
+                rows,
+                d,
+            );
         }
         // 3. c1 = tanh(att(Wq1 c0, Wk1 c0, Wv1 c0)), run folded (q' = M c0, keys c0): into
         // d_c0 through q', v and the keys; ∂L/∂M into ∂L/∂Wq1, ∂L/∂Wk1.
@@ -1708,14 +1724,19 @@ impl<B: Backend> Actor<B> {
             k,
             d,
         );
+        let ([wq1, wk1, wv1], [gq1, gk1, gv1]) = (w1.each_ref(), g1.each_ref());
         folded_projections_backward(
             be,
             &a.c0,
-            w1.each_ref(),
+            [wq1, wk1],
             &folded[0],
+            FoldedValues::Projected {
+                wv: wv1,
+                gv: Some(gv1),
+            },
             [dq, dk, dv],
             d_c0,
-            Some(g1.each_ref()),
+            Some([gq1, gk1]),
             s.d_fold.each_ref(),
             rows,
             d,

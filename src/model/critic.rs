@@ -28,7 +28,7 @@
 
 use crate::cpu::activation::Act;
 use crate::engine::{Backend, ParamLayout};
-use crate::model::actor::{fold_qk, folded_projections_backward};
+use crate::model::actor::{fold_qk, folded_projections_backward, FoldedValues};
 
 /// Sizes of one critic.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -495,14 +495,19 @@ impl<B: Backend> Critic<B> {
                 k,
                 d,
             );
+            let [wq, wk, wv] = ws.each_ref();
             folded_projections_backward(
                 be,
                 x,
-                ws.each_ref(),
+                [wq, wk],
                 m,
+                FoldedValues::Projected {
+                    wv,
+                    gv: gws.map(|g| &g[2]),
+                },
                 [dqq, dk, dv],
                 dx,
-                gws.map(|g| g.each_ref()),
+                gws.map(|g| [&g[0], &g[1]]),
                 s.d_fold.each_ref(),
                 rows,
                 d,

@@ -179,24 +179,13 @@ pub fn update<B: EnvBackend>(
     std::fs::create_dir_all(&dir)?;
     let start = match trained {
         Some((run, ck)) => {
-            let path = checkpoint_path(run);
-            let state: crate::train::RunState = serde_json::from_str(
-                ck.metadata
-                    .get("state")
-                    .ok_or_else(|| anyhow::anyhow!("{}: no `state` metadata", path.display()))?,
-            )
-            .map_err(|e| anyhow::anyhow!("{}: bad `state` metadata: {e}", path.display()))?;
             // The run's networks and Adam steps; the counters (noise schedule, logs) from 0.
             let state = crate::train::RunState {
                 env_steps: 0,
                 updates: 0,
-                ..state
+                ..crate::train::checkpoint_state(ck, &checkpoint_path(run))?
             };
-            let copy = Checkpoint {
-                tensors: ck.tensors.clone(),
-                metadata: ck.metadata.clone(),
-            };
-            Some((copy, state))
+            Some((ck.clone(), state))
         }
         None => None,
     };

@@ -17,7 +17,7 @@ use safetensors::SafeTensors;
 use crate::engine::ParamLayout;
 
 /// Tensors and metadata on the host, ready to write (or just read).
-#[derive(Default)]
+#[derive(Clone, Default)]
 pub struct Checkpoint {
     /// name → (shape, data).
     pub tensors: Vec<(String, Vec<usize>, Vec<f32>)>,

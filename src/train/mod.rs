@@ -259,6 +259,16 @@ pub fn checkpoint_path(dir: &Path) -> PathBuf {
     dir.join("checkpoint.safetensors")
 }
 
+/// The counters `ck` was saved with (its metadata `state`); `path`, its file, names it in the
+/// errors.
+pub fn checkpoint_state(ck: &Checkpoint, path: &Path) -> Result<RunState> {
+    let s = ck
+        .metadata
+        .get("state")
+        .with_context(|| format!("{}: no `state` metadata", path.display()))?;
+    serde_json::from_str(s).with_context(|| format!("{}: bad `state` metadata", path.display()))
+}
+
 /// DDPG's loop state beside the checkpoint (replay buffer, envs, current step, accumulators;
 /// `[train] save_replay`).
 pub fn replay_path(dir: &Path) -> PathBuf {
@@ -450,12 +460,7 @@ fn prepare_run(args: &TrainArgs) -> Result<PreparedRun> {
         }
         let ck_path = checkpoint_path(&dir);
         let ck = Checkpoint::read(&ck_path)?;
-        let state: RunState = serde_json::from_str(
-            ck.metadata
-                .get("state")
-                .with_context(|| format!("{}: no `state` metadata", ck_path.display()))?,
-        )
-        .with_context(|| format!("{}: bad `state` metadata", ck_path.display()))?;
+        let state = checkpoint_state(&ck, &ck_path)?;
         return Ok((cfg, dir, Some((ck, state))));
     }
     let mut cfg = RunConfig::from_file(&args.config)?;
