@@ -4,6 +4,7 @@
 
 mod common;
 use ac2c_gpu::cpu::activation::Act;
+use ac2c_gpu::cpu::simd::{with_level, Level};
 use ac2c_gpu::{cpu, gpu};
 use common::*;
 
@@ -440,6 +441,48 @@ fn activation_fast_path_matches_reference() {
             2.4e-7,
             0.0,
         );
+    }
+}
+
+/// The CPU backend's f32 backward (one vectorised loop per activation) against the generic
+/// plain loop, bit for bit, every act, at every vector level this CPU has. y holds values that
+/// sit on each activation's branch points (0, −0, tiny positives and negatives) besides random
+/// ones, and the length is not a multiple of any vector width or of the parallel chunk.
+#[test]
+fn activation_backward_fast_path_is_the_reference() {
+    let n = 100_003;
+    let mut y = inputs(78, n);
+    let special = [
+        0.0f32,
+        -0.0,
+        1e-30,
+        -1e-30,
+        1.0,
+        -1.0,
+        f32::MIN_POSITIVE,
+        0.5,
+    ];
+    for (i, v) in y.iter_mut().enumerate().step_by(7) {
+        *v = special[(i / 7) % special.len()];
+    }
+    let dy = inputs(79, n);
+    for level in Level::available() {
+        for act in Act::ALL {
+            let (mut want, mut got) = (vec![0.0; n], vec![f32::NAN; n]);
+            cpu::activation::backward(act, &y, &dy, &mut want);
+            with_level(level, || {
+                cpu::activation::backward_f32(act, &y, &dy, &mut got)
+            });
+            for i in 0..n {
+                assert_eq!(
+                    got[i].to_bits(),
+                    want[i].to_bits(),
+                    "{act:?} at {level:?}, element {i} (y {}, dy {})",
+                    y[i],
+                    dy[i]
+                );
+            }
+        }
     }
 }
 

@@ -415,6 +415,16 @@ fn cases_for<'a, B: Backend>(
             (0.0, 8.0 * n as f64),
             move |be| be.act_forward(Act::Tanh, &x, &y, n),
         ));
+        // relu's backward reads y and dy and writes dx (the encoders' and heads' backward).
+        let (ry, dy, dx) = (up(n, 18), up(n, 19), be.zeros(n, "dx"));
+        out.push(case(
+            be,
+            backend,
+            "relu_backward",
+            vec![("rows", rows), ("cols", D)],
+            (0.0, 12.0 * n as f64),
+            move |be| be.act_backward(Act::Relu, &ry, &dy, &dx, n),
+        ));
         let u = 5;
         let (l, p, s) = (
             up(rows * u, 17),
