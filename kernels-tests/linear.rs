@@ -1302,3 +1302,71 @@ fn linear_forward_cat_relu_keep_then_again_is_the_layer() {
         }
     }
 }
+
+/// The weight gradients' long-k products (C [m, n] small, k = every agent row, A = dYᵀ read
+/// transposed), which `gemm::matmul` cuts into fixed parts of k added in order: equal to the f64
+/// plain loop within summation-order rounding (a few √k ulps of Σ|a||b|, plus the start's
+/// rounding when accumulating), for k just past one part, several parts with a ragged last one,
+/// and C shapes off the 16-wide tiles; and the same bits on one thread, the default pool and
+/// three threads (the parts are fixed by k, not by the threads).
+#[test]
+fn weight_gradient_products_over_many_rows() {
+    use cpu::gemm::{matmul, matmul_naive, row_major, transposed};
+    let pools: Vec<rayon::ThreadPool> = [1, 3]
+        .iter()
+        .map(|&t| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .build()
+                .expect("a thread pool")
+        })
+        .collect();
+    for (ci, &(m, n, k)) in [(128, 128, 10_240), (37, 130, 10_241), (384, 128, 16_389)]
+        .iter()
+        .enumerate()
+    {
+        let mut r = rng(900 + ci as u64);
+        // A = dYᵀ: dY is [k, m] row-major, read as [m, k] (column stride m).
+        let dy = uniform(&mut r, k * m, -1.0, 1.0);
+        let x = uniform(&mut r, k * n, -1.0, 1.0);
+        let c0 = uniform(&mut r, m * n, -1.0, 1.0);
+        let (sa, sb) = (transposed(m), row_major(n));
+        for accumulate in [false, true] {
+            let name = format!("m={m} n={n} k={k} accumulate={accumulate}");
+            let run = || {
+                let mut c = c0.clone();
+                matmul(&dy, sa, &x, sb, &mut c, m, n, k, accumulate);
+                c
+            };
+            let got = run();
+            let f = |v: &[f32]| -> Vec<f64> { v.iter().map(|&x| x as f64).collect() };
+            let mut want = f(&c0);
+            matmul_naive(&f(&dy), sa, &f(&x), sb, &mut want, m, n, k, accumulate);
+            let abs = |v: &[f32]| -> Vec<f64> { v.iter().map(|x| x.abs() as f64).collect() };
+            let mut mag = vec![0f64; m * n];
+            matmul_naive(&abs(&dy), sa, &abs(&x), sb, &mut mag, m, n, k, false);
+            for e in 0..m * n {
+                let start = if accumulate { c0[e].abs() as f64 } else { 0.0 };
+                let tol = (4.0 * (k as f64).sqrt() * mag[e] + 2.0 * start) * f32::EPSILON as f64;
+                assert!(
+                    (got[e] as f64 - want[e]).abs() <= tol,
+                    "{name}: C[{}, {}] = {} want {} (tol {tol:e})",
+                    e / n,
+                    e % n,
+                    got[e],
+                    want[e]
+                );
+            }
+            let bits = |v: &[f32]| -> Vec<u32> { v.iter().map(|x| x.to_bits()).collect() };
+            for pool in &pools {
+                let other = pool.install(run);
+                assert_eq!(
+                    bits(&other),
+                    bits(&got),
+                    "{name}: {} threads differ from the default pool",
+                    pool.current_num_threads()
+                );
+            }
+        }
+    }
+}

@@ -87,10 +87,10 @@ fn run_thin(c: &Case, s: Start, bf16: bool) -> Option<Vec<f32>> {
     thin::matmul(a, c.sa, b, c.sb, it, &mut out, c.m, c.n, c.k, bf16).then_some(out)
 }
 
-/// The layouts the module takes (its documented rule): n ≤ 4 with A's rows contiguous, or
-/// k ≤ 4 or m ≤ 4 with B's rows contiguous.
+/// The layouts the module takes (its documented rule): n ≤ 4 with A's rows contiguous, k ≤ 4
+/// in any layout, or m ≤ 4 with B's rows contiguous.
 fn taken(c: &Case) -> bool {
-    (c.n <= THIN && c.sa.cs == 1) || (c.k <= THIN && c.sb.cs == 1) || (c.m <= THIN && c.sb.cs == 1)
+    (c.n <= THIN && c.sa.cs == 1) || c.k <= THIN || (c.m <= THIN && c.sb.cs == 1)
 }
 
 /// The plain-loop reference (f64 sums; in bf16 of the rounded inputs) and the tolerance per

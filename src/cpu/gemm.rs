@@ -5,6 +5,7 @@
 //! threading. Chosen by measurement over a hand-written micro-kernel (see the README's benchmark
 //! section). [`matmul_naive`] is the plain-loop reference the fast path is tested against.
 
+use rayon::prelude::*;
 use std::cell::Cell;
 
 use super::Real;
@@ -135,7 +136,65 @@ pub fn matmul(
     }
     // Small problems: threads cost more than they save.
     let par = 2 * m * n * k >= 1 << 20;
+    if par && k >= 2 * K_PART && m * n <= K_PARTS_MAX_MN {
+        matmul_k_parts(a, sa, b, sb, c, m, n, k, accumulate);
+        return;
+    }
     matmul_f32(a, sa, b, sb, c, m, n, k, accumulate, par);
+}
+
+/// k per part of a long-k product in [`matmul_k_parts`].
+const K_PART: usize = 5120;
+/// The largest C (m·n) split that way: the weight gradients (at most a [3D, D] one at D = 128).
+const K_PARTS_MAX_MN: usize = 384 * 128;
+
+/// C (=, or += with `accumulate`) A·B for a small C and a long k: a weight gradient, summed over
+/// every agent row of the batch (C [128, 128] from k = 10 240 rows). The gemm crate splits C's
+/// tiles between the threads, which leaves each thread few tiles and packs both long operands
+/// in every k block; here k is cut into parts of [`K_PART`] (their count fixed by k alone, not by
+/// the threads), each part's product formed on its own (its threads: the pool's share), and the
+/// parts added in order, so the result depends on the shape alone, as the gemm crate's does.
+/// 10–12 % faster on these products on 2 cores (AMD EPYC Zen 3, `bench update`'s GEMM shapes).
+#[allow(clippy::too_many_arguments)]
+fn matmul_k_parts(
+    a: &[f32],
+    sa: Strides,
+    b: &[f32],
+    sb: Strides,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    accumulate: bool,
+) {
+    let parts = k.div_ceil(K_PART);
+    let inner = (rayon::current_num_threads() / parts).max(1);
+    let mut sums = vec![0f32; parts * m * n];
+    sums.par_chunks_mut(m * n)
+        .enumerate()
+        .for_each(|(p, part)| {
+            let k0 = p * K_PART;
+            let kp = K_PART.min(k - k0);
+            matmul_f32_on(
+                &a[k0 * sa.cs..],
+                sa,
+                &b[k0 * sb.rs..],
+                sb,
+                part,
+                m,
+                n,
+                kp,
+                false,
+                inner,
+            );
+        });
+    let (first, rest) = sums.split_at(m * n);
+    for (e, out) in c[..m * n].iter_mut().enumerate() {
+        let s = rest
+            .chunks_exact(m * n)
+            .fold(first[e], |s, part| s + part[e]);
+        *out = if accumulate { *out + s } else { s };
+    }
 }
 
 /// The gemm crate's product (extents checked, m, n, k ≥ 1), over rayon's threads where `par`.
@@ -152,8 +211,26 @@ fn matmul_f32(
     accumulate: bool,
     par: bool,
 ) {
-    let par = if par {
-        gemm::Parallelism::Rayon(rayon::current_num_threads())
+    let threads = if par { rayon::current_num_threads() } else { 1 };
+    matmul_f32_on(a, sa, b, sb, c, m, n, k, accumulate, threads);
+}
+
+/// [`matmul_f32`] over `threads` of rayon's threads (1: this one only).
+#[allow(clippy::too_many_arguments)]
+fn matmul_f32_on(
+    a: &[f32],
+    sa: Strides,
+    b: &[f32],
+    sb: Strides,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    accumulate: bool,
+    threads: usize,
+) {
+    let par = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
     } else {
         gemm::Parallelism::None
     };

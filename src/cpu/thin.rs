@@ -1,6 +1,8 @@
 //! The matmul's thin shapes: one of m, n, k at most [`THIN`]. They are the one- and two-column
 //! layers (the controller's logit, the policy's force, the critic's Q): their forwards (n ≤ 4),
-//! their input gradients (k ≤ 4) and their weight gradients (m ≤ 4).
+//! their input gradients (k ≤ 4) and their weight gradients (m ≤ 4), and the action's two-column
+//! block of the critic's encoder input (k = U, a block of a concatenated input, so B is a
+//! transposed slice of the weight).
 //!
 //! The general kernels pad such a product to whole tiles: AMX multiplies 32 columns to keep one
 //! and packs all of A for it, and the f32 GEMM's micro-kernel is as wide. Here each is one pass
@@ -56,7 +58,7 @@ pub fn matmul(
 ) -> bool {
     let shape = if n <= THIN && sa.cs == 1 {
         Shape::FewColumns
-    } else if k <= THIN && sb.cs == 1 {
+    } else if k <= THIN {
         Shape::ShortK
     } else if m <= THIN && sb.cs == 1 {
         Shape::FewRows
@@ -98,7 +100,7 @@ pub fn matmul(
 enum Shape {
     /// n ≤ THIN, A's rows contiguous: per row of C, n dot products over k.
     FewColumns,
-    /// k ≤ THIN, B's rows contiguous: per row of C, k scaled rows of B.
+    /// k ≤ THIN (B in any layout: its k rows are copied): per row of C, k scaled rows of B.
     ShortK,
     /// m ≤ THIN, B's rows contiguous: C's m rows summed over B's k rows.
     FewRows,
@@ -218,11 +220,11 @@ fn dots<const BF16: bool, const N: usize>(
 /// k ≤ THIN: C[i, ·] = init + Σ_k A[i, k]·B[k, ·], k ascending.
 fn short_k<const BF16: bool>(p: Problem, c: &mut [f32]) {
     let (n, k) = (p.n, p.k);
-    // B's rows, rounded: br[kk·n + j].
+    // B's rows, rounded and contiguous whatever B's layout: br[kk·n + j].
     let mut br = vec![0f32; k * n];
     for kk in 0..k {
         for j in 0..n {
-            br[kk * n + j] = input::<BF16>(p.b[kk * p.sb.rs + j]);
+            br[kk * n + j] = input::<BF16>(p.b[kk * p.sb.rs + j * p.sb.cs]);
         }
     }
     let (wide, level) = (wide(), super::simd::level());
