@@ -1017,7 +1017,8 @@ fn bench_rollout_uses_the_runs_weights() {
 
 /// `bench update --policy RUN` starts from the run's networks: with the controller's output
 /// bias pushed to −100 the acting steps never open round two, at +100 always, and fresh
-/// networks (no run) open it everywhere on this config.
+/// networks (no run) open it everywhere on this config; a checkpoint that does not fit is an
+/// error naming the run's checkpoint file.
 #[test]
 fn bench_update_starts_from_the_runs_networks() {
     use ac2c_gpu::train::bench::update;
@@ -1035,6 +1036,20 @@ fn bench_update_starts_from_the_runs_networks() {
         assert_eq!(r.opening_rate, want, "controller bias {bias}");
         assert_eq!(r.updates, 3, "controller bias {bias}");
     }
+    // A checkpoint that does not fit: the error names the run's checkpoint (not the bench's
+    // temporary folder), and the temporary folder is gone.
+    let mut bad = Checkpoint::read(&ck_path).unwrap();
+    bad.tensors.retain(|t| t.0 != "critic.head.1.bias");
+    let err = format!(
+        "{:#}",
+        update(&be, &cfg, 16, 3, Some((&run, &bad))).unwrap_err()
+    );
+    assert!(
+        err.contains(&ck_path.display().to_string()) && err.contains("critic.head.1.bias"),
+        "{err}"
+    );
+    let scratch = std::env::temp_dir().join(format!("ac2c-bench-update-{}", std::process::id()));
+    assert!(!scratch.exists(), "{} left behind", scratch.display());
     let _ = std::fs::remove_dir_all(&run);
 }
 

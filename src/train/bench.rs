@@ -193,11 +193,13 @@ pub fn update<B: EnvBackend>(
         progress: false,
         timing: true,
         stop_at: None,
-        warm_start: trained.is_some(),
+        warm_start: trained.map(|(run, _)| run.to_path_buf()),
     };
-    crate::train::run_with(be, c.clone(), &dir, start, opts)?;
-    let rows = crate::train::metrics::read_jsonl(&dir.join("metrics.jsonl"))?;
+    // The temporary folder goes whether the run succeeded or not.
+    let ran = crate::train::run_with(be, c.clone(), &dir, start, opts)
+        .and_then(|()| crate::train::metrics::read_jsonl(&dir.join("metrics.jsonl")));
     let _ = std::fs::remove_dir_all(&dir);
+    let rows = ran?;
     let last = rows
         .last()
         .ok_or_else(|| anyhow::anyhow!("bench update: no metrics row"))?;

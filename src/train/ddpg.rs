@@ -404,9 +404,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let mut st = RunState::default();
     let resuming = ctx.resume_from.is_some();
     if let Some((ck, s)) = ctx.resume_from.take() {
-        let f = crate::train::checkpoint_path(&ctx.dir)
-            .display()
-            .to_string();
+        let f = ctx.resume_source();
         anet.load(be, &ck, &f, s.actor_t)?;
         cnet.load(be, &ck, &f, s.critic_t)?;
         be.write(&a_targ, &ck.read_flat("target.", &alay, &f)?);
@@ -501,7 +499,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         ReplayStatus::Matches => lc = load_carry(be, &ctx.dir, env, &carry, cap)?,
         ReplayStatus::Stale(msg) => anyhow::bail!("{msg}"),
         why => {
-            if resuming && !ctx.warm_start {
+            if resuming && ctx.warm_start.is_none() {
                 let why = match why {
                     ReplayStatus::Off => "[train] save_replay = false".to_string(),
                     _ => format!("no {}", crate::train::replay_path(&ctx.dir).display()),

@@ -248,10 +248,21 @@ pub struct RunCtx {
     pub resume_from: Option<(Checkpoint, RunState)>,
     /// Sync the device at phase boundaries so `perf/update_share` is real on a GPU (bench only).
     pub timing: bool,
-    /// `resume_from` holds another run's networks to start from, with the counters the caller
-    /// chose, in a folder with no replay file (`bench update --policy`): the replay fills
-    /// anew, which is what is meant, so it is not warned about.
-    pub warm_start: bool,
+    /// `resume_from` holds another run's networks to start from (this run folder, whose
+    /// checkpoint it is), with the counters the caller chose, in a folder with no replay file
+    /// (`bench update --policy`): the replay fills anew, which is what is meant, so it is not
+    /// warned about, and an error loading the networks names that run's checkpoint.
+    pub warm_start: Option<PathBuf>,
+}
+
+impl RunCtx {
+    /// The checkpoint file `resume_from` was read from, as load errors name it: the warm
+    /// start's run's, else this run's own.
+    pub fn resume_source(&self) -> String {
+        checkpoint_path(self.warm_start.as_deref().unwrap_or(&self.dir))
+            .display()
+            .to_string()
+    }
 }
 
 /// The checkpoint file of a run folder.
@@ -356,7 +367,7 @@ pub fn train<B: EnvBackend>(be: &B, args: &TrainArgs) -> Result<PathBuf> {
         progress: args.progress,
         timing: false,
         stop_at: args.stop_at_env_steps,
-        warm_start: false,
+        warm_start: None,
     };
     run_with(be, cfg, &dir, resume_from, opts)?;
     Ok(dir)
@@ -375,13 +386,13 @@ pub fn run_in<B: EnvBackend>(
         progress,
         timing,
         stop_at: None,
-        warm_start: false,
+        warm_start: None,
     };
     run_with(be, cfg, dir, resume_from, opts)
 }
 
 /// How [`run_with`] runs.
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Debug, Default)]
 pub struct RunOptions {
     /// Show the progress bar.
     pub progress: bool,
@@ -390,7 +401,7 @@ pub struct RunOptions {
     /// [`RunCtx::stop_at`].
     pub stop_at: Option<u64>,
     /// [`RunCtx::warm_start`].
-    pub warm_start: bool,
+    pub warm_start: Option<PathBuf>,
 }
 
 /// [`run_in`] with all its options.

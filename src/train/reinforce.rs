@@ -53,9 +53,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let mut net = Net::new(be, lay.clone(), &init, tc.lr_actor, tc.grad_clip, "actor");
     let mut st = RunState::default();
     if let Some((ck, s)) = ctx.resume_from.take() {
-        let f = crate::train::checkpoint_path(&ctx.dir)
-            .display()
-            .to_string();
+        let f = ctx.resume_source();
         net.load(be, &ck, &f, s.actor_t)?;
         st = s;
         // Every iteration is one episode of every env: continue at episode `updates`.
