@@ -372,6 +372,14 @@ pub trait Backend {
     fn cat_scratch(&self, len: usize, label: &str) -> Self::Buf {
         self.zeros(len, label)
     }
+    /// The `part` of [`Backend::linear_forward_cat_relu_keep`] and
+    /// [`Backend::linear_forward_cat_relu_again`] for `len` values: `len` zeros where the backend
+    /// keeps the share (the CPU), an empty buffer where it forms the whole layer each time and
+    /// never touches `part` (this default).
+    fn part_scratch(&self, len: usize, label: &str) -> Self::Buf {
+        let _ = len;
+        self.zeros(0, label)
+    }
     /// dx [B, I] = dy [B, O] · W [O, I] (written) and nothing else: the input gradient of
     /// [`Backend::linear_forward`] where the parameter gradients are not wanted.
     fn linear_backward_input(
@@ -1306,6 +1314,10 @@ impl Backend for CpuBackend {
 
     fn cat_scratch(&self, _len: usize, label: &str) -> CpuBuf {
         self.zeros(0, label)
+    }
+
+    fn part_scratch(&self, len: usize, label: &str) -> CpuBuf {
+        self.zeros(len, label)
     }
 
     fn inference_rows(&self) -> usize {

@@ -422,7 +422,8 @@ pub struct ActorActs<B: Backend> {
     /// [c0; c1; c2] [B, 3D].
     pub cat012: B::Buf,
     /// The share of [c0; c1] in the head's first layer [B, D], kept by AC2C's training forward
-    /// for the labels' pass ([`Backend::linear_forward_cat_relu_keep`]; the CPU writes it).
+    /// for the labels' pass ([`Backend::linear_forward_cat_relu_keep`]; the CPU writes it, the GPU
+    /// forms the whole layer each time and leaves it empty: [`Backend::part_scratch`]).
     head_part: B::Buf,
     pub hid: B::Buf,
     /// Policy output y [B, U] (before tanh / softmax).
@@ -983,7 +984,7 @@ impl<B: Backend> Actor<B> {
             z: z(rows, "actor.z"),
             comm,
             cat012: be.cat_scratch(rows * 3 * d, "actor.cat012"),
-            head_part: z(
+            head_part: be.part_scratch(
                 if self.dims.comm == Comm::Ac2c {
                     rows * d
                 } else {
