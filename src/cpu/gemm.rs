@@ -154,7 +154,8 @@ const K_PARTS_MAX_MN: usize = 384 * 128;
 /// in every k block; here k is cut into parts of [`K_PART`] (their count fixed by k alone, not by
 /// the threads), each part's product formed on its own (its threads: the pool's share), and the
 /// parts added in order, so the result depends on the shape alone, as the gemm crate's does.
-/// 10–12 % faster on these products on 2 cores (AMD EPYC Zen 3, `bench update`'s GEMM shapes).
+/// 7–12 % faster on these products on 2 cores (AMD EPYC Zen 3, `bench update`'s shapes, timed
+/// per shape by a temporary patch in three alternating pairs).
 #[allow(clippy::too_many_arguments)]
 fn matmul_k_parts(
     a: &[f32],
