@@ -444,12 +444,12 @@ fn activation_fast_path_matches_reference() {
     }
 }
 
-/// The CPU backend's f32 backward (one vectorised loop per activation) against the generic
-/// plain loop, bit for bit, every act, at every vector level this CPU has. y holds values that
-/// sit on each activation's branch points (0, −0, tiny positives and negatives) besides random
-/// ones, and the length is not a multiple of any vector width or of the parallel chunk.
+/// The CPU backward (one vectorised loop per activation) against `Act::df` element by element,
+/// bit for bit, every act, at every vector level this CPU has. y holds values that sit on each
+/// activation's branch points (0, −0, tiny positives and negatives) besides random ones, and the
+/// length is not a multiple of any vector width or of the parallel chunk.
 #[test]
-fn activation_backward_fast_path_is_the_reference() {
+fn activation_backward_is_the_formula_at_every_level() {
     let n = 100_003;
     let mut y = inputs(78, n);
     let special = [
@@ -468,11 +468,9 @@ fn activation_backward_fast_path_is_the_reference() {
     let dy = inputs(79, n);
     for level in Level::available() {
         for act in Act::ALL {
-            let (mut want, mut got) = (vec![0.0; n], vec![f32::NAN; n]);
-            cpu::activation::backward(act, &y, &dy, &mut want);
-            with_level(level, || {
-                cpu::activation::backward_f32(act, &y, &dy, &mut got)
-            });
+            let want: Vec<f32> = y.iter().zip(&dy).map(|(&y, &g)| act.df(y, g)).collect();
+            let mut got = vec![f32::NAN; n];
+            with_level(level, || cpu::activation::backward(act, &y, &dy, &mut got));
             for i in 0..n {
                 assert_eq!(
                     got[i].to_bits(),

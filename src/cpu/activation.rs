@@ -114,18 +114,40 @@ pub fn forward<R: Real>(act: Act, x: &[R], y: &mut [R]) {
         });
 }
 
-/// dx [n] = dy [n] · act'(from the saved output y [n]) (written).
+/// dx [n] = dy [n] · act'(from the saved output y [n]) (written): [`Act::df`] element by
+/// element, one loop per activation (the match outside it, the loop compiled for the widest
+/// vector unit), so relu's and leaky relu's choice is a vector select instead of a branch per
+/// element, which mispredicted on the half of a relu's outputs that are 0. The same bits at
+/// every vector level (tested against the formula).
 pub fn backward<R: Real>(act: Act, y: &[R], dy: &[R], dx: &mut [R]) {
     let name = act.backward_name();
     assert_eq!(y.len(), dx.len(), "{name}: y and dx lengths differ");
     assert_eq!(dy.len(), dx.len(), "{name}: dy and dx lengths differ");
+    // Read on this thread, used by the tasks on rayon's.
+    let level = super::simd::level();
     dx.par_chunks_mut(CHUNK)
         .zip(y.par_chunks(CHUNK).zip(dy.par_chunks(CHUNK)))
         .for_each(|(db, (yb, gb))| {
-            for ((o, &yv), &g) in db.iter_mut().zip(yb).zip(gb) {
-                *o = act.df(yv, g);
-            }
+            super::simd::run_at(
+                level,
+                #[inline(always)]
+                || match act {
+                    Act::Relu => each_df(Act::Relu, yb, gb, db),
+                    Act::LeakyRelu => each_df(Act::LeakyRelu, yb, gb, db),
+                    Act::Tanh => each_df(Act::Tanh, yb, gb, db),
+                    Act::Sigmoid => each_df(Act::Sigmoid, yb, gb, db),
+                },
+            )
         });
+}
+
+/// dx = `act.df(y, dy)` element by element, `act` a constant at each call of [`backward`] (so
+/// the match inside `df` folds away).
+#[inline(always)]
+fn each_df<R: Real>(act: Act, y: &[R], dy: &[R], dx: &mut [R]) {
+    for ((o, &yv), &g) in dx.iter_mut().zip(y).zip(dy) {
+        *o = act.df(yv, g);
+    }
 }
 
 /// y [n] = max(x, 0).
@@ -327,42 +349,6 @@ pub fn scale_rows<R: Real>(
         for (o, &v) in yr.iter_mut().zip(xr) {
             *o = if accumulate { *o + v * f } else { v * f };
         }
-    }
-}
-
-/// Fast f32 backward, the CPU backend's: one loop per activation (the match outside it, the
-/// loop compiled for the widest vector unit), so relu's and leaky relu's choice is a vector
-/// select instead of a branch per element, which mispredicted on the half of a relu's outputs
-/// that are 0. Every element is [`Act::df`]'s formula, so the result equals [`backward`]'s bit
-/// for bit (tested).
-pub fn backward_f32(act: Act, y: &[f32], dy: &[f32], dx: &mut [f32]) {
-    let name = act.backward_name();
-    assert_eq!(y.len(), dx.len(), "{name}: y and dx lengths differ");
-    assert_eq!(dy.len(), dx.len(), "{name}: dy and dx lengths differ");
-    // Read on this thread, used by the tasks on rayon's.
-    let level = super::simd::level();
-    dx.par_chunks_mut(CHUNK)
-        .zip(y.par_chunks(CHUNK).zip(dy.par_chunks(CHUNK)))
-        .for_each(|(db, (yb, gb))| {
-            super::simd::run_at(
-                level,
-                #[inline(always)]
-                || match act {
-                    Act::Relu => each_df(Act::Relu, yb, gb, db),
-                    Act::LeakyRelu => each_df(Act::LeakyRelu, yb, gb, db),
-                    Act::Tanh => each_df(Act::Tanh, yb, gb, db),
-                    Act::Sigmoid => each_df(Act::Sigmoid, yb, gb, db),
-                },
-            )
-        });
-}
-
-/// dx = `act.df(y, dy)` element by element, `act` a constant at each call of
-/// [`backward_f32`] (so the match inside `df` folds away).
-#[inline(always)]
-fn each_df(act: Act, y: &[f32], dy: &[f32], dx: &mut [f32]) {
-    for ((o, &yv), &g) in dx.iter_mut().zip(y).zip(dy) {
-        *o = act.df(yv, g);
     }
 }
 

@@ -140,7 +140,8 @@ pub fn matmul(
         matmul_k_parts(a, sa, b, sb, c, m, n, k, accumulate);
         return;
     }
-    matmul_f32(a, sa, b, sb, c, m, n, k, accumulate, par);
+    let threads = if par { rayon::current_num_threads() } else { 1 };
+    matmul_f32(a, sa, b, sb, c, m, n, k, accumulate, threads);
 }
 
 /// k per part of a long-k product in [`matmul_k_parts`].
@@ -176,7 +177,7 @@ fn matmul_k_parts(
         .for_each(|(p, part)| {
             let k0 = p * K_PART;
             let kp = K_PART.min(k - k0);
-            matmul_f32_on(
+            matmul_f32(
                 &a[k0 * sa.cs..],
                 sa,
                 &b[k0 * sb.rs..],
@@ -198,27 +199,10 @@ fn matmul_k_parts(
     }
 }
 
-/// The gemm crate's product (extents checked, m, n, k ≥ 1), over rayon's threads where `par`.
+/// The gemm crate's product (extents checked, m, n, k ≥ 1) over `threads` of rayon's threads
+/// (1: this one only).
 #[allow(clippy::too_many_arguments)]
 fn matmul_f32(
-    a: &[f32],
-    sa: Strides,
-    b: &[f32],
-    sb: Strides,
-    c: &mut [f32],
-    m: usize,
-    n: usize,
-    k: usize,
-    accumulate: bool,
-    par: bool,
-) {
-    let threads = if par { rayon::current_num_threads() } else { 1 };
-    matmul_f32_on(a, sa, b, sb, c, m, n, k, accumulate, threads);
-}
-
-/// [`matmul_f32`] over `threads` of rayon's threads (1: this one only).
-#[allow(clippy::too_many_arguments)]
-fn matmul_f32_on(
     a: &[f32],
     sa: Strides,
     b: &[f32],
@@ -327,7 +311,7 @@ impl<'a> Prepared<'a> {
             }
             return;
         }
-        matmul_f32(a, sa, self.b, self.sb, c, m, n, k, accumulate, false)
+        matmul_f32(a, sa, self.b, self.sb, c, m, n, k, accumulate, 1)
     }
 }
 

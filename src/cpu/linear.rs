@@ -308,26 +308,41 @@ pub fn forward_cat_rows(
     dout: usize,
     relu: bool,
 ) {
-    let din: usize = xs.iter().map(|&(_, c)| c).sum();
-    let (&(last, kl), first) = xs
-        .split_last()
-        .expect("linear::forward_cat_rows: no blocks");
     let m = scratch.list(mask, rows);
     if m == rows {
         return forward_cat(xs, w, b, y, rows, dout, relu);
     }
-    let k0 = din - kl;
+    let (last, din) = first_blocks(xs, w, b, y, rows, dout, "linear::forward_cat_rows");
+    add_last_block(last, w, din, y, scratch, rows, dout, relu);
+}
+
+/// out [R, O] = b + [x_0 | … | x_{n−2}] · W[:, first]ᵀ over every row: all the blocks of `xs`
+/// but the last, which is returned with din (W [O, din] is the whole weight). The start of
+/// [`forward_cat_rows`] and [`forward_cat_keep`]; `what` names the caller when `xs` is empty.
+fn first_blocks<'a>(
+    xs: &[(&'a [f32], usize)],
+    w: &[f32],
+    b: Option<&[f32]>,
+    out: &mut [f32],
+    rows: usize,
+    dout: usize,
+    what: &str,
+) -> ((&'a [f32], usize), usize) {
+    let din: usize = xs.iter().map(|&(_, c)| c).sum();
+    let (&last, first) = xs
+        .split_last()
+        .unwrap_or_else(|| panic!("{what}: no blocks"));
     matmul_init(
         ASrc::Cat(first),
         w,
         transposed(din),
         bias_init(b),
-        y,
+        out,
         rows,
         dout,
-        k0,
+        din - last.1,
     );
-    add_last_block((last, kl), w, din, y, scratch, rows, dout, relu);
+    (last, din)
 }
 
 /// [`forward_cat_rows`] (or, without `mask`, [`forward_cat`]) in two steps that leave the first
@@ -349,20 +364,7 @@ pub fn forward_cat_keep(
     dout: usize,
     relu: bool,
 ) {
-    let din: usize = xs.iter().map(|&(_, c)| c).sum();
-    let (&last, first) = xs
-        .split_last()
-        .expect("linear::forward_cat_keep: no blocks");
-    matmul_init(
-        ASrc::Cat(first),
-        w,
-        transposed(din),
-        bias_init(b),
-        part,
-        rows,
-        dout,
-        din - last.1,
-    );
+    let (last, din) = first_blocks(xs, w, b, part, rows, dout, "linear::forward_cat_keep");
     forward_cat_again(last, mask, w, din, part, y, scratch, rows, dout, relu);
 }
 

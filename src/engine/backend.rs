@@ -1385,7 +1385,7 @@ impl Backend for CpuBackend {
         ))
     }
     fn act_backward(&self, act: Act, y: &CpuBuf, dy: &CpuBuf, dx: &CpuBuf, n: usize) {
-        cpu_call!([y, dy], [dx], |r, o| cpu::activation::backward_f32(
+        cpu_call!([y, dy], [dx], |r, o| cpu::activation::backward(
             act,
             &r[0][..n],
             &r[1][..n],
