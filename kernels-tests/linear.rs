@@ -1370,3 +1370,120 @@ fn weight_gradient_products_over_many_rows() {
         }
     }
 }
+
+/// `cpu::tall` (the f32 products of AVX2 CPUs without AVX-512, A read in place): on awkward
+/// shapes (rows not a multiple of its 6-row tile, columns not of its 16-column panel, k up to
+/// its 512, padded rows of A, both layouts of B, = and +=), within summation rounding of the
+/// f64 plain loops, the gemm crate's bits (the same FMA chain over k: the CPU training runs are
+/// what they were before it), and the same bits on 1 thread, 3 threads and the default pool.
+/// Skips where the CPU does not run it (AVX-512, or no AVX2/FMA).
+#[test]
+fn tall_products_are_the_gemm_crates_bits() {
+    use cpu::gemm::{matmul_naive, row_major, transposed, Strides};
+    use cpu::tall;
+    if !tall::applies(row_major(128), 128, 128, 128) {
+        eprintln!(
+            "cpu::tall does not run on this CPU (it needs AVX2 and FMA without AVX-512): skipped"
+        );
+        return;
+    }
+    let pools: Vec<rayon::ThreadPool> = [1, 3]
+        .iter()
+        .map(|&t| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .build()
+                .expect("a thread pool")
+        })
+        .collect();
+    let shapes = [
+        (32, 16, 5),
+        (33, 37, 29),
+        (97, 130, 128),
+        (250, 17, 512),
+        (1001, 384, 128),
+        (6001, 128, 384),
+        (10_240, 128, 158),
+    ];
+    let bits = |v: &[f32]| -> Vec<u32> { v.iter().map(|x| x.to_bits()).collect() };
+    let f = |v: &[f32]| -> Vec<f64> { v.iter().map(|&x| x as f64).collect() };
+    for (ci, &(m, n, k)) in shapes.iter().enumerate() {
+        let mut r = rng(1300 + ci as u64);
+        let pad = ci % 3;
+        let sa = Strides { rs: k + pad, cs: 1 };
+        let a = uniform(&mut r, m * (k + pad), -1.0, 1.0);
+        let b = uniform(&mut r, k * n, -1.0, 1.0);
+        let c0 = uniform(&mut r, m * n, -1.0, 1.0);
+        for (sb, layout) in [(row_major(n), "B row-major"), (transposed(k), "B = Wᵀ")] {
+            for accumulate in [false, true] {
+                let name = format!(
+                    "m={m} n={n} k={k} A row stride {} {layout} accumulate={accumulate}",
+                    sa.rs
+                );
+                assert!(tall::applies(sa, m, n, k), "{name}: not taken");
+                let run = |par: bool| {
+                    let mut c = c0.clone();
+                    tall::matmul(&a, sa, &b, sb, &mut c, m, n, k, accumulate, par);
+                    c
+                };
+                let got = run(true);
+                let mut want = f(&c0);
+                matmul_naive(&f(&a), sa, &f(&b), sb, &mut want, m, n, k, accumulate);
+                for e in 0..m * n {
+                    let (i, j) = (e / n, e % n);
+                    let mag: f64 = (0..k)
+                        .map(|t| (a[i * sa.rs + t] * b[t * sb.rs + j * sb.cs]).abs() as f64)
+                        .sum();
+                    let start = if accumulate { c0[e].abs() as f64 } else { 0.0 };
+                    let tol = (2.0 * k as f64 * mag / (k as f64).sqrt().max(1.0) + 2.0 * start)
+                        * f32::EPSILON as f64;
+                    assert!(
+                        (got[e] as f64 - want[e]).abs() <= tol,
+                        "{name}: C[{i}, {j}] = {} want {} (tol {tol:e})",
+                        got[e],
+                        want[e]
+                    );
+                }
+                let mut crate_c = c0.clone();
+                // SAFETY: extents as above; C does not alias A or B.
+                unsafe {
+                    gemm::gemm(
+                        m,
+                        n,
+                        k,
+                        crate_c.as_mut_ptr(),
+                        1,
+                        n as isize,
+                        accumulate,
+                        a.as_ptr(),
+                        1,
+                        sa.rs as isize,
+                        b.as_ptr(),
+                        sb.cs as isize,
+                        sb.rs as isize,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    )
+                };
+                assert_eq!(
+                    bits(&got),
+                    bits(&crate_c),
+                    "{name}: not the gemm crate's bits"
+                );
+                assert_eq!(bits(&run(false)), bits(&got), "{name}: one thread differs");
+                for pool in &pools {
+                    assert_eq!(
+                        bits(&pool.install(|| run(true))),
+                        bits(&got),
+                        "{name}: {} threads differ",
+                        pool.current_num_threads()
+                    );
+                }
+            }
+        }
+    }
+}

@@ -2,8 +2,11 @@
 //!
 //! Backed by the `gemm` crate (the GEMM candle uses): register-blocked micro-kernels for
 //! AVX-512/AVX2+FMA/NEON picked at run time, with a portable fallback, packing and rayon
-//! threading. Chosen by measurement over a hand-written micro-kernel (see the README's benchmark
-//! section). [`matmul_naive`] is the plain-loop reference the fast path is tested against.
+//! threading. Chosen by measurement over a hand-written micro-kernel on the AVX-512 machine of
+//! sessions 1–12 (see the README's benchmark section); on an AVX2 CPU without AVX-512 the tall
+//! shapes (A's rows contiguous, k ≤ 512) go to [`super::tall`], which reads A in place and
+//! measured faster there, with the crate's bits. [`matmul_naive`] is the plain-loop reference
+//! the fast path is tested against.
 
 use rayon::prelude::*;
 use std::cell::Cell;
@@ -200,7 +203,8 @@ fn matmul_k_parts(
 }
 
 /// The gemm crate's product (extents checked, m, n, k ≥ 1) over `threads` of rayon's threads
-/// (1: this one only).
+/// (1: this one only), or [`super::tall`]'s where it applies (the same bits; its threads are
+/// the pool's where `threads` > 1).
 #[allow(clippy::too_many_arguments)]
 fn matmul_f32(
     a: &[f32],
@@ -214,6 +218,9 @@ fn matmul_f32(
     accumulate: bool,
     threads: usize,
 ) {
+    if super::tall::applies(sa, m, n, k) {
+        return super::tall::matmul(a, sa, b, sb, c, m, n, k, accumulate, threads > 1);
+    }
     let par = if threads > 1 {
         gemm::Parallelism::Rayon(threads)
     } else {

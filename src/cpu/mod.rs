@@ -24,6 +24,7 @@ pub mod rl;
 pub mod rng;
 pub mod simd;
 pub mod softmax;
+pub mod tall;
 pub mod thin;
 
 /// Scalar type of the reference kernels: f32 for the backend, f64 for gradient checks.

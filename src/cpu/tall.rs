@@ -1,0 +1,217 @@
+//! The f32 matmul's tall shapes on an AVX2 + FMA CPU without AVX-512: C [m, n] = A [m, k] · B
+//! [k, n] with A's rows contiguous and k short (the layers' forwards and input gradients at
+//! thousands of agent rows: [10 240, 128] · [128, 128], · [128, 384], [10 240, 384] · [384, 128]).
+//!
+//! The gemm crate packs A into panels for each product and splits the work between the threads
+//! by its own blocking. At k ≤ 512 a row of A is at most 2 KiB, so here A is read where it lies:
+//! B is packed once per product into panels of 16 columns ([n/16][k][16], zero padded), and a
+//! 6 × 16 tile of C is twelve AVX2 registers, each row's A value broadcast from memory, one FMA
+//! per register per step of k. The rows are split between the threads in fixed chunks.
+//!
+//! Each element of C is one FMA chain over k ascending from 0 (then added to C where the product
+//! accumulates). That is the gemm crate's own order on these shapes (its k block is 512), so the
+//! results are its bits (`kernels-tests/linear.rs` holds the two to each other on random shapes),
+//! and they depend on neither the thread count nor the row blocking.
+//!
+//! Where it runs ([`applies`]): the CPU has AVX2 and FMA and no AVX-512 (there the crate's
+//! 16-lane kernels are the faster), [`super::simd::level`] is not capped below AVX2, A's columns
+//! are contiguous (`sa.cs == 1`), m ≥ 32, n ≥ 16 and 5 ≤ k ≤ [`MAX_K`] (on smaller products the
+//! crate sums in another order). Measured on the AMD EPYC
+//! (Zen 3, 2 cores) of sessions 13–16 with 2 threads at 10 240 rows (best of ten rounds of ten,
+//! on a busy host): 128→128 84–90 → 96–108 GFLOP/s, 128→384 72–80 → 101–114, 384→128 92–114 →
+//! 102–123 against the crate.
+
+use super::gemm::Strides;
+#[cfg(target_arch = "x86_64")]
+use super::simd::Level;
+
+/// The longest k taken here: the gemm crate's k block, so its products are one chain too.
+pub const MAX_K: usize = 512;
+/// Rows of C per register tile.
+const MR: usize = 6;
+/// Columns of C per register tile (two AVX2 registers) and per packed panel of B.
+const NR: usize = 16;
+/// Rows of C per rayon task (a multiple of [`MR`]).
+const TASK_ROWS: usize = 8 * MR;
+
+thread_local! {
+    static PANELS: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Whether [`matmul`] takes this product on this thread (see the module doc).
+pub fn applies(sa: Strides, m: usize, n: usize, k: usize) -> bool {
+    sa.cs == 1 && m >= 32 && n >= 16 && (5..=MAX_K).contains(&k) && cpu_fits()
+}
+
+/// AVX2 and FMA, no AVX-512, and the thread's level not capped below AVX2.
+fn cpu_fits() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        super::simd::level() == Level::Avx2
+            && Level::detected() == Level::Avx2
+            && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// C (=, or += with `accumulate`) A·B, C row-major [m, n], rows split between rayon's threads
+/// where `par`. Only where [`applies`] (checked; extents checked by the caller).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul(
+    a: &[f32],
+    sa: Strides,
+    b: &[f32],
+    sb: Strides,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    accumulate: bool,
+    par: bool,
+) {
+    assert!(
+        applies(sa, m, n, k),
+        "tall::matmul: [{m}, {k}] · [{k}, {n}] at A strides {sa:?} is not a tall shape here"
+    );
+    #[cfg(target_arch = "x86_64")]
+    super::scratch(&PANELS, |panels| {
+        pack_b(b, sb, k, n, panels);
+        let panels = &panels[..];
+        let c = &mut c[..m * n];
+        super::each_chunk(par, c, TASK_ROWS * n, |(t, c)| {
+            let rows = c.len() / n;
+            let a = &a[t * TASK_ROWS * sa.rs..];
+            // SAFETY: `applies` found AVX2 and FMA; A holds `rows` rows of k at stride sa.rs
+            // from here (the caller checked A's extent for all m rows), the panels k·⌈n/16⌉·16.
+            unsafe { rows_avx2(a, sa.rs, panels, c, rows, n, k, accumulate) }
+        });
+    });
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (a, b, sb, c, accumulate, par);
+}
+
+/// B [k, n] at `sb` into `out` as ⌈n/16⌉ panels of [k][16], columns past n zero.
+fn pack_b(b: &[f32], sb: Strides, k: usize, n: usize, out: &mut Vec<f32>) {
+    let panels = n.div_ceil(NR);
+    out.clear();
+    out.resize(panels * k * NR, 0.0);
+    for (p, panel) in out.chunks_exact_mut(k * NR).enumerate() {
+        let cols = NR.min(n - p * NR);
+        for (kk, row) in panel.chunks_exact_mut(NR).enumerate() {
+            for (j, x) in row[..cols].iter_mut().enumerate() {
+                *x = b[kk * sb.rs + (p * NR + j) * sb.cs];
+            }
+        }
+    }
+}
+
+/// `rows` rows of C from as many rows of A (row stride `ars`), tile by tile: six rows at a time
+/// (fewer at the end) against every panel.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; `a` holds `rows` rows of k values at stride `ars`; `panels` is
+/// [`pack_b`]'s for this k and n; `c` is [rows, n].
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn rows_avx2(
+    a: &[f32],
+    ars: usize,
+    panels: &[f32],
+    c: &mut [f32],
+    rows: usize,
+    n: usize,
+    k: usize,
+    accumulate: bool,
+) {
+    debug_assert!(rows == 0 || a.len() >= (rows - 1) * ars + k);
+    debug_assert!(panels.len() >= n.div_ceil(NR) * k * NR && c.len() >= rows * n);
+    let mut r0 = 0;
+    while r0 < rows {
+        let rr = MR.min(rows - r0);
+        for p in 0..n.div_ceil(NR) {
+            let t = Tile {
+                a: a.as_ptr().add(r0 * ars),
+                ars,
+                panel: panels.as_ptr().add(p * k * NR),
+                k,
+                c: c.as_mut_ptr().add(r0 * n + p * NR),
+                crs: n,
+                cols: NR.min(n - p * NR),
+                accumulate,
+            };
+            match rr {
+                6 => t.run::<6>(),
+                5 => t.run::<5>(),
+                4 => t.run::<4>(),
+                3 => t.run::<3>(),
+                2 => t.run::<2>(),
+                _ => t.run::<1>(),
+            }
+        }
+        r0 += rr;
+    }
+}
+
+/// One register tile: R rows × up to 16 columns of C.
+#[cfg(target_arch = "x86_64")]
+struct Tile {
+    /// Row 0's first value of A; row r at `a + r·ars`.
+    a: *const f32,
+    ars: usize,
+    /// The panel's row 0 ([k][16]).
+    panel: *const f32,
+    k: usize,
+    /// C's element (row 0, the panel's column 0); row r at `c + r·crs`.
+    c: *mut f32,
+    crs: usize,
+    /// Columns of C in this panel (16, or fewer in the last).
+    cols: usize,
+    accumulate: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl Tile {
+    /// # Safety
+    /// As [`rows_avx2`]'s, for R ≤ 6 rows of this tile.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run<const R: usize>(&self) {
+        use std::arch::x86_64::*;
+        let mut lo = [_mm256_setzero_ps(); R];
+        let mut hi = [_mm256_setzero_ps(); R];
+        let rows: [*const f32; R] = std::array::from_fn(|r| self.a.add(r * self.ars));
+        for kk in 0..self.k {
+            let b0 = _mm256_loadu_ps(self.panel.add(kk * NR));
+            let b1 = _mm256_loadu_ps(self.panel.add(kk * NR + 8));
+            for r in 0..R {
+                let x = _mm256_broadcast_ss(&*rows[r].add(kk));
+                lo[r] = _mm256_fmadd_ps(x, b0, lo[r]);
+                hi[r] = _mm256_fmadd_ps(x, b1, hi[r]);
+            }
+        }
+        let mut t = [0.0f32; NR];
+        for r in 0..R {
+            let dst = self.c.add(r * self.crs);
+            if self.cols == NR {
+                if self.accumulate {
+                    lo[r] = _mm256_add_ps(_mm256_loadu_ps(dst), lo[r]);
+                    hi[r] = _mm256_add_ps(_mm256_loadu_ps(dst.add(8)), hi[r]);
+                }
+                _mm256_storeu_ps(dst, lo[r]);
+                _mm256_storeu_ps(dst.add(8), hi[r]);
+            } else {
+                // The last panel's columns past n are not C's: through a copy.
+                _mm256_storeu_ps(t.as_mut_ptr(), lo[r]);
+                _mm256_storeu_ps(t.as_mut_ptr().add(8), hi[r]);
+                for (j, &x) in t[..self.cols].iter().enumerate() {
+                    let d = dst.add(j);
+                    *d = if self.accumulate { *d + x } else { x };
+                }
+            }
+        }
+    }
+}
