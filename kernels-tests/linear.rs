@@ -1375,7 +1375,8 @@ fn weight_gradient_products_over_many_rows() {
 /// shapes (rows not a multiple of its 6-row tile, columns not of its 16-column panel, k up to
 /// its 512, padded rows of A, both layouts of B, = and +=), within summation rounding of the
 /// f64 plain loops, the gemm crate's bits (the same FMA chain over k: the CPU training runs are
-/// what they were before it), and the same bits on 1 thread, 3 threads and the default pool.
+/// what they were before it), and the same bits on 1 thread, 3 threads and the default pool and
+/// from a B packed once (`tall::Panels`, the fused GRU forward's).
 /// Skips where the CPU does not run it (AVX-512, or no AVX2/FMA).
 #[test]
 fn tall_products_are_the_gemm_crates_bits() {
@@ -1475,6 +1476,20 @@ fn tall_products_are_the_gemm_crates_bits() {
                     "{name}: not the gemm crate's bits"
                 );
                 assert_eq!(bits(&run(false)), bits(&got), "{name}: one thread differs");
+                let mut packed_once = c0.clone();
+                tall::Panels::new(&b, sb, k, n).matmul(
+                    &a,
+                    sa,
+                    &mut packed_once,
+                    m,
+                    accumulate,
+                    true,
+                );
+                assert_eq!(
+                    bits(&packed_once),
+                    bits(&got),
+                    "{name}: B packed once differs"
+                );
                 for pool in &pools {
                     assert_eq!(
                         bits(&pool.install(|| run(true))),

@@ -263,6 +263,8 @@ pub struct Prepared<'a> {
     k: usize,
     n: usize,
     amx: Option<super::amx::PackedB>,
+    /// B packed for [`super::tall`] (f32, where it takes B).
+    tall: Option<super::tall::Panels>,
 }
 
 impl<'a> Prepared<'a> {
@@ -276,7 +278,16 @@ impl<'a> Prepared<'a> {
         check_extent(b.len(), sb, k, n, "B");
         let bf16 = PRECISION.with(Cell::get) == Precision::Bf16;
         let amx = (bf16 && k > 0 && n > 0).then(|| super::amx::pack_bf16(b, sb, k, n));
-        Prepared { b, sb, k, n, amx }
+        let tall =
+            (!bf16 && super::tall::takes_b(k, n)).then(|| super::tall::Panels::new(b, sb, k, n));
+        Prepared {
+            b,
+            sb,
+            k,
+            n,
+            amx,
+            tall,
+        }
     }
 
     /// C [m, n] = A·B (written) on this thread only. In bf16 each row of C depends on its own row
@@ -284,7 +295,7 @@ impl<'a> Prepared<'a> {
     /// [`matmul`]'s product of the whole A (for shapes it does not send to [`super::thin`], which
     /// this never uses). In f32 the gemm crate picks its kernels by the block's shape, so a row's
     /// last bits depend on the block it is in (not on the thread count): the same blocks give the
-    /// same bits.
+    /// same bits. Where [`super::tall`] takes B it is packed here once for every block.
     pub fn matmul(&self, a: &[f32], sa: Strides, c: &mut [f32], m: usize) {
         self.matmul_init(a, sa, Init::Zero, c, m)
     }
@@ -318,7 +329,12 @@ impl<'a> Prepared<'a> {
             }
             return;
         }
-        matmul_f32(a, sa, self.b, self.sb, c, m, n, k, accumulate, 1)
+        match &self.tall {
+            Some(panels) if super::tall::applies(sa, m, n, k) => {
+                panels.matmul(a, sa, c, m, accumulate, false)
+            }
+            _ => matmul_f32(a, sa, self.b, self.sb, c, m, n, k, accumulate, 1),
+        }
     }
 }
 

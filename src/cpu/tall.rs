@@ -40,7 +40,12 @@ thread_local! {
 
 /// Whether [`matmul`] takes this product on this thread (see the module doc).
 pub fn applies(sa: Strides, m: usize, n: usize, k: usize) -> bool {
-    sa.cs == 1 && m >= 32 && n >= 16 && (5..=MAX_K).contains(&k) && cpu_fits()
+    sa.cs == 1 && m >= 32 && takes_b(k, n)
+}
+
+/// Whether a B [k, n] suits [`Panels`] on this thread (the rest of [`applies`] is A's).
+pub fn takes_b(k: usize, n: usize) -> bool {
+    n >= 16 && (5..=MAX_K).contains(&k) && cpu_fits()
 }
 
 /// AVX2 and FMA, no AVX-512, and the thread's level not capped below AVX2.
@@ -58,7 +63,8 @@ fn cpu_fits() -> bool {
 }
 
 /// C (=, or += with `accumulate`) A·B, C row-major [m, n], rows split between rayon's threads
-/// where `par`. Only where [`applies`] (checked; extents checked by the caller).
+/// where `par`. Only where [`applies`] (checked; extents checked by the caller). B is packed on
+/// this thread into a scratch buffer it keeps.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul(
     a: &[f32],
@@ -76,21 +82,79 @@ pub fn matmul(
         applies(sa, m, n, k),
         "tall::matmul: [{m}, {k}] · [{k}, {n}] at A strides {sa:?} is not a tall shape here"
     );
-    #[cfg(target_arch = "x86_64")]
     super::scratch(&PANELS, |panels| {
         pack_b(b, sb, k, n, panels);
-        let panels = &panels[..];
-        let c = &mut c[..m * n];
-        super::each_chunk(par, c, TASK_ROWS * n, |(t, c)| {
-            let rows = c.len() / n;
-            let a = &a[t * TASK_ROWS * sa.rs..];
-            // SAFETY: `applies` found AVX2 and FMA; A holds `rows` rows of k at stride sa.rs
-            // from here (the caller checked A's extent for all m rows), the panels k·⌈n/16⌉·16.
-            unsafe { rows_avx2(a, sa.rs, panels, c, rows, n, k, accumulate) }
-        });
+        run(a, sa, panels, c, m, n, k, accumulate, par);
+    });
+}
+
+/// A B [k, n] packed once for many products (the fused GRU forward's blocks of rows).
+pub struct Panels {
+    data: Vec<f32>,
+    k: usize,
+    n: usize,
+}
+
+impl Panels {
+    /// B [k, n] at `sb`, where [`takes_b`] (checked).
+    pub fn new(b: &[f32], sb: Strides, k: usize, n: usize) -> Panels {
+        assert!(
+            takes_b(k, n),
+            "tall::Panels: B [{k}, {n}] is not taken here"
+        );
+        let mut data = Vec::new();
+        pack_b(b, sb, k, n, &mut data);
+        Panels { data, k, n }
+    }
+
+    /// [`matmul`] with this B, where [`applies`] to A [m, k] at `sa` (checked).
+    pub fn matmul(
+        &self,
+        a: &[f32],
+        sa: Strides,
+        c: &mut [f32],
+        m: usize,
+        accumulate: bool,
+        par: bool,
+    ) {
+        let (n, k) = (self.n, self.k);
+        assert!(
+            applies(sa, m, n, k),
+            "tall::Panels::matmul: [{m}, {k}] at A strides {sa:?} is not a tall shape here"
+        );
+        run(a, sa, &self.data, c, m, n, k, accumulate, par);
+    }
+}
+
+/// The product from packed panels ([`applies`] checked by the callers).
+#[allow(clippy::too_many_arguments)]
+fn run(
+    a: &[f32],
+    sa: Strides,
+    panels: &[f32],
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    accumulate: bool,
+    par: bool,
+) {
+    assert!(
+        a.len() >= (m - 1) * sa.rs + k
+            && c.len() >= m * n
+            && panels.len() >= n.div_ceil(NR) * k * NR,
+        "tall: A, C or the panels are short for [{m}, {k}] · [{k}, {n}]"
+    );
+    #[cfg(target_arch = "x86_64")]
+    super::each_chunk(par, &mut c[..m * n], TASK_ROWS * n, |(t, c)| {
+        let rows = c.len() / n;
+        let a = &a[t * TASK_ROWS * sa.rs..];
+        // SAFETY: `applies` found AVX2 and FMA; A holds `rows` rows of k at stride sa.rs from
+        // here (checked above for all m rows), the panels ⌈n/16⌉·k·16 values.
+        unsafe { rows_avx2(a, sa.rs, panels, c, rows, n, k, accumulate) }
     });
     #[cfg(not(target_arch = "x86_64"))]
-    let _ = (a, b, sb, c, accumulate, par);
+    let _ = (a, panels, c, accumulate, par);
 }
 
 /// B [k, n] at `sb` into `out` as ⌈n/16⌉ panels of [k][16], columns past n zero.
