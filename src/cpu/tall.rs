@@ -16,10 +16,11 @@
 //! Where it runs ([`applies`]): the CPU has AVX2 and FMA and no AVX-512 (there the crate's
 //! 16-lane kernels are the faster), [`super::simd::level`] is not capped below AVX2, A's columns
 //! are contiguous (`sa.cs == 1`), m ≥ 32, n ≥ 16 and 5 ≤ k ≤ [`MAX_K`] (on smaller products the
-//! crate sums in another order). Measured on the AMD EPYC
-//! (Zen 3, 2 cores) of sessions 13–16 with 2 threads at 10 240 rows (best of ten rounds of ten,
-//! on a busy host): 128→128 84–90 → 96–108 GFLOP/s, 128→384 72–80 → 101–114, 384→128 92–114 →
-//! 102–123 against the crate.
+//! crate sums in another order). Measured on the AMD EPYC (Zen 3, 2 cores) of sessions 13–16,
+//! 2 threads, 10 240 rows, against the crate in the same process (a standalone microbenchmark,
+//! best of ten rounds of ten, on a busy host): 128→128 84–90 → 96–108 GFLOP/s, 128→384 72–80 →
+//! 101–114, 384→128 92–114 → 102–123. One thread: about the crate's rate (55–65 GFLOP/s, where
+//! an FMA-only loop reaches 90); the gain on two is in the split of the rows.
 
 use super::gemm::Strides;
 #[cfg(target_arch = "x86_64")]
