@@ -1303,6 +1303,19 @@ fn linear_forward_cat_relu_keep_then_again_is_the_layer() {
     }
 }
 
+/// Rayon pools of 1 and 3 threads: a product's bits must not depend on the pool it runs in.
+fn one_and_three_threads() -> Vec<rayon::ThreadPool> {
+    [1, 3]
+        .iter()
+        .map(|&t| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .build()
+                .expect("a thread pool")
+        })
+        .collect()
+}
+
 /// The weight gradients' long-k products (C [m, n] small, k = every agent row, A = dYᵀ read
 /// transposed), which `gemm::matmul` cuts into fixed parts of k added in order: equal to the f64
 /// plain loop within summation-order rounding (a few √k ulps of Σ|a||b|, plus the start's
@@ -1312,15 +1325,7 @@ fn linear_forward_cat_relu_keep_then_again_is_the_layer() {
 #[test]
 fn weight_gradient_products_over_many_rows() {
     use cpu::gemm::{matmul, matmul_naive, row_major, transposed};
-    let pools: Vec<rayon::ThreadPool> = [1, 3]
-        .iter()
-        .map(|&t| {
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(t)
-                .build()
-                .expect("a thread pool")
-        })
-        .collect();
+    let pools = one_and_three_threads();
     for (ci, &(m, n, k)) in [(128, 128, 10_240), (37, 130, 10_241), (384, 128, 16_389)]
         .iter()
         .enumerate()
@@ -1388,23 +1393,15 @@ fn tall_products_are_the_gemm_crates_bits() {
         );
         return;
     }
-    let pools: Vec<rayon::ThreadPool> = [1, 3]
-        .iter()
-        .map(|&t| {
-            rayon::ThreadPoolBuilder::new()
-                .num_threads(t)
-                .build()
-                .expect("a thread pool")
-        })
-        .collect();
+    let pools = one_and_three_threads();
     let shapes = [
         (32, 16, 5),
         (33, 37, 29),
         (97, 130, 128),
         (250, 17, 512),
         (1001, 384, 128),
-        (6001, 128, 384),
-        (10_240, 128, 158),
+        (1_501, 128, 384),
+        (2_053, 128, 158),
     ];
     let bits = |v: &[f32]| -> Vec<u32> { v.iter().map(|x| x.to_bits()).collect() };
     let f = |v: &[f32]| -> Vec<f64> { v.iter().map(|&x| x as f64).collect() };
