@@ -1386,6 +1386,7 @@ fn weight_gradient_products_over_many_rows() {
 #[test]
 fn tall_products_are_the_gemm_crates_bits() {
     use cpu::gemm::{matmul_naive, row_major, transposed, Strides};
+    use cpu::simd::{with_level, Level};
     use cpu::tall;
     if !tall::applies(row_major(128), 128, 128, 128) {
         eprintln!(
@@ -1405,6 +1406,7 @@ fn tall_products_are_the_gemm_crates_bits() {
     ];
     let bits = |v: &[f32]| -> Vec<u32> { v.iter().map(|x| x.to_bits()).collect() };
     let f = |v: &[f32]| -> Vec<f64> { v.iter().map(|&x| x as f64).collect() };
+    let abs = |v: &[f32]| -> Vec<f64> { v.iter().map(|x| x.abs() as f64).collect() };
     for (ci, &(m, n, k)) in shapes.iter().enumerate() {
         let mut r = rng(1300 + ci as u64);
         let pad = ci % 3;
@@ -1427,14 +1429,13 @@ fn tall_products_are_the_gemm_crates_bits() {
                 let got = run(true);
                 let mut want = f(&c0);
                 matmul_naive(&f(&a), sa, &f(&b), sb, &mut want, m, n, k, accumulate);
+                let mut mag = vec![0f64; m * n];
+                matmul_naive(&abs(&a), sa, &abs(&b), sb, &mut mag, m, n, k, false);
                 for e in 0..m * n {
                     let (i, j) = (e / n, e % n);
-                    let mag: f64 = (0..k)
-                        .map(|t| (a[i * sa.rs + t] * b[t * sb.rs + j * sb.cs]).abs() as f64)
-                        .sum();
                     let start = if accumulate { c0[e].abs() as f64 } else { 0.0 };
-                    let tol = (2.0 * k as f64 * mag / (k as f64).sqrt().max(1.0) + 2.0 * start)
-                        * f32::EPSILON as f64;
+                    let tol =
+                        (2.0 * (k as f64).sqrt() * mag[e] + 2.0 * start) * f32::EPSILON as f64;
                     assert!(
                         (got[e] as f64 - want[e]).abs() <= tol,
                         "{name}: C[{i}, {j}] = {} want {} (tol {tol:e})",
@@ -1442,31 +1443,13 @@ fn tall_products_are_the_gemm_crates_bits() {
                         want[e]
                     );
                 }
+                // The crate's product: gemm::matmul with cpu::tall off (it runs only where
+                // the thread's vector level is AVX2; the crate dispatches on the CPU itself).
                 let mut crate_c = c0.clone();
-                // SAFETY: extents as above; C does not alias A or B.
-                unsafe {
-                    gemm::gemm(
-                        m,
-                        n,
-                        k,
-                        crate_c.as_mut_ptr(),
-                        1,
-                        n as isize,
-                        accumulate,
-                        a.as_ptr(),
-                        1,
-                        sa.rs as isize,
-                        b.as_ptr(),
-                        sb.cs as isize,
-                        sb.rs as isize,
-                        1.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
-                    )
-                };
+                with_level(Level::Baseline, || {
+                    cpu::gemm::matmul(&a, sa, &b, sb, &mut crate_c, m, n, k, accumulate)
+                });
+                assert!(!with_level(Level::Baseline, || tall::applies(sa, m, n, k)));
                 assert_eq!(
                     bits(&got),
                     bits(&crate_c),

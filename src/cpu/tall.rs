@@ -64,8 +64,8 @@ fn cpu_fits() -> bool {
 }
 
 /// C (=, or += with `accumulate`) A·B, C row-major [m, n], rows split between rayon's threads
-/// where `par`. Only where [`applies`] (checked; extents checked by the caller). B is packed on
-/// this thread into a scratch buffer it keeps.
+/// where `par`. Only where [`applies`] (checked). B is packed on this thread into a scratch
+/// buffer it keeps.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul(
     a: &[f32],
@@ -79,10 +79,6 @@ pub fn matmul(
     accumulate: bool,
     par: bool,
 ) {
-    assert!(
-        applies(sa, m, n, k),
-        "tall::matmul: [{m}, {k}] · [{k}, {n}] at A strides {sa:?} is not a tall shape here"
-    );
     super::scratch(&PANELS, |panels| {
         pack_b(b, sb, k, n, panels);
         run(a, sa, panels, c, m, n, k, accumulate, par);
@@ -118,16 +114,11 @@ impl Panels {
         accumulate: bool,
         par: bool,
     ) {
-        let (n, k) = (self.n, self.k);
-        assert!(
-            applies(sa, m, n, k),
-            "tall::Panels::matmul: [{m}, {k}] at A strides {sa:?} is not a tall shape here"
-        );
-        run(a, sa, &self.data, c, m, n, k, accumulate, par);
+        run(a, sa, &self.data, c, m, self.n, self.k, accumulate, par);
     }
 }
 
-/// The product from packed panels ([`applies`] checked by the callers).
+/// The product from packed panels, where [`applies`] (checked here for both callers).
 #[allow(clippy::too_many_arguments)]
 fn run(
     a: &[f32],
@@ -140,6 +131,10 @@ fn run(
     accumulate: bool,
     par: bool,
 ) {
+    assert!(
+        applies(sa, m, n, k),
+        "tall: [{m}, {k}] · [{k}, {n}] at A strides {sa:?} is not a tall shape here"
+    );
     assert!(
         a.len() >= (m - 1) * sa.rs + k
             && c.len() >= m * n
