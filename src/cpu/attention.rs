@@ -460,17 +460,17 @@ fn set_dots(
 
 /// Every dot product a_i · b_j of one env's rows at once (i, j < N, c ascending, each lane's sum
 /// the plain loop's chain, so bit for bit [`dots`]): b's rows are transposed once per env into
-/// [D][L] (L = N rounded up to 16 lanes, zero padded), then each requested row i runs
-/// Σ_c a_i[c] · bᵀ[c][·] with lane j = agent j, four rows side by side. Built where the CPU has
-/// AVX2 or AVX-512F ([`EnvDots::new`] gives `None` below [`Level::Avx2`], and the callers use
-/// [`dots`]): with AVX-512F through the intrinsics below, with AVX2 through the same loops
-/// transposed in 8 × 8 blocks ([`transpose_rows_avx2`]) and the dots written portably
-/// ([`env_dots4_portable`]), which the caller's [`super::simd::run_at`] compiles 8 lanes wide.
+/// [D][L] (L = N rounded up to 16 lanes with AVX-512F, to 8 with AVX2, zero padded), then each
+/// requested row i runs Σ_c a_i[c] · bᵀ[c][·] with lane j = agent j, several rows side by side.
+/// Built where the CPU has AVX2 or AVX-512F ([`EnvDots::new`] gives `None` below
+/// [`Level::Avx2`], and the callers use [`dots`]): with AVX-512F four rows at a time
+/// ([`env_dots4`]), with AVX2 up to six ([`env_dots_avx2`]), the rows transposed in 8 × 8 blocks
+/// ([`transpose_rows_avx2`]).
 struct EnvDots {
     n: usize,
     d: usize,
     lanes: usize,
-    /// The AVX-512F intrinsics (else the portable loops).
+    /// The AVX-512F intrinsics (else the AVX2 ones).
     wide: bool,
     /// bᵀ [D][L]
     bt: Vec<f32>,
@@ -484,12 +484,17 @@ impl EnvDots {
     fn new(level: Level, n: usize, d: usize) -> Option<EnvDots> {
         let level = level.min(Level::detected());
         if level >= Level::Avx2 {
-            let lanes = n.div_ceil(16) * 16;
+            let wide = cfg!(target_arch = "x86_64") && level == Level::Avx512;
+            let lanes = if wide {
+                n.div_ceil(16) * 16
+            } else {
+                n.div_ceil(8) * 8
+            };
             return Some(EnvDots {
                 n,
                 d,
                 lanes,
-                wide: cfg!(target_arch = "x86_64") && level == Level::Avx512,
+                wide,
                 bt: vec![0.0; d * lanes],
                 all: vec![0.0; n * lanes],
                 rows: Vec::with_capacity(n),
@@ -521,19 +526,23 @@ impl EnvDots {
                 transpose_rows_avx2(&b[..n * d], n, d, l, &mut self.bt)
             };
         }
+        if !self.wide {
+            #[cfg(target_arch = "x86_64")]
+            for group in self.rows.chunks(AVX2_ROWS) {
+                // SAFETY: `new` built self only where AVX2 is present; the rows are below N.
+                unsafe { env_dots_avx2(a, &self.bt, &mut self.all, group, d, l) };
+            }
+            return;
+        }
         for group in self.rows.chunks(4) {
             // Short groups repeat their last row (computed twice, stored once per copy).
             let g = |t: usize| group[t.min(group.len() - 1)];
             let rows = [g(0), g(1), g(2), g(3)];
-            if self.wide {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: `wide` is set only where AVX-512F is present; the rows are below N.
-                unsafe {
-                    env_dots4(a, &self.bt, &mut self.all, rows, d, l)
-                };
-            } else {
-                env_dots4_portable(a, &self.bt, &mut self.all, rows, d, l);
-            }
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `wide` is set only where AVX-512F is present; the rows are below N.
+            unsafe {
+                env_dots4(a, &self.bt, &mut self.all, rows, d, l)
+            };
         }
     }
 
@@ -603,8 +612,14 @@ unsafe fn env_dots4(a: &[f32], bt: &[f32], all: &mut [f32], rows: [usize; 4], d:
     }
 }
 
+/// Rows past the last whole 8 that [`transpose_rows_avx2`] copies one value at a time.
+#[cfg(target_arch = "x86_64")]
+const SCALAR_ROWS: usize = 3;
+
 /// [`transpose_rows`] with AVX2: bt[c·L + j] = b[j·D + c] for j < N (lanes N .. L stay 0), 8 × 8
-/// blocks through registers, the columns past the last whole 8 one at a time.
+/// blocks through registers ([`transpose8`]), the columns past the last whole 8 one at a time,
+/// and a last block of at most [`SCALAR_ROWS`] rows one value at a time (N = 10's two: cheaper
+/// than 8 × 8 blocks of mostly zero rows; their lanes past N stay 0 from the allocation).
 ///
 /// # Safety
 /// The CPU has AVX2; `b` is [N, D], `bt` [D][L], N ≤ L, L a multiple of 8.
@@ -616,39 +631,31 @@ unsafe fn transpose_rows_avx2(b: &[f32], n: usize, d: usize, l: usize, bt: &mut 
     let whole = d / 8 * 8;
     for j0 in (0..n).step_by(8) {
         let jn = (n - j0).min(8);
-        for c0 in (0..whole).step_by(8) {
-            let mut r = [_mm256_setzero_ps(); 8];
-            for (t, x) in r[..jn].iter_mut().enumerate() {
-                *x = _mm256_loadu_ps(b.as_ptr().add((j0 + t) * d + c0));
+        if jn <= SCALAR_ROWS {
+            for j in j0..n {
+                for c in 0..d {
+                    // SAFETY: j < N ≤ L and c < D (checked above: b is [N, D], bt [D][L]).
+                    *bt.get_unchecked_mut(c * l + j) = *b.get_unchecked(j * d + c);
+                }
             }
-            // Pairs of rows interleaved, then pairs of pairs, then the 128-bit halves.
-            let t0 = _mm256_unpacklo_ps(r[0], r[1]);
-            let t1 = _mm256_unpackhi_ps(r[0], r[1]);
-            let t2 = _mm256_unpacklo_ps(r[2], r[3]);
-            let t3 = _mm256_unpackhi_ps(r[2], r[3]);
-            let t4 = _mm256_unpacklo_ps(r[4], r[5]);
-            let t5 = _mm256_unpackhi_ps(r[4], r[5]);
-            let t6 = _mm256_unpacklo_ps(r[6], r[7]);
-            let t7 = _mm256_unpackhi_ps(r[6], r[7]);
-            let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
-            let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
-            let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
-            let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
-            let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
-            let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
-            let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
-            let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
-            let cols = [
-                _mm256_permute2f128_ps::<0x20>(u0, u4),
-                _mm256_permute2f128_ps::<0x20>(u1, u5),
-                _mm256_permute2f128_ps::<0x20>(u2, u6),
-                _mm256_permute2f128_ps::<0x20>(u3, u7),
-                _mm256_permute2f128_ps::<0x31>(u0, u4),
-                _mm256_permute2f128_ps::<0x31>(u1, u5),
-                _mm256_permute2f128_ps::<0x31>(u2, u6),
-                _mm256_permute2f128_ps::<0x31>(u3, u7),
-            ];
-            for (cc, x) in cols.iter().enumerate() {
+            continue;
+        }
+        for c0 in (0..whole).step_by(8) {
+            let at = |t: usize| b.as_ptr().add((j0 + t) * d + c0);
+            // A whole block's rows straight into registers (an array filled in a loop over the
+            // rows went through the stack).
+            let r: [__m256; 8] = if jn == 8 {
+                std::array::from_fn(|t| _mm256_loadu_ps(at(t)))
+            } else {
+                std::array::from_fn(|t| {
+                    if t < jn {
+                        _mm256_loadu_ps(at(t))
+                    } else {
+                        _mm256_setzero_ps()
+                    }
+                })
+            };
+            for (cc, x) in transpose8(r).iter().enumerate() {
                 _mm256_storeu_ps(bt.as_mut_ptr().add((c0 + cc) * l + j0), *x);
             }
         }
@@ -660,33 +667,128 @@ unsafe fn transpose_rows_avx2(b: &[f32], n: usize, d: usize, l: usize, bt: &mut 
     }
 }
 
-/// [`env_dots4`] as plain loops over 16-lane arrays (mul, then add, per lane, c ascending: the
-/// same operations in the same order, so the same bits), vectorised by the caller's
-/// [`super::simd::run_at`].
-#[inline(always)]
-fn env_dots4_portable(
+/// The 8 × 8 transpose of eight rows in registers: pairs of rows interleaved, then pairs of
+/// pairs, then the 128-bit halves.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2")]
+fn transpose8(r: [std::arch::x86_64::__m256; 8]) -> [std::arch::x86_64::__m256; 8] {
+    use std::arch::x86_64::*;
+    let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+    let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+    let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+    let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+    let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+    let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+    let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+    let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+    let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+    let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+    let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+    let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+    let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+    let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+    let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+    let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+    [
+        _mm256_permute2f128_ps::<0x20>(u0, u4),
+        _mm256_permute2f128_ps::<0x20>(u1, u5),
+        _mm256_permute2f128_ps::<0x20>(u2, u6),
+        _mm256_permute2f128_ps::<0x20>(u3, u7),
+        _mm256_permute2f128_ps::<0x31>(u0, u4),
+        _mm256_permute2f128_ps::<0x31>(u1, u5),
+        _mm256_permute2f128_ps::<0x31>(u2, u6),
+        _mm256_permute2f128_ps::<0x31>(u3, u7),
+    ]
+}
+
+/// Rows of an env per [`env_dots_avx2`] call: two registers of lanes per row, twelve in all.
+#[cfg(target_arch = "x86_64")]
+const AVX2_ROWS: usize = 6;
+
+/// [`env_dots4`] with AVX2 for up to [`AVX2_ROWS`] rows at once (a whole env of N = 10 in two
+/// calls, no row computed twice): all[i·L + j] = Σ_c a[i·D + c] · bt[c·L + j] for the rows i in
+/// `rows`, every lane j, 16 lanes (two registers) per pass and 8 in a last one (mul, then add:
+/// the plain loop's rounding, c ascending).
+///
+/// # Safety
+/// The CPU has AVX2; `a` has the rows, `bt` is [D][L], `all` has the rows' [L], L a multiple of
+/// 8.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn env_dots_avx2(
     a: &[f32],
     bt: &[f32],
     all: &mut [f32],
-    rows: [usize; 4],
+    rows: &[usize],
     d: usize,
     l: usize,
 ) {
-    let a_rows: [&[f32]; 4] = rows.map(|i| &a[i * d..(i + 1) * d]);
-    let bt = &bt[..d * l];
-    for lb in (0..l).step_by(16) {
-        let mut acc = [[0.0f32; 16]; 4];
+    match rows.len() {
+        6 => env_dots_rows::<6>(a, bt, all, rows, d, l),
+        5 => env_dots_rows::<5>(a, bt, all, rows, d, l),
+        4 => env_dots_rows::<4>(a, bt, all, rows, d, l),
+        3 => env_dots_rows::<3>(a, bt, all, rows, d, l),
+        2 => env_dots_rows::<2>(a, bt, all, rows, d, l),
+        1 => env_dots_rows::<1>(a, bt, all, rows, d, l),
+        r => unreachable!("env_dots_avx2: {r} rows"),
+    }
+}
+
+/// [`env_dots_avx2`] for R rows.
+///
+/// # Safety
+/// As [`env_dots_avx2`]'s, with `rows.len() == R`.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2")]
+unsafe fn env_dots_rows<const R: usize>(
+    a: &[f32],
+    bt: &[f32],
+    all: &mut [f32],
+    rows: &[usize],
+    d: usize,
+    l: usize,
+) {
+    use std::arch::x86_64::*;
+    // Row pointers, bounds checked once here (as in env_dots4).
+    let a_rows: [*const f32; R] = std::array::from_fn(|t| a[rows[t] * d..][..d].as_ptr());
+    let outs: [*mut f32; R] = std::array::from_fn(|t| all[rows[t] * l..][..l].as_mut_ptr());
+    assert!(
+        bt.len() >= d * l && l.is_multiple_of(8),
+        "env_dots_avx2: bt is not [D][L]"
+    );
+    let mut lb = 0;
+    while lb + 16 <= l {
+        let (mut lo, mut hi) = ([_mm256_setzero_ps(); R], [_mm256_setzero_ps(); R]);
+        let col = bt.as_ptr().add(lb);
         for c in 0..d {
-            let kv: &[f32; 16] = bt[c * l + lb..][..16].try_into().unwrap();
-            for (acc, row) in acc.iter_mut().zip(&a_rows) {
-                let x = row[c];
-                for (h, &k) in acc.iter_mut().zip(kv) {
-                    *h += x * k;
-                }
+            let k0 = _mm256_loadu_ps(col.add(c * l));
+            let k1 = _mm256_loadu_ps(col.add(c * l + 8));
+            for t in 0..R {
+                let x = _mm256_broadcast_ss(&*a_rows[t].add(c));
+                lo[t] = _mm256_add_ps(lo[t], _mm256_mul_ps(x, k0));
+                hi[t] = _mm256_add_ps(hi[t], _mm256_mul_ps(x, k1));
             }
         }
-        for (t, acc) in acc.iter().enumerate() {
-            all[rows[t] * l + lb..][..16].copy_from_slice(acc);
+        for t in 0..R {
+            _mm256_storeu_ps(outs[t].add(lb), lo[t]);
+            _mm256_storeu_ps(outs[t].add(lb + 8), hi[t]);
+        }
+        lb += 16;
+    }
+    if lb < l {
+        let mut lo = [_mm256_setzero_ps(); R];
+        let col = bt.as_ptr().add(lb);
+        for c in 0..d {
+            let k0 = _mm256_loadu_ps(col.add(c * l));
+            for t in 0..R {
+                let x = _mm256_broadcast_ss(&*a_rows[t].add(c));
+                lo[t] = _mm256_add_ps(lo[t], _mm256_mul_ps(x, k0));
+            }
+        }
+        for t in 0..R {
+            _mm256_storeu_ps(outs[t].add(lb), lo[t]);
         }
     }
 }
