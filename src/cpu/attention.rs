@@ -529,8 +529,19 @@ impl EnvDots {
         if !self.wide {
             #[cfg(target_arch = "x86_64")]
             for group in self.rows.chunks(AVX2_ROWS) {
-                // SAFETY: `new` built self only where AVX2 is present; the rows are below N.
-                unsafe { env_dots_avx2(a, &self.bt, &mut self.all, group, d, l) };
+                let (bt, all) = (&self.bt[..], &mut self.all[..]);
+                // SAFETY: `new` built self only where AVX2 is present; the rows are below N and
+                // as many as the call's R.
+                unsafe {
+                    match group.len() {
+                        6 => env_dots_avx2::<6>(a, bt, all, group, d, l),
+                        5 => env_dots_avx2::<5>(a, bt, all, group, d, l),
+                        4 => env_dots_avx2::<4>(a, bt, all, group, d, l),
+                        3 => env_dots_avx2::<3>(a, bt, all, group, d, l),
+                        2 => env_dots_avx2::<2>(a, bt, all, group, d, l),
+                        _ => env_dots_avx2::<1>(a, bt, all, group, d, l),
+                    }
+                }
             }
             return;
         }
@@ -706,43 +717,18 @@ fn transpose8(r: [std::arch::x86_64::__m256; 8]) -> [std::arch::x86_64::__m256; 
 #[cfg(target_arch = "x86_64")]
 const AVX2_ROWS: usize = 6;
 
-/// [`env_dots4`] with AVX2 for up to [`AVX2_ROWS`] rows at once (a whole env of N = 10 in two
+/// [`env_dots4`] with AVX2 for R ≤ [`AVX2_ROWS`] rows at once (a whole env of N = 10 in two
 /// calls, no row computed twice): all[i·L + j] = Σ_c a[i·D + c] · bt[c·L + j] for the rows i in
 /// `rows`, every lane j, 16 lanes (two registers) per pass and 8 in a last one (mul, then add:
 /// the plain loop's rounding, c ascending).
 ///
 /// # Safety
-/// The CPU has AVX2; `a` has the rows, `bt` is [D][L], `all` has the rows' [L], L a multiple of
-/// 8.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn env_dots_avx2(
-    a: &[f32],
-    bt: &[f32],
-    all: &mut [f32],
-    rows: &[usize],
-    d: usize,
-    l: usize,
-) {
-    match rows.len() {
-        6 => env_dots_rows::<6>(a, bt, all, rows, d, l),
-        5 => env_dots_rows::<5>(a, bt, all, rows, d, l),
-        4 => env_dots_rows::<4>(a, bt, all, rows, d, l),
-        3 => env_dots_rows::<3>(a, bt, all, rows, d, l),
-        2 => env_dots_rows::<2>(a, bt, all, rows, d, l),
-        1 => env_dots_rows::<1>(a, bt, all, rows, d, l),
-        r => unreachable!("env_dots_avx2: {r} rows"),
-    }
-}
-
-/// [`env_dots_avx2`] for R rows.
-///
-/// # Safety
-/// As [`env_dots_avx2`]'s, with `rows.len() == R`.
+/// The CPU has AVX2; `rows` holds R rows of `a`; `bt` is [D][L], `all` has the rows' [L], L a
+/// multiple of 8.
 #[cfg(target_arch = "x86_64")]
 #[inline]
 #[target_feature(enable = "avx2")]
-unsafe fn env_dots_rows<const R: usize>(
+unsafe fn env_dots_avx2<const R: usize>(
     a: &[f32],
     bt: &[f32],
     all: &mut [f32],
@@ -750,45 +736,54 @@ unsafe fn env_dots_rows<const R: usize>(
     d: usize,
     l: usize,
 ) {
-    use std::arch::x86_64::*;
     // Row pointers, bounds checked once here (as in env_dots4).
     let a_rows: [*const f32; R] = std::array::from_fn(|t| a[rows[t] * d..][..d].as_ptr());
     let outs: [*mut f32; R] = std::array::from_fn(|t| all[rows[t] * l..][..l].as_mut_ptr());
     assert!(
-        bt.len() >= d * l && l.is_multiple_of(8),
-        "env_dots_avx2: bt is not [D][L]"
+        rows.len() == R && bt.len() >= d * l && l.is_multiple_of(8),
+        "env_dots_avx2: not {R} rows, or bt is not [D][L]"
     );
     let mut lb = 0;
-    while lb + 16 <= l {
-        let (mut lo, mut hi) = ([_mm256_setzero_ps(); R], [_mm256_setzero_ps(); R]);
-        let col = bt.as_ptr().add(lb);
-        for c in 0..d {
-            let k0 = _mm256_loadu_ps(col.add(c * l));
-            let k1 = _mm256_loadu_ps(col.add(c * l + 8));
-            for t in 0..R {
-                let x = _mm256_broadcast_ss(&*a_rows[t].add(c));
-                lo[t] = _mm256_add_ps(lo[t], _mm256_mul_ps(x, k0));
-                hi[t] = _mm256_add_ps(hi[t], _mm256_mul_ps(x, k1));
-            }
+    while lb < l {
+        if l - lb >= 16 {
+            dots_pass::<R, 2>(&a_rows, &outs, bt.as_ptr().add(lb), lb, d, l);
+            lb += 16;
+        } else {
+            dots_pass::<R, 1>(&a_rows, &outs, bt.as_ptr().add(lb), lb, d, l);
+            lb += 8;
         }
-        for t in 0..R {
-            _mm256_storeu_ps(outs[t].add(lb), lo[t]);
-            _mm256_storeu_ps(outs[t].add(lb + 8), hi[t]);
-        }
-        lb += 16;
     }
-    if lb < l {
-        let mut lo = [_mm256_setzero_ps(); R];
-        let col = bt.as_ptr().add(lb);
-        for c in 0..d {
-            let k0 = _mm256_loadu_ps(col.add(c * l));
-            for t in 0..R {
-                let x = _mm256_broadcast_ss(&*a_rows[t].add(c));
-                lo[t] = _mm256_add_ps(lo[t], _mm256_mul_ps(x, k0));
+}
+
+/// One pass of [`env_dots_avx2`]: lanes lb .. lb + 8·W of every row, from `col` = bt's lane lb.
+///
+/// # Safety
+/// As [`env_dots_avx2`]'s, with lb + 8·W ≤ L.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2")]
+unsafe fn dots_pass<const R: usize, const W: usize>(
+    a_rows: &[*const f32; R],
+    outs: &[*mut f32; R],
+    col: *const f32,
+    lb: usize,
+    d: usize,
+    l: usize,
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm256_setzero_ps(); W]; R];
+    for c in 0..d {
+        let k: [__m256; W] = std::array::from_fn(|w| _mm256_loadu_ps(col.add(c * l + 8 * w)));
+        for t in 0..R {
+            let x = _mm256_broadcast_ss(&*a_rows[t].add(c));
+            for w in 0..W {
+                acc[t][w] = _mm256_add_ps(acc[t][w], _mm256_mul_ps(x, k[w]));
             }
         }
-        for t in 0..R {
-            _mm256_storeu_ps(outs[t].add(lb), lo[t]);
+    }
+    for (out, acc) in outs.iter().zip(&acc) {
+        for (w, x) in acc.iter().enumerate() {
+            _mm256_storeu_ps(out.add(lb + 8 * w), *x);
         }
     }
 }
