@@ -268,6 +268,7 @@ fn actor_with_value_head_matches_cpu() {
 /// Σ dy ⊙ y + Σ dv ⊙ value (the policy-path loss whose gradient `backward` computes) and
 /// Σ dl ⊙ logit (the controller's), for given parameters, on the CPU backend, with the gate z
 /// the forward ran with.
+#[allow(clippy::too_many_arguments)]
 fn losses(
     dims: ActorDims,
     params: &[f32],

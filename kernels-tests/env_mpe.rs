@@ -529,7 +529,7 @@ fn auto_reset_starts_a_new_episode() {
     let mut pp = PredatorPrey::new(&pcfg, 2, seed).unwrap();
     let (mut rew, mut done) = (vec![0.0; 20], vec![0; 2]);
     for _ in 0..3 {
-        pp.step(&vec![0.5; 40], &mut rew, &mut done);
+        pp.step(&[0.5; 40], &mut rew, &mut done);
     }
     assert_eq!(done, [1, 1]);
     assert_eq!(pp.episodes(), &[1, 1]);

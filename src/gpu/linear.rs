@@ -181,6 +181,7 @@ fn dispatch_matmul(
 }
 
 /// y [R, O] = x [R, I] · Wᵀ + b.
+#[allow(clippy::too_many_arguments)]
 pub fn forward(
     g: &Gpu,
     x: &GpuBuf,

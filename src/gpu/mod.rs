@@ -82,7 +82,7 @@ fn report(adapter: &wgpu::Adapter) -> AdapterReport {
     let limits = vec![
         (
             "max_storage_buffer_binding_size".into(),
-            l.max_storage_buffer_binding_size as u64,
+            l.max_storage_buffer_binding_size,
         ),
         ("max_buffer_size".into(), l.max_buffer_size),
         (
