@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use ac2c_gpu::engine::{CpuBackend, GpuBackend};
 use ac2c_gpu::train::checkpoint::Checkpoint;
-use ac2c_gpu::train::config::RunConfig;
+use ac2c_gpu::train::config::{Method, RunConfig};
 use ac2c_gpu::train::eval::{eval, EvalArgs, EvalPolicy, EvalResult};
 use ac2c_gpu::train::metrics::read_jsonl;
 use ac2c_gpu::train::state_file::StateFile;
@@ -67,6 +67,30 @@ fn every_config_parses() {
             }
         }
     }
+}
+
+/// Each `configs/cpu/X_no_comm.toml` is `X.toml` with `method = "no_comm"` and nothing else
+/// changed (the README compares the two as "the same model with communication turned off"),
+/// but for AC2C's hold of round two (`gate_open_until`), which no_comm has no gate for.
+#[test]
+fn no_comm_configs_are_their_base_without_communication() {
+    let dir = repo("configs/cpu");
+    let mut pairs = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let p = entry.unwrap().path();
+        let name = p.file_name().unwrap().to_str().unwrap().to_string();
+        let Some(base) = name.strip_suffix("_no_comm.toml") else {
+            continue;
+        };
+        let off = RunConfig::from_file(&p).unwrap();
+        let mut on = RunConfig::from_file(&dir.join(format!("{base}.toml"))).unwrap();
+        assert_ne!(on.model.method, Method::NoComm, "{base}.toml");
+        on.model.method = Method::NoComm;
+        on.train.gate_open_until = 0;
+        assert_eq!(off, on, "{name} differs from {base}.toml beyond the method");
+        pairs += 1;
+    }
+    assert!(pairs >= 3, "found {pairs} no_comm configs in configs/cpu");
 }
 
 /// Train a smoke config, then evaluate it and its own initial policy on the same episodes.

@@ -736,13 +736,13 @@ unsafe fn env_dots_avx2<const R: usize>(
     d: usize,
     l: usize,
 ) {
-    // Row pointers, bounds checked once here (as in env_dots4).
-    let a_rows: [*const f32; R] = std::array::from_fn(|t| a[rows[t] * d..][..d].as_ptr());
-    let outs: [*mut f32; R] = std::array::from_fn(|t| all[rows[t] * l..][..l].as_mut_ptr());
     assert!(
         rows.len() == R && bt.len() >= d * l && l.is_multiple_of(8),
         "env_dots_avx2: not {R} rows, or bt is not [D][L]"
     );
+    // Row pointers, bounds checked once here (as in env_dots4).
+    let a_rows: [*const f32; R] = std::array::from_fn(|t| a[rows[t] * d..][..d].as_ptr());
+    let outs: [*mut f32; R] = std::array::from_fn(|t| all[rows[t] * l..][..l].as_mut_ptr());
     let mut lb = 0;
     while lb < l {
         if l - lb >= 16 {
