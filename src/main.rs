@@ -120,6 +120,15 @@ enum Cmd {
         y: String,
         #[arg(long)]
         title: Option<String>,
+        /// Start at this many env-steps (hides early exploration, which sets the y range).
+        #[arg(long)]
+        from: Option<f64>,
+        /// A fixed y axis, LO,HI (e.g. --y-range -0.2,0.1); lines outside it are clipped.
+        #[arg(long, allow_hyphen_values = true, value_parser = parse_range)]
+        y_range: Option<(f64, f64)>,
+        /// Draw the mean of the last W logged values at each point (1: raw).
+        #[arg(long, default_value_t = 1)]
+        smooth: usize,
         #[arg(long, default_value = "curves.svg")]
         out: PathBuf,
     },
@@ -301,6 +310,18 @@ enum BenchSuite {
     },
 }
 
+/// `LO,HI` of `plot --y-range`.
+fn parse_range(s: &str) -> Result<(f64, f64), String> {
+    let bad = || format!("`{s}`: give LO,HI, two numbers with LO < HI (e.g. -0.2,0.1)");
+    let (lo, hi) = s.split_once(',').ok_or_else(bad)?;
+    let lo: f64 = lo.trim().parse().map_err(|_| bad())?;
+    let hi: f64 = hi.trim().parse().map_err(|_| bad())?;
+    if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+        return Err(bad());
+    }
+    Ok((lo, hi))
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     // The command runs on one of rayon's own threads (the pool's size is rayon's default, or
@@ -453,9 +474,17 @@ fn run_cli(cli: Cli) -> Result<()> {
             runs,
             y,
             title,
+            from,
+            y_range,
+            smooth,
             out,
         } => {
-            ac2c_gpu::plot::plot(&runs, &y, title.as_deref(), &out)?;
+            let view = ac2c_gpu::plot::View {
+                from,
+                y_range,
+                smooth,
+            };
+            ac2c_gpu::plot::plot(&runs, &y, title.as_deref(), &view, &out)?;
             println!("wrote {}", out.display());
             Ok(())
         }
@@ -882,4 +911,26 @@ fn bench_kernels(
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plot_y_range_parses_lo_hi_and_rejects_the_rest() {
+        assert_eq!(parse_range("-0.2,0.1"), Ok((-0.2, 0.1)));
+        assert_eq!(parse_range(" 0 , 1e-1 "), Ok((0.0, 0.1)));
+        for bad in ["0.1,-0.2", "1,1", "0.1", "a,1", "0,inf", ""] {
+            let e = parse_range(bad).unwrap_err();
+            assert!(e.contains("LO,HI"), "{bad}: {e}");
+        }
+        // A negative LO is taken as the value, not as a flag.
+        let cli = Cli::try_parse_from(["ac2c-gpu", "plot", "runs/a", "--y-range", "-0.2,0.1"])
+            .expect("parses");
+        match cli.cmd {
+            Cmd::Plot { y_range, .. } => assert_eq!(y_range, Some((-0.2, 0.1))),
+            _ => panic!("not plot"),
+        }
+    }
 }

@@ -10,7 +10,79 @@ use anyhow::{bail, Context, Result};
 
 use crate::train::metrics::read_jsonl;
 
+/// What `plot` draws beyond the curves themselves: the part of training shown, a fixed y range
+/// and a smoothing window.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct View {
+    /// Drop points logged before this many env-steps (hides early exploration).
+    pub from: Option<f64>,
+    /// A fixed y axis `(lo, hi)`; lines outside it are clipped at the plot's edge.
+    pub y_range: Option<(f64, f64)>,
+    /// Draw the mean of the last `smooth` logged values at each point (1: the raw curve).
+    pub smooth: usize,
+}
+
+impl View {
+    /// Checks that the options make sense, naming the flag to fix.
+    pub fn check(&self) -> Result<()> {
+        if let Some(f) = self.from {
+            if !f.is_finite() || f < 0.0 {
+                bail!("--from {f}: give a number of env-steps ≥ 0");
+            }
+        }
+        if let Some((lo, hi)) = self.y_range {
+            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                bail!("--y-range {lo},{hi}: give LO,HI with LO < HI (e.g. --y-range -0.2,0.1)");
+            }
+        }
+        if self.smooth == 0 {
+            bail!("--smooth 0: give a window of at least 1 logged value (1 draws the raw curve)");
+        }
+        Ok(())
+    }
+
+    /// `series` with the points before `from` dropped and each curve smoothed; an error names a
+    /// run left with no points.
+    pub fn apply(&self, series: Vec<Series>) -> Result<Vec<Series>> {
+        self.check()?;
+        series
+            .into_iter()
+            .map(|mut s| {
+                if let Some(f) = self.from {
+                    s.points.retain(|p| p.0 >= f);
+                    if s.points.is_empty() {
+                        bail!(
+                            "{}: no points at or after --from {f} env-steps (lower --from)",
+                            s.label
+                        );
+                    }
+                }
+                s.points = smooth(&s.points, self.smooth);
+                Ok(s)
+            })
+            .collect()
+    }
+}
+
+/// Trailing mean over the last `w` points (fewer at the start), x unchanged.
+pub fn smooth(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
+    let w = w.max(1);
+    let mut sum = 0.0;
+    points
+        .iter()
+        .enumerate()
+        .map(|(i, &(x, y))| {
+            sum += y;
+            if i >= w {
+                sum -= points[i - w].1;
+            }
+            (x, sum / (i + 1).min(w) as f64)
+        })
+        .collect()
+}
+
 /// One curve: a label and its (x, y) points.
+#[derive(Clone, Debug, PartialEq)]
 pub struct Series {
     pub label: String,
     pub points: Vec<(f64, f64)>,
@@ -107,8 +179,9 @@ struct Frame {
 }
 
 impl Frame {
-    /// A frame covering every (x, y) in `pts` (y padded by 5 %).
-    fn covering(pts: impl Iterator<Item = (f64, f64)>) -> Frame {
+    /// A frame covering every (x, y) in `pts` (y padded by 5 %), or with exactly the y range
+    /// `y_range` where one is given.
+    fn covering(pts: impl Iterator<Item = (f64, f64)>, y_range: Option<(f64, f64)>) -> Frame {
         let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
         for (x, y) in pts {
             x0 = x0.min(x);
@@ -122,12 +195,18 @@ impl Frame {
         if y1 <= y0 {
             y1 = y0 + 1.0;
         }
-        let pad = 0.05 * (y1 - y0);
+        let (y0, y1) = match y_range {
+            Some(r) => r,
+            None => {
+                let pad = 0.05 * (y1 - y0);
+                (y0 - pad, y1 + pad)
+            }
+        };
         Frame {
             x0,
             x1,
-            y0: y0 - pad,
-            y1: y1 + pad,
+            y0,
+            y1,
             w: 720.0,
             h: 420.0,
             ml: 70.0,
@@ -154,6 +233,13 @@ impl Frame {
             r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="12">"#
         );
         let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
+        // Curves outside a fixed y range stop at the plot's edge.
+        let _ = writeln!(
+            s,
+            r#"<defs><clipPath id="plot-area"><rect x="{ml}" y="{mt}" width="{}" height="{}"/></clipPath></defs>"#,
+            w - ml - mr,
+            h - mt - mb
+        );
         let _ = writeln!(
             s,
             r#"<text x="{}" y="22" text-anchor="middle" font-size="15">{}</text>"#,
@@ -236,9 +322,12 @@ fn xml_escape(t: &str) -> String {
         .replace('>', "&gt;")
 }
 
-/// The chart as SVG text.
-pub fn svg(series: &[Series], title: &str, y_label: &str) -> String {
-    let f = Frame::covering(series.iter().flat_map(|s| s.points.iter().copied()));
+/// The chart as SVG text (y axis: `y_range`, or one covering every point).
+pub fn svg(series: &[Series], title: &str, y_label: &str, y_range: Option<(f64, f64)>) -> String {
+    let f = Frame::covering(
+        series.iter().flat_map(|s| s.points.iter().copied()),
+        y_range,
+    );
     let mut s = f.open(title, y_label);
     for (i, ser) in series.iter().enumerate() {
         let (c, dash) = style(i);
@@ -249,7 +338,7 @@ pub fn svg(series: &[Series], title: &str, y_label: &str) -> String {
             .collect();
         let _ = writeln!(
             s,
-            r#"<polyline fill="none" stroke="{c}" stroke-width="1.6"{dash} points="{}"/>"#,
+            r#"<polyline fill="none" stroke="{c}" stroke-width="1.6"{dash} clip-path="url(#plot-area)" points="{}"/>"#,
             path.join(" ")
         );
         f.legend(&mut s, i, &ser.label);
@@ -322,11 +411,14 @@ pub fn band(label: &str, curves: &[Vec<(f64, f64)>]) -> BandSeries {
 /// The across-seed chart as SVG text: per series a translucent ±std band and the mean line;
 /// the legend says how many seeds each series has.
 pub fn svg_banded(series: &[BandSeries], title: &str, y_label: &str) -> String {
-    let f = Frame::covering(series.iter().flat_map(|s| {
-        s.points
-            .iter()
-            .flat_map(|&(x, m, sd)| [(x, m - sd), (x, m + sd)])
-    }));
+    let f = Frame::covering(
+        series.iter().flat_map(|s| {
+            s.points
+                .iter()
+                .flat_map(|&(x, m, sd)| [(x, m - sd), (x, m + sd)])
+        }),
+        None,
+    );
     let mut s = f.open(title, y_label);
     for (i, ser) in series.iter().enumerate() {
         let (c, dash) = style(i);
@@ -346,7 +438,7 @@ pub fn svg_banded(series: &[BandSeries], title: &str, y_label: &str) -> String {
         let poly: Vec<String> = upper.chain(lower).collect();
         let _ = writeln!(
             s,
-            r#"<polygon fill="{c}" fill-opacity="0.18" stroke="none" points="{}"/>"#,
+            r#"<polygon fill="{c}" fill-opacity="0.18" stroke="none" clip-path="url(#plot-area)" points="{}"/>"#,
             poly.join(" ")
         );
         let line: Vec<String> = ser
@@ -356,7 +448,7 @@ pub fn svg_banded(series: &[BandSeries], title: &str, y_label: &str) -> String {
             .collect();
         let _ = writeln!(
             s,
-            r#"<polyline fill="none" stroke="{c}" stroke-width="1.6"{dash} points="{}"/>"#,
+            r#"<polyline fill="none" stroke="{c}" stroke-width="1.6"{dash} clip-path="url(#plot-area)" points="{}"/>"#,
             line.join(" ")
         );
         let n = ser.seeds;
@@ -370,10 +462,16 @@ pub fn svg_banded(series: &[BandSeries], title: &str, y_label: &str) -> String {
     s
 }
 
-/// Load, draw and write atomically.
-pub fn plot(runs: &[PathBuf], y: &str, title: Option<&str>, out: &Path) -> Result<()> {
-    let series = load(runs, y)?;
-    let text = svg(&series, title.unwrap_or(y), y);
+/// Load, cut and smooth as `view` says, draw and write atomically.
+pub fn plot(runs: &[PathBuf], y: &str, title: Option<&str>, view: &View, out: &Path) -> Result<()> {
+    view.check()?;
+    let series = view.apply(load(runs, y)?)?;
+    let label = if view.smooth > 1 {
+        format!("{y} (mean of the last {} logged)", view.smooth)
+    } else {
+        y.to_string()
+    };
+    let text = svg(&series, title.unwrap_or(y), &label, view.y_range);
     crate::train::checkpoint::write_file_atomic(out, text.as_bytes())
         .with_context(|| format!("writing {}", out.display()))
 }
@@ -394,7 +492,7 @@ mod tests {
                 points: vec![(0.0, 0.5), (5.0, 3.0), (10.0, 1.5)],
             },
         ];
-        let out = svg(&s, "t", "y");
+        let out = svg(&s, "t", "y", None);
         assert_eq!(out.matches("<polyline").count(), 2);
         assert!(out.contains(">a</text>") && out.contains(">b</text>"));
         assert_eq!(ticks(0.0, 10.0, 5), vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0]);
@@ -442,6 +540,69 @@ mod tests {
     }
 
     #[test]
+    fn view_cuts_smooths_and_fixes_the_y_axis() {
+        let run = |label: &str| Series {
+            label: label.into(),
+            points: vec![(0.0, -1.0), (10.0, 1.0), (20.0, 3.0), (30.0, 5.0)],
+        };
+        let v = View {
+            from: Some(10.0),
+            y_range: None,
+            smooth: 2,
+        };
+        let out = v.apply(vec![run("a")]).unwrap();
+        // x = 0 dropped; then the mean of the last two kept values (one at the start).
+        assert_eq!(out[0].points, vec![(10.0, 1.0), (20.0, 2.0), (30.0, 4.0)]);
+        assert_eq!(
+            smooth(&[(0.0, 1.0), (1.0, 3.0), (2.0, 8.0)], 1)[2],
+            (2.0, 8.0)
+        );
+        assert_eq!(
+            smooth(&[(0.0, 1.0), (1.0, 3.0), (2.0, 8.0)], 9)[2],
+            (2.0, 4.0)
+        );
+
+        let late = View {
+            from: Some(31.0),
+            smooth: 1,
+            ..View::default()
+        };
+        let e = late.apply(vec![run("short")]).unwrap_err().to_string();
+        assert!(e.contains("short") && e.contains("--from 31"), "{e}");
+
+        for bad in [
+            View {
+                smooth: 0,
+                ..View::default()
+            },
+            View {
+                from: Some(-1.0),
+                smooth: 1,
+                ..View::default()
+            },
+            View {
+                y_range: Some((0.1, -0.2)),
+                smooth: 1,
+                ..View::default()
+            },
+        ] {
+            assert!(bad.check().is_err(), "{bad:?} passed");
+        }
+
+        // A fixed y range: its ends are the axis ends (no padding), a point above it is drawn
+        // above the plot's top edge and clipped there.
+        let svg_text = svg(&[run("a")], "t", "y", Some((0.0, 2.0)));
+        assert!(svg_text.contains(r#"clipPath id="plot-area""#));
+        assert_eq!(
+            svg_text.matches(r#"clip-path="url(#plot-area)""#).count(),
+            1
+        );
+        let f = Frame::covering([(0.0, -1.0), (30.0, 5.0)].into_iter(), Some((0.0, 2.0)));
+        assert_eq!((f.y0, f.y1), (0.0, 2.0));
+        assert!(f.py(5.0) < f.mt && f.py(0.0) == f.h - f.mb);
+    }
+
+    #[test]
     fn many_series_get_dashes_once_colours_repeat() {
         let s: Vec<Series> = (0..10)
             .map(|i| Series {
@@ -449,7 +610,7 @@ mod tests {
                 points: vec![(0.0, i as f64), (1.0, 1.0)],
             })
             .collect();
-        let out = svg(&s, "t", "y");
+        let out = svg(&s, "t", "y", None);
         assert_eq!(out.matches("<polyline").count(), 10);
         // Series 8 and 9 reuse colours 0 and 1 with a dash pattern (lines and legend).
         assert_eq!(out.matches("stroke-dasharray").count(), 4);
