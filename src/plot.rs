@@ -120,7 +120,7 @@ pub fn load(runs: &[PathBuf], y: &str) -> Result<Vec<Series>> {
 }
 
 /// "Nice" tick values covering [lo, hi].
-fn ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
+fn ticks(lo: f64, hi: f64, n: usize) -> (Vec<f64>, f64) {
     let span = (hi - lo).max(1e-12);
     let raw = span / n as f64;
     let mag = 10f64.powf(raw.log10().floor());
@@ -129,16 +129,25 @@ fn ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
         .map(|m| m * mag)
         .find(|s| *s >= raw)
         .unwrap_or(10.0 * mag);
-    let mut t = (lo / step).ceil() * step;
-    let mut v = Vec::new();
-    while t <= hi + 1e-9 * span {
-        v.push(t);
-        t += step;
-    }
-    v
+    // Multiples of the step, each computed afresh (a running sum drifts: 0 came out as -1e-17,
+    // drawn "-0.000"), and a value within rounding of 0 is 0.
+    let first = (lo / step - 1e-9).ceil() as i64;
+    let v = (first..)
+        .map(|k| k as f64 * step)
+        .take_while(|t| *t <= hi + 1e-9 * span)
+        .map(|t| if t.abs() < 1e-9 * step { 0.0 } else { t })
+        .collect();
+    (v, step)
 }
 
-fn fmt_tick(v: f64) -> String {
+/// Decimals that tell ticks `step` apart (0.05 → 2, 0.1 → 1, 2 → 0).
+fn tick_decimals(step: f64) -> usize {
+    (-step.log10() - 1e-9).ceil().clamp(0.0, 9.0) as usize
+}
+
+/// A tick label; below 1 000, with the decimals its tick step `step` needs, so every label
+/// of an axis has the same number of decimals.
+fn fmt_tick(v: f64, step: f64) -> String {
     let a = v.abs();
     if a >= 1e6 {
         format!("{:.1}M", v / 1e6)
@@ -150,10 +159,8 @@ fn fmt_tick(v: f64) -> String {
         } else {
             format!("{k:.1}k")
         }
-    } else if a == 0.0 || a >= 1.0 {
-        format!("{v:.1}")
     } else {
-        format!("{v:.3}")
+        format!("{v:.*}", tick_decimals(step))
     }
 }
 
@@ -246,17 +253,19 @@ impl Frame {
             w / 2.0,
             xml_escape(title)
         );
-        for t in ticks(self.x0, self.x1, 6) {
+        let (xt, xstep) = ticks(self.x0, self.x1, 6);
+        for t in xt {
             let x = self.px(t);
             let _ = writeln!(
                 s,
                 r##"<line x1="{x:.1}" y1="{mt}" x2="{x:.1}" y2="{}" stroke="#eee"/><text x="{x:.1}" y="{}" text-anchor="middle">{}</text>"##,
                 h - mb,
                 h - mb + 16.0,
-                fmt_tick(t)
+                fmt_tick(t, xstep)
             );
         }
-        for t in ticks(self.y0, self.y1, 6) {
+        let (yt, ystep) = ticks(self.y0, self.y1, 6);
+        for t in yt {
             let y = self.py(t);
             let _ = writeln!(
                 s,
@@ -264,7 +273,7 @@ impl Frame {
                 w - mr,
                 ml - 6.0,
                 y + 4.0,
-                fmt_tick(t)
+                fmt_tick(t, ystep)
             );
         }
         let _ = writeln!(
@@ -495,10 +504,26 @@ mod tests {
         let out = svg(&s, "t", "y", None);
         assert_eq!(out.matches("<polyline").count(), 2);
         assert!(out.contains(">a</text>") && out.contains(">b</text>"));
-        assert_eq!(ticks(0.0, 10.0, 5), vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0]);
-        assert_eq!(fmt_tick(1000.0), "1k");
-        assert_eq!(fmt_tick(1200.0), "1.2k");
-        assert_eq!(fmt_tick(2.5e6), "2.5M");
+        assert_eq!(ticks(0.0, 10.0, 5).0, vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0]);
+        assert_eq!(fmt_tick(1000.0, 200.0), "1k");
+        assert_eq!(fmt_tick(1200.0, 200.0), "1.2k");
+        assert_eq!(fmt_tick(2.5e6, 5e5), "2.5M");
+    }
+
+    #[test]
+    fn tick_labels_share_their_decimals_and_zero_has_no_sign() {
+        // A range whose running sum of steps used to land on -1e-17 at 0.
+        let (t, step) = ticks(-0.15, 0.1, 6);
+        assert_eq!(step, 0.05);
+        let labels: Vec<String> = t.iter().map(|&v| fmt_tick(v, step)).collect();
+        assert_eq!(labels, ["-0.15", "-0.10", "-0.05", "0.00", "0.05", "0.10"]);
+        assert!(t.contains(&0.0));
+        let (t, step) = ticks(-1.19, 0.1, 6);
+        assert_eq!(step, 0.5);
+        let labels: Vec<String> = t.iter().map(|&v| fmt_tick(v, step)).collect();
+        assert_eq!(labels, ["-1.0", "-0.5", "0.0"]);
+        assert_eq!(fmt_tick(3.0, 1.0), "3");
+        assert_eq!(fmt_tick(0.5, 0.5), "0.5");
     }
 
     #[test]
