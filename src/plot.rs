@@ -129,13 +129,12 @@ fn ticks(lo: f64, hi: f64, n: usize) -> (Vec<f64>, f64) {
         .map(|m| m * mag)
         .find(|s| *s >= raw)
         .unwrap_or(10.0 * mag);
-    // Multiples of the step, each computed afresh (a running sum drifts: 0 came out as -1e-17,
-    // drawn "-0.000"), and a value within rounding of 0 is 0.
+    // Multiples of the step, each computed afresh: a running sum drifts (0 came out as -1e-17,
+    // drawn "-0.000"), while k = 0 gives exactly 0.
     let first = (lo / step - 1e-9).ceil() as i64;
     let v = (first..)
         .map(|k| k as f64 * step)
         .take_while(|t| *t <= hi + 1e-9 * span)
-        .map(|t| if t.abs() < 1e-9 * step { 0.0 } else { t })
         .collect();
     (v, step)
 }
@@ -473,7 +472,6 @@ pub fn svg_banded(series: &[BandSeries], title: &str, y_label: &str) -> String {
 
 /// Load, cut and smooth as `view` says, draw and write atomically.
 pub fn plot(runs: &[PathBuf], y: &str, title: Option<&str>, view: &View, out: &Path) -> Result<()> {
-    view.check()?;
     let series = view.apply(load(runs, y)?)?;
     let label = if view.smooth > 1 {
         format!("{y} (mean of the last {} logged)", view.smooth)
