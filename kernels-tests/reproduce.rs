@@ -452,6 +452,34 @@ fn collect_over_disjoint_seeds_equals_one_folder_with_both() {
     }
     assert!(t.contains("(5 of 10 cells here)"), "{t}");
 
+    // The curves' view: each seed's curve cut at --from and smoothed before the mean, on a
+    // fixed y axis (tiny PP trains 1 280 env-steps); a --from past every cell's end names one.
+    let viewed = tmp("collect-viewed");
+    let mut v = c.clone();
+    v.out = viewed.clone();
+    v.view = ac2c_gpu::plot::View {
+        from: Some(640.0),
+        y_range: Some((-4.0, 4.0)),
+        smooth: 3,
+    };
+    without_backend(&v).unwrap();
+    let cv = curve(&viewed);
+    assert_ne!(cv, curve(&merged));
+    assert!(cv.contains("(mean of the last 3 logged)"), "{cv}");
+    assert!(
+        cv.contains(">-4</text>") && cv.contains(">4</text>"),
+        "{cv}"
+    );
+    assert!(cv.contains("(2 seeds)"), "{cv}");
+    let mut late = v.clone();
+    late.view.from = Some(1e9);
+    let e = format!("{:#}", without_backend(&late).unwrap_err());
+    assert!(e.contains("cell pp-") && e.contains("--from"), "{e}");
+    let mut zero = v.clone();
+    zero.view.smooth = 0;
+    let e = format!("{:#}", without_backend(&zero).unwrap_err());
+    assert!(e.contains("--smooth 0"), "{e}");
+
     // A folder that is not a results folder, and cells made with another budget.
     let mut bad = c.clone();
     bad.collect = vec![a.clone(), a.join("cells")];
@@ -467,7 +495,7 @@ fn collect_over_disjoint_seeds_equals_one_folder_with_both() {
         e.contains("another config") && e.contains("config.toml"),
         "{e}"
     );
-    for d in [&whole, &a, &b, &merged, &partial] {
+    for d in [&whole, &a, &b, &merged, &partial, &viewed] {
         let _ = std::fs::remove_dir_all(d);
     }
 }

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
-use clap::{Parser, Subcommand, ValueEnum};
+use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use ac2c_gpu::bench;
 use ac2c_gpu::bench_envs;
@@ -120,15 +120,8 @@ enum Cmd {
         y: String,
         #[arg(long)]
         title: Option<String>,
-        /// Start at this many env-steps (hides early exploration, which sets the y range).
-        #[arg(long)]
-        from: Option<f64>,
-        /// A fixed y axis, LO,HI (e.g. --y-range -0.2,0.1); lines outside it are clipped.
-        #[arg(long, allow_hyphen_values = true, value_parser = parse_range)]
-        y_range: Option<(f64, f64)>,
-        /// Draw the mean of the last W logged values at each point (1: raw).
-        #[arg(long, default_value_t = 1)]
-        smooth: usize,
+        #[command(flatten)]
+        view: ViewArgs,
         #[arg(long, default_value = "curves.svg")]
         out: PathBuf,
     },
@@ -217,6 +210,9 @@ enum Cmd {
         /// No progress bar for each cell's training.
         #[arg(long)]
         quiet: bool,
+        /// How the curves are drawn (each seed's curve is cut and smoothed before the mean).
+        #[command(flatten)]
+        view: ViewArgs,
     },
     /// Measure kernels (`bench kernels`) or envs (`bench envs`) on this machine.
     Bench {
@@ -310,7 +306,31 @@ enum BenchSuite {
     },
 }
 
-/// `LO,HI` of `plot --y-range`.
+/// What a training-curve chart shows (`plot`, and the curves of `reproduce`).
+#[derive(Args)]
+struct ViewArgs {
+    /// Start the curves at this many env-steps (hides early exploration, which sets the y range).
+    #[arg(long)]
+    from: Option<f64>,
+    /// A fixed y axis, LO,HI (e.g. --y-range -0.2,0.1); lines outside it are clipped.
+    #[arg(long, allow_hyphen_values = true, value_parser = parse_range)]
+    y_range: Option<(f64, f64)>,
+    /// Draw the mean of the last W logged values at each point (1: raw).
+    #[arg(long, default_value_t = 1)]
+    smooth: usize,
+}
+
+impl From<ViewArgs> for ac2c_gpu::plot::View {
+    fn from(v: ViewArgs) -> Self {
+        ac2c_gpu::plot::View {
+            from: v.from,
+            y_range: v.y_range,
+            smooth: v.smooth,
+        }
+    }
+}
+
+/// `LO,HI` of `--y-range`.
 fn parse_range(s: &str) -> Result<(f64, f64), String> {
     let bad = || format!("`{s}`: give LO,HI, two numbers with LO < HI (e.g. -0.2,0.1)");
     let (lo, hi) = s.split_once(',').ok_or_else(bad)?;
@@ -474,17 +494,10 @@ fn run_cli(cli: Cli) -> Result<()> {
             runs,
             y,
             title,
-            from,
-            y_range,
-            smooth,
+            view,
             out,
         } => {
-            let view = ac2c_gpu::plot::View {
-                from,
-                y_range,
-                smooth,
-            };
-            ac2c_gpu::plot::plot(&runs, &y, title.as_deref(), &view, &out)?;
+            ac2c_gpu::plot::plot(&runs, &y, title.as_deref(), &view.into(), &out)?;
             println!("wrote {}", out.display());
             Ok(())
         }
@@ -499,6 +512,7 @@ fn run_cli(cli: Cli) -> Result<()> {
             cell,
             collect,
             quiet,
+            view,
         } => {
             let device_name = match device {
                 DeviceArg::Auto => "auto",
@@ -524,6 +538,7 @@ fn run_cli(cli: Cli) -> Result<()> {
                     .collect::<Vec<_>>()
                     .join(" "),
                 progress: !quiet,
+                view: view.into(),
             };
             if args.emit_jobs || !args.collect.is_empty() {
                 ac2c_gpu::reproduce::without_backend(&args)?;
@@ -918,7 +933,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn plot_y_range_parses_lo_hi_and_rejects_the_rest() {
+    fn view_flags_parse_for_plot_and_reproduce_and_reject_a_bad_range() {
         assert_eq!(parse_range("-0.2,0.1"), Ok((-0.2, 0.1)));
         assert_eq!(parse_range(" 0 , 1e-1 "), Ok((0.0, 0.1)));
         for bad in ["0.1,-0.2", "1,1", "0.1", "a,1", "0,inf", ""] {
@@ -929,8 +944,36 @@ mod tests {
         let cli = Cli::try_parse_from(["ac2c-gpu", "plot", "runs/a", "--y-range", "-0.2,0.1"])
             .expect("parses");
         match cli.cmd {
-            Cmd::Plot { y_range, .. } => assert_eq!(y_range, Some((-0.2, 0.1))),
+            Cmd::Plot { view, .. } => assert_eq!(view.y_range, Some((-0.2, 0.1))),
             _ => panic!("not plot"),
+        }
+        // reproduce takes the same view of its curves.
+        let cli = Cli::try_parse_from([
+            "ac2c-gpu",
+            "reproduce",
+            "--table",
+            "3",
+            "--from",
+            "50000",
+            "--smooth",
+            "5",
+            "--y-range",
+            "-0.2,0.1",
+        ])
+        .expect("parses");
+        match cli.cmd {
+            Cmd::Reproduce { view, .. } => {
+                let v = ac2c_gpu::plot::View::from(view);
+                assert_eq!(
+                    v,
+                    ac2c_gpu::plot::View {
+                        from: Some(50000.0),
+                        y_range: Some((-0.2, 0.1)),
+                        smooth: 5
+                    }
+                );
+            }
+            _ => panic!("not reproduce"),
         }
     }
 }

@@ -10,9 +10,10 @@ use anyhow::{bail, Context, Result};
 
 use crate::train::metrics::read_jsonl;
 
-/// What `plot` draws beyond the curves themselves: the part of training shown, a fixed y range
-/// and a smoothing window.
-#[derive(Clone, Debug, Default, PartialEq)]
+/// What a chart of training curves shows beyond the curves themselves (`plot`, and the curves
+/// `reproduce` writes): the part of training shown, a fixed y range and a smoothing window. The
+/// default shows every raw point on a y axis that covers them.
+#[derive(Clone, Debug, PartialEq)]
 pub struct View {
     /// Drop points logged before this many env-steps (hides early exploration).
     pub from: Option<f64>,
@@ -22,7 +23,26 @@ pub struct View {
     pub smooth: usize,
 }
 
+impl Default for View {
+    fn default() -> Self {
+        View {
+            from: None,
+            y_range: None,
+            smooth: 1,
+        }
+    }
+}
+
 impl View {
+    /// The y axis label of metric `y`, naming the smoothing where there is one.
+    pub fn y_label(&self, y: &str) -> String {
+        if self.smooth > 1 {
+            format!("{y} (mean of the last {} logged)", self.smooth)
+        } else {
+            y.to_string()
+        }
+    }
+
     /// Checks that the options make sense, naming the flag to fix.
     pub fn check(&self) -> Result<()> {
         if let Some(f) = self.from {
@@ -417,15 +437,21 @@ pub fn band(label: &str, curves: &[Vec<(f64, f64)>]) -> BandSeries {
 }
 
 /// The across-seed chart as SVG text: per series a translucent ±std band and the mean line;
-/// the legend says how many seeds each series has.
-pub fn svg_banded(series: &[BandSeries], title: &str, y_label: &str) -> String {
+/// the legend says how many seeds each series has (y axis: `y_range`, or one covering every
+/// band).
+pub fn svg_banded(
+    series: &[BandSeries],
+    title: &str,
+    y_label: &str,
+    y_range: Option<(f64, f64)>,
+) -> String {
     let f = Frame::covering(
         series.iter().flat_map(|s| {
             s.points
                 .iter()
                 .flat_map(|&(x, m, sd)| [(x, m - sd), (x, m + sd)])
         }),
-        None,
+        y_range,
     );
     let mut s = f.open(title, y_label);
     for (i, ser) in series.iter().enumerate() {
@@ -473,12 +499,7 @@ pub fn svg_banded(series: &[BandSeries], title: &str, y_label: &str) -> String {
 /// Load, cut and smooth as `view` says, draw and write atomically.
 pub fn plot(runs: &[PathBuf], y: &str, title: Option<&str>, view: &View, out: &Path) -> Result<()> {
     let series = view.apply(load(runs, y)?)?;
-    let label = if view.smooth > 1 {
-        format!("{y} (mean of the last {} logged)", view.smooth)
-    } else {
-        y.to_string()
-    };
-    let text = svg(&series, title.unwrap_or(y), &label, view.y_range);
+    let text = svg(&series, title.unwrap_or(y), &view.y_label(y), view.y_range);
     crate::train::checkpoint::write_file_atomic(out, text.as_bytes())
         .with_context(|| format!("writing {}", out.display()))
 }
@@ -555,7 +576,7 @@ mod tests {
             band("y", &[vec![(0.0, 0.0), (1.0, 1.0)]]),
             band("z", &[]),
         ];
-        let out = svg_banded(&s, "t <1>", "y");
+        let out = svg_banded(&s, "t <1>", "y", None);
         assert_eq!(out.matches("<polygon").count(), 2);
         assert_eq!(out.matches("<polyline").count(), 2);
         assert!(out.contains("x (2 seeds)") && out.contains("y (1 seed)"));

@@ -515,6 +515,9 @@ pub struct ReproduceArgs {
     pub command: String,
     /// Show each training run's progress bar.
     pub progress: bool,
+    /// `--from`, `--y-range`, `--smooth`: how the curves are drawn (each seed's curve is cut and
+    /// smoothed before the seeds' mean and std are taken).
+    pub view: crate::plot::View,
 }
 
 impl ReproduceArgs {
@@ -535,6 +538,7 @@ impl ReproduceArgs {
                 out.display()
             ),
             progress: false,
+            view: crate::plot::View::default(),
         }
     }
 }
@@ -602,6 +606,8 @@ fn plan(args: &ReproduceArgs) -> Result<Plan> {
         "--seeds {} must be ≥ 1 (seeds 1..=S are run)",
         args.seeds
     );
+    // Before any training: a bad curve option would otherwise fail only once every cell is done.
+    args.view.check()?;
     let mut keys: Vec<Key> = Vec::new();
     for t in &tables {
         for k in t.keys(budget)? {
@@ -1454,8 +1460,17 @@ fn write_outputs(
             for (label, key) in series {
                 let mut curves = Vec::new();
                 for seed in 1..=args.seeds {
-                    if let Some((dir, _)) = found.get(&key.cell(seed).id()) {
-                        curves.push(cell_curve(dir, metric)?);
+                    let id = key.cell(seed).id();
+                    if let Some((dir, _)) = found.get(&id) {
+                        let points = cell_curve(dir, metric)?;
+                        if points.is_empty() {
+                            continue; // no metrics.jsonl: the band counts the seeds it has
+                        }
+                        let cut = args.view.apply(vec![crate::plot::Series {
+                            label: format!("cell {id}"),
+                            points,
+                        }])?;
+                        curves.extend(cut.into_iter().map(|c| c.points));
                     }
                 }
                 bands.push(crate::plot::band(&label, &curves));
@@ -1468,7 +1483,8 @@ fn write_outputs(
                     task.kind(),
                     b.name
                 ),
-                y_label,
+                &args.view.y_label(y_label),
+                args.view.y_range,
             );
             let path =
                 args.out
