@@ -141,6 +141,10 @@ pub fn load(runs: &[PathBuf], y: &str) -> Result<Vec<Series>> {
 
 /// "Nice" tick values covering [lo, hi].
 fn ticks(lo: f64, hi: f64, n: usize) -> (Vec<f64>, f64) {
+    assert!(
+        lo.is_finite() && hi.is_finite(),
+        "ticks of a non-finite axis {lo}..{hi}"
+    );
     let span = (hi - lo).max(1e-12);
     let raw = span / n as f64;
     let mag = 10f64.powf(raw.log10().floor());
@@ -205,15 +209,19 @@ struct Frame {
 }
 
 impl Frame {
-    /// A frame covering every (x, y) in `pts` (y padded by 5 %), or with exactly the y range
-    /// `y_range` where one is given.
+    /// A frame covering every finite (x, y) in `pts` (y padded by 5 %), or with exactly the y
+    /// range `y_range` where one is given; with no such point, the unit square (an empty chart).
     fn covering(pts: impl Iterator<Item = (f64, f64)>, y_range: Option<(f64, f64)>) -> Frame {
         let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-        for (x, y) in pts {
+        for (x, y) in pts.filter(|(x, y)| x.is_finite() && y.is_finite()) {
             x0 = x0.min(x);
             x1 = x1.max(x);
             y0 = y0.min(y);
             y1 = y1.max(y);
+        }
+        if x0 > x1 {
+            // Nothing to cover: f64::MAX as an axis end made `ticks` count to i64::MAX.
+            (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
         }
         if x1 <= x0 {
             x1 = x0 + 1.0;
@@ -581,6 +589,29 @@ mod tests {
         assert_eq!(out.matches("<polyline").count(), 2);
         assert!(out.contains("x (2 seeds)") && out.contains("y (1 seed)"));
         assert!(out.contains("z (no data)") && out.contains("t &lt;1&gt;"));
+    }
+
+    #[test]
+    fn a_chart_with_no_points_is_drawn_empty() {
+        // `reproduce --collect` of cells without their run folders gives every band no data;
+        // this once counted ticks up to i64::MAX (memory exhausted).
+        let out = svg_banded(&[band("a", &[]), band("b", &[vec![]])], "t", "y", None);
+        assert!(out.contains("a (no data)") && out.contains("b (no data)"));
+        assert_eq!(out.matches("<polygon").count(), 0);
+        assert!(
+            out.contains(">0.0</text>") && out.contains(">1.0</text>"),
+            "{out}"
+        );
+        let out = svg(&[], "t", "y", Some((-0.2, 0.1)));
+        assert!(
+            out.contains(">-0.2</text>") && out.contains(">0.1</text>"),
+            "{out}"
+        );
+        let nan = Series {
+            label: "n".into(),
+            points: vec![(f64::NAN, 1.0), (0.0, f64::INFINITY)],
+        };
+        assert!(svg(&[nan], "t", "y", None).contains(">1.0</text>"));
     }
 
     #[test]

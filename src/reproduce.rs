@@ -1475,6 +1475,13 @@ fn write_outputs(
                 }
                 bands.push(crate::plot::band(&label, &curves));
             }
+            if bands.iter().all(|b| b.points.is_empty()) {
+                println!(
+                    "note: curves of {} {} are empty: none of its cells has run/metrics.jsonl",
+                    table.stem(),
+                    task.kind()
+                );
+            }
             let svg = crate::plot::svg_banded(
                 &bands,
                 &format!(
