@@ -212,17 +212,16 @@ impl Frame {
     /// A frame covering every finite (x, y) in `pts` (y padded by 5 %), or with exactly the y
     /// range `y_range` where one is given; with no such point, the unit square (an empty chart).
     fn covering(pts: impl Iterator<Item = (f64, f64)>, y_range: Option<(f64, f64)>) -> Frame {
-        let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-        for (x, y) in pts.filter(|(x, y)| x.is_finite() && y.is_finite()) {
-            x0 = x0.min(x);
-            x1 = x1.max(x);
-            y0 = y0.min(y);
-            y1 = y1.max(y);
-        }
-        if x0 > x1 {
-            // Nothing to cover: f64::MAX as an axis end made `ticks` count to i64::MAX.
-            (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
-        }
+        // No sentinel ends: f64::MAX as an axis end once made `ticks` count to i64::MAX.
+        let (x0, mut x1, y0, mut y1) = pts
+            .filter(|(x, y)| x.is_finite() && y.is_finite())
+            .fold(None, |b: Option<(f64, f64, f64, f64)>, (x, y)| {
+                Some(match b {
+                    None => (x, x, y, y),
+                    Some((x0, x1, y0, y1)) => (x0.min(x), x1.max(x), y0.min(y), y1.max(y)),
+                })
+            })
+            .unwrap_or((0.0, 1.0, 0.0, 1.0));
         if x1 <= x0 {
             x1 = x0 + 1.0;
         }

@@ -1458,21 +1458,27 @@ fn write_outputs(
             let (metric, y_label) = task.curve_metric();
             let mut bands = Vec::new();
             for (label, key) in series {
-                let mut curves = Vec::new();
+                let mut seeds = Vec::new();
                 for seed in 1..=args.seeds {
                     let id = key.cell(seed).id();
                     if let Some((dir, _)) = found.get(&id) {
                         let points = cell_curve(dir, metric)?;
-                        if points.is_empty() {
-                            continue; // no metrics.jsonl: the band counts the seeds it has
+                        // No metrics.jsonl: the band counts the seeds it has.
+                        if !points.is_empty() {
+                            seeds.push(crate::plot::Series {
+                                label: format!("cell {id}"),
+                                points,
+                            });
                         }
-                        let cut = args.view.apply(vec![crate::plot::Series {
-                            label: format!("cell {id}"),
-                            points,
-                        }])?;
-                        curves.extend(cut.into_iter().map(|c| c.points));
                     }
                 }
+                // Each seed's curve is cut and smoothed on its own, before the mean.
+                let curves: Vec<_> = args
+                    .view
+                    .apply(seeds)?
+                    .into_iter()
+                    .map(|s| s.points)
+                    .collect();
                 bands.push(crate::plot::band(&label, &curves));
             }
             if bands.iter().all(|b| b.points.is_empty()) {
