@@ -206,12 +206,55 @@ struct Frame {
     mr: f64,
     mt: f64,
     mb: f64,
+    /// The y label, on one line or, where it is longer than the axis, two ([`y_label_lines`]).
+    y_lines: Vec<String>,
+}
+
+/// Left margin of the plot with a one-line y label, and what each further line adds.
+const MARGIN_LEFT: f64 = 70.0;
+const Y_LINE_STEP: f64 = 14.0;
+/// Estimated width of one character of the 12 px sans-serif labels (0.55 em, a little above the
+/// average of lowercase text, so an estimate that fits does fit).
+const CHAR_PX: f64 = 6.6;
+
+/// `label` as the lines of a y axis `room` pixels long: one line where it fits, else two, split
+/// before a parenthesis where both halves then fit (the metric on the first line, the view's
+/// note on the second), else at the space that makes the longer line shortest (a word longer
+/// than the axis is left long).
+fn y_label_lines(label: &str, room: f64) -> Vec<String> {
+    let fits = |t: &str| t.chars().count() as f64 * CHAR_PX <= room;
+    if fits(label) {
+        return vec![label.to_string()];
+    }
+    let longer = |&i: &usize| {
+        label[..i]
+            .chars()
+            .count()
+            .max(label[i + 1..].chars().count())
+    };
+    let spaces: Vec<usize> = label.match_indices(' ').map(|(i, _)| i).collect();
+    let split = spaces
+        .iter()
+        .copied()
+        .filter(|&i| label[i + 1..].starts_with('(') && fits(&label[..i]) && fits(&label[i + 1..]))
+        .min_by_key(longer)
+        .or_else(|| spaces.iter().copied().min_by_key(longer));
+    match split {
+        Some(i) => vec![label[..i].to_string(), label[i + 1..].to_string()],
+        None => vec![label.to_string()],
+    }
 }
 
 impl Frame {
     /// A frame covering every finite (x, y) in `pts` (y padded by 5 %), or with exactly the y
     /// range `y_range` where one is given; with no such point, the unit square (an empty chart).
-    fn covering(pts: impl Iterator<Item = (f64, f64)>, y_range: Option<(f64, f64)>) -> Frame {
+    /// `y_label` is drawn beside the axis, on two lines where it is longer than the axis (the
+    /// plot then starts further right).
+    fn covering(
+        pts: impl Iterator<Item = (f64, f64)>,
+        y_range: Option<(f64, f64)>,
+        y_label: &str,
+    ) -> Frame {
         // No sentinel ends: f64::MAX as an axis end once made `ticks` count to i64::MAX.
         let (x0, mut x1, y0, mut y1) = pts
             .filter(|(x, y)| x.is_finite() && y.is_finite())
@@ -242,11 +285,20 @@ impl Frame {
             y1,
             w: 720.0,
             h: 420.0,
-            ml: 70.0,
+            ml: MARGIN_LEFT,
             mr: 20.0,
             mt: 40.0,
             mb: 50.0,
+            y_lines: Vec::new(),
         }
+        .with_y_label(y_label)
+    }
+
+    /// The frame with `label` laid out along its y axis, and room left for its lines.
+    fn with_y_label(mut self, label: &str) -> Frame {
+        self.y_lines = y_label_lines(label, self.h - self.mt - self.mb);
+        self.ml = MARGIN_LEFT + Y_LINE_STEP * (self.y_lines.len() - 1) as f64;
+        self
     }
 
     fn px(&self, x: f64) -> f64 {
@@ -258,7 +310,7 @@ impl Frame {
     }
 
     /// The SVG header, title, grid, ticks, box and axis labels.
-    fn open(&self, title: &str, y_label: &str) -> String {
+    fn open(&self, title: &str) -> String {
         let (w, h, ml, mr, mt, mb) = (self.w, self.h, self.ml, self.mr, self.mt, self.mb);
         let mut s = String::new();
         let _ = writeln!(
@@ -314,12 +366,15 @@ impl Frame {
             (ml + w - mr) / 2.0,
             h - 12.0
         );
-        let _ = writeln!(
-            s,
-            r#"<text transform="translate(16 {}) rotate(-90)" text-anchor="middle">{}</text>"#,
-            (mt + h - mb) / 2.0,
-            xml_escape(y_label)
-        );
+        for (i, line) in self.y_lines.iter().enumerate() {
+            let _ = writeln!(
+                s,
+                r#"<text transform="translate({} {}) rotate(-90)" text-anchor="middle">{}</text>"#,
+                16.0 + Y_LINE_STEP * i as f64,
+                (mt + h - mb) / 2.0,
+                xml_escape(line)
+            );
+        }
         s
     }
 
@@ -362,8 +417,9 @@ pub fn svg(series: &[Series], title: &str, y_label: &str, y_range: Option<(f64, 
     let f = Frame::covering(
         series.iter().flat_map(|s| s.points.iter().copied()),
         y_range,
+        y_label,
     );
-    let mut s = f.open(title, y_label);
+    let mut s = f.open(title);
     for (i, ser) in series.iter().enumerate() {
         let (c, dash) = style(i);
         let path: Vec<String> = ser
@@ -459,8 +515,9 @@ pub fn svg_banded(
                 .flat_map(|&(x, m, sd)| [(x, m - sd), (x, m + sd)])
         }),
         y_range,
+        y_label,
     );
-    let mut s = f.open(title, y_label);
+    let mut s = f.open(title);
     for (i, ser) in series.iter().enumerate() {
         let (c, dash) = style(i);
         if ser.points.is_empty() {
@@ -671,7 +728,11 @@ mod tests {
             svg_text.matches(r#"clip-path="url(#plot-area)""#).count(),
             1
         );
-        let f = Frame::covering([(0.0, -1.0), (30.0, 5.0)].into_iter(), Some((0.0, 2.0)));
+        let f = Frame::covering(
+            [(0.0, -1.0), (30.0, 5.0)].into_iter(),
+            Some((0.0, 2.0)),
+            "y",
+        );
         assert_eq!((f.y0, f.y1), (0.0, 2.0));
         assert!(f.py(5.0) < f.mt && f.py(0.0) == f.h - f.mb);
     }
@@ -688,5 +749,84 @@ mod tests {
         assert_eq!(out.matches("<polyline").count(), 10);
         // Series 8 and 9 reuse colours 0 and 1 with a dash pattern (lines and legend).
         assert_eq!(out.matches("stroke-dasharray").count(), 4);
+    }
+
+    #[test]
+    fn a_y_label_longer_than_the_axis_is_drawn_on_two_lines() {
+        let run = Series {
+            label: "a".into(),
+            points: vec![(0.0, 1.0), (10.0, 2.0)],
+        };
+        let labels = |svg: &str| -> Vec<(String, String)> {
+            svg.lines()
+                .filter(|l| l.contains("rotate(-90)"))
+                .map(|l| {
+                    let x = l
+                        .split("translate(")
+                        .nth(1)
+                        .unwrap()
+                        .split(' ')
+                        .next()
+                        .unwrap();
+                    let text = l.split('>').nth(1).unwrap().trim_end_matches("</text");
+                    (x.to_string(), text.to_string())
+                })
+                .collect()
+        };
+        let box_x = |svg: &str| -> String {
+            let l = svg
+                .lines()
+                .find(|l| l.contains(r##"fill="none" stroke="#444""##))
+                .unwrap();
+            l.split("x=\"")
+                .nth(1)
+                .unwrap()
+                .split('"')
+                .next()
+                .unwrap()
+                .to_string()
+        };
+        // The label reproduce draws with --smooth 5: 73 characters, ≈ 480 px on a 330 px axis.
+        let long = "reward per agent-step (training, with noise) (mean of the last 5 logged)";
+        let out = svg(std::slice::from_ref(&run), "t", long, None);
+        let lines = labels(&out);
+        assert_eq!(lines.len(), 2, "{lines:?}");
+        assert_eq!(
+            (lines[0].1.as_str(), lines[1].1.as_str()),
+            (
+                "reward per agent-step (training, with noise)",
+                "(mean of the last 5 logged)"
+            )
+        );
+        for (_, l) in &lines {
+            assert!(
+                l.chars().count() as f64 * CHAR_PX <= 330.0,
+                "{l} is longer than the axis"
+            );
+        }
+        // The second line sits nearer the axis, and the plot moves right to leave it room.
+        assert_eq!((lines[0].0.as_str(), lines[1].0.as_str()), ("16", "30"));
+        assert_eq!(box_x(&out), "84");
+        // The banded chart lays its label out the same way.
+        let band = BandSeries {
+            label: "a".into(),
+            seeds: 2,
+            points: vec![(0.0, 1.0, 0.1), (10.0, 2.0, 0.2)],
+        };
+        assert_eq!(labels(&svg_banded(&[band], "t", long, None)), lines);
+        // A label that fits stays one line at the usual margin.
+        let out = svg(&[run], "t", "reward per agent-step", None);
+        assert_eq!(
+            labels(&out),
+            [("16".to_string(), "reward per agent-step".to_string())]
+        );
+        assert_eq!(box_x(&out), "70");
+        // Without a parenthesis the split balances the two lines; one word longer than the axis
+        // cannot be split and stays one line.
+        assert_eq!(
+            y_label_lines("aaaa bbbb cccc dddd eeee", 66.0),
+            ["aaaa bbbb", "cccc dddd eeee"]
+        );
+        assert_eq!(y_label_lines(&"x".repeat(60), 330.0).len(), 1);
     }
 }
