@@ -6,7 +6,10 @@
 //! by its own blocking. At k ≤ 512 a row of A is at most 2 KiB, so here A is read where it lies:
 //! B is packed once per product into panels of 16 columns ([n/16][k][16], zero padded), and a
 //! 6 × 16 tile of C is twelve AVX2 registers, each row's A value broadcast from memory, one FMA
-//! per register per step of k. The rows are split between the threads in fixed chunks.
+//! per register per step of k. The rows are split between the threads in fixed chunks. Each tile
+//! asks for its lines of C (a software prefetch) before its k loop: C is read (where the product
+//! accumulates) or written only at the tile's end, and at thousands of rows it is no longer in
+//! cache by then, which cost the accumulating products ≈ 10 % before.
 //!
 //! Each element of C is one FMA chain over k ascending from 0 (then added to C where the product
 //! accumulates). That is the gemm crate's own order on these shapes (its k block is 512), so the
@@ -244,6 +247,13 @@ impl Tile {
         let mut lo = [_mm256_setzero_ps(); R];
         let mut hi = [_mm256_setzero_ps(); R];
         let rows: [*const f32; R] = std::array::from_fn(|r| self.a.add(r * self.ars));
+        // C's lines of this tile are read (accumulating) or written at its end: asked for now,
+        // they arrive while the k loop runs instead of stalling the stores.
+        for r in 0..R {
+            let dst = self.c.add(r * self.crs);
+            _mm_prefetch::<_MM_HINT_T0>(dst.cast());
+            _mm_prefetch::<_MM_HINT_T0>(dst.add(self.cols - 1).cast());
+        }
         for kk in 0..self.k {
             let b0 = _mm256_loadu_ps(self.panel.add(kk * NR));
             let b1 = _mm256_loadu_ps(self.panel.add(kk * NR + 8));
