@@ -210,8 +210,11 @@ struct Frame {
     y_lines: Vec<String>,
 }
 
-/// Left margin of the plot with a one-line y label, and what each further line adds.
+/// Left margin of the plot with a one-line y label.
 const MARGIN_LEFT: f64 = 70.0;
+/// x of the y label's first line (rotated text: its baseline), and the step to each next line,
+/// which the left margin grows by.
+const Y_LABEL_X: f64 = 16.0;
 const Y_LINE_STEP: f64 = 14.0;
 /// Estimated width of one character of the 12 px sans-serif labels (0.55 em, a little above the
 /// average of lowercase text, so an estimate that fits does fit).
@@ -370,7 +373,7 @@ impl Frame {
             let _ = writeln!(
                 s,
                 r#"<text transform="translate({} {}) rotate(-90)" text-anchor="middle">{}</text>"#,
-                16.0 + Y_LINE_STEP * i as f64,
+                Y_LABEL_X + Y_LINE_STEP * i as f64,
                 (mt + h - mb) / 2.0,
                 xml_escape(line)
             );
