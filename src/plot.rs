@@ -281,27 +281,22 @@ impl Frame {
                 (y0 - pad, y1 + pad)
             }
         };
+        let (h, mt, mb) = (420.0, 40.0, 50.0);
+        // The label runs along the axis's height; each line past the first widens the margin.
+        let y_lines = y_label_lines(y_label, h - mt - mb);
         Frame {
             x0,
             x1,
             y0,
             y1,
             w: 720.0,
-            h: 420.0,
-            ml: MARGIN_LEFT,
+            h,
+            ml: MARGIN_LEFT + Y_LINE_STEP * (y_lines.len() - 1) as f64,
             mr: 20.0,
-            mt: 40.0,
-            mb: 50.0,
-            y_lines: Vec::new(),
+            mt,
+            mb,
+            y_lines,
         }
-        .with_y_label(y_label)
-    }
-
-    /// The frame with `label` laid out along its y axis, and room left for its lines.
-    fn with_y_label(mut self, label: &str) -> Frame {
-        self.y_lines = y_label_lines(label, self.h - self.mt - self.mb);
-        self.ml = MARGIN_LEFT + Y_LINE_STEP * (self.y_lines.len() - 1) as f64;
-        self
     }
 
     fn px(&self, x: f64) -> f64 {
