@@ -1254,3 +1254,302 @@ fn attention_backward_options_gradcheck_f64() {
         backward_gradcheck_f64(opts, 77 + 10 * oi as u64);
     }
 }
+
+/// One round through `Backend::attention_round_forward`: q', v, out, scores, weights read back.
+fn backend_round<B: ac2c_gpu::engine::Backend>(
+    be: &B,
+    x: &[f32],
+    m: &[f32],
+    wv: &[f32],
+    idx: &[u32],
+    count: &[u32],
+    c: Case,
+) -> [Vec<f32>; 5] {
+    let (rows, d, ks) = (c.b(), c.d, c.ks());
+    let x = be.upload(x, "x");
+    let (m, wv) = (be.upload(m, "m"), be.upload(wv, "wv"));
+    let (idx, count) = (be.upload_u32(idx, "idx"), be.upload_u32(count, "count"));
+    let z = |n: usize| be.zeros(n, "out");
+    let (q, v, out, sc, wt) = (
+        z(rows * d),
+        z(rows * d),
+        z(rows * d),
+        z(rows * ks),
+        z(rows * ks),
+    );
+    be.attention_round_forward(
+        &x,
+        [&m, &wv],
+        [&q, &v],
+        &idx,
+        &count,
+        &out,
+        &sc,
+        &wt,
+        rows,
+        c.n,
+        c.k(),
+        d,
+    );
+    [&q, &v, &out, &sc, &wt].map(|b| be.read(b))
+}
+
+/// One round's backward through `Backend::attention_round_backward` from the composed forward's
+/// buffers `f` = [q', v, out, scores, weights]: dq', dk, dv, dscores and dx (from `dx0`) read back.
+#[allow(clippy::too_many_arguments)]
+fn backend_round_backward<B: ac2c_gpu::engine::Backend>(
+    be: &B,
+    x: &[f32],
+    m: &[f32],
+    wv: &[f32],
+    idx: &[u32],
+    count: &[u32],
+    f: &[Vec<f32>; 5],
+    dout: &[f32],
+    dx0: &[f32],
+    c: Case,
+) -> [Vec<f32>; 5] {
+    let (rows, d, ks) = (c.b(), c.d, c.ks());
+    let up = |v: &[f32]| be.upload(v, "in");
+    let (x, m, wv, dout, dx) = (up(x), up(m), up(wv), up(dout), up(dx0));
+    let [q, v, out, sc, wt] = f.each_ref().map(|b| up(b));
+    let (idx, count) = (be.upload_u32(idx, "idx"), be.upload_u32(count, "count"));
+    let z = |n: usize| be.zeros(n, "out");
+    let (dq, dk, dv, ds) = (z(rows * d), z(rows * d), z(rows * d), z(rows * ks));
+    be.attention_round_backward(
+        &x,
+        [&m, &wv],
+        [&q, &v],
+        &idx,
+        &count,
+        [&out, &sc, &wt],
+        &dout,
+        [&dq, &dk, &dv],
+        &ds,
+        &dx,
+        rows,
+        c.n,
+        c.k(),
+        d,
+    );
+    [&dq, &dk, &dv, &ds, &dx].map(|b| be.read(b))
+}
+
+/// The round by blocks of envs (`cpu::attention::round_forward`: each block's projections and
+/// attention on one thread) is, bit for bit, the composed round (`project_many` over all rows,
+/// then `forward`), and its backward (`round_backward`) the composed one (`backward`, then
+/// dx += dq'·m, += dv·wv, += dk): every output, at awkward sizes (blocks that do not divide the envs, N = 1,
+/// 3, 7, 10, 20, D = 24, 40, 128), through the CPU backend too; where the products are not
+/// [`ac2c_gpu::cpu::tall`]'s the backend composes instead (checked the same way). The GPU
+/// backend's round (the trait's composition) agrees within the GPU tolerance.
+#[test]
+fn attention_round_by_env_blocks_is_the_composed_round() {
+    use ac2c_gpu::cpu::activation::add;
+    use ac2c_gpu::cpu::linear::{backward_input, project_many};
+    use ac2c_gpu::engine::CpuBackend;
+    let g = gpu("attention_round_by_env_blocks_is_the_composed_round")
+        .map(ac2c_gpu::engine::GpuBackend::new);
+    let tall_here = ac2c_gpu::cpu::tall::takes_b(24, 24);
+    let mut fused = 0;
+    for (ci, &(e, n, d)) in [
+        (37, 10, 128),
+        (53, 3, 40),
+        (11, 20, 128),
+        (41, 7, 24),
+        (5, 10, 128),
+        (9, 1, 24),
+        (200, 1, 24),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let c = Case {
+            e,
+            n,
+            d,
+            gated: false,
+            directed: ci % 2 == 1,
+        };
+        let (rows, ks) = (c.b(), c.ks());
+        let mut r = rng(7100 + ci as u64);
+        let x = uniform(&mut r, rows * d, -1.0, 1.0);
+        let m = uniform(&mut r, d * d, -0.2, 0.2);
+        let wv = uniform(&mut r, d * d, -0.2, 0.2);
+        let (idx, count) = random_lists(&mut r, e, n, c.directed);
+        // The composed round.
+        let (mut q, mut v) = (vec![0.0; rows * d], vec![0.0; rows * d]);
+        project_many(&x, &[&m, &wv], &mut [&mut q, &mut v], rows, d, d);
+        let (mut out, mut sc, mut wt) = (
+            vec![0.0; rows * d],
+            vec![0.0; rows * ks],
+            vec![0.0; rows * ks],
+        );
+        cpu_attn::forward(
+            AttnOpts::AC2C,
+            &q,
+            &x,
+            &v,
+            &idx,
+            &count,
+            None,
+            &mut out,
+            &mut sc,
+            &mut wt,
+            n,
+            c.k(),
+            d,
+        );
+        let want = [q, v, out, sc, wt];
+        let names = ["q'", "v", "out", "scores", "weights"];
+        let fuses = cpu_attn::round_fuses(rows, n, d);
+        // Where the CPU takes tall products, every round of at least one block fuses.
+        assert_eq!(fuses, tall_here && rows >= 96, "{c:?}: round_fuses");
+        if fuses {
+            fused += 1;
+            let mut got: [Vec<f32>; 5] = [
+                vec![0.0; rows * d],
+                vec![0.0; rows * d],
+                vec![0.0; rows * d],
+                vec![0.0; rows * ks],
+                vec![0.0; rows * ks],
+            ];
+            let [gq, gv, go, gs, gw] = &mut got;
+            cpu_attn::round_forward(
+                AttnOpts::AC2C,
+                &x,
+                [&m, &wv],
+                &idx,
+                &count,
+                [gq, gv],
+                go,
+                gs,
+                gw,
+                n,
+                c.k(),
+                d,
+            );
+            for ((name, g), w) in names.iter().zip(&got).zip(&want) {
+                assert!(
+                    g.iter().zip(w).all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "round_forward {name} {c:?}: not the composed round's bits"
+                );
+            }
+        }
+        let cpu = backend_round(&CpuBackend::new(), &x, &m, &wv, &idx, &count, c);
+        for ((name, g), w) in names.iter().zip(&cpu).zip(&want) {
+            assert!(
+                g.iter().zip(w).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "CpuBackend round {name} {c:?}: not the composed round's bits"
+            );
+        }
+        // The backward, composed: the attention's, then dx += dq'·m, dx += dv·wv, dx += dk.
+        let dout = uniform(&mut r, rows * d, -1.0, 1.0);
+        let dx0 = uniform(&mut r, rows * d, -1.0, 1.0);
+        let (mut dq, mut dk, mut dv) = (
+            vec![0.0; rows * d],
+            vec![0.0; rows * d],
+            vec![0.0; rows * d],
+        );
+        let mut ds = vec![0.0; rows * ks];
+        let [q, v, out, sc, wt] = &want;
+        cpu_attn::backward(
+            AttnOpts::AC2C,
+            q,
+            &x,
+            v,
+            &idx,
+            &count,
+            None,
+            out,
+            sc,
+            wt,
+            &dout,
+            &mut dq,
+            &mut dk,
+            &mut dv,
+            &mut ds,
+            n,
+            c.k(),
+            d,
+        );
+        let mut dx = dx0.clone();
+        backward_input(&m, &dq, &mut dx, rows, d, d, true);
+        backward_input(&wv, &dv, &mut dx, rows, d, d, true);
+        add(&dk, &mut dx, 1.0);
+        let want_b = [dq, dk, dv, ds, dx];
+        let names_b = ["dq'", "dk", "dv", "dscores", "dx"];
+        if fuses {
+            let mut got = want_b.clone().map(|b| vec![f32::NAN; b.len()]);
+            got[4] = dx0.clone();
+            let [gq, gk, gv, gs, gx] = &mut got;
+            cpu_attn::round_backward(
+                AttnOpts::AC2C,
+                &x,
+                [&m, &wv],
+                [q, v],
+                &idx,
+                &count,
+                out,
+                sc,
+                wt,
+                &dout,
+                [gq, gk, gv],
+                gs,
+                gx,
+                n,
+                c.k(),
+                d,
+            );
+            for ((name, g), w) in names_b.iter().zip(&got).zip(&want_b) {
+                assert!(
+                    g.iter().zip(w).all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "round_backward {name} {c:?}: not the composed backward's bits"
+                );
+            }
+        }
+        let cpu_b = backend_round_backward(
+            &CpuBackend::new(),
+            &x,
+            &m,
+            &wv,
+            &idx,
+            &count,
+            &want,
+            &dout,
+            &dx0,
+            c,
+        );
+        for ((name, g), w) in names_b.iter().zip(&cpu_b).zip(&want_b) {
+            assert!(
+                g.iter().zip(w).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "CpuBackend round backward {name} {c:?}: not the composed backward's bits"
+            );
+        }
+        if let Some(gb) = &g {
+            let gpu = backend_round(gb, &x, &m, &wv, &idx, &count, c);
+            let dims: &[(&str, usize)] = &[];
+            for ((name, g), w) in names.iter().zip(&gpu).zip(&want) {
+                assert_close(&format!("gpu round {name} {c:?}"), g, w, dims, tol(c), RTOL);
+            }
+            let gpu_b =
+                backend_round_backward(gb, &x, &m, &wv, &idx, &count, &want, &dout, &dx0, c);
+            for ((name, g), w) in names_b.iter().zip(&gpu_b).zip(&want_b) {
+                // dx sums 2D products and dk: the products' sums in another order on the GPU.
+                assert_close(
+                    &format!("gpu round backward {name} {c:?}"),
+                    g,
+                    w,
+                    dims,
+                    atol_for_sum(2 * d),
+                    RTOL,
+                );
+            }
+        }
+    }
+    eprintln!(
+        "  attention round: {fused} of 7 cases by env blocks (tall products here: {tall_here})"
+    );
+    if tall_here {
+        assert_eq!(fused, 5, "the five cases of at least 96 rows fuse");
+    }
+}

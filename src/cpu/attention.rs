@@ -1117,3 +1117,236 @@ pub fn backward(
             )
         });
 }
+
+/// Rows per block of [`round_forward`] at least (whole envs, and never fewer than
+/// [`super::tall`] takes, so each block's products are its bits).
+const ROUND_BLOCK_ROWS: usize = 96;
+
+/// Whether [`round_forward`] takes a round of `rows` rows, N = `n`, D = `d` on this thread: f32
+/// products that [`super::tall`] computes (there a block of rows is, bit for bit, those rows of
+/// the whole product) and at least one whole block. Elsewhere the caller composes the round
+/// (`linear_project_many`, then [`forward`]), which gives the same results.
+pub fn round_fuses(rows: usize, n: usize, d: usize) -> bool {
+    super::gemm::precision() == super::gemm::Precision::F32
+        && super::tall::takes_b(d, d)
+        && n > 0
+        && rows.is_multiple_of(n)
+        && rows >= round_block_envs(n) * n
+}
+
+/// Envs per block of [`round_forward`]: whole envs, at least [`ROUND_BLOCK_ROWS`] rows.
+fn round_block_envs(n: usize) -> usize {
+    ROUND_BLOCK_ROWS.div_ceil(n.max(1))
+}
+
+/// One folded attention round (the critic's rounds, the actor's round one) by blocks of envs:
+/// q' = x · mᵀ and v = x · wvᵀ (m, wv [D, D], weight layout [out, in]), then [`forward`] with
+/// `opts` over q', the keys x itself and v, each block of whole envs on one thread from its
+/// products to its outputs, so the block's rows of x, q' and v are read while they are in cache
+/// (the composed round writes q' and v for all B rows, then reads them back). The same
+/// arithmetic in the same order as the composed round: the products through
+/// [`super::tall::Panels`] (row blocks of at least 32 rows, the whole product's bits), each env's
+/// attention [`forward`]'s, so the same bits. Only where [`round_fuses`] (checked).
+#[allow(clippy::too_many_arguments)]
+pub fn round_forward(
+    opts: AttnOpts,
+    x: &[f32],
+    [m, wv]: [&[f32]; 2],
+    idx: &[u32],
+    count: &[u32],
+    [q, v]: [&mut [f32]; 2],
+    out: &mut [f32],
+    scores: &mut [f32],
+    weights: &mut [f32],
+    n_agents: usize,
+    k_slots: usize,
+    d: usize,
+) {
+    let rows = count.len();
+    assert!(
+        round_fuses(rows, n_agents, d),
+        "attention::round_forward: {rows} rows of N = {n_agents}, D = {d} are not taken here"
+    );
+    let ks = k_slots + 1;
+    for (name, len, want) in [
+        ("x", x.len(), rows * d),
+        ("m", m.len(), d * d),
+        ("wv", wv.len(), d * d),
+        ("idx", idx.len(), rows * k_slots),
+        ("q", q.len(), rows * d),
+        ("v", v.len(), rows * d),
+        ("out", out.len(), rows * d),
+        ("scores", scores.len(), rows * ks),
+        ("weights", weights.len(), rows * ks),
+    ] {
+        assert_eq!(
+            len, want,
+            "attention::round_forward: {name} has {len} values, not {want}"
+        );
+    }
+    use super::gemm::{row_major, transposed};
+    let pm = super::tall::Panels::new(m, transposed(d), d, d);
+    let pv = super::tall::Panels::new(wv, transposed(d), d, d);
+    let blocks = round_blocks(rows, n_agents);
+    let parts: Vec<_> = blocks
+        .iter()
+        .cloned()
+        .zip(cut(q, &blocks, d))
+        .zip(cut(v, &blocks, d))
+        .zip(cut(out, &blocks, d))
+        .zip(cut(scores, &blocks, ks))
+        .zip(cut(weights, &blocks, ks))
+        .collect();
+    // Read on this thread, used by the tasks on rayon's (a worker's own level is the default).
+    let level = super::simd::level();
+    parts
+        .into_par_iter()
+        .for_each(|(((((rs, q), v), out), scores), weights)| {
+            let r = rs.len();
+            let xb = &x[rs.start * d..rs.end * d];
+            pm.matmul(xb, row_major(d), q, r, false, false);
+            pv.matmul(xb, row_major(d), v, r, false, false);
+            super::simd::with_level(level, || {
+                forward(
+                    opts,
+                    q,
+                    xb,
+                    v,
+                    &idx[rs.start * k_slots..rs.end * k_slots],
+                    &count[rs.clone()],
+                    None,
+                    out,
+                    scores,
+                    weights,
+                    n_agents,
+                    k_slots,
+                    d,
+                )
+            });
+        });
+}
+
+/// The row ranges of [`round_forward`]'s and [`round_backward`]'s blocks: whole envs, each at
+/// least [`round_block_envs`] (the remainder spread over them), where [`round_fuses`].
+fn round_blocks(rows: usize, n: usize) -> Vec<std::ops::Range<usize>> {
+    let envs = rows / n;
+    let nb = envs / round_block_envs(n);
+    (0..nb)
+        .map(|b| b * envs / nb * n..(b + 1) * envs / nb * n)
+        .collect()
+}
+
+/// `s` [rows, w] cut at the blocks' rows (consecutive, from row 0).
+fn cut<'a>(
+    mut s: &'a mut [f32],
+    blocks: &[std::ops::Range<usize>],
+    w: usize,
+) -> Vec<&'a mut [f32]> {
+    let mut parts = Vec::with_capacity(blocks.len());
+    for b in blocks {
+        let (head, rest) = s.split_at_mut(b.len() * w);
+        parts.push(head);
+        s = rest;
+    }
+    parts
+}
+
+/// The input half of a folded round's backward by blocks of envs, where [`round_fuses`]
+/// (checked): [`backward`] with `opts` (no gate) writes dq', dk, dv and dscores, then
+/// dx += dq' · m, dx += dv · wv and dx += dk, in that order (the composed round's:
+/// `linear_backward_input_add` for each weight, then `add`), each block of whole envs on one
+/// thread while its gradients are in cache; the products through [`super::tall::Panels`], so
+/// the same bits. The weight gradients (Σ over all rows) are the caller's.
+#[allow(clippy::too_many_arguments)]
+pub fn round_backward(
+    opts: AttnOpts,
+    x: &[f32],
+    [m, wv]: [&[f32]; 2],
+    [q, v]: [&[f32]; 2],
+    idx: &[u32],
+    count: &[u32],
+    out: &[f32],
+    scores: &[f32],
+    weights: &[f32],
+    dout: &[f32],
+    [dq, dk, dv]: [&mut [f32]; 3],
+    dscores: &mut [f32],
+    dx: &mut [f32],
+    n_agents: usize,
+    k_slots: usize,
+    d: usize,
+) {
+    let rows = count.len();
+    assert!(
+        round_fuses(rows, n_agents, d),
+        "attention::round_backward: {rows} rows of N = {n_agents}, D = {d} are not taken here"
+    );
+    let ks = k_slots + 1;
+    for (name, len, want) in [
+        ("x", x.len(), rows * d),
+        ("m", m.len(), d * d),
+        ("wv", wv.len(), d * d),
+        ("q", q.len(), rows * d),
+        ("v", v.len(), rows * d),
+        ("idx", idx.len(), rows * k_slots),
+        ("out", out.len(), rows * d),
+        ("scores", scores.len(), rows * ks),
+        ("weights", weights.len(), rows * ks),
+        ("dout", dout.len(), rows * d),
+        ("dq", dq.len(), rows * d),
+        ("dk", dk.len(), rows * d),
+        ("dv", dv.len(), rows * d),
+        ("dscores", dscores.len(), rows * ks),
+        ("dx", dx.len(), rows * d),
+    ] {
+        assert_eq!(
+            len, want,
+            "attention::round_backward: {name} has {len} values, not {want}"
+        );
+    }
+    use super::gemm::row_major;
+    let pm = super::tall::Panels::new(m, row_major(d), d, d);
+    let pv = super::tall::Panels::new(wv, row_major(d), d, d);
+    let blocks = round_blocks(rows, n_agents);
+    let parts: Vec<_> = blocks
+        .iter()
+        .cloned()
+        .zip(cut(dq, &blocks, d))
+        .zip(cut(dk, &blocks, d))
+        .zip(cut(dv, &blocks, d))
+        .zip(cut(dscores, &blocks, ks))
+        .zip(cut(dx, &blocks, d))
+        .collect();
+    let level = super::simd::level();
+    parts
+        .into_par_iter()
+        .for_each(|(((((rs, dq), dk), dv), dscores), dx)| {
+            let r = rs.len();
+            let (rd, rk) = (rs.start * d..rs.end * d, rs.start * ks..rs.end * ks);
+            super::simd::with_level(level, || {
+                backward(
+                    opts,
+                    &q[rd.clone()],
+                    &x[rd.clone()],
+                    &v[rd.clone()],
+                    &idx[rs.start * k_slots..rs.end * k_slots],
+                    &count[rs.clone()],
+                    None,
+                    &out[rd.clone()],
+                    &scores[rk.clone()],
+                    &weights[rk],
+                    &dout[rd],
+                    dq,
+                    dk,
+                    dv,
+                    dscores,
+                    n_agents,
+                    k_slots,
+                    d,
+                )
+            });
+            pm.matmul(dq, row_major(d), dx, r, true, false);
+            pv.matmul(dv, row_major(d), dx, r, true, false);
+            super::activation::add(dk, dx, 1.0);
+        });
+}

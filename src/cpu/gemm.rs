@@ -39,6 +39,11 @@ pub fn with_precision<T>(p: Precision, f: impl FnOnce() -> T) -> T {
     f()
 }
 
+/// This thread's [`matmul`] precision (set by [`with_precision`]).
+pub fn precision() -> Precision {
+    PRECISION.with(Cell::get)
+}
+
 /// Strided matrix view: element (i, j) is at `i * rs + j * cs`.
 #[derive(Clone, Copy, Debug)]
 pub struct Strides {

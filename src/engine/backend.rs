@@ -666,6 +666,61 @@ pub trait Backend {
         )
     }
 
+    /// One folded attention round with AC2C's options: [q', v] = x · [m; wv]ᵀ (m the round's
+    /// fold Wkᵀ Wq, wv its value weight, both [D, D]), then [`Backend::attention_forward`] over
+    /// q', the keys x itself and v, ungated, into `out`, `scores`, `weights` (q' and v written
+    /// too: the backward reads them). This default composes the two calls (the GPU); the CPU
+    /// backend runs it by blocks of envs, the same bits (`cpu::attention::round_forward`).
+    #[allow(clippy::too_many_arguments)]
+    fn attention_round_forward(
+        &self,
+        x: &Self::Buf,
+        ws: [&Self::Buf; 2],
+        qv: [&Self::Buf; 2],
+        idx: &Self::Buf,
+        count: &Self::Buf,
+        out: &Self::Buf,
+        scores: &Self::Buf,
+        weights: &Self::Buf,
+        rows: usize,
+        n_agents: usize,
+        k_slots: usize,
+        d: usize,
+    ) {
+        compose_round(
+            self, x, ws, qv, idx, count, out, scores, weights, rows, n_agents, k_slots, d,
+        )
+    }
+
+    /// The input half of [`Backend::attention_round_forward`]'s backward: the attention's
+    /// backward (dq', dk, dv, dscores written) from the forward's buffers and `dout`, then
+    /// dx += dq' · m, dx += dv · wv, dx += dk (accumulated into what dx holds). The weight
+    /// gradients are the caller's. This default composes the calls (the GPU); the CPU backend
+    /// runs it by blocks of envs, the same bits (`cpu::attention::round_backward`).
+    #[allow(clippy::too_many_arguments)]
+    fn attention_round_backward(
+        &self,
+        x: &Self::Buf,
+        ws: [&Self::Buf; 2],
+        qv: [&Self::Buf; 2],
+        idx: &Self::Buf,
+        count: &Self::Buf,
+        saved: [&Self::Buf; 3],
+        dout: &Self::Buf,
+        grads: [&Self::Buf; 3],
+        dscores: &Self::Buf,
+        dx: &Self::Buf,
+        rows: usize,
+        n_agents: usize,
+        k_slots: usize,
+        d: usize,
+    ) {
+        compose_round_backward(
+            self, x, ws, qv, idx, count, saved, dout, grads, dscores, dx, rows, n_agents, k_slots,
+            d,
+        )
+    }
+
     // ------------------------------------------------------------------ softmax, sampling, noise
     /// y [B, U] = softmax(x) per row.
     fn softmax_forward(&self, x: &Self::Buf, y: &Self::Buf, rows: usize, u: usize);
@@ -981,6 +1036,59 @@ fn project_every_row<B: Backend + ?Sized>(
         be.linear_forward(x, w, None, tmp, rows, din, dout);
         be.scale_rows(tmp, mask, y, rows, dout, false);
     }
+}
+
+/// [`Backend::attention_round_forward`] as its two calls: the trait's default, and the CPU's
+/// where `cpu::attention::round_fuses` does not take the round.
+#[allow(clippy::too_many_arguments)]
+fn compose_round<B: Backend + ?Sized>(
+    be: &B,
+    x: &B::Buf,
+    [m, wv]: [&B::Buf; 2],
+    [q, v]: [&B::Buf; 2],
+    idx: &B::Buf,
+    count: &B::Buf,
+    out: &B::Buf,
+    scores: &B::Buf,
+    weights: &B::Buf,
+    rows: usize,
+    n_agents: usize,
+    k_slots: usize,
+    d: usize,
+) {
+    be.linear_project_many(x, &[m, wv], &[q, v], rows, d, d);
+    be.attention_forward(
+        q, x, v, idx, count, None, out, scores, weights, n_agents, k_slots, d,
+    );
+}
+
+/// [`Backend::attention_round_backward`] as its calls: the trait's default, and the CPU's where
+/// `cpu::attention::round_fuses` does not take the round.
+#[allow(clippy::too_many_arguments)]
+fn compose_round_backward<B: Backend + ?Sized>(
+    be: &B,
+    x: &B::Buf,
+    [m, wv]: [&B::Buf; 2],
+    [q, v]: [&B::Buf; 2],
+    idx: &B::Buf,
+    count: &B::Buf,
+    [out, scores, weights]: [&B::Buf; 3],
+    dout: &B::Buf,
+    [dq, dk, dv]: [&B::Buf; 3],
+    dscores: &B::Buf,
+    dx: &B::Buf,
+    rows: usize,
+    n_agents: usize,
+    k_slots: usize,
+    d: usize,
+) {
+    be.attention_backward(
+        q, x, v, idx, count, None, out, scores, weights, dout, dq, dk, dv, dscores, n_agents,
+        k_slots, d,
+    );
+    be.linear_backward_input_add(m, dq, dx, rows, d, d);
+    be.linear_backward_input_add(wv, dv, dx, rows, d, d);
+    be.add(dk, dx, rows * d, 1.0);
 }
 
 /// The CPU backend's name: its threads and, for bf16, its matmul.
@@ -1642,6 +1750,110 @@ impl Backend for CpuBackend {
                     out,
                     scores,
                     weights,
+                    n_agents,
+                    k_slots,
+                    d,
+                )
+            }
+        )
+    }
+
+    fn attention_round_forward(
+        &self,
+        x: &CpuBuf,
+        ws: [&CpuBuf; 2],
+        qv: [&CpuBuf; 2],
+        idx: &CpuBuf,
+        count: &CpuBuf,
+        out: &CpuBuf,
+        scores: &CpuBuf,
+        weights: &CpuBuf,
+        rows: usize,
+        n_agents: usize,
+        k_slots: usize,
+        d: usize,
+    ) {
+        let fuses = cpu::gemm::with_precision(self.precision, || {
+            cpu::attention::round_fuses(rows, n_agents, d)
+        });
+        if !fuses {
+            return compose_round(
+                self, x, ws, qv, idx, count, out, scores, weights, rows, n_agents, k_slots, d,
+            );
+        }
+        cpu_call!(
+            [x, ws[0], ws[1], idx, count],
+            [qv[0], qv[1], out, scores, weights],
+            |r, o| {
+                let [q, v, out, scores, weights] = o else {
+                    unreachable!()
+                };
+                cpu::attention::round_forward(
+                    AttnOpts::AC2C,
+                    r[0],
+                    [r[1], r[2]],
+                    bytemuck::cast_slice(r[3]),
+                    bytemuck::cast_slice(r[4]),
+                    [q, v],
+                    out,
+                    scores,
+                    weights,
+                    n_agents,
+                    k_slots,
+                    d,
+                )
+            }
+        )
+    }
+
+    fn attention_round_backward(
+        &self,
+        x: &CpuBuf,
+        ws: [&CpuBuf; 2],
+        qv: [&CpuBuf; 2],
+        idx: &CpuBuf,
+        count: &CpuBuf,
+        saved: [&CpuBuf; 3],
+        dout: &CpuBuf,
+        grads: [&CpuBuf; 3],
+        dscores: &CpuBuf,
+        dx: &CpuBuf,
+        rows: usize,
+        n_agents: usize,
+        k_slots: usize,
+        d: usize,
+    ) {
+        let fuses = cpu::gemm::with_precision(self.precision, || {
+            cpu::attention::round_fuses(rows, n_agents, d)
+        });
+        if !fuses {
+            return compose_round_backward(
+                self, x, ws, qv, idx, count, saved, dout, grads, dscores, dx, rows, n_agents,
+                k_slots, d,
+            );
+        }
+        let [out, scores, weights] = saved;
+        cpu_call!(
+            [x, ws[0], ws[1], qv[0], qv[1], idx, count, out, scores, weights, dout],
+            [grads[0], grads[1], grads[2], dscores, dx],
+            |r, o| {
+                let [dq, dk, dv, ds, dx] = o else {
+                    unreachable!()
+                };
+                cpu::attention::round_backward(
+                    AttnOpts::AC2C,
+                    r[0],
+                    [r[1], r[2]],
+                    [r[3], r[4]],
+                    bytemuck::cast_slice(r[5]),
+                    bytemuck::cast_slice(r[6]),
+                    r[7],
+                    r[8],
+                    r[9],
+                    r[10],
+                    [dq, dk, dv],
+                    ds,
+                    dx,
                     n_agents,
                     k_slots,
                     d,

@@ -488,15 +488,84 @@ pub fn folded_projections_backward<B: Backend>(
         Some([gq, gk]) => {
             be.clear(d_m);
             be.linear_backward_many(x, &ws, &dys, dx, Some(&dws), rows, d, d);
-            be.linear_backward_input_add(d_m, wk, gq, d, d, d);
-            be.linear_forward(wq, d_m, None, tmp, d, d, d);
-            be.add(tmp, gk, d * d, 1.0);
+            unfold_grads(be, [wq, wk], d_m, tmp, [gq, gk], d);
         }
         None => be.linear_backward_many(x, &ws, &dys, dx, None, rows, d, d),
     }
     be.add(dk, dx, rows * d, 1.0);
     if let FoldedValues::Input = values {
         be.add(dv, dx, rows * d, 1.0);
+    }
+}
+
+/// ∂L/∂Wq += Wk·∂L/∂m and ∂L/∂Wk += Wq·(∂L/∂m)ᵀ from ∂L/∂m (`d_m`) of a fold m = Wkᵀ Wq
+/// (`tmp` [D, D] holds the second before it is added).
+fn unfold_grads<B: Backend>(
+    be: &B,
+    [wq, wk]: [&B::Buf; 2],
+    d_m: &B::Buf,
+    tmp: &B::Buf,
+    [gq, gk]: [&B::Buf; 2],
+    d: usize,
+) {
+    be.linear_backward_input_add(d_m, wk, gq, d, d, d);
+    be.linear_forward(wq, d_m, None, tmp, d, d, d);
+    be.add(tmp, gk, d * d, 1.0);
+}
+
+/// The buffers of one ungated folded round with projected values (the critic's rounds, the
+/// actor's round one): its input x, weights [Wq, Wk, Wv] and fold m, its lists, the forward's
+/// q' and v and saved [out, scores, weights].
+pub struct FoldedRound<'a, T> {
+    pub x: &'a T,
+    pub w: [&'a T; 3],
+    pub m: &'a T,
+    pub idx: &'a T,
+    pub count: &'a T,
+    pub qv: [&'a T; 2],
+    pub saved: [&'a T; 3],
+}
+
+/// The backward of such a round from ∂L/∂out (`dout`): the attention's backward and the
+/// projections' input gradient in one call ([`Backend::attention_round_backward`]: dq', dk,
+/// dv, `d_scores` written, dx += dq'·m + dv·Wv + dk), then, with `grads` = [∂Wq, ∂Wk, ∂Wv],
+/// the weight gradients (∂L/∂Wv += dvᵀ x; through ∂L/∂m = dq'ᵀ x into `d_m`, ∂Wq and ∂Wk):
+/// [`Backend::attention_backward`] and then [`folded_projections_backward`], the same
+/// results. `d_m`, `tmp` [D, D].
+#[allow(clippy::too_many_arguments)]
+pub fn folded_round_backward<B: Backend>(
+    be: &B,
+    r: &FoldedRound<'_, B::Buf>,
+    dout: &B::Buf,
+    [dq, dk, dv]: [&B::Buf; 3],
+    d_scores: &B::Buf,
+    dx: &B::Buf,
+    grads: Option<[&B::Buf; 3]>,
+    [d_m, tmp]: [&B::Buf; 2],
+    rows: usize,
+    [n, k, d]: [usize; 3],
+) {
+    let [wq, wk, wv] = r.w;
+    be.attention_round_backward(
+        r.x,
+        [r.m, wv],
+        r.qv,
+        r.idx,
+        r.count,
+        r.saved,
+        dout,
+        [dq, dk, dv],
+        d_scores,
+        dx,
+        rows,
+        n,
+        k,
+        d,
+    );
+    if let Some([gq, gk, gv]) = grads {
+        be.clear(d_m);
+        be.linear_weight_grads_many(r.x, &[r.m, wv], &[dq, dv], &[d_m, gv], rows, d, d);
+        unfold_grads(be, [wq, wk], d_m, tmp, [gq, gk], d);
     }
 }
 
@@ -1210,20 +1279,19 @@ impl<B: Backend> Actor<B> {
         };
         let (rows, d) = (a.rows, self.dims.hidden);
         let [q, _, v] = &round1.qkv;
-        be.linear_project_many(&a.c0, &[&folded[0], &w1[2]], &[q, v], rows, d, d);
-        be.attention_forward(
-            q,
+        be.attention_round_forward(
             &a.c0,
-            v,
+            [&folded[0], &w1[2]],
+            [q, v],
             lists.n1_idx,
             lists.n1_count,
-            None,
             &a.c1,
             &round1.scores,
             &round1.weights,
+            rows,
             self.dims.agents,
             self.dims.slots(),
-            self.dims.hidden,
+            d,
         );
     }
 
@@ -1706,41 +1774,27 @@ impl<B: Backend> Actor<B> {
         // 3. c1 = tanh(att(Wq1 c0, Wk1 c0, Wv1 c0)), run folded (q' = M c0, keys c0): into
         // d_c0 through q', v and the keys; ∂L/∂M into ∂L/∂Wq1, ∂L/∂Wk1.
         let [q1, _, v1] = &round1.qkv;
-        be.attention_backward(
-            q1,
-            &a.c0,
-            v1,
-            lists.n1_idx,
-            lists.n1_count,
-            None,
-            &a.c1,
-            &round1.scores,
-            &round1.weights,
-            d_c1,
-            dq,
-            dk,
-            dv,
-            &s.d_scores,
-            n,
-            k,
-            d,
-        );
         let ([wq1, wk1, wv1], [gq1, gk1, gv1]) = (w1.each_ref(), g1.each_ref());
-        folded_projections_backward(
+        let round = FoldedRound {
+            x: &a.c0,
+            w: [wq1, wk1, wv1],
+            m: &folded[0],
+            idx: lists.n1_idx,
+            count: lists.n1_count,
+            qv: [q1, v1],
+            saved: [&a.c1, &round1.scores, &round1.weights],
+        };
+        folded_round_backward(
             be,
-            &a.c0,
-            [wq1, wk1],
-            &folded[0],
-            FoldedValues::Projected {
-                wv: wv1,
-                gv: Some(gv1),
-            },
+            &round,
+            d_c1,
             [dq, dk, dv],
+            &s.d_scores,
             d_c0,
-            Some([gq1, gk1]),
+            Some([gq1, gk1, gv1]),
             s.d_fold.each_ref(),
             rows,
-            d,
+            [n, k, d],
         );
     }
 

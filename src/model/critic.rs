@@ -28,7 +28,7 @@
 
 use crate::cpu::activation::Act;
 use crate::engine::{Backend, ParamLayout};
-use crate::model::actor::{fold_qk, folded_projections_backward, FoldedValues};
+use crate::model::actor::{fold_qk, folded_round_backward, FoldedRound};
 
 /// Sizes of one critic.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -328,17 +328,16 @@ impl<B: Backend> Critic<B> {
             ),
         ] {
             fold_qk(be, wq, wk, m, d);
-            be.linear_project_many(x, &[m, wv], &[q, v], rows, d, d);
-            be.attention_forward(
-                q,
+            be.attention_round_forward(
                 x,
-                v,
+                [m, wv],
+                [q, v],
                 &lists.idx,
                 &lists.count,
-                None,
                 out,
                 scores,
                 weights,
+                rows,
                 n,
                 k,
                 d,
@@ -476,41 +475,27 @@ impl<B: Backend> Critic<B> {
                 d_e,
             ),
         ] {
-            be.attention_backward(
-                q,
-                x,
-                v,
-                &lists.idx,
-                &lists.count,
-                None,
-                out,
-                scores,
-                weights,
-                dout,
-                dqq,
-                dk,
-                dv,
-                &s.d_scores,
-                n,
-                k,
-                d,
-            );
             let [wq, wk, wv] = ws.each_ref();
-            folded_projections_backward(
-                be,
+            let round = FoldedRound {
                 x,
-                [wq, wk],
+                w: [wq, wk, wv],
                 m,
-                FoldedValues::Projected {
-                    wv,
-                    gv: gws.map(|g| &g[2]),
-                },
+                idx: &lists.idx,
+                count: &lists.count,
+                qv: [q, v],
+                saved: [out, scores, weights],
+            };
+            folded_round_backward(
+                be,
+                &round,
+                dout,
                 [dqq, dk, dv],
+                &s.d_scores,
                 dx,
-                gws.map(|g| [&g[0], &g[1]]),
+                gws.map(|g| g.each_ref()),
                 s.d_fold.each_ref(),
                 rows,
-                d,
+                [n, k, d],
             );
         }
         // e = relu(W_e [o; a; h] + b_e): ∂L/∂a is the action block's input gradient (the
