@@ -1255,6 +1255,16 @@ fn attention_backward_options_gradcheck_f64() {
     }
 }
 
+/// Each output `names[o]` of `got` has `want`'s bits (`what` names the path and the case).
+fn assert_bits(what: &str, names: &[&str], got: &[Vec<f32>], want: &[Vec<f32>]) {
+    for ((name, g), w) in names.iter().zip(got).zip(want) {
+        assert!(
+            g.len() == w.len() && g.iter().zip(w).all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{what}: {name} is not the composed round's bits"
+        );
+    }
+}
+
 /// One round through `Backend::attention_round_forward`: q', v, out, scores, weights read back.
 fn backend_round<B: ac2c_gpu::engine::Backend>(
     be: &B,
@@ -1428,20 +1438,10 @@ fn attention_round_by_env_blocks_is_the_composed_round() {
                 c.k(),
                 d,
             );
-            for ((name, g), w) in names.iter().zip(&got).zip(&want) {
-                assert!(
-                    g.iter().zip(w).all(|(a, b)| a.to_bits() == b.to_bits()),
-                    "round_forward {name} {c:?}: not the composed round's bits"
-                );
-            }
+            assert_bits(&format!("round_forward {c:?}"), &names, &got, &want);
         }
         let cpu = backend_round(&CpuBackend::new(), &x, &m, &wv, &idx, &count, c);
-        for ((name, g), w) in names.iter().zip(&cpu).zip(&want) {
-            assert!(
-                g.iter().zip(w).all(|(a, b)| a.to_bits() == b.to_bits()),
-                "CpuBackend round {name} {c:?}: not the composed round's bits"
-            );
-        }
+        assert_bits(&format!("CpuBackend round {c:?}"), &names, &cpu, &want);
         // The backward, composed: the attention's, then dx += dq'·m, dx += dv·wv, dx += dk.
         let dout = uniform(&mut r, rows * d, -1.0, 1.0);
         let dx0 = uniform(&mut r, rows * d, -1.0, 1.0);
@@ -1500,12 +1500,7 @@ fn attention_round_by_env_blocks_is_the_composed_round() {
                 c.k(),
                 d,
             );
-            for ((name, g), w) in names_b.iter().zip(&got).zip(&want_b) {
-                assert!(
-                    g.iter().zip(w).all(|(a, b)| a.to_bits() == b.to_bits()),
-                    "round_backward {name} {c:?}: not the composed backward's bits"
-                );
-            }
+            assert_bits(&format!("round_backward {c:?}"), &names_b, &got, &want_b);
         }
         let cpu_b = backend_round_backward(
             &CpuBackend::new(),
@@ -1519,12 +1514,12 @@ fn attention_round_by_env_blocks_is_the_composed_round() {
             &dx0,
             c,
         );
-        for ((name, g), w) in names_b.iter().zip(&cpu_b).zip(&want_b) {
-            assert!(
-                g.iter().zip(w).all(|(a, b)| a.to_bits() == b.to_bits()),
-                "CpuBackend round backward {name} {c:?}: not the composed backward's bits"
-            );
-        }
+        assert_bits(
+            &format!("CpuBackend round backward {c:?}"),
+            &names_b,
+            &cpu_b,
+            &want_b,
+        );
         if let Some(gb) = &g {
             let gpu = backend_round(gb, &x, &m, &wv, &idx, &count, c);
             let dims: &[(&str, usize)] = &[];

@@ -1162,28 +1162,24 @@ pub fn round_forward(
     k_slots: usize,
     d: usize,
 ) {
-    let rows = count.len();
-    assert!(
-        round_fuses(rows, n_agents, d),
-        "attention::round_forward: {rows} rows of N = {n_agents}, D = {d} are not taken here"
+    let (rows, ks) = (count.len(), k_slots + 1);
+    check_round(
+        "attention::round_forward",
+        rows,
+        n_agents,
+        d,
+        &[
+            ("x", x.len(), rows * d),
+            ("m", m.len(), d * d),
+            ("wv", wv.len(), d * d),
+            ("idx", idx.len(), rows * k_slots),
+            ("q", q.len(), rows * d),
+            ("v", v.len(), rows * d),
+            ("out", out.len(), rows * d),
+            ("scores", scores.len(), rows * ks),
+            ("weights", weights.len(), rows * ks),
+        ],
     );
-    let ks = k_slots + 1;
-    for (name, len, want) in [
-        ("x", x.len(), rows * d),
-        ("m", m.len(), d * d),
-        ("wv", wv.len(), d * d),
-        ("idx", idx.len(), rows * k_slots),
-        ("q", q.len(), rows * d),
-        ("v", v.len(), rows * d),
-        ("out", out.len(), rows * d),
-        ("scores", scores.len(), rows * ks),
-        ("weights", weights.len(), rows * ks),
-    ] {
-        assert_eq!(
-            len, want,
-            "attention::round_forward: {name} has {len} values, not {want}"
-        );
-    }
     use super::gemm::{row_major, transposed};
     let pm = super::tall::Panels::new(m, transposed(d), d, d);
     let pv = super::tall::Panels::new(wv, transposed(d), d, d);
@@ -1224,6 +1220,18 @@ pub fn round_forward(
                 )
             });
         });
+}
+
+/// [`round_forward`]'s and [`round_backward`]'s checks: the round is taken here
+/// ([`round_fuses`]) and each buffer (name, length, wanted length) has its length.
+fn check_round(what: &str, rows: usize, n: usize, d: usize, lens: &[(&str, usize, usize)]) {
+    assert!(
+        round_fuses(rows, n, d),
+        "{what}: {rows} rows of N = {n}, D = {d} are not taken here"
+    );
+    for &(name, len, want) in lens {
+        assert_eq!(len, want, "{what}: {name} has {len} values, not {want}");
+    }
 }
 
 /// The row ranges of [`round_forward`]'s and [`round_backward`]'s blocks: whole envs, each at
@@ -1276,34 +1284,30 @@ pub fn round_backward(
     k_slots: usize,
     d: usize,
 ) {
-    let rows = count.len();
-    assert!(
-        round_fuses(rows, n_agents, d),
-        "attention::round_backward: {rows} rows of N = {n_agents}, D = {d} are not taken here"
+    let (rows, ks) = (count.len(), k_slots + 1);
+    check_round(
+        "attention::round_backward",
+        rows,
+        n_agents,
+        d,
+        &[
+            ("x", x.len(), rows * d),
+            ("m", m.len(), d * d),
+            ("wv", wv.len(), d * d),
+            ("q", q.len(), rows * d),
+            ("v", v.len(), rows * d),
+            ("idx", idx.len(), rows * k_slots),
+            ("out", out.len(), rows * d),
+            ("scores", scores.len(), rows * ks),
+            ("weights", weights.len(), rows * ks),
+            ("dout", dout.len(), rows * d),
+            ("dq", dq.len(), rows * d),
+            ("dk", dk.len(), rows * d),
+            ("dv", dv.len(), rows * d),
+            ("dscores", dscores.len(), rows * ks),
+            ("dx", dx.len(), rows * d),
+        ],
     );
-    let ks = k_slots + 1;
-    for (name, len, want) in [
-        ("x", x.len(), rows * d),
-        ("m", m.len(), d * d),
-        ("wv", wv.len(), d * d),
-        ("q", q.len(), rows * d),
-        ("v", v.len(), rows * d),
-        ("idx", idx.len(), rows * k_slots),
-        ("out", out.len(), rows * d),
-        ("scores", scores.len(), rows * ks),
-        ("weights", weights.len(), rows * ks),
-        ("dout", dout.len(), rows * d),
-        ("dq", dq.len(), rows * d),
-        ("dk", dk.len(), rows * d),
-        ("dv", dv.len(), rows * d),
-        ("dscores", dscores.len(), rows * ks),
-        ("dx", dx.len(), rows * d),
-    ] {
-        assert_eq!(
-            len, want,
-            "attention::round_backward: {name} has {len} values, not {want}"
-        );
-    }
     use super::gemm::row_major;
     let pm = super::tall::Panels::new(m, row_major(d), d, d);
     let pv = super::tall::Panels::new(wv, row_major(d), d, d);
