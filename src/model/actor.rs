@@ -446,29 +446,19 @@ pub fn fold_qk<B: Backend>(be: &B, wq: &B::Buf, wk: &B::Buf, m: &B::Buf, d: usiz
     be.linear_weight_grads_many(wq, &[wk], &[wk], &[m], d, d, d);
 }
 
-/// Where a folded round's values come from ([`folded_projections_backward`]).
-#[derive(Clone, Copy)]
-pub enum FoldedValues<'a, T> {
-    /// v = Wv x; `gv` is ∂L/∂Wv, given whenever the other weights' gradients are.
-    Projected { wv: &'a T, gv: Option<&'a T> },
-    /// v = x itself (AC2C's round two, whose Wv2 comes after the sum: its gradient is the
-    /// caller's).
-    Input,
-}
-
-/// The backward of a folded round's projections (q' = m x with m = [`fold_qk`]'s, the keys x
-/// itself, the values as `values` says), after the attention's backward wrote dq' (for q'), dk
-/// (for the keys) and dv: dx += dq'·m + dv·Wv + dk (dv itself for values x). With `grads` =
-/// [∂Wq, ∂Wk], also ∂L/∂Wv += dvᵀ x (projected values) and, through ∂L/∂m = dq'ᵀ x (into
-/// `d_m`), ∂L/∂Wq += Wk·∂L/∂m and ∂L/∂Wk += Wq·(∂L/∂m)ᵀ (`tmp` holds the second before it is
-/// added). `d_m`, `tmp` [D, D]. Shared by the actor's rounds and the critic's.
+/// The backward of round two's folded projections (q' = m x with m = [`fold_qk`]'s, the keys
+/// and the values x itself: AC2C's round two, whose Wv2 comes after the sum, its gradient the
+/// caller's), after the attention's backward wrote dq' (for q'), dk (for the keys) and dv (for
+/// the values): dx += dq'·m + dk + dv. With `grads` = [∂Wq, ∂Wk], also, through ∂L/∂m = dq'ᵀ x
+/// (into `d_m`), ∂L/∂Wq += Wk·∂L/∂m and ∂L/∂Wk += Wq·(∂L/∂m)ᵀ (`tmp` holds the second before
+/// it is added). `d_m`, `tmp` [D, D]. The rounds with projected values go through
+/// [`folded_round_backward`].
 #[allow(clippy::too_many_arguments)]
 pub fn folded_projections_backward<B: Backend>(
     be: &B,
     x: &B::Buf,
     [wq, wk]: [&B::Buf; 2],
     m: &B::Buf,
-    values: FoldedValues<'_, B::Buf>,
     [dq, dk, dv]: [&B::Buf; 3],
     dx: &B::Buf,
     grads: Option<[&B::Buf; 2]>,
@@ -476,26 +466,16 @@ pub fn folded_projections_backward<B: Backend>(
     rows: usize,
     d: usize,
 ) {
-    let (mut ws, mut dys, mut dws) = (vec![m], vec![dq], vec![d_m]);
-    if let FoldedValues::Projected { wv, gv } = values {
-        ws.push(wv);
-        dys.push(dv);
-        if grads.is_some() {
-            dws.push(gv.expect("folded_projections_backward: ∂L/∂Wv with the other gradients"));
-        }
-    }
     match grads {
         Some([gq, gk]) => {
             be.clear(d_m);
-            be.linear_backward_many(x, &ws, &dys, dx, Some(&dws), rows, d, d);
+            be.linear_backward_many(x, &[m], &[dq], dx, Some(&[d_m]), rows, d, d);
             unfold_grads(be, [wq, wk], d_m, tmp, [gq, gk], d);
         }
-        None => be.linear_backward_many(x, &ws, &dys, dx, None, rows, d, d),
+        None => be.linear_backward_many(x, &[m], &[dq], dx, None, rows, d, d),
     }
     be.add(dk, dx, rows * d, 1.0);
-    if let FoldedValues::Input = values {
-        be.add(dv, dx, rows * d, 1.0);
-    }
+    be.add(dv, dx, rows * d, 1.0);
 }
 
 /// ∂L/∂Wq += Wk·∂L/∂m and ∂L/∂Wk += Wq·(∂L/∂m)ᵀ from ∂L/∂m (`d_m`) of a fold m = Wkᵀ Wq
@@ -530,8 +510,8 @@ pub struct FoldedRound<'a, T> {
 /// projections' input gradient in one call ([`Backend::attention_round_backward`]: dq', dk,
 /// dv, `d_scores` written, dx += dq'·m + dv·Wv + dk), then, with `grads` = [∂Wq, ∂Wk, ∂Wv],
 /// the weight gradients (∂L/∂Wv += dvᵀ x; through ∂L/∂m = dq'ᵀ x into `d_m`, ∂Wq and ∂Wk):
-/// [`Backend::attention_backward`] and then [`folded_projections_backward`], the same
-/// results. `d_m`, `tmp` [D, D].
+/// [`Backend::attention_backward`], then the projections' input and weight gradients, the
+/// same results whichever comes first. `d_m`, `tmp` [D, D].
 #[allow(clippy::too_many_arguments)]
 pub fn folded_round_backward<B: Backend>(
     be: &B,
@@ -1762,7 +1742,6 @@ impl<B: Backend> Actor<B> {
                 &a.c1,
                 [wq2, wk2],
                 &folded[1],
-                FoldedValues::Input,
                 [dq, dk, dv],
                 d_c1,
                 Some([gq2, gk2]),
