@@ -8,7 +8,7 @@
 mod common;
 use ac2c_gpu::cpu::attention as cpu_attn;
 use ac2c_gpu::cpu::simd::{with_level, Level};
-use ac2c_gpu::engine::AttnOpts;
+use ac2c_gpu::engine::{AttnOpts, AttnRound};
 use ac2c_gpu::gpu::attention::{self as gpu_attn, Variant};
 use common::*;
 use rand::rngs::StdRng;
@@ -1287,20 +1287,19 @@ fn backend_round<B: ac2c_gpu::engine::Backend>(
         z(rows * ks),
         z(rows * ks),
     );
-    be.attention_round_forward(
-        &x,
-        [&m, &wv],
-        [&q, &v],
-        &idx,
-        &count,
-        &out,
-        &sc,
-        &wt,
+    be.attention_round_forward(&AttnRound {
+        x: &x,
+        m: &m,
+        wv: &wv,
+        idx: &idx,
+        count: &count,
+        qv: [&q, &v],
+        saved: [&out, &sc, &wt],
         rows,
-        c.n,
-        c.k(),
+        n_agents: c.n,
+        k_slots: c.k(),
         d,
-    );
+    });
     [&q, &v, &out, &sc, &wt].map(|b| be.read(b))
 }
 
@@ -1326,22 +1325,20 @@ fn backend_round_backward<B: ac2c_gpu::engine::Backend>(
     let (idx, count) = (be.upload_u32(idx, "idx"), be.upload_u32(count, "count"));
     let z = |n: usize| be.zeros(n, "out");
     let (dq, dk, dv, ds) = (z(rows * d), z(rows * d), z(rows * d), z(rows * ks));
-    be.attention_round_backward(
-        &x,
-        [&m, &wv],
-        [&q, &v],
-        &idx,
-        &count,
-        [&out, &sc, &wt],
-        &dout,
-        [&dq, &dk, &dv],
-        &ds,
-        &dx,
+    let round = AttnRound {
+        x: &x,
+        m: &m,
+        wv: &wv,
+        idx: &idx,
+        count: &count,
+        qv: [&q, &v],
+        saved: [&out, &sc, &wt],
         rows,
-        c.n,
-        c.k(),
+        n_agents: c.n,
+        k_slots: c.k(),
         d,
-    );
+    };
+    be.attention_round_backward(&round, &dout, [&dq, &dk, &dv], &ds, &dx);
     [&dq, &dk, &dv, &ds, &dx].map(|b| be.read(b))
 }
 

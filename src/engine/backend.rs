@@ -666,59 +666,29 @@ pub trait Backend {
         )
     }
 
-    /// One folded attention round with AC2C's options: [q', v] = x · [m; wv]ᵀ (m the round's
-    /// fold Wkᵀ Wq, wv its value weight, both [D, D]), then [`Backend::attention_forward`] over
-    /// q', the keys x itself and v, ungated, into `out`, `scores`, `weights` (q' and v written
-    /// too: the backward reads them). This default composes the two calls (the GPU); the CPU
-    /// backend runs it by blocks of envs, the same bits (`cpu::attention::round_forward`).
-    #[allow(clippy::too_many_arguments)]
-    fn attention_round_forward(
-        &self,
-        x: &Self::Buf,
-        ws: [&Self::Buf; 2],
-        qv: [&Self::Buf; 2],
-        idx: &Self::Buf,
-        count: &Self::Buf,
-        out: &Self::Buf,
-        scores: &Self::Buf,
-        weights: &Self::Buf,
-        rows: usize,
-        n_agents: usize,
-        k_slots: usize,
-        d: usize,
-    ) {
-        compose_round(
-            self, x, ws, qv, idx, count, out, scores, weights, rows, n_agents, k_slots, d,
-        )
+    /// One folded attention round with AC2C's options ([`AttnRound`]): [q', v] = x · [m; wv]ᵀ,
+    /// then [`Backend::attention_forward`] over q', the keys x itself and v, ungated, into the
+    /// round's `saved` [out, scores, weights] (q' and v written too: the backward reads them).
+    /// This default composes the two calls (the GPU); the CPU backend runs it by blocks of envs,
+    /// the same bits (`cpu::attention::round_forward`).
+    fn attention_round_forward(&self, r: &AttnRound<'_, Self::Buf>) {
+        compose_round(self, r)
     }
 
     /// The input half of [`Backend::attention_round_forward`]'s backward: the attention's
-    /// backward (dq', dk, dv, dscores written) from the forward's buffers and `dout`, then
-    /// dx += dq' · m, dx += dv · wv, dx += dk (accumulated into what dx holds). The weight
-    /// gradients are the caller's. This default composes the calls (the GPU); the CPU backend
-    /// runs it by blocks of envs, the same bits (`cpu::attention::round_backward`).
-    #[allow(clippy::too_many_arguments)]
+    /// backward from the round's buffers and `dout` into `grads` = [dq', dk, dv] and `dscores`
+    /// (written), then dx += dq' · m, dx += dv · wv, dx += dk (accumulated into what dx holds).
+    /// The weight gradients are the caller's. This default composes the calls (the GPU); the
+    /// CPU backend runs it by blocks of envs, the same bits (`cpu::attention::round_backward`).
     fn attention_round_backward(
         &self,
-        x: &Self::Buf,
-        ws: [&Self::Buf; 2],
-        qv: [&Self::Buf; 2],
-        idx: &Self::Buf,
-        count: &Self::Buf,
-        saved: [&Self::Buf; 3],
+        r: &AttnRound<'_, Self::Buf>,
         dout: &Self::Buf,
         grads: [&Self::Buf; 3],
         dscores: &Self::Buf,
         dx: &Self::Buf,
-        rows: usize,
-        n_agents: usize,
-        k_slots: usize,
-        d: usize,
     ) {
-        compose_round_backward(
-            self, x, ws, qv, idx, count, saved, dout, grads, dscores, dx, rows, n_agents, k_slots,
-            d,
-        )
+        compose_round_backward(self, r, dout, grads, dscores, dx)
     }
 
     // ------------------------------------------------------------------ softmax, sampling, noise
@@ -910,6 +880,13 @@ impl CpuBackend {
         }
     }
 
+    /// Whether `cpu::attention` runs this round by blocks of envs at this backend's precision.
+    fn round_fuses(&self, r: &AttnRound<'_, CpuBuf>) -> bool {
+        cpu::gemm::with_precision(self.precision, || {
+            cpu::attention::round_fuses(r.rows, r.n_agents, r.d)
+        })
+    }
+
     /// `cpu::linear::forward_cat` over the blocks' views (then relu where `relu`): the CPU's
     /// [`Backend::linear_forward_cat`] and [`Backend::linear_forward_cat_relu`]; with
     /// `last_rows`, `cpu::linear::forward_cat_rows` (the last block's product on the rows it
@@ -1038,56 +1015,52 @@ fn project_every_row<B: Backend + ?Sized>(
     }
 }
 
+/// The buffers of one ungated folded attention round with projected values (the critic's
+/// rounds, the actor's round one): its input x [B, D], fold m = Wkᵀ Wq and value weight wv
+/// ([D, D] each), its lists (idx [B, K], count [B]), the forward's outputs q', v [B, D] and
+/// saved [out, scores, weights], and its sizes (B rows of N agents, K slots, width D).
+pub struct AttnRound<'a, T> {
+    pub x: &'a T,
+    pub m: &'a T,
+    pub wv: &'a T,
+    pub idx: &'a T,
+    pub count: &'a T,
+    pub qv: [&'a T; 2],
+    pub saved: [&'a T; 3],
+    pub rows: usize,
+    pub n_agents: usize,
+    pub k_slots: usize,
+    pub d: usize,
+}
+
 /// [`Backend::attention_round_forward`] as its two calls: the trait's default, and the CPU's
 /// where `cpu::attention::round_fuses` does not take the round.
-#[allow(clippy::too_many_arguments)]
-fn compose_round<B: Backend + ?Sized>(
-    be: &B,
-    x: &B::Buf,
-    [m, wv]: [&B::Buf; 2],
-    [q, v]: [&B::Buf; 2],
-    idx: &B::Buf,
-    count: &B::Buf,
-    out: &B::Buf,
-    scores: &B::Buf,
-    weights: &B::Buf,
-    rows: usize,
-    n_agents: usize,
-    k_slots: usize,
-    d: usize,
-) {
-    be.linear_project_many(x, &[m, wv], &[q, v], rows, d, d);
+fn compose_round<B: Backend + ?Sized>(be: &B, r: &AttnRound<'_, B::Buf>) {
+    let ([q, v], [out, scores, weights]) = (r.qv, r.saved);
+    be.linear_project_many(r.x, &[r.m, r.wv], &[q, v], r.rows, r.d, r.d);
     be.attention_forward(
-        q, x, v, idx, count, None, out, scores, weights, n_agents, k_slots, d,
+        q, r.x, v, r.idx, r.count, None, out, scores, weights, r.n_agents, r.k_slots, r.d,
     );
 }
 
 /// [`Backend::attention_round_backward`] as its calls: the trait's default, and the CPU's where
 /// `cpu::attention::round_fuses` does not take the round.
-#[allow(clippy::too_many_arguments)]
 fn compose_round_backward<B: Backend + ?Sized>(
     be: &B,
-    x: &B::Buf,
-    [m, wv]: [&B::Buf; 2],
-    [q, v]: [&B::Buf; 2],
-    idx: &B::Buf,
-    count: &B::Buf,
-    [out, scores, weights]: [&B::Buf; 3],
+    r: &AttnRound<'_, B::Buf>,
     dout: &B::Buf,
     [dq, dk, dv]: [&B::Buf; 3],
     dscores: &B::Buf,
     dx: &B::Buf,
-    rows: usize,
-    n_agents: usize,
-    k_slots: usize,
-    d: usize,
 ) {
+    let ([q, v], [out, scores, weights]) = (r.qv, r.saved);
+    let (rows, d) = (r.rows, r.d);
     be.attention_backward(
-        q, x, v, idx, count, None, out, scores, weights, dout, dq, dk, dv, dscores, n_agents,
-        k_slots, d,
+        q, r.x, v, r.idx, r.count, None, out, scores, weights, dout, dq, dk, dv, dscores,
+        r.n_agents, r.k_slots, d,
     );
-    be.linear_backward_input_add(m, dq, dx, rows, d, d);
-    be.linear_backward_input_add(wv, dv, dx, rows, d, d);
+    be.linear_backward_input_add(r.m, dq, dx, rows, d, d);
+    be.linear_backward_input_add(r.wv, dv, dx, rows, d, d);
     be.add(dk, dx, rows * d, 1.0);
 }
 
@@ -1758,49 +1731,31 @@ impl Backend for CpuBackend {
         )
     }
 
-    fn attention_round_forward(
-        &self,
-        x: &CpuBuf,
-        ws: [&CpuBuf; 2],
-        qv: [&CpuBuf; 2],
-        idx: &CpuBuf,
-        count: &CpuBuf,
-        out: &CpuBuf,
-        scores: &CpuBuf,
-        weights: &CpuBuf,
-        rows: usize,
-        n_agents: usize,
-        k_slots: usize,
-        d: usize,
-    ) {
-        let fuses = cpu::gemm::with_precision(self.precision, || {
-            cpu::attention::round_fuses(rows, n_agents, d)
-        });
-        if !fuses {
-            return compose_round(
-                self, x, ws, qv, idx, count, out, scores, weights, rows, n_agents, k_slots, d,
-            );
+    fn attention_round_forward(&self, r: &AttnRound<'_, CpuBuf>) {
+        if !self.round_fuses(r) {
+            return compose_round(self, r);
         }
+        let ([q, v], [out, scores, weights]) = (r.qv, r.saved);
         cpu_call!(
-            [x, ws[0], ws[1], idx, count],
-            [qv[0], qv[1], out, scores, weights],
-            |r, o| {
+            [r.x, r.m, r.wv, r.idx, r.count],
+            [q, v, out, scores, weights],
+            |i, o| {
                 let [q, v, out, scores, weights] = o else {
                     unreachable!()
                 };
                 cpu::attention::round_forward(
                     AttnOpts::AC2C,
-                    r[0],
-                    [r[1], r[2]],
-                    bytemuck::cast_slice(r[3]),
-                    bytemuck::cast_slice(r[4]),
+                    i[0],
+                    [i[1], i[2]],
+                    bytemuck::cast_slice(i[3]),
+                    bytemuck::cast_slice(i[4]),
                     [q, v],
                     out,
                     scores,
                     weights,
-                    n_agents,
-                    k_slots,
-                    d,
+                    r.n_agents,
+                    r.k_slots,
+                    r.d,
                 )
             }
         )
@@ -1808,55 +1763,40 @@ impl Backend for CpuBackend {
 
     fn attention_round_backward(
         &self,
-        x: &CpuBuf,
-        ws: [&CpuBuf; 2],
-        qv: [&CpuBuf; 2],
-        idx: &CpuBuf,
-        count: &CpuBuf,
-        saved: [&CpuBuf; 3],
+        r: &AttnRound<'_, CpuBuf>,
         dout: &CpuBuf,
         grads: [&CpuBuf; 3],
         dscores: &CpuBuf,
         dx: &CpuBuf,
-        rows: usize,
-        n_agents: usize,
-        k_slots: usize,
-        d: usize,
     ) {
-        let fuses = cpu::gemm::with_precision(self.precision, || {
-            cpu::attention::round_fuses(rows, n_agents, d)
-        });
-        if !fuses {
-            return compose_round_backward(
-                self, x, ws, qv, idx, count, saved, dout, grads, dscores, dx, rows, n_agents,
-                k_slots, d,
-            );
+        if !self.round_fuses(r) {
+            return compose_round_backward(self, r, dout, grads, dscores, dx);
         }
-        let [out, scores, weights] = saved;
+        let ([q, v], [out, scores, weights]) = (r.qv, r.saved);
         cpu_call!(
-            [x, ws[0], ws[1], qv[0], qv[1], idx, count, out, scores, weights, dout],
+            [r.x, r.m, r.wv, q, v, r.idx, r.count, out, scores, weights, dout],
             [grads[0], grads[1], grads[2], dscores, dx],
-            |r, o| {
+            |i, o| {
                 let [dq, dk, dv, ds, dx] = o else {
                     unreachable!()
                 };
                 cpu::attention::round_backward(
                     AttnOpts::AC2C,
-                    r[0],
-                    [r[1], r[2]],
-                    [r[3], r[4]],
-                    bytemuck::cast_slice(r[5]),
-                    bytemuck::cast_slice(r[6]),
-                    r[7],
-                    r[8],
-                    r[9],
-                    r[10],
+                    i[0],
+                    [i[1], i[2]],
+                    [i[3], i[4]],
+                    bytemuck::cast_slice(i[5]),
+                    bytemuck::cast_slice(i[6]),
+                    i[7],
+                    i[8],
+                    i[9],
+                    i[10],
                     [dq, dk, dv],
                     ds,
                     dx,
-                    n_agents,
-                    k_slots,
-                    d,
+                    r.n_agents,
+                    r.k_slots,
+                    r.d,
                 )
             }
         )

@@ -6,7 +6,7 @@ use anyhow::{bail, Result};
 
 mod backend;
 mod cpu_buf;
-pub use backend::{Act, AdamConfig, AttnOpts, Backend, CpuBackend, GpuBackend};
+pub use backend::{Act, AdamConfig, AttnOpts, AttnRound, Backend, CpuBackend, GpuBackend};
 pub use cpu_buf::CpuBuf;
 
 /// Every tensor in a [`ParamLayout`] starts on a multiple of this many f32 words (256 bytes), the

@@ -25,7 +25,7 @@
 //! backward are in `model::baselines`). Their parameters live under `actor.<module>.…`.
 
 use crate::cpu::activation::Act;
-use crate::engine::{AttnOpts, Backend, ParamLayout};
+use crate::engine::{AttnOpts, AttnRound, Backend, ParamLayout};
 
 /// Sizes of one actor.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -493,58 +493,30 @@ fn unfold_grads<B: Backend>(
     be.add(tmp, gk, d * d, 1.0);
 }
 
-/// The buffers of one ungated folded round with projected values (the critic's rounds, the
-/// actor's round one): its input x, weights [Wq, Wk, Wv] and fold m, its lists, the forward's
-/// q' and v and saved [out, scores, weights].
-pub struct FoldedRound<'a, T> {
-    pub x: &'a T,
-    pub w: [&'a T; 3],
-    pub m: &'a T,
-    pub idx: &'a T,
-    pub count: &'a T,
-    pub qv: [&'a T; 2],
-    pub saved: [&'a T; 3],
-}
-
-/// The backward of such a round from ∂L/∂out (`dout`): the attention's backward and the
-/// projections' input gradient in one call ([`Backend::attention_round_backward`]: dq', dk,
-/// dv, `d_scores` written, dx += dq'·m + dv·Wv + dk), then, with `grads` = [∂Wq, ∂Wk, ∂Wv],
-/// the weight gradients (∂L/∂Wv += dvᵀ x; through ∂L/∂m = dq'ᵀ x into `d_m`, ∂Wq and ∂Wk):
+/// The backward of a folded round with projected values ([`AttnRound`]; Wq and Wk the weights
+/// its fold m came from) from ∂L/∂out (`dout`): the attention's backward and the projections'
+/// input gradient in one call ([`Backend::attention_round_backward`]: dq', dk, dv, `d_scores`
+/// written, dx += dq'·m + dv·Wv + dk), then, with `grads` = [∂Wq, ∂Wk, ∂Wv], the weight
+/// gradients (∂L/∂Wv += dvᵀ x; through ∂L/∂m = dq'ᵀ x into `d_m`, ∂Wq and ∂Wk):
 /// [`Backend::attention_backward`], then the projections' input and weight gradients, the
 /// same results whichever comes first. `d_m`, `tmp` [D, D].
 #[allow(clippy::too_many_arguments)]
 pub fn folded_round_backward<B: Backend>(
     be: &B,
-    r: &FoldedRound<'_, B::Buf>,
+    r: &AttnRound<'_, B::Buf>,
+    [wq, wk]: [&B::Buf; 2],
     dout: &B::Buf,
     [dq, dk, dv]: [&B::Buf; 3],
     d_scores: &B::Buf,
     dx: &B::Buf,
     grads: Option<[&B::Buf; 3]>,
     [d_m, tmp]: [&B::Buf; 2],
-    rows: usize,
-    [n, k, d]: [usize; 3],
 ) {
-    let [wq, wk, wv] = r.w;
-    be.attention_round_backward(
-        r.x,
-        [r.m, wv],
-        r.qv,
-        r.idx,
-        r.count,
-        r.saved,
-        dout,
-        [dq, dk, dv],
-        d_scores,
-        dx,
-        rows,
-        n,
-        k,
-        d,
-    );
+    be.attention_round_backward(r, dout, [dq, dk, dv], d_scores, dx);
     if let Some([gq, gk, gv]) = grads {
+        let d = r.d;
         be.clear(d_m);
-        be.linear_weight_grads_many(r.x, &[r.m, wv], &[dq, dv], &[d_m, gv], rows, d, d);
+        be.linear_weight_grads_many(r.x, &[r.m, r.wv], &[dq, dv], &[d_m, gv], r.rows, d, d);
         unfold_grads(be, [wq, wk], d_m, tmp, [gq, gk], d);
     }
 }
@@ -1259,20 +1231,19 @@ impl<B: Backend> Actor<B> {
         };
         let (rows, d) = (a.rows, self.dims.hidden);
         let [q, _, v] = &round1.qkv;
-        be.attention_round_forward(
-            &a.c0,
-            [&folded[0], &w1[2]],
-            [q, v],
-            lists.n1_idx,
-            lists.n1_count,
-            &a.c1,
-            &round1.scores,
-            &round1.weights,
+        be.attention_round_forward(&AttnRound {
+            x: &a.c0,
+            m: &folded[0],
+            wv: &w1[2],
+            idx: lists.n1_idx,
+            count: lists.n1_count,
+            qv: [q, v],
+            saved: [&a.c1, &round1.scores, &round1.weights],
             rows,
-            self.dims.agents,
-            self.dims.slots(),
+            n_agents: self.dims.agents,
+            k_slots: self.dims.slots(),
             d,
-        );
+        });
     }
 
     /// AC2C's step 4: p = sigmoid(W_c2 relu(W_c1 [c0; c1] + b) + b) and z by `gate`.
@@ -1754,26 +1725,29 @@ impl<B: Backend> Actor<B> {
         // d_c0 through q', v and the keys; ∂L/∂M into ∂L/∂Wq1, ∂L/∂Wk1.
         let [q1, _, v1] = &round1.qkv;
         let ([wq1, wk1, wv1], [gq1, gk1, gv1]) = (w1.each_ref(), g1.each_ref());
-        let round = FoldedRound {
+        let round = AttnRound {
             x: &a.c0,
-            w: [wq1, wk1, wv1],
             m: &folded[0],
+            wv: wv1,
             idx: lists.n1_idx,
             count: lists.n1_count,
             qv: [q1, v1],
             saved: [&a.c1, &round1.scores, &round1.weights],
+            rows,
+            n_agents: n,
+            k_slots: k,
+            d,
         };
         folded_round_backward(
             be,
             &round,
+            [wq1, wk1],
             d_c1,
             [dq, dk, dv],
             &s.d_scores,
             d_c0,
             Some([gq1, gk1, gv1]),
             s.d_fold.each_ref(),
-            rows,
-            [n, k, d],
         );
     }
 

@@ -27,8 +27,8 @@
 //! `critic.round1.{wq,wk,wv}`, `critic.round2.{wq,wk,wv}`, `critic.head.0`, `critic.head.1`.
 
 use crate::cpu::activation::Act;
-use crate::engine::{Backend, ParamLayout};
-use crate::model::actor::{fold_qk, folded_round_backward, FoldedRound};
+use crate::engine::{AttnRound, Backend, ParamLayout};
+use crate::model::actor::{fold_qk, folded_round_backward};
 
 /// Sizes of one critic.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -328,20 +328,19 @@ impl<B: Backend> Critic<B> {
             ),
         ] {
             fold_qk(be, wq, wk, m, d);
-            be.attention_round_forward(
+            be.attention_round_forward(&AttnRound {
                 x,
-                [m, wv],
-                [q, v],
-                &lists.idx,
-                &lists.count,
-                out,
-                scores,
-                weights,
+                m,
+                wv,
+                idx: &lists.idx,
+                count: &lists.count,
+                qv: [q, v],
+                saved: [out, scores, weights],
                 rows,
-                n,
-                k,
+                n_agents: n,
+                k_slots: k,
                 d,
-            );
+            });
         }
         // hid = relu(W_1 [e; g1; g2] + b_1); Q = W_2 hid + b_2.
         let c = [(&a.enc, d), (&a.g1, d), (&a.g2, d)];
@@ -476,26 +475,29 @@ impl<B: Backend> Critic<B> {
             ),
         ] {
             let [wq, wk, wv] = ws.each_ref();
-            let round = FoldedRound {
+            let round = AttnRound {
                 x,
-                w: [wq, wk, wv],
                 m,
+                wv,
                 idx: &lists.idx,
                 count: &lists.count,
                 qv: [q, v],
                 saved: [out, scores, weights],
+                rows,
+                n_agents: n,
+                k_slots: k,
+                d,
             };
             folded_round_backward(
                 be,
                 &round,
+                [wq, wk],
                 dout,
                 [dqq, dk, dv],
                 &s.d_scores,
                 dx,
                 gws.map(|g| g.each_ref()),
                 s.d_fold.each_ref(),
-                rows,
-                [n, k, d],
             );
         }
         // e = relu(W_e [o; a; h] + b_e): ∂L/∂a is the action block's input gradient (the
