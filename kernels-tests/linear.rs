@@ -1482,3 +1482,97 @@ fn tall_products_are_the_gemm_crates_bits() {
         }
     }
 }
+
+/// `cpu::tall::matmul_then` (the start added and the relu applied as each register tile is
+/// stored) against the composed passes it replaces (C seeded from the start, the accumulating
+/// product, then `relu_f32` over C): bit for bit for each start (none, C, a bias row, another
+/// matrix) with and without the relu, on shapes whose rows end inside a 6-row tile and a 48-row
+/// task and whose columns end inside a 16-column panel, on 1 thread and the default pool, from a
+/// B packed once, and through `gemm::matmul_then`, whose composed path (tall off) gives the same
+/// bits. The starts carry NaN and ±0 so the relu's `x > 0 ? x : 0` is what the epilogue keeps.
+/// Skips where the CPU does not run `cpu::tall`.
+#[test]
+fn tall_start_and_relu_are_the_composed_passes_bits() {
+    use cpu::activation::relu_f32;
+    use cpu::gemm::{row_major, transposed, Start, Strides};
+    use cpu::simd::{with_level, Level};
+    use cpu::tall;
+    if !tall::applies(row_major(128), 128, 128, 128) {
+        eprintln!(
+            "cpu::tall does not run on this CPU (it needs AVX2 and FMA without AVX-512): skipped"
+        );
+        return;
+    }
+    let bits = |v: &[f32]| -> Vec<u32> { v.iter().map(|x| x.to_bits()).collect() };
+    let shapes = [(32, 16, 5), (53, 37, 29), (97, 130, 128), (1_001, 128, 158)];
+    for (ci, &(m, n, k)) in shapes.iter().enumerate() {
+        let mut r = rng(1400 + ci as u64);
+        let pad = ci % 2;
+        let sa = Strides { rs: k + pad, cs: 1 };
+        let a = uniform(&mut r, m * (k + pad), -1.0, 1.0);
+        let b = uniform(&mut r, k * n, -1.0, 1.0);
+        let mut c0 = uniform(&mut r, m * n, -1.0, 1.0);
+        let mut row = uniform(&mut r, n, -1.0, 1.0);
+        let mut p = uniform(&mut r, m * n, -1.0, 1.0);
+        for v in [&mut c0, &mut row, &mut p] {
+            let len = v.len();
+            v[len / 3] = f32::NAN;
+            v[len / 2] = -0.0;
+            v[len - 1] = 0.0;
+        }
+        let sb = if ci % 2 == 0 { row_major(n) } else { transposed(k) };
+        let starts = [
+            ("none", Start::Zero),
+            ("C", Start::C),
+            ("bias row", Start::Row(&row)),
+            ("matrix", Start::Matrix(&p)),
+        ];
+        for (label, start) in starts {
+            for relu in [false, true] {
+                let name = format!("m={m} n={n} k={k} start {label} relu={relu}");
+                let composed = {
+                    let mut c = c0.clone();
+                    let accumulate = match start {
+                        Start::Zero => false,
+                        Start::C => true,
+                        Start::Row(row) => {
+                            c.chunks_exact_mut(n).for_each(|c| c.copy_from_slice(row));
+                            true
+                        }
+                        Start::Matrix(p) => {
+                            c.copy_from_slice(p);
+                            true
+                        }
+                    };
+                    tall::matmul(&a, sa, &b, sb, &mut c, m, n, k, accumulate, true);
+                    if relu {
+                        c.iter_mut().for_each(|v| *v = relu_f32(*v));
+                    }
+                    c
+                };
+                if relu {
+                    assert!(composed.iter().all(|v| *v >= 0.0 && v.to_bits() >> 31 == 0));
+                }
+                let fused = |par: bool| {
+                    let mut c = c0.clone();
+                    tall::matmul_then(&a, sa, &b, sb, &mut c, m, n, k, start, relu, par);
+                    c
+                };
+                let got = fused(true);
+                assert_eq!(bits(&got), bits(&composed), "{name}: not the composed bits");
+                assert_eq!(bits(&fused(false)), bits(&got), "{name}: one thread differs");
+                let mut packed_once = c0.clone();
+                tall::Panels::new(&b, sb, k, n)
+                    .matmul_then(&a, sa, &mut packed_once, m, start, relu, true);
+                assert_eq!(bits(&packed_once), bits(&got), "{name}: B packed once differs");
+                for level in [Level::Avx2, Level::Baseline] {
+                    let mut c = c0.clone();
+                    with_level(level, || {
+                        cpu::gemm::matmul_then(&a, sa, &b, sb, start, relu, &mut c, m, n, k)
+                    });
+                    assert_eq!(bits(&c), bits(&got), "{name}: gemm::matmul_then at {level:?}");
+                }
+            }
+        }
+    }
+}

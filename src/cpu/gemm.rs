@@ -310,14 +310,50 @@ impl<'a> Prepared<'a> {
     /// of rows of a biased layer is, in bf16, bit for bit those rows of [`matmul_init`]'s (for
     /// the shapes it does not send to [`super::thin`]).
     pub fn matmul_init(&self, a: &[f32], sa: Strides, init: Init, c: &mut [f32], m: usize) {
+        self.matmul_init_then(a, sa, init, false, c, m)
+    }
+
+    /// [`Prepared::matmul_init`], then C = relu(C) where `relu` (`x > 0 ? x : 0`, the same
+    /// bits as the relu after); where [`super::tall`] takes the product the bias and the relu
+    /// are applied as its tiles are stored.
+    pub fn matmul_init_then(
+        &self,
+        a: &[f32],
+        sa: Strides,
+        init: Init,
+        relu: bool,
+        c: &mut [f32],
+        m: usize,
+    ) {
         let (n, k) = (self.n, self.k);
         check_extent(a.len(), sa, m, k, "A");
         assert!(c.len() >= m * n, "matmul: C has {} < {m}×{n}", c.len());
         if m == 0 || n == 0 {
             return;
         }
+        if let Init::Bias(bias) = init {
+            assert_eq!(
+                bias.len(),
+                n,
+                "matmul: bias has {} entries, expected {n}",
+                bias.len()
+            );
+        }
+        let finish = |c: &mut [f32]| {
+            if relu {
+                c[..m * n]
+                    .iter_mut()
+                    .for_each(|v| *v = super::activation::relu_f32(*v));
+            }
+        };
         if let (Some(packed), true) = (&self.amx, k > 0) {
-            return super::amx::matmul_packed_bf16(ASrc::Strided(a, sa), packed, init, c, m);
+            super::amx::matmul_packed_bf16(ASrc::Strided(a, sa), packed, init, c, m);
+            return finish(c);
+        }
+        if let Some(panels) = &self.tall {
+            if k > 0 && super::tall::applies(sa, m, n, k) {
+                return panels.matmul_then(a, sa, c, m, init.into(), relu, false);
+            }
         }
         let accumulate = match init {
             Init::Zero => false,
@@ -332,14 +368,10 @@ impl<'a> Prepared<'a> {
             if !accumulate {
                 c[..m * n].fill(0.0);
             }
-            return;
+        } else {
+            matmul_f32(a, sa, self.b, self.sb, c, m, n, k, accumulate, 1);
         }
-        match &self.tall {
-            Some(panels) if super::tall::applies(sa, m, n, k) => {
-                panels.matmul(a, sa, c, m, accumulate, false)
-            }
-            _ => matmul_f32(a, sa, self.b, self.sb, c, m, n, k, accumulate, 1),
-        }
+        finish(c)
     }
 }
 
@@ -362,6 +394,77 @@ impl Init<'static> {
         } else {
             Init::Zero
         }
+    }
+}
+
+/// What a product's sums are added to ([`matmul_then`]): a start more general than [`Init`]'s.
+#[derive(Clone, Copy, Debug)]
+pub enum Start<'a> {
+    /// Nothing: C = A·B.
+    Zero,
+    /// C itself: C += A·B.
+    C,
+    /// One row of n values (a bias) under every row: C[i, j] = row[j] + (A·B)[i, j].
+    Row(&'a [f32]),
+    /// Another [m, n] row-major matrix: C[i, j] = P[i, j] + (A·B)[i, j] (C not read).
+    Matrix(&'a [f32]),
+}
+
+impl<'a> From<Init<'a>> for Start<'a> {
+    fn from(init: Init<'a>) -> Start<'a> {
+        match init {
+            Init::Zero => Start::Zero,
+            Init::Accumulate => Start::C,
+            Init::Bias(bias) => Start::Row(bias),
+        }
+    }
+}
+
+/// C [m, n] = start + A·B, then C = relu(C) where `relu` (`x > 0 ? x : 0`): in f32 where
+/// [`super::tall`] takes the product, one pass, the start added and the relu applied as each
+/// register tile is stored; elsewhere C is seeded from the start, [`matmul`] accumulates into it
+/// and the relu is a pass of its own. The same bits both ways (each element `start + chain`).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_then(
+    a: &[f32],
+    sa: Strides,
+    b: &[f32],
+    sb: Strides,
+    start: Start,
+    relu: bool,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+) {
+    check_extent(a.len(), sa, m, k, "A");
+    check_extent(b.len(), sb, k, n, "B");
+    assert!(c.len() >= m * n, "matmul: C has {} < {m}×{n}", c.len());
+    let bf16 = PRECISION.with(Cell::get) == Precision::Bf16;
+    if !bf16 && super::tall::applies(sa, m, n, k) {
+        let par = 2 * m * n * k >= 1 << 20;
+        return super::tall::matmul_then(a, sa, b, sb, c, m, n, k, start, relu, par);
+    }
+    let accumulate = match start {
+        Start::Zero => false,
+        Start::C => true,
+        Start::Row(bias) => {
+            seed_bias(bias, c, m, n);
+            true
+        }
+        Start::Matrix(p) => {
+            assert!(
+                p.len() >= m * n,
+                "matmul: the start matrix has {} < {m}×{n} values",
+                p.len()
+            );
+            c[..m * n].copy_from_slice(&p[..m * n]);
+            true
+        }
+    };
+    matmul(a, sa, b, sb, c, m, n, k, accumulate);
+    if relu {
+        super::activation::relu_in_place(&mut c[..m * n]);
     }
 }
 
@@ -449,54 +552,59 @@ fn matmul_init_then(
         ASrc::Strided(x, sa) => k > 0 && super::thin::matmul(x, sa, b, sb, init, c, m, n, k, bf16),
         ASrc::Cat(_) => false,
     };
-    if !thin {
-        if k > 0 && bf16 {
-            // The AMX kernel applies the relu itself.
-            super::amx::matmul_init_then_bf16(a, b, sb, init, relu, c, m, n, k);
-            return;
+    if thin {
+        if relu {
+            super::activation::relu_in_place(&mut c[..m * n]);
         }
-        matmul_init_f32(a, b, sb, init, c, m, n, k);
-    }
-    if relu {
-        super::activation::relu_in_place(&mut c[..m * n]);
+    } else if k > 0 && bf16 {
+        // The AMX kernel applies the relu itself.
+        super::amx::matmul_init_then_bf16(a, b, sb, init, relu, c, m, n, k);
+    } else {
+        matmul_init_f32(a, b, sb, init, relu, c, m, n, k);
     }
 }
 
-/// The f32 path of [`matmul_init`] (the gemm crate), past the thin shapes.
+/// The f32 path of [`matmul_init`] past the thin shapes, the relu included: one
+/// [`matmul_then`] per block of A, the first starting from `init`, the others from C, the last
+/// applying the relu (so where [`super::tall`] takes the blocks the bias and the relu are no
+/// passes of their own).
 #[allow(clippy::too_many_arguments)]
 fn matmul_init_f32(
     a: ASrc,
     b: &[f32],
     sb: Strides,
     init: Init,
+    relu: bool,
     c: &mut [f32],
     m: usize,
     n: usize,
     k: usize,
 ) {
-    let accumulate = match init {
-        Init::Zero => false,
-        Init::Accumulate => true,
-        Init::Bias(bias) => {
-            seed_bias(bias, c, m, n);
-            true
-        }
-    };
     match a {
-        ASrc::Strided(x, sa) => matmul(x, sa, b, sb, c, m, n, k, accumulate),
+        ASrc::Strided(x, sa) => matmul_then(x, sa, b, sb, init.into(), relu, c, m, n, k),
         ASrc::Cat(blocks) => {
-            let mut first = !accumulate;
             let mut k0 = 0;
-            for &(x, kj) in blocks {
+            let mut start = Start::from(init);
+            let last = blocks.iter().rposition(|&(_, kj)| kj > 0);
+            for (j, &(x, kj)) in blocks.iter().enumerate() {
                 if kj > 0 {
-                    matmul(x, row_major(kj), &b[k0 * sb.rs..], sb, c, m, n, kj, !first);
-                    first = false;
+                    let relu = relu && Some(j) == last;
+                    let b = &b[k0 * sb.rs..];
+                    matmul_then(x, row_major(kj), b, sb, start, relu, c, m, n, kj);
+                    start = Start::C;
                 }
                 k0 += kj;
             }
-            if first {
-                // Every block empty and C written: C = 0.
-                c[..m * n].fill(0.0);
+            if last.is_none() {
+                // Every block empty: C = its start.
+                match init {
+                    Init::Zero => c[..m * n].fill(0.0),
+                    Init::Accumulate => {}
+                    Init::Bias(bias) => seed_bias(bias, c, m, n),
+                }
+                if relu {
+                    super::activation::relu_in_place(&mut c[..m * n]);
+                }
             }
         }
     }

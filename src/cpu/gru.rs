@@ -620,9 +620,7 @@ fn fused(
                 .zip(e.obs[..rows * e.o].par_chunks(c * e.o))
                 .for_each(|((((ho, sv), h), xb), ob)| {
                     let bias = Init::Bias(&e.b[..din]);
-                    we.matmul_init(ob, row_major(e.o), bias, xb, ho.len() / d);
-                    xb.iter_mut()
-                        .for_each(|v| *v = super::activation::relu_f32(*v));
+                    we.matmul_init_then(ob, row_major(e.o), bias, true, xb, ho.len() / d);
                     block(xb, h, ho, sv)
                 })
         }

@@ -2,7 +2,8 @@
 //! Twin of `shaders/linear.wgsl` (`gpu::linear`).
 
 use super::gemm::{
-    matmul, matmul_init, matmul_init_relu, matmul_naive, row_major, transposed, ASrc, Init,
+    matmul, matmul_init, matmul_init_relu, matmul_naive, matmul_then, row_major, transposed, ASrc,
+    Init, Start,
 };
 use super::Real;
 
@@ -389,13 +390,30 @@ pub fn forward_cat_again(
     if n == 0 {
         return;
     }
-    y[..n].copy_from_slice(&part[..n]);
     match mask {
         Some(mask) => {
             scratch.list(mask, rows);
         }
         None => scratch.all(rows),
     }
+    if scratch.idx.len() == rows {
+        // Every row: y = part + the block's product (then the relu) in one product.
+        let wl = &w[(din - kl).min(w.len())..];
+        let start = Start::Matrix(&part[..n]);
+        return matmul_then(
+            last,
+            row_major(kl),
+            wl,
+            transposed(din),
+            start,
+            relu,
+            y,
+            rows,
+            dout,
+            kl,
+        );
+    }
+    y[..n].copy_from_slice(&part[..n]);
     add_last_block((last, kl), w, din, y, scratch, rows, dout, relu);
 }
 
@@ -426,21 +444,20 @@ fn add_last_block(
         }
     };
     if m == rows {
-        if kl > 0 {
-            matmul(
-                last,
-                row_major(kl),
-                wl,
-                transposed(din),
-                &mut y[..n],
-                rows,
-                dout,
-                kl,
-                true,
-            );
-        }
-        y[..n].iter_mut().for_each(finish);
-        return;
+        // y += the block's product, then the relu: one product where `cpu::tall` takes it.
+        let (last, y) = (&last[..rows * kl], &mut y[..n]);
+        return matmul_then(
+            last,
+            row_major(kl),
+            wl,
+            transposed(din),
+            Start::C,
+            relu,
+            y,
+            rows,
+            dout,
+            kl,
+        );
     }
     scratch.gather(last, kl);
     let RowsScratch {

@@ -25,7 +25,7 @@
 //! 101–114, 384→128 92–114 → 102–123. One thread: about the crate's rate (55–65 GFLOP/s, where
 //! an FMA-only loop reaches 90); the gain on two is in the split of the rows.
 
-use super::gemm::Strides;
+use super::gemm::{Start, Strides};
 #[cfg(target_arch = "x86_64")]
 use super::simd::Level;
 
@@ -82,9 +82,31 @@ pub fn matmul(
     accumulate: bool,
     par: bool,
 ) {
+    let start = if accumulate { Start::C } else { Start::Zero };
+    matmul_then(a, sa, b, sb, c, m, n, k, start, false, par);
+}
+
+/// C = relu?(start + A·B): [`matmul`] with the sums added to `start` and the relu (where
+/// `relu`) applied as each tile is stored, so a biased layer (and its relu) is no pass over C of
+/// its own. Each element is `start + chain`, then `x > 0 ? x : 0`: the bits of C seeded with the
+/// start, the accumulating product, then `activation::relu_f32`.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_then(
+    a: &[f32],
+    sa: Strides,
+    b: &[f32],
+    sb: Strides,
+    c: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    start: Start,
+    relu: bool,
+    par: bool,
+) {
     super::scratch(&PANELS, |panels| {
         pack_b(b, sb, k, n, panels);
-        run(a, sa, panels, c, m, n, k, accumulate, par);
+        run(a, sa, panels, c, m, n, k, start, relu, par);
     });
 }
 
@@ -117,7 +139,23 @@ impl Panels {
         accumulate: bool,
         par: bool,
     ) {
-        run(a, sa, &self.data, c, m, self.n, self.k, accumulate, par);
+        let start = if accumulate { Start::C } else { Start::Zero };
+        self.matmul_then(a, sa, c, m, start, false, par);
+    }
+
+    /// [`matmul_then`] with this B, where [`applies`] to A [m, k] at `sa` (checked).
+    #[allow(clippy::too_many_arguments)]
+    pub fn matmul_then(
+        &self,
+        a: &[f32],
+        sa: Strides,
+        c: &mut [f32],
+        m: usize,
+        start: Start,
+        relu: bool,
+        par: bool,
+    ) {
+        run(a, sa, &self.data, c, m, self.n, self.k, start, relu, par);
     }
 }
 
@@ -131,7 +169,8 @@ fn run(
     m: usize,
     n: usize,
     k: usize,
-    accumulate: bool,
+    start: Start,
+    relu: bool,
     par: bool,
 ) {
     assert!(
@@ -144,16 +183,35 @@ fn run(
             && panels.len() >= n.div_ceil(NR) * k * NR,
         "tall: A, C or the panels are short for [{m}, {k}] · [{k}, {n}]"
     );
+    match start {
+        Start::Row(row) => assert_eq!(
+            row.len(),
+            n,
+            "tall: the start row has {} values, expected n = {n}",
+            row.len()
+        ),
+        Start::Matrix(p) => assert!(
+            p.len() >= m * n,
+            "tall: the start matrix has {} < {m}×{n} values",
+            p.len()
+        ),
+        Start::Zero | Start::C => {}
+    }
     #[cfg(target_arch = "x86_64")]
     super::each_chunk(par, &mut c[..m * n], TASK_ROWS * n, |(t, c)| {
         let rows = c.len() / n;
         let a = &a[t * TASK_ROWS * sa.rs..];
+        let start = match start {
+            Start::Matrix(p) => Start::Matrix(&p[t * TASK_ROWS * n..]),
+            s => s,
+        };
         // SAFETY: `applies` found AVX2 and FMA; A holds `rows` rows of k at stride sa.rs from
-        // here (checked above for all m rows), the panels ⌈n/16⌉·k·16 values.
-        unsafe { rows_avx2(a, sa.rs, panels, c, rows, n, k, accumulate) }
+        // here (checked above for all m rows), the panels ⌈n/16⌉·k·16 values, a start row n
+        // values and a start matrix these rows of n (checked above).
+        unsafe { rows_avx2(a, sa.rs, panels, c, rows, n, k, start, relu) }
     });
     #[cfg(not(target_arch = "x86_64"))]
-    let _ = (a, panels, c, accumulate, par);
+    let _ = (a, panels, c, start, relu, par);
 }
 
 /// B [k, n] at `sb` into `out` as ⌈n/16⌉ panels of [k][16], columns past n zero.
@@ -176,7 +234,8 @@ fn pack_b(b: &[f32], sb: Strides, k: usize, n: usize, out: &mut Vec<f32>) {
 ///
 /// # Safety
 /// The CPU has AVX2 and FMA; `a` holds `rows` rows of k values at stride `ars`; `panels` is
-/// [`pack_b`]'s for this k and n; `c` is [rows, n].
+/// [`pack_b`]'s for this k and n; `c` is [rows, n]; a [`Start::Row`] has n values and a
+/// [`Start::Matrix`] at least rows·n.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx2,fma")]
@@ -188,23 +247,33 @@ unsafe fn rows_avx2(
     rows: usize,
     n: usize,
     k: usize,
-    accumulate: bool,
+    start: Start,
+    relu: bool,
 ) {
     debug_assert!(rows == 0 || a.len() >= (rows - 1) * ars + k);
     debug_assert!(panels.len() >= n.div_ceil(NR) * k * NR && c.len() >= rows * n);
+    let cp = c.as_mut_ptr();
     let mut r0 = 0;
     while r0 < rows {
         let rr = MR.min(rows - r0);
         for p in 0..n.div_ceil(NR) {
+            let at = r0 * n + p * NR;
+            let src = match start {
+                Start::Zero => None,
+                Start::C => Some((cp.add(at).cast_const(), n)),
+                Start::Row(row) => Some((row.as_ptr().add(p * NR), 0)),
+                Start::Matrix(m) => Some((m.as_ptr().add(at), n)),
+            };
             let t = Tile {
                 a: a.as_ptr().add(r0 * ars),
                 ars,
                 panel: panels.as_ptr().add(p * k * NR),
                 k,
-                c: c.as_mut_ptr().add(r0 * n + p * NR),
+                c: cp.add(at),
                 crs: n,
                 cols: NR.min(n - p * NR),
-                accumulate,
+                src,
+                relu,
             };
             match rr {
                 6 => t.run::<6>(),
@@ -233,7 +302,11 @@ struct Tile {
     crs: usize,
     /// Columns of C in this panel (16, or fewer in the last).
     cols: usize,
-    accumulate: bool,
+    /// What the sums are added to: its element (row 0, the panel's column 0) and its row stride
+    /// (C itself, a start matrix, or a bias row at stride 0); none for C = A·B.
+    src: Option<(*const f32, usize)>,
+    /// relu on each stored value.
+    relu: bool,
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -247,12 +320,20 @@ impl Tile {
         let mut lo = [_mm256_setzero_ps(); R];
         let mut hi = [_mm256_setzero_ps(); R];
         let rows: [*const f32; R] = std::array::from_fn(|r| self.a.add(r * self.ars));
-        // C's lines of this tile are read (accumulating) or written at its end: asked for now,
-        // they arrive while the k loop runs instead of stalling the stores.
+        // C's lines of this tile are read (accumulating) or written at its end, and a start
+        // matrix's read there: asked for now, they arrive while the k loop runs instead of
+        // stalling the stores.
         for r in 0..R {
             let dst = self.c.add(r * self.crs);
             _mm_prefetch::<_MM_HINT_T0>(dst.cast());
             _mm_prefetch::<_MM_HINT_T0>(dst.add(self.cols - 1).cast());
+            if let Some((s, srs)) = self.src {
+                if srs != 0 && s != self.c.cast_const() {
+                    let s = s.add(r * srs);
+                    _mm_prefetch::<_MM_HINT_T0>(s.cast());
+                    _mm_prefetch::<_MM_HINT_T0>(s.add(self.cols - 1).cast());
+                }
+            }
         }
         for kk in 0..self.k {
             let b0 = _mm256_loadu_ps(self.panel.add(kk * NR));
@@ -263,13 +344,21 @@ impl Tile {
                 hi[r] = _mm256_fmadd_ps(x, b1, hi[r]);
             }
         }
+        let zero = _mm256_setzero_ps();
         let mut t = [0.0f32; NR];
         for r in 0..R {
             let dst = self.c.add(r * self.crs);
+            let src = self.src.map(|(s, srs)| s.add(r * srs));
             if self.cols == NR {
-                if self.accumulate {
-                    lo[r] = _mm256_add_ps(_mm256_loadu_ps(dst), lo[r]);
-                    hi[r] = _mm256_add_ps(_mm256_loadu_ps(dst.add(8)), hi[r]);
+                // start + chain, then max(x, 0): `x > 0 ? x : 0` (MAXPS gives its second
+                // operand, +0, for NaN, −0 and +0), relu_f32's bits.
+                if let Some(s) = src {
+                    lo[r] = _mm256_add_ps(_mm256_loadu_ps(s), lo[r]);
+                    hi[r] = _mm256_add_ps(_mm256_loadu_ps(s.add(8)), hi[r]);
+                }
+                if self.relu {
+                    lo[r] = _mm256_max_ps(lo[r], zero);
+                    hi[r] = _mm256_max_ps(hi[r], zero);
                 }
                 _mm256_storeu_ps(dst, lo[r]);
                 _mm256_storeu_ps(dst.add(8), hi[r]);
@@ -278,8 +367,15 @@ impl Tile {
                 _mm256_storeu_ps(t.as_mut_ptr(), lo[r]);
                 _mm256_storeu_ps(t.as_mut_ptr().add(8), hi[r]);
                 for (j, &x) in t[..self.cols].iter().enumerate() {
-                    let d = dst.add(j);
-                    *d = if self.accumulate { *d + x } else { x };
+                    let v = match src {
+                        Some(s) => *s.add(j) + x,
+                        None => x,
+                    };
+                    *dst.add(j) = if self.relu {
+                        super::activation::relu_f32(v)
+                    } else {
+                        v
+                    };
                 }
             }
         }
