@@ -214,7 +214,7 @@ enum Cmd {
         #[command(flatten)]
         view: ViewArgs,
     },
-    /// Measure kernels (`bench kernels`) or envs (`bench envs`) on this machine.
+    /// Measure this machine: the kernels, the envs, acting (`rollout`) or DDPG updates (`update`).
     Bench {
         #[command(subcommand)]
         suite: BenchSuite,
