@@ -1520,7 +1520,11 @@ fn tall_start_and_relu_are_the_composed_passes_bits() {
             v[len / 2] = -0.0;
             v[len - 1] = 0.0;
         }
-        let sb = if ci % 2 == 0 { row_major(n) } else { transposed(k) };
+        let sb = if ci % 2 == 0 {
+            row_major(n)
+        } else {
+            transposed(k)
+        };
         let starts = [
             ("none", Start::Zero),
             ("C", Start::C),
@@ -1560,17 +1564,36 @@ fn tall_start_and_relu_are_the_composed_passes_bits() {
                 };
                 let got = fused(true);
                 assert_eq!(bits(&got), bits(&composed), "{name}: not the composed bits");
-                assert_eq!(bits(&fused(false)), bits(&got), "{name}: one thread differs");
+                assert_eq!(
+                    bits(&fused(false)),
+                    bits(&got),
+                    "{name}: one thread differs"
+                );
                 let mut packed_once = c0.clone();
-                tall::Panels::new(&b, sb, k, n)
-                    .matmul_then(&a, sa, &mut packed_once, m, start, relu, true);
-                assert_eq!(bits(&packed_once), bits(&got), "{name}: B packed once differs");
+                tall::Panels::new(&b, sb, k, n).matmul_then(
+                    &a,
+                    sa,
+                    &mut packed_once,
+                    m,
+                    start,
+                    relu,
+                    true,
+                );
+                assert_eq!(
+                    bits(&packed_once),
+                    bits(&got),
+                    "{name}: B packed once differs"
+                );
                 for level in [Level::Avx2, Level::Baseline] {
                     let mut c = c0.clone();
                     with_level(level, || {
                         cpu::gemm::matmul_then(&a, sa, &b, sb, start, relu, &mut c, m, n, k)
                     });
-                    assert_eq!(bits(&c), bits(&got), "{name}: gemm::matmul_then at {level:?}");
+                    assert_eq!(
+                        bits(&c),
+                        bits(&got),
+                        "{name}: gemm::matmul_then at {level:?}"
+                    );
                 }
             }
         }
