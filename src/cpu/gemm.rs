@@ -339,6 +339,7 @@ impl<'a> Prepared<'a> {
                 bias.len()
             );
         }
+        // The relu on this thread, as the product (a caller runs one block per thread).
         let finish = |c: &mut [f32]| {
             if relu {
                 c[..m * n]
@@ -445,7 +446,17 @@ pub fn matmul_then(
         let par = 2 * m * n * k >= 1 << 20;
         return super::tall::matmul_then(a, sa, b, sb, c, m, n, k, start, relu, par);
     }
-    let accumulate = match start {
+    let accumulate = seed_start(start, c, m, n);
+    matmul(a, sa, b, sb, c, m, n, k, accumulate);
+    if relu {
+        super::activation::relu_in_place(&mut c[..m * n]);
+    }
+}
+
+/// C [m, n] seeded from `start` for a product that adds into it (a bias row or a start matrix
+/// written into C); whether that product accumulates (false only for [`Start::Zero`]).
+fn seed_start(start: Start, c: &mut [f32], m: usize, n: usize) -> bool {
+    match start {
         Start::Zero => false,
         Start::C => true,
         Start::Row(bias) => {
@@ -461,10 +472,6 @@ pub fn matmul_then(
             c[..m * n].copy_from_slice(&p[..m * n]);
             true
         }
-    };
-    matmul(a, sa, b, sb, c, m, n, k, accumulate);
-    if relu {
-        super::activation::relu_in_place(&mut c[..m * n]);
     }
 }
 
@@ -597,10 +604,8 @@ fn matmul_init_f32(
             }
             if last.is_none() {
                 // Every block empty: C = its start.
-                match init {
-                    Init::Zero => c[..m * n].fill(0.0),
-                    Init::Accumulate => {}
-                    Init::Bias(bias) => seed_bias(bias, c, m, n),
+                if !seed_start(init.into(), c, m, n) {
+                    c[..m * n].fill(0.0);
                 }
                 if relu {
                     super::activation::relu_in_place(&mut c[..m * n]);

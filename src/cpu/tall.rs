@@ -25,7 +25,7 @@
 //! 101–114, 384→128 92–114 → 102–123. One thread: about the crate's rate (55–65 GFLOP/s, where
 //! an FMA-only loop reaches 90); the gain on two is in the split of the rows.
 
-use super::gemm::{Start, Strides};
+use super::gemm::{Init, Start, Strides};
 #[cfg(target_arch = "x86_64")]
 use super::simd::Level;
 
@@ -82,7 +82,7 @@ pub fn matmul(
     accumulate: bool,
     par: bool,
 ) {
-    let start = if accumulate { Start::C } else { Start::Zero };
+    let start = Init::accumulating(accumulate).into();
     matmul_then(a, sa, b, sb, c, m, n, k, start, false, par);
 }
 
@@ -139,7 +139,7 @@ impl Panels {
         accumulate: bool,
         par: bool,
     ) {
-        let start = if accumulate { Start::C } else { Start::Zero };
+        let start = Init::accumulating(accumulate).into();
         self.matmul_then(a, sa, c, m, start, false, par);
     }
 
