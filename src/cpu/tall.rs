@@ -9,7 +9,10 @@
 //! per register per step of k. The rows are split between the threads in fixed chunks. Each tile
 //! asks for its lines of C (a software prefetch) before its k loop: C is read (where the product
 //! accumulates) or written only at the tile's end, and at thousands of rows it is no longer in
-//! cache by then, which cost the accumulating products ≈ 10 % before.
+//! cache by then, which cost the accumulating products ≈ 10 % before. And while a group of six
+//! rows runs against the panels, each of its tiles asks for a share of the next group's rows of
+//! A ([`AheadA`]), which the group's first tile would otherwise read from L3 or memory (≈ 10 %
+//! of [10 240, 128] · [128, 128] with A out of cache, session 28).
 //!
 //! Each element of C is one FMA chain over k ascending from 0 (then added to C where the product
 //! accumulates). That is the gemm crate's own order on these shapes (its k block is 512), so the
@@ -253,10 +256,19 @@ unsafe fn rows_avx2(
     debug_assert!(rows == 0 || a.len() >= (rows - 1) * ars + k);
     debug_assert!(panels.len() >= n.div_ceil(NR) * k * NR && c.len() >= rows * n);
     let cp = c.as_mut_ptr();
+    let panels_n = n.div_ceil(NR);
+    // The rows of A readable from `a` (this chunk's and those after it; any number at stride 0).
+    let a_rows = match a.len().checked_sub(k) {
+        Some(rest) => rest.checked_div(ars).map_or(usize::MAX, |q| q + 1),
+        None => 0,
+    };
     let mut r0 = 0;
     while r0 < rows {
         let rr = MR.min(rows - r0);
-        for p in 0..n.div_ceil(NR) {
+        // The next group's rows, which may be the next chunk's (on this thread or the other).
+        let ahead = AheadA::new(a, ars, k, r0 + rr, MR.min(a_rows.saturating_sub(r0 + rr)));
+        for p in 0..panels_n {
+            ahead.share(p, panels_n);
             let at = r0 * n + p * NR;
             let src = match start {
                 Start::Zero => None,
@@ -285,6 +297,54 @@ unsafe fn rows_avx2(
             }
         }
         r0 += rr;
+    }
+}
+
+/// The lines of the next row group of A, asked for (`_mm_prefetch`) a share per panel while this
+/// group's tiles run: a group's first tile reads its rows of A for the first time, and at
+/// thousands of rows they come from L3 or memory, a stall the hardware prefetcher does not hide
+/// (its six rows are six streams read a line every 16 steps of k).
+#[cfg(target_arch = "x86_64")]
+struct AheadA {
+    /// Row 0 of the group.
+    a: *const f32,
+    ars: usize,
+    /// Bytes of a row (4k).
+    bytes: usize,
+    /// Lines asked for per row: one per 64 bytes and one for the row's last value, which reaches
+    /// into one more line where the row does not start on a line.
+    per_row: usize,
+    /// Lines in all (rows · per_row).
+    lines: usize,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl AheadA {
+    /// The `rows` rows of A from row `r` (no more than `a` holds).
+    fn new(a: &[f32], ars: usize, k: usize, r: usize, rows: usize) -> AheadA {
+        let per_row = (4 * k).div_ceil(64) + 1;
+        AheadA {
+            a: a.as_ptr().wrapping_add(r * ars),
+            ars,
+            bytes: 4 * k,
+            per_row,
+            lines: rows * per_row,
+        }
+    }
+
+    /// Asks for the p-th of `shares` equal parts of the lines.
+    ///
+    /// # Safety
+    /// The CPU has SSE (every x86-64 does); only addresses inside the rows given to
+    /// [`AheadA::new`] are formed.
+    #[inline]
+    unsafe fn share(&self, p: usize, shares: usize) {
+        use std::arch::x86_64::*;
+        for l in p * self.lines / shares..(p + 1) * self.lines / shares {
+            let (r, j) = (l / self.per_row, l % self.per_row);
+            let at = (64 * j).min(self.bytes - 4);
+            _mm_prefetch::<_MM_HINT_T0>(self.a.add(r * self.ars).cast::<i8>().add(at));
+        }
     }
 }
 

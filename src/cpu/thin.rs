@@ -167,6 +167,7 @@ fn few_columns_n<const BF16: bool, const N: usize>(p: Problem, c: &mut [f32]) {
         }
     }
     let (wide, level) = (wide(), super::simd::level());
+    let avx2 = cfg!(target_arch = "x86_64") && level == super::simd::Level::Avx2;
     row_blocks(p.par, c, N, |i0, blk| {
         super::simd::run_at(
             level,
@@ -180,6 +181,12 @@ fn few_columns_n<const BF16: bool, const N: usize>(p: Problem, c: &mut [f32]) {
                         // SAFETY: `wide` holds only where the CPU has AVX-512F; bt is [N][kp].
                         unsafe {
                             avx512::dots::<BF16, N>(row, &bt, kp, &mut acc)
+                        };
+                    } else if avx2 && !BF16 {
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: `avx2` holds only where the CPU has AVX2; bt is [N][kp].
+                        unsafe {
+                            avx2::dots::<N>(row, &bt, kp, &mut acc)
                         };
                     } else {
                         dots::<BF16, N>(row, &bt, kp, &mut acc);
@@ -254,16 +261,42 @@ fn short_k<const BF16: bool>(p: Problem, c: &mut [f32]) {
     });
 }
 
-/// cr[j] = init + Σ_k x[k]·br[k][j] (k ascending; br is [k][n], n = cr's length).
+/// cr[j] = init + Σ_k x[k]·br[k][j] (k ascending; br is [k][n], n = cr's length), [`LANES`]
+/// columns at a time in fixed-size arrays (whole vectors), the last partial chunk one by one.
 #[inline(always)]
 fn scaled_rows(x: &[f32], br: &[f32], init: Init, cr: &mut [f32]) {
     let n = cr.len();
-    for (j, out) in cr.iter_mut().enumerate() {
+    let whole = n / LANES * LANES;
+    for j0 in (0..whole).step_by(LANES) {
+        let mut s = [0f32; LANES];
+        for (kk, &xk) in x.iter().enumerate() {
+            let b: &[f32; LANES] = br[kk * n + j0..][..LANES].try_into().unwrap();
+            for l in 0..LANES {
+                s[l] += xk * b[l];
+            }
+        }
+        let out: &mut [f32; LANES] = (&mut cr[j0..j0 + LANES]).try_into().unwrap();
+        match init {
+            Init::Zero => *out = s,
+            Init::Accumulate => {
+                for l in 0..LANES {
+                    out[l] += s[l];
+                }
+            }
+            Init::Bias(b) => {
+                let b: &[f32; LANES] = b[j0..j0 + LANES].try_into().unwrap();
+                for l in 0..LANES {
+                    out[l] = b[l] + s[l];
+                }
+            }
+        }
+    }
+    for j in whole..n {
         let mut s = 0f32;
         for (kk, &xk) in x.iter().enumerate() {
             s += xk * br[kk * n + j];
         }
-        *out = start(init, *out, j, s);
+        cr[j] = start(init, cr[j], j, s);
     }
 }
 
@@ -318,6 +351,53 @@ fn add_scaled_row<const BF16: bool>(x: &[f32], brow: &[f32], s: &mut [f32]) {
         let bv = input::<BF16>(b);
         for (i, &xi) in x.iter().enumerate() {
             s[i * n + j] += xi * bv;
+        }
+    }
+}
+
+/// [`super::dots`] in f32 on AVX2: the 16 lanes as two registers. The portable loop compiles
+/// to partial vectors there (three times slower at n = 2, k = 128).
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::LANES;
+    use std::arch::x86_64::*;
+
+    /// [`super::dots`] with `BF16 = false`.
+    ///
+    /// # Safety
+    /// The CPU has AVX2; bt has N·kp elements, kp ≥ row's length, a multiple of 16.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn dots<const N: usize>(
+        row: &[f32],
+        bt: &[f32],
+        kp: usize,
+        acc: &mut [[f32; LANES]; N],
+    ) {
+        assert!(bt.len() >= N * kp && kp >= row.len() && kp.is_multiple_of(LANES));
+        let k = row.len();
+        let mut lo = [_mm256_setzero_ps(); N];
+        let mut hi = [_mm256_setzero_ps(); N];
+        let mut step = |c0: usize, x: *const f32| {
+            let (x0, x1) = (_mm256_loadu_ps(x), _mm256_loadu_ps(x.add(8)));
+            for j in 0..N {
+                let b = bt.as_ptr().add(j * kp + c0);
+                lo[j] = _mm256_add_ps(lo[j], _mm256_mul_ps(x0, _mm256_loadu_ps(b)));
+                hi[j] = _mm256_add_ps(hi[j], _mm256_mul_ps(x1, _mm256_loadu_ps(b.add(8))));
+            }
+        };
+        let whole = k / LANES * LANES;
+        for c0 in (0..whole).step_by(LANES) {
+            step(c0, row.as_ptr().add(c0));
+        }
+        if whole < kp {
+            // The last partial chunk, zero padded as the portable loop pads it.
+            let mut x = [0f32; LANES];
+            x[..k - whole].copy_from_slice(&row[whole..]);
+            step(whole, x.as_ptr());
+        }
+        for (a, (l, h)) in acc.iter_mut().zip(lo.into_iter().zip(hi)) {
+            _mm256_storeu_ps(a.as_mut_ptr(), l);
+            _mm256_storeu_ps(a.as_mut_ptr().add(8), h);
         }
     }
 }
