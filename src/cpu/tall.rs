@@ -335,8 +335,8 @@ impl AheadA {
     /// Asks for the p-th of `shares` equal parts of the lines.
     ///
     /// # Safety
-    /// The CPU has SSE (every x86-64 does); only addresses inside the rows given to
-    /// [`AheadA::new`] are formed.
+    /// The rows given to [`AheadA::new`] lie inside its `a`: the addresses formed are theirs
+    /// (`_mm_prefetch` is SSE, which every x86-64 has).
     #[inline]
     unsafe fn share(&self, p: usize, shares: usize) {
         use std::arch::x86_64::*;

@@ -7,7 +7,8 @@
 //! The general kernels pad such a product to whole tiles: AMX multiplies 32 columns to keep one
 //! and packs all of A for it, and the f32 GEMM's micro-kernel is as wide. Here each is one pass
 //! over the long operand, vectorised over its contiguous direction (under
-//! [`super::simd::run_at`]), and the thin operand is read from a small copy.
+//! [`super::simd::run_at`]; the few-column dot products in explicit AVX2 and AVX-512 loops, which
+//! the compiler left in partial vectors), and the thin operand is read from a small copy.
 //!
 //! Same contract as [`super::gemm::matmul_init`] on one strided A. In bf16 (`bf16 = true`) every
 //! input is first rounded as the AMX path rounds it ([`super::amx::bf16_bits`]); the products of
@@ -167,7 +168,7 @@ fn few_columns_n<const BF16: bool, const N: usize>(p: Problem, c: &mut [f32]) {
         }
     }
     let (wide, level) = (wide(), super::simd::level());
-    let avx2 = cfg!(target_arch = "x86_64") && level == super::simd::Level::Avx2;
+    let on_avx2 = cfg!(target_arch = "x86_64") && level == super::simd::Level::Avx2;
     row_blocks(p.par, c, N, |i0, blk| {
         super::simd::run_at(
             level,
@@ -182,9 +183,9 @@ fn few_columns_n<const BF16: bool, const N: usize>(p: Problem, c: &mut [f32]) {
                         unsafe {
                             avx512::dots::<BF16, N>(row, &bt, kp, &mut acc)
                         };
-                    } else if avx2 && !BF16 {
+                    } else if on_avx2 && !BF16 {
                         #[cfg(target_arch = "x86_64")]
-                        // SAFETY: `avx2` holds only where the CPU has AVX2; bt is [N][kp].
+                        // SAFETY: `on_avx2` holds only where the CPU has AVX2; bt is [N][kp].
                         unsafe {
                             avx2::dots::<N>(row, &bt, kp, &mut acc)
                         };
