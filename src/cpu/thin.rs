@@ -344,12 +344,29 @@ fn few_rows<const BF16: bool>(p: Problem, c: &mut [f32]) {
     }
 }
 
-/// s[i][j] += x[i]·B's row at j (rounded), for i < x's length (s is [m][n], n = brow's length).
+/// s[i][j] += x[i]·B's row at j (rounded), for i < x's length (s is [m][n], n = brow's length),
+/// [`LANES`] columns at a time in fixed-size arrays (whole vectors), the last partial chunk one
+/// by one.
 #[inline(always)]
 fn add_scaled_row<const BF16: bool>(x: &[f32], brow: &[f32], s: &mut [f32]) {
     let n = brow.len();
-    for (j, &b) in brow.iter().enumerate() {
-        let bv = input::<BF16>(b);
+    let whole = n / LANES * LANES;
+    for j0 in (0..whole).step_by(LANES) {
+        let b: &[f32; LANES] = brow[j0..j0 + LANES].try_into().unwrap();
+        let mut bv = [0f32; LANES];
+        for l in 0..LANES {
+            bv[l] = input::<BF16>(b[l]);
+        }
+        for (i, &xi) in x.iter().enumerate() {
+            let si: &mut [f32; LANES] =
+                (&mut s[i * n + j0..i * n + j0 + LANES]).try_into().unwrap();
+            for l in 0..LANES {
+                si[l] += xi * bv[l];
+            }
+        }
+    }
+    for j in whole..n {
+        let bv = input::<BF16>(brow[j]);
         for (i, &xi) in x.iter().enumerate() {
             s[i * n + j] += xi * bv;
         }
