@@ -374,7 +374,8 @@ fn add_scaled_row<const BF16: bool>(x: &[f32], brow: &[f32], s: &mut [f32]) {
 }
 
 /// [`super::dots`] in f32 on AVX2: the 16 lanes as two registers. The portable loop compiles
-/// to partial vectors there (three times slower at n = 2, k = 128).
+/// to partial vectors there (five times slower at n = 2, k = 128, 10 240 rows: 1 503 against
+/// 282 µs on 2 threads).
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::LANES;
