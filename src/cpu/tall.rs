@@ -257,16 +257,11 @@ unsafe fn rows_avx2(
     debug_assert!(panels.len() >= n.div_ceil(NR) * k * NR && c.len() >= rows * n);
     let cp = c.as_mut_ptr();
     let panels_n = n.div_ceil(NR);
-    // The rows of A readable from `a` (this chunk's and those after it; any number at stride 0).
-    let a_rows = match a.len().checked_sub(k) {
-        Some(rest) => rest.checked_div(ars).map_or(usize::MAX, |q| q + 1),
-        None => 0,
-    };
     let mut r0 = 0;
     while r0 < rows {
         let rr = MR.min(rows - r0);
         // The next group's rows, which may be the next chunk's (on this thread or the other).
-        let ahead = AheadA::new(a, ars, k, r0 + rr, MR.min(a_rows.saturating_sub(r0 + rr)));
+        let ahead = AheadA::new(a, ars, k, r0 + rr);
         for p in 0..panels_n {
             ahead.share(p, panels_n);
             let at = r0 * n + p * NR;
@@ -320,30 +315,33 @@ struct AheadA {
 
 #[cfg(target_arch = "x86_64")]
 impl AheadA {
-    /// The `rows` rows of A from row `r` (no more than `a` holds).
-    fn new(a: &[f32], ars: usize, k: usize, r: usize, rows: usize) -> AheadA {
+    /// Up to [`MR`] rows of A (rows of k at stride `ars`) from row `r`: as many as `a` holds.
+    fn new(a: &[f32], ars: usize, k: usize, r: usize) -> AheadA {
+        // The rows `a` holds (any number at stride 0).
+        let held = match a.len().checked_sub(k) {
+            Some(rest) => rest.checked_div(ars).map_or(usize::MAX, |q| q + 1),
+            None => 0,
+        };
         let per_row = (4 * k).div_ceil(64) + 1;
         AheadA {
             a: a.as_ptr().wrapping_add(r * ars),
             ars,
             bytes: 4 * k,
             per_row,
-            lines: rows * per_row,
+            lines: MR.min(held.saturating_sub(r)) * per_row,
         }
     }
 
     /// Asks for the p-th of `shares` equal parts of the lines.
-    ///
-    /// # Safety
-    /// The rows given to [`AheadA::new`] lie inside its `a`: the addresses formed are theirs
-    /// (`_mm_prefetch` is SSE, which every x86-64 has).
     #[inline]
-    unsafe fn share(&self, p: usize, shares: usize) {
+    fn share(&self, p: usize, shares: usize) {
         use std::arch::x86_64::*;
         for l in p * self.lines / shares..(p + 1) * self.lines / shares {
             let (r, j) = (l / self.per_row, l % self.per_row);
             let at = (64 * j).min(self.bytes - 4);
-            _mm_prefetch::<_MM_HINT_T0>(self.a.add(r * self.ars).cast::<i8>().add(at));
+            // SAFETY: `new` kept only rows that `a` holds, so row r's byte `at` (< 4k) is
+            // inside it; `_mm_prefetch` is SSE, which every x86-64 has.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(self.a.add(r * self.ars).cast::<i8>().add(at)) };
         }
     }
 }

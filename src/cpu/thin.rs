@@ -277,19 +277,8 @@ fn scaled_rows(x: &[f32], br: &[f32], init: Init, cr: &mut [f32]) {
             }
         }
         let out: &mut [f32; LANES] = (&mut cr[j0..j0 + LANES]).try_into().unwrap();
-        match init {
-            Init::Zero => *out = s,
-            Init::Accumulate => {
-                for l in 0..LANES {
-                    out[l] += s[l];
-                }
-            }
-            Init::Bias(b) => {
-                let b: &[f32; LANES] = b[j0..j0 + LANES].try_into().unwrap();
-                for l in 0..LANES {
-                    out[l] = b[l] + s[l];
-                }
-            }
+        for l in 0..LANES {
+            out[l] = start(init, out[l], j0 + l, s[l]);
         }
     }
     for j in whole..n {
