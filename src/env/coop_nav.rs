@@ -158,28 +158,6 @@ impl CoopNavConfig {
         4 + 2 * self.landmarks + 2 * self.obs_agents
     }
 
-    pub(crate) fn physics(&self) -> PhysicsKeys {
-        PhysicsKeys {
-            dt: self.dt,
-            damping: self.damping,
-            contact_force: self.contact_force,
-            contact_margin: self.contact_margin,
-            mass: self.mass,
-        }
-    }
-
-    pub(crate) fn reward(&self) -> RewardKeys {
-        RewardKeys {
-            dist_scale: self.dist_scale,
-            near_range: self.near_range,
-            near_penalty: self.near_penalty,
-            detect_near: self.detect_near,
-            detect_near_bonus: self.detect_near_bonus,
-            detect_far: self.detect_far,
-            detect_far_bonus: self.detect_far_bonus,
-        }
-    }
-
     pub(crate) fn consts(&self) -> Consts {
         let mut c = Consts::empty();
         c.n = self.agents;
@@ -194,6 +172,8 @@ impl CoopNavConfig {
         c
     }
 }
+
+mpe::shared_keys!(CoopNavConfig);
 
 /// E Cooperative Navigation envs (struct of arrays; see the module docs).
 #[derive(Clone, Debug)]

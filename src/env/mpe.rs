@@ -159,6 +159,37 @@ pub(crate) struct RewardKeys {
     pub detect_far_bonus: f32,
 }
 
+/// The `physics()` and `reward()` accessors of a config struct that has the shared keys as
+/// fields of the same names (both MPE configs do).
+macro_rules! shared_keys {
+    ($cfg:ty) => {
+        impl $cfg {
+            pub(crate) fn physics(&self) -> $crate::env::mpe::PhysicsKeys {
+                $crate::env::mpe::PhysicsKeys {
+                    dt: self.dt,
+                    damping: self.damping,
+                    contact_force: self.contact_force,
+                    contact_margin: self.contact_margin,
+                    mass: self.mass,
+                }
+            }
+
+            pub(crate) fn reward(&self) -> $crate::env::mpe::RewardKeys {
+                $crate::env::mpe::RewardKeys {
+                    dist_scale: self.dist_scale,
+                    near_range: self.near_range,
+                    near_penalty: self.near_penalty,
+                    detect_near: self.detect_near,
+                    detect_near_bonus: self.detect_near_bonus,
+                    detect_far: self.detect_far,
+                    detect_far_bonus: self.detect_far_bonus,
+                }
+            }
+        }
+    };
+}
+pub(crate) use shared_keys;
+
 impl Consts {
     pub(crate) fn fill(&mut self, ph: &PhysicsKeys, rw: &RewardKeys) {
         self.keep = 1.0 - ph.damping;
