@@ -293,9 +293,16 @@ def bench(args):
         period = train["target_update_period"]
         count = [0]
 
-        def update():
+        def update(every_row_open):
             with torch.no_grad():
-                ta = t_actor(mb["obs2"], mb["h2"], mb["m1_2"], mb["m2_2"], threshold)
+                if every_row_open:
+                    # z = 1 on every row and round two dense over all of them: the target
+                    # actor's work when every gate is open, as in `ac2c-gpu bench update` from
+                    # scratch (its opening rate 1.0).
+                    ta = t_actor(mb["obs2"], mb["h2"], mb["m1_2"], mb["m2_2"], -math.inf,
+                                 skip=False)
+                else:
+                    ta = t_actor(mb["obs2"], mb["h2"], mb["m1_2"], mb["m2_2"], threshold)
                 q2 = t_critic(mb["obs2"], torch.tanh(ta["y"]).reshape(b, n, u), mb["h2"])
                 y_td = mb["rew"] + gamma * mb["keep2"] * q2
             c_loss = F.mse_loss(critic(mb["obs"], mb["act"], mb["h"]), y_td)
@@ -324,15 +331,24 @@ def bench(args):
                         for p, q in zip(net.parameters(), targ.parameters()):
                             q.lerp_(p, tau)
 
-        sec = timed(update, args.min_time)
-        results.append(dict(suite="pytorch", name="ddpg_update", threads=args.threads, batch=b,
-                            agents=n, agent_samples_per_s=b * n / sec))
+        # The target actor's gate: the run's own (round two for its open rows only), then every
+        # row open, the same work as `ac2c-gpu bench update --config ...` (trained from scratch,
+        # every gate open), for a like-for-like ratio.
+        for every_row_open in (False, True):
+            sec = timed(lambda: update(every_row_open), args.min_time)
+            with torch.no_grad():
+                rate = 1.0 if every_row_open else float(
+                    t_actor(mb["obs2"], mb["h2"], mb["m1_2"], mb["m2_2"], threshold)["z"].mean())
+            results.append(dict(suite="pytorch", name="ddpg_update", threads=args.threads, batch=b,
+                                agents=n, target_gate="every row open" if every_row_open else "the run's",
+                                target_opening_rate=rate, agent_samples_per_s=b * n / sec))
     for r in results:
         if args.json:
             print(json.dumps(r))
         else:
             rate = r.get("agent_steps_per_s", r.get("agent_samples_per_s"))
-            print(f"{r['name']:<14} {r.get('round_two', 'B = %d' % b):<22} {rate:>12.0f} /s")
+            what = r.get("round_two") or f"B = {b}, target gate: {r['target_gate']}"
+            print(f"{r['name']:<14} {what:<44} {rate:>12.0f} /s")
 
 
 def main():
