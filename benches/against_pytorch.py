@@ -76,9 +76,11 @@ def summary(rows):
     print(line("ours: rollout, agent-steps/s", roll))
     for k, v in f.items():
         print(line(f"PyTorch: actor forward, round two {k}", v))
+    print(line("PyTorch: the faster forward of each round", f_best))
     print(line("ours: update, agent-samples/s", upd))
     for k, v in u.items():
         print(line(f"PyTorch: update, target gate {k}", v))
+    print(line("PyTorch: the faster update of each round", u_best))
     print("\nper-round ratios: median (range)")
     print(ratio("rollout / PyTorch's faster forward", roll, f_best, 2.0))
     print(ratio("update / PyTorch's faster update", upd, u_best, 1.5))
