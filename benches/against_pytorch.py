@@ -27,7 +27,17 @@ import sys
 
 def json_lines(cmd):
     """The JSON objects a command prints on stdout (one per line; other lines are skipped)."""
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True)
+    except FileNotFoundError:
+        sys.exit(f"{cmd[0]}: not found (build with `cargo build --release`, or pass --bin / "
+                 "--python)")
+    if done.returncode != 0:
+        # The error itself, without a backtrace after it (RUST_BACKTRACE set).
+        err = done.stderr.split("Stack backtrace:")[0].strip().splitlines()
+        tail = "\n".join(err[-8:])
+        sys.exit(f"`{' '.join(cmd)}` failed (exit {done.returncode}):\n{tail}")
+    out = done.stdout
     objs = []
     for line in out.splitlines():
         line = line.strip()
