@@ -295,14 +295,11 @@ def bench(args):
 
         def update(every_row_open):
             with torch.no_grad():
-                if every_row_open:
-                    # z = 1 on every row and round two dense over all of them: the target
-                    # actor's work when every gate is open, as in `ac2c-gpu bench update` from
-                    # scratch (its opening rate 1.0).
-                    ta = t_actor(mb["obs2"], mb["h2"], mb["m1_2"], mb["m2_2"], -math.inf,
-                                 skip=False)
-                else:
-                    ta = t_actor(mb["obs2"], mb["h2"], mb["m1_2"], mb["m2_2"], threshold)
+                # Every row open: z = 1 on every row (threshold −∞) and round two dense over
+                # all of them, the target actor's work when every gate is open, as in
+                # `ac2c-gpu bench update` from scratch (its opening rate 1.0).
+                ta = t_actor(mb["obs2"], mb["h2"], mb["m1_2"], mb["m2_2"],
+                             -math.inf if every_row_open else threshold, skip=not every_row_open)
                 q2 = t_critic(mb["obs2"], torch.tanh(ta["y"]).reshape(b, n, u), mb["h2"])
                 y_td = mb["rew"] + gamma * mb["keep2"] * q2
             c_loss = F.mse_loss(critic(mb["obs"], mb["act"], mb["h"]), y_td)

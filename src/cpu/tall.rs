@@ -332,16 +332,23 @@ impl AheadA {
         }
     }
 
-    /// Asks for the p-th of `shares` equal parts of the lines.
+    /// Asks for the p-th of `shares` equal parts of the lines (line l is row l / per_row's
+    /// l % per_row-th; the row and line are stepped, not divided out per line).
     #[inline]
     fn share(&self, p: usize, shares: usize) {
         use std::arch::x86_64::*;
-        for l in p * self.lines / shares..(p + 1) * self.lines / shares {
-            let (r, j) = (l / self.per_row, l % self.per_row);
+        let (l0, l1) = (p * self.lines / shares, (p + 1) * self.lines / shares);
+        let (mut r, mut j) = (l0 / self.per_row, l0 % self.per_row);
+        for l in l0..l1 {
+            debug_assert_eq!((r, j), (l / self.per_row, l % self.per_row));
             let at = (64 * j).min(self.bytes - 4);
             // SAFETY: `new` kept only rows that `a` holds, so row r's byte `at` (< 4k) is
             // inside it; `_mm_prefetch` is SSE, which every x86-64 has.
             unsafe { _mm_prefetch::<_MM_HINT_T0>(self.a.add(r * self.ars).cast::<i8>().add(at)) };
+            j += 1;
+            if j == self.per_row {
+                (r, j) = (r + 1, 0);
+            }
         }
     }
 }
