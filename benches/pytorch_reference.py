@@ -297,7 +297,8 @@ def bench(args):
             with torch.no_grad():
                 # Every row open: z = 1 on every row (threshold −∞) and round two dense over
                 # all of them, the target actor's work when every gate is open, as in
-                # `ac2c-gpu bench update` from scratch (its opening rate 1.0).
+                # `ac2c-gpu bench update` from scratch (its opening rate 1.0). Else the run's
+                # gate: round two for the open rows only (skip, by index-select).
                 ta = t_actor(mb["obs2"], mb["h2"], mb["m1_2"], mb["m2_2"],
                              -math.inf if every_row_open else threshold, skip=not every_row_open)
                 q2 = t_critic(mb["obs2"], torch.tanh(ta["y"]).reshape(b, n, u), mb["h2"])
