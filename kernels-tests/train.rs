@@ -311,7 +311,12 @@ fn reinforce_matches_between_backends() {
     assert_rows_close(
         "tj_medium",
         &rows,
-        &["losses/actor", "losses/entropy", "losses/controller"],
+        &[
+            "losses/actor",
+            "losses/entropy",
+            "losses/controller",
+            "losses/actor_grad_norm",
+        ],
         1e-3,
     );
 }
@@ -371,7 +376,13 @@ fn ddpg_matches_between_backends() {
     assert_rows_close(
         "coop_nav",
         &rows,
-        &["losses/critic", "losses/actor", "losses/controller"],
+        &[
+            "losses/critic",
+            "losses/actor",
+            "losses/controller",
+            "losses/critic_grad_norm",
+            "losses/actor_grad_norm",
+        ],
         1e-3,
     );
 }
@@ -592,6 +603,103 @@ fn every_method_trains_and_reports_its_cost() {
             }
             let _ = std::fs::remove_dir_all(&run);
             let _ = std::fs::remove_file(&cfg);
+        }
+    }
+}
+
+/// The logged gradient norms are the norms of the gradients the update used, before clipping.
+/// After the first update Adam's first moment is (1 − β1)·ĝ, with ĝ the clipped gradient, so
+/// ‖exp_avg‖ / (1 − β1) from the checkpoint (in f64) is ‖ĝ‖: with a clip that does not bind it
+/// must equal the logged norm; with a clip of 1e-3 it is that bound while the logged
+/// norm stays the unclipped one (the same first gradient, except DDPG's actor, whose critic was
+/// just updated: there only far above the clip). REINFORCE on TJ (the actor) and DDPG on CN (the
+/// critic, then the actor).
+#[test]
+fn grad_norm_metrics_are_the_updates_gradient_norms_before_clipping() {
+    let be = CpuBackend::new();
+    for (config, steps, nets) in [
+        (
+            "configs/smoke/tj_medium.toml",
+            64 * 12,
+            &[("actor", "losses/actor_grad_norm", true)][..],
+        ),
+        (
+            "configs/smoke/coop_nav.toml",
+            ddpg_at(1),
+            &[
+                ("critic", "losses/critic_grad_norm", true),
+                ("actor", "losses/actor_grad_norm", false),
+            ][..],
+        ),
+    ] {
+        // (logged norm, ‖exp_avg‖ / (1 − β1)) per net, for each clip.
+        let mut seen: Vec<Vec<(f64, f64)>> = Vec::new();
+        for clip in [1e30, 1e-3] {
+            let mut c = RunConfig::from_file(&repo(config)).unwrap();
+            c.train.log_every = 1;
+            c.train.grad_clip = clip;
+            let stem = Path::new(config).file_stem().unwrap().to_string_lossy();
+            let name = format!("gradnorm-{stem}-{clip}");
+            let cfg = tmp(&format!("{name}.toml"));
+            std::fs::write(&cfg, c.to_toml()).unwrap();
+            let run = tmp(&name);
+            let a = TrainArgs {
+                config: cfg.clone(),
+                out: Some(run.clone()),
+                total_env_steps: Some(steps),
+                ..Default::default()
+            };
+            train(&be, &a).unwrap_or_else(|e| panic!("{config}: {e:#}"));
+            let rows = read_jsonl(&run.join("metrics.jsonl")).unwrap();
+            assert_eq!(rows.len(), 1, "{config}: one update, one row");
+            assert_eq!(rows[0]["updates"].as_f64(), Some(1.0), "{config}");
+            let ck = Checkpoint::read(&checkpoint_path(&run)).unwrap();
+            let mut per_net = Vec::new();
+            for (net, key, _) in nets {
+                let prefix = format!("optim.exp_avg.{net}.");
+                let (mut sq, mut tensors) = (0.0f64, 0);
+                for (n, _, data) in &ck.tensors {
+                    if n.starts_with(&prefix) {
+                        tensors += 1;
+                        sq += data.iter().map(|&x| (x as f64).powi(2)).sum::<f64>();
+                    }
+                }
+                assert!(
+                    tensors > 0,
+                    "{config}: no {prefix}* tensors in the checkpoint"
+                );
+                let moment = sq.sqrt() / (1.0 - 0.9);
+                let logged = rows[0][*key].as_f64().unwrap();
+                println!("{config} clip {clip}: {key} = {logged}, first moment {moment}");
+                per_net.push((logged, moment));
+            }
+            seen.push(per_net);
+            let _ = std::fs::remove_dir_all(&run);
+            let _ = std::fs::remove_file(&cfg);
+        }
+        for (i, (net, key, same_gradient)) in nets.iter().enumerate() {
+            let ((free, free_moment), (clipped, clipped_moment)) = (seen[0][i], seen[1][i]);
+            assert!(
+                free_moment > 0.0,
+                "{config} {net}: a zero gradient tests nothing"
+            );
+            assert!(
+                (free - free_moment).abs() <= 1e-5 * free_moment,
+                "{config}: {key} = {free}, the first moment says {free_moment}"
+            );
+            // clip_grad_norm_'s factor: max_norm / (norm + 1e-6).
+            let bound = 1e-3 * clipped / (clipped + 1e-6);
+            assert!(
+                (clipped_moment - bound).abs() <= 1e-5 * bound,
+                "{config} {net}: the 1e-3 clip must bind (the moment says {clipped_moment})"
+            );
+            assert!(
+                clipped > 10.0 * 1e-3,
+                "{config}: {key} = {clipped} under the 1e-3 clip is not the unclipped norm"
+            );
+            if *same_gradient {
+                assert_eq!(free, clipped, "{config}: {key} must not depend on the clip");
+            }
         }
     }
 }

@@ -149,6 +149,11 @@ impl From<RunState> for Stamp {
     }
 }
 
+/// The metric sums carried from one metrics row to the next, one word each every [`ALIGN`]
+/// words: the critic's, actor's and controller's losses, then the critic's and the actor's
+/// gradient norms before clipping (replay file: `acc.losses`).
+const ACC: usize = 5;
+
 /// Everything the loop carries between iterations besides the networks and the host counters:
 /// what the replay file holds.
 struct Carry<'a, B: Backend> {
@@ -156,7 +161,7 @@ struct Carry<'a, B: Backend> {
     replay: &'a Batch<B>,
     /// The current step: its obs and h are the next step's o and h.
     cur: &'a Batch<B>,
-    /// Σ reward [E·N] and the loss sums [3 · ALIGN] since the last log.
+    /// Σ reward [E·N] and the sums [ACC · ALIGN] since the last log (see [`ACC`]).
     rew_acc: &'a B::Buf,
     loss_acc: &'a B::Buf,
     /// E, N, O, D.
@@ -190,7 +195,7 @@ fn save_carry<B: Backend>(
         .read_u32(c.loss_acc)
         .into_iter()
         .step_by(ALIGN)
-        .take(3)
+        .take(ACC)
         .collect();
     let mut ts: Vec<Tensor<'_, B>> = Vec::new();
     for ((name, dtype), (buf, w)) in FIELD_NAMES.iter().zip(c.replay.fields(c.f)) {
@@ -202,7 +207,7 @@ fn save_carry<B: Backend>(
     for (name, shape, buf) in c.device_tensors() {
         ts.push(Tensor::device(be, name, WordType::F32, &shape, buf));
     }
-    ts.push(Tensor::host("acc.losses", WordType::F32, &[3], &losses));
+    ts.push(Tensor::host("acc.losses", WordType::F32, &[ACC], &losses));
     for t in &envs.tensors {
         ts.push(Tensor::host(&t.name, t.dtype, &t.shape, &t.words));
     }
@@ -295,7 +300,13 @@ fn load_carry<B: Backend>(
     for (name, shape, buf) in c.device_tensors() {
         file.read_into(be, name, WordType::F32, &shape, buf)?;
     }
-    let losses = file.read_host("acc.losses", WordType::F32, &[3])?;
+    // Files from before the gradient norms were logged hold the three loss sums only; their
+    // norms' sums start from zero (the first row after the resume reads low; training is exact).
+    let k = match file.info("acc.losses") {
+        Some((_, shape)) if shape == [3] => 3,
+        _ => ACC,
+    };
+    let losses = file.read_host("acc.losses", WordType::F32, &[k])?;
     be.clear(c.loss_acc);
     for (i, w) in losses.into_iter().enumerate() {
         be.write_u32(&be.slice(c.loss_acc, i * ALIGN, 1), &[w]);
@@ -472,7 +483,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let dlogit = be.zeros(r, "mb.dlogit");
     let loss = be.zeros(r, "mb.loss");
     // Loss sums since the last log: [critic, actor (Σ Q), controller], each summed per update.
-    let loss_acc = be.zeros(3 * ALIGN, "loss_acc");
+    let loss_acc = be.zeros(ACC * ALIGN, "loss_acc");
     let loss_one = be.zeros(1, "loss_one");
     let scale = 1.0 / r as f32;
 
@@ -663,6 +674,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 None,
             );
             cnet.adam(be);
+            be.add(&cnet.norm, &be.slice(&loss_acc, 3 * ALIGN, 1), 1, 1.0);
             // Actor: maximise Q(o, tanh(μ(o)), h) (all agents' actions from the current policy).
             actor.forward(be, &mb.obs, &mb.h, &l_t, gate, &mut ua);
             be.act_forward(Act::Tanh, &ua.y, &pi_act, r * u);
@@ -686,6 +698,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 actor.controller_backward(be, &ua, &dlogit, &ag, &us);
             }
             anet.adam(be);
+            be.add(&anet.norm, &be.slice(&loss_acc, 4 * ALIGN, 1), 1, 1.0);
             st.updates += 1;
             lc.updates_since_log += 1;
             if st.updates % tc.target_update_period == 0 {
@@ -710,7 +723,11 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     &[
                         ("actor parameters", &anet.params, Some(&alay)),
                         ("critic parameters", &cnet.params, Some(&clay)),
-                        ("losses (critic, actor, controller)", &loss_acc, None),
+                        (
+                            "losses (critic, actor, controller, gradient norms)",
+                            &loss_acc,
+                            None,
+                        ),
                     ],
                 )?;
             }
@@ -744,6 +761,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     ("losses/critic", la[0] as f64 / ul),
                     ("losses/actor", -(la[1] as f64) * scale as f64 / ul),
                     ("losses/controller", la[2] as f64 / ul),
+                    ("losses/critic_grad_norm", la[3] as f64 / ul),
+                    ("losses/actor_grad_norm", la[4] as f64 / ul),
                     (
                         "perf/env_steps_per_s",
                         lc.steps_since_log as f64 / dt.max(1e-9),

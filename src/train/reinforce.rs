@@ -137,8 +137,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let dlogit = z(rb, "up.dlogit");
     let loss = z(rb, "up.loss");
     let loss_one = be.zeros(1, "loss_one");
-    // [policy loss, entropy, controller loss] summed over the iteration.
-    let loss_acc = be.zeros(3 * ALIGN, "loss_acc");
+    // Sums since the last row: policy loss, entropy, controller loss, pre-clip gradient norm.
+    let loss_acc = be.zeros(4 * ALIGN, "loss_acc");
     let rew_acc = be.zeros(1, "reward_acc");
     let scale = 1.0 / (steps * rows) as f32;
 
@@ -340,6 +340,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             }
         }
         net.adam(be);
+        be.add(&net.norm, &be.slice(&loss_acc, 3 * ALIGN, 1), 1, 1.0);
         st.updates += 1;
         iters_since_log += 1;
         be.submit();
@@ -353,7 +354,11 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 &format!("update {}", st.updates),
                 &[
                     ("actor parameters", &net.params, Some(&lay)),
-                    ("losses (policy, entropy, controller)", &loss_acc, None),
+                    (
+                        "losses (policy, entropy, controller, gradient norm)",
+                        &loss_acc,
+                        None,
+                    ),
                 ],
             )?;
         }
@@ -394,6 +399,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 ("losses/actor", la[0] as f64 / it),
                 ("losses/entropy", la[1] as f64 / it / (steps * rows) as f64),
                 ("losses/controller", la[2] as f64 / it),
+                ("losses/actor_grad_norm", la[3] as f64 / it),
                 (
                     "perf/env_steps_per_s",
                     steps_since_log as f64 / dt.max(1e-9),
