@@ -547,6 +547,22 @@ fn nan_stops_training_and_keeps_the_checkpoint() {
     let _ = std::fs::remove_dir_all(&run);
 }
 
+/// Train `steps` env-steps of the config `text` (written to a temporary file) into a temporary
+/// run folder; returns (run folder, config file).
+fn train_config_text(be: &CpuBackend, name: &str, text: &str, steps: u64) -> (PathBuf, PathBuf) {
+    let cfg = tmp(&format!("{name}.toml"));
+    std::fs::write(&cfg, text).unwrap();
+    let run = tmp(name);
+    let a = TrainArgs {
+        config: cfg.clone(),
+        out: Some(run.clone()),
+        total_env_steps: Some(steps),
+        ..Default::default()
+    };
+    train(be, &a).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+    (run, cfg)
+}
+
 /// Every `[model] method` trains (one REINFORCE iteration on TJ, the first DDPG update on CN) and
 /// its metrics report its protocol: no_comm costs nothing, one round never opens round two,
 /// no-controller and AC2C-GNN open it for every agent, every communicating method costs bits
@@ -575,16 +591,7 @@ fn every_method_trains_and_reports_its_cost() {
                 .replace("log_every = 20", "log_every = 1")
                 .replace("[model]", &format!("[model]\nmethod = \"{method}\""));
             let name = format!("method-{method}-{}", config.len());
-            let cfg = tmp(&format!("{name}.toml"));
-            std::fs::write(&cfg, text).unwrap();
-            let run = tmp(&name);
-            let a = TrainArgs {
-                config: cfg.clone(),
-                out: Some(run.clone()),
-                total_env_steps: Some(steps),
-                ..Default::default()
-            };
-            train(&be, &a).unwrap_or_else(|e| panic!("{config} {method}: {e:#}"));
+            let (run, cfg) = train_config_text(&be, &name, &text, steps);
             let row = read_jsonl(&run.join("metrics.jsonl")).unwrap().remove(0);
             let (cost, open) = (
                 row["comm/overhead_1e5_bits"].as_f64().unwrap(),
@@ -640,16 +647,7 @@ fn grad_norm_metrics_are_the_updates_gradient_norms_before_clipping() {
             c.train.grad_clip = clip;
             let stem = Path::new(config).file_stem().unwrap().to_string_lossy();
             let name = format!("gradnorm-{stem}-{clip}");
-            let cfg = tmp(&format!("{name}.toml"));
-            std::fs::write(&cfg, c.to_toml()).unwrap();
-            let run = tmp(&name);
-            let a = TrainArgs {
-                config: cfg.clone(),
-                out: Some(run.clone()),
-                total_env_steps: Some(steps),
-                ..Default::default()
-            };
-            train(&be, &a).unwrap_or_else(|e| panic!("{config}: {e:#}"));
+            let (run, cfg) = train_config_text(&be, &name, &c.to_toml(), steps);
             let rows = read_jsonl(&run.join("metrics.jsonl")).unwrap();
             assert_eq!(rows.len(), 1, "{config}: one update, one row");
             assert_eq!(rows[0]["updates"].as_f64(), Some(1.0), "{config}");
