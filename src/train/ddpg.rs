@@ -482,7 +482,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let dy = be.zeros(r * u, "mb.dy");
     let dlogit = be.zeros(r, "mb.dlogit");
     let loss = be.zeros(r, "mb.loss");
-    // Loss sums since the last log: [critic, actor (Σ Q), controller], each summed per update.
+    // Sums since the last log, each per update (see ACC): critic loss, actor Σ Q, controller loss,
+    // the critic's and the actor's gradient norms.
     let loss_acc = be.zeros(ACC * ALIGN, "loss_acc");
     let loss_one = be.zeros(1, "loss_one");
     let scale = 1.0 / r as f32;
