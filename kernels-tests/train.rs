@@ -6,6 +6,7 @@
 mod common;
 use std::path::{Path, PathBuf};
 
+use ac2c_gpu::cpu::optim::{clip_coef, AdamConfig};
 use ac2c_gpu::engine::{CpuBackend, GpuBackend};
 use ac2c_gpu::train::checkpoint::Checkpoint;
 use ac2c_gpu::train::config::{Method, RunConfig};
@@ -624,6 +625,8 @@ fn every_method_trains_and_reports_its_cost() {
 #[test]
 fn grad_norm_metrics_are_the_updates_gradient_norms_before_clipping() {
     let be = CpuBackend::new();
+    // Net::new takes Adam's betas from AdamConfig's defaults.
+    let beta1 = AdamConfig::default().beta1;
     for (config, steps, nets) in [
         (
             "configs/smoke/tj_medium.toml",
@@ -666,7 +669,7 @@ fn grad_norm_metrics_are_the_updates_gradient_norms_before_clipping() {
                     tensors > 0,
                     "{config}: no {prefix}* tensors in the checkpoint"
                 );
-                let moment = sq.sqrt() / (1.0 - 0.9);
+                let moment = sq.sqrt() / (1.0 - beta1);
                 let logged = rows[0][*key].as_f64().unwrap();
                 println!("{config} clip {clip}: {key} = {logged}, first moment {moment}");
                 per_net.push((logged, moment));
@@ -685,8 +688,7 @@ fn grad_norm_metrics_are_the_updates_gradient_norms_before_clipping() {
                 (free - free_moment).abs() <= 1e-5 * free_moment,
                 "{config}: {key} = {free}, the first moment says {free_moment}"
             );
-            // clip_grad_norm_'s factor: max_norm / (norm + 1e-6).
-            let bound = 1e-3 * clipped / (clipped + 1e-6);
+            let bound = clipped * clip_coef(1e-3, clipped);
             assert!(
                 (clipped_moment - bound).abs() <= 1e-5 * bound,
                 "{config} {net}: the 1e-3 clip must bind (the moment says {clipped_moment})"
