@@ -247,10 +247,12 @@ fn first_rows_on_both(
     let cpu = CpuBackend::new();
     let (rc, rg) = (tmp(&format!("{name}-cpu")), tmp(&format!("{name}-gpu")));
     let text = std::fs::read_to_string(repo(config)).unwrap() + "";
-    // log_every = 1: the first update's metrics (rollout statistics and losses).
+    // log_every = 1: the first update's metrics (rollout statistics, losses and every tensor's
+    // gradient norm).
+    let on = "log_every = 1\nlog_tensor_grad_norms = true";
     let text = text
-        .replace("log_every = 50", "log_every = 1")
-        .replace("log_every = 20", "log_every = 1");
+        .replace("log_every = 50", on)
+        .replace("log_every = 20", on);
     let cfg_path = rc.with_extension("toml");
     std::fs::write(&cfg_path, text).unwrap();
     let a = |out: &Path| TrainArgs {
@@ -267,6 +269,17 @@ fn first_rows_on_both(
     let _ = std::fs::remove_dir_all(&rg);
     let _ = std::fs::remove_file(&cfg_path);
     Some([c, g])
+}
+
+/// The `grads/<tensor>` keys of a row (`[train] log_tensor_grad_norms`).
+fn grads_keys(row: &serde_json::Map<String, serde_json::Value>) -> Vec<&str> {
+    let keys: Vec<&str> = row
+        .keys()
+        .map(String::as_str)
+        .filter(|k| k.starts_with("grads/"))
+        .collect();
+    assert!(!keys.is_empty(), "no grads/* keys in the row");
+    keys
 }
 
 fn assert_rows_close(
@@ -320,6 +333,7 @@ fn reinforce_matches_between_backends() {
         ],
         1e-3,
     );
+    assert_rows_close("tj_medium", &rows, &grads_keys(&rows[0]), 1e-3);
 }
 
 /// Each baseline's whole pipeline gives the CPU's numbers on the GPU: REINFORCE on TJ (with
@@ -340,6 +354,8 @@ fn baselines_match_between_backends() {
         assert_rows_close(&format!("tj_medium {method}"), &rows, &keys, 1e-6);
         let losses = ["losses/actor", "losses/entropy"];
         assert_rows_close(&format!("tj_medium {method}"), &rows, &losses, 1e-3);
+        let grads = grads_keys(&rows[0]);
+        assert_rows_close(&format!("tj_medium {method}"), &rows, &grads, 1e-3);
         let cn = with_method("configs/smoke/coop_nav.toml", method, "match");
         let rows = first_rows_on_both(&cn, &name, 16 * 17).expect("the GPU was found above");
         assert_rows_close(&format!("coop_nav {method}"), &rows, &keys[1..], 1e-4);
@@ -349,6 +365,8 @@ fn baselines_match_between_backends() {
             &["losses/actor", "losses/critic"],
             1e-3,
         );
+        let grads = grads_keys(&rows[0]);
+        assert_rows_close(&format!("coop_nav {method}"), &rows, &grads, 1e-3);
     }
 }
 
@@ -386,6 +404,7 @@ fn ddpg_matches_between_backends() {
         ],
         1e-3,
     );
+    assert_rows_close("coop_nav", &rows, &grads_keys(&rows[0]), 1e-3);
 }
 
 /// `rollout --policy runs/NAME`: the trained actor acts greedily (actions = argmax y on TJ) and
@@ -704,6 +723,94 @@ fn grad_norm_metrics_are_the_updates_gradient_norms_before_clipping() {
     }
 }
 
+/// `[train] log_tensor_grad_norms`: one `grads/<name>` per parameter tensor of the checkpoint
+/// (the actor's; DDPG also the critic's), whose norms make up the global one — with one update
+/// per row, √Σ grads/*² is `losses/*_grad_norm` — and training is unchanged: every other metric
+/// and the checkpoint equal a run without them. REINFORCE on TJ (three updates) and DDPG on CN
+/// (five).
+#[test]
+fn tensor_grad_norms_make_up_the_global_norm_and_leave_training_alone() {
+    let be = CpuBackend::new();
+    for (config, steps, nets) in [
+        (
+            "configs/smoke/tj_medium.toml",
+            64 * 12 * 3,
+            &[("actor", "losses/actor_grad_norm")][..],
+        ),
+        (
+            "configs/smoke/coop_nav.toml",
+            ddpg_at(5),
+            &[
+                ("critic", "losses/critic_grad_norm"),
+                ("actor", "losses/actor_grad_norm"),
+            ][..],
+        ),
+    ] {
+        let stem = Path::new(config).file_stem().unwrap().to_string_lossy();
+        let mut runs = Vec::new();
+        for on in [false, true] {
+            let mut c = RunConfig::from_file(&repo(config)).unwrap();
+            c.train.log_every = 1;
+            c.train.log_tensor_grad_norms = on;
+            let name = format!("tensornorms-{stem}-{on}");
+            runs.push(train_config_text(&be, &name, &c.to_toml(), steps));
+        }
+        let rows: Vec<_> = runs
+            .iter()
+            .map(|(run, _)| read_jsonl(&run.join("metrics.jsonl")).unwrap())
+            .collect();
+        let ck = Checkpoint::read(&checkpoint_path(&runs[1].0)).unwrap();
+        assert_eq!(rows[1].len(), rows[0].len(), "{config}: rows");
+        assert!(rows[1].len() >= 3, "{config}: {} rows", rows[1].len());
+        for (plain, with) in rows[0].iter().zip(&rows[1]) {
+            let u = &with["updates"];
+            for (k, v) in plain {
+                assert!(!k.starts_with("grads/"), "{config}: {k} logged while off");
+                if !k.starts_with("perf/") {
+                    assert_eq!(Some(v), with.get(k), "{config} update {u}: {k} changed");
+                }
+            }
+            for (net, key) in nets {
+                let names: Vec<&str> = ck
+                    .tensors
+                    .iter()
+                    .map(|(n, _, _)| n.as_str())
+                    .filter(|n| n.starts_with(&format!("{net}.")))
+                    .collect();
+                let logged: Vec<&str> = grads_keys(with)
+                    .into_iter()
+                    .filter_map(|k| k.strip_prefix("grads/"))
+                    .filter(|n| n.starts_with(&format!("{net}.")))
+                    .collect();
+                let mut sorted = names.clone();
+                sorted.sort_unstable();
+                assert_eq!(logged, sorted, "{config}: one grads/* per {net} tensor");
+                let sq: f64 = logged
+                    .iter()
+                    .map(|n| with[&format!("grads/{n}")].as_f64().unwrap().powi(2))
+                    .sum();
+                let global = with[*key].as_f64().unwrap();
+                assert!(global > 0.0, "{config} update {u}: {key} = 0 tests nothing");
+                assert!(
+                    (sq.sqrt() - global).abs() <= 1e-5 * global,
+                    "{config} update {u}: √Σ grads/{net}.*² = {}, {key} = {global}",
+                    sq.sqrt()
+                );
+            }
+        }
+        assert_same_file(
+            &format!("{config} checkpoint"),
+            &checkpoint_path(&runs[0].0),
+            &checkpoint_path(&runs[1].0),
+            &["state"],
+        );
+        for (run, cfg) in runs {
+            let _ = std::fs::remove_dir_all(&run);
+            let _ = std::fs::remove_file(&cfg);
+        }
+    }
+}
+
 // ------------------------------------------------------------------ DDPG resume
 
 /// Smoke DDPG envs: 16 envs, 256 warm-up transitions (16 steps without an update), then one
@@ -808,10 +915,16 @@ fn assert_same_rows(what: &str, whole: &Path, split: &Path) -> usize {
 /// DDPG resumes exactly on the CPU backend: a run stopped three times (in the warm-up by
 /// `total_env_steps`, at updates 20 and 31 by Ctrl-C's path, none a log or checkpoint boundary)
 /// and resumed each time writes the metrics rows of an uninterrupted run (timings aside), ends
-/// with the same checkpoint tensors and counters, and the same replay file.
-fn ddpg_resume_equals_an_uninterrupted_run(config: &str, tag: &str) {
+/// with the same checkpoint tensors and counters, and the same replay file. With
+/// `tensor_norms`, the per-tensor gradient norms' sums are carried through the stops too.
+fn ddpg_resume_equals_an_uninterrupted_run(config: &str, tag: &str, tensor_norms: bool) {
     let be = CpuBackend::new();
     let cfg = ddpg_resume_config(config, tag);
+    if tensor_norms {
+        let mut c = RunConfig::from_file(&cfg).unwrap();
+        c.train.log_tensor_grad_norms = true;
+        std::fs::write(&cfg, c.to_toml()).unwrap();
+    }
     let total = ddpg_at(40);
     let (whole, split) = (tmp(&format!("{tag}-whole")), tmp(&format!("{tag}-split")));
     let t0 = std::time::Instant::now();
@@ -830,6 +943,12 @@ fn ddpg_resume_equals_an_uninterrupted_run(config: &str, tag: &str) {
         t0.elapsed().as_secs_f64()
     );
     assert_eq!(assert_same_rows(tag, &whole, &split), 13);
+    let last = read_jsonl(&whole.join("metrics.jsonl")).unwrap().remove(12);
+    assert_eq!(
+        last.keys().any(|k| k.starts_with("grads/")),
+        tensor_norms,
+        "{tag}: grads/* keys"
+    );
     assert_eq!(run_state(&split), run_state(&whole));
     assert_eq!(run_state(&whole)["updates"], 40);
     assert_same_file(
@@ -852,12 +971,16 @@ fn ddpg_resume_equals_an_uninterrupted_run(config: &str, tag: &str) {
 
 #[test]
 fn ddpg_resume_equals_an_uninterrupted_run_coop_nav() {
-    ddpg_resume_equals_an_uninterrupted_run("configs/smoke/coop_nav.toml", "ddpg-exact-cn");
+    ddpg_resume_equals_an_uninterrupted_run("configs/smoke/coop_nav.toml", "ddpg-exact-cn", false);
 }
 
 #[test]
 fn ddpg_resume_equals_an_uninterrupted_run_predator_prey() {
-    ddpg_resume_equals_an_uninterrupted_run("configs/smoke/predator_prey.toml", "ddpg-exact-pp");
+    ddpg_resume_equals_an_uninterrupted_run(
+        "configs/smoke/predator_prey.toml",
+        "ddpg-exact-pp",
+        true,
+    );
 }
 
 /// Without its replay file a DDPG run still resumes, refilling the replay (the warm-up's 15

@@ -155,6 +155,10 @@ pub struct TrainConfig {
     pub gamma: f32,
     /// Write metrics every this many updates.
     pub log_every: u64,
+    /// Also log each parameter tensor's gradient norm before clipping, `grads/<tensor>` (the
+    /// checkpoint's names), averaged over the row's updates like `losses/actor_grad_norm`: a
+    /// diagnostic of where a gradient explodes. Costs one norm per tensor per update.
+    pub log_tensor_grad_norms: bool,
     /// Write a checkpoint every this many updates (and at the end).
     pub checkpoint_every: u64,
 
@@ -258,6 +262,7 @@ impl Default for TrainConfig {
             grad_clip: 0.1,
             gamma: 0.99,
             log_every: 20,
+            log_tensor_grad_norms: false,
             checkpoint_every: 500,
             replay_size: 100_000,
             batch_size: 256,

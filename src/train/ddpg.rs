@@ -164,6 +164,9 @@ struct Carry<'a, B: Backend> {
     /// Σ reward [E·N] and the sums [ACC · ALIGN] since the last log (see [`ACC`]).
     rew_acc: &'a B::Buf,
     loss_acc: &'a B::Buf,
+    /// The nets' per-tensor gradient-norm sums (`[train] log_tensor_grad_norms`), views of
+    /// [`super::TensorNorms::acc`] with their replay-file names.
+    grad_accs: Vec<(&'static str, B::Buf)>,
     /// E, N, O, D.
     dims: [usize; 4],
 }
@@ -208,6 +211,9 @@ fn save_carry<B: Backend>(
         ts.push(Tensor::device(be, name, WordType::F32, &shape, buf));
     }
     ts.push(Tensor::host("acc.losses", WordType::F32, &[ACC], &losses));
+    for (name, buf) in &c.grad_accs {
+        ts.push(Tensor::device(be, name, WordType::F32, &[B::len(buf)], buf));
+    }
     for t in &envs.tensors {
         ts.push(Tensor::host(&t.name, t.dtype, &t.shape, &t.words));
     }
@@ -311,6 +317,14 @@ fn load_carry<B: Backend>(
     for (i, w) in losses.into_iter().enumerate() {
         be.write_u32(&be.slice(c.loss_acc, i * ALIGN, 1), &[w]);
     }
+    // A run that turned `log_tensor_grad_norms` on at the resume has no sums yet.
+    for (name, buf) in &c.grad_accs {
+        if file.info(name).is_some() {
+            file.read_into(be, name, WordType::F32, &[B::len(buf)], buf)?;
+        } else {
+            be.clear(buf);
+        }
+    }
     let mut envs = EnvState {
         source: p.to_string(),
         ..Default::default()
@@ -410,6 +424,10 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         tc.grad_clip,
         "critic",
     );
+    if tc.log_tensor_grad_norms {
+        anet.track_tensor_norms(be, "actor");
+        cnet.track_tensor_norms(be, "critic");
+    }
     let a_targ = be.upload(&a_init, "target.actor");
     let c_targ = be.upload(&c_init, "target.critic");
     let mut st = RunState::default();
@@ -495,6 +513,13 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         cur: &cur,
         rew_acc: &rew_acc,
         loss_acc: &loss_acc,
+        grad_accs: [("acc.grads.actor", &anet), ("acc.grads.critic", &cnet)]
+            .into_iter()
+            .filter_map(|(name, net)| {
+                let acc = &net.tensor_norms.as_ref()?.acc;
+                Some((name, be.slice(acc, 0, B::len(acc))))
+            })
+            .collect(),
         dims: [e, n, o, d],
     };
     // The host counters the loop carries (a resumed run's from the replay file).
@@ -744,6 +769,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 let dt = t_log.elapsed().as_secs_f64();
                 let ul = lc.updates_since_log.max(1) as f64;
                 let comm_total = comm_overhead(method, &c);
+                let mut grads = cnet.take_tensor_norms(be, ul);
+                grads.extend(anet.take_tensor_norms(be, ul));
                 let per_update = match (be.device_counters(), counters_log) {
                     (Some(now), Some(then)) => {
                         let k = lc.updates_since_log.max(1) as f64;
@@ -751,7 +778,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     }
                     _ => (f64::NAN, f64::NAN),
                 };
-                ctx.log(vec![
+                let mut row = vec![
                     ("global_step", st.env_steps as f64),
                     ("updates", st.updates as f64),
                     ("charts/episode_reward", reward_per_agent_step),
@@ -791,7 +818,9 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     ),
                     ("perf/dispatches_per_update", per_update.0),
                     ("perf/bytes_read_back_per_update", per_update.1),
-                ])?;
+                ];
+                row.extend(grads);
+                ctx.log(row)?;
                 be.clear(&loss_acc);
                 be.clear(&rew_acc);
                 lc.updates_since_log = 0;

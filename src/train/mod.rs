@@ -44,6 +44,19 @@ pub struct Net<B: Backend> {
     /// Adam steps taken.
     pub t: u32,
     pub adam: AdamConfig,
+    /// Each tensor's gradient norm, when `[train] log_tensor_grad_norms` asks for them.
+    pub tensor_norms: Option<TensorNorms<B>>,
+}
+
+/// Each tensor's gradient norm before clipping (`[train] log_tensor_grad_norms`): one word per
+/// layout entry every [`ALIGN`] words, the last update's in `last` and their sum since the last
+/// metrics row in `acc`, with the metric names `grads/<tensor>`.
+pub struct TensorNorms<B: Backend> {
+    pub last: B::Buf,
+    pub acc: B::Buf,
+    /// `grads/` + the layout entry's name, in layout order. Built once per run and leaked, since
+    /// a metrics [`Row`] takes `&'static str` names.
+    pub keys: Vec<&'static str>,
 }
 
 impl<B: Backend> Net<B> {
@@ -63,12 +76,52 @@ impl<B: Backend> Net<B> {
                 ..AdamConfig::default()
             },
             layout,
+            tensor_norms: None,
         }
+    }
+
+    /// Also measure each tensor's gradient norm in every [`Net::adam`] (one norm per tensor and
+    /// one add per update on the device: a diagnostic, off by default).
+    pub fn track_tensor_norms(&mut self, be: &B, label: &str) {
+        let k = self.layout.entries().len();
+        let keys = self
+            .layout
+            .entries()
+            .iter()
+            .map(|e| &*Box::leak(format!("grads/{}", e.name).into_boxed_str()))
+            .collect();
+        self.tensor_norms = Some(TensorNorms {
+            last: be.zeros(k * ALIGN, &format!("{label}.tensor_grad_norms")),
+            acc: be.zeros(k * ALIGN, &format!("{label}.tensor_grad_norms_acc")),
+            keys,
+        });
+    }
+
+    /// The metrics of [`Net::track_tensor_norms`]: each tensor's mean gradient norm over the
+    /// `updates` since the last call, which restarts the sums (none when not tracked).
+    pub fn take_tensor_norms(&self, be: &B, updates: f64) -> Row {
+        let Some(tn) = &self.tensor_norms else {
+            return Vec::new();
+        };
+        let sums = be.read(&tn.acc);
+        be.clear(&tn.acc);
+        tn.keys
+            .iter()
+            .zip(sums.into_iter().step_by(ALIGN))
+            .map(|(k, s)| (*k, s as f64 / updates))
+            .collect()
     }
 
     /// Clip by the global gradient norm, take one Adam step, zero the gradients.
     pub fn adam(&mut self, be: &B) {
         let n = self.layout.total();
+        if let Some(tn) = &self.tensor_norms {
+            for (i, e) in self.layout.entries().iter().enumerate() {
+                let g = be.slice(&self.grads, e.offset, e.len);
+                be.global_norm(&g, &be.slice(&tn.last, i * ALIGN, 1), e.len);
+            }
+            be.add(&tn.last, &tn.acc, B::len(&tn.acc), 1.0);
+        }
         be.global_norm(&self.grads, &self.norm, n);
         self.t += 1;
         be.adam_step(

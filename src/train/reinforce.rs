@@ -51,6 +51,9 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         actor::init_bound("actor", &dims, name)
     });
     let mut net = Net::new(be, lay.clone(), &init, tc.lr_actor, tc.grad_clip, "actor");
+    if tc.log_tensor_grad_norms {
+        net.track_tensor_norms(be, "actor");
+    }
     let mut st = RunState::default();
     if let Some((ck, s)) = ctx.resume_from.take() {
         let f = ctx.resume_source();
@@ -376,6 +379,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             } else {
                 stats.successes as f64 / stats.episodes as f64
             };
+            let grads = net.take_tensor_norms(be, it);
             let per_update = match (be.device_counters(), counters_log) {
                 (Some(now), Some(then)) => {
                     let k = iters_since_log.max(1) as f64;
@@ -383,7 +387,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 }
                 _ => (f64::NAN, f64::NAN),
             };
-            ctx.log(vec![
+            let mut row = vec![
                 ("global_step", st.env_steps as f64),
                 ("updates", st.updates as f64),
                 ("charts/success_rate", success),
@@ -407,7 +411,9 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 ("perf/elapsed_s", ctx.start.elapsed().as_secs_f64()),
                 ("perf/dispatches_per_update", per_update.0),
                 ("perf/bytes_read_back_per_update", per_update.1),
-            ])?;
+            ];
+            row.extend(grads);
+            ctx.log(row)?;
             be.clear(&loss_acc);
             be.clear(&rew_acc);
             iters_since_log = 0;
