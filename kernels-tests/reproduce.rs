@@ -461,6 +461,7 @@ fn collect_over_disjoint_seeds_equals_one_folder_with_both() {
         from: Some(640.0),
         y_range: Some((-4.0, 4.0)),
         smooth: 3,
+        log_y: false,
     };
     without_backend(&v).unwrap();
     let cv = curve(&viewed);

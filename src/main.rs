@@ -115,7 +115,8 @@ enum Cmd {
         /// Run folders (or metrics.jsonl files).
         #[arg(required = true)]
         runs: Vec<PathBuf>,
-        /// The metric to draw (a metrics.jsonl name).
+        /// The metric to draw (a metrics.jsonl name), or several separated by commas (one line
+        /// per run and name).
         #[arg(long, default_value = "charts/episode_reward")]
         y: String,
         #[arg(long)]
@@ -318,6 +319,9 @@ struct ViewArgs {
     /// Draw the mean of the last W logged values at each point (1: raw).
     #[arg(long, default_value_t = 1)]
     smooth: usize,
+    /// A log10 y axis (e.g. for losses/actor_grad_norm or grads/*); values ≤ 0 are left out.
+    #[arg(long)]
+    log_y: bool,
 }
 
 impl From<ViewArgs> for ac2c_gpu::plot::View {
@@ -326,6 +330,7 @@ impl From<ViewArgs> for ac2c_gpu::plot::View {
             from: v.from,
             y_range: v.y_range,
             smooth: v.smooth,
+            log_y: v.log_y,
         }
     }
 }
@@ -944,7 +949,15 @@ mod tests {
         let cli = Cli::try_parse_from(["ac2c-gpu", "plot", "runs/a", "--y-range", "-0.2,0.1"])
             .expect("parses");
         match cli.cmd {
-            Cmd::Plot { view, .. } => assert_eq!(view.y_range, Some((-0.2, 0.1))),
+            Cmd::Plot { view, .. } => {
+                assert_eq!(view.y_range, Some((-0.2, 0.1)));
+                assert!(!view.log_y);
+            }
+            _ => panic!("not plot"),
+        }
+        let cli = Cli::try_parse_from(["ac2c-gpu", "plot", "runs/a", "--log-y"]).expect("parses");
+        match cli.cmd {
+            Cmd::Plot { view, .. } => assert!(view.log_y),
             _ => panic!("not plot"),
         }
         // reproduce takes the same view of its curves.
@@ -969,7 +982,8 @@ mod tests {
                     ac2c_gpu::plot::View {
                         from: Some(50000.0),
                         y_range: Some((-0.2, 0.1)),
-                        smooth: 5
+                        smooth: 5,
+                        log_y: false
                     }
                 );
             }

@@ -21,6 +21,24 @@ pub struct View {
     pub y_range: Option<(f64, f64)>,
     /// Draw the mean of the last `smooth` logged values at each point (1: the raw curve).
     pub smooth: usize,
+    /// A log10 y axis (gradient norms, losses over decades): values ≤ 0 are dropped after the
+    /// smoothing, and a band across seeds is then taken over log10 of the values.
+    pub log_y: bool,
+}
+
+/// The y axis of a chart: its fixed range (`None`: one covering the points) and its scale. An
+/// `Option<(lo, hi)>` converts to a linear axis.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct YAxis {
+    /// In plotted units: log10 of the values on a log axis.
+    pub range: Option<(f64, f64)>,
+    pub log: bool,
+}
+
+impl From<Option<(f64, f64)>> for YAxis {
+    fn from(range: Option<(f64, f64)>) -> Self {
+        YAxis { range, log: false }
+    }
 }
 
 impl Default for View {
@@ -29,6 +47,7 @@ impl Default for View {
             from: None,
             y_range: None,
             smooth: 1,
+            log_y: false,
         }
     }
 }
@@ -58,7 +77,24 @@ impl View {
         if self.smooth == 0 {
             bail!("--smooth 0: give a window of at least 1 logged value (1 draws the raw curve)");
         }
+        if let (true, Some((lo, hi))) = (self.log_y, self.y_range) {
+            if lo <= 0.0 {
+                bail!("--y-range {lo},{hi} with --log-y: a log axis needs LO > 0 (e.g. 1e-3,{hi})");
+            }
+        }
         Ok(())
+    }
+
+    /// The y axis the curves of [`View::apply`] are drawn on.
+    pub fn y_axis(&self) -> YAxis {
+        let range = match (self.log_y, self.y_range) {
+            (true, Some((lo, hi))) => Some((lo.log10(), hi.log10())),
+            (_, r) => r,
+        };
+        YAxis {
+            range,
+            log: self.log_y,
+        }
     }
 
     /// `series` with the points before `from` dropped and each curve smoothed; an error names a
@@ -78,6 +114,15 @@ impl View {
                     }
                 }
                 s.points = smooth(&s.points, self.smooth);
+                if self.log_y {
+                    s.points.retain(|p| p.1 > 0.0);
+                    if s.points.is_empty() {
+                        bail!("{}: no values above 0 to draw on --log-y", s.label);
+                    }
+                    for p in &mut s.points {
+                        p.1 = p.1.log10();
+                    }
+                }
                 Ok(s)
             })
             .collect()
@@ -163,28 +208,56 @@ fn ticks(lo: f64, hi: f64, n: usize) -> (Vec<f64>, f64) {
     (v, step)
 }
 
+/// Ticks of a log10 axis over [lo, hi] (log10 units) as (position, label of the value): every
+/// k-th power of ten, k chosen for at most 7; where fewer than three powers fall inside, also
+/// 2× and 5× of them (a range under two decades).
+fn log_ticks(lo: f64, hi: f64) -> Vec<(f64, String)> {
+    assert!(
+        lo.is_finite() && hi.is_finite(),
+        "ticks of a non-finite axis {lo}..{hi}"
+    );
+    let eps = 1e-9 * (hi - lo).abs().max(1e-12);
+    let (first, last) = ((lo - eps).ceil() as i64, (hi + eps).floor() as i64);
+    let label = |v: f64| fmt_tick(v, v);
+    let decades = (last - first + 1).max(0);
+    if decades >= 3 {
+        let k = (decades as f64 / 7.0).ceil() as i64;
+        return (first..=last)
+            .filter(|e| e.rem_euclid(k) == 0)
+            .map(|e| (e as f64, label(10f64.powi(e as i32))))
+            .collect();
+    }
+    let mut t = Vec::new();
+    for e in (lo.floor() as i64)..=(hi.ceil() as i64) {
+        for m in [1.0, 2.0, 5.0] {
+            let v = m * 10f64.powi(e as i32);
+            let p = v.log10();
+            if p >= lo - eps && p <= hi + eps {
+                t.push((p, label(v)));
+            }
+        }
+    }
+    t
+}
+
 /// Decimals that tell ticks `step` apart (0.05 → 2, 0.1 → 1, 2 → 0).
 fn tick_decimals(step: f64) -> usize {
     (-step.log10() - 1e-9).ceil().clamp(0.0, 9.0) as usize
 }
 
-/// A tick label; below 1 000, with the decimals its tick step `step` needs, so every label
-/// of an axis has the same number of decimals.
+/// A tick label with the decimals its tick step `step` needs, so every label of an axis tells
+/// its ticks apart; from 1 000 on in k or M, whole ones without decimals (1k, 1.2k, 1.31M).
 fn fmt_tick(v: f64, step: f64) -> String {
-    let a = v.abs();
-    if a >= 1e6 {
-        format!("{:.1}M", v / 1e6)
-    } else if a >= 1e3 {
-        // 1.2k, not a second "1k".
-        let k = v / 1e3;
-        if (k - k.round()).abs() < 1e-9 {
-            format!("{k:.0}k")
-        } else {
-            format!("{k:.1}k")
+    for (unit, suffix) in [(1e6, "M"), (1e3, "k")] {
+        if v.abs() >= unit {
+            let u = v / unit;
+            if (u - u.round()).abs() < 1e-9 {
+                return format!("{u:.0}{suffix}");
+            }
+            return format!("{u:.*}{suffix}", tick_decimals(step / unit).max(1));
         }
-    } else {
-        format!("{v:.*}", tick_decimals(step))
     }
+    format!("{v:.*}", tick_decimals(step))
 }
 
 const COLORS: [&str; 8] = [
@@ -208,6 +281,8 @@ struct Frame {
     mb: f64,
     /// The y label, on one line or, where it is longer than the axis, two ([`y_label_lines`]).
     y_lines: Vec<String>,
+    /// y is log10 of the values ([`log_ticks`] label the axis).
+    log_y: bool,
 }
 
 /// Left margin of the plot with a one-line y label.
@@ -250,14 +325,10 @@ fn y_label_lines(label: &str, room: f64) -> Vec<String> {
 
 impl Frame {
     /// A frame covering every finite (x, y) in `pts` (y padded by 5 %), or with exactly the y
-    /// range `y_range` where one is given; with no such point, the unit square (an empty chart).
+    /// range of `axis` where it has one; with no such point, the unit square (an empty chart).
     /// `y_label` is drawn beside the axis, on two lines where it is longer than the axis (the
     /// plot then starts further right).
-    fn covering(
-        pts: impl Iterator<Item = (f64, f64)>,
-        y_range: Option<(f64, f64)>,
-        y_label: &str,
-    ) -> Frame {
+    fn covering(pts: impl Iterator<Item = (f64, f64)>, axis: YAxis, y_label: &str) -> Frame {
         // No sentinel ends: f64::MAX as an axis end once made `ticks` count to i64::MAX.
         let (x0, mut x1, y0, mut y1) = pts
             .filter(|(x, y)| x.is_finite() && y.is_finite())
@@ -274,7 +345,7 @@ impl Frame {
         if y1 <= y0 {
             y1 = y0 + 1.0;
         }
-        let (y0, y1) = match y_range {
+        let (y0, y1) = match axis.range {
             Some(r) => r,
             None => {
                 let pad = 0.05 * (y1 - y0);
@@ -296,6 +367,7 @@ impl Frame {
             mt,
             mb,
             y_lines,
+            log_y: axis.log,
         }
     }
 
@@ -340,8 +412,13 @@ impl Frame {
                 fmt_tick(t, xstep)
             );
         }
-        let (yt, ystep) = ticks(self.y0, self.y1, 6);
-        for t in yt {
+        let yt = if self.log_y {
+            log_ticks(self.y0, self.y1)
+        } else {
+            let (yt, ystep) = ticks(self.y0, self.y1, 6);
+            yt.into_iter().map(|t| (t, fmt_tick(t, ystep))).collect()
+        };
+        for (t, label) in yt {
             let y = self.py(t);
             let _ = writeln!(
                 s,
@@ -349,7 +426,7 @@ impl Frame {
                 w - mr,
                 ml - 6.0,
                 y + 4.0,
-                fmt_tick(t, ystep)
+                label
             );
         }
         let _ = writeln!(
@@ -410,11 +487,11 @@ fn xml_escape(t: &str) -> String {
         .replace('>', "&gt;")
 }
 
-/// The chart as SVG text (y axis: `y_range`, or one covering every point).
-pub fn svg(series: &[Series], title: &str, y_label: &str, y_range: Option<(f64, f64)>) -> String {
+/// The chart as SVG text (y axis: `axis`'s range, or one covering every point).
+pub fn svg(series: &[Series], title: &str, y_label: &str, axis: impl Into<YAxis>) -> String {
     let f = Frame::covering(
         series.iter().flat_map(|s| s.points.iter().copied()),
-        y_range,
+        axis.into(),
         y_label,
     );
     let mut s = f.open(title);
@@ -498,13 +575,13 @@ pub fn band(label: &str, curves: &[Vec<(f64, f64)>]) -> BandSeries {
 }
 
 /// The across-seed chart as SVG text: per series a translucent ±std band and the mean line;
-/// the legend says how many seeds each series has (y axis: `y_range`, or one covering every
+/// the legend says how many seeds each series has (y axis: `axis`'s range, or one covering every
 /// band).
 pub fn svg_banded(
     series: &[BandSeries],
     title: &str,
     y_label: &str,
-    y_range: Option<(f64, f64)>,
+    axis: impl Into<YAxis>,
 ) -> String {
     let f = Frame::covering(
         series.iter().flat_map(|s| {
@@ -512,7 +589,7 @@ pub fn svg_banded(
                 .iter()
                 .flat_map(|&(x, m, sd)| [(x, m - sd), (x, m + sd)])
         }),
-        y_range,
+        axis.into(),
         y_label,
     );
     let mut s = f.open(title);
@@ -558,10 +635,70 @@ pub fn svg_banded(
     s
 }
 
-/// Load, cut and smooth as `view` says, draw and write atomically.
+/// The metric names of `--y`: one, or several separated by commas.
+fn y_keys(y: &str) -> Result<Vec<&str>> {
+    let keys: Vec<&str> = y.split(',').map(str::trim).collect();
+    if keys.iter().any(|k| k.is_empty()) {
+        bail!("--y `{y}`: an empty metric name (give NAME or NAME,NAME,...)");
+    }
+    Ok(keys)
+}
+
+/// What several metric names share up to a `/` or `.` (`grads/actor.gru.weight_hh` and
+/// `grads/actor.value.bias`: `grads/actor.*`), or `value` when nothing.
+fn shared_name(keys: &[&str]) -> String {
+    let first = keys[0];
+    let mut end = first.len();
+    for k in &keys[1..] {
+        end = end.min(
+            first
+                .bytes()
+                .zip(k.bytes())
+                .take_while(|(a, b)| a == b)
+                .count(),
+        );
+    }
+    match first[..end].rfind(['/', '.']) {
+        Some(i) => format!("{}*", &first[..=i]),
+        None => "value".into(),
+    }
+}
+
+/// Load, cut and smooth as `view` says, draw and write atomically. `y` is one metric name, or
+/// several separated by commas: then one line per run and name, labelled `run name` (just
+/// `name` for one run).
 pub fn plot(runs: &[PathBuf], y: &str, title: Option<&str>, view: &View, out: &Path) -> Result<()> {
-    let series = view.apply(load(runs, y)?)?;
-    let text = svg(&series, title.unwrap_or(y), &view.y_label(y), view.y_range);
+    let keys = y_keys(y)?;
+    let series = if keys.len() == 1 {
+        load(runs, y)?
+    } else {
+        let mut all = Vec::new();
+        for r in runs {
+            for k in &keys {
+                for mut s in load(std::slice::from_ref(r), k)? {
+                    s.label = if runs.len() == 1 {
+                        k.to_string()
+                    } else {
+                        format!("{} {k}", s.label)
+                    };
+                    all.push(s);
+                }
+            }
+        }
+        all
+    };
+    let series = view.apply(series)?;
+    let name = if keys.len() == 1 {
+        y.to_string()
+    } else {
+        shared_name(&keys)
+    };
+    let text = svg(
+        &series,
+        title.unwrap_or(&name),
+        &view.y_label(&name),
+        view.y_axis(),
+    );
     crate::train::checkpoint::write_file_atomic(out, text.as_bytes())
         .with_context(|| format!("writing {}", out.display()))
 }
@@ -589,6 +726,13 @@ mod tests {
         assert_eq!(fmt_tick(1000.0, 200.0), "1k");
         assert_eq!(fmt_tick(1200.0, 200.0), "1.2k");
         assert_eq!(fmt_tick(2.5e6, 5e5), "2.5M");
+        assert_eq!(fmt_tick(3e6, 1e6), "3M");
+        // A narrow axis keeps its ticks apart (this once drew 1.3M, 1.3M, 1.3M).
+        let (t, step) = ticks(1.312e6, 1.36e6, 6);
+        let labels: Vec<String> = t.iter().map(|&v| fmt_tick(v, step)).collect();
+        assert_eq!(labels, ["1.32M", "1.33M", "1.34M", "1.35M", "1.36M"]);
+        assert_eq!(fmt_tick(1.315e6, 5e3), "1.315M");
+        assert_eq!(fmt_tick(1250.0, 50.0), "1.25k");
     }
 
     #[test]
@@ -678,6 +822,7 @@ mod tests {
             from: Some(10.0),
             y_range: None,
             smooth: 2,
+            log_y: false,
         };
         let out = v.apply(vec![run("a")]).unwrap();
         // x = 0 dropped; then the mean of the last two kept values (one at the start).
@@ -728,11 +873,115 @@ mod tests {
         );
         let f = Frame::covering(
             [(0.0, -1.0), (30.0, 5.0)].into_iter(),
-            Some((0.0, 2.0)),
+            Some((0.0, 2.0)).into(),
             "y",
         );
         assert_eq!((f.y0, f.y1), (0.0, 2.0));
         assert!(f.py(5.0) < f.mt && f.py(0.0) == f.h - f.mb);
+    }
+
+    #[test]
+    fn a_log_axis_draws_log10_of_the_positive_values_with_decade_ticks() {
+        let run = Series {
+            label: "norms".into(),
+            points: vec![(0.0, -1.0), (10.0, 1.0), (20.0, 100.0), (30.0, 1000.0)],
+        };
+        let v = View {
+            log_y: true,
+            ..View::default()
+        };
+        let out = v.apply(vec![run.clone()]).unwrap();
+        assert_eq!(out[0].points, vec![(10.0, 0.0), (20.0, 2.0), (30.0, 3.0)]);
+        // Smoothed before the log: the mean of -1 and 1 is 0, left out.
+        let v2 = View {
+            smooth: 2,
+            ..v.clone()
+        };
+        let out2 = v2.apply(vec![run.clone()]).unwrap();
+        assert_eq!(out2[0].points[0].0, 20.0);
+        assert!((out2[0].points[0].1 - 50.5f64.log10()).abs() < 1e-12);
+        let none = Series {
+            label: "zeros".into(),
+            points: vec![(0.0, 0.0), (1.0, -2.0)],
+        };
+        let e = v.apply(vec![none]).unwrap_err().to_string();
+        assert!(e.contains("zeros") && e.contains("--log-y"), "{e}");
+        let bad = View {
+            y_range: Some((0.0, 10.0)),
+            ..v.clone()
+        };
+        let e = bad.check().unwrap_err().to_string();
+        assert!(e.contains("--log-y") && e.contains("LO > 0"), "{e}");
+        let fixed = View {
+            y_range: Some((1e-3, 1e5)),
+            ..v.clone()
+        };
+        assert_eq!(
+            fixed.y_axis(),
+            YAxis {
+                range: Some((-3.0, 5.0)),
+                log: true
+            }
+        );
+        // Nine decades: every second power of ten.
+        let labels: Vec<String> = log_ticks(-3.0, 5.0).into_iter().map(|t| t.1).collect();
+        assert_eq!(labels, ["0.01", "1", "100", "10k"]);
+        let svg_text = svg(&out, "t", "y", fixed.y_axis());
+        for l in labels {
+            assert!(
+                svg_text.contains(&format!(">{l}</text>")),
+                "{l}: {svg_text}"
+            );
+        }
+        // Under two decades: 1, 2 and 5 times the powers, at their log10.
+        let t = log_ticks(-0.05, 1.05);
+        let labels: Vec<&str> = t.iter().map(|t| t.1.as_str()).collect();
+        assert_eq!(labels, ["1", "2", "5", "10"]);
+        assert!((t[1].0 - 2f64.log10()).abs() < 1e-12);
+        let labels: Vec<String> = log_ticks(-2.2, -1.1).into_iter().map(|t| t.1).collect();
+        assert_eq!(labels, ["0.01", "0.02", "0.05"]);
+    }
+
+    #[test]
+    fn several_metrics_draw_one_line_each() {
+        assert_eq!(y_keys("a, b").unwrap(), ["a", "b"]);
+        let e = y_keys("a,,b").unwrap_err().to_string();
+        assert!(e.contains("--y") && e.contains("empty"), "{e}");
+        assert_eq!(
+            shared_name(&["grads/actor.gru.weight_hh", "grads/actor.value.bias"]),
+            "grads/actor.*"
+        );
+        assert_eq!(shared_name(&["losses/actor", "losses/critic"]), "losses/*");
+        assert_eq!(shared_name(&["updates", "global_step"]), "value");
+        let dir = std::env::temp_dir().join(format!("ac2c-plot-keys-{}", std::process::id()));
+        let run = dir.join("run_a");
+        std::fs::create_dir_all(&run).unwrap();
+        std::fs::write(
+            run.join("metrics.jsonl"),
+            "{\"global_step\":1,\"grads/actor.x\":0.5,\"grads/actor.y\":2}\n\
+             {\"global_step\":2,\"grads/actor.x\":0.25,\"grads/actor.y\":4}\n",
+        )
+        .unwrap();
+        let out = dir.join("c.svg");
+        let v = View {
+            log_y: true,
+            ..View::default()
+        };
+        plot(
+            std::slice::from_ref(&run),
+            "grads/actor.x,grads/actor.y",
+            None,
+            &v,
+            &out,
+        )
+        .unwrap();
+        let text = std::fs::read_to_string(&out).unwrap();
+        assert_eq!(text.matches("<polyline").count(), 2);
+        assert!(text.contains(">grads/actor.x</text>") && text.contains(">grads/actor.y</text>"));
+        assert!(text.contains(">grads/actor.*</text>"), "{text}");
+        let e = plot(&[run], "grads/actor.x,grads/actor.z", None, &v, &out).unwrap_err();
+        assert!(format!("{e:#}").contains("grads/actor.z"), "{e:#}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

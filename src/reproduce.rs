@@ -1497,7 +1497,7 @@ fn write_outputs(
                     b.name
                 ),
                 &args.view.y_label(y_label),
-                args.view.y_range,
+                args.view.y_axis(),
             );
             let path =
                 args.out
