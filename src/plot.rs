@@ -210,7 +210,8 @@ fn ticks(lo: f64, hi: f64, n: usize) -> (Vec<f64>, f64) {
 
 /// Ticks of a log10 axis over [lo, hi] (log10 units) as (position, label of the value): every
 /// k-th power of ten, k chosen for at most 7; where fewer than three powers fall inside, also
-/// 2× and 5× of them (a range under two decades).
+/// 2× and 5× of them (a range under two decades); where even those give fewer than two, the
+/// linear axis's ticks of the values (a range under half a decade).
 fn log_ticks(lo: f64, hi: f64) -> Vec<(f64, String)> {
     assert!(
         lo.is_finite() && hi.is_finite(),
@@ -236,6 +237,14 @@ fn log_ticks(lo: f64, hi: f64) -> Vec<(f64, String)> {
                 t.push((p, label(v)));
             }
         }
+    }
+    if t.len() < 2 {
+        let (vals, step) = ticks(10f64.powf(lo), 10f64.powf(hi), 6);
+        t = vals
+            .into_iter()
+            .filter(|v| *v > 0.0)
+            .map(|v| (v.log10(), fmt_tick(v, step)))
+            .collect();
     }
     t
 }
@@ -670,7 +679,7 @@ fn shared_name(keys: &[&str]) -> String {
 pub fn plot(runs: &[PathBuf], y: &str, title: Option<&str>, view: &View, out: &Path) -> Result<()> {
     let keys = y_keys(y)?;
     let series = if keys.len() == 1 {
-        load(runs, y)?
+        load(runs, keys[0])?
     } else {
         let mut all = Vec::new();
         for r in runs {
@@ -689,7 +698,7 @@ pub fn plot(runs: &[PathBuf], y: &str, title: Option<&str>, view: &View, out: &P
     };
     let series = view.apply(series)?;
     let name = if keys.len() == 1 {
-        y.to_string()
+        keys[0].to_string()
     } else {
         shared_name(&keys)
     };
@@ -940,6 +949,11 @@ mod tests {
         assert!((t[1].0 - 2f64.log10()).abs() < 1e-12);
         let labels: Vec<String> = log_ticks(-2.2, -1.1).into_iter().map(|t| t.1).collect();
         assert_eq!(labels, ["0.01", "0.02", "0.05"]);
+        // Under half a decade with no 1, 2 or 5 inside (2.1 to 4.9): the values' linear ticks.
+        let t = log_ticks(2.1f64.log10(), 4.9f64.log10());
+        let labels: Vec<&str> = t.iter().map(|t| t.1.as_str()).collect();
+        assert_eq!(labels, ["2.5", "3.0", "3.5", "4.0", "4.5"]);
+        assert!((t[0].0 - 2.5f64.log10()).abs() < 1e-12);
     }
 
     #[test]
