@@ -1,11 +1,12 @@
 //! Metrics of a run: one JSON object per line in `metrics.jsonl` and the same rows in
 //! `metrics.csv`, with stable names (cleanrl's: `charts/episode_reward`, `losses/critic`,
-//! `perf/env_steps_per_s`, ...). The CSV header is fixed by the first row; every later row has
-//! the same columns (a missing value is written empty, a new name is an error in the code).
+//! `perf/env_steps_per_s`, ...). The CSV header is fixed by the first row; a later row writes
+//! its values under those columns (a missing value empty), and a name the header lacks (a
+//! diagnostic such as `log_tensor_grad_norms` turned on at a resume) widens the header.
 
 use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 
@@ -15,40 +16,37 @@ pub type Row = Vec<(&'static str, f64)>;
 pub struct MetricsWriter {
     jsonl: BufWriter<File>,
     csv: BufWriter<File>,
-    columns: Option<Vec<&'static str>>,
+    csv_path: PathBuf,
+    /// The CSV's columns: `None` until the header is written (from the first row's names, or
+    /// read back from the file a resumed run appends to).
+    columns: Option<Vec<String>>,
 }
 
 impl MetricsWriter {
     /// Open `dir/metrics.jsonl` and `dir/metrics.csv`, appending when `append` (a resumed run).
     pub fn open(dir: &Path, append: bool) -> Result<Self> {
-        let open = |name: &str| -> Result<BufWriter<File>> {
-            let p = dir.join(name);
-            let f = OpenOptions::new()
-                .create(true)
-                .append(append)
-                .write(true)
-                .truncate(!append)
-                .open(&p)
-                .with_context(|| format!("opening {}", p.display()))?;
-            Ok(BufWriter::new(f))
+        let csv_path = dir.join("metrics.csv");
+        // A resumed run keeps the file's columns; a name they lack (a diagnostic turned on at
+        // the resume) widens the header when it first appears.
+        let columns = if append {
+            match std::fs::read_to_string(&csv_path) {
+                Ok(text) => text
+                    .lines()
+                    .next()
+                    .filter(|h| !h.is_empty())
+                    .map(|h| h.split(',').map(String::from).collect()),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+                Err(e) => return Err(e).with_context(|| format!("reading {}", csv_path.display())),
+            }
+        } else {
+            None
         };
-        let csv_exists = append
-            && dir
-                .join("metrics.csv")
-                .metadata()
-                .map(|m| m.len() > 0)
-                .unwrap_or(false);
-        let mut w = MetricsWriter {
-            jsonl: open("metrics.jsonl")?,
-            csv: open("metrics.csv")?,
-            columns: None,
-        };
-        if csv_exists {
-            // The header is already there; columns are fixed by the first row we write (same code
-            // ⇒ same names).
-            w.columns = Some(Vec::new());
-        }
-        Ok(w)
+        Ok(MetricsWriter {
+            jsonl: open_log(&dir.join("metrics.jsonl"), append)?,
+            csv: open_log(&csv_path, append)?,
+            csv_path,
+            columns,
+        })
     }
 
     /// Append one row to both files and flush them.
@@ -63,14 +61,20 @@ impl MetricsWriter {
         writeln!(self.jsonl, "{}", serde_json::Value::Object(obj))?;
         match &self.columns {
             None => {
-                let cols: Vec<&'static str> = row.iter().map(|(k, _)| *k).collect();
+                let cols: Vec<String> = row.iter().map(|(k, _)| k.to_string()).collect();
                 writeln!(self.csv, "{}", cols.join(","))?;
                 self.columns = Some(cols);
             }
-            Some(c) if c.is_empty() => {
-                self.columns = Some(row.iter().map(|(k, _)| *k).collect());
+            Some(cols) => {
+                let new: Vec<String> = row
+                    .iter()
+                    .map(|(k, _)| k.to_string())
+                    .filter(|k| !cols.contains(k))
+                    .collect();
+                if !new.is_empty() {
+                    self.widen_csv(new)?;
+                }
             }
-            Some(_) => {}
         }
         let cols = self.columns.as_ref().expect("set above");
         let line: Vec<String> = cols
@@ -93,6 +97,40 @@ impl MetricsWriter {
         self.csv.flush()?;
         Ok(())
     }
+
+    /// Rewrite the CSV (atomically) with the columns `new` appended to its header and its rows
+    /// padded with empty values for them, then go on appending.
+    fn widen_csv(&mut self, new: Vec<String>) -> Result<()> {
+        self.csv.flush()?;
+        let p = &self.csv_path;
+        let text =
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        let cols = self.columns.as_mut().expect("widen_csv needs the columns");
+        let pad = ",".repeat(new.len());
+        cols.extend(new);
+        let mut out = cols.join(",") + "\n";
+        for line in text.lines().skip(1) {
+            out += line;
+            out += &pad;
+            out += "\n";
+        }
+        crate::train::checkpoint::write_file_atomic(p, out.as_bytes())
+            .with_context(|| format!("writing {}", p.display()))?;
+        self.csv = open_log(p, true)?;
+        Ok(())
+    }
+}
+
+/// A metrics file, appended to (a resumed run) or started afresh.
+fn open_log(p: &Path, append: bool) -> Result<BufWriter<File>> {
+    let f = OpenOptions::new()
+        .create(true)
+        .append(append)
+        .write(true)
+        .truncate(!append)
+        .open(p)
+        .with_context(|| format!("opening {}", p.display()))?;
+    Ok(BufWriter::new(f))
 }
 
 /// Read every row of a `metrics.jsonl` (for plots and tests): (name → value) maps in order.
@@ -107,4 +145,36 @@ pub fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Map<String, serde_json:
             _ => anyhow::bail!("{}: line {} is not a JSON object", path.display(), i + 1),
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A resumed run that logs a name the CSV lacks widens its header and pads the earlier rows;
+    /// one that logs fewer names leaves those columns empty. The JSONL keeps every row as logged.
+    #[test]
+    fn a_new_name_at_a_resume_widens_the_csv() {
+        let dir = std::env::temp_dir().join(format!("ac2c-metrics-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut w = MetricsWriter::open(&dir, false).unwrap();
+        w.write(&vec![("a", 1.0), ("b", 2.0)]).unwrap();
+        drop(w);
+        let mut w = MetricsWriter::open(&dir, true).unwrap();
+        w.write(&vec![("a", 3.0), ("b", 4.0), ("grads/x", 0.5)])
+            .unwrap();
+        w.write(&vec![("a", 5.0), ("b", f64::NAN), ("grads/x", 0.25)])
+            .unwrap();
+        drop(w);
+        let mut w = MetricsWriter::open(&dir, true).unwrap();
+        w.write(&vec![("a", 6.0)]).unwrap();
+        drop(w);
+        let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+        assert_eq!(csv, "a,b,grads/x\n1,2,\n3,4,0.5\n5,,0.25\n6,,\n");
+        let rows = read_jsonl(&dir.join("metrics.jsonl")).unwrap();
+        assert_eq!(rows.len(), 4);
+        assert_eq!(rows[1]["grads/x"].as_f64(), Some(0.5));
+        assert!(!rows[0].contains_key("grads/x") && !rows[3].contains_key("b"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
