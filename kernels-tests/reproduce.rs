@@ -480,6 +480,10 @@ fn collect_over_disjoint_seeds_equals_one_folder_with_both() {
     zero.view.smooth = 0;
     let e = format!("{:#}", without_backend(&zero).unwrap_err());
     assert!(e.contains("--smooth 0"), "{e}");
+    let mut log = v.clone();
+    log.view.log_y = true;
+    let e = format!("{:#}", without_backend(&log).unwrap_err());
+    assert!(e.contains("--log-y") && e.contains("plot"), "{e}");
 
     // A folder that is not a results folder, and cells made with another budget.
     let mut bad = c.clone();

@@ -969,6 +969,53 @@ fn ddpg_resume_equals_an_uninterrupted_run(config: &str, tag: &str, tensor_norms
     let _ = std::fs::remove_file(&cfg);
 }
 
+/// `log_tensor_grad_norms` turned on at a DDPG resume (mid log interval): the first row after it
+/// has no sums for its updates before the resume, so it logs them missing (null), not low; the
+/// next row logs them; the CSV's header grows the new columns and every line keeps its width.
+#[test]
+fn tensor_grad_norms_turned_on_at_a_resume() {
+    let be = CpuBackend::new();
+    let cfg = ddpg_resume_config("configs/smoke/coop_nav.toml", "tn-on-at-resume");
+    let run = tmp("tn-on-at-resume");
+    // Rows every 3 updates: update 20 is mid-interval, the next rows are 21 and 24.
+    train(
+        &be,
+        &ddpg_args(&cfg, &run, ddpg_at(25), Some(ddpg_at(20)), false),
+    )
+    .unwrap();
+    let saved = run.join("config.toml");
+    let mut c = RunConfig::from_file(&saved).unwrap();
+    c.train.log_tensor_grad_norms = true;
+    std::fs::write(&saved, c.to_toml()).unwrap();
+    train(&be, &ddpg_args(&cfg, &run, ddpg_at(25), None, true)).unwrap();
+    let rows = read_jsonl(&run.join("metrics.jsonl")).unwrap();
+    let at = |u: f64| {
+        rows.iter()
+            .find(|r| r["updates"].as_f64() == Some(u))
+            .unwrap()
+    };
+    assert!(!at(18.0).keys().any(|k| k.starts_with("grads/")));
+    let (first, next) = (at(21.0), at(24.0));
+    let keys = grads_keys(first);
+    assert!(keys.iter().all(|k| first[*k].is_null()), "{first:?}");
+    assert!(
+        keys.iter()
+            .all(|k| next[*k].as_f64().is_some_and(|v| v >= 0.0)),
+        "{next:?}"
+    );
+    assert!(keys.iter().any(|k| next[*k].as_f64() > Some(0.0)));
+    let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    let widths: Vec<usize> = csv.lines().map(|l| l.split(',').count()).collect();
+    assert!(widths.iter().all(|w| *w == widths[0]), "{widths:?}");
+    assert!(csv
+        .lines()
+        .next()
+        .unwrap()
+        .contains("grads/critic.head.0.weight"));
+    let _ = std::fs::remove_dir_all(&run);
+    let _ = std::fs::remove_file(&cfg);
+}
+
 #[test]
 fn ddpg_resume_equals_an_uninterrupted_run_coop_nav() {
     ddpg_resume_equals_an_uninterrupted_run("configs/smoke/coop_nav.toml", "ddpg-exact-cn", false);

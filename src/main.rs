@@ -319,7 +319,8 @@ struct ViewArgs {
     /// Draw the mean of the last W logged values at each point (1: raw).
     #[arg(long, default_value_t = 1)]
     smooth: usize,
-    /// A log10 y axis (e.g. for losses/actor_grad_norm or grads/*); values ≤ 0 are left out.
+    /// A log10 y axis (e.g. for losses/actor_grad_norm or grads/*); values ≤ 0 are left out
+    /// (plot only: reproduce's CN and PP curves are negative rewards).
     #[arg(long)]
     log_y: bool,
 }

@@ -22,7 +22,7 @@ pub struct View {
     /// Draw the mean of the last `smooth` logged values at each point (1: the raw curve).
     pub smooth: usize,
     /// A log10 y axis (gradient norms, losses over decades): values ≤ 0 are dropped after the
-    /// smoothing, and a band across seeds is then taken over log10 of the values.
+    /// smoothing (`plot` only: `reproduce` refuses it, its CN and PP curves being negative).
     pub log_y: bool,
 }
 
@@ -97,8 +97,8 @@ impl View {
         }
     }
 
-    /// `series` with the points before `from` dropped and each curve smoothed; an error names a
-    /// run left with no points.
+    /// `series` with the points before `from` dropped and each curve smoothed (and on a log axis,
+    /// its values above 0 put as log10); an error names a run left with no points.
     pub fn apply(&self, series: Vec<Series>) -> Result<Vec<Series>> {
         self.check()?;
         series
@@ -209,9 +209,9 @@ fn ticks(lo: f64, hi: f64, n: usize) -> (Vec<f64>, f64) {
 }
 
 /// Ticks of a log10 axis over [lo, hi] (log10 units) as (position, label of the value): every
-/// k-th power of ten, k chosen for at most 7; where fewer than three powers fall inside, also
-/// 2× and 5× of them (a range under two decades); where even those give fewer than two, the
-/// linear axis's ticks of the values (a range under half a decade).
+/// k-th power of ten, k chosen for at most 7; where fewer than three powers fall inside (a
+/// range under about three decades), also 2× and 5× of them; where even those give fewer than
+/// two, the linear axis's ticks of the values (a range under half a decade).
 fn log_ticks(lo: f64, hi: f64) -> Vec<(f64, String)> {
     assert!(
         lo.is_finite() && hi.is_finite(),
@@ -219,7 +219,14 @@ fn log_ticks(lo: f64, hi: f64) -> Vec<(f64, String)> {
     );
     let eps = 1e-9 * (hi - lo).abs().max(1e-12);
     let (first, last) = ((lo - eps).ceil() as i64, (hi + eps).floor() as i64);
-    let label = |v: f64| fmt_tick(v, v);
+    // Below 0.001 and from 10⁹ on, 1e-5 and 2e9: decimals or M would run together there.
+    let label = |v: f64| {
+        if !(1e-3..1e9).contains(&v) {
+            format!("{v:e}")
+        } else {
+            fmt_tick(v, v)
+        }
+    };
     let decades = (last - first + 1).max(0);
     if decades >= 3 {
         let k = (decades as f64 / 7.0).ceil() as i64;
@@ -659,12 +666,13 @@ fn shared_name(keys: &[&str]) -> String {
     let first = keys[0];
     let mut end = first.len();
     for k in &keys[1..] {
+        // In whole characters, so the prefix ends on a character boundary.
         end = end.min(
             first
-                .bytes()
-                .zip(k.bytes())
-                .take_while(|(a, b)| a == b)
-                .count(),
+                .char_indices()
+                .zip(k.chars())
+                .find(|((_, a), b)| a != b)
+                .map_or(first.len().min(k.len()), |((i, _), _)| i),
         );
     }
     match first[..end].rfind(['/', '.']) {
@@ -932,7 +940,7 @@ mod tests {
                 log: true
             }
         );
-        // Nine decades: every second power of ten.
+        // Eight decades (nine powers): every second power of ten.
         let labels: Vec<String> = log_ticks(-3.0, 5.0).into_iter().map(|t| t.1).collect();
         assert_eq!(labels, ["0.01", "1", "100", "10k"]);
         let svg_text = svg(&out, "t", "y", fixed.y_axis());
@@ -954,6 +962,11 @@ mod tests {
         let labels: Vec<&str> = t.iter().map(|t| t.1.as_str()).collect();
         assert_eq!(labels, ["2.5", "3.0", "3.5", "4.0", "4.5"]);
         assert!((t[0].0 - 2.5f64.log10()).abs() < 1e-12);
+        // Far from 1: exponents, not 0.000000000 or 1000M.
+        let labels: Vec<String> = log_ticks(-12.0, -9.0).into_iter().map(|t| t.1).collect();
+        assert_eq!(labels, ["1e-12", "1e-11", "1e-10", "1e-9"]);
+        let labels: Vec<String> = log_ticks(8.0, 10.0).into_iter().map(|t| t.1).collect();
+        assert_eq!(labels, ["100M", "1e9", "1e10"]);
     }
 
     #[test]
@@ -967,6 +980,8 @@ mod tests {
         );
         assert_eq!(shared_name(&["losses/actor", "losses/critic"]), "losses/*");
         assert_eq!(shared_name(&["updates", "global_step"]), "value");
+        // Names that differ inside a multi-byte character end the prefix before it.
+        assert_eq!(shared_name(&["grads/á", "grads/é"]), "grads/*");
         let dir = std::env::temp_dir().join(format!("ac2c-plot-keys-{}", std::process::id()));
         let run = dir.join("run_a");
         std::fs::create_dir_all(&run).unwrap();

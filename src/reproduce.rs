@@ -607,6 +607,11 @@ fn plan(args: &ReproduceArgs) -> Result<Plan> {
         args.seeds
     );
     // Before any training: a bad curve option would otherwise fail only once every cell is done.
+    ensure!(
+        !args.view.log_y,
+        "--log-y is for `plot`: reproduce's curves include CN's and PP's rewards, which are \
+         negative (draw a run's curve on a log axis with `ac2c-gpu plot RUN --log-y`)"
+    );
     args.view.check()?;
     let mut keys: Vec<Key> = Vec::new();
     for t in &tables {

@@ -317,12 +317,13 @@ fn load_carry<B: Backend>(
     for (i, w) in losses.into_iter().enumerate() {
         be.write_u32(&be.slice(c.loss_acc, i * ALIGN, 1), &[w]);
     }
-    // A run that turned `log_tensor_grad_norms` on at the resume has no sums yet.
+    // A run that turned `log_tensor_grad_norms` on at the resume has no sums for the updates
+    // since the last row: NaN, so its first row logs them missing (null) rather than low.
     for (name, buf) in &c.grad_accs {
         if file.info(name).is_some() {
             file.read_into(be, name, WordType::F32, &[B::len(buf)], buf)?;
         } else {
-            be.clear(buf);
+            be.fill(buf, B::len(buf), f32::NAN);
         }
     }
     let mut envs = EnvState {

@@ -25,25 +25,26 @@ pub struct MetricsWriter {
 impl MetricsWriter {
     /// Open `dir/metrics.jsonl` and `dir/metrics.csv`, appending when `append` (a resumed run).
     pub fn open(dir: &Path, append: bool) -> Result<Self> {
-        let csv_path = dir.join("metrics.csv");
+        let (jsonl_path, csv_path) = (dir.join("metrics.jsonl"), dir.join("metrics.csv"));
         // A resumed run keeps the file's columns; a name they lack (a diagnostic turned on at
-        // the resume) widens the header when it first appears.
-        let columns = if append {
-            match std::fs::read_to_string(&csv_path) {
-                Ok(text) => text
-                    .lines()
-                    .next()
-                    .filter(|h| !h.is_empty())
-                    .map(|h| h.split(',').map(String::from).collect()),
-                Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
-                Err(e) => return Err(e).with_context(|| format!("reading {}", csv_path.display())),
+        // the resume) widens the header when it first appears. A last line without its newline
+        // (a run killed mid-write) is cut off first, so no row is glued onto it.
+        let mut columns = None;
+        let mut csv_fresh = !append;
+        if append {
+            drop_partial_line(&jsonl_path)?;
+            let text = drop_partial_line(&csv_path)?;
+            match text.lines().next() {
+                Some(h) if !h.trim().is_empty() => {
+                    columns = Some(h.split(',').map(String::from).collect())
+                }
+                // No header (an empty file): start it afresh.
+                _ => csv_fresh = true,
             }
-        } else {
-            None
-        };
+        }
         Ok(MetricsWriter {
-            jsonl: open_log(&dir.join("metrics.jsonl"), append)?,
-            csv: open_log(&csv_path, append)?,
+            jsonl: open_log(&jsonl_path, append)?,
+            csv: open_log(&csv_path, !csv_fresh)?,
             csv_path,
             columns,
         })
@@ -98,20 +99,20 @@ impl MetricsWriter {
         Ok(())
     }
 
-    /// Rewrite the CSV (atomically) with the columns `new` appended to its header and its rows
-    /// padded with empty values for them, then go on appending.
+    /// Rewrite the CSV (atomically) with the columns `new` appended to its header and each row
+    /// padded with empty values to the new width, then go on appending.
     fn widen_csv(&mut self, new: Vec<String>) -> Result<()> {
         self.csv.flush()?;
         let p = &self.csv_path;
         let text =
             std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
         let cols = self.columns.as_mut().expect("widen_csv needs the columns");
-        let pad = ",".repeat(new.len());
         cols.extend(new);
         let mut out = cols.join(",") + "\n";
         for line in text.lines().skip(1) {
+            let fields = line.split(',').count();
             out += line;
-            out += &pad;
+            out += &",".repeat(cols.len().saturating_sub(fields));
             out += "\n";
         }
         crate::train::checkpoint::write_file_atomic(p, out.as_bytes())
@@ -119,6 +120,23 @@ impl MetricsWriter {
         self.csv = open_log(p, true)?;
         Ok(())
     }
+}
+
+/// The text of metrics file `p` (empty if there is none), cut back to its last newline if it
+/// does not end with one.
+fn drop_partial_line(p: &Path) -> Result<String> {
+    let text = match std::fs::read_to_string(p) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(String::new()),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", p.display())),
+    };
+    if text.is_empty() || text.ends_with('\n') {
+        return Ok(text);
+    }
+    let kept = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
+    crate::train::checkpoint::write_file_atomic(p, kept.as_bytes())
+        .with_context(|| format!("writing {}", p.display()))?;
+    Ok(kept.to_string())
 }
 
 /// A metrics file, appended to (a resumed run) or started afresh.
@@ -175,6 +193,39 @@ mod tests {
         assert_eq!(rows.len(), 4);
         assert_eq!(rows[1]["grads/x"].as_f64(), Some(0.5));
         assert!(!rows[0].contains_key("grads/x") && !rows[3].contains_key("b"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Appending after a crash: a last line cut mid-write is dropped from both files, an empty
+    /// CSV gets its header, and rows that already run past a narrower header (written by
+    /// earlier code) are padded only to the new width.
+    #[test]
+    fn appending_mends_a_cut_last_line_an_empty_csv_and_ragged_rows() {
+        let dir = std::env::temp_dir().join(format!("ac2c-metrics-cut-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("metrics.jsonl"), "{\"a\":1}\n{\"a\":").unwrap();
+        std::fs::write(dir.join("metrics.csv"), "a\n1\n2,").unwrap();
+        let mut w = MetricsWriter::open(&dir, true).unwrap();
+        w.write(&vec![("a", 3.0)]).unwrap();
+        drop(w);
+        assert_eq!(read_jsonl(&dir.join("metrics.jsonl")).unwrap().len(), 2);
+        let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+        assert_eq!(csv, "a\n1\n3\n");
+
+        std::fs::write(dir.join("metrics.csv"), "").unwrap();
+        let mut w = MetricsWriter::open(&dir, true).unwrap();
+        w.write(&vec![("a", 4.0), ("b", 5.0)]).unwrap();
+        drop(w);
+        let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+        assert_eq!(csv, "a,b\n4,5\n");
+
+        // A row of three values under a two-column header, then a third name.
+        std::fs::write(dir.join("metrics.csv"), "a,b\n1,2\n3,4,9\n").unwrap();
+        let mut w = MetricsWriter::open(&dir, true).unwrap();
+        w.write(&vec![("a", 5.0), ("b", 6.0), ("c", 7.0)]).unwrap();
+        drop(w);
+        let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+        assert_eq!(csv, "a,b,c\n1,2,\n3,4,9\n5,6,7\n");
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
