@@ -54,6 +54,9 @@ pub struct Net<B: Backend> {
 pub struct TensorNorms<B: Backend> {
     pub last: B::Buf,
     pub acc: B::Buf,
+    /// Per layout entry: its view of the gradient, its word of `last` and its length (made
+    /// once, not per update).
+    parts: Vec<(B::Buf, B::Buf, usize)>,
     /// `grads/` + the layout entry's name, in layout order. Built once per run and leaked, since
     /// a metrics [`Row`] takes `&'static str` names.
     pub keys: Vec<&'static str>,
@@ -90,9 +93,17 @@ impl<B: Backend> Net<B> {
             .iter()
             .map(|e| &*Box::leak(format!("grads/{}", e.name).into_boxed_str()))
             .collect();
+        let last = be.zeros(k * ALIGN, &format!("{label}.tensor_grad_norms"));
+        let parts = (self.layout.entries().iter().enumerate())
+            .map(|(i, e)| {
+                let g = be.slice(&self.grads, e.offset, e.len);
+                (g, be.slice(&last, i * ALIGN, 1), e.len)
+            })
+            .collect();
         self.tensor_norms = Some(TensorNorms {
-            last: be.zeros(k * ALIGN, &format!("{label}.tensor_grad_norms")),
             acc: be.zeros(k * ALIGN, &format!("{label}.tensor_grad_norms_acc")),
+            last,
+            parts,
             keys,
         });
     }
@@ -116,9 +127,8 @@ impl<B: Backend> Net<B> {
     pub fn adam(&mut self, be: &B) {
         let n = self.layout.total();
         if let Some(tn) = &self.tensor_norms {
-            for (i, e) in self.layout.entries().iter().enumerate() {
-                let g = be.slice(&self.grads, e.offset, e.len);
-                be.global_norm(&g, &be.slice(&tn.last, i * ALIGN, 1), e.len);
+            for (g, out, len) in &tn.parts {
+                be.global_norm(g, out, *len);
             }
             be.add(&tn.last, &tn.acc, B::len(&tn.acc), 1.0);
         }
