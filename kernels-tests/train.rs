@@ -479,7 +479,9 @@ fn resume_continues_the_run() {
 
 /// REINFORCE (on-policy, one episode of every env per iteration) resumes exactly: a run stopped
 /// after 4 updates and resumed to 8 writes the same metrics as one run of 8 updates (timings
-/// aside), on the CPU backend.
+/// aside), on the CPU backend. So does one killed after logging update 6 whose last checkpoint
+/// is update 4's: the resume drops the rows past it (and a line cut mid-write) before it logs
+/// those updates again, so no update has two rows.
 #[test]
 fn reinforce_resume_equals_an_uninterrupted_run() {
     let be = CpuBackend::new();
@@ -497,27 +499,53 @@ fn reinforce_resume_equals_an_uninterrupted_run() {
         resume,
         ..Default::default()
     };
+    let killed = tmp("exact-killed");
     train(&be, &a(&whole, 8 * per_update, false)).unwrap();
     train(&be, &a(&split, 4 * per_update, false)).unwrap();
+    // The killed run: rows for updates 2, 4 and 6 and a row cut short, but update 4's checkpoint.
+    train(&be, &a(&killed, 6 * per_update, false)).unwrap();
+    std::fs::copy(checkpoint_path(&split), checkpoint_path(&killed)).unwrap();
+    for (f, cut) in [("metrics.jsonl", "{\"global_step\":"), ("metrics.csv", "7")] {
+        let mut text = std::fs::read_to_string(killed.join(f)).unwrap();
+        text.push_str(cut);
+        std::fs::write(killed.join(f), text).unwrap();
+    }
     train(&be, &a(&split, 8 * per_update, true)).unwrap();
-    let (rw, rs) = (
-        read_jsonl(&whole.join("metrics.jsonl")).unwrap(),
-        read_jsonl(&split.join("metrics.jsonl")).unwrap(),
-    );
+    train(&be, &a(&killed, 8 * per_update, true)).unwrap();
+    let rw = read_jsonl(&whole.join("metrics.jsonl")).unwrap();
     assert_eq!(rw.len(), 4);
-    assert_eq!(rs.len(), 4, "the resumed run appends to metrics.jsonl");
-    for (w, s) in rw.iter().zip(&rs) {
-        for (k, v) in w {
-            if k.starts_with("perf/") {
-                continue;
+    for run in [&split, &killed] {
+        let rs = read_jsonl(&run.join("metrics.jsonl")).unwrap();
+        assert_eq!(rs.len(), 4, "{}: one row per logged update", run.display());
+        for (w, s) in rw.iter().zip(&rs) {
+            for (k, v) in w {
+                if k.starts_with("perf/") {
+                    continue;
+                }
+                assert_eq!(
+                    Some(v),
+                    s.get(k),
+                    "{}: update {}: {k} differs after resume",
+                    run.display(),
+                    w["updates"]
+                );
             }
-            assert_eq!(
-                Some(v),
-                s.get(k),
-                "update {}: {k} differs after resume",
-                w["updates"]
-            );
         }
+        // The CSV: the header and the same four rows' steps.
+        let steps = |d: &Path| -> Vec<String> {
+            let text = std::fs::read_to_string(d.join("metrics.csv")).unwrap();
+            let mut lines = text.lines();
+            let col = lines
+                .next()
+                .unwrap()
+                .split(',')
+                .position(|c| c == "global_step")
+                .unwrap();
+            lines
+                .map(|l| l.split(',').nth(col).unwrap().to_string())
+                .collect()
+        };
+        assert_eq!(steps(&whole), steps(run), "{}: metrics.csv", run.display());
     }
     let (cw, cs) = (
         Checkpoint::read(&checkpoint_path(&whole)).unwrap(),
@@ -527,7 +555,7 @@ fn reinforce_resume_equals_an_uninterrupted_run() {
         let other = &cs.tensors.iter().find(|t| &t.0 == name).unwrap().2;
         assert!(data == other, "{name} differs after resume");
     }
-    for d in [&whole, &split] {
+    for d in [&whole, &split, &killed] {
         let _ = std::fs::remove_dir_all(d);
     }
     let _ = std::fs::remove_file(&cfg);

@@ -810,50 +810,6 @@ fn run_state(run: &Path) -> Result<Option<RunState>> {
     Ok(Some(checkpoint_state(&Checkpoint::read(&p)?, &p)?))
 }
 
-/// Drop the metrics rows logged after update `updates` (what a run wrote between its last
-/// checkpoint and a crash), and a half-written last line, from `metrics.jsonl` and `metrics.csv`.
-pub fn truncate_metrics(run: &Path, updates: u64) -> Result<()> {
-    let jsonl = run.join("metrics.jsonl");
-    if jsonl.exists() {
-        let text = std::fs::read_to_string(&jsonl)
-            .with_context(|| format!("reading {}", jsonl.display()))?;
-        let mut kept = String::new();
-        for line in text.lines() {
-            let u = serde_json::from_str::<serde_json::Value>(line)
-                .ok()
-                .and_then(|v| v.get("updates")?.as_f64());
-            if u.is_some_and(|u| u <= updates as f64) {
-                kept.push_str(line);
-                kept.push('\n');
-            }
-        }
-        write_file_atomic(&jsonl, kept.as_bytes())?;
-    }
-    let csv = run.join("metrics.csv");
-    if csv.exists() {
-        let text =
-            std::fs::read_to_string(&csv).with_context(|| format!("reading {}", csv.display()))?;
-        let mut lines = text.lines();
-        let mut kept = String::new();
-        if let Some(header) = lines.next() {
-            let col = header.split(',').position(|c| c == "updates");
-            kept.push_str(header);
-            kept.push('\n');
-            let ncols = header.split(',').count();
-            for line in lines {
-                let fields: Vec<&str> = line.split(',').collect();
-                let u = col.and_then(|c| fields.get(c)?.parse::<f64>().ok());
-                if fields.len() == ncols && u.is_some_and(|u| u <= updates as f64) {
-                    kept.push_str(line);
-                    kept.push('\n');
-                }
-            }
-        }
-        write_file_atomic(&csv, kept.as_bytes())?;
-    }
-    Ok(())
-}
-
 /// Train (or resume) and evaluate one cell unless its `eval.json` exists; returns what was done
 /// and the result.
 fn run_cell<B: EnvBackend>(
@@ -880,8 +836,8 @@ fn run_cell<B: EnvBackend>(
     match run_state(&run)? {
         Some(s) if s.env_steps >= total => what = "evaluated (trained earlier)",
         Some(s) if resumes_exactly(&run, cfg, s)? => {
-            // Drop the rows logged after the checkpoint: the resumed run writes them again.
-            truncate_metrics(&run, s.updates)?;
+            // The resumed run drops the rows logged after the checkpoint (MetricsWriter::open)
+            // and writes them again.
             crate::train::train(
                 be,
                 &TrainArgs {
@@ -1596,33 +1552,6 @@ mod tests {
         assert_eq!(paper::sweep(0.5), ("≈ −1.55", "5.6"));
         assert_eq!(paper::sweep(0.6).0, "−3.86");
         assert_eq!(paper::sweep(0.3).1, "—");
-    }
-
-    #[test]
-    fn truncating_metrics_keeps_rows_up_to_the_checkpoint() {
-        let d = std::env::temp_dir().join(format!("ac2c-trunc-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        std::fs::write(
-            d.join("metrics.jsonl"),
-            "{\"global_step\":1,\"updates\":5}\n{\"global_step\":2,\"updates\":10}\n\
-             {\"global_step\":3,\"updates\":15}\n{\"global_st",
-        )
-        .unwrap();
-        std::fs::write(
-            d.join("metrics.csv"),
-            "global_step,updates\n1,5\n2,10\n3,15\n4,",
-        )
-        .unwrap();
-        truncate_metrics(&d, 10).unwrap();
-        assert_eq!(
-            std::fs::read_to_string(d.join("metrics.jsonl")).unwrap(),
-            "{\"global_step\":1,\"updates\":5}\n{\"global_step\":2,\"updates\":10}\n"
-        );
-        assert_eq!(
-            std::fs::read_to_string(d.join("metrics.csv")).unwrap(),
-            "global_step,updates\n1,5\n2,10\n"
-        );
-        let _ = std::fs::remove_dir_all(&d);
     }
 
     #[test]

@@ -23,17 +23,21 @@ pub struct MetricsWriter {
 }
 
 impl MetricsWriter {
-    /// Open `dir/metrics.jsonl` and `dir/metrics.csv`, appending when `append` (a resumed run).
-    pub fn open(dir: &Path, append: bool) -> Result<Self> {
+    /// Open `dir/metrics.jsonl` and `dir/metrics.csv`: afresh (`resumed_at` None), or appending
+    /// for a run resumed from a checkpoint taken at `resumed_at` env-steps. A resumed run first
+    /// drops the rows logged after that checkpoint (a run killed between checkpoints wrote them;
+    /// the resumed run logs those steps again) and a last line left without its newline by a
+    /// kill mid-write, so no row is glued onto it.
+    pub fn open(dir: &Path, resumed_at: Option<u64>) -> Result<Self> {
         let (jsonl_path, csv_path) = (dir.join("metrics.jsonl"), dir.join("metrics.csv"));
         // A resumed run keeps the file's columns; a name they lack (a diagnostic turned on at
-        // the resume) widens the header when it first appears. A last line without its newline
-        // (a run killed mid-write) is cut off first, so no row is glued onto it.
+        // the resume) widens the header when it first appears.
+        let append = resumed_at.is_some();
         let mut columns = None;
         let mut csv_fresh = !append;
-        if append {
-            drop_partial_line(&jsonl_path)?;
-            let text = drop_partial_line(&csv_path)?;
+        if let Some(steps) = resumed_at {
+            cut_rows_after(&jsonl_path, steps, jsonl_step)?;
+            let text = cut_rows_after(&csv_path, steps, csv_step)?;
             match text.lines().next() {
                 Some(h) if !h.trim().is_empty() => {
                     columns = Some(h.split(',').map(String::from).collect())
@@ -122,21 +126,50 @@ impl MetricsWriter {
     }
 }
 
-/// The text of metrics file `p` (empty if there is none), cut back to its last newline if it
-/// does not end with one.
-fn drop_partial_line(p: &Path) -> Result<String> {
+/// Rewrite metrics file `p` (atomically, and only if anything goes) without its rows logged
+/// after `steps` env-steps and without a last line that lacks its newline; returns the text kept
+/// (empty if there is no file). `step` reads a row's `global_step`, given the file's first line;
+/// a row it cannot read (no such column, a ragged row) is kept.
+fn cut_rows_after(p: &Path, steps: u64, step: fn(&str, &str) -> Option<f64>) -> Result<String> {
     let text = match std::fs::read_to_string(p) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(String::new()),
         Err(e) => return Err(e).with_context(|| format!("reading {}", p.display())),
     };
-    if text.is_empty() || text.ends_with('\n') {
-        return Ok(text);
+    let whole = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
+    let first = whole.lines().next().unwrap_or("");
+    let mut kept = String::with_capacity(whole.len());
+    for line in whole.lines() {
+        if step(first, line).is_some_and(|s| s > steps as f64) {
+            continue;
+        }
+        kept.push_str(line);
+        kept.push('\n');
     }
-    let kept = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
-    crate::train::checkpoint::write_file_atomic(p, kept.as_bytes())
-        .with_context(|| format!("writing {}", p.display()))?;
-    Ok(kept.to_string())
+    if kept != text {
+        crate::train::checkpoint::write_file_atomic(p, kept.as_bytes())
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(kept)
+}
+
+/// A `metrics.jsonl` line's `global_step`.
+fn jsonl_step(_first: &str, line: &str) -> Option<f64> {
+    serde_json::from_str::<serde_json::Value>(line)
+        .ok()?
+        .get("global_step")?
+        .as_f64()
+}
+
+/// A `metrics.csv` row's `global_step`, under the header `header` (None for the header itself
+/// and for a row whose width is not the header's).
+fn csv_step(header: &str, line: &str) -> Option<f64> {
+    let col = header.split(',').position(|c| c == "global_step")?;
+    let fields: Vec<&str> = line.split(',').collect();
+    if line == header || fields.len() != header.split(',').count() {
+        return None;
+    }
+    fields[col].parse().ok()
 }
 
 /// A metrics file, appended to (a resumed run) or started afresh.
@@ -175,16 +208,16 @@ mod tests {
     fn a_new_name_at_a_resume_widens_the_csv() {
         let dir = std::env::temp_dir().join(format!("ac2c-metrics-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let mut w = MetricsWriter::open(&dir, false).unwrap();
+        let mut w = MetricsWriter::open(&dir, None).unwrap();
         w.write(&vec![("a", 1.0), ("b", 2.0)]).unwrap();
         drop(w);
-        let mut w = MetricsWriter::open(&dir, true).unwrap();
+        let mut w = MetricsWriter::open(&dir, Some(u64::MAX)).unwrap();
         w.write(&vec![("a", 3.0), ("b", 4.0), ("grads/x", 0.5)])
             .unwrap();
         w.write(&vec![("a", 5.0), ("b", f64::NAN), ("grads/x", 0.25)])
             .unwrap();
         drop(w);
-        let mut w = MetricsWriter::open(&dir, true).unwrap();
+        let mut w = MetricsWriter::open(&dir, Some(u64::MAX)).unwrap();
         w.write(&vec![("a", 6.0)]).unwrap();
         drop(w);
         let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
@@ -193,6 +226,39 @@ mod tests {
         assert_eq!(rows.len(), 4);
         assert_eq!(rows[1]["grads/x"].as_f64(), Some(0.5));
         assert!(!rows[0].contains_key("grads/x") && !rows[3].contains_key("b"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A run resumed from a checkpoint at 20 env-steps drops the rows logged after it from both
+    /// files (and the line cut mid-write), keeps a row whose step it cannot read, and appends.
+    #[test]
+    fn a_resume_drops_the_rows_after_its_checkpoint() {
+        let dir = std::env::temp_dir().join(format!("ac2c-metrics-after-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(
+            dir.join("metrics.jsonl"),
+            "{\"global_step\":10,\"updates\":5}\n{\"global_step\":20,\"updates\":10}\n\
+             {\"updates\":12}\n{\"global_step\":30,\"updates\":15}\n{\"global_st",
+        )
+        .unwrap();
+        std::fs::write(
+            dir.join("metrics.csv"),
+            "global_step,updates\n10,5\n20,10\n30,15\n40,20\n50,",
+        )
+        .unwrap();
+        let mut w = MetricsWriter::open(&dir, Some(20)).unwrap();
+        w.write(&vec![("global_step", 30.0), ("updates", 16.0)])
+            .unwrap();
+        drop(w);
+        assert_eq!(
+            std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap(),
+            "{\"global_step\":10,\"updates\":5}\n{\"global_step\":20,\"updates\":10}\n\
+             {\"updates\":12}\n{\"global_step\":30.0,\"updates\":16.0}\n"
+        );
+        assert_eq!(
+            std::fs::read_to_string(dir.join("metrics.csv")).unwrap(),
+            "global_step,updates\n10,5\n20,10\n30,16\n"
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 
@@ -205,7 +271,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join("metrics.jsonl"), "{\"a\":1}\n{\"a\":").unwrap();
         std::fs::write(dir.join("metrics.csv"), "a\n1\n2,").unwrap();
-        let mut w = MetricsWriter::open(&dir, true).unwrap();
+        let mut w = MetricsWriter::open(&dir, Some(u64::MAX)).unwrap();
         w.write(&vec![("a", 3.0)]).unwrap();
         drop(w);
         assert_eq!(read_jsonl(&dir.join("metrics.jsonl")).unwrap().len(), 2);
@@ -213,7 +279,7 @@ mod tests {
         assert_eq!(csv, "a\n1\n3\n");
 
         std::fs::write(dir.join("metrics.csv"), "").unwrap();
-        let mut w = MetricsWriter::open(&dir, true).unwrap();
+        let mut w = MetricsWriter::open(&dir, Some(u64::MAX)).unwrap();
         w.write(&vec![("a", 4.0), ("b", 5.0)]).unwrap();
         drop(w);
         let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
@@ -221,7 +287,7 @@ mod tests {
 
         // A row of three values under a two-column header, then a third name.
         std::fs::write(dir.join("metrics.csv"), "a,b\n1,2\n3,4,9\n").unwrap();
-        let mut w = MetricsWriter::open(&dir, true).unwrap();
+        let mut w = MetricsWriter::open(&dir, Some(u64::MAX)).unwrap();
         w.write(&vec![("a", 5.0), ("b", 6.0), ("c", 7.0)]).unwrap();
         drop(w);
         let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();

@@ -496,9 +496,9 @@ pub fn run_with<B: EnvBackend>(
         indicatif::ProgressBar::hidden()
     };
     install_stop_handler();
-    let append = resume_from.is_some();
+    let resumed_at = resume_from.as_ref().map(|(_, s)| s.env_steps);
     let mut ctx = RunCtx {
-        metrics: MetricsWriter::open(dir, append)?,
+        metrics: MetricsWriter::open(dir, resumed_at)?,
         device: be.describe(),
         cfg,
         dir: dir.to_path_buf(),
