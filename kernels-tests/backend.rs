@@ -114,6 +114,16 @@ fn scenario<B: Backend>(be: &B, rows: usize, u: usize) -> Vec<(&'static str, Vec
         be.read_u32(&cnt).iter().map(|&c| c as f32).collect(),
     ));
 
+    // Reductions of three sizes recorded back to back, nothing read between: on the GPU they
+    // share one scratch buffer, grown for the largest and overwritten by each.
+    let (o1, o2, col2) = (be.zeros(1, "o1"), be.zeros(1, "o2"), be.zeros(u, "col2"));
+    be.global_norm(&dy, &o1, rows * u);
+    be.global_norm(&x, &o2, rows * u / 2 + 1);
+    be.sum_rows(&dy, &col2, rows, u);
+    outs.push(("global_norm back to back, 1", f(be, &o1)));
+    outs.push(("global_norm back to back, 2", f(be, &o2)));
+    outs.push(("sum_rows back to back", f(be, &col2)));
+
     let p = be.upload(&uniform(&mut r, rows * u, -1.0, 1.0), "p");
     let (m, v) = (be.zeros(rows * u, "m"), be.zeros(rows * u, "v"));
     let cfg = AdamConfig {
@@ -221,7 +231,7 @@ fn backend_trait_methods_match_between_backends() {
         let (want, got) = (scenario(&cb, rows, u), scenario(&gb, rows, u));
         for ((name, w), (_, gv)) in want.into_iter().zip(got) {
             // Sums over all rows (sum_rows, global_norm) differ by summation order.
-            let atol = if name == "sum_rows" || name == "global_norm" {
+            let atol = if name.starts_with("sum_rows") || name.starts_with("global_norm") {
                 atol_for_sum(rows)
             } else {
                 ATOL

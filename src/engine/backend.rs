@@ -2108,6 +2108,10 @@ pub struct GpuBackend {
     gru_scratch: RefCell<Option<(usize, gpu::gru::Scratch)>>,
     /// `linear_forward_rows`' row list (u32 [≥ R]) and its length (one u32), grown on demand.
     rows_scratch: RefCell<Option<(GpuBuf, GpuBuf)>>,
+    /// The reductions' block partials ([`gpu::reduce::scratch_len`] words), grown on demand, so
+    /// the global norms of every update (and every tensor's, with `log_tensor_grad_norms`) do
+    /// not allocate a buffer each.
+    reduce_scratch: RefCell<Option<GpuBuf>>,
 }
 
 impl GpuBackend {
@@ -2116,7 +2120,21 @@ impl GpuBackend {
             gpu,
             gru_scratch: RefCell::new(None),
             rows_scratch: RefCell::new(None),
+            reduce_scratch: RefCell::new(None),
         }
+    }
+
+    /// The reduction scratch for x [rows, cols] (None when it fits one block).
+    fn reduce_scratch(&self, rows: usize, cols: usize) -> Option<GpuBuf> {
+        let need = gpu::reduce::scratch_len(rows, cols);
+        if need == 0 {
+            return None;
+        }
+        let mut s = self.reduce_scratch.borrow_mut();
+        if s.as_ref().is_none_or(|b| b.len() < need) {
+            *s = Some(self.gpu.zeros(need, "reduce scratch"));
+        }
+        s.clone()
     }
 
     fn with_gru_scratch<R>(
@@ -2589,13 +2607,16 @@ impl Backend for GpuBackend {
     }
 
     fn sum_rows(&self, x: &GpuBuf, out: &GpuBuf, rows: usize, cols: usize) {
-        gpu::reduce::sum_rows(&self.gpu, x, out, rows, cols, None)
+        let s = self.reduce_scratch(rows, cols);
+        gpu::reduce::sum_rows(&self.gpu, x, out, rows, cols, s.as_ref())
     }
     fn global_norm(&self, x: &GpuBuf, out: &GpuBuf, n: usize) {
-        gpu::reduce::global_norm(&self.gpu, x, out, n, None)
+        let s = self.reduce_scratch(n, 1);
+        gpu::reduce::global_norm(&self.gpu, x, out, n, s.as_ref())
     }
     fn count_nonfinite(&self, x: &GpuBuf, out: &GpuBuf, n: usize) {
-        gpu::reduce::count_nonfinite(&self.gpu, x, out, n, None)
+        let s = self.reduce_scratch(n, 1);
+        gpu::reduce::count_nonfinite(&self.gpu, x, out, n, s.as_ref())
     }
     fn adam_step(
         &self,
