@@ -1349,6 +1349,52 @@ fn bench_rollout_uses_the_runs_weights() {
 /// bias pushed to −100 the acting steps never open round two, at +100 always, and fresh
 /// networks (no run) open it everywhere on this config; a checkpoint that does not fit is an
 /// error naming the run's checkpoint file.
+/// The benches count the GPU path's traffic: an acting step (env and actor) reads nothing back
+/// to the host, and a training step nothing besides the metrics row (one per `bench update`
+/// window: the bytes per window stay the same for 2 updates and 6); the CPU reports no counts.
+#[test]
+fn bench_counts_the_gpu_paths_dispatches_and_read_back() {
+    use ac2c_gpu::train::bench::{rollout, update};
+    let cfg = RunConfig::from_file(&repo("configs/smoke/coop_nav.toml")).unwrap();
+    let cpu = CpuBackend::new();
+    let r = rollout(&cpu, &cfg, 8, 3, None).unwrap();
+    assert_eq!(
+        (r.dispatches_per_step, r.bytes_read_back_per_step),
+        (None, None)
+    );
+    let u = update(&cpu, &cfg, 16, 2, None).unwrap();
+    assert_eq!(
+        (u.dispatches_per_update, u.bytes_read_back_per_update),
+        (None, None)
+    );
+    let Some(g) = common::gpu("bench_counts_the_gpu_paths_dispatches_and_read_back") else {
+        return;
+    };
+    let be = GpuBackend::new(g);
+    let r = rollout(&be, &cfg, 8, 3, None).unwrap();
+    let d = r.dispatches_per_step.expect("GPU dispatch count");
+    assert!(d >= 10.0, "{d} dispatches per acting step");
+    assert_eq!(
+        r.bytes_read_back_per_step,
+        Some(0.0),
+        "an acting step reads back"
+    );
+    let per_window: Vec<f64> = [2u64, 6]
+        .iter()
+        .map(|&n| {
+            let u = update(&be, &cfg, 16, n, None).unwrap();
+            assert_eq!(u.updates, n);
+            assert!(u.dispatches_per_update.expect("GPU dispatch count") >= 50.0);
+            u.bytes_read_back_per_update.expect("GPU read-back count") * n as f64
+        })
+        .collect();
+    assert!(per_window[0] > 0.0, "the metrics row is read back");
+    assert!(
+        (per_window[0] - per_window[1]).abs() < 0.5,
+        "bytes read back per window of updates: {per_window:?}"
+    );
+}
+
 #[test]
 fn bench_update_starts_from_the_runs_networks() {
     use ac2c_gpu::train::bench::update;

@@ -475,8 +475,14 @@ fn run_cli(cli: Cli) -> Result<()> {
                 if json {
                     println!("{}", serde_json::to_string(&r)?);
                 } else {
+                    let device = match (r.dispatches_per_update, r.bytes_read_back_per_update) {
+                        (Some(d), Some(b)) => {
+                            format!(", {d:.1} dispatches and {b:.1} bytes read back per update")
+                        }
+                        _ => String::new(),
+                    };
                     println!(
-                        "{} B = {} ({} agent rows): {:.0} agent-samples/s, {:.2} updates/s, updates {:.0}% of the loop, opening rate {:.2} ({})",
+                        "{} B = {} ({} agent rows): {:.0} agent-samples/s, {:.2} updates/s, updates {:.0}% of the loop, opening rate {:.2}{device} ({})",
                         r.env, r.batch, r.rows, r.agent_samples_per_s, r.updates_per_s, 100.0 * r.update_share, r.opening_rate, r.backend
                     );
                 }
@@ -657,8 +663,16 @@ fn run_cli(cli: Cli) -> Result<()> {
              -> Result<()> {
                 if !json {
                     println!(
-                        "{:<14} {:>6} {:>14} {:>12} {:>7} {:>7} {:>6}",
-                        "env", "E", "agent-steps/s", "env-steps/s", "env %", "actor %", "open"
+                        "{:<14} {:>6} {:>14} {:>12} {:>7} {:>7} {:>6} {:>11} {:>11}",
+                        "env",
+                        "E",
+                        "agent-steps/s",
+                        "env-steps/s",
+                        "env %",
+                        "actor %",
+                        "open",
+                        "disp./step",
+                        "bytes/step"
                     );
                 }
                 for c in &cfgs {
@@ -667,15 +681,18 @@ fn run_cli(cli: Cli) -> Result<()> {
                         if json {
                             println!("{}", serde_json::to_string(&r)?);
                         } else {
+                            let opt = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.1}"));
                             println!(
-                                "{:<14} {:>6} {:>14.0} {:>12.0} {:>7.1} {:>7.1} {:>6.2}",
+                                "{:<14} {:>6} {:>14.0} {:>12.0} {:>7.1} {:>7.1} {:>6.2} {:>11} {:>11}",
                                 r.env,
                                 r.envs,
                                 r.agent_steps_per_s,
                                 r.env_steps_per_s,
                                 100.0 * r.share_env,
                                 100.0 * r.share_actor,
-                                r.opening_rate
+                                r.opening_rate,
+                                opt(r.dispatches_per_step),
+                                opt(r.bytes_read_back_per_step)
                             );
                         }
                     }

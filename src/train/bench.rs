@@ -31,6 +31,10 @@ pub struct RolloutBench {
     pub share_actor: f64,
     /// Fraction of agent-steps with round two opened.
     pub opening_rate: f64,
+    /// GPU backend: compute dispatches recorded and bytes read back to the host per timed step
+    /// (env and actor together); None on the CPU.
+    pub dispatches_per_step: Option<f64>,
+    pub bytes_read_back_per_step: Option<f64>,
 }
 
 /// Measure `steps` steps (after 3 warm-up steps) of `cfg`'s task at E = `envs`, with random
@@ -76,11 +80,13 @@ pub fn rollout<B: EnvBackend>(
     let done = be.zeros(envs, "bench.done");
     let mut acts = actor.alloc_acts(be, rows);
     let (mut t_env, mut t_actor) = (0.0f64, 0.0f64);
+    let mut counters = None;
     for s in 0..steps + 3 {
         if s == 3 {
             t_env = 0.0;
             t_actor = 0.0;
             env.take_cost(be);
+            counters = be.device_counters();
         }
         let t0 = Instant::now();
         env.observe(be, &obs, &keep);
@@ -104,6 +110,14 @@ pub fn rollout<B: EnvBackend>(
         t_env += (t1 - t0 + (t3 - t2)).as_secs_f64();
         t_actor += (t2 - t1).as_secs_f64();
     }
+    // Before the cost's read-back, which is the bench's, not a step's.
+    let per_step = match (counters, be.device_counters()) {
+        (Some(a), Some(b)) => Some((
+            (b.0 - a.0) as f64 / steps.max(1) as f64,
+            (b.1 - a.1) as f64 / steps.max(1) as f64,
+        )),
+        _ => None,
+    };
     let cost = env
         .take_cost(be)
         .report(crate::env::graph::msg_bits(d), envs);
@@ -120,6 +134,8 @@ pub fn rollout<B: EnvBackend>(
         share_env: t_env / total,
         share_actor: t_actor / total,
         opening_rate: cost.opening_rate,
+        dispatches_per_step: per_step.map(|p| p.0),
+        bytes_read_back_per_step: per_step.map(|p| p.1),
     })
 }
 
@@ -141,6 +157,11 @@ pub struct UpdateBench {
     /// rows with round two open; the updates' forwards gate the same way, so their round two and
     /// the controller's labels cost more or less with it).
     pub opening_rate: f64,
+    /// GPU backend: dispatches and bytes read back to the host per training step (one acting
+    /// step and its update) over the timed updates, as the run's `perf/` metrics count them;
+    /// None on the CPU.
+    pub dispatches_per_update: Option<f64>,
+    pub bytes_read_back_per_update: Option<f64>,
 }
 
 /// Time `updates` DDPG updates of B = `batch` env transitions on `cfg`'s task (CN or PP), inside
@@ -217,5 +238,8 @@ pub fn update<B: EnvBackend>(
         updates_per_s: sps / (batch * n) as f64,
         update_share: get("perf/update_share"),
         opening_rate: get("comm/opening_rate"),
+        dispatches_per_update: Some(get("perf/dispatches_per_update")).filter(|v| v.is_finite()),
+        bytes_read_back_per_update: Some(get("perf/bytes_read_back_per_update"))
+            .filter(|v| v.is_finite()),
     })
 }
