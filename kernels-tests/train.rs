@@ -1349,6 +1349,42 @@ fn bench_rollout_uses_the_runs_weights() {
 /// bias pushed to −100 the acting steps never open round two, at +100 always, and fresh
 /// networks (no run) open it everywhere on this config; a checkpoint that does not fit is an
 /// error naming the run's checkpoint file.
+/// `bench rollout` acts as `eval` does for every method: the gate and the protocol's cost follow
+/// the method (no communication: nothing sent; one round: round two shut; the baselines and the
+/// ablation without a controller: round two for every row).
+#[test]
+fn bench_rollout_acts_with_each_methods_protocol() {
+    use ac2c_gpu::train::bench::rollout;
+    let be = CpuBackend::new();
+    let bench = |m: &str| {
+        let path = with_method("configs/smoke/coop_nav.toml", m, "bench-methods");
+        let cfg = RunConfig::from_file(Path::new(&path)).unwrap();
+        let _ = std::fs::remove_file(&path);
+        assert_eq!(cfg.model.method.name(), m);
+        rollout(&be, &cfg, 8, 3, None).unwrap()
+    };
+    let one = bench("ac2c_one_round");
+    assert_eq!(one.opening_rate, 0.0);
+    assert!(one.comm_overhead_1e5_bits > 0.0);
+    let none = bench("no_comm");
+    assert_eq!((none.opening_rate, none.comm_overhead_1e5_bits), (0.0, 0.0));
+    for m in [
+        "tarmac",
+        "sarnet",
+        "dicg",
+        "dgn",
+        "ac2c_gnn",
+        "ac2c_no_controller",
+    ] {
+        let r = bench(m);
+        assert_eq!(r.opening_rate, 1.0, "{m}");
+        assert!(
+            r.comm_overhead_1e5_bits > one.comm_overhead_1e5_bits,
+            "{m}: {r:?}"
+        );
+    }
+}
+
 /// The benches count the GPU path's traffic: an acting step (env and actor) reads nothing back
 /// to the host, and a training step nothing besides the metrics row (one per `bench update`
 /// window: the bytes per window stay the same for 2 updates and 6); the CPU reports no counts.

@@ -400,9 +400,16 @@ impl CommCounts {
     }
 
     /// Costs in 10^5 bits per timestep per env: `count · bits / (steps · num_envs · 1e5)`, with
-    /// `w_bits` the message size ([`msg_bits`]`(D)`, 4096 for D = 128).
+    /// `w_bits` the message size ([`msg_bits`]`(D)`, 4096 for D = 128). A window of no steps
+    /// has no cost to report (NaN: a DDPG metrics row logged in the same env step as the one
+    /// before it, with `log_every` below `updates_per_step`), and one with no active agent no
+    /// opening rate (NaN), rather than zeros that read as measured.
     pub fn report(&self, w_bits: f64, num_envs: usize) -> CommCost {
-        let denom = (self.steps as f64 * num_envs as f64 * 1e5).max(f64::MIN_POSITIVE);
+        let denom = if self.steps == 0 || num_envs == 0 {
+            f64::NAN
+        } else {
+            self.steps as f64 * num_envs as f64 * 1e5
+        };
         let cost1 = self.n1 as f64 * w_bits / denom;
         let cost2_ac2c = self.n2_open as f64 * 2.0 * w_bits / denom;
         let cost2_ac2c_open = self.n2_all as f64 * 2.0 * w_bits / denom;
@@ -414,7 +421,7 @@ impl CommCounts {
             total_ac2c: cost1 + cost2_ac2c,
             total_gnn: 2.0 * cost1,
             opening_rate: if self.agents == 0 {
-                0.0
+                f64::NAN
             } else {
                 self.opened as f64 / self.agents as f64
             },

@@ -1,19 +1,22 @@
 //! `ac2c-gpu bench rollout`: what acting costs. Per step of E envs: observe + neighbour lists +
-//! cost accounting + env step ("env") and the AC2C actor forward with the gate as configured
-//! ("actor": the controller really skips round two where z = 0), with random initial weights
-//! (the untrained controller opens round two everywhere) or a trained run's (`--policy`).
+//! cost accounting + env step ("env") and the config's actor acting as `eval` and `rollout
+//! --policy` do ("actor": [`ActorPolicy`], so the method's lists, the GRU reset where keep = 0,
+//! the greedy action, and the gate as configured: AC2C's controller really skips round two
+//! where z = 0), with random initial weights (the untrained controller opens round two
+//! everywhere) or a trained run's (`--policy`).
 //! Reported as agent-steps/s with the share of time in each phase; on the GPU each phase is
 //! closed by a sync so it can be timed (which costs a little throughput).
 
 use std::time::Instant;
 
-use crate::cpu::activation::Act;
-use crate::env::batch::{ActionSpace, EnvBackend};
-use crate::model::actor::{self, Actor, ActorDims};
+use crate::env::batch::EnvBackend;
+use crate::model::actor;
 use crate::model::init::init_uniform;
+use crate::rollout::RolloutPolicy;
 use crate::train::checkpoint::Checkpoint;
+use crate::train::checkpoint_path;
 use crate::train::config::RunConfig;
-use crate::train::{checkpoint_path, gate_of};
+use crate::train::policy::ActorPolicy;
 
 /// One measurement.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -31,6 +34,8 @@ pub struct RolloutBench {
     pub share_actor: f64,
     /// Fraction of agent-steps with round two opened.
     pub opening_rate: f64,
+    /// Communication overhead under the method's protocol (10⁵ bits per timestep, DESIGN §5).
+    pub comm_overhead_1e5_bits: f64,
     /// GPU backend: compute dispatches recorded and bytes read back to the host per timed step
     /// (env and actor together); None on the CPU.
     pub dispatches_per_step: Option<f64>,
@@ -46,39 +51,23 @@ pub fn rollout<B: EnvBackend>(
     steps: usize,
     weights: Option<(&std::path::Path, &Checkpoint)>,
 ) -> anyhow::Result<RolloutBench> {
-    let spec = cfg.env.spec();
-    let (n, o, u, d) = (
-        spec.agents,
-        spec.obs,
-        spec.actions.width(),
-        cfg.model.hidden,
-    );
-    let discrete = matches!(spec.actions, ActionSpace::Discrete { .. });
-    let dims = ActorDims {
-        agents: n,
-        obs: o,
-        hidden: d,
-        actions: u,
-        value_head: discrete,
-        comm: cfg.model.method.comm(),
-    };
+    let dims = cfg.actor_dims();
+    let (n, o, d) = (dims.agents, dims.obs, dims.hidden);
     let lay = actor::layout("actor", &dims);
     let init = match weights {
         Some((run, ck)) => ck.read_flat("", &lay, &checkpoint_path(run).display().to_string())?,
         None => init_uniform(&lay, 7, |name, _| actor::init_bound("actor", &dims, name)),
     };
-    let params = be.upload(&init, "bench.actor");
-    let actor = Actor::new(be, "actor", dims, &params);
-    let gate = gate_of(cfg.model.method, cfg.model.threshold);
+    // The acting path of `eval` and `rollout --policy`: the method's lists, h reset where
+    // keep = 0, the greedy action.
+    let name = cfg.model.method.name().to_string();
+    let mut policy = ActorPolicy::with_params(be, name, cfg, &init, envs, None);
     let mut env = be.make_env(&cfg.env, envs, 1)?;
     let rows = envs * n;
     let obs = be.zeros(rows * o, "bench.obs");
     let keep = be.zeros(rows, "bench.keep");
-    let h = be.zeros(rows * d, "bench.h");
-    let act = be.zeros(if discrete { rows } else { rows * u }, "bench.act");
     let reward = be.zeros(rows, "bench.reward");
     let done = be.zeros(envs, "bench.done");
-    let mut acts = actor.alloc_acts(be, rows);
     let (mut t_env, mut t_actor) = (0.0f64, 0.0f64);
     let mut counters = None;
     for s in 0..steps + 3 {
@@ -93,17 +82,11 @@ pub fn rollout<B: EnvBackend>(
         env.build_lists(be);
         be.sync();
         let t1 = Instant::now();
-        actor.forward_inference(be, &obs, &h, &env.lists(), gate, &mut acts);
-        if discrete {
-            be.argmax_rows(&acts.y, &act, rows, u);
-        } else {
-            be.act_forward(Act::Tanh, &acts.y, &act, rows * u);
-        }
-        be.copy(acts.h_next(), &h);
+        let act = policy.act(be, &obs, &keep, &env.lists(), s);
         be.sync();
         let t2 = Instant::now();
         // z holds the gate the forward ran with (0/1 for every gate mode).
-        env.accumulate_cost(be, Some(&acts.z));
+        env.accumulate_cost(be, Some(policy.z()));
         env.step(be, &act, &reward, &done);
         be.sync();
         let t3 = Instant::now();
@@ -134,6 +117,7 @@ pub fn rollout<B: EnvBackend>(
         share_env: t_env / total,
         share_actor: t_actor / total,
         opening_rate: cost.opening_rate,
+        comm_overhead_1e5_bits: crate::train::comm_overhead(cfg.model.method, &cost),
         dispatches_per_step: per_step.map(|p| p.0),
         bytes_read_back_per_step: per_step.map(|p| p.1),
     })

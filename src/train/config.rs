@@ -9,7 +9,7 @@ use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 
 use crate::env::batch::{ActionSpace, EnvConfig};
-use crate::model::actor::{Comm, Gate, DGN_HEADS};
+use crate::model::actor::{ActorDims, Comm, Gate, DGN_HEADS};
 
 /// Which communication the actor uses (DESIGN §2, §7 ablations).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -195,7 +195,10 @@ pub struct TrainConfig {
     // ---- REINFORCE (TJ)
     /// Envs per minibatch of the update (activations are recomputed per minibatch).
     pub minibatch_envs: usize,
-    /// Truncation window of backprop through time, in steps (0: the whole episode).
+    /// Truncation window W of backprop through time, in steps (0: the whole episode). The
+    /// episode is cut into consecutive blocks of W steps from its start; a step's loss reaches
+    /// back through the carried state to its block's first step only (at most W − 1
+    /// transitions; W = 1: no backprop through time).
     pub bptt_window: usize,
     /// Coefficient c_v of the value-baseline loss.
     pub value_coef: f32,
@@ -463,6 +466,20 @@ impl RunConfig {
             c.layout_seed.get_or_insert(self.train.seed);
         }
         env
+    }
+
+    /// The actor's sizes for this config's task and model (a value head where the actions are
+    /// discrete: REINFORCE's baseline).
+    pub fn actor_dims(&self) -> ActorDims {
+        let spec = self.env.spec();
+        ActorDims {
+            agents: spec.agents,
+            obs: spec.obs,
+            hidden: self.model.hidden,
+            actions: spec.actions.width(),
+            value_head: matches!(spec.actions, ActionSpace::Discrete { .. }),
+            comm: self.model.method.comm(),
+        }
     }
 
     /// The algorithm the env's action space implies.

@@ -24,7 +24,7 @@ use crate::cpu::rng::rng_u32;
 use crate::engine::Backend;
 use crate::env::batch::{EnvBackend, EnvBatch, EnvState, StateTensor, WordType};
 use crate::env::stream;
-use crate::model::actor::{self, Actor, ActorDims, LabelAct, Lists};
+use crate::model::actor::{self, Actor, LabelAct, Lists};
 use crate::model::critic::{self, Critic, CriticDims};
 use crate::model::init::init_uniform;
 use crate::train::checkpoint::Checkpoint;
@@ -387,14 +387,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let learned = gate_of(method, mc.threshold);
 
     // ---------------------------------------------------------------- networks
-    let adims = ActorDims {
-        agents: n,
-        obs: o,
-        hidden: d,
-        actions: u,
-        value_head: false,
-        comm: method.comm(),
-    };
+    let adims = ctx.cfg.actor_dims();
+    debug_assert!(!adims.value_head, "DDPG runs on continuous actions");
     let cdims = CriticDims {
         agents: n,
         obs: o,

@@ -589,6 +589,25 @@ mod tests {
     use super::*;
     use crate::env::graph::CommCounts;
 
+    /// A window of no steps reports no cost (NaN), one with no active agent no opening rate;
+    /// no communication still costs nothing.
+    #[test]
+    fn an_empty_window_reports_nothing_measured() {
+        let r = CommCounts::default().report(4096.0, 2);
+        for m in [Method::Ac2c, Method::Ac2cOneRound, Method::Tarmac] {
+            assert!(comm_overhead(m, &r).is_nan(), "{m:?}");
+        }
+        assert!(r.opening_rate.is_nan());
+        assert_eq!(comm_overhead(Method::NoComm, &r), 0.0);
+        let steps_no_agents = CommCounts {
+            steps: 3,
+            ..CommCounts::default()
+        };
+        let r = steps_no_agents.report(4096.0, 2);
+        assert_eq!(comm_overhead(Method::Ac2c, &r), 0.0);
+        assert!(r.opening_rate.is_nan());
+    }
+
     #[test]
     fn each_method_pays_its_protocol() {
         // 2 envs, 1 step: Σ|N1| = 6, Σ|N2| = 4, two agents opened with 3 two-hop neighbours.

@@ -10,8 +10,8 @@ use anyhow::{ensure, Result};
 
 use crate::cpu::activation::Act;
 use crate::engine::Backend;
-use crate::env::batch::{ActionSpace, EnvConfig};
-use crate::model::actor::{self, Actor, ActorActs, ActorDims, Gate, Lists};
+use crate::env::batch::EnvConfig;
+use crate::model::actor::{self, Actor, ActorActs, Gate, Lists};
 use crate::rollout::RolloutPolicy;
 use crate::train::checkpoint::Checkpoint;
 use crate::train::config::{Method, RunConfig};
@@ -72,25 +72,32 @@ impl<B: Backend> ActorPolicy<B> {
             spec.agents,
             spec.obs
         );
-        let discrete = matches!(spec.actions, ActionSpace::Discrete { .. });
-        let (n, u, d) = (spec.agents, spec.actions.width(), cfg.model.hidden);
-        let dims = ActorDims {
-            agents: n,
-            obs: spec.obs,
-            hidden: d,
-            actions: u,
-            value_head: discrete,
-            comm: cfg.model.method.comm(),
-        };
-        let lay = actor::layout("actor", &dims);
-        let params = be.upload(
-            &ck.read_flat("", &lay, &checkpoint_path(run).display().to_string())?,
-            "policy.actor",
-        );
+        let lay = actor::layout("actor", &cfg.actor_dims());
+        let params = ck.read_flat("", &lay, &checkpoint_path(run).display().to_string())?;
+        let name = format!("{} ({})", run.display(), cfg.model.method.name());
+        Ok(Self::with_params(
+            be, name, cfg, &params, num_envs, threshold,
+        ))
+    }
+
+    /// The actor of `cfg`'s task and model with parameters `params` (flat, in
+    /// [`actor::layout`]'s order) for `num_envs` envs; `threshold` overrides the controller's T.
+    pub fn with_params(
+        be: &B,
+        name: String,
+        cfg: &RunConfig,
+        params: &[f32],
+        num_envs: usize,
+        threshold: Option<f32>,
+    ) -> Self {
+        let dims = cfg.actor_dims();
+        let (n, u, d) = (dims.agents, dims.actions, dims.hidden);
+        let params = be.upload(params, "policy.actor");
         let actor = Actor::new(be, "actor", dims, &params);
         let rows = num_envs * n;
-        Ok(ActorPolicy {
-            name: format!("{} ({})", run.display(), cfg.model.method.name()),
+        let discrete = dims.value_head;
+        ActorPolicy {
+            name,
             acts: actor.alloc_acts(be, rows),
             actor,
             _params: params,
@@ -108,7 +115,7 @@ impl<B: Backend> ActorPolicy<B> {
             actions: u,
             agents: n,
             step: 0,
-        })
+        }
     }
 }
 

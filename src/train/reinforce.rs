@@ -4,15 +4,16 @@
 //! returns G_t per car (cut where the slot's car changes: keep = 0); then, per minibatch of envs,
 //! the activations are recomputed window by window (`bptt_window` steps, backprop through the
 //! GRU inside a window, h carried detached across windows) and the loss
-//! −(G − b)·log π(a) + c_v (G − b)² − c_ent H(π) over active car-steps is backpropagated; the
-//! controller learns from its own labels; one Adam step per iteration.
+//! −(G − b)·log π(a) + c_v (G − b)² − c_ent H(π), summed over the active car-steps and divided
+//! by all T·E·N slot-steps, is backpropagated; the controller learns from its own labels; one
+//! Adam step per iteration.
 
 use anyhow::Result;
 
 use crate::engine::Backend;
 use crate::env::batch::{EnvBackend, EnvBatch};
 use crate::env::stream;
-use crate::model::actor::{self, Actor, ActorActs, ActorDims, LabelAct, Lists};
+use crate::model::actor::{self, Actor, ActorActs, LabelAct, Lists};
 use crate::model::init::init_uniform;
 use crate::train::checkpoint::Checkpoint;
 use crate::train::config::Method;
@@ -38,14 +39,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let method = mc.method;
     let learned = gate_of(method, mc.threshold);
 
-    let dims = ActorDims {
-        agents: n,
-        obs: o,
-        hidden: d,
-        actions: u,
-        value_head: true,
-        comm: method.comm(),
-    };
+    let dims = ctx.cfg.actor_dims();
+    debug_assert!(dims.value_head, "REINFORCE runs on discrete actions");
     let lay = actor::layout("actor", &dims);
     let init = init_uniform(&lay, tc.seed, |name, _| {
         actor::init_bound("actor", &dims, name)
