@@ -1349,6 +1349,72 @@ fn bench_rollout_uses_the_runs_weights() {
 /// bias pushed to −100 the acting steps never open round two, at +100 always, and fresh
 /// networks (no run) open it everywhere on this config; a checkpoint that does not fit is an
 /// error naming the run's checkpoint file.
+/// REINFORCE's first update is the same whatever the minibatch of envs (the activations are
+/// recomputed per minibatch and the gradients summed: equal to f32 rounding), `bptt_window` = T
+/// is the whole episode (bit for bit), and a shorter window changes the gradient (it cuts the
+/// paths through the carried state, here for AC2C and for TarMAC, whose carried state is the
+/// post-message c2).
+#[test]
+fn reinforce_gradient_does_not_depend_on_the_minibatch_and_the_window_cuts_it() {
+    let be = CpuBackend::new();
+    let base = std::fs::read_to_string(repo("configs/smoke/tj_medium.toml"))
+        .unwrap()
+        .replace("log_every = 20", "log_every = 1");
+    let first_row = |name: &str, method: &str, mb: usize, w: usize| -> Row {
+        let text = base
+            .replace(
+                "minibatch_envs = 64",
+                &format!("minibatch_envs = {mb}\nbptt_window = {w}"),
+            )
+            .replace("[model]", &format!("[model]\nmethod = \"{method}\""));
+        let (run, cfg) = train_config_text(&be, name, &text, 64 * 12);
+        let rows = read_jsonl(&run.join("metrics.jsonl")).unwrap();
+        let _ = std::fs::remove_dir_all(&run);
+        let _ = std::fs::remove_file(&cfg);
+        assert_eq!(rows.len(), 1, "{name}: one update, one row");
+        rows.into_iter().next().unwrap()
+    };
+    let get = |r: &Row, k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k}: {:?}", r[k]));
+    for method in ["ac2c", "tarmac"] {
+        let whole = first_row(&format!("mbw-{method}-64-0"), method, 64, 0);
+        let small = first_row(&format!("mbw-{method}-8-0"), method, 8, 0);
+        let window_t = first_row(&format!("mbw-{method}-64-12"), method, 64, 12);
+        let cut = first_row(&format!("mbw-{method}-64-3"), method, 64, 3);
+        for k in [
+            "losses/actor",
+            "losses/controller",
+            "losses/entropy",
+            "losses/actor_grad_norm",
+        ] {
+            let (a, b) = (get(&whole, k), get(&small, k));
+            assert!(
+                (a - b).abs() <= 1e-5 * a.abs().max(1e-3),
+                "{method} {k}: minibatch 64 {a}, minibatch 8 {b}"
+            );
+            assert_eq!(
+                whole[k], window_t[k],
+                "{method} {k}: bptt_window = T against 0"
+            );
+        }
+        // The loss is the forward's, which the window leaves alone (summed in another order:
+        // equal to rounding); the gradient is not.
+        let (a, c) = (get(&whole, "losses/actor"), get(&cut, "losses/actor"));
+        assert!(
+            (a - c).abs() <= 1e-6 * a.abs(),
+            "{method}: loss {a} against {c}"
+        );
+        let (a, c) = (
+            get(&whole, "losses/actor_grad_norm"),
+            get(&cut, "losses/actor_grad_norm"),
+        );
+        eprintln!("{method}: gradient norm, whole episode {a}, bptt_window = 3 {c}");
+        assert!(
+            (a - c).abs() > 1e-4 * a,
+            "{method}: bptt_window = 3 gives the whole episode's gradient norm ({a} against {c})"
+        );
+    }
+}
+
 /// `bench rollout` acts as `eval` does for every method: the gate and the protocol's cost follow
 /// the method (no communication: nothing sent; one round: round two shut; the baselines and the
 /// ablation without a controller: round two for every row).
