@@ -2,7 +2,8 @@
 //! kernels: forward and backward through time on the GPU equal the CPU backend (every saved
 //! activation, ∂L/∂h and every parameter gradient), and the CPU backward is the gradient of the
 //! forward (central differences along the gradient and a random direction, for every parameter
-//! tensor and for the input state h).
+//! tensor and for the input state h). AC2C's backward through time (REINFORCE's) gets the same
+//! finite-difference check here; `kernels-tests/actor.rs` checks its DDPG backward.
 
 mod common;
 use ac2c_gpu::engine::{Backend, CpuBackend, GpuBackend};
@@ -222,13 +223,74 @@ fn unit(v: Vec<f64>) -> Vec<f64> {
     v.into_iter().map(|x| x / n).collect()
 }
 
-/// The composition is right, not only equal on both backends: for each parameter tensor and for
-/// h, the directional derivative by central differences (f32 forwards) along the gradient's
-/// own direction and a random one matches ⟨gradient, direction⟩ from the hand-written backward
-/// to 0.5 % of ‖gradient‖. ε = 1e-3 sits between the f32 loss noise and the ReLU kinks; the
-/// largest error measured is 1.4e-3, and each of four broken backwards tried (DICG without its
-/// key's gradient or its residual's, SARNet's memory split overwritten, a DGN head's split at
-/// the wrong offset) fails it.
+/// The CPU backward through time along central differences of the forward (f32 forwards), for
+/// each parameter tensor and for h: along the gradient's own direction and a random one,
+/// ⟨gradient, direction⟩ from the hand-written backward matches to 0.5 % of ‖gradient‖. The
+/// tensors `no_gradient` names must get none (exactly zero).
+fn assert_backward_is_the_gradient(
+    dims: ActorDims,
+    x: &Inputs,
+    seed: u64,
+    no_gradient: &dyn Fn(&str) -> bool,
+) {
+    let comm = dims.comm;
+    let be = CpuBackend::new();
+    let base = run(&be, dims, x);
+    let mut r = rng(seed);
+    let layout = actor::layout("actor", &dims);
+    let mut targets: Vec<(String, usize, usize)> = layout
+        .entries()
+        .iter()
+        .map(|e| (e.name.clone(), e.offset, e.len))
+        .collect();
+    targets.push(("h".into(), usize::MAX, x.h.len()));
+    for (name, offset, len) in targets {
+        let g: Vec<f64> = if offset == usize::MAX {
+            f64s(&base.d_h)
+        } else {
+            f64s(&base.grads[offset..offset + len])
+        };
+        if no_gradient(&name) {
+            assert!(
+                g.iter().all(|&v| v == 0.0),
+                "{comm:?}: {name} gets a gradient"
+            );
+            continue;
+        }
+        let gnorm = g.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!(gnorm > 0.0, "{comm:?}: gradient of {name} is zero");
+        let random = f64s(&uniform(&mut r, len, -1.0, 1.0));
+        for (what, dir) in [("gradient", unit(g.clone())), ("random", unit(random))] {
+            let eps = 1e-3;
+            let shifted = |sign: f64| {
+                let mut y = x.clone();
+                let t = if offset == usize::MAX {
+                    &mut y.h[..]
+                } else {
+                    &mut y.params[offset..offset + len]
+                };
+                for (v, d) in t.iter_mut().zip(&dir) {
+                    *v = (*v as f64 + sign * eps * d) as f32;
+                }
+                loss(dims, &y)
+            };
+            let numeric = (shifted(1.0) - shifted(-1.0)) / (2.0 * eps);
+            let analytic: f64 = g.iter().zip(&dir).map(|(a, b)| a * b).sum();
+            let err = (numeric - analytic).abs() / gnorm.max(1e-3);
+            assert!(
+                err < 5e-3,
+                "{comm:?} {name} along the {what} direction: numeric {numeric:e} vs analytic \
+                 {analytic:e} (‖g‖ {gnorm:e}, err {err:e})"
+            );
+        }
+    }
+}
+
+/// The composition is right, not only equal on both backends: each baseline's backward through
+/// time is the gradient of its forward ([`assert_backward_is_the_gradient`]). ε = 1e-3 sits
+/// between the f32 loss noise and the ReLU kinks; the largest error measured is 1.4e-3, and each
+/// of four broken backwards tried (DICG without its key's gradient or its residual's, SARNet's
+/// memory split overwritten, a DGN head's split at the wrong offset) fails it.
 #[test]
 fn baseline_backward_is_the_gradient_of_forward() {
     for (i, comm) in BASELINES.into_iter().enumerate() {
@@ -236,50 +298,18 @@ fn baseline_backward_is_the_gradient_of_forward() {
         // Queries and keys ×4: sharp attention, so that the score path's share of each gradient
         // is large enough for central differences to see (a dropped key gradient fails).
         let x = inputs(&dims, 50 + i as u64, 2.0, 4.0);
-        let be = CpuBackend::new();
-        let base = run(&be, dims, &x);
-        let mut r = rng(60 + i as u64);
-        let layout = actor::layout("actor", &dims);
-        let mut targets: Vec<(String, usize, usize)> = layout
-            .entries()
-            .iter()
-            .map(|e| (e.name.clone(), e.offset, e.len))
-            .collect();
-        targets.push(("h".into(), usize::MAX, x.h.len()));
-        for (name, offset, len) in targets {
-            let g: Vec<f64> = if offset == usize::MAX {
-                f64s(&base.d_h)
-            } else {
-                f64s(&base.grads[offset..offset + len])
-            };
-            let gnorm = g.iter().map(|v| v * v).sum::<f64>().sqrt();
-            assert!(gnorm > 0.0, "{comm:?}: gradient of {name} is zero");
-            let random = f64s(&uniform(&mut r, len, -1.0, 1.0));
-            for (what, dir) in [("gradient", unit(g.clone())), ("random", unit(random))] {
-                let eps = 1e-3;
-                let shifted = |sign: f64| {
-                    let mut y = x.clone();
-                    let t = if offset == usize::MAX {
-                        &mut y.h[..]
-                    } else {
-                        &mut y.params[offset..offset + len]
-                    };
-                    for (v, d) in t.iter_mut().zip(&dir) {
-                        *v = (*v as f64 + sign * eps * d) as f32;
-                    }
-                    loss(dims, &y)
-                };
-                let numeric = (shifted(1.0) - shifted(-1.0)) / (2.0 * eps);
-                let analytic: f64 = g.iter().zip(&dir).map(|(a, b)| a * b).sum();
-                let err = (numeric - analytic).abs() / gnorm.max(1e-3);
-                assert!(
-                    err < 5e-3,
-                    "{comm:?} {name} along the {what} direction: numeric {numeric:e} vs analytic \
-                     {analytic:e} (‖g‖ {gnorm:e}, err {err:e})"
-                );
-            }
-        }
+        assert_backward_is_the_gradient(dims, &x, 60 + i as u64, &|_| false);
     }
+}
+
+/// AC2C's backward through time (REINFORCE's: the value head, ∂L/∂h_next into the GRU's output,
+/// ∂L/∂h) is the gradient of its forward too, with round two open for every row; the policy's
+/// loss gives the controller no gradient (it learns from its own labels only, DESIGN §2).
+#[test]
+fn ac2c_backward_through_time_is_the_gradient_of_forward() {
+    let dims = dims_of(Comm::Ac2c, true);
+    let x = inputs(&dims, 90, 2.0, 4.0);
+    assert_backward_is_the_gradient(dims, &x, 91, &|name| name.contains(".controller."));
 }
 
 /// DGN's heads really are separate: one head's query only moves that head's channels of the
