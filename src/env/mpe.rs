@@ -2,8 +2,10 @@
 //! share: MPE physics (DESIGN §6), the per-agent reward core, nearest-k selection, reset and
 //! layout draws, config checks, and the [`MpeEnv`] trait both batched envs implement. The WGSL
 //! twin of everything here is `shaders/env_mpe.wgsl`, which repeats each formula in the same
-//! operation order (so CPU and GPU agree to the last bits wherever the driver does not contract
-//! `a·b + c` into an FMA, and within 1e-5 over 200 steps where it does).
+//! operation order. CPU and GPU agree to the last bits only where the driver rounds `/` and
+//! `sqrt` correctly and does not contract `a·b + c` into an FMA (WGSL allows both: division and
+//! `sqrt` to a few ULP); the tests hold them within 1e-5 over 200 steps (on lavapipe in CI; a
+//! hardware GPU has not been run here).
 //!
 //! # Physics (one step, all bodies of one env)
 //! ```text
