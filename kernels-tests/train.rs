@@ -1349,6 +1349,40 @@ fn bench_rollout_uses_the_runs_weights() {
 /// bias pushed to −100 the acting steps never open round two, at +100 always, and fresh
 /// networks (no run) open it everywhere on this config; a checkpoint that does not fit is an
 /// error naming the run's checkpoint file.
+/// DDPG's plan is what a run does: the updates `ddpg_plan` counts for a smoke CN run (two
+/// updates per step, a warm-up of several steps) are the ones its checkpoint records; the
+/// shipped CN config warns at `--envs 4096` (488 updates, 2 target updates) and not at its 64.
+#[test]
+fn ddpg_plan_counts_a_runs_updates_and_warns_of_still_targets() {
+    use ac2c_gpu::train::ddpg::target_warning;
+    let be = CpuBackend::new();
+    let text = std::fs::read_to_string(repo("configs/smoke/coop_nav.toml"))
+        .unwrap()
+        .replace("[train]", "[train]\nupdates_per_step = 2");
+    let (run, cfg) = train_config_text(&be, "plan", &text, 16 * 64);
+    let resolved = RunConfig::from_file(&run.join("config.toml")).unwrap();
+    let (updates, polyak) = resolved.ddpg_plan();
+    assert!(updates > 0);
+    assert_eq!(
+        run_state(&run)["updates"],
+        updates,
+        "ddpg_plan against the run"
+    );
+    assert_eq!(polyak, updates / resolved.train.target_update_period);
+    let _ = std::fs::remove_dir_all(&run);
+    let _ = std::fs::remove_file(&cfg);
+
+    let mut cn = RunConfig::from_file(&repo("configs/coop_nav.toml")).unwrap();
+    assert_eq!(target_warning(&cn), None, "64 envs");
+    cn.train.envs = 4096;
+    assert_eq!(cn.ddpg_plan(), (489, 2));
+    let w = target_warning(&cn).expect("a warning at 4096 envs");
+    assert!(
+        w.contains("489 updates") && w.contains("updates_per_step"),
+        "{w}"
+    );
+}
+
 /// REINFORCE's first update is the same whatever the minibatch of envs (the activations are
 /// recomputed per minibatch and the gradients summed: equal to f32 rounding), `bptt_window` = T
 /// is the whole episode (bit for bit), and a shorter window changes the gradient (it cuts the

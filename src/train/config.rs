@@ -181,7 +181,8 @@ pub struct TrainConfig {
     pub noise_end: f32,
     /// ... over this fraction of `total_env_steps`.
     pub noise_decay_fraction: f64,
-    /// Penalty c·mean(y²) on the actor's pre-tanh output (MADDPG's `p_reg`, 1e-3), which keeps
+    /// Penalty c·mean over agent rows of Σ_u y² on the actor's pre-tanh output (MADDPG's
+    /// `p_reg`, 1e-3, which takes the mean over every element: U times smaller), which keeps
     /// tanh from saturating at ±1 where its gradient vanishes.
     pub action_reg: f32,
     /// Write the loop state beside every checkpoint, in `replay.safetensors`: the replay buffer's
@@ -480,6 +481,24 @@ impl RunConfig {
             value_head: matches!(spec.actions, ActionSpace::Discrete { .. }),
             comm: self.model.method.comm(),
         }
+    }
+
+    /// DDPG's plan for a fresh run: (updates, target-network updates) that `total_env_steps`
+    /// gives at `envs` envs, `updates_per_step` updates per step of all E envs from the step the
+    /// replay holds `max(warmup_transitions, batch_size)` transitions (capped by its size).
+    pub fn ddpg_plan(&self) -> (u64, u64) {
+        let t = &self.train;
+        let e = t.envs.max(1);
+        let steps = t.total_env_steps.div_ceil(e as u64);
+        // As `ddpg::run` sizes the replay and waits for it.
+        let cap = (t.replay_size / e).max(1) * e;
+        let need = t.warmup_transitions.max(t.batch_size.min(cap));
+        if need > cap {
+            return (0, 0);
+        }
+        let first = need.div_ceil(e).max(1) as u64;
+        let updates = steps.saturating_sub(first - 1) * t.updates_per_step as u64;
+        (updates, updates / t.target_update_period.max(1))
     }
 
     /// The algorithm the env's action space implies.

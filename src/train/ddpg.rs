@@ -370,6 +370,25 @@ fn copy_lists<B: Backend>(be: &B, l: Lists<'_, B::Buf>, dst: &[B::Buf; 4]) {
 }
 
 /// Train CN or PP with DDPG; returns when `total_env_steps` are done or Ctrl-C was pressed.
+/// Fewer target-network updates than this in a whole run draw a warning.
+const FEW_TARGET_UPDATES: u64 = 10;
+
+/// The warning for a config whose run would make fewer than [`FEW_TARGET_UPDATES`] Polyak steps
+/// (None when it makes enough).
+pub fn target_warning(cfg: &crate::train::config::RunConfig) -> Option<String> {
+    let (updates, polyak) = cfg.ddpg_plan();
+    let t = &cfg.train;
+    (polyak < FEW_TARGET_UPDATES).then(|| {
+        format!(
+            "warning: {} env-steps at {} envs make {updates} updates ({} per step of all {} \
+             envs) and {polyak} target-network updates (tau = {} every {} updates), so the \
+             targets stay near their initial weights; raise [train] updates_per_step or \
+             total_env_steps, or lower target_update_period",
+            t.total_env_steps, t.envs, t.updates_per_step, t.envs, t.tau, t.target_update_period
+        )
+    })
+}
+
 pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -> Result<()> {
     let cfg = ctx.cfg.clone();
     let (tc, mc) = (&cfg.train, &cfg.model);
@@ -546,6 +565,13 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 });
             }
             env.observe(be, &cur.obs, &keep);
+        }
+    }
+    // A fresh run whose targets would barely move (e.g. `--envs 4096` on a config sized for
+    // 64 envs: one update per step of all E envs) is told so before it trains.
+    if !resuming && !ctx.timing {
+        if let Some(w) = target_warning(&cfg) {
+            ctx.bar.suspend(|| eprintln!("{w}"));
         }
     }
     // The lists are a function of the positions (the same as the stopped run's last build).
