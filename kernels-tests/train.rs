@@ -1345,37 +1345,50 @@ fn bench_rollout_uses_the_runs_weights() {
     let _ = std::fs::remove_dir_all(&run);
 }
 
-/// `bench update --policy RUN` starts from the run's networks: with the controller's output
-/// bias pushed to −100 the acting steps never open round two, at +100 always, and fresh
-/// networks (no run) open it everywhere on this config; a checkpoint that does not fit is an
-/// error naming the run's checkpoint file.
-/// DDPG's plan is what a run does: the updates `ddpg_plan` counts for a smoke CN run (two
-/// updates per step, a warm-up of several steps) are the ones its checkpoint records; the
-/// shipped CN config warns at `--envs 4096` (488 updates, 2 target updates) and not at its 64.
+/// DDPG's plan is what a run does: the updates `ddpg_plan` counts are the ones the run's
+/// checkpoint records, for a smoke CN run with two updates per step, a warm-up and a length that
+/// are not multiples of its 16 envs, and for one whose warm-up exceeds the replay (no update,
+/// and a warning that says why); the shipped CN config warns at `--envs 4096` (489 updates, 2
+/// target updates) and not at its 64.
 #[test]
 fn ddpg_plan_counts_a_runs_updates_and_warns_of_still_targets() {
     use ac2c_gpu::train::ddpg::target_warning;
     let be = CpuBackend::new();
-    let text = std::fs::read_to_string(repo("configs/smoke/coop_nav.toml"))
-        .unwrap()
-        .replace("[train]", "[train]\nupdates_per_step = 2");
-    let (run, cfg) = train_config_text(&be, "plan", &text, 16 * 64);
-    let resolved = RunConfig::from_file(&run.join("config.toml")).unwrap();
-    let (updates, polyak) = resolved.ddpg_plan();
-    assert!(updates > 0);
-    assert_eq!(
-        run_state(&run)["updates"],
-        updates,
-        "ddpg_plan against the run"
-    );
-    assert_eq!(polyak, updates / resolved.train.target_update_period);
-    let _ = std::fs::remove_dir_all(&run);
-    let _ = std::fs::remove_file(&cfg);
+    let base = std::fs::read_to_string(repo("configs/smoke/coop_nav.toml")).unwrap();
+    for (tag, extra, steps, want) in [
+        (
+            "plan",
+            "updates_per_step = 2\nwarmup_transitions = 250",
+            1000,
+            2 * (63 - 15),
+        ),
+        ("plan-never", "warmup_transitions = 30000", 400, 0),
+    ] {
+        let text = base
+            .replace("warmup_transitions = 256\n", "")
+            .replace("[train]", &format!("[train]\n{extra}"));
+        let (run, cfg) = train_config_text(&be, tag, &text, steps);
+        let resolved = RunConfig::from_file(&run.join("config.toml")).unwrap();
+        let plan = resolved.ddpg_plan();
+        assert_eq!(plan.updates, want, "{tag}: ddpg_plan");
+        assert_eq!(run_state(&run)["updates"], want, "{tag}: the run");
+        let warned = target_warning(&resolved);
+        if want == 0 {
+            let w = warned.expect("a warning for a warm-up the replay cannot hold");
+            assert!(
+                w.contains("never updates") && w.contains("replay_size"),
+                "{w}"
+            );
+        }
+        let _ = std::fs::remove_dir_all(&run);
+        let _ = std::fs::remove_file(&cfg);
+    }
 
     let mut cn = RunConfig::from_file(&repo("configs/coop_nav.toml")).unwrap();
     assert_eq!(target_warning(&cn), None, "64 envs");
     cn.train.envs = 4096;
-    assert_eq!(cn.ddpg_plan(), (489, 2));
+    let plan = cn.ddpg_plan();
+    assert_eq!((plan.updates, plan.target_updates), (489, 2));
     let w = target_warning(&cn).expect("a warning at 4096 envs");
     assert!(
         w.contains("489 updates") && w.contains("updates_per_step"),
@@ -1531,6 +1544,10 @@ fn bench_counts_the_gpu_paths_dispatches_and_read_back() {
     );
 }
 
+/// `bench update --policy RUN` starts from the run's networks: with the controller's output
+/// bias pushed to −100 the acting steps never open round two, at +100 always, and fresh
+/// networks (no run) open it everywhere on this config; a checkpoint that does not fit is an
+/// error naming the run's checkpoint file.
 #[test]
 fn bench_update_starts_from_the_runs_networks() {
     use ac2c_gpu::train::bench::update;

@@ -663,7 +663,7 @@ fn run_cli(cli: Cli) -> Result<()> {
              -> Result<()> {
                 if !json {
                     println!(
-                        "{:<14} {:>6} {:>14} {:>12} {:>7} {:>7} {:>6} {:>11} {:>11}",
+                        "{:<14} {:>6} {:>14} {:>12} {:>7} {:>7} {:>6} {:>9} {:>11} {:>11}",
                         "env",
                         "E",
                         "agent-steps/s",
@@ -671,6 +671,7 @@ fn run_cli(cli: Cli) -> Result<()> {
                         "env %",
                         "actor %",
                         "open",
+                        "1e5 bits",
                         "disp./step",
                         "bytes/step"
                     );
@@ -683,7 +684,7 @@ fn run_cli(cli: Cli) -> Result<()> {
                         } else {
                             let opt = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.1}"));
                             println!(
-                                "{:<14} {:>6} {:>14.0} {:>12.0} {:>7.1} {:>7.1} {:>6.2} {:>11} {:>11}",
+                                "{:<14} {:>6} {:>14.0} {:>12.0} {:>7.1} {:>7.1} {:>6.2} {:>9.3} {:>11} {:>11}",
                                 r.env,
                                 r.envs,
                                 r.agent_steps_per_s,
@@ -691,6 +692,7 @@ fn run_cli(cli: Cli) -> Result<()> {
                                 100.0 * r.share_env,
                                 100.0 * r.share_actor,
                                 r.opening_rate,
+                                r.comm_overhead_1e5_bits,
                                 opt(r.dispatches_per_step),
                                 opt(r.bytes_read_back_per_step)
                             );

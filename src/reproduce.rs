@@ -582,13 +582,21 @@ pub struct CellEval {
     /// TJ success rate (fraction).
     pub success_rate: Option<f64>,
     /// Mean reward per agent-step.
+    #[serde(deserialize_with = "nan_if_null")]
     pub reward_per_agent_step: f64,
     /// Overhead, 1e5 bits per timestep.
+    #[serde(deserialize_with = "nan_if_null")]
     pub comm_overhead_1e5_bits: f64,
-    /// Fraction of agent-steps with z = 1.
+    /// Fraction of agent-steps with z = 1 (null in the file where no agent was active).
+    #[serde(deserialize_with = "nan_if_null")]
     pub opening_rate: f64,
     /// The machine that evaluated it.
     pub device: String,
+}
+
+/// A number `eval.json` holds as null (serde_json writes NaN so) read back as NaN.
+fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
 /// The resolved tables, budget and the unique cells (seeds outer, table order inner).
@@ -1552,6 +1560,24 @@ mod tests {
         assert_eq!(paper::sweep(0.5), ("≈ −1.55", "5.6"));
         assert_eq!(paper::sweep(0.6).0, "−3.86");
         assert_eq!(paper::sweep(0.3).1, "—");
+    }
+
+    /// An eval result whose opening rate is null (no agent was active) reads back as NaN.
+    #[test]
+    fn an_eval_with_a_null_number_reads_back() {
+        let d = std::env::temp_dir().join(format!("ac2c-eval-null-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        let p = d.join("eval.json");
+        std::fs::write(
+            &p,
+            r#"{"env":"tj_medium","method":"ac2c","threshold":0.1,"episodes":4,
+                "success_rate":1.0,"reward_per_agent_step":-0.1,"comm_overhead_1e5_bits":0.0,
+                "opening_rate":null,"device":"cpu"}"#,
+        )
+        .unwrap();
+        let e = read_eval(&p).unwrap();
+        assert!(e.opening_rate.is_nan() && e.reward_per_agent_step == -0.1);
+        let _ = std::fs::remove_dir_all(&d);
     }
 
     #[test]

@@ -177,8 +177,9 @@ pub fn update<B: EnvBackend>(
     t.checkpoint_every = u64::MAX / 2;
     // The run folder is a temporary one: no replay file with its final checkpoint.
     t.save_replay = false;
+    // The first update comes at the step that fills the warm-up: `updates` updates in all.
     let warm_steps = batch.div_ceil(t.envs) as u64;
-    t.total_env_steps = (warm_steps + updates) * t.envs as u64;
+    t.total_env_steps = (warm_steps - 1 + updates) * t.envs as u64;
     let dir = std::env::temp_dir().join(format!("ac2c-bench-update-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir)?;

@@ -314,6 +314,16 @@ fn table<T: for<'de> Deserialize<'de> + Default>(
     }
 }
 
+/// What a fresh DDPG run will do ([`RunConfig::ddpg_plan`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DdpgPlan {
+    pub updates: u64,
+    pub target_updates: u64,
+    /// The replay's capacity in env transitions and the transitions it waits for.
+    pub capacity: usize,
+    pub warmup: usize,
+}
+
 impl RunConfig {
     /// Parse a config file's text; `file` names it in errors.
     pub fn parse(text: &str, file: &str) -> Result<RunConfig> {
@@ -483,22 +493,29 @@ impl RunConfig {
         }
     }
 
-    /// DDPG's plan for a fresh run: (updates, target-network updates) that `total_env_steps`
-    /// gives at `envs` envs, `updates_per_step` updates per step of all E envs from the step the
-    /// replay holds `max(warmup_transitions, batch_size)` transitions (capped by its size).
-    pub fn ddpg_plan(&self) -> (u64, u64) {
+    /// DDPG's plan for a fresh run: the updates `total_env_steps` gives at `envs` envs, with
+    /// `updates_per_step` updates per step of all E envs from the step the replay first holds
+    /// the warm-up's transitions (`max(warmup_transitions, min(batch_size, capacity))`), and the
+    /// target-network updates among them.
+    pub fn ddpg_plan(&self) -> DdpgPlan {
         let t = &self.train;
         let e = t.envs.max(1);
         let steps = t.total_env_steps.div_ceil(e as u64);
         // As `ddpg::run` sizes the replay and waits for it.
-        let cap = (t.replay_size / e).max(1) * e;
-        let need = t.warmup_transitions.max(t.batch_size.min(cap));
-        if need > cap {
-            return (0, 0);
+        let capacity = (t.replay_size / e).max(1) * e;
+        let warmup = t.warmup_transitions.max(t.batch_size.min(capacity));
+        let updates = if warmup > capacity {
+            0
+        } else {
+            let first = warmup.div_ceil(e).max(1) as u64;
+            steps.saturating_sub(first - 1) * t.updates_per_step as u64
+        };
+        DdpgPlan {
+            updates,
+            target_updates: updates / t.target_update_period.max(1),
+            capacity,
+            warmup,
         }
-        let first = need.div_ceil(e).max(1) as u64;
-        let updates = steps.saturating_sub(first - 1) * t.updates_per_step as u64;
-        (updates, updates / t.target_update_period.max(1))
     }
 
     /// The algorithm the env's action space implies.

@@ -369,26 +369,42 @@ fn copy_lists<B: Backend>(be: &B, l: Lists<'_, B::Buf>, dst: &[B::Buf; 4]) {
     }
 }
 
-/// Train CN or PP with DDPG; returns when `total_env_steps` are done or Ctrl-C was pressed.
 /// Fewer target-network updates than this in a whole run draw a warning.
 const FEW_TARGET_UPDATES: u64 = 10;
 
-/// The warning for a config whose run would make fewer than [`FEW_TARGET_UPDATES`] Polyak steps
-/// (None when it makes enough).
+/// The warning for a config whose fresh run would never update (its warm-up never ends) or make
+/// fewer than [`FEW_TARGET_UPDATES`] target-network updates (None when it makes enough).
 pub fn target_warning(cfg: &crate::train::config::RunConfig) -> Option<String> {
-    let (updates, polyak) = cfg.ddpg_plan();
+    let p = cfg.ddpg_plan();
     let t = &cfg.train;
-    (polyak < FEW_TARGET_UPDATES).then(|| {
+    if p.warmup > p.capacity {
+        return Some(format!(
+            "warning: the replay holds {} env transitions at {} envs ([train] replay_size = {}), \
+             fewer than the {} it waits for before the first update (warmup_transitions), so \
+             the run never updates; lower warmup_transitions or raise replay_size",
+            p.capacity, t.envs, t.replay_size, p.warmup
+        ));
+    }
+    (p.target_updates < FEW_TARGET_UPDATES).then(|| {
         format!(
-            "warning: {} env-steps at {} envs make {updates} updates ({} per step of all {} \
-             envs) and {polyak} target-network updates (tau = {} every {} updates), so the \
-             targets stay near their initial weights; raise [train] updates_per_step or \
-             total_env_steps, or lower target_update_period",
-            t.total_env_steps, t.envs, t.updates_per_step, t.envs, t.tau, t.target_update_period
+            "warning: {} env-steps at {} envs make {} updates ({} per step of all {} envs, \
+             after a warm-up of {} transitions) and {} target-network updates (tau = {} every \
+             {} updates), so the targets stay near their initial weights; raise [train] \
+             updates_per_step or total_env_steps, or lower target_update_period",
+            t.total_env_steps,
+            t.envs,
+            p.updates,
+            t.updates_per_step,
+            t.envs,
+            p.warmup,
+            p.target_updates,
+            t.tau,
+            t.target_update_period
         )
     })
 }
 
+/// Train CN or PP with DDPG; returns when `total_env_steps` are done or Ctrl-C was pressed.
 pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -> Result<()> {
     let cfg = ctx.cfg.clone();
     let (tc, mc) = (&cfg.train, &cfg.model);
@@ -669,6 +685,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         // ---- updates
         if lc.filled < tc.warmup_transitions.max(m.min(cap)) {
             be.submit();
+            // The first window's counts start at its first update: a warm-up step only acts.
+            counters_log = be.device_counters();
             continue;
         }
         if ctx.timing {
@@ -784,7 +802,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 let cost = env.take_cost(be);
                 let stats = env.take_stats(be);
                 let c = cost.report(crate::env::graph::msg_bits(d), e);
-                let steps = (lc.steps_since_log / e as u64).max(1) as f64;
+                // A window of no env step (a second row in one step) has no reward: NaN.
+                let steps = (lc.steps_since_log / e as u64) as f64;
                 let reward_per_agent_step =
                     ra.iter().map(|&x| x as f64).sum::<f64>() / (steps * rows as f64);
                 let dt = t_log.elapsed().as_secs_f64();

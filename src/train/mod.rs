@@ -400,7 +400,7 @@ impl RunCtx {
         if let Some(v) = get("charts/episode_reward").filter(|v| v.is_finite()) {
             msg += &format!("  reward {v:.3}");
         }
-        if let Some(v) = get("comm/opening_rate") {
+        if let Some(v) = get("comm/opening_rate").filter(|v| v.is_finite()) {
             msg += &format!("  open {:.2}", v);
         }
         self.bar.set_message(msg);
