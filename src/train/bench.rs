@@ -94,13 +94,7 @@ pub fn rollout<B: EnvBackend>(
         t_actor += (t2 - t1).as_secs_f64();
     }
     // Before the cost's read-back, which is the bench's, not a step's.
-    let per_step = match (counters, be.device_counters()) {
-        (Some(a), Some(b)) => Some((
-            (b.0 - a.0) as f64 / steps.max(1) as f64,
-            (b.1 - a.1) as f64 / steps.max(1) as f64,
-        )),
-        _ => None,
-    };
+    let per_step = crate::train::counts_per(counters, be.device_counters(), steps as u64);
     let cost = env
         .take_cost(be)
         .report(crate::env::graph::msg_bits(d), envs);

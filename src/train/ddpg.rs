@@ -29,7 +29,8 @@ use crate::model::critic::{self, Critic, CriticDims};
 use crate::model::init::init_uniform;
 use crate::train::checkpoint::Checkpoint;
 use crate::train::{
-    check_finite, comm_overhead, gate_of, method_lists, EmptyLists, Net, RunCtx, RunState, ALIGN,
+    check_finite, comm_overhead, counts_per, gate_of, method_lists, EmptyLists, Net, RunCtx,
+    RunState, ALIGN,
 };
 
 /// RNG stream of minibatch sampling (key: seed, stream, update, 0).
@@ -503,8 +504,11 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let rew_acc = be.zeros(rows, "reward_acc");
 
     // ---------------------------------------------------------------- replay (slots of E envs)
-    let slots = (tc.replay_size / e).max(1);
-    let cap = slots * e;
+    // Its capacity and the warm-up it waits for, as `RunConfig::ddpg_plan` counts them.
+    let plan = cfg.ddpg_plan();
+    debug_assert_eq!(e, tc.envs, "the env batch is the config's");
+    let cap = plan.capacity;
+    let slots = cap / e;
     let replay = Batch::new(be, cap, &f, "replay");
 
     // ---------------------------------------------------------------- update buffers
@@ -683,7 +687,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         ctx.bar.set_position(st.env_steps);
 
         // ---- updates
-        if lc.filled < tc.warmup_transitions.max(m.min(cap)) {
+        if lc.filled < plan.warmup {
             be.submit();
             // The first window's counts start at its first update: a warm-up step only acts.
             counters_log = be.device_counters();
@@ -811,13 +815,9 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 let comm_total = comm_overhead(method, &c);
                 let mut grads = cnet.take_tensor_norms(be, ul);
                 grads.extend(anet.take_tensor_norms(be, ul));
-                let per_update = match (be.device_counters(), counters_log) {
-                    (Some(now), Some(then)) => {
-                        let k = lc.updates_since_log.max(1) as f64;
-                        ((now.0 - then.0) as f64 / k, (now.1 - then.1) as f64 / k)
-                    }
-                    _ => (f64::NAN, f64::NAN),
-                };
+                let per_update =
+                    counts_per(counters_log, be.device_counters(), lc.updates_since_log)
+                        .unwrap_or((f64::NAN, f64::NAN));
                 let mut row = vec![
                     ("global_step", st.env_steps as f64),
                     ("updates", st.updates as f64),

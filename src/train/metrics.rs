@@ -36,7 +36,7 @@ impl MetricsWriter {
         let mut columns = None;
         let mut csv_fresh = !append;
         if let Some(steps) = resumed_at {
-            cut_rows_after(&jsonl_path, steps, jsonl_step)?;
+            cut_rows_after(&jsonl_path, steps, |_| Box::new(jsonl_step))?;
             let text = cut_rows_after(&csv_path, steps, csv_step)?;
             match text.lines().next() {
                 Some(h) if !h.trim().is_empty() => {
@@ -126,21 +126,24 @@ impl MetricsWriter {
     }
 }
 
+/// A row's `global_step` reader for one file, made from its first line.
+type StepOf = Box<dyn Fn(&str) -> Option<f64>>;
+
 /// Rewrite metrics file `p` (atomically, and only if anything goes) without its rows logged
 /// after `steps` env-steps and without a last line that lacks its newline; returns the text kept
-/// (empty if there is no file). `step` reads a row's `global_step`, given the file's first line;
-/// a row it cannot read (no such column, a ragged row) is kept.
-fn cut_rows_after(p: &Path, steps: u64, step: fn(&str, &str) -> Option<f64>) -> Result<String> {
+/// (empty if there is no file). `reader` makes, from the file's first line, what reads a row's
+/// `global_step`; a row it cannot read (no such column, a ragged row) is kept.
+fn cut_rows_after(p: &Path, steps: u64, reader: impl Fn(&str) -> StepOf) -> Result<String> {
     let text = match std::fs::read_to_string(p) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(String::new()),
         Err(e) => return Err(e).with_context(|| format!("reading {}", p.display())),
     };
     let whole = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
-    let first = whole.lines().next().unwrap_or("");
+    let step = reader(whole.lines().next().unwrap_or(""));
     let mut kept = String::with_capacity(whole.len());
     for line in whole.lines() {
-        if step(first, line).is_some_and(|s| s > steps as f64) {
+        if step(line).is_some_and(|s| s > steps as f64) {
             continue;
         }
         kept.push_str(line);
@@ -154,22 +157,27 @@ fn cut_rows_after(p: &Path, steps: u64, step: fn(&str, &str) -> Option<f64>) -> 
 }
 
 /// A `metrics.jsonl` line's `global_step`.
-fn jsonl_step(_first: &str, line: &str) -> Option<f64> {
+fn jsonl_step(line: &str) -> Option<f64> {
     serde_json::from_str::<serde_json::Value>(line)
         .ok()?
         .get("global_step")?
         .as_f64()
 }
 
-/// A `metrics.csv` row's `global_step`, under the header `header` (None for the header itself
-/// and for a row whose width is not the header's).
-fn csv_step(header: &str, line: &str) -> Option<f64> {
-    let col = header.split(',').position(|c| c == "global_step")?;
-    let fields: Vec<&str> = line.split(',').collect();
-    if line == header || fields.len() != header.split(',').count() {
-        return None;
-    }
-    fields[col].parse().ok()
+/// The reader of `metrics.csv` rows' `global_step` under the header `header` (None for the
+/// header itself and for a row whose width is not the header's).
+fn csv_step(header: &str) -> StepOf {
+    let header = header.to_string();
+    let width = header.split(',').count();
+    let col = header.split(',').position(|c| c == "global_step");
+    Box::new(move |line: &str| {
+        let col = col?;
+        let fields: Vec<&str> = line.split(',').collect();
+        if line == header || fields.len() != width {
+            return None;
+        }
+        fields[col].parse().ok()
+    })
 }
 
 /// A metrics file, appended to (a resumed run) or started afresh.

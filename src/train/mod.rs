@@ -206,6 +206,14 @@ pub fn comm_overhead(method: Method, c: &crate::env::graph::CommCost) -> f64 {
     }
 }
 
+/// Dispatches and bytes read back per unit (update, step) between two
+/// [`Backend::device_counters`] readings, over `k` units (at least 1); None on the CPU.
+pub fn counts_per(then: Option<(u64, u64)>, now: Option<(u64, u64)>, k: u64) -> Option<(f64, f64)> {
+    let (then, now) = (then?, now?);
+    let k = k.max(1) as f64;
+    Some(((now.0 - then.0) as f64 / k, (now.1 - then.1) as f64 / k))
+}
+
 /// Empty lists (every count 0) for the `no_comm` method: each agent attends to itself only.
 pub struct EmptyLists<B: Backend> {
     pub(crate) idx: B::Buf,

@@ -18,7 +18,8 @@ use crate::model::init::init_uniform;
 use crate::train::checkpoint::Checkpoint;
 use crate::train::config::Method;
 use crate::train::{
-    check_finite, comm_overhead, gate_of, method_lists, EmptyLists, Net, RunCtx, RunState, ALIGN,
+    check_finite, comm_overhead, counts_per, gate_of, method_lists, EmptyLists, Net, RunCtx,
+    RunState, ALIGN,
 };
 
 /// Train TJ with REINFORCE; returns when `total_env_steps` are done or Ctrl-C was pressed.
@@ -375,13 +376,8 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 stats.successes as f64 / stats.episodes as f64
             };
             let grads = net.take_tensor_norms(be, it);
-            let per_update = match (be.device_counters(), counters_log) {
-                (Some(now), Some(then)) => {
-                    let k = iters_since_log.max(1) as f64;
-                    ((now.0 - then.0) as f64 / k, (now.1 - then.1) as f64 / k)
-                }
-                _ => (f64::NAN, f64::NAN),
-            };
+            let per_update = counts_per(counters_log, be.device_counters(), iters_since_log)
+                .unwrap_or((f64::NAN, f64::NAN));
             let mut row = vec![
                 ("global_step", st.env_steps as f64),
                 ("updates", st.updates as f64),
