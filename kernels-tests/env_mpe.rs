@@ -891,8 +891,24 @@ fn config_errors_name_the_key() {
         "kind = \"coop_nav\"\nagents = 2",
     )));
     assert!(
-        e.contains("env.obs_agents"),
+        e.contains("env.obs_agents") && e.contains("in 1..=1"),
         "2 agents cannot observe 2 others: {e}"
+    );
+    // One agent is refused by its own key, not by obs_agents' (empty) range.
+    let e = err(CoopNavConfig::from_toml_table(&parse(
+        "kind = \"coop_nav\"\nagents = 1\nobs_agents = 1",
+    )));
+    assert!(e.contains("env.agents = 1") && e.contains("2..=32"), "{e}");
+    let e = format!(
+        "{:#}",
+        PredatorPreyConfig::from_toml_table(&parse(
+            "kind = \"predator_prey\"\npredators = 1\nobs_predators = 1",
+        ))
+        .unwrap_err()
+    );
+    assert!(
+        e.contains("env.predators = 1") && e.contains("2..=32"),
+        "{e}"
     );
     let e = err(CoopNavConfig::from_toml_table(&parse(
         "kind = \"predator_prey\"",

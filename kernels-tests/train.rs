@@ -1070,8 +1070,15 @@ fn ddpg_resume_without_its_replay_file_refills_or_refuses() {
     train(&be, &ddpg_args(&cfg, &run, ddpg_at(20), None, false)).unwrap();
     let old = std::fs::read(replay_path(&run)).unwrap();
     train(&be, &ddpg_args(&cfg, &run, ddpg_at(31), None, true)).unwrap();
-    // A crash between the replay file and the checkpoint: the file is one save older.
+    // A crash between the replay file and the checkpoint: the file is one save older. And a
+    // row past the checkpoint (as a run killed between checkpoints leaves), which the refused
+    // resume must keep and the next one drop.
     std::fs::write(replay_path(&run), &old).unwrap();
+    let jsonl = run.join("metrics.jsonl");
+    let late = "{\"global_step\":1e12}\n";
+    let mut m = std::fs::read_to_string(&jsonl).unwrap();
+    m.push_str(late);
+    std::fs::write(&jsonl, &m).unwrap();
     let err = format!(
         "{:#}",
         train(&be, &ddpg_args(&cfg, &run, ddpg_at(60), None, true)).unwrap_err()
@@ -1084,8 +1091,17 @@ fn ddpg_resume_without_its_replay_file_refills_or_refuses() {
         "{err}"
     );
     assert_eq!(run_state(&run)["updates"], 31, "nothing was overwritten");
+    assert_eq!(
+        std::fs::read_to_string(&jsonl).unwrap(),
+        m,
+        "the refused resume left the metrics as they were"
+    );
     std::fs::remove_file(replay_path(&run)).unwrap();
     train(&be, &ddpg_args(&cfg, &run, ddpg_at(60), None, true)).unwrap();
+    assert!(
+        !std::fs::read_to_string(&jsonl).unwrap().contains(late),
+        "the resume that ran dropped the row past its checkpoint"
+    );
     let s = run_state(&run);
     assert_eq!(s["env_steps"], ddpg_at(60));
     assert_eq!(s["updates"], 60 - 15, "the replay refilled from empty");

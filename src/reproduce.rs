@@ -844,8 +844,8 @@ fn run_cell<B: EnvBackend>(
     match run_state(&run)? {
         Some(s) if s.env_steps >= total => what = "evaluated (trained earlier)",
         Some(s) if resumes_exactly(&run, cfg, s)? => {
-            // The resumed run drops the rows logged after the checkpoint (MetricsWriter::open)
-            // and writes them again.
+            // The resumed run drops the rows logged after the checkpoint (MetricsWriter, at its
+            // first row) and writes them again.
             crate::train::train(
                 be,
                 &TrainArgs {

@@ -24,7 +24,7 @@ use super::mpe::{self, *};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CoopNavConfig {
-    /// N, agents per env (1..=32). 10.
+    /// N, agents per env (2..=32). 10.
     pub agents: usize,
     /// M, landmarks (1..=32). 10.
     pub landmarks: usize,
@@ -116,8 +116,8 @@ impl CoopNavConfig {
         check(
             "agents",
             self.agents,
-            (1..=MAX_N).contains(&self.agents),
-            "in 1..=32",
+            (2..=MAX_N).contains(&self.agents),
+            "in 2..=32 (each agent observes and talks to at least one other)",
         )?;
         check(
             "landmarks",
@@ -138,7 +138,11 @@ impl CoopNavConfig {
             "obs_agents",
             self.obs_agents,
             self.obs_agents >= 1 && self.obs_agents <= MAX_OBS_K.min(self.agents - 1),
-            "in 1..=min(8, agents − 1)",
+            &format!(
+                "in 1..={} (at most 8 and at most agents − 1 = {})",
+                MAX_OBS_K.min(self.agents - 1),
+                self.agents - 1
+            ),
         )?;
         check(
             "landmark_min_dist",

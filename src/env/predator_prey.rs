@@ -34,7 +34,7 @@ use super::mpe::{self, *};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PredatorPreyConfig {
-    /// N, predators per env (the agents; 1..=32). 10.
+    /// N, predators per env (the agents; 2..=32). 10.
     pub predators: usize,
     /// M, prey per env (1..=32). 10.
     pub prey: usize,
@@ -130,8 +130,8 @@ impl PredatorPreyConfig {
         check(
             "predators",
             self.predators,
-            (1..=MAX_N).contains(&self.predators),
-            "in 1..=32",
+            (2..=MAX_N).contains(&self.predators),
+            "in 2..=32 (each predator observes and talks to at least one other)",
         )?;
         check(
             "prey",
@@ -154,13 +154,21 @@ impl PredatorPreyConfig {
             "obs_prey",
             self.obs_prey,
             self.obs_prey >= 1 && self.obs_prey <= MAX_OBS_K.min(self.prey),
-            "in 1..=min(8, prey)",
+            &format!(
+                "in 1..={} (at most 8 and at most prey = {})",
+                MAX_OBS_K.min(self.prey),
+                self.prey
+            ),
         )?;
         check(
             "obs_predators",
             self.obs_predators,
             self.obs_predators >= 1 && self.obs_predators <= MAX_OBS_K.min(self.predators - 1),
-            "in 1..=min(8, predators − 1)",
+            &format!(
+                "in 1..={} (at most 8 and at most predators − 1 = {})",
+                MAX_OBS_K.min(self.predators - 1),
+                self.predators - 1
+            ),
         )?;
         check_range("comm_range", self.comm_range)?;
         check_physics(&self.physics())?;

@@ -882,7 +882,7 @@ struct Nets<'a, B: Backend>(&'a Net<B>, &'a Net<B>, &'a B::Buf, &'a B::Buf);
 /// detects.
 fn save<B: Backend>(
     be: &B,
-    ctx: &RunCtx,
+    ctx: &mut RunCtx,
     env: &dyn EnvBatch<B>,
     carry: &Carry<'_, B>,
     lc: LoopCounters,

@@ -14,6 +14,17 @@ use anyhow::{Context, Result};
 pub type Row = Vec<(&'static str, f64)>;
 
 pub struct MetricsWriter {
+    jsonl_path: PathBuf,
+    csv_path: PathBuf,
+    /// A resumed run's checkpoint env-steps whose later rows are still to be dropped: the cut
+    /// waits for the first row, so a resume that fails before it logs anything (a stale replay
+    /// file, a config the checkpoint does not fit) leaves both files as they were.
+    pending_cut: Option<u64>,
+    /// The open files (`None` while the cut is pending).
+    files: Option<Files>,
+}
+
+struct Files {
     jsonl: BufWriter<File>,
     csv: BufWriter<File>,
     csv_path: PathBuf,
@@ -24,34 +35,67 @@ pub struct MetricsWriter {
 
 impl MetricsWriter {
     /// Open `dir/metrics.jsonl` and `dir/metrics.csv`: afresh (`resumed_at` None), or appending
-    /// for a run resumed from a checkpoint taken at `resumed_at` env-steps. A resumed run first
-    /// drops the rows logged after that checkpoint (a run killed between checkpoints wrote them;
-    /// the resumed run logs those steps again) and a last line left without its newline by a
-    /// kill mid-write, so no row is glued onto it.
+    /// for a run resumed from a checkpoint taken at `resumed_at` env-steps. A resumed run drops
+    /// the rows logged after that checkpoint (a run killed between checkpoints wrote them; the
+    /// resumed run logs those steps again) and a last line left without its newline by a kill
+    /// mid-write, so no row is glued onto it. It does so at its first row or [`Self::settle`]
+    /// (before the run's first checkpoint), not here: until then the files are only checked to
+    /// be writable.
     pub fn open(dir: &Path, resumed_at: Option<u64>) -> Result<Self> {
         let (jsonl_path, csv_path) = (dir.join("metrics.jsonl"), dir.join("metrics.csv"));
-        // A resumed run keeps the file's columns; a name they lack (a diagnostic turned on at
-        // the resume) widens the header when it first appears.
-        let append = resumed_at.is_some();
-        let mut columns = None;
-        let mut csv_fresh = !append;
-        if let Some(steps) = resumed_at {
-            cut_rows_after(&jsonl_path, steps, |_| Box::new(jsonl_step))?;
-            let text = cut_rows_after(&csv_path, steps, csv_step)?;
-            match text.lines().next() {
-                Some(h) if !h.trim().is_empty() => {
-                    columns = Some(h.split(',').map(String::from).collect())
-                }
-                // No header (an empty file): start it afresh.
-                _ => csv_fresh = true,
+        let files = match resumed_at {
+            None => Some(Files {
+                jsonl: open_log(&jsonl_path, false)?,
+                csv: open_log(&csv_path, false)?,
+                csv_path: csv_path.clone(),
+                columns: None,
+            }),
+            Some(_) => {
+                // Appending changes nothing; it only finds an unwritable file now.
+                open_log(&jsonl_path, true)?;
+                open_log(&csv_path, true)?;
+                None
             }
-        }
+        };
         Ok(MetricsWriter {
-            jsonl: open_log(&jsonl_path, append)?,
-            csv: open_log(&csv_path, !csv_fresh)?,
+            jsonl_path,
             csv_path,
-            columns,
+            pending_cut: resumed_at,
+            files,
         })
+    }
+
+    /// Drop a resumed run's rows after its checkpoint now if that is still pending (the run is
+    /// about to write a newer checkpoint, which must not leave older rows to a later resume).
+    pub fn settle(&mut self) -> Result<()> {
+        self.files().map(|_| ())
+    }
+
+    /// The open files; a resumed run's first call drops the rows after its checkpoint.
+    fn files(&mut self) -> Result<&mut Files> {
+        if self.files.is_none() {
+            let steps = self
+                .pending_cut
+                .expect("a writer without files has a cut pending");
+            cut_rows_after(&self.jsonl_path, steps, |_| Box::new(jsonl_step))?;
+            let text = cut_rows_after(&self.csv_path, steps, csv_step)?;
+            // A resumed run keeps the file's columns; a name they lack (a diagnostic turned on
+            // at the resume) widens the header when it first appears. No header (an empty
+            // file): start it afresh.
+            let columns = text
+                .lines()
+                .next()
+                .filter(|h| !h.trim().is_empty())
+                .map(|h| h.split(',').map(String::from).collect::<Vec<_>>());
+            self.files = Some(Files {
+                jsonl: open_log(&self.jsonl_path, true)?,
+                csv: open_log(&self.csv_path, columns.is_some())?,
+                csv_path: self.csv_path.clone(),
+                columns,
+            });
+            self.pending_cut = None;
+        }
+        Ok(self.files.as_mut().expect("opened above"))
     }
 
     /// Append one row to both files and flush them.
@@ -63,12 +107,13 @@ impl MetricsWriter {
                 serde_json::Number::from_f64(*v).map_or(serde_json::Value::Null, Into::into),
             );
         }
-        writeln!(self.jsonl, "{}", serde_json::Value::Object(obj))?;
-        match &self.columns {
+        let f = self.files()?;
+        writeln!(f.jsonl, "{}", serde_json::Value::Object(obj))?;
+        match &f.columns {
             None => {
                 let cols: Vec<String> = row.iter().map(|(k, _)| k.to_string()).collect();
-                writeln!(self.csv, "{}", cols.join(","))?;
-                self.columns = Some(cols);
+                writeln!(f.csv, "{}", cols.join(","))?;
+                f.columns = Some(cols);
             }
             Some(cols) => {
                 let new: Vec<String> = row
@@ -77,11 +122,11 @@ impl MetricsWriter {
                     .filter(|k| !cols.contains(k))
                     .collect();
                 if !new.is_empty() {
-                    self.widen_csv(new)?;
+                    f.widen_csv(new)?;
                 }
             }
         }
-        let cols = self.columns.as_ref().expect("set above");
+        let cols = f.columns.as_ref().expect("set above");
         let line: Vec<String> = cols
             .iter()
             .map(|c| {
@@ -97,12 +142,14 @@ impl MetricsWriter {
                     .unwrap_or_default()
             })
             .collect();
-        writeln!(self.csv, "{}", line.join(","))?;
-        self.jsonl.flush()?;
-        self.csv.flush()?;
+        writeln!(f.csv, "{}", line.join(","))?;
+        f.jsonl.flush()?;
+        f.csv.flush()?;
         Ok(())
     }
+}
 
+impl Files {
     /// Rewrite the CSV (atomically) with the columns `new` appended to its header and each row
     /// padded with empty values to the new width, then go on appending.
     fn widen_csv(&mut self, new: Vec<String>) -> Result<()> {
@@ -254,6 +301,13 @@ mod tests {
             "global_step,updates\n10,5\n20,10\n30,15\n40,20\n50,",
         )
         .unwrap();
+        // A resume that fails before it logs a row (its writer opened, then dropped) changes
+        // neither file: the rows it would have dropped are still there for the next resume.
+        let before = |f: &str| std::fs::read_to_string(dir.join(f)).unwrap();
+        let (jsonl0, csv0) = (before("metrics.jsonl"), before("metrics.csv"));
+        drop(MetricsWriter::open(&dir, Some(20)).unwrap());
+        assert_eq!(before("metrics.jsonl"), jsonl0);
+        assert_eq!(before("metrics.csv"), csv0);
         let mut w = MetricsWriter::open(&dir, Some(20)).unwrap();
         w.write(&vec![("global_step", 30.0), ("updates", 16.0)])
             .unwrap();

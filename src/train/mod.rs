@@ -415,8 +415,11 @@ impl RunCtx {
         self.metrics.write(&row)
     }
 
-    /// Write the checkpoint atomically, with the config and the counters in its metadata.
-    pub fn save(&self, mut ck: Checkpoint, state: RunState) -> Result<()> {
+    /// Write the checkpoint atomically, with the config and the counters in its metadata. A
+    /// resumed run that has not logged a row yet first drops the rows logged after the checkpoint
+    /// it resumed from, so no later resume finds rows that this run did not write.
+    pub fn save(&mut self, mut ck: Checkpoint, state: RunState) -> Result<()> {
+        self.metrics.settle()?;
         ck.metadata
             .insert("config".into(), self.cfg.to_json().to_string());
         ck.metadata

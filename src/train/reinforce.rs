@@ -454,7 +454,7 @@ fn window_lists<'a, B: Backend>(
     method_lists(method, stored, empty.lists())
 }
 
-fn save<B: Backend>(be: &B, ctx: &RunCtx, net: &Net<B>, mut st: RunState) -> Result<()> {
+fn save<B: Backend>(be: &B, ctx: &mut RunCtx, net: &Net<B>, mut st: RunState) -> Result<()> {
     let mut ck = Checkpoint::default();
     net.save(be, &mut ck);
     st.actor_t = net.t;
