@@ -1362,10 +1362,12 @@ fn bench_rollout_uses_the_runs_weights() {
 }
 
 /// DDPG's plan is what a run does: the updates `ddpg_plan` counts are the ones the run's
-/// checkpoint records, for a smoke CN run with two updates per step, a warm-up and a length that
-/// are not multiples of its 16 envs, and for one whose warm-up exceeds the replay (no update,
-/// and a warning that says why); the shipped CN config warns at `--envs 4096` (489 updates, 2
-/// target updates) and not at its 64.
+/// checkpoint records, for a smoke CN run with two updates per step (set directly, and as
+/// replay_ratio 8 at 16 envs and batch 64), a warm-up and a length that are not multiples of
+/// its 16 envs, and for one whose warm-up exceeds the replay (no update, and a warning that says
+/// why). The shipped CN config (replay_ratio 4) makes about the same updates at its 64 envs and
+/// at `--envs 4096` and warns at neither; with one update per step of all envs instead, 4096
+/// envs make 489 updates and 2 target updates, and it warns.
 #[test]
 fn ddpg_plan_counts_a_runs_updates_and_warns_of_still_targets() {
     use ac2c_gpu::train::ddpg::target_warning;
@@ -1375,6 +1377,12 @@ fn ddpg_plan_counts_a_runs_updates_and_warns_of_still_targets() {
         (
             "plan",
             "updates_per_step = 2\nwarmup_transitions = 250",
+            1000,
+            2 * (63 - 15),
+        ),
+        (
+            "plan-ratio",
+            "replay_ratio = 8.0\nwarmup_transitions = 250",
             1000,
             2 * (63 - 15),
         ),
@@ -1401,14 +1409,34 @@ fn ddpg_plan_counts_a_runs_updates_and_warns_of_still_targets() {
     }
 
     let mut cn = RunConfig::from_file(&repo("configs/coop_nav.toml")).unwrap();
+    assert_eq!(cn.train.replay_ratio, 4.0);
     assert_eq!(target_warning(&cn), None, "64 envs");
+    let at64 = cn.ddpg_plan().updates;
+    assert_eq!(
+        at64,
+        31_250 - 15,
+        "one update per step of 64 envs after the warm-up"
+    );
     cn.train.envs = 4096;
+    assert_eq!(target_warning(&cn), None, "4096 envs");
+    let plan = cn.ddpg_plan();
+    assert_eq!(plan.updates, 489 * 64, "64 updates per step of 4096 envs");
+    assert_eq!(plan.target_updates, 489 * 64 / 200);
+    cn.train.replay_ratio = 0.0;
     let plan = cn.ddpg_plan();
     assert_eq!((plan.updates, plan.target_updates), (489, 2));
-    let w = target_warning(&cn).expect("a warning at 4096 envs");
+    let w = target_warning(&cn).expect("a warning at 4096 envs, one update per step");
     assert!(
-        w.contains("489 updates") && w.contains("updates_per_step"),
+        w.contains("489 updates") && w.contains("replay_ratio"),
         "{w}"
+    );
+    // Both keys set is an error that names them.
+    cn.train.replay_ratio = 4.0;
+    cn.train.updates_per_step = 2;
+    let e = format!("{:#}", cn.validate().unwrap_err());
+    assert!(
+        e.contains("replay_ratio") && e.contains("updates_per_step"),
+        "{e}"
     );
 }
 
@@ -1475,6 +1503,112 @@ fn reinforce_gradient_does_not_depend_on_the_minibatch_and_the_window_cuts_it() 
             (a - c).abs() > 1e-4 * a,
             "{method}: bptt_window = 3 gives the whole episode's gradient norm ({a} against {c})"
         );
+    }
+}
+
+/// `update_envs` splits an iteration's envs into groups, one Adam step each. 0, E and more than E
+/// are one group: bit for bit the default. E/2 makes two steps per iteration (the checkpoint's
+/// Adam counter), and with the parameters held (lr 1e-30, below every parameter's rounding, so
+/// both groups see the same policy) it
+/// logs the losses of the whole batch (each group's mean over its slot-steps, averaged over the
+/// groups: equal to rounding) and, as the gradient norm, the mean of the two halves' norms: at
+/// least the norm of their mean (the single group's, n) and at most n + n1, n1 the first half's
+/// own norm, from a run of only those envs (a group's gradient is the mean over its own rows;
+/// scaled over all E it would be half as large).
+#[test]
+fn reinforce_update_envs_takes_a_step_per_group() {
+    let be = CpuBackend::new();
+    let base = std::fs::read_to_string(repo("configs/smoke/tj_medium.toml"))
+        .unwrap()
+        .replace("log_every = 20", "log_every = 1")
+        .replace("\nenvs = 64", "\nenvs = 8");
+    assert!(base.contains("\nenvs = 8\n"), "the smoke config sets envs");
+    let iters = 3u64;
+    let run = |name: &str, envs: usize, groups: usize, lr: f64| {
+        let text = base
+            .replace("\nenvs = 8", &format!("\nenvs = {envs}"))
+            .replace(
+                "minibatch_envs = 64",
+                &format!("minibatch_envs = 64\nupdate_envs = {groups}"),
+            )
+            .replace("lr_actor = 3e-3", &format!("lr_actor = {lr:e}"));
+        let (run, cfg) = train_config_text(&be, name, &text, iters * envs as u64 * 12);
+        let _ = std::fs::remove_file(&cfg);
+        let rows = read_jsonl(&run.join("metrics.jsonl")).unwrap();
+        assert_eq!(rows.len() as u64, iters, "{name}: a row per iteration");
+        (run, rows)
+    };
+    let no_perf = |rows: &[Row]| -> Vec<Row> {
+        rows.iter()
+            .map(|r| {
+                r.iter()
+                    .filter(|(k, _)| !k.starts_with("perf/"))
+                    .map(|(k, v)| (k.clone(), v.clone()))
+                    .collect()
+            })
+            .collect()
+    };
+    let (whole, whole_rows) = run("ue-0", 8, 0, 3e-3);
+    assert_eq!(run_state(&whole)["actor_t"], iters);
+    for g in [8, 20] {
+        let (r, rows) = run(&format!("ue-{g}"), 8, g, 3e-3);
+        assert_same_file(
+            &format!("update_envs = {g}"),
+            &checkpoint_path(&whole),
+            &checkpoint_path(&r),
+            &["state"],
+        );
+        assert_eq!(no_perf(&rows), no_perf(&whole_rows), "update_envs = {g}");
+        let _ = std::fs::remove_dir_all(&r);
+    }
+    // 3 is no divisor of 8: groups of 2, four steps per iteration.
+    for (g, per_iter) in [(4, 2), (3, 4)] {
+        let (r, _) = run(&format!("ue-{g}"), 8, g, 3e-3);
+        assert_eq!(
+            run_state(&r)["actor_t"],
+            iters * per_iter,
+            "update_envs = {g}"
+        );
+        assert_eq!(
+            run_state(&r)["updates"],
+            iters,
+            "iterations still count as updates"
+        );
+        let (a, b) = (
+            Checkpoint::read(&checkpoint_path(&whole)).unwrap(),
+            Checkpoint::read(&checkpoint_path(&r)).unwrap(),
+        );
+        let enc = |c: &Checkpoint| {
+            let t = c.tensors.iter().find(|t| t.0 == "actor.encoder.weight");
+            t.expect("the encoder's weight").2.clone()
+        };
+        assert!(enc(&a) != enc(&b), "update_envs = {g} trains otherwise");
+        let _ = std::fs::remove_dir_all(&r);
+    }
+    let _ = std::fs::remove_dir_all(&whole);
+    // The parameters held (lr must be > 0): two groups of 4 against one of 8 and against the
+    // first 4 envs alone.
+    let get = |r: &Row, k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k}: {:?}", r[k]));
+    let (one, one_rows) = run("ue-lr0-one", 8, 0, 1e-30);
+    let (two, two_rows) = run("ue-lr0-two", 8, 4, 1e-30);
+    let (half, half_rows) = run("ue-lr0-half", 4, 0, 1e-30);
+    for ((o, t), h) in one_rows.iter().zip(&two_rows).zip(&half_rows) {
+        for k in ["losses/actor", "losses/controller", "losses/entropy"] {
+            let (a, b) = (get(o, k), get(t, k));
+            assert!(
+                (a - b).abs() <= 1e-5 * a.abs().max(1e-3),
+                "{k}: one group {a}, two groups {b}"
+            );
+        }
+        let k = "losses/actor_grad_norm";
+        let (n, mean2, n1) = (get(o, k), get(t, k), get(h, k));
+        assert!(
+            mean2 >= n * (1.0 - 1e-5) && mean2 <= (n + n1) * (1.0 + 1e-5),
+            "gradient norms: one group {n}, mean of two {mean2}, first half alone {n1}"
+        );
+    }
+    for r in [one, two, half] {
+        let _ = std::fs::remove_dir_all(&r);
     }
 }
 

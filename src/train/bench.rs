@@ -167,6 +167,7 @@ pub fn update<B: EnvBackend>(
     t.warmup_transitions = batch;
     t.replay_size = t.replay_size.max(4 * batch);
     t.updates_per_step = 1;
+    t.replay_ratio = 0.0;
     t.log_every = updates;
     t.checkpoint_every = u64::MAX / 2;
     // The run folder is a temporary one: no replay file with its final checkpoint.

@@ -167,8 +167,13 @@ pub struct TrainConfig {
     pub replay_size: usize,
     /// Env transitions per minibatch (B·N agent rows).
     pub batch_size: usize,
-    /// Gradient updates per env step (of all E envs).
+    /// Gradient updates per env step (of all E envs), when `replay_ratio` is 0.
     pub updates_per_step: usize,
+    /// Env transitions sampled per env transition collected (0: off, `updates_per_step` counts
+    /// the updates). Sets the updates per step of all E envs to round(replay_ratio · E /
+    /// batch_size), at least 1, so a run makes the same updates per env-step at any `--envs`
+    /// (the paper's CN config, 64 envs and batch 256, is replay_ratio 4).
+    pub replay_ratio: f64,
     /// Env transitions in the replay before the first update.
     pub warmup_transitions: usize,
     /// Polyak coefficient τ of the target networks.
@@ -194,7 +199,16 @@ pub struct TrainConfig {
     pub save_replay: bool,
 
     // ---- REINFORCE (TJ)
-    /// Envs per minibatch of the update (activations are recomputed per minibatch).
+    /// Envs per Adam step (0: all E envs, one step per iteration). An iteration's episodes are
+    /// split into groups of this many envs in env order (the largest divisor of E that is ≤ it),
+    /// each group's loss is its mean over its slot-steps, and each group takes one Adam step
+    /// with the parameters the previous group left: so a run makes E / update_envs steps per
+    /// iteration, the same number of steps per env-step at any `--envs`. Groups after the first
+    /// learn from episodes sampled by parameters up to E / update_envs − 1 steps older (no
+    /// importance weights).
+    pub update_envs: usize,
+    /// Envs per minibatch of the update (activations are recomputed per minibatch; at most
+    /// the group of `update_envs`).
     pub minibatch_envs: usize,
     /// Truncation window W of backprop through time, in steps (0: the whole episode). The
     /// episode is cut into consecutive blocks of W steps from its start; a step's loss reaches
@@ -228,6 +242,17 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
+    /// DDPG's updates per step of all `envs` envs: `updates_per_step`, or from `replay_ratio`
+    /// round(replay_ratio · envs / batch_size), at least 1.
+    pub fn updates_per_env_step(&self, envs: usize) -> usize {
+        if self.replay_ratio > 0.0 {
+            let u = self.replay_ratio * envs as f64 / self.batch_size.max(1) as f64;
+            (u.round() as usize).max(1)
+        } else {
+            self.updates_per_step
+        }
+    }
+
     /// The TJ arrival probability for an iteration starting at `env_steps` (the curriculum of
     /// `p_arrive_start`, or `p_final` without one).
     pub fn p_arrive_at(&self, env_steps: u64, p_final: f32) -> f32 {
@@ -271,6 +296,7 @@ impl Default for TrainConfig {
             replay_size: 100_000,
             batch_size: 256,
             updates_per_step: 1,
+            replay_ratio: 0.0,
             warmup_transitions: 1024,
             tau: 0.01,
             target_update_period: 200,
@@ -279,6 +305,7 @@ impl Default for TrainConfig {
             noise_decay_fraction: 0.5,
             action_reg: 1e-3,
             save_replay: true,
+            update_envs: 0,
             minibatch_envs: 128,
             bptt_window: 0,
             value_coef: 0.5,
@@ -414,6 +441,18 @@ impl RunConfig {
             t.updates_per_step >= 1,
             "[train] updates_per_step must be ≥ 1"
         );
+        ensure!(
+            t.replay_ratio.is_finite() && t.replay_ratio >= 0.0,
+            "[train] replay_ratio = {} must be ≥ 0 (0: updates_per_step counts the updates)",
+            t.replay_ratio
+        );
+        ensure!(
+            t.replay_ratio == 0.0 || t.updates_per_step == 1,
+            "[train] replay_ratio = {} and updates_per_step = {} both set the updates per step; \
+             keep one (replay_ratio scales with --envs, updates_per_step does not)",
+            t.replay_ratio,
+            t.updates_per_step
+        );
         ensure!(t.replay_size >= 1, "[train] replay_size must be ≥ 1");
         ensure!(
             t.noise_start >= 0.0 && t.noise_end >= 0.0,
@@ -494,7 +533,7 @@ impl RunConfig {
     }
 
     /// DDPG's plan for a fresh run: the updates `total_env_steps` gives at `envs` envs, with
-    /// `updates_per_step` updates per step of all E envs from the step the replay first holds
+    /// [`TrainConfig::updates_per_env_step`] updates per step of all E envs from the step the replay first holds
     /// the warm-up's transitions (`max(warmup_transitions, min(batch_size, capacity))`), and the
     /// target-network updates among them.
     pub fn ddpg_plan(&self) -> DdpgPlan {
@@ -508,7 +547,7 @@ impl RunConfig {
             0
         } else {
             let first = warmup.div_ceil(e).max(1) as u64;
-            steps.saturating_sub(first - 1) * t.updates_per_step as u64
+            steps.saturating_sub(first - 1) * t.updates_per_env_step(e) as u64
         };
         DdpgPlan {
             updates,

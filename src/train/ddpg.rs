@@ -391,11 +391,12 @@ pub fn target_warning(cfg: &crate::train::config::RunConfig) -> Option<String> {
             "warning: {} env-steps at {} envs make {} updates ({} per step of all {} envs, \
              after a warm-up of {} transitions) and {} target-network updates (tau = {} every \
              {} updates), so the targets stay near their initial weights; raise [train] \
-             updates_per_step or total_env_steps, or lower target_update_period",
+             replay_ratio (or updates_per_step) or total_env_steps, or lower \
+             target_update_period",
             t.total_env_steps,
             t.envs,
             p.updates,
-            t.updates_per_step,
+            t.updates_per_env_step(t.envs),
             t.envs,
             p.warmup,
             p.target_updates,
@@ -506,6 +507,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     // ---------------------------------------------------------------- replay (slots of E envs)
     // Its capacity and the warm-up it waits for, as `RunConfig::ddpg_plan` counts them.
     let plan = cfg.ddpg_plan();
+    let updates_per_step = tc.updates_per_env_step(e);
     debug_assert_eq!(e, tc.envs, "the env batch is the config's");
     let cap = plan.capacity;
     let slots = cap / e;
@@ -697,7 +699,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be.sync();
         }
         t_collect += t_phase.elapsed().as_secs_f64();
-        for _ in 0..tc.updates_per_step {
+        for _ in 0..updates_per_step {
             let t_up = std::time::Instant::now();
             let key = [
                 tc.seed,

@@ -5,8 +5,9 @@
 //! the activations are recomputed window by window (`bptt_window` steps, backprop through the
 //! GRU inside a window, h carried detached across windows) and the loss
 //! −(G − b)·log π(a) + c_v (G − b)² − c_ent H(π), summed over the active car-steps and divided
-//! by all T·E·N slot-steps, is backpropagated; the controller learns from its own labels; one
-//! Adam step per iteration.
+//! by the T·G·N slot-steps of its group of G envs, is backpropagated; the controller learns from
+//! its own labels; one Adam step per group (`update_envs`; by default one group of all E envs,
+//! one step per iteration).
 
 use anyhow::Result;
 
@@ -92,11 +93,15 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let empty_roll = EmptyLists::new(be, rows, k);
 
     // ---------------------------------------------------------------- update buffers
-    // Minibatches of equal size: the largest divisor of E that is ≤ minibatch_envs.
-    let mbe = (1..=tc.minibatch_envs.min(e))
-        .rev()
-        .find(|m| e % m == 0)
-        .unwrap_or(1);
+    // Groups of envs per Adam step (`update_envs`), then minibatches of equal size within a
+    // group: each the largest divisor that fits.
+    let divisor_up_to =
+        |of: usize, most: usize| (1..=most.min(of)).rev().find(|m| of % m == 0).unwrap_or(1);
+    let group = match tc.update_envs {
+        0 => e,
+        g => divisor_up_to(e, g),
+    };
+    let mbe = divisor_up_to(group, tc.minibatch_envs);
     let rb = mbe * n;
     let win = if tc.bptt_window == 0 {
         steps
@@ -139,7 +144,9 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     // Sums since the last row: policy loss, entropy, controller loss, pre-clip gradient norm.
     let loss_acc = be.zeros(4 * ALIGN, "loss_acc");
     let rew_acc = be.zeros(1, "reward_acc");
-    let scale = 1.0 / (steps * rows) as f32;
+    // Each group's loss is its mean over its T·group·N slot-steps.
+    let scale = 1.0 / (steps * group * n) as f32;
+    let groups = e / group;
 
     let mut iters_since_log = 0u64;
     let mut steps_since_log = 0u64;
@@ -207,6 +214,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
 
         // ---------------------------------------------------------------- update
         for e0 in (0..e).step_by(mbe) {
+            let last_of_group = (e0 + mbe) % group == 0;
             let r = rb;
             // Views of step t for this minibatch's rows (width w per row).
             let view =
@@ -337,9 +345,11 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     }
                 }
             }
+            if last_of_group {
+                net.adam(be);
+                be.add(&net.norm, &be.slice(&loss_acc, 3 * ALIGN, 1), 1, 1.0);
+            }
         }
-        net.adam(be);
-        be.add(&net.norm, &be.slice(&loss_acc, 3 * ALIGN, 1), 1, 1.0);
         st.updates += 1;
         iters_since_log += 1;
         be.submit();
@@ -369,13 +379,15 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             let c = cost.report(crate::env::graph::msg_bits(d), e);
             let dt = t_log.elapsed().as_secs_f64();
             let it = iters_since_log.max(1) as f64;
+            // Adam steps since the last row (the losses are sums of each group's means).
+            let steps_taken = it * groups as f64;
             let comm_total = comm_overhead(method, &c);
             let success = if stats.episodes == 0 {
                 f64::NAN
             } else {
                 stats.successes as f64 / stats.episodes as f64
             };
-            let grads = net.take_tensor_norms(be, it);
+            let grads = net.take_tensor_norms(be, steps_taken);
             let per_update = counts_per(counters_log, be.device_counters(), iters_since_log)
                 .unwrap_or((f64::NAN, f64::NAN));
             let mut row = vec![
@@ -391,10 +403,10 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 ("charts/p_arrive", p_arrive as f64),
                 ("comm/overhead_1e5_bits", comm_total),
                 ("comm/opening_rate", c.opening_rate),
-                ("losses/actor", la[0] as f64 / it),
+                ("losses/actor", la[0] as f64 / steps_taken),
                 ("losses/entropy", la[1] as f64 / it / (steps * rows) as f64),
-                ("losses/controller", la[2] as f64 / it),
-                ("losses/actor_grad_norm", la[3] as f64 / it),
+                ("losses/controller", la[2] as f64 / steps_taken),
+                ("losses/actor_grad_norm", la[3] as f64 / steps_taken),
                 (
                     "perf/env_steps_per_s",
                     steps_since_log as f64 / dt.max(1e-9),
