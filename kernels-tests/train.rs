@@ -334,6 +334,36 @@ fn reinforce_matches_between_backends() {
         1e-3,
     );
     assert_rows_close("tj_medium", &rows, &grads_keys(&rows[0]), 1e-3);
+
+    // Two groups of 32 envs (`update_envs`): the second group's losses come after the first
+    // group's Adam step, on each backend.
+    let text = std::fs::read_to_string(repo("configs/smoke/tj_medium.toml"))
+        .unwrap()
+        .replace(
+            "minibatch_envs = 64",
+            "minibatch_envs = 64\nupdate_envs = 32",
+        );
+    let path = tmp("reinforce_matches_between_backends-groups.toml");
+    std::fs::write(&path, text).unwrap();
+    let rows = first_rows_on_both(
+        path.to_str().unwrap(),
+        "reinforce_matches_between_backends-groups",
+        64 * 12,
+    )
+    .expect("the adapter found above");
+    let _ = std::fs::remove_file(&path);
+    assert_rows_close(
+        "tj_medium, two groups",
+        &rows,
+        &[
+            "losses/actor",
+            "losses/entropy",
+            "losses/controller",
+            "losses/actor_grad_norm",
+        ],
+        1e-3,
+    );
+    assert_rows_close("tj_medium, two groups", &rows, &grads_keys(&rows[0]), 1e-3);
 }
 
 /// Each baseline's whole pipeline gives the CPU's numbers on the GPU: REINFORCE on TJ (with
