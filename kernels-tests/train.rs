@@ -1149,6 +1149,17 @@ fn ddpg_resume_without_its_replay_file_refills_or_refuses() {
         !replay_path(&run).exists(),
         "the stale replay file is removed"
     );
+    // A resume with nothing left to do (its checkpoint already at the total) writes no row and
+    // no checkpoint, and still drops a row past that checkpoint.
+    let mut m = std::fs::read_to_string(&jsonl).unwrap();
+    m.push_str(late);
+    std::fs::write(&jsonl, &m).unwrap();
+    train(&be, &ddpg_args(&cfg, &run, ddpg_at(80), None, true)).unwrap();
+    assert_eq!(run_state(&run)["updates"], 80 - 30, "nothing trained");
+    assert!(
+        !std::fs::read_to_string(&jsonl).unwrap().contains(late),
+        "the idle resume dropped the row past its checkpoint"
+    );
     let _ = std::fs::remove_dir_all(&run);
     let _ = std::fs::remove_file(&cfg);
 }
@@ -1554,12 +1565,12 @@ fn reinforce_update_envs_takes_a_step_per_group() {
         .replace("\nenvs = 64", "\nenvs = 8");
     assert!(base.contains("\nenvs = 8\n"), "the smoke config sets envs");
     let iters = 3u64;
-    let run = |name: &str, envs: usize, groups: usize, lr: f64| {
+    let run_mb = |name: &str, envs: usize, groups: usize, lr: f64, mb: usize| {
         let text = base
             .replace("\nenvs = 8", &format!("\nenvs = {envs}"))
             .replace(
                 "minibatch_envs = 64",
-                &format!("minibatch_envs = 64\nupdate_envs = {groups}"),
+                &format!("minibatch_envs = {mb}\nupdate_envs = {groups}"),
             )
             .replace("lr_actor = 3e-3", &format!("lr_actor = {lr:e}"));
         let (run, cfg) = train_config_text(&be, name, &text, iters * envs as u64 * 12);
@@ -1568,6 +1579,7 @@ fn reinforce_update_envs_takes_a_step_per_group() {
         assert_eq!(rows.len() as u64, iters, "{name}: a row per iteration");
         (run, rows)
     };
+    let run = |name: &str, envs: usize, groups: usize, lr: f64| run_mb(name, envs, groups, lr, 64);
     let no_perf = |rows: &[Row]| -> Vec<Row> {
         rows.iter()
             .map(|r| {
@@ -1616,9 +1628,29 @@ fn reinforce_update_envs_takes_a_step_per_group() {
         let _ = std::fs::remove_dir_all(&r);
     }
     let _ = std::fs::remove_dir_all(&whole);
-    // The parameters held (lr must be > 0): two groups of 4 against one of 8 and against the
-    // first 4 envs alone.
+    // Minibatches inside a group (2 of 2 envs per group of 4) sum to the group's gradient: the
+    // first iteration's row equals the one-minibatch group's to rounding.
     let get = |r: &Row, k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k}: {:?}", r[k]));
+    let (g4, g4_rows) = run("ue-4-mb4", 8, 4, 3e-3);
+    let (g4mb2, g4mb2_rows) = run_mb("ue-4-mb2", 8, 4, 3e-3, 2);
+    for k in [
+        "losses/actor",
+        "losses/controller",
+        "losses/entropy",
+        "losses/actor_grad_norm",
+    ] {
+        let (a, b) = (get(&g4_rows[0], k), get(&g4mb2_rows[0], k));
+        assert!(
+            (a - b).abs() <= 1e-5 * a.abs().max(1e-3),
+            "{k}: minibatches of 4 {a}, of 2 {b}"
+        );
+    }
+    for r in [g4, g4mb2] {
+        let _ = std::fs::remove_dir_all(&r);
+    }
+    // The parameters held (lr must be > 0): two groups of 4 against one of 8 and against the
+    // first 4 envs alone (envs 0..4 of the 8 roll out as a run of 4 does: each env's episodes
+    // come from its own index, each row's action draws from its own row).
     let (one, one_rows) = run("ue-lr0-one", 8, 0, 1e-30);
     let (two, two_rows) = run("ue-lr0-two", 8, 4, 1e-30);
     let (half, half_rows) = run("ue-lr0-half", 4, 0, 1e-30);

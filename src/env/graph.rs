@@ -402,7 +402,7 @@ impl CommCounts {
     /// Costs in 10^5 bits per timestep per env: `count · bits / (steps · num_envs · 1e5)`, with
     /// `w_bits` the message size ([`msg_bits`]`(D)`, 4096 for D = 128). A window of no steps
     /// has no cost to report (NaN: a DDPG metrics row logged in the same env step as the one
-    /// before it, with `log_every` below `updates_per_step`), and one with no active agent no
+    /// before it, with `log_every` below the updates per step), and one with no active agent no
     /// opening rate (NaN), rather than zeros that read as measured.
     pub fn report(&self, w_bits: f64, num_envs: usize) -> CommCost {
         let denom = if self.steps == 0 || num_envs == 0 {

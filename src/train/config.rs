@@ -200,12 +200,12 @@ pub struct TrainConfig {
 
     // ---- REINFORCE (TJ)
     /// Envs per Adam step (0: all E envs, one step per iteration). An iteration's episodes are
-    /// split into groups of this many envs in env order (the largest divisor of E that is ≤ it),
-    /// each group's loss is its mean over its slot-steps, and each group takes one Adam step
-    /// with the parameters the previous group left: so a run makes E / update_envs steps per
-    /// iteration, the same number of steps per env-step at any `--envs`. Groups after the first
-    /// learn from episodes sampled by parameters up to E / update_envs − 1 steps older (no
-    /// importance weights).
+    /// split into groups of G envs in env order, G the largest divisor of E that is ≤ this (a
+    /// fresh run whose G comes out smaller says so), each group's loss is its mean over its
+    /// slot-steps, and each group takes one Adam step with the parameters the previous group
+    /// left: so a run makes E / G steps per iteration, the same number of steps per env-step at
+    /// any `--envs`. Groups after the first learn from episodes sampled by parameters up to
+    /// E / G − 1 steps older (no importance weights).
     pub update_envs: usize,
     /// Envs per minibatch of the update (activations are recomputed per minibatch; at most
     /// the group of `update_envs`).
@@ -484,6 +484,21 @@ impl RunConfig {
             t.gate_open_until,
             m.method.name()
         );
+        let tj = matches!(self.env, EnvConfig::TrafficJunction(_));
+        ensure!(
+            t.replay_ratio == 0.0 || !tj,
+            "[train] replay_ratio = {} sets DDPG's updates; {} trains with REINFORCE (remove it, \
+             or set update_envs)",
+            t.replay_ratio,
+            self.env.kind()
+        );
+        ensure!(
+            t.update_envs == 0 || tj,
+            "[train] update_envs = {} groups REINFORCE's envs; {} trains with DDPG (remove it, \
+             or set replay_ratio)",
+            t.update_envs,
+            self.env.kind()
+        );
         if t.p_arrive_start >= 0.0 {
             ensure!(
                 matches!(self.env, EnvConfig::TrafficJunction(_)),
@@ -686,5 +701,45 @@ mod tests {
             msg.contains("bad.toml") && msg.contains("gate_open_until") && msg.contains("no_comm"),
             "{msg}"
         );
+    }
+
+    #[test]
+    fn replay_ratio_and_update_envs_scale_with_the_envs_on_their_algorithm_only() {
+        let cn = "[env]\nkind = \"coop_nav\"\n[train]\nbatch_size = 256\nreplay_ratio = 4.0\n";
+        let c = RunConfig::parse(cn, "t.toml").unwrap();
+        let t = &c.train;
+        assert_eq!(t.updates_per_env_step(64), 1);
+        assert_eq!(t.updates_per_env_step(4096), 64);
+        assert_eq!(t.updates_per_env_step(96), 2, "1.5 rounds to 2");
+        assert_eq!(t.updates_per_env_step(8), 1, "at least one");
+        assert_eq!(TrainConfig::default().updates_per_env_step(4096), 1);
+        assert_eq!(RunConfig::parse(&c.to_toml(), "back.toml").unwrap(), c);
+        for (bad, keys) in [
+            (
+                "[env]\nkind = \"coop_nav\"\n[train]\nreplay_ratio = 4.0\nupdates_per_step = 2\n",
+                ["replay_ratio", "updates_per_step"],
+            ),
+            (
+                "[env]\nkind = \"coop_nav\"\n[train]\nreplay_ratio = -1.0\n",
+                ["replay_ratio", "≥ 0"],
+            ),
+            (
+                "[env]\nkind = \"tj_medium\"\n[train]\nreplay_ratio = 4.0\n",
+                ["replay_ratio", "REINFORCE"],
+            ),
+            (
+                "[env]\nkind = \"predator_prey\"\n[train]\nupdate_envs = 16\n",
+                ["update_envs", "DDPG"],
+            ),
+        ] {
+            let msg = format!("{:#}", RunConfig::parse(bad, "bad.toml").unwrap_err());
+            assert!(
+                msg.contains("bad.toml") && keys.iter().all(|k| msg.contains(k)),
+                "{msg}"
+            );
+        }
+        let tj = "[env]\nkind = \"tj_medium\"\n[train]\nupdate_envs = 16\n";
+        let c = RunConfig::parse(tj, "t.toml").unwrap();
+        assert_eq!(RunConfig::parse(&c.to_toml(), "back.toml").unwrap(), c);
     }
 }

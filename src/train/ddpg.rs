@@ -625,7 +625,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 ],
             )?;
         }
-        // Checkpoints at step boundaries (with updates_per_step > 1 a periodic one comes after
+        // Checkpoints at step boundaries (with several updates per step a periodic one comes after
         // the rest of its step's updates), so a resumed run starts with a collect; the final one
         // unless this state is already saved.
         if ck_due || (finished && saved != Some(Stamp::from(st))) {
@@ -891,6 +891,9 @@ fn save<B: Backend>(
     nets: Nets<'_, B>,
     mut st: RunState,
 ) -> Result<()> {
+    // A resumed run's pending metrics cut first: should it fail, no newer replay file is left
+    // beside the older checkpoint.
+    ctx.metrics.settle()?;
     let rp = crate::train::replay_path(&ctx.dir);
     if ctx.cfg.train.save_replay {
         save_carry(be, &ctx.dir, env, carry, lc, st)?;

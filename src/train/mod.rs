@@ -524,6 +524,8 @@ pub fn run_with<B: EnvBackend>(
         "ddpg" => ddpg::run(be, env.as_mut(), &mut ctx)?,
         _ => reinforce::run(be, env.as_mut(), &mut ctx)?,
     }
+    // A resumed run that had nothing left to do wrote no row and no checkpoint: its cut now.
+    ctx.metrics.settle()?;
     ctx.bar.finish();
     Ok(())
 }

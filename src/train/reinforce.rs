@@ -102,6 +102,18 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         g => divisor_up_to(e, g),
     };
     let mbe = divisor_up_to(group, tc.minibatch_envs);
+    if tc.update_envs > 0 && group < tc.update_envs.min(e) && st.updates == 0 {
+        ctx.bar.suspend(|| {
+            eprintln!(
+                "warning: update_envs = {} does not divide --envs {e}: the groups are of {group} \
+                 envs (the largest divisor of {e} that is at most {}), {} Adam steps per \
+                 iteration; choose --envs a multiple of update_envs",
+                tc.update_envs,
+                tc.update_envs,
+                e / group
+            )
+        });
+    }
     let rb = mbe * n;
     let win = if tc.bptt_window == 0 {
         steps
