@@ -298,6 +298,14 @@ fn assert_rows_close(
     }
 }
 
+/// REINFORCE's logged losses and its gradient norm.
+const REINFORCE_LOSSES: [&str; 4] = [
+    "losses/actor",
+    "losses/entropy",
+    "losses/controller",
+    "losses/actor_grad_norm",
+];
+
 /// The whole REINFORCE pipeline on the GPU (env, lists, actor, sampling, returns, losses, the
 /// controller's labels) gives the CPU's numbers: the rollout of the first iteration is the same
 /// episode (TJ is exact; the sampled actions match unless a logit lands within rounding of a
@@ -322,17 +330,7 @@ fn reinforce_matches_between_backends() {
         ],
         1e-6,
     );
-    assert_rows_close(
-        "tj_medium",
-        &rows,
-        &[
-            "losses/actor",
-            "losses/entropy",
-            "losses/controller",
-            "losses/actor_grad_norm",
-        ],
-        1e-3,
-    );
+    assert_rows_close("tj_medium", &rows, &REINFORCE_LOSSES, 1e-3);
     assert_rows_close("tj_medium", &rows, &grads_keys(&rows[0]), 1e-3);
 
     // Two groups of 32 envs (`update_envs`): the second group's losses come after the first
@@ -352,17 +350,7 @@ fn reinforce_matches_between_backends() {
     )
     .expect("the adapter found above");
     let _ = std::fs::remove_file(&path);
-    assert_rows_close(
-        "tj_medium, two groups",
-        &rows,
-        &[
-            "losses/actor",
-            "losses/entropy",
-            "losses/controller",
-            "losses/actor_grad_norm",
-        ],
-        1e-3,
-    );
+    assert_rows_close("tj_medium, two groups", &rows, &REINFORCE_LOSSES, 1e-3);
     assert_rows_close("tj_medium, two groups", &rows, &grads_keys(&rows[0]), 1e-3);
 }
 
@@ -1512,12 +1500,7 @@ fn reinforce_gradient_does_not_depend_on_the_minibatch_and_the_window_cuts_it() 
         let small = first_row(&format!("mbw-{method}-8-0"), method, 8, 0);
         let window_t = first_row(&format!("mbw-{method}-64-12"), method, 64, 12);
         let cut = first_row(&format!("mbw-{method}-64-3"), method, 64, 3);
-        for k in [
-            "losses/actor",
-            "losses/controller",
-            "losses/entropy",
-            "losses/actor_grad_norm",
-        ] {
+        for k in REINFORCE_LOSSES {
             let (a, b) = (get(&whole, k), get(&small, k));
             assert!(
                 (a - b).abs() <= 1e-5 * a.abs().max(1e-3),
@@ -1633,12 +1616,7 @@ fn reinforce_update_envs_takes_a_step_per_group() {
     let get = |r: &Row, k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k}: {:?}", r[k]));
     let (g4, g4_rows) = run("ue-4-mb4", 8, 4, 3e-3);
     let (g4mb2, g4mb2_rows) = run_mb("ue-4-mb2", 8, 4, 3e-3, 2);
-    for k in [
-        "losses/actor",
-        "losses/controller",
-        "losses/entropy",
-        "losses/actor_grad_norm",
-    ] {
+    for k in REINFORCE_LOSSES {
         let (a, b) = (get(&g4_rows[0], k), get(&g4mb2_rows[0], k));
         assert!(
             (a - b).abs() <= 1e-5 * a.abs().max(1e-3),
