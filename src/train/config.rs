@@ -205,7 +205,9 @@ pub struct TrainConfig {
     /// slot-steps, and each group takes one Adam step with the parameters the previous group
     /// left: so a run makes E / G steps per iteration, the same number of steps per env-step at
     /// any `--envs`. Groups after the first learn from episodes sampled by parameters up to
-    /// E / G − 1 steps older (no importance weights).
+    /// E / G − 1 steps older, with no importance weights or ratio clip: on TJ medium's CPU config
+    /// at 256 envs in groups of 16 that collapsed a seed that learns at 16 envs (README), so no
+    /// shipped config sets it.
     pub update_envs: usize,
     /// Envs per minibatch of the update (activations are recomputed per minibatch; at most
     /// the group of `update_envs`).
