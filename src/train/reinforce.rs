@@ -95,8 +95,12 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     // ---------------------------------------------------------------- update buffers
     // Groups of envs per Adam step (`update_envs`), then minibatches of equal size within a
     // group: each the largest divisor that fits.
-    let divisor_up_to =
-        |of: usize, most: usize| (1..=most.min(of)).rev().find(|m| of % m == 0).unwrap_or(1);
+    let divisor_up_to = |of: usize, most: usize| {
+        (1..=most.min(of))
+            .rev()
+            .find(|m| of.is_multiple_of(*m))
+            .unwrap_or(1)
+    };
     let group = match tc.update_envs {
         0 => e,
         g => divisor_up_to(e, g),
