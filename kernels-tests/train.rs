@@ -1469,6 +1469,39 @@ fn ddpg_plan_counts_a_runs_updates_and_warns_of_still_targets() {
     );
 }
 
+/// REINFORCE's plan and its warning: the shipped TJ medium config makes 1 303 iterations of its
+/// 20 M env-steps at its 256 envs (one Adam step each, no warning) and 82 at `--envs 4096`, which
+/// warns; `update_envs = 256` there takes 1 312 steps in those 82 iterations (no warning), and a
+/// group size that does not divide E takes the largest divisor below it.
+#[test]
+fn reinforce_plan_counts_its_steps_and_warns_of_few() {
+    use ac2c_gpu::train::reinforce::step_warning;
+    let mut tj = RunConfig::from_file(&repo("configs/tj_medium.toml")).unwrap();
+    assert_eq!(tj.reinforce_plan(), (1303, 1303));
+    assert_eq!(step_warning(&tj), None);
+    tj.train.envs = 4096;
+    assert_eq!(tj.reinforce_plan(), (82, 82));
+    let w = step_warning(&tj).expect("a warning at 4096 envs");
+    assert!(
+        w.contains("82 iterations")
+            && w.contains("82 Adam steps")
+            && w.contains("--total-env-steps"),
+        "{w}"
+    );
+    tj.train.update_envs = 256;
+    assert_eq!(tj.reinforce_plan(), (82, 82 * 16));
+    assert_eq!(step_warning(&tj), None);
+    tj.train.update_envs = 300;
+    assert_eq!(
+        tj.reinforce_plan(),
+        (82, 82 * 16),
+        "groups of 256, 4096's divisor below 300"
+    );
+    tj.train.total_env_steps = 0;
+    tj.train.update_envs = 0;
+    assert_eq!(step_warning(&tj), None, "a run that trains nothing");
+}
+
 /// REINFORCE's first update is the same whatever the minibatch of envs (the activations are
 /// recomputed per minibatch and the gradients summed: equal to f32 rounding), `bptt_window` = T
 /// is the whole episode (bit for bit), and a shorter window changes the gradient (it cuts the
@@ -1598,6 +1631,12 @@ fn reinforce_update_envs_takes_a_step_per_group() {
             run_state(&r)["updates"],
             iters,
             "iterations still count as updates"
+        );
+        let resolved = RunConfig::from_file(&r.join("config.toml")).unwrap();
+        assert_eq!(
+            resolved.reinforce_plan(),
+            (iters, iters * per_iter),
+            "update_envs = {g}: the plan is the run"
         );
         let (a, b) = (
             Checkpoint::read(&checkpoint_path(&whole)).unwrap(),

@@ -243,7 +243,24 @@ pub struct TrainConfig {
     pub gate_open_until: u64,
 }
 
+/// The largest divisor of `of` that is at most `most` (1 when `most` is 0).
+pub fn divisor_up_to(of: usize, most: usize) -> usize {
+    (1..=most.min(of))
+        .rev()
+        .find(|m| of.is_multiple_of(*m))
+        .unwrap_or(1)
+}
+
 impl TrainConfig {
+    /// REINFORCE's envs per Adam step at `envs` envs: all of them when `update_envs` is 0, else
+    /// the largest divisor of `envs` that is at most `update_envs`.
+    pub fn update_group(&self, envs: usize) -> usize {
+        match self.update_envs {
+            0 => envs,
+            g => divisor_up_to(envs, g),
+        }
+    }
+
     /// DDPG's updates per step of all `envs` envs: `updates_per_step`, or from `replay_ratio`
     /// round(replay_ratio · envs / batch_size), at least 1.
     pub fn updates_per_env_step(&self, envs: usize) -> usize {
@@ -572,6 +589,17 @@ impl RunConfig {
             capacity,
             warmup,
         }
+    }
+
+    /// REINFORCE's plan for a fresh run: (iterations, Adam steps) that `total_env_steps` gives at
+    /// `envs` envs, one episode of every env per iteration and E / G steps per iteration (G the
+    /// `update_envs` group, the largest divisor of E at most it; all E when 0).
+    pub fn reinforce_plan(&self) -> (u64, u64) {
+        let t = &self.train;
+        let e = t.envs.max(1);
+        let per_iter = (e * self.env.spec().episode_len as usize).max(1) as u64;
+        let iterations = t.total_env_steps.div_ceil(per_iter);
+        (iterations, iterations * (e / t.update_group(e)) as u64)
     }
 
     /// The algorithm the env's action space implies.

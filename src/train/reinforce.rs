@@ -17,11 +17,32 @@ use crate::env::stream;
 use crate::model::actor::{self, Actor, ActorActs, LabelAct, Lists};
 use crate::model::init::init_uniform;
 use crate::train::checkpoint::Checkpoint;
-use crate::train::config::Method;
+use crate::train::config::{divisor_up_to, Method, RunConfig};
 use crate::train::{
     check_finite, comm_overhead, counts_per, gate_of, method_lists, EmptyLists, Net, RunCtx,
     RunState, ALIGN,
 };
+
+/// Fewer Adam steps than this in a whole run draw a warning.
+const FEW_ADAM_STEPS: u64 = 200;
+
+/// The warning for a config whose fresh run would take fewer than [`FEW_ADAM_STEPS`] Adam steps
+/// (None when it takes enough, or trains nothing: `total_env_steps = 0`).
+pub fn step_warning(cfg: &RunConfig) -> Option<String> {
+    let t = &cfg.train;
+    let (iterations, steps) = cfg.reinforce_plan();
+    (t.total_env_steps > 0 && steps < FEW_ADAM_STEPS).then(|| {
+        format!(
+            "warning: {} env-steps at {} envs make {iterations} iterations (one {}-step episode \
+             of every env each) and {steps} Adam steps, too few to learn much; raise \
+             --total-env-steps with --envs (or set [train] update_envs, whose later groups \
+             learn from stale episodes: README, How training works)",
+            t.total_env_steps,
+            t.envs,
+            cfg.env.spec().episode_len
+        )
+    })
+}
 
 /// Train TJ with REINFORCE; returns when `total_env_steps` are done or Ctrl-C was pressed.
 pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -> Result<()> {
@@ -52,6 +73,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         net.track_tensor_norms(be, "actor");
     }
     let mut st = RunState::default();
+    let resuming = ctx.resume_from.is_some();
     if let Some((ck, s)) = ctx.resume_from.take() {
         let f = ctx.resume_source();
         net.load(be, &ck, &f, s.actor_t)?;
@@ -95,18 +117,16 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     // ---------------------------------------------------------------- update buffers
     // Groups of envs per Adam step (`update_envs`), then minibatches of equal size within a
     // group: each the largest divisor that fits.
-    let divisor_up_to = |of: usize, most: usize| {
-        (1..=most.min(of))
-            .rev()
-            .find(|m| of.is_multiple_of(*m))
-            .unwrap_or(1)
-    };
-    let group = match tc.update_envs {
-        0 => e,
-        g => divisor_up_to(e, g),
-    };
+    let group = tc.update_group(e);
     let mbe = divisor_up_to(group, tc.minibatch_envs);
-    if tc.update_envs > 0 && group < tc.update_envs.min(e) && st.updates == 0 {
+    // A fresh run that would take few Adam steps (`--envs 4096` on a config sized for 256 envs)
+    // or whose groups come out smaller than `update_envs` is told so before it trains.
+    if !resuming {
+        if let Some(w) = step_warning(&cfg) {
+            ctx.bar.suspend(|| eprintln!("{w}"));
+        }
+    }
+    if tc.update_envs > 0 && group < tc.update_envs.min(e) && !resuming {
         ctx.bar.suspend(|| {
             eprintln!(
                 "warning: update_envs = {} does not divide --envs {e}: the groups are of {group} \
