@@ -250,7 +250,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
 
         // ---------------------------------------------------------------- update
         for e0 in (0..e).step_by(mbe) {
-            let last_of_group = (e0 + mbe) % group == 0;
+            let last_of_group = (e0 + mbe).is_multiple_of(group);
             let r = rb;
             // Views of step t for this minibatch's rows (width w per row).
             let view =
