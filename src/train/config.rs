@@ -206,8 +206,8 @@ pub struct TrainConfig {
     /// left: so a run makes E / G steps per iteration, the same number of steps per env-step at
     /// any `--envs`. Groups after the first learn from episodes sampled by parameters up to
     /// E / G − 1 steps older, with no importance weights or ratio clip: on TJ medium's CPU config
-    /// at 256 envs in groups of 16 that collapsed a seed that learns at 16 envs (README), so no
-    /// shipped config sets it.
+    /// two groups (32 envs) learned, but sixteen (256 envs) collapsed both seeds that learn at 16
+    /// envs (README, "More envs than the config's"), so no shipped config sets it.
     pub update_envs: usize,
     /// Envs per minibatch of the update (activations are recomputed per minibatch; at most
     /// the group of `update_envs`).
