@@ -298,6 +298,14 @@ fn assert_rows_close(
     }
 }
 
+/// `a` and `b` equal to f32 rounding summed in another order (relative 1e-5, absolute 1e-8 near 0).
+fn assert_rounding_close(a: f64, b: f64, what: &str) {
+    assert!(
+        (a - b).abs() <= 1e-5 * a.abs().max(1e-3),
+        "{what}: {a} against {b}"
+    );
+}
+
 /// REINFORCE's logged losses and its gradient norm.
 const REINFORCE_LOSSES: [&str; 4] = [
     "losses/actor",
@@ -949,7 +957,7 @@ fn assert_same_rows(what: &str, whole: &Path, split: &Path) -> usize {
                 assert_eq!(
                     Some(v),
                     s.get(k),
-                    "{what}: update {}: {k} differs after resume",
+                    "{what}: update {}: {k} differs",
                     w["updates"]
                 );
             }
@@ -1094,9 +1102,13 @@ fn ddpg_resume_without_its_replay_file_refills_or_refuses() {
     std::fs::write(replay_path(&run), &old).unwrap();
     let jsonl = run.join("metrics.jsonl");
     let late = "{\"global_step\":1e12}\n";
-    let mut m = std::fs::read_to_string(&jsonl).unwrap();
-    m.push_str(late);
-    std::fs::write(&jsonl, &m).unwrap();
+    // The metrics with the late row appended, as written.
+    let add_late = || {
+        let m = std::fs::read_to_string(&jsonl).unwrap() + late;
+        std::fs::write(&jsonl, &m).unwrap();
+        m
+    };
+    let m = add_late();
     let err = format!(
         "{:#}",
         train(&be, &ddpg_args(&cfg, &run, ddpg_at(60), None, true)).unwrap_err()
@@ -1139,9 +1151,7 @@ fn ddpg_resume_without_its_replay_file_refills_or_refuses() {
     );
     // A resume with nothing left to do (its checkpoint already at the total) writes no row and
     // no checkpoint, and still drops a row past that checkpoint.
-    let mut m = std::fs::read_to_string(&jsonl).unwrap();
-    m.push_str(late);
-    std::fs::write(&jsonl, &m).unwrap();
+    add_late();
     train(&be, &ddpg_args(&cfg, &run, ddpg_at(80), None, true)).unwrap();
     assert_eq!(run_state(&run)["updates"], 80 - 30, "nothing trained");
     assert!(
@@ -1534,11 +1544,8 @@ fn reinforce_gradient_does_not_depend_on_the_minibatch_and_the_window_cuts_it() 
         let window_t = first_row(&format!("mbw-{method}-64-12"), method, 64, 12);
         let cut = first_row(&format!("mbw-{method}-64-3"), method, 64, 3);
         for k in REINFORCE_LOSSES {
-            let (a, b) = (get(&whole, k), get(&small, k));
-            assert!(
-                (a - b).abs() <= 1e-5 * a.abs().max(1e-3),
-                "{method} {k}: minibatch 64 {a}, minibatch 8 {b}"
-            );
+            let what = format!("{method} {k}: minibatch 64 against 8");
+            assert_rounding_close(get(&whole, k), get(&small, k), &what);
             assert_eq!(
                 whole[k], window_t[k],
                 "{method} {k}: bptt_window = T against 0"
@@ -1596,27 +1603,18 @@ fn reinforce_update_envs_takes_a_step_per_group() {
         (run, rows)
     };
     let run = |name: &str, envs: usize, groups: usize, lr: f64| run_mb(name, envs, groups, lr, 64);
-    let no_perf = |rows: &[Row]| -> Vec<Row> {
-        rows.iter()
-            .map(|r| {
-                r.iter()
-                    .filter(|(k, _)| !k.starts_with("perf/"))
-                    .map(|(k, v)| (k.clone(), v.clone()))
-                    .collect()
-            })
-            .collect()
-    };
-    let (whole, whole_rows) = run("ue-0", 8, 0, 3e-3);
+    let (whole, _) = run("ue-0", 8, 0, 3e-3);
     assert_eq!(run_state(&whole)["actor_t"], iters);
     for g in [8, 20] {
-        let (r, rows) = run(&format!("ue-{g}"), 8, g, 3e-3);
+        let (r, _) = run(&format!("ue-{g}"), 8, g, 3e-3);
+        let what = format!("update_envs = {g}");
         assert_same_file(
-            &format!("update_envs = {g}"),
+            &what,
             &checkpoint_path(&whole),
             &checkpoint_path(&r),
             &["state"],
         );
-        assert_eq!(no_perf(&rows), no_perf(&whole_rows), "update_envs = {g}");
+        assert_same_rows(&what, &whole, &r);
         let _ = std::fs::remove_dir_all(&r);
     }
     // 3 is no divisor of 8: groups of 2, four steps per iteration.
@@ -1656,11 +1654,8 @@ fn reinforce_update_envs_takes_a_step_per_group() {
     let (g4, g4_rows) = run("ue-4-mb4", 8, 4, 3e-3);
     let (g4mb2, g4mb2_rows) = run_mb("ue-4-mb2", 8, 4, 3e-3, 2);
     for k in REINFORCE_LOSSES {
-        let (a, b) = (get(&g4_rows[0], k), get(&g4mb2_rows[0], k));
-        assert!(
-            (a - b).abs() <= 1e-5 * a.abs().max(1e-3),
-            "{k}: minibatches of 4 {a}, of 2 {b}"
-        );
+        let what = format!("{k}: minibatches of 4 against 2");
+        assert_rounding_close(get(&g4_rows[0], k), get(&g4mb2_rows[0], k), &what);
     }
     for r in [g4, g4mb2] {
         let _ = std::fs::remove_dir_all(&r);
@@ -1673,11 +1668,7 @@ fn reinforce_update_envs_takes_a_step_per_group() {
     let (half, half_rows) = run("ue-lr0-half", 4, 0, 1e-30);
     for ((o, t), h) in one_rows.iter().zip(&two_rows).zip(&half_rows) {
         for k in ["losses/actor", "losses/controller", "losses/entropy"] {
-            let (a, b) = (get(o, k), get(t, k));
-            assert!(
-                (a - b).abs() <= 1e-5 * a.abs().max(1e-3),
-                "{k}: one group {a}, two groups {b}"
-            );
+            assert_rounding_close(get(o, k), get(t, k), &format!("{k}: one group against two"));
         }
         let k = "losses/actor_grad_norm";
         let (n, mean2, n1) = (get(o, k), get(t, k), get(h, k));

@@ -363,6 +363,8 @@ fn table<T: for<'de> Deserialize<'de> + Default>(
 /// What a fresh DDPG run will do ([`RunConfig::ddpg_plan`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct DdpgPlan {
+    /// Updates per step of all E envs ([`TrainConfig::updates_per_env_step`]).
+    pub updates_per_step: usize,
     pub updates: u64,
     pub target_updates: u64,
     /// The replay's capacity in env transitions and the transitions it waits for.
@@ -503,16 +505,16 @@ impl RunConfig {
             t.gate_open_until,
             m.method.name()
         );
-        let tj = matches!(self.env, EnvConfig::TrafficJunction(_));
+        let reinforce = self.algo() == "reinforce";
         ensure!(
-            t.replay_ratio == 0.0 || !tj,
+            t.replay_ratio == 0.0 || !reinforce,
             "[train] replay_ratio = {} sets DDPG's updates; {} trains with REINFORCE (remove it, \
              or set update_envs)",
             t.replay_ratio,
             self.env.kind()
         );
         ensure!(
-            t.update_envs == 0 || tj,
+            t.update_envs == 0 || reinforce,
             "[train] update_envs = {} groups REINFORCE's envs; {} trains with DDPG (remove it, \
              or set replay_ratio)",
             t.update_envs,
@@ -574,16 +576,18 @@ impl RunConfig {
         let t = &self.train;
         let e = t.envs.max(1);
         let steps = t.total_env_steps.div_ceil(e as u64);
-        // As `ddpg::run` sizes the replay and waits for it.
+        // `ddpg::run` sizes the replay, waits for it and updates by this plan.
         let capacity = (t.replay_size / e).max(1) * e;
         let warmup = t.warmup_transitions.max(t.batch_size.min(capacity));
+        let updates_per_step = t.updates_per_env_step(e);
         let updates = if warmup > capacity {
             0
         } else {
             let first = warmup.div_ceil(e).max(1) as u64;
-            steps.saturating_sub(first - 1) * t.updates_per_env_step(e) as u64
+            steps.saturating_sub(first - 1) * updates_per_step as u64
         };
         DdpgPlan {
+            updates_per_step,
             updates,
             target_updates: updates / t.target_update_period.max(1),
             capacity,

@@ -396,7 +396,7 @@ pub fn target_warning(cfg: &crate::train::config::RunConfig) -> Option<String> {
             t.total_env_steps,
             t.envs,
             p.updates,
-            t.updates_per_env_step(t.envs),
+            p.updates_per_step,
             t.envs,
             p.warmup,
             p.target_updates,
@@ -505,9 +505,9 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let rew_acc = be.zeros(rows, "reward_acc");
 
     // ---------------------------------------------------------------- replay (slots of E envs)
-    // Its capacity and the warm-up it waits for, as `RunConfig::ddpg_plan` counts them.
+    // Its capacity, the warm-up it waits for and the updates per step, as `RunConfig::ddpg_plan`
+    // counts them.
     let plan = cfg.ddpg_plan();
-    let updates_per_step = tc.updates_per_env_step(e);
     debug_assert_eq!(e, tc.envs, "the env batch is the config's");
     let cap = plan.capacity;
     let slots = cap / e;
@@ -699,7 +699,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be.sync();
         }
         t_collect += t_phase.elapsed().as_secs_f64();
-        for _ in 0..updates_per_step {
+        for _ in 0..plan.updates_per_step {
             let t_up = std::time::Instant::now();
             let key = [
                 tc.seed,

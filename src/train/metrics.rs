@@ -13,15 +13,20 @@ use anyhow::{Context, Result};
 /// One row: (name, value) in the order they should appear.
 pub type Row = Vec<(&'static str, f64)>;
 
-pub struct MetricsWriter {
-    jsonl_path: PathBuf,
-    csv_path: PathBuf,
-    /// A resumed run's checkpoint env-steps whose later rows are still to be dropped: the cut
-    /// waits for the first row, so a resume that fails before it logs anything (a stale replay
-    /// file, a config the checkpoint does not fit) leaves both files as they were.
-    pending_cut: Option<u64>,
-    /// The open files (`None` while the cut is pending).
-    files: Option<Files>,
+/// Writes a run's metrics rows; a resumed run's writer opens its files at its first row.
+pub struct MetricsWriter(State);
+
+enum State {
+    /// A resumed run's files before its first row: the rows after `cut` (its checkpoint's
+    /// env-steps) are still to be dropped. The cut waits, so a resume that fails before it logs
+    /// anything (a stale replay file, a config the checkpoint does not fit) leaves both files as
+    /// they were.
+    Pending {
+        jsonl_path: PathBuf,
+        csv_path: PathBuf,
+        cut: u64,
+    },
+    Open(Files),
 }
 
 struct Files {
@@ -43,26 +48,24 @@ impl MetricsWriter {
     /// be writable.
     pub fn open(dir: &Path, resumed_at: Option<u64>) -> Result<Self> {
         let (jsonl_path, csv_path) = (dir.join("metrics.jsonl"), dir.join("metrics.csv"));
-        let files = match resumed_at {
-            None => Some(Files {
+        Ok(MetricsWriter(match resumed_at {
+            None => State::Open(Files {
                 jsonl: open_log(&jsonl_path, false)?,
                 csv: open_log(&csv_path, false)?,
-                csv_path: csv_path.clone(),
+                csv_path,
                 columns: None,
             }),
-            Some(_) => {
+            Some(cut) => {
                 // Appending changes nothing; it only finds an unwritable file now.
                 open_log(&jsonl_path, true)?;
                 open_log(&csv_path, true)?;
-                None
+                State::Pending {
+                    jsonl_path,
+                    csv_path,
+                    cut,
+                }
             }
-        };
-        Ok(MetricsWriter {
-            jsonl_path,
-            csv_path,
-            pending_cut: resumed_at,
-            files,
-        })
+        }))
     }
 
     /// Drop a resumed run's rows after its checkpoint now if that is still pending (the run is
@@ -73,12 +76,14 @@ impl MetricsWriter {
 
     /// The open files; a resumed run's first call drops the rows after its checkpoint.
     fn files(&mut self) -> Result<&mut Files> {
-        if self.files.is_none() {
-            let steps = self
-                .pending_cut
-                .expect("a writer without files has a cut pending");
-            cut_rows_after(&self.jsonl_path, steps, |_| Box::new(jsonl_step))?;
-            let text = cut_rows_after(&self.csv_path, steps, csv_step)?;
+        if let State::Pending {
+            jsonl_path,
+            csv_path,
+            cut,
+        } = &self.0
+        {
+            cut_rows_after(jsonl_path, *cut, |_| Box::new(jsonl_step))?;
+            let text = cut_rows_after(csv_path, *cut, csv_step)?;
             // A resumed run keeps the file's columns; a name they lack (a diagnostic turned on
             // at the resume) widens the header when it first appears. No header (an empty
             // file): start it afresh.
@@ -87,15 +92,17 @@ impl MetricsWriter {
                 .next()
                 .filter(|h| !h.trim().is_empty())
                 .map(|h| h.split(',').map(String::from).collect::<Vec<_>>());
-            self.files = Some(Files {
-                jsonl: open_log(&self.jsonl_path, true)?,
-                csv: open_log(&self.csv_path, columns.is_some())?,
-                csv_path: self.csv_path.clone(),
+            self.0 = State::Open(Files {
+                jsonl: open_log(jsonl_path, true)?,
+                csv: open_log(csv_path, columns.is_some())?,
+                csv_path: csv_path.clone(),
                 columns,
             });
-            self.pending_cut = None;
         }
-        Ok(self.files.as_mut().expect("opened above"))
+        match &mut self.0 {
+            State::Open(f) => Ok(f),
+            State::Pending { .. } => unreachable!("opened above"),
+        }
     }
 
     /// Append one row to both files and flush them.
