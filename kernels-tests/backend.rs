@@ -99,6 +99,45 @@ fn scenario<B: Backend>(be: &B, rows: usize, u: usize) -> Vec<(&'static str, Vec
     );
     outs.push(("pg_backward dlogp", f(be, &dx)));
     outs.push(("pg_backward dvalue", f(be, &out_b2)));
+    // The clipped surrogate against an older policy: log-softmax of x/2 (ratios inside and
+    // outside the clip of 0.3, on rows of both advantage signs).
+    let half: Vec<f32> = be.read(&x).iter().map(|v| v * 0.5).collect();
+    let old = be.zeros(rows * u, "old");
+    be.log_softmax_forward(&be.upload(&half, "x/2"), &old, rows, u);
+    be.pg_clip_forward(
+        &y,
+        &old,
+        &actions,
+        &target,
+        &per_row,
+        Some(&mask),
+        &out_b,
+        &out_b2,
+        rows,
+        u,
+        0.9,
+        0.5,
+        0.3,
+    );
+    outs.push(("pg_clip_forward loss", f(be, &out_b)));
+    outs.push(("pg_clip_forward clipped", f(be, &out_b2)));
+    be.pg_clip_backward(
+        &y,
+        &old,
+        &actions,
+        &target,
+        &per_row,
+        Some(&mask),
+        &dx,
+        &out_b2,
+        rows,
+        u,
+        0.9,
+        0.5,
+        0.3,
+    );
+    outs.push(("pg_clip_backward dlogp", f(be, &dx)));
+    outs.push(("pg_clip_backward dvalue", f(be, &out_b2)));
 
     let col = be.zeros(u, "col");
     be.sum_rows(&x, &col, rows, u);

@@ -247,6 +247,173 @@ fn pg_forward_backward_matches_cpu() {
     }
 }
 
+/// Log-ratios log ρ for the clipped surrogate at ε = `clip`: spread over (−0.7, 0.7) so that
+/// rows fall inside the clip and beyond both ends, each at least 1e-3 from a kink (1 ± ε), where
+/// a last-ulp difference in exp between the backends could flip a row.
+fn log_ratios(r: &mut rand::rngs::StdRng, rows: usize, clip: f64) -> Vec<f64> {
+    (0..rows)
+        .map(|_| loop {
+            let lr: f64 = r.random_range(-0.7..0.7);
+            let rho = lr.exp();
+            if (rho - (1.0 + clip)).abs() > 1e-3 && (rho - (1.0 - clip)).abs() > 1e-3 {
+                break lr;
+            }
+        })
+        .collect()
+}
+
+/// old [B, U] = logp with the taken action's column moved by −log ρ (the others as logp).
+fn old_from<T: Copy + std::ops::Sub<Output = T>>(
+    logp: &[T],
+    action: &[u32],
+    log_rho: &[T],
+    cols: usize,
+) -> Vec<T> {
+    let mut old = logp.to_vec();
+    for (b, (&a, &lr)) in action.iter().zip(log_rho).enumerate() {
+        old[b * cols + a as usize] = logp[b * cols + a as usize] - lr;
+    }
+    old
+}
+
+#[test]
+fn pg_clip_forward_backward_matches_cpu() {
+    let Some(g) = gpu("pg_clip_forward_backward_matches_cpu") else {
+        return;
+    };
+    let clip = 0.2;
+    for (si, &rows) in ROWS.iter().enumerate() {
+        for cols in [1usize, 2, 5] {
+            for masked in [false, true] {
+                let mut r = rng(80 + si as u64 + 7 * cols as u64);
+                let logp = uniform(&mut r, rows * cols, -5.0, 0.0);
+                let action: Vec<u32> = (0..rows).map(|_| r.random_range(0..cols as u32)).collect();
+                let lr: Vec<f32> = log_ratios(&mut r, rows, clip as f64)
+                    .into_iter()
+                    .map(|v| v as f32)
+                    .collect();
+                let mut old = old_from(&logp, &action, &lr, cols);
+                let ret = uniform(&mut r, rows, -10.0, 10.0);
+                let mut value = uniform(&mut r, rows, -10.0, 10.0);
+                let mask = mask_for(90 + si as u64, rows);
+                if masked {
+                    poison(&mut value, &mask);
+                    for (b, &m) in mask.iter().enumerate() {
+                        if m == 0.0 {
+                            old[b * cols..(b + 1) * cols].fill(f32::NAN);
+                        }
+                    }
+                }
+                let m = masked.then_some(&mask[..]);
+                let (scale, c_v) = (0.7, 0.5);
+                let (mut l, mut c) = (vec![0.0; rows], vec![0.0; rows]);
+                let (mut dl, mut dv) = (vec![0.0; rows * cols], vec![0.0; rows]);
+                cpu::loss::pg_clip_forward(
+                    &logp, &old, &action, &ret, &value, m, &mut l, &mut c, rows, cols, scale, c_v,
+                    clip,
+                );
+                cpu::loss::pg_clip_backward(
+                    &logp, &old, &action, &ret, &value, m, &mut dl, &mut dv, rows, cols, scale,
+                    c_v, clip,
+                );
+                // Both sides of the clip are exercised once there are rows enough.
+                let live = (0..rows).filter(|&b| m.is_none_or(|m| m[b] != 0.0)).count();
+                let clipped = c.iter().filter(|&&v| v == 1.0).count();
+                if rows >= 67 {
+                    assert!(
+                        clipped > 0 && clipped < live,
+                        "B={rows}: {clipped} of {live} live rows clipped"
+                    );
+                }
+
+                let up = |v: &[f32], n| g.upload(v, n);
+                let (glp, gold, ga) = (up(&logp, "logp"), up(&old, "old"), g.upload(&action, "a"));
+                let (gr, gv, gm) = (up(&ret, "ret"), up(&value, "value"), up(&mask, "mask"));
+                let gm = masked.then_some(&gm);
+                let sev = |n: usize, label| g.upload(&vec![7.0f32; n], label);
+                let (gl, gc) = (sev(rows, "loss"), sev(rows, "clipped"));
+                let (gdl, gdv) = (sev(rows * cols, "dlogp"), sev(rows, "dvalue"));
+                gpu::loss::pg_clip_forward(
+                    &g, &glp, &gold, &ga, &gr, &gv, gm, &gl, &gc, rows, cols, scale, c_v, clip,
+                );
+                gpu::loss::pg_clip_backward(
+                    &g, &glp, &gold, &ga, &gr, &gv, gm, &gdl, &gdv, rows, cols, scale, c_v, clip,
+                );
+                let name = format!("B={rows} U={cols} masked={masked}");
+                let row = [("row", rows)];
+                assert_close(
+                    &format!("pg_clip l {name}"),
+                    &g.read(&gl),
+                    &l,
+                    &row,
+                    ATOL,
+                    RTOL,
+                );
+                assert_eq!(g.read(&gc), c, "pg_clip clipped {name}");
+                assert_close(
+                    &format!("pg_clip dlogp {name}"),
+                    &g.read(&gdl),
+                    &dl,
+                    &[("row", rows), ("action", cols)],
+                    ATOL,
+                    RTOL,
+                );
+                assert_close(
+                    &format!("pg_clip dvalue {name}"),
+                    &g.read(&gdv),
+                    &dv,
+                    &row,
+                    ATOL,
+                    RTOL,
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn pg_clip_at_the_sampling_policy_has_pg_gradients() {
+    // old = logp: every ρ is exactly 1, nothing is clipped, and the gradients are pg_backward's
+    // bit for bit (the surrogate's value is −A where pg's is −A·logp[a]).
+    let (rows, cols) = (641, 3);
+    let mut r = rng(95);
+    let logp = uniform(&mut r, rows * cols, -5.0, 0.0);
+    let action: Vec<u32> = (0..rows).map(|_| r.random_range(0..cols as u32)).collect();
+    let ret = uniform(&mut r, rows, -10.0, 10.0);
+    let value = uniform(&mut r, rows, -10.0, 10.0);
+    let mask = mask_for(96, rows);
+    let (scale, c_v) = (0.7f32, 0.5);
+    let (mut l, mut c) = (vec![0.0; rows], vec![0.0; rows]);
+    let (mut dl, mut dv) = (vec![0.0; rows * cols], vec![0.0; rows]);
+    let (mut pl, mut pdl, mut pdv) = (vec![0.0; rows], vec![0.0; rows * cols], vec![0.0; rows]);
+    let m = Some(&mask[..]);
+    cpu::loss::pg_clip_forward(
+        &logp, &logp, &action, &ret, &value, m, &mut l, &mut c, rows, cols, scale, c_v, 0.2,
+    );
+    cpu::loss::pg_clip_backward(
+        &logp, &logp, &action, &ret, &value, m, &mut dl, &mut dv, rows, cols, scale, c_v, 0.2,
+    );
+    cpu::loss::pg_backward(
+        &action, &ret, &value, m, &mut pdl, &mut pdv, rows, cols, scale, c_v,
+    );
+    assert_eq!(dl, pdl, "dlogp at ρ = 1");
+    assert_eq!(dv, pdv, "dvalue at ρ = 1");
+    assert!(c.iter().all(|&v| v == 0.0), "a row clipped at ρ = 1");
+    for b in 0..rows {
+        let adv = ret[b] - value[b];
+        let want = scale * mask[b] * (-adv + c_v * adv * adv);
+        assert!(
+            (l[b] - want).abs() <= 1e-6 * want.abs().max(1.0),
+            "l[{b}] = {} against {want}",
+            l[b]
+        );
+    }
+    cpu::loss::pg_forward(
+        &logp, &action, &ret, &value, m, &mut pl, rows, cols, scale, c_v,
+    );
+    assert_ne!(l, pl, "the surrogate's value is not pg's");
+}
+
 // ---------------------------------------------------------------- f64 gradient checks
 
 fn mask64(rows: usize) -> Vec<f64> {
@@ -349,6 +516,65 @@ fn pg_backward_gradcheck_f64() {
             assert!(
                 (num - want).abs() <= 1e-6 * want.abs().max(1.0),
                 "pg forward d/db row {b}: {num} vs {want}"
+            );
+        }
+    }
+}
+
+#[test]
+fn pg_clip_backward_gradcheck_f64() {
+    let (rows, cols, clip) = (40, 3, 0.2);
+    let mut r = rng(97);
+    let logp = uniform64(&mut r, rows * cols, -3.0, 0.0);
+    let action: Vec<u32> = (0..rows).map(|b| (b % cols) as u32).collect();
+    let lr = log_ratios(&mut r, rows, clip);
+    let old = old_from(&logp, &action, &lr, cols);
+    let ret = uniform64(&mut r, rows, -3.0, 3.0);
+    let value = uniform64(&mut r, rows, -3.0, 3.0);
+    let (scale, c_v) = (0.4, 0.5);
+    for mask in [None, Some(mask64(rows))] {
+        let m = mask.as_deref();
+        let (mut dl, mut dv) = (vec![0.0; rows * cols], vec![0.0; rows]);
+        cpu::loss::pg_clip_backward(
+            &logp, &old, &action, &ret, &value, m, &mut dl, &mut dv, rows, cols, scale, c_v, clip,
+        );
+        let forward = |lp: &[f64], v: &[f64]| {
+            let (mut l, mut c) = (vec![0.0; rows], vec![0.0; rows]);
+            cpu::loss::pg_clip_forward(
+                lp, &old, &action, &ret, v, m, &mut l, &mut c, rows, cols, scale, c_v, clip,
+            );
+            (l.iter().sum::<f64>(), c)
+        };
+        // dlogp: the advantage does not depend on logp, so the forward is the right loss; the
+        // clipped rows' zero gradient is checked with the rest.
+        grad_check("pg_clip dlogp", &logp, &dl, |lp| forward(lp, &value).0, 200);
+        let (_, clipped) = forward(&logp, &value);
+        let live = |b: usize| m.is_none_or(|m| m[b] != 0.0);
+        let n_clipped = (0..rows).filter(|&b| live(b) && clipped[b] == 1.0).count();
+        let n_live = (0..rows).filter(|&b| live(b)).count();
+        assert!(
+            n_clipped > 0 && n_clipped < n_live,
+            "{n_clipped} of {n_live} live rows clipped: both sides must be checked"
+        );
+        // dvalue: the forward's derivative in b is dvalue plus the detached surrogate's
+        // derivative in A, scale·mask·(ρ unclipped, its clamp where the clip binds).
+        for b in 0..rows {
+            let s = scale * m.map_or(1.0, |m| m[b]);
+            let eps = 1e-6;
+            let (mut vp, mut vm) = (value.clone(), value.clone());
+            vp[b] += eps;
+            vm[b] -= eps;
+            let num = (forward(&logp, &vp).0 - forward(&logp, &vm).0) / (2.0 * eps);
+            let rho = lr[b].exp();
+            let dsur = if clipped[b] == 1.0 {
+                rho.clamp(1.0 - clip, 1.0 + clip)
+            } else {
+                rho
+            };
+            let want = dv[b] + s * dsur;
+            assert!(
+                (num - want).abs() <= 1e-6 * want.abs().max(1.0),
+                "pg_clip forward d/db row {b}: {num} vs {want}"
             );
         }
     }

@@ -13,7 +13,8 @@
 //   4 mask   f32 [B]            when has_mask
 //   5 act    u32 [B]            taken action (pg)
 //   6 out    f32 [B] or [B, U]  loss l | dpred | dlogit | dlogp
-//   7 out2   f32 [B]            dvalue (pg_backward)
+//   7 out2   f32 [B]            dvalue (pg_backward, pg_clip_backward) | clipped (pg_clip_forward)
+//   8 old    f32 [B, U]         log-probs of the policy that sampled the actions (pg_clip)
 
 struct Params {
     rows: u32,        // B
@@ -22,6 +23,7 @@ struct Params {
     has_weight: u32,
     scale: f32,
     c_v: f32,         // value-loss coefficient (pg)
+    clip: f32,        // ratio clip ε (pg_clip)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -32,6 +34,7 @@ struct Params {
 @group(0) @binding(5) var<storage, read> act: array<u32>;
 @group(0) @binding(6) var<storage, read_write> out: array<f32>;
 @group(0) @binding(7) var<storage, read_write> out2: array<f32>;
+@group(0) @binding(8) var<storage, read> old: array<f32>;
 
 const WG: u32 = 64u;
 
@@ -152,4 +155,59 @@ fn pg_backward(@builtin(global_invocation_id) gid: vec3<u32>,
     } else {
         out2[r] = 0.0;
     }
+}
+
+// ---------------------------------------------------------------- clipped surrogate (PPO)
+
+// ρ = exp(logp[a] − old[a]) of live row r (its action column clamped as in pg).
+fn clip_rho(r: u32) -> f32 {
+    let i = r * p.cols + min(act[r], p.cols - 1u);
+    return exp(a[i] - old[i]);
+}
+// The clip binds (no policy gradient): A > 0 and ρ > 1 + ε, or A < 0 and ρ < 1 − ε.
+fn clip_binds(rho: f32, adv: f32) -> bool {
+    return (adv > 0.0 && rho > 1.0 + p.clip) || (adv < 0.0 && rho < 1.0 - p.clip);
+}
+
+// l [B] = scale·mask·(−min(ρ·A, clamp(ρ, 1 − ε, 1 + ε)·A) + c_v·A²), A = G − b detached,
+// ρ = exp(logp[a] − old[a]); out2 = clipped [B]: 1 on a live row where the clip binds, else 0.
+//   a = logp [B, U], b = G, c = value, act = a, old = old logp [B, U], out = l, out2 = clipped
+@compute @workgroup_size(64)
+fn pg_clip_forward(@builtin(global_invocation_id) gid: vec3<u32>,
+                   @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = row_id(gid, nwg);
+    if (r >= p.rows) { return; }
+    if (!row_live(r)) { out[r] = 0.0; out2[r] = 0.0; return; }
+    let adv = b[r] - c[r];
+    let rho = clip_rho(r);
+    let bound = min(max(rho, 1.0 - p.clip), 1.0 + p.clip);
+    let surrogate = min(rho * adv, bound * adv);
+    out[r] = row_scale(r) * (-surrogate + p.c_v * adv * adv);
+    out2[r] = select(0.0, 1.0, clip_binds(rho, adv));
+}
+
+// Inverts pg_clip_forward (advantage detached in the surrogate):
+//   dlogp [B, U] = −scale·mask·ρ·A in column a where the clip does not bind, 0 elsewhere
+//   dvalue [B]   = −2·scale·mask·c_v·A
+//   a = logp, b = G, c = value, act = a, old = old logp, out = dlogp [B, U], out2 = dvalue [B]
+@compute @workgroup_size(64)
+fn pg_clip_backward(@builtin(global_invocation_id) gid: vec3<u32>,
+                    @builtin(num_workgroups) nwg: vec3<u32>) {
+    let r = row_id(gid, nwg);
+    if (r >= p.rows) { return; }
+    let live = row_live(r);
+    var d_a = 0.0;
+    var dv = 0.0;
+    if (live) {
+        let s = row_scale(r);
+        let adv = b[r] - c[r];
+        let rho = clip_rho(r);
+        if (!clip_binds(rho, adv)) { d_a = -s * rho * adv; }
+        dv = -2.0 * s * p.c_v * adv;
+    }
+    let at = min(act[r], p.cols - 1u);
+    for (var u = 0u; u < p.cols; u += 1u) {
+        out[r * p.cols + u] = select(0.0, d_a, u == at);
+    }
+    out2[r] = dv;
 }

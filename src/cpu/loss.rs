@@ -282,3 +282,121 @@ pub fn pg_backward<R: Real>(
         }
     }
 }
+
+// ---------------------------------------------------------------- clipped surrogate (PPO)
+
+/// One row's clipped surrogate: (ρ, clipped) with ρ = exp(logp[a] − old[a]); `clipped` when the
+/// clip binds (A > 0 and ρ > 1 + ε, or A < 0 and ρ < 1 − ε), which leaves the row no policy
+/// gradient.
+fn pg_clip_ratio<R: Real>(lp: R, old: R, adv: R, clip: R) -> (R, bool) {
+    let rho = (lp - old).exp();
+    let clipped =
+        (adv > R::zero() && rho > R::one() + clip) || (adv < R::zero() && rho < R::one() - clip);
+    (rho, clipped)
+}
+
+/// l [B] = scale·mask·(−min(ρ·A, clamp(ρ, 1 − ε, 1 + ε)·A) + c_v·A²), PPO's clipped surrogate
+/// with A = G − b detached and ρ = exp(logp[a] − old[a]) the ratio of the current policy to the
+/// one that sampled a; clipped [B] (written) = 1 on a live row where the clip binds, else 0.
+/// logp, old [B, U] (log-softmax outputs), action a [B], ret G [B], value b [B], mask [B]?,
+/// ε = `clip` > 0. With logp = old every ρ is 1 and l is [`pg_forward`]'s.
+#[allow(clippy::too_many_arguments)]
+pub fn pg_clip_forward<R: Real>(
+    logp: &[R],
+    old: &[R],
+    action: &[u32],
+    ret: &[R],
+    value: &[R],
+    mask: Option<&[R]>,
+    loss: &mut [R],
+    clipped: &mut [R],
+    rows: usize,
+    cols: usize,
+    scale: R,
+    c_v: R,
+    clip: R,
+) {
+    assert!(cols >= 1, "loss::pg_clip_forward: U must be at least 1");
+    check_rows(
+        "pg_clip_forward",
+        rows,
+        &[
+            ("logp / U", logp.len() / cols),
+            ("old / U", old.len() / cols),
+            ("action", action.len()),
+            ("ret", ret.len()),
+            ("value", value.len()),
+            ("loss", loss.len()),
+            ("clipped", clipped.len()),
+        ],
+        mask,
+    );
+    for r in 0..rows {
+        (loss[r], clipped[r]) = match row_scale(scale, mask, r) {
+            None => (R::zero(), R::zero()),
+            Some(s) => {
+                let adv = ret[r] - value[r];
+                let i = r * cols + action_col(action[r], cols);
+                let (rho, c) = pg_clip_ratio(logp[i], old[i], adv, clip);
+                let bound = rho.max(R::one() - clip).min(R::one() + clip);
+                let surrogate = (rho * adv).min(bound * adv);
+                let flag = if c { R::one() } else { R::zero() };
+                (s * (-surrogate + c_v * adv * adv), flag)
+            }
+        };
+    }
+}
+
+/// Inverts [`pg_clip_forward`] (advantage detached in the surrogate):
+///   dlogp [B, U] = −scale·mask·ρ·A in column a where the clip does not bind, 0 elsewhere
+///                  (written, every column)
+///   dvalue [B]   = −2·scale·mask·c_v·A                                        (written)
+#[allow(clippy::too_many_arguments)]
+pub fn pg_clip_backward<R: Real>(
+    logp: &[R],
+    old: &[R],
+    action: &[u32],
+    ret: &[R],
+    value: &[R],
+    mask: Option<&[R]>,
+    dlogp: &mut [R],
+    dvalue: &mut [R],
+    rows: usize,
+    cols: usize,
+    scale: R,
+    c_v: R,
+    clip: R,
+) {
+    assert!(cols >= 1, "loss::pg_clip_backward: U must be at least 1");
+    check_rows(
+        "pg_clip_backward",
+        rows,
+        &[
+            ("logp / U", logp.len() / cols),
+            ("old / U", old.len() / cols),
+            ("dlogp / U", dlogp.len() / cols),
+            ("action", action.len()),
+            ("ret", ret.len()),
+            ("value", value.len()),
+            ("dvalue", dvalue.len()),
+        ],
+        mask,
+    );
+    for r in 0..rows {
+        let row = &mut dlogp[r * cols..(r + 1) * cols];
+        row.fill(R::zero());
+        match row_scale(scale, mask, r) {
+            None => dvalue[r] = R::zero(),
+            Some(s) => {
+                let adv = ret[r] - value[r];
+                let a = action_col(action[r], cols);
+                let i = r * cols + a;
+                let (rho, clipped) = pg_clip_ratio(logp[i], old[i], adv, clip);
+                if !clipped {
+                    row[a] = -s * rho * adv;
+                }
+                dvalue[r] = R::lit(-2.0) * s * c_v * adv;
+            }
+        }
+    }
+}

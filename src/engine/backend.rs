@@ -810,6 +810,43 @@ pub trait Backend {
         c_v: f32,
     );
 
+    /// loss [B] = scale · mask · (−min(ρA, clamp(ρ, 1 − ε, 1 + ε)A) + c_v A²), A = G − b
+    /// detached, ρ = exp(logp[a] − old[a]) (PPO's clipped surrogate); clipped [B] = 1 on a live
+    /// row where the clip binds, else 0 (both written).
+    fn pg_clip_forward(
+        &self,
+        logp: &Self::Buf,
+        old: &Self::Buf,
+        action: &Self::Buf,
+        ret: &Self::Buf,
+        value: &Self::Buf,
+        mask: Option<&Self::Buf>,
+        loss: &Self::Buf,
+        clipped: &Self::Buf,
+        rows: usize,
+        cols: usize,
+        scale: f32,
+        c_v: f32,
+        clip: f32,
+    );
+    /// dlogp [B, U], dvalue [B] of [`Backend::pg_clip_forward`] (written).
+    fn pg_clip_backward(
+        &self,
+        logp: &Self::Buf,
+        old: &Self::Buf,
+        action: &Self::Buf,
+        ret: &Self::Buf,
+        value: &Self::Buf,
+        mask: Option<&Self::Buf>,
+        dlogp: &Self::Buf,
+        dvalue: &Self::Buf,
+        rows: usize,
+        cols: usize,
+        scale: f32,
+        c_v: f32,
+        clip: f32,
+    );
+
     /// g [T, B] = discounted returns of r [T, B] (time-major): g[T−1] = r[T−1],
     /// g[t] = r[t] + γ·cont[t+1]·g[t+1] (cont [T, B]: 1 where the row's agent at t+1 continues
     /// the one at t).
@@ -2047,6 +2084,88 @@ impl Backend for CpuBackend {
             )
         })
     }
+    fn pg_clip_forward(
+        &self,
+        logp: &CpuBuf,
+        old: &CpuBuf,
+        action: &CpuBuf,
+        ret: &CpuBuf,
+        value: &CpuBuf,
+        mask: Option<&CpuBuf>,
+        loss: &CpuBuf,
+        clipped: &CpuBuf,
+        rows: usize,
+        cols: usize,
+        scale: f32,
+        c_v: f32,
+        clip: f32,
+    ) {
+        let m = opt(mask);
+        cpu_call!(
+            [logp, old, action, ret, value, &m],
+            [loss, clipped],
+            |r, o| {
+                let [l, c] = o else { unreachable!() };
+                let a = bytemuck::cast_slice(r[2]);
+                cpu::loss::pg_clip_forward(
+                    r[0],
+                    r[1],
+                    a,
+                    r[3],
+                    r[4],
+                    mask.map(|_| r[5]),
+                    l,
+                    c,
+                    rows,
+                    cols,
+                    scale,
+                    c_v,
+                    clip,
+                )
+            }
+        )
+    }
+    fn pg_clip_backward(
+        &self,
+        logp: &CpuBuf,
+        old: &CpuBuf,
+        action: &CpuBuf,
+        ret: &CpuBuf,
+        value: &CpuBuf,
+        mask: Option<&CpuBuf>,
+        dlogp: &CpuBuf,
+        dvalue: &CpuBuf,
+        rows: usize,
+        cols: usize,
+        scale: f32,
+        c_v: f32,
+        clip: f32,
+    ) {
+        let m = opt(mask);
+        cpu_call!(
+            [logp, old, action, ret, value, &m],
+            [dlogp, dvalue],
+            |r, o| {
+                let [dl, dv] = o else { unreachable!() };
+                let a = bytemuck::cast_slice(r[2]);
+                cpu::loss::pg_clip_backward(
+                    r[0],
+                    r[1],
+                    a,
+                    r[3],
+                    r[4],
+                    mask.map(|_| r[5]),
+                    dl,
+                    dv,
+                    rows,
+                    cols,
+                    scale,
+                    c_v,
+                    clip,
+                )
+            }
+        )
+    }
 
     fn discounted_returns(
         &self,
@@ -2591,6 +2710,48 @@ impl Backend for GpuBackend {
     ) {
         gpu::loss::pg_backward(
             &self.gpu, action, ret, value, mask, dlogp, dvalue, rows, cols, scale, c_v,
+        )
+    }
+    fn pg_clip_forward(
+        &self,
+        logp: &GpuBuf,
+        old: &GpuBuf,
+        action: &GpuBuf,
+        ret: &GpuBuf,
+        value: &GpuBuf,
+        mask: Option<&GpuBuf>,
+        loss: &GpuBuf,
+        clipped: &GpuBuf,
+        rows: usize,
+        cols: usize,
+        scale: f32,
+        c_v: f32,
+        clip: f32,
+    ) {
+        gpu::loss::pg_clip_forward(
+            &self.gpu, logp, old, action, ret, value, mask, loss, clipped, rows, cols, scale, c_v,
+            clip,
+        )
+    }
+    fn pg_clip_backward(
+        &self,
+        logp: &GpuBuf,
+        old: &GpuBuf,
+        action: &GpuBuf,
+        ret: &GpuBuf,
+        value: &GpuBuf,
+        mask: Option<&GpuBuf>,
+        dlogp: &GpuBuf,
+        dvalue: &GpuBuf,
+        rows: usize,
+        cols: usize,
+        scale: f32,
+        c_v: f32,
+        clip: f32,
+    ) {
+        gpu::loss::pg_clip_backward(
+            &self.gpu, logp, old, action, ret, value, mask, dlogp, dvalue, rows, cols, scale, c_v,
+            clip,
         )
     }
 

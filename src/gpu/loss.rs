@@ -13,6 +13,7 @@ struct Params {
     has_weight: u32,
     scale: f32,
     c_v: f32,
+    clip: f32,
 }
 
 const WG: u32 = 64;
@@ -25,6 +26,7 @@ fn params(rows: usize, cols: usize, mask: Option<&GpuBuf>, weight: bool, scale: 
         has_weight: weight as u32,
         scale,
         c_v: 0.0,
+        clip: 0.0,
     }
 }
 
@@ -285,5 +287,146 @@ pub fn pg_backward(
             rw(dvalue),
         ],
         grid_for(rows, WG),
+    );
+}
+
+/// The clipped surrogate's bindings, shared by its forward and backward: logp, ret, value,
+/// mask, action, out, out2, old.
+#[allow(clippy::too_many_arguments)]
+fn dispatch_pg_clip(
+    g: &Gpu,
+    entry: &'static str,
+    logp: &GpuBuf,
+    old: &GpuBuf,
+    action: &GpuBuf,
+    ret: &GpuBuf,
+    value: &GpuBuf,
+    mask: Option<&GpuBuf>,
+    out: (&GpuBuf, usize),
+    out2: &GpuBuf,
+    rows: usize,
+    cols: usize,
+    scale: f32,
+    c_v: f32,
+    clip: f32,
+) {
+    assert!(cols >= 1, "loss::{entry}: U must be at least 1");
+    check(
+        entry,
+        rows,
+        &[
+            ("logp", Some(logp), cols),
+            ("old", Some(old), cols),
+            ("action", Some(action), 1),
+            ("ret", Some(ret), 1),
+            ("value", Some(value), 1),
+            ("mask", mask, 1),
+            ("out", Some(out.0), out.1),
+            ("out2", Some(out2), 1),
+        ],
+    );
+    if rows == 0 {
+        return;
+    }
+    let p = Params {
+        c_v,
+        clip,
+        ..params(rows, cols, mask, false, scale)
+    };
+    let m = mask.unwrap_or(ret);
+    g.dispatch(
+        "loss",
+        entry,
+        &[],
+        &p,
+        &[
+            r(logp),
+            r(ret),
+            r(value),
+            r(m),
+            r(action),
+            rw(out.0),
+            rw(out2),
+            r(old),
+        ],
+        grid_for(rows, WG),
+    );
+}
+
+/// l [B] = scale·mask·(−min(ρ·A, clamp(ρ, 1 − ε, 1 + ε)·A) + c_v·A²), A = G − b detached and
+/// ρ = exp(logp[a] − old[a]); clipped [B] = 1 on a live row where the clip binds, else 0 (both
+/// written). logp, old [B, U], action a [B] u32, ret G [B], value b [B], mask [B]?, ε = `clip`.
+#[allow(clippy::too_many_arguments)]
+pub fn pg_clip_forward(
+    g: &Gpu,
+    logp: &GpuBuf,
+    old: &GpuBuf,
+    action: &GpuBuf,
+    ret: &GpuBuf,
+    value: &GpuBuf,
+    mask: Option<&GpuBuf>,
+    loss: &GpuBuf,
+    clipped: &GpuBuf,
+    rows: usize,
+    cols: usize,
+    scale: f32,
+    c_v: f32,
+    clip: f32,
+) {
+    dispatch_pg_clip(
+        g,
+        "pg_clip_forward",
+        logp,
+        old,
+        action,
+        ret,
+        value,
+        mask,
+        (loss, 1),
+        clipped,
+        rows,
+        cols,
+        scale,
+        c_v,
+        clip,
+    );
+}
+
+/// Inverts [`pg_clip_forward`] (advantage detached in the surrogate):
+///   dlogp [B, U] = −scale·mask·ρ·A in column a where the clip does not bind, 0 elsewhere
+///   dvalue [B]   = −2·scale·mask·c_v·A                                  (both written)
+#[allow(clippy::too_many_arguments)]
+pub fn pg_clip_backward(
+    g: &Gpu,
+    logp: &GpuBuf,
+    old: &GpuBuf,
+    action: &GpuBuf,
+    ret: &GpuBuf,
+    value: &GpuBuf,
+    mask: Option<&GpuBuf>,
+    dlogp: &GpuBuf,
+    dvalue: &GpuBuf,
+    rows: usize,
+    cols: usize,
+    scale: f32,
+    c_v: f32,
+    clip: f32,
+) {
+    dispatch_pg_clip(
+        g,
+        "pg_clip_backward",
+        logp,
+        old,
+        action,
+        ret,
+        value,
+        mask,
+        (dlogp, cols),
+        dvalue,
+        rows,
+        cols,
+        scale,
+        c_v,
+        clip,
     );
 }
