@@ -360,6 +360,30 @@ fn reinforce_matches_between_backends() {
     let _ = std::fs::remove_file(&path);
     assert_rows_close("tj_medium, two groups", &rows, &REINFORCE_LOSSES, 1e-3);
     assert_rows_close("tj_medium, two groups", &rows, &grads_keys(&rows[0]), 1e-3);
+
+    // PPO's clipped surrogate over two groups and two passes: the stored log-probs, the ratios
+    // and the clip agree (a tight clip, so that some rows leave it in this one iteration).
+    let text = std::fs::read_to_string(repo("configs/smoke/tj_medium.toml"))
+        .unwrap()
+        .replace(
+            "minibatch_envs = 64",
+            "minibatch_envs = 64\nupdate_envs = 32\nupdate_epochs = 2\npg_clip = 0.02",
+        );
+    let path = tmp("reinforce_matches_between_backends-ppo.toml");
+    std::fs::write(&path, text).unwrap();
+    let rows = first_rows_on_both(
+        path.to_str().unwrap(),
+        "reinforce_matches_between_backends-ppo",
+        64 * 12,
+    )
+    .expect("the adapter found above");
+    let _ = std::fs::remove_file(&path);
+    let name = "tj_medium, pg_clip 0.02, two groups, two passes";
+    let clipped = rows[0]["losses/clip_fraction"].as_f64().unwrap();
+    assert!(clipped > 0.0, "{name}: nothing clipped on the CPU");
+    assert_rows_close(name, &rows, &REINFORCE_LOSSES, 1e-3);
+    assert_rows_close(name, &rows, &["losses/clip_fraction"], 1e-2);
+    assert_rows_close(name, &rows, &grads_keys(&rows[0]), 1e-3);
 }
 
 /// Each baseline's whole pipeline gives the CPU's numbers on the GPU: REINFORCE on TJ (with
@@ -1678,6 +1702,118 @@ fn reinforce_update_envs_takes_a_step_per_group() {
         );
     }
     for r in [one, two, half] {
+        let _ = std::fs::remove_dir_all(&r);
+    }
+}
+
+/// PPO's clipped surrogate (`pg_clip`) and passes (`update_epochs`): one group's one pass at
+/// ρ = 1 trains exactly as plain REINFORCE; held parameters keep every ratio at 1 over groups
+/// and passes, so nothing is clipped and the losses are the single pass's; a run whose later
+/// groups and passes move the policy clips some rows; the Adam counter and the plan count the
+/// passes.
+#[test]
+fn reinforce_pg_clip_is_reinforce_on_policy_and_clips_stale_passes() {
+    let be = CpuBackend::new();
+    let base = std::fs::read_to_string(repo("configs/smoke/tj_medium.toml"))
+        .unwrap()
+        .replace("log_every = 20", "log_every = 1")
+        .replace("\nenvs = 64", "\nenvs = 8");
+    assert!(
+        base.contains("minibatch_envs = 64"),
+        "the smoke config sets minibatch_envs"
+    );
+    let iters = 3u64;
+    let run = |name: &str, keys: &str, lr: f64| {
+        let text = base
+            .replace(
+                "minibatch_envs = 64",
+                &format!("minibatch_envs = 64\n{keys}"),
+            )
+            .replace("lr_actor = 3e-3", &format!("lr_actor = {lr:e}"));
+        let (run, cfg) = train_config_text(&be, name, &text, iters * 8 * 12);
+        let _ = std::fs::remove_file(&cfg);
+        let rows = read_jsonl(&run.join("metrics.jsonl")).unwrap();
+        assert_eq!(rows.len() as u64, iters, "{name}: a row per iteration");
+        (run, rows)
+    };
+    let get = |r: &Row, k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k}: {:?}", r[k]));
+    let clip_fraction = |rows: &[Row]| -> Vec<f64> {
+        rows.iter()
+            .map(|r| get(r, "losses/clip_fraction"))
+            .collect()
+    };
+
+    // On policy: the parameters are plain REINFORCE's bit for bit (the surrogate's gradient at
+    // ρ = 1 is pg's), the rows too apart from the policy loss's value (−A against −A·log π).
+    let (plain, plain_rows) = run("ppo-plain", "", 3e-3);
+    let (on, on_rows) = run("ppo-on-policy", "pg_clip = 0.2", 3e-3);
+    assert_same_file(
+        "pg_clip = 0.2, one group, one pass",
+        &checkpoint_path(&plain),
+        &checkpoint_path(&on),
+        &["state"],
+    );
+    assert_eq!(clip_fraction(&on_rows), vec![0.0; iters as usize]);
+    for (p, o) in plain_rows.iter().zip(&on_rows) {
+        for (k, v) in p {
+            if !k.starts_with("perf/") && k != "losses/actor" {
+                assert_eq!(Some(v), o.get(k), "{k}: plain against pg_clip on policy");
+            }
+        }
+        assert!(
+            !p.contains_key("losses/clip_fraction"),
+            "plain REINFORCE logs no clip"
+        );
+        assert_ne!(
+            p["losses/actor"], o["losses/actor"],
+            "the surrogate's value"
+        );
+    }
+
+    // Parameters held (lr 1e-30): two groups × three passes see ratio 1 everywhere.
+    let (held1, held1_rows) = run("ppo-held-one", "pg_clip = 0.2", 1e-30);
+    let (held, held_rows) = run(
+        "ppo-held-passes",
+        "pg_clip = 0.2\nupdate_envs = 4\nupdate_epochs = 3",
+        1e-30,
+    );
+    assert_eq!(clip_fraction(&held_rows), vec![0.0; iters as usize]);
+    assert_eq!(
+        run_state(&held)["actor_t"],
+        iters * 2 * 3,
+        "an Adam step per group and pass"
+    );
+    assert_eq!(
+        run_state(&held)["updates"],
+        iters,
+        "iterations still count as updates"
+    );
+    let resolved = RunConfig::from_file(&held.join("config.toml")).unwrap();
+    assert_eq!(
+        resolved.reinforce_plan(),
+        (iters, iters * 6),
+        "the plan is the run"
+    );
+    for (o, h) in held1_rows.iter().zip(&held_rows) {
+        for k in ["losses/actor", "losses/controller", "losses/entropy"] {
+            assert_rounding_close(get(o, k), get(h, k), &format!("{k}: one pass against six"));
+        }
+    }
+
+    // Moving the policy between groups and passes (a large lr, eight groups, four passes)
+    // takes rows out of the clip, at a wide clip and a tight one (the two runs then differ, so
+    // their fractions are not ordered).
+    let stale = "update_envs = 1\nupdate_epochs = 4";
+    let (wide, wide_rows) = run("ppo-stale-wide", &format!("pg_clip = 0.2\n{stale}"), 3e-2);
+    let (tight, tight_rows) = run("ppo-stale-tight", &format!("pg_clip = 0.02\n{stale}"), 3e-2);
+    for (eps, rows) in [(0.2, &wide_rows), (0.02, &tight_rows)] {
+        let f = clip_fraction(rows);
+        assert!(
+            f.iter().any(|&v| v > 0.0) && f.iter().all(|&v| (0.0..1.0).contains(&v)),
+            "ε {eps}: clip fractions {f:?}"
+        );
+    }
+    for r in [plain, on, held1, held, wide, tight] {
         let _ = std::fs::remove_dir_all(&r);
     }
 }

@@ -209,6 +209,17 @@ pub struct TrainConfig {
     /// two groups (32 envs) learned, but sixteen (256 envs) collapsed both seeds that learn at 16
     /// envs (README, "More envs than the config's"), so no shipped config sets it.
     pub update_envs: usize,
+    /// PPO's ratio clip ε (0, the default: plain REINFORCE). With ε > 0 the rollout keeps the
+    /// log-probs of the policy that sampled each action, and the policy term becomes the
+    /// clipped surrogate −min(ρA, clamp(ρ, 1 − ε, 1 + ε)A), ρ = π(a)/π_old(a): the same gradient
+    /// as REINFORCE's while ρ = 1 (a single group's one pass), and none for a row whose ratio
+    /// has left the clip in the direction its advantage pushes. This is what lets the later
+    /// `update_envs` groups and `update_epochs` passes learn from episodes an older policy
+    /// sampled. PPO's usual value is 0.2.
+    pub pg_clip: f32,
+    /// Passes over each iteration's episodes (1, the default). Each pass takes the iteration's
+    /// E / G Adam steps again on the same episodes; more than one needs `pg_clip` > 0.
+    pub update_epochs: usize,
     /// Envs per minibatch of the update (activations are recomputed per minibatch; at most
     /// the group of `update_envs`).
     pub minibatch_envs: usize,
@@ -325,6 +336,8 @@ impl Default for TrainConfig {
             action_reg: 1e-3,
             save_replay: true,
             update_envs: 0,
+            pg_clip: 0.0,
+            update_epochs: 1,
             minibatch_envs: 128,
             bptt_window: 0,
             value_coef: 0.5,
@@ -514,6 +527,32 @@ impl RunConfig {
             self.env.kind()
         );
         ensure!(
+            t.pg_clip.is_finite() && (0.0..1.0).contains(&t.pg_clip),
+            "[train] pg_clip = {} must be in [0, 1) (0: plain REINFORCE; PPO's usual 0.2)",
+            t.pg_clip
+        );
+        ensure!(
+            t.update_epochs >= 1,
+            "[train] update_epochs = 0: the passes over each iteration's episodes must be ≥ 1"
+        );
+        for (key, set) in [
+            ("update_epochs", t.update_epochs != 1),
+            ("pg_clip", t.pg_clip != 0.0),
+        ] {
+            ensure!(
+                !set || reinforce,
+                "[train] {key} is REINFORCE's; {} trains with DDPG (remove it)",
+                self.env.kind()
+            );
+        }
+        ensure!(
+            t.update_epochs == 1 || t.pg_clip > 0.0,
+            "[train] update_epochs = {} passes over the same episodes with no ratio clip: every \
+             pass after the first learns from a policy it no longer is; set pg_clip (PPO's 0.2) \
+             or update_epochs = 1",
+            t.update_epochs
+        );
+        ensure!(
             t.update_envs == 0 || reinforce,
             "[train] update_envs = {} groups REINFORCE's envs; {} trains with DDPG (remove it, \
              or set replay_ratio)",
@@ -596,14 +635,16 @@ impl RunConfig {
     }
 
     /// REINFORCE's plan for a fresh run: (iterations, Adam steps) that `total_env_steps` gives at
-    /// `envs` envs, one episode of every env per iteration and E / G steps per iteration (G the
-    /// `update_envs` group, the largest divisor of E at most it; all E when 0).
+    /// `envs` envs, one episode of every env per iteration and E / G steps per pass (G the
+    /// `update_envs` group, the largest divisor of E at most it; all E when 0), `update_epochs`
+    /// passes per iteration.
     pub fn reinforce_plan(&self) -> (u64, u64) {
         let t = &self.train;
         let e = t.envs.max(1);
         let per_iter = (e * self.env.spec().episode_len as usize).max(1) as u64;
         let iterations = t.total_env_steps.div_ceil(per_iter);
-        (iterations, iterations * (e / t.update_group(e)) as u64)
+        let per_iteration = (e / t.update_group(e) * t.update_epochs) as u64;
+        (iterations, iterations * per_iteration)
     }
 
     /// The algorithm the env's action space implies.
@@ -765,6 +806,26 @@ mod tests {
                 "[env]\nkind = \"predator_prey\"\n[train]\nupdate_envs = 16\n",
                 ["update_envs", "DDPG"],
             ),
+            (
+                "[env]\nkind = \"coop_nav\"\n[train]\npg_clip = 0.2\n",
+                ["pg_clip", "DDPG"],
+            ),
+            (
+                "[env]\nkind = \"coop_nav\"\n[train]\nupdate_epochs = 2\npg_clip = 0.2\n",
+                ["update_epochs", "DDPG"],
+            ),
+            (
+                "[env]\nkind = \"tj_medium\"\n[train]\nupdate_epochs = 2\n",
+                ["update_epochs = 2", "pg_clip"],
+            ),
+            (
+                "[env]\nkind = \"tj_medium\"\n[train]\npg_clip = 1.0\n",
+                ["pg_clip = 1", "[0, 1)"],
+            ),
+            (
+                "[env]\nkind = \"tj_medium\"\n[train]\nupdate_epochs = 0\n",
+                ["update_epochs = 0", "≥ 1"],
+            ),
         ] {
             let msg = format!("{:#}", RunConfig::parse(bad, "bad.toml").unwrap_err());
             assert!(
@@ -772,8 +833,11 @@ mod tests {
                 "{msg}"
             );
         }
-        let tj = "[env]\nkind = \"tj_medium\"\n[train]\nupdate_envs = 16\n";
+        let tj = "[env]\nkind = \"tj_medium\"\n[train]\nupdate_envs = 16\npg_clip = 0.2\n\
+                  update_epochs = 3\nenvs = 64\ntotal_env_steps = 7680\n";
         let c = RunConfig::parse(tj, "t.toml").unwrap();
         assert_eq!(RunConfig::parse(&c.to_toml(), "back.toml").unwrap(), c);
+        // 7 680 env-steps of 64 envs × 60 steps: 2 iterations of 4 groups × 3 passes.
+        assert_eq!(c.reinforce_plan(), (2, 24));
     }
 }

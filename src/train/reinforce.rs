@@ -7,7 +7,9 @@
 //! −(G − b)·log π(a) + c_v (G − b)² − c_ent H(π), summed over the active car-steps and divided
 //! by the T·G·N slot-steps of its group of G envs, is backpropagated; the controller learns from
 //! its own labels; one Adam step per group (`update_envs`; by default one group of all E envs,
-//! one step per iteration).
+//! one step per iteration), `update_epochs` passes over the episodes. With `pg_clip` = ε > 0 the
+//! rollout also keeps the sampling policy's log-probs and the policy term is PPO's clipped
+//! surrogate −min(ρA, clamp(ρ, 1 − ε, 1 + ε)A), ρ = π(a)/π_old(a).
 
 use anyhow::Result;
 
@@ -35,8 +37,8 @@ pub fn step_warning(cfg: &RunConfig) -> Option<String> {
         format!(
             "warning: {} env-steps at {} envs make {iterations} iterations (one {}-step episode \
              of every env each) and {steps} Adam steps, too few to learn much; raise \
-             --total-env-steps with --envs (or set [train] update_envs, whose later groups \
-             learn from stale episodes: README, How training works)",
+             --total-env-steps with --envs, or split each iteration into Adam steps with \
+             [train] update_envs and pg_clip (README, How training works)",
             t.total_env_steps,
             t.envs,
             cfg.env.spec().episode_len
@@ -99,6 +101,9 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let mask = z(steps * plane(1), "ro.mask");
     let acts = z(steps * plane(1), "ro.actions");
     let rew = z(steps * plane(1), "ro.reward");
+    // The sampling policy's log-probs [T, B, U], for the clipped surrogate only.
+    let ppo = tc.pg_clip > 0.0;
+    let old_logp = ppo.then(|| z(steps * plane(u), "ro.logp_old"));
     let ret = z(steps * plane(1), "ro.return");
     let lists_st: [B::Buf; 4] = [
         z(steps * plane(k), "ro.n1_idx"),
@@ -154,6 +159,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             mask: z(rb, "up.mask"),
             act: z(rb, "up.act"),
             ret: z(rb, "up.ret"),
+            old: ppo.then(|| z(rb * u, "up.logp_old")),
             lists: [
                 z(rb * k, "up.n1_idx"),
                 z(rb, "up.n1_count"),
@@ -176,13 +182,16 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let dh_ent = z(rb, "up.dh_ent");
     let dlogit = z(rb, "up.dlogit");
     let loss = z(rb, "up.loss");
+    let clipped = z(rb, "up.clipped");
     let loss_one = be.zeros(1, "loss_one");
-    // Sums since the last row: policy loss, entropy, controller loss, pre-clip gradient norm.
-    let loss_acc = be.zeros(4 * ALIGN, "loss_acc");
+    // Sums since the last row: policy loss, entropy, controller loss, pre-clip gradient norm,
+    // and for the clipped surrogate the clipped car-steps and the active ones.
+    let loss_acc = be.zeros(6 * ALIGN, "loss_acc");
     let rew_acc = be.zeros(1, "reward_acc");
     // Each group's loss is its mean over its T·group·N slot-steps.
     let scale = 1.0 / (steps * group * n) as f32;
     let groups = e / group;
+    let epochs = tc.update_epochs;
 
     let mut iters_since_log = 0u64;
     let mut steps_since_log = 0u64;
@@ -226,6 +235,9 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 let lists = method_lists(method, env.lists(), empty_roll.lists());
                 actor.forward_inference(be, &obs_t, h_t, &lists, gate, &mut roll);
             }
+            if let Some(old) = &old_logp {
+                be.log_softmax_forward(&roll.y, &at(old, u), rows, u);
+            }
             let act_t = at(&acts, 1);
             let key = [tc.seed, stream::POLICY, iter, t as u32];
             be.categorical_sample(&roll.y, &act_t, rows, u, key, 0);
@@ -244,12 +256,23 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be.mul(scale, &rew, steps * plane(1));
         }
         be.discounted_returns(&rew, &keep, &ret, steps, plane(1), tc.gamma);
+        if ppo {
+            // The active car-steps (padding rows hold mask 0), once per pass: the clip
+            // fraction's denominator.
+            be.sum_rows(&mask, &loss_one, steps * plane(1), 1);
+            be.add(
+                &loss_one,
+                &be.slice(&loss_acc, 5 * ALIGN, 1),
+                1,
+                epochs as f32,
+            );
+        }
         st.env_steps += (steps * e) as u64;
         steps_since_log += (steps * e) as u64;
         ctx.bar.set_position(st.env_steps);
 
         // ---------------------------------------------------------------- update
-        for e0 in (0..e).step_by(mbe) {
+        for e0 in (0..epochs).flat_map(|_| (0..e).step_by(mbe)) {
             let last_of_group = (e0 + mbe).is_multiple_of(group);
             let r = rb;
             // Views of step t for this minibatch's rows (width w per row).
@@ -271,6 +294,9 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                         (&ret, &m.ret, 1),
                     ] {
                         be.copy(&view(src, t, w), dst);
+                    }
+                    if let (Some(src), Some(dst)) = (&old_logp, &m.old) {
+                        be.copy(&view(src, t, u), dst);
                     }
                     if k > 0 {
                         for ((src, dst), w) in lists_st.iter().zip(&m.lists).zip([k, 1, k, 1]) {
@@ -296,32 +322,68 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     let (mask_t, act_t, ret_t) = (&m.mask, &m.act, &m.ret);
                     let value = a.value.as_ref().expect("value head");
                     be.log_softmax_forward(&a.y, &sub(&logp, u), r, u);
-                    be.pg_forward(
-                        &sub(&logp, u),
-                        act_t,
-                        ret_t,
-                        value,
-                        Some(mask_t),
-                        &sub(&loss, 1),
-                        r,
-                        u,
-                        scale,
-                        tc.value_coef,
-                    );
+                    if let Some(old) = &m.old {
+                        let (lp, old) = (&sub(&logp, u), &sub(old, u));
+                        be.pg_clip_forward(
+                            lp,
+                            old,
+                            act_t,
+                            ret_t,
+                            value,
+                            Some(mask_t),
+                            &sub(&loss, 1),
+                            &sub(&clipped, 1),
+                            r,
+                            u,
+                            scale,
+                            tc.value_coef,
+                            tc.pg_clip,
+                        );
+                        be.sum_rows(&sub(&clipped, 1), &loss_one, r, 1);
+                        be.add(&loss_one, &be.slice(&loss_acc, 4 * ALIGN, 1), 1, 1.0);
+                        be.pg_clip_backward(
+                            lp,
+                            old,
+                            act_t,
+                            ret_t,
+                            value,
+                            Some(mask_t),
+                            &sub(&dlogp, u),
+                            &sub(&dvalue, 1),
+                            r,
+                            u,
+                            scale,
+                            tc.value_coef,
+                            tc.pg_clip,
+                        );
+                    } else {
+                        be.pg_forward(
+                            &sub(&logp, u),
+                            act_t,
+                            ret_t,
+                            value,
+                            Some(mask_t),
+                            &sub(&loss, 1),
+                            r,
+                            u,
+                            scale,
+                            tc.value_coef,
+                        );
+                        be.pg_backward(
+                            act_t,
+                            ret_t,
+                            value,
+                            Some(mask_t),
+                            &sub(&dlogp, u),
+                            &sub(&dvalue, 1),
+                            r,
+                            u,
+                            scale,
+                            tc.value_coef,
+                        );
+                    }
                     be.sum_rows(&sub(&loss, 1), &loss_one, r, 1);
                     be.add(&loss_one, &be.slice(&loss_acc, 0, 1), 1, 1.0);
-                    be.pg_backward(
-                        act_t,
-                        ret_t,
-                        value,
-                        Some(mask_t),
-                        &sub(&dlogp, u),
-                        &sub(&dvalue, 1),
-                        r,
-                        u,
-                        scale,
-                        tc.value_coef,
-                    );
                     be.log_softmax_backward(&sub(&logp, u), &sub(&dlogp, u), &sub(&dy, u), r, u);
                     // Entropy bonus: L −= c_ent · H over active rows.
                     be.entropy_forward(&a.y, &sub(&loss, 1), r, u);
@@ -416,7 +478,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             let dt = t_log.elapsed().as_secs_f64();
             let it = iters_since_log.max(1) as f64;
             // Adam steps since the last row (the losses are sums of each group's means).
-            let steps_taken = it * groups as f64;
+            let steps_taken = it * (groups * epochs) as f64;
             let comm_total = comm_overhead(method, &c);
             let success = if stats.episodes == 0 {
                 f64::NAN
@@ -440,7 +502,10 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 ("comm/overhead_1e5_bits", comm_total),
                 ("comm/opening_rate", c.opening_rate),
                 ("losses/actor", la[0] as f64 / steps_taken),
-                ("losses/entropy", la[1] as f64 / it / (steps * rows) as f64),
+                (
+                    "losses/entropy",
+                    la[1] as f64 / (it * epochs as f64) / (steps * rows) as f64,
+                ),
                 ("losses/controller", la[2] as f64 / steps_taken),
                 ("losses/actor_grad_norm", la[3] as f64 / steps_taken),
                 (
@@ -451,6 +516,9 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 ("perf/dispatches_per_update", per_update.0),
                 ("perf/bytes_read_back_per_update", per_update.1),
             ];
+            if ppo {
+                row.push(("losses/clip_fraction", la[4] as f64 / la[5] as f64));
+            }
             row.extend(grads);
             ctx.log(row)?;
             be.clear(&loss_acc);
@@ -480,6 +548,8 @@ struct MbStep<B: Backend> {
     mask: B::Buf,
     act: B::Buf,
     ret: B::Buf,
+    /// The sampling policy's log-probs (the clipped surrogate only).
+    old: Option<B::Buf>,
     lists: [B::Buf; 4],
 }
 
