@@ -1504,27 +1504,33 @@ fn ddpg_plan_counts_a_runs_updates_and_warns_of_still_targets() {
 }
 
 /// REINFORCE's plan and its warning: the shipped TJ medium config makes 1 303 iterations of its
-/// 20 M env-steps at its 256 envs (one Adam step each, no warning) and 82 at `--envs 4096`, which
-/// warns; `update_envs = 256` there takes 1 312 steps in those 82 iterations (no warning), and a
-/// group size that does not divide E takes the largest divisor below it.
+/// 20 M env-steps at its 256 envs (one Adam step each, its `update_envs` being its envs) and 82
+/// at `--envs 4096`, which take 1 312 steps (16 groups each; no warning); without `update_envs`
+/// those 82 iterations are 82 steps, which warns; a group size that does not divide E takes the
+/// largest divisor below it, and passes multiply the steps.
 #[test]
 fn reinforce_plan_counts_its_steps_and_warns_of_few() {
     use ac2c_gpu::train::reinforce::step_warning;
     let mut tj = RunConfig::from_file(&repo("configs/tj_medium.toml")).unwrap();
+    assert_eq!((tj.train.update_envs, tj.train.envs), (256, 256));
     assert_eq!(tj.reinforce_plan(), (1303, 1303));
     assert_eq!(step_warning(&tj), None);
     tj.train.envs = 4096;
+    assert_eq!(tj.reinforce_plan(), (82, 82 * 16));
+    assert_eq!(step_warning(&tj), None);
+    tj.train.update_envs = 0;
     assert_eq!(tj.reinforce_plan(), (82, 82));
-    let w = step_warning(&tj).expect("a warning at 4096 envs");
+    let w = step_warning(&tj).expect("a warning at 4096 envs in one group");
     assert!(
         w.contains("82 iterations")
             && w.contains("82 Adam steps")
             && w.contains("--total-env-steps"),
         "{w}"
     );
-    tj.train.update_envs = 256;
-    assert_eq!(tj.reinforce_plan(), (82, 82 * 16));
+    tj.train.update_epochs = 3;
+    assert_eq!(tj.reinforce_plan(), (82, 82 * 3), "a step per pass");
     assert_eq!(step_warning(&tj), None);
+    tj.train.update_epochs = 1;
     tj.train.update_envs = 300;
     assert_eq!(
         tj.reinforce_plan(),
