@@ -299,7 +299,8 @@ fn pg_clip_ratio<R: Real>(lp: R, old: R, adv: R, clip: R) -> (R, bool) {
 /// with A = G − b detached and ρ = exp(logp[a] − old[a]) the ratio of the current policy to the
 /// one that sampled a; clipped [B] (written) = 1 on a live row where the clip binds, else 0.
 /// logp, old [B, U] (log-softmax outputs), action a [B], ret G [B], value b [B], mask [B]?,
-/// ε = `clip` > 0. With logp = old every ρ is 1 and l is [`pg_forward`]'s.
+/// ε = `clip` > 0. With logp = old every ρ is 1: the gradients are [`pg_backward`]'s, the loss
+/// −A + c_v·A² where pg's is −A·logp[a] + c_v·A² (scaled).
 #[allow(clippy::too_many_arguments)]
 pub fn pg_clip_forward<R: Real>(
     logp: &[R],

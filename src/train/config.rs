@@ -205,14 +205,18 @@ pub struct TrainConfig {
     /// slot-steps, and each group takes one Adam step with the parameters the previous group
     /// left: so a run makes E / G steps per iteration, the same number of steps per env-step at
     /// any `--envs`. Groups after the first learn from episodes sampled by parameters up to
-    /// E / G − 1 steps older, with no importance weights or ratio clip: on TJ medium's CPU config
-    /// two groups (32 envs) learned, but sixteen (256 envs) collapsed both seeds that learn at 16
-    /// envs (README, "More envs than the config's"), so no shipped config sets it.
+    /// E / G − 1 steps older. Without `pg_clip` there are no importance weights: on TJ medium's
+    /// CPU config two groups (32 envs) learned, but sixteen (256 envs) collapsed both seeds that
+    /// learn at 16 envs; with `pg_clip = 0.2` sixteen learned (README, "More envs than the
+    /// config's"). The TJ configs set it to their own envs, with `pg_clip`.
     pub update_envs: usize,
     /// PPO's ratio clip ε (0, the default: plain REINFORCE). With ε > 0 the rollout keeps the
     /// log-probs of the policy that sampled each action, and the policy term becomes the
     /// clipped surrogate −min(ρA, clamp(ρ, 1 − ε, 1 + ε)A), ρ = π(a)/π_old(a): the same gradient
-    /// as REINFORCE's while ρ = 1 (a single group's one pass), and none for a row whose ratio
+    /// as REINFORCE's while ρ = 1 (a single group's one pass: exactly 1 where the rollout's and
+    /// the update's products round alike, as on the CPU configs, checked bit for bit; on a GPU
+    /// the ratio can differ from 1 by rounding, and an AC2C gate within rounding of its
+    /// threshold can flip), and none for a row whose ratio
     /// has left the clip in the direction its advantage pushes. This is what lets the later
     /// `update_envs` groups and `update_epochs` passes learn from episodes an older policy
     /// sampled. PPO's usual value is 0.2.
@@ -527,6 +531,27 @@ impl RunConfig {
             self.env.kind()
         );
         ensure!(
+            t.update_envs == 0 || reinforce,
+            "[train] update_envs = {} groups REINFORCE's envs; {} trains with DDPG (remove it, \
+             or set replay_ratio)",
+            t.update_envs,
+            self.env.kind()
+        );
+        for (key, value, set) in [
+            (
+                "update_epochs",
+                t.update_epochs.to_string(),
+                t.update_epochs != 1,
+            ),
+            ("pg_clip", t.pg_clip.to_string(), t.pg_clip != 0.0),
+        ] {
+            ensure!(
+                !set || reinforce,
+                "[train] {key} = {value} is REINFORCE's; {} trains with DDPG (remove it)",
+                self.env.kind()
+            );
+        }
+        ensure!(
             t.pg_clip.is_finite() && (0.0..1.0).contains(&t.pg_clip),
             "[train] pg_clip = {} must be in [0, 1) (0: plain REINFORCE; PPO's usual 0.2)",
             t.pg_clip
@@ -535,29 +560,12 @@ impl RunConfig {
             t.update_epochs >= 1,
             "[train] update_epochs = 0: the passes over each iteration's episodes must be ≥ 1"
         );
-        for (key, set) in [
-            ("update_epochs", t.update_epochs != 1),
-            ("pg_clip", t.pg_clip != 0.0),
-        ] {
-            ensure!(
-                !set || reinforce,
-                "[train] {key} is REINFORCE's; {} trains with DDPG (remove it)",
-                self.env.kind()
-            );
-        }
         ensure!(
             t.update_epochs == 1 || t.pg_clip > 0.0,
             "[train] update_epochs = {} passes over the same episodes with no ratio clip: every \
              pass after the first learns from a policy it no longer is; set pg_clip (PPO's 0.2) \
              or update_epochs = 1",
             t.update_epochs
-        );
-        ensure!(
-            t.update_envs == 0 || reinforce,
-            "[train] update_envs = {} groups REINFORCE's envs; {} trains with DDPG (remove it, \
-             or set replay_ratio)",
-            t.update_envs,
-            self.env.kind()
         );
         if t.p_arrive_start >= 0.0 {
             ensure!(
@@ -807,8 +815,8 @@ mod tests {
                 ["update_envs", "DDPG"],
             ),
             (
-                "[env]\nkind = \"coop_nav\"\n[train]\npg_clip = 0.2\n",
-                ["pg_clip", "DDPG"],
+                "[env]\nkind = \"coop_nav\"\n[train]\npg_clip = 5.0\n",
+                ["pg_clip = 5", "DDPG (remove it)"],
             ),
             (
                 "[env]\nkind = \"coop_nav\"\n[train]\nupdate_epochs = 2\npg_clip = 0.2\n",

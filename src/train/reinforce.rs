@@ -139,7 +139,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                  iteration; choose --envs a multiple of update_envs",
                 tc.update_envs,
                 tc.update_envs,
-                e / group
+                e / group * tc.update_epochs
             )
         });
     }
