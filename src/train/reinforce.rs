@@ -187,6 +187,11 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     // Sums since the last row: policy loss, entropy, controller loss, pre-clip gradient norm,
     // and for the clipped surrogate the clipped car-steps and the active ones.
     let loss_acc = be.zeros(6 * ALIGN, "loss_acc");
+    // loss_acc[slot] += weight · Σ x over `rows` rows (through `loss_one`).
+    let accumulate = |x: &B::Buf, rows: usize, slot: usize, weight: f32| {
+        be.sum_rows(x, &loss_one, rows, 1);
+        be.add(&loss_one, &be.slice(&loss_acc, slot * ALIGN, 1), 1, weight);
+    };
     let rew_acc = be.zeros(1, "reward_acc");
     // Each group's loss is its mean over its T·group·N slot-steps.
     let scale = 1.0 / (steps * group * n) as f32;
@@ -259,13 +264,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         if ppo {
             // The active car-steps (padding rows hold mask 0), once per pass: the clip
             // fraction's denominator.
-            be.sum_rows(&mask, &loss_one, steps * plane(1), 1);
-            be.add(
-                &loss_one,
-                &be.slice(&loss_acc, 5 * ALIGN, 1),
-                1,
-                epochs as f32,
-            );
+            accumulate(&mask, steps * plane(1), 5, epochs as f32);
         }
         st.env_steps += (steps * e) as u64;
         steps_since_log += (steps * e) as u64;
@@ -339,8 +338,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                             tc.value_coef,
                             tc.pg_clip,
                         );
-                        be.sum_rows(&sub(&clipped, 1), &loss_one, r, 1);
-                        be.add(&loss_one, &be.slice(&loss_acc, 4 * ALIGN, 1), 1, 1.0);
+                        accumulate(&sub(&clipped, 1), r, 4, 1.0);
                         be.pg_clip_backward(
                             lp,
                             old,
@@ -382,14 +380,12 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                             tc.value_coef,
                         );
                     }
-                    be.sum_rows(&sub(&loss, 1), &loss_one, r, 1);
-                    be.add(&loss_one, &be.slice(&loss_acc, 0, 1), 1, 1.0);
+                    accumulate(&sub(&loss, 1), r, 0, 1.0);
                     be.log_softmax_backward(&sub(&logp, u), &sub(&dlogp, u), &sub(&dy, u), r, u);
                     // Entropy bonus: L −= c_ent · H over active rows.
                     be.entropy_forward(&a.y, &sub(&loss, 1), r, u);
                     be.mul(mask_t, &sub(&loss, 1), r);
-                    be.sum_rows(&sub(&loss, 1), &loss_one, r, 1);
-                    be.add(&loss_one, &be.slice(&loss_acc, ALIGN, 1), 1, 1.0);
+                    accumulate(&sub(&loss, 1), r, 1, 1.0);
                     be.fill(&sub(&dh_ent, 1), r, 0.0);
                     be.add(mask_t, &sub(&dh_ent, 1), r, -tc.entropy_coef * scale);
                     be.entropy_backward(&a.y, &sub(&dh_ent, 1), &sub(&dy_ent, u), r, u);
@@ -428,8 +424,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                             r,
                             scale,
                         );
-                        be.sum_rows(&sub(&loss, 1), &loss_one, r, 1);
-                        be.add(&loss_one, &be.slice(&loss_acc, 2 * ALIGN, 1), 1, 1.0);
+                        accumulate(&sub(&loss, 1), r, 2, 1.0);
                         be.bce_backward(
                             a.logit(),
                             &sub(&ls.label, 1),
