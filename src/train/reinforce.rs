@@ -186,7 +186,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let loss_one = be.zeros(1, "loss_one");
     // Sums since the last row: policy loss, entropy, controller loss, pre-clip gradient norm,
     // and for the clipped surrogate the clipped car-steps and the active ones.
-    let loss_acc = be.zeros(6 * ALIGN, "loss_acc");
+    let loss_acc = be.zeros(if ppo { 6 } else { 4 } * ALIGN, "loss_acc");
     // loss_acc[slot] += weight · Σ x over `rows` rows (through `loss_one`).
     let accumulate = |x: &B::Buf, rows: usize, slot: usize, weight: f32| {
         be.sum_rows(x, &loss_one, rows, 1);
