@@ -341,43 +341,31 @@ fn reinforce_matches_between_backends() {
     assert_rows_close("tj_medium", &rows, &REINFORCE_LOSSES, 1e-3);
     assert_rows_close("tj_medium", &rows, &grads_keys(&rows[0]), 1e-3);
 
+    // The smoke config with `keys` after its minibatch_envs line, on both backends.
+    let rows_with = |keys: &str, tag: &str| {
+        let text = std::fs::read_to_string(repo("configs/smoke/tj_medium.toml"))
+            .unwrap()
+            .replace(
+                "minibatch_envs = 64",
+                &format!("minibatch_envs = 64\n{keys}"),
+            );
+        let name = format!("reinforce_matches_between_backends-{tag}");
+        let path = tmp(&format!("{name}.toml"));
+        std::fs::write(&path, text).unwrap();
+        let rows = first_rows_on_both(path.to_str().unwrap(), &name, 64 * 12)
+            .expect("the adapter found above");
+        let _ = std::fs::remove_file(&path);
+        rows
+    };
     // Two groups of 32 envs (`update_envs`): the second group's losses come after the first
     // group's Adam step, on each backend.
-    let text = std::fs::read_to_string(repo("configs/smoke/tj_medium.toml"))
-        .unwrap()
-        .replace(
-            "minibatch_envs = 64",
-            "minibatch_envs = 64\nupdate_envs = 32",
-        );
-    let path = tmp("reinforce_matches_between_backends-groups.toml");
-    std::fs::write(&path, text).unwrap();
-    let rows = first_rows_on_both(
-        path.to_str().unwrap(),
-        "reinforce_matches_between_backends-groups",
-        64 * 12,
-    )
-    .expect("the adapter found above");
-    let _ = std::fs::remove_file(&path);
+    let rows = rows_with("update_envs = 32", "groups");
     assert_rows_close("tj_medium, two groups", &rows, &REINFORCE_LOSSES, 1e-3);
     assert_rows_close("tj_medium, two groups", &rows, &grads_keys(&rows[0]), 1e-3);
 
     // PPO's clipped surrogate over two groups and two passes: the stored log-probs, the ratios
     // and the clip agree (a tight clip, so that some rows leave it in this one iteration).
-    let text = std::fs::read_to_string(repo("configs/smoke/tj_medium.toml"))
-        .unwrap()
-        .replace(
-            "minibatch_envs = 64",
-            "minibatch_envs = 64\nupdate_envs = 32\nupdate_epochs = 2\npg_clip = 0.02",
-        );
-    let path = tmp("reinforce_matches_between_backends-ppo.toml");
-    std::fs::write(&path, text).unwrap();
-    let rows = first_rows_on_both(
-        path.to_str().unwrap(),
-        "reinforce_matches_between_backends-ppo",
-        64 * 12,
-    )
-    .expect("the adapter found above");
-    let _ = std::fs::remove_file(&path);
+    let rows = rows_with("update_envs = 32\nupdate_epochs = 2\npg_clip = 0.02", "ppo");
     let name = "tj_medium, pg_clip 0.02, two groups, two passes";
     let clipped = rows[0]["losses/clip_fraction"].as_f64().unwrap();
     assert!(clipped > 0.0, "{name}: nothing clipped on the CPU");
@@ -1600,6 +1588,42 @@ fn reinforce_gradient_does_not_depend_on_the_minibatch_and_the_window_cuts_it() 
     }
 }
 
+/// `iters` logged iterations of `configs/smoke/tj_medium.toml` at `envs` envs and `lr_actor =
+/// lr`, a metrics row per iteration, its `minibatch_envs = 64` line replaced by `train_keys`:
+/// the run folder and its rows.
+fn tj_smoke_run(
+    be: &CpuBackend,
+    name: &str,
+    envs: usize,
+    train_keys: &str,
+    lr: f64,
+    iters: u64,
+) -> (PathBuf, Vec<Row>) {
+    let smoke = std::fs::read_to_string(repo("configs/smoke/tj_medium.toml")).unwrap();
+    for line in [
+        "log_every = 20",
+        "\nenvs = 64\n",
+        "minibatch_envs = 64",
+        "lr_actor = 3e-3",
+    ] {
+        assert!(
+            smoke.contains(line),
+            "the smoke config has `{}`",
+            line.trim()
+        );
+    }
+    let text = smoke
+        .replace("log_every = 20", "log_every = 1")
+        .replace("\nenvs = 64\n", &format!("\nenvs = {envs}\n"))
+        .replace("minibatch_envs = 64", train_keys)
+        .replace("lr_actor = 3e-3", &format!("lr_actor = {lr:e}"));
+    let (run, cfg) = train_config_text(be, name, &text, iters * envs as u64 * 12);
+    let _ = std::fs::remove_file(&cfg);
+    let rows = read_jsonl(&run.join("metrics.jsonl")).unwrap();
+    assert_eq!(rows.len() as u64, iters, "{name}: a row per iteration");
+    (run, rows)
+}
+
 /// `update_envs` splits an iteration's envs into groups, one Adam step each. 0, E and more than E
 /// are one group: bit for bit the default. E/2 makes two steps per iteration (the checkpoint's
 /// Adam counter), and with the parameters held (lr 1e-30, below every parameter's rounding, so
@@ -1612,25 +1636,10 @@ fn reinforce_gradient_does_not_depend_on_the_minibatch_and_the_window_cuts_it() 
 #[test]
 fn reinforce_update_envs_takes_a_step_per_group() {
     let be = CpuBackend::new();
-    let base = std::fs::read_to_string(repo("configs/smoke/tj_medium.toml"))
-        .unwrap()
-        .replace("log_every = 20", "log_every = 1")
-        .replace("\nenvs = 64", "\nenvs = 8");
-    assert!(base.contains("\nenvs = 8\n"), "the smoke config sets envs");
     let iters = 3u64;
     let run_mb = |name: &str, envs: usize, groups: usize, lr: f64, mb: usize| {
-        let text = base
-            .replace("\nenvs = 8", &format!("\nenvs = {envs}"))
-            .replace(
-                "minibatch_envs = 64",
-                &format!("minibatch_envs = {mb}\nupdate_envs = {groups}"),
-            )
-            .replace("lr_actor = 3e-3", &format!("lr_actor = {lr:e}"));
-        let (run, cfg) = train_config_text(&be, name, &text, iters * envs as u64 * 12);
-        let _ = std::fs::remove_file(&cfg);
-        let rows = read_jsonl(&run.join("metrics.jsonl")).unwrap();
-        assert_eq!(rows.len() as u64, iters, "{name}: a row per iteration");
-        (run, rows)
+        let keys = format!("minibatch_envs = {mb}\nupdate_envs = {groups}");
+        tj_smoke_run(&be, name, envs, &keys, lr, iters)
     };
     let run = |name: &str, envs: usize, groups: usize, lr: f64| run_mb(name, envs, groups, lr, 64);
     let (whole, _) = run("ue-0", 8, 0, 3e-3);
@@ -1720,27 +1729,10 @@ fn reinforce_update_envs_takes_a_step_per_group() {
 #[test]
 fn reinforce_pg_clip_is_reinforce_on_policy_and_clips_stale_passes() {
     let be = CpuBackend::new();
-    let base = std::fs::read_to_string(repo("configs/smoke/tj_medium.toml"))
-        .unwrap()
-        .replace("log_every = 20", "log_every = 1")
-        .replace("\nenvs = 64", "\nenvs = 8");
-    assert!(
-        base.contains("minibatch_envs = 64"),
-        "the smoke config sets minibatch_envs"
-    );
     let iters = 3u64;
     let run = |name: &str, keys: &str, lr: f64| {
-        let text = base
-            .replace(
-                "minibatch_envs = 64",
-                &format!("minibatch_envs = 64\n{keys}"),
-            )
-            .replace("lr_actor = 3e-3", &format!("lr_actor = {lr:e}"));
-        let (run, cfg) = train_config_text(&be, name, &text, iters * 8 * 12);
-        let _ = std::fs::remove_file(&cfg);
-        let rows = read_jsonl(&run.join("metrics.jsonl")).unwrap();
-        assert_eq!(rows.len() as u64, iters, "{name}: a row per iteration");
-        (run, rows)
+        let keys = format!("minibatch_envs = 64\n{keys}");
+        tj_smoke_run(&be, name, 8, &keys, lr, iters)
     };
     let get = |r: &Row, k: &str| r[k].as_f64().unwrap_or_else(|| panic!("{k}: {:?}", r[k]));
     let clip_fraction = |rows: &[Row]| -> Vec<f64> {

@@ -182,7 +182,11 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let dh_ent = z(rb, "up.dh_ent");
     let dlogit = z(rb, "up.dlogit");
     let loss = z(rb, "up.loss");
-    let clipped = z(rb, "up.clipped");
+    // The clipped surrogate's per-row flags for a window's steps, summed once per window: step
+    // j's rows start at j·cstride (padded so each step's view can be bound on the GPU; the
+    // padding stays 0).
+    let cstride = rb.next_multiple_of(ALIGN);
+    let clipped = ppo.then(|| z(win * cstride, "up.clipped"));
     let loss_one = be.zeros(1, "loss_one");
     // Sums since the last row: policy loss, entropy, controller loss, pre-clip gradient norm,
     // and for the clipped surrogate the clipped car-steps and the active ones.
@@ -321,7 +325,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     let (mask_t, act_t, ret_t) = (&m.mask, &m.act, &m.ret);
                     let value = a.value.as_ref().expect("value head");
                     be.log_softmax_forward(&a.y, &sub(&logp, u), r, u);
-                    if let Some(old) = &m.old {
+                    if let (Some(old), Some(clipped)) = (&m.old, &clipped) {
                         let (lp, old) = (&sub(&logp, u), &sub(old, u));
                         be.pg_clip_forward(
                             lp,
@@ -331,14 +335,13 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                             value,
                             Some(mask_t),
                             &sub(&loss, 1),
-                            &sub(&clipped, 1),
+                            &be.slice(clipped, j * cstride, r),
                             r,
                             u,
                             scale,
                             tc.value_coef,
                             tc.pg_clip,
                         );
-                        accumulate(&sub(&clipped, 1), r, 4, 1.0);
                         be.pg_clip_backward(
                             lp,
                             old,
@@ -436,6 +439,10 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                         );
                         actor.controller_backward(be, a, &sub(&dlogit, 1), &g, &gs);
                     }
+                }
+                if let Some(c) = &clipped {
+                    let n_rows = (w1 - w0) * cstride;
+                    accumulate(&be.slice(c, 0, n_rows), n_rows, 4, 1.0);
                 }
             }
             if last_of_group {
