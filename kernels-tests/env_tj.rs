@@ -868,3 +868,75 @@ fn tj_hard_cpu_throughput() {
         );
     }
 }
+
+/// The centralized planner's moves never bring two cars into one cell: after each step every
+/// shared cell holds a car that arrived in that step, or cars that already shared it before the
+/// step (and could not part). Checked on DESIGN's medium and hard at p 0.2 over three episodes
+/// of awkward batch sizes; arrivals onto waiting cars do happen there (the check is not
+/// vacuous), and the same envs on always-gas collide by their own moves.
+#[test]
+fn planner_moves_never_collide() {
+    use ac2c_gpu::env::traffic_junction::planner::planner_actions;
+    for (kind, e) in [(TjKind::Medium, 37usize), (TjKind::Hard, 13)] {
+        let cfg = TjConfig::preset(kind);
+        let n = cfg.max_cars as usize;
+        // Cars sharing a cell after the step that arrived earlier and did not share it before.
+        let own_collisions = |plan: bool| {
+            let mut tj = TrafficJunction::new(&cfg, e, 5);
+            let (mut own, mut arrival, mut brakes) = (0usize, 0usize, 0usize);
+            let mut actions = vec![0u32; e * n];
+            for _ in 0..3 * cfg.episode_len {
+                if plan {
+                    planner_actions(tj.layout(), &tj.state().cars, e, n, &mut actions);
+                }
+                brakes += actions.iter().filter(|&&a| a != 0).count();
+                let cell_before: Vec<Vec<Option<u32>>> = (0..e)
+                    .map(|ei| {
+                        (0..n)
+                            .map(|i| {
+                                (field(&tj, car::ACTIVE, ei, i) != 0)
+                                    .then(|| field(&tj, car::CELL, ei, i))
+                            })
+                            .collect()
+                    })
+                    .collect();
+                step(&mut tj, &actions);
+                if env_val(&tj, 0, env_field::STEP) == 0 {
+                    continue; // the envs reset: the end state is gone
+                }
+                for (ei, before) in cell_before.iter().enumerate() {
+                    for i in 0..n {
+                        for j in i + 1..n {
+                            let both = field(&tj, car::ACTIVE, ei, i) != 0
+                                && field(&tj, car::ACTIVE, ei, j) != 0;
+                            if !both || field(&tj, car::CELL, ei, i) != field(&tj, car::CELL, ei, j)
+                            {
+                                continue;
+                            }
+                            let arrived = field(&tj, car::TAU, ei, i) == 0
+                                || field(&tj, car::TAU, ei, j) == 0;
+                            let shared_before = before[i].is_some() && before[i] == before[j];
+                            if arrived {
+                                arrival += 1;
+                            } else if !shared_before {
+                                own += 1;
+                            }
+                        }
+                    }
+                }
+            }
+            (own, arrival, brakes)
+        };
+        let (own, arrival, brakes) = own_collisions(true);
+        assert_eq!(own, 0, "{kind:?}: the planner moved cars into one cell");
+        assert!(
+            arrival > 0 && brakes > 0,
+            "{kind:?}: arrivals {arrival}, brakes {brakes}"
+        );
+        let (gas_own, _, _) = own_collisions(false);
+        assert!(
+            gas_own > 0,
+            "{kind:?}: always-gas never collided by its moves"
+        );
+    }
+}

@@ -40,6 +40,7 @@ fn evaluate(run: &Path, episodes: usize) -> EvalResult {
         &be,
         &EvalArgs {
             run: run.to_path_buf(),
+            config: None,
             episodes,
             envs: Some(64),
             threshold: None,
@@ -1988,6 +1989,7 @@ fn eval_zero_is_always_gas() {
         &be,
         &EvalArgs {
             run: run.clone(),
+            config: None,
             episodes: e * rounds,
             envs: Some(e),
             threshold: None,
@@ -2023,4 +2025,65 @@ fn eval_zero_is_always_gas() {
     let actor = evaluate(&run, e * rounds);
     assert_ne!(actor.collisions_per_episode, r.collisions_per_episode);
     let _ = std::fs::remove_dir_all(&run);
+}
+
+/// `eval --config C --planner` needs no run: on IC3Net's 14×14 medium (the CPU TJ config, at its
+/// p_arrive 0.2) the centralized planner avoids nearly every collision, far above always-gas on
+/// the same episodes; both backends give the same result (the env is bit-exact, the planner
+/// reads the state back). A config without a reference policy, and the planner on CN, are
+/// errors that say what to do.
+#[test]
+fn eval_planner_on_a_config() {
+    let config = std::path::PathBuf::from("configs/cpu/tj_medium.toml");
+    let args = |policy| EvalArgs {
+        run: std::path::PathBuf::new(),
+        config: Some(config.clone()),
+        episodes: 128,
+        envs: Some(64),
+        threshold: None,
+        seed: Some(31),
+        policy,
+    };
+    let be = CpuBackend::new();
+    let planner = eval(&be, &args(EvalPolicy::Planner)).unwrap();
+    let gas = eval(&be, &args(EvalPolicy::Zero)).unwrap();
+    assert_eq!(
+        (planner.method.as_str(), planner.episodes),
+        ("planner", 128)
+    );
+    let (p, g) = (planner.success_rate.unwrap(), gas.success_rate.unwrap());
+    assert!(p >= 0.95 && g < 0.5, "planner {p}, always-gas {g}");
+    assert!(
+        planner.collisions_per_episode.unwrap() < gas.collisions_per_episode.unwrap(),
+        "{planner:?} {gas:?}"
+    );
+    assert_eq!(planner.comm_overhead_1e5_bits, 0.0);
+
+    let err = eval(&be, &args(EvalPolicy::Actor)).unwrap_err().to_string();
+    assert!(
+        err.contains("configs/cpu/tj_medium.toml") && err.contains("--planner"),
+        "{err}"
+    );
+    let cn = EvalArgs {
+        config: Some("configs/cpu/coop_nav.toml".into()),
+        ..args(EvalPolicy::Planner)
+    };
+    let err = eval(&be, &cn).unwrap_err().to_string();
+    assert!(
+        err.contains("Traffic Junction only") && err.contains("coop_nav"),
+        "{err}"
+    );
+
+    let Some(g) = common::gpu("eval_planner_on_a_config") else {
+        return;
+    };
+    let on_gpu = eval(&GpuBackend::new(g), &args(EvalPolicy::Planner)).unwrap();
+    assert_eq!(
+        (on_gpu.success_rate, on_gpu.collisions_per_episode),
+        (planner.success_rate, planner.collisions_per_episode)
+    );
+    assert_eq!(
+        on_gpu.reward_per_agent_step, planner.reward_per_agent_step,
+        "the same episodes"
+    );
 }

@@ -84,8 +84,12 @@ enum Cmd {
     /// Evaluate a trained run: success rate, reward per agent-step, comm overhead, opening rate.
     Eval {
         /// The run folder (holds config.toml and checkpoint.safetensors).
-        #[arg(long)]
-        run: PathBuf,
+        #[arg(long, required_unless_present = "config")]
+        run: Option<PathBuf>,
+        /// Measure a reference policy (--random, --zero, --planner) on this config's env instead
+        /// of a run's (no run needed).
+        #[arg(long, conflicts_with = "run")]
+        config: Option<PathBuf>,
         #[arg(long, default_value_t = 20_000)]
         episodes: usize,
         /// Envs stepped at once (default: the run's).
@@ -103,12 +107,17 @@ enum Cmd {
         #[arg(long)]
         json: bool,
         /// Act at random instead (TJ: gas/brake ½ each; CN/PP: N(0, 1) forces, clipped).
-        #[arg(long, conflicts_with = "zero")]
+        #[arg(long, conflicts_with_all = ["zero", "planner"])]
         random: bool,
         /// Act with the zero action instead (TJ: always gas; CN/PP: no force), the reference a
         /// TJ policy must beat to have learned to brake.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "planner")]
         zero: bool,
+        /// TJ only: a centralized greedy planner acts instead, seeing every car and braking
+        /// whichever car would move into another's cell (oldest cars first); calibrates what a
+        /// setting allows with full information.
+        #[arg(long)]
+        planner: bool,
     },
     /// Training curves of run folders as one SVG line chart (a metric against env-steps).
     Plot {
@@ -410,6 +419,7 @@ fn run_cli(cli: Cli) -> Result<()> {
         }
         Cmd::Eval {
             run,
+            config,
             episodes,
             envs,
             threshold,
@@ -418,9 +428,11 @@ fn run_cli(cli: Cli) -> Result<()> {
             json,
             random,
             zero,
+            planner,
         } => {
             let args = train::eval::EvalArgs {
-                run,
+                run: run.unwrap_or_default(),
+                config,
                 episodes,
                 envs,
                 threshold,
@@ -429,6 +441,8 @@ fn run_cli(cli: Cli) -> Result<()> {
                     train::eval::EvalPolicy::Random
                 } else if zero {
                     train::eval::EvalPolicy::Zero
+                } else if planner {
+                    train::eval::EvalPolicy::Planner
                 } else {
                     train::eval::EvalPolicy::Actor
                 },

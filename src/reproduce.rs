@@ -888,6 +888,7 @@ fn run_cell<B: EnvBackend>(
         be,
         &EvalArgs {
             run: run.clone(),
+            config: None,
             episodes: budget.eval_episodes,
             envs: None,
             threshold: None,

@@ -67,6 +67,7 @@
 
 pub mod config;
 pub mod layout;
+pub mod planner;
 
 pub use config::{TjConfig, TjKind};
 pub use layout::TjLayout;

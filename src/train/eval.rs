@@ -3,6 +3,10 @@
 //! or `--threshold`), on fresh envs with a seed of their own. Reports TJ's success rate, reward
 //! per agent per step, communication overhead in 10⁵ bits per timestep and the opening rate,
 //! with mean ± std over episodes.
+//!
+//! The reference policies (`--random`, `--zero`, `--planner`) ignore any actor, so they can also
+//! measure a config's env without a run (`eval --config C`): what a setting gives with no
+//! learning, and (TJ's centralized greedy planner) with full information and a simple rule.
 
 use std::path::{Path, PathBuf};
 
@@ -18,7 +22,11 @@ use crate::train::{checkpoint_path, mean_std};
 /// `ac2c-gpu eval` options.
 #[derive(Clone, Debug)]
 pub struct EvalArgs {
+    /// The run folder; ignored where `config` is given.
     pub run: PathBuf,
+    /// Measure a reference policy on this config's env (and seed) instead of a run's: no
+    /// checkpoint is read, and `policy` must not be [`EvalPolicy::Actor`].
+    pub config: Option<PathBuf>,
     pub episodes: usize,
     /// Envs stepped at once (default: the run's, at most `episodes`).
     pub envs: Option<usize>,
@@ -41,6 +49,22 @@ pub enum EvalPolicy {
     Random,
     /// The zero action: TJ always gas, CN/PP no force. No communication is counted.
     Zero,
+    /// TJ's centralized greedy planner ([`crate::env::traffic_junction::planner`]): it reads
+    /// every car's state each step (on the GPU a read-back per step). No communication is
+    /// counted. An error on CN and PP.
+    Planner,
+}
+
+impl EvalPolicy {
+    /// The name `eval` reports as the method.
+    pub fn name(self) -> Option<&'static str> {
+        match self {
+            EvalPolicy::Actor => None,
+            EvalPolicy::Random => Some("random"),
+            EvalPolicy::Zero => Some("zero"),
+            EvalPolicy::Planner => Some("planner"),
+        }
+    }
 }
 
 /// What `eval` measures (`--json` prints it as one object).
@@ -77,7 +101,34 @@ pub fn load_run(run: &Path) -> Result<(RunConfig, Checkpoint)> {
 }
 
 pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
-    let (cfg, ck) = load_run(&args.run)?;
+    let (cfg, ck) = match &args.config {
+        None => {
+            let (cfg, ck) = load_run(&args.run)?;
+            (cfg, Some(ck))
+        }
+        Some(path) => {
+            anyhow::ensure!(
+                args.policy != EvalPolicy::Actor,
+                "eval --config {}: a config has no trained actor to evaluate; give --random, \
+                 --zero or --planner to measure a reference policy on its env, or --run \
+                 runs/NAME for a trained one",
+                path.display()
+            );
+            (RunConfig::from_file(path)?, None)
+        }
+    };
+    let source = args.config.as_ref().unwrap_or(&args.run).display();
+    let planner_layout = match (&cfg.env, args.policy) {
+        (crate::env::batch::EnvConfig::TrafficJunction(c), EvalPolicy::Planner) => {
+            Some(crate::env::traffic_junction::TjLayout::new(c.kind, c.dim))
+        }
+        (env, EvalPolicy::Planner) => anyhow::bail!(
+            "eval --planner: the planner drives Traffic Junction only, and {source} is {} \
+             (use --random or --zero there)",
+            env.kind()
+        ),
+        _ => None,
+    };
     let spec = cfg.env.spec();
     let (n, o, u, d) = (
         spec.agents,
@@ -96,7 +147,19 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
     let mut env: Box<dyn EnvBatch<B>> = be.make_env(&env_cfg, e, seed)?;
     // The trained actor acts through the same code as `rollout --policy RUN` (greedy, gated,
     // GRU state carried where keep = 1).
-    let mut policy = ActorPolicy::from_run(be, &args.run, &cfg, &ck, &env_cfg, e, args.threshold)?;
+    let mut policy = match &ck {
+        Some(ck) if args.policy == EvalPolicy::Actor => Some(ActorPolicy::from_run(
+            be,
+            &args.run,
+            &cfg,
+            ck,
+            &env_cfg,
+            e,
+            args.threshold,
+        )?),
+        _ => None,
+    };
+    let mut planned = vec![0u32; if planner_layout.is_some() { e * n } else { 0 }];
     let rows = e * n;
     let obs = be.zeros(rows * o, "eval.obs");
     let keep = be.zeros(rows, "eval.keep");
@@ -119,6 +182,7 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
             env.build_lists(be);
             let a = match args.policy {
                 EvalPolicy::Actor => {
+                    let policy = policy.as_mut().expect("a run's actor");
                     let a = policy.act(be, &obs, &keep, &env.lists(), t);
                     env.accumulate_cost(be, Some(policy.z()));
                     a
@@ -136,6 +200,25 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
                 }
                 EvalPolicy::Zero => {
                     be.clear(&act);
+                    env.accumulate_cost(be, None);
+                    act.clone()
+                }
+                EvalPolicy::Planner => {
+                    let lay = planner_layout.as_ref().expect("a TJ layout");
+                    let state = env.save_state(be)?;
+                    let cars = state
+                        .tensors
+                        .iter()
+                        .find(|t| t.name == "env.cars")
+                        .context("the TJ env state has no env.cars")?;
+                    crate::env::traffic_junction::planner::planner_actions(
+                        lay,
+                        &cars.words,
+                        e,
+                        n,
+                        &mut planned,
+                    );
+                    be.write_u32(&act, &planned);
                     env.accumulate_cost(be, None);
                     act.clone()
                 }
@@ -173,11 +256,7 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
     };
     Ok(EvalResult {
         env: cfg.env.kind().into(),
-        method: match args.policy {
-            EvalPolicy::Actor => method.name().into(),
-            EvalPolicy::Random => "random".into(),
-            EvalPolicy::Zero => "zero".into(),
-        },
+        method: args.policy.name().unwrap_or(method.name()).into(),
         threshold,
         episodes: per_ep_reward.len() as u64,
         success_rate,
