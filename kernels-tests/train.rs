@@ -95,6 +95,31 @@ fn no_comm_configs_are_their_base_without_communication() {
     assert!(pairs >= 3, "found {pairs} no_comm configs in configs/cpu");
 }
 
+/// `configs/tj_medium_ic3net.toml` (the README's main command) is `configs/cpu/tj_medium.toml`,
+/// whose results the README reports, at 256 times the envs: a quarter as many envs per Adam step
+/// relative to an iteration (64 of 4096 against 16 of 16 envs), 4 times the env-steps with the
+/// curriculum and the hold of round two stretched alike, and nothing else changed (but where
+/// checkpoints fall).
+#[test]
+fn gpu_tj_config_is_the_cpu_recipe_scaled() {
+    let cpu = RunConfig::from_file(&repo("configs/cpu/tj_medium.toml")).unwrap();
+    let gpu = RunConfig::from_file(&repo("configs/tj_medium_ic3net.toml")).unwrap();
+    let mut want = cpu.clone();
+    let t = &mut want.train;
+    t.envs *= 256;
+    t.update_envs *= 4;
+    t.minibatch_envs *= 4;
+    t.total_env_steps *= 4;
+    t.curriculum_start *= 4;
+    t.curriculum_end *= 4;
+    t.gate_open_until *= 4;
+    t.checkpoint_every = gpu.train.checkpoint_every;
+    assert_eq!(gpu, want);
+    // 88 iterations of 64 Adam steps: as many steps as the CPU config's (5 625), of 64 episodes.
+    assert_eq!(gpu.reinforce_plan(), (88, 88 * 64));
+    assert_eq!(cpu.reinforce_plan().1, 5625);
+}
+
 /// Train a smoke config, then evaluate it and its own initial policy on the same episodes.
 fn learns(config: &str, name: &str) -> (EvalResult, EvalResult) {
     let (before, after, _) = learns_with_metrics(config, name);
