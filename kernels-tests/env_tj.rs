@@ -870,22 +870,23 @@ fn tj_hard_cpu_throughput() {
 }
 
 /// The centralized planner's moves never bring two cars into one cell: after each step every
-/// shared cell holds a car that arrived in that step, or cars that already shared it before the
-/// step (and could not part). Checked on DESIGN's medium and hard at p 0.2 over three episodes
-/// of awkward batch sizes; arrivals onto waiting cars do happen there (the check is not
+/// shared cell holds a car that arrived in that step, or two cars that already shared it before
+/// the step and both braked (could not part). Checked on DESIGN's medium and hard at p 0.2 over
+/// one episode three times the usual length (every step but the last, after which the envs
+/// reset) of awkward batch sizes; arrivals onto waiting cars do happen there (the check is not
 /// vacuous), and the same envs on always-gas collide by their own moves.
 #[test]
 fn planner_moves_never_collide() {
     use ac2c_gpu::env::traffic_junction::planner::planner_actions;
     for (kind, e) in [(TjKind::Medium, 37usize), (TjKind::Hard, 13)] {
-        let cfg = TjConfig::preset(kind);
+        let cfg = cfg_with(kind, |c| c.episode_len *= 3);
         let n = cfg.max_cars as usize;
         // Cars sharing a cell after the step that arrived earlier and did not share it before.
         let own_collisions = |plan: bool| {
             let mut tj = TrafficJunction::new(&cfg, e, 5);
             let (mut own, mut arrival, mut brakes) = (0usize, 0usize, 0usize);
             let mut actions = vec![0u32; e * n];
-            for _ in 0..3 * cfg.episode_len {
+            for _ in 0..cfg.episode_len {
                 if plan {
                     planner_actions(tj.layout(), &tj.state().cars, e, n, &mut actions);
                 }
@@ -915,7 +916,9 @@ fn planner_moves_never_collide() {
                             }
                             let arrived = field(&tj, car::TAU, ei, i) == 0
                                 || field(&tj, car::TAU, ei, j) == 0;
-                            let shared_before = before[i].is_some() && before[i] == before[j];
+                            let stayed = actions[ei * n + i] != 0 && actions[ei * n + j] != 0;
+                            let shared_before =
+                                stayed && before[i].is_some() && before[i] == before[j];
                             if arrived {
                                 arrival += 1;
                             } else if !shared_before {

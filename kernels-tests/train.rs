@@ -96,10 +96,9 @@ fn no_comm_configs_are_their_base_without_communication() {
 }
 
 /// `configs/tj_medium_ic3net.toml` (the README's main command) is `configs/cpu/tj_medium.toml`,
-/// whose results the README reports, at 256 times the envs: a quarter as many envs per Adam step
-/// relative to an iteration (64 of 4096 against 16 of 16 envs), 4 times the env-steps with the
-/// curriculum and the hold of round two stretched alike, and nothing else changed (but where
-/// checkpoints fall).
+/// whose results the README reports, at 256 times the envs: 4 times the envs per Adam step (64,
+/// a 64th of an iteration, against all 16), 4 times the env-steps with the curriculum and the
+/// hold of round two stretched alike, and nothing else changed (but where checkpoints fall).
 #[test]
 fn gpu_tj_config_is_the_cpu_recipe_scaled() {
     let cpu = RunConfig::from_file(&repo("configs/cpu/tj_medium.toml")).unwrap();
@@ -2059,7 +2058,7 @@ fn eval_zero_is_always_gas() {
 /// errors that say what to do.
 #[test]
 fn eval_planner_on_a_config() {
-    let config = std::path::PathBuf::from("configs/cpu/tj_medium.toml");
+    let config = repo("configs/cpu/tj_medium.toml");
     let args = |policy| EvalArgs {
         run: std::path::PathBuf::new(),
         config: Some(config.clone()),
@@ -2090,7 +2089,7 @@ fn eval_planner_on_a_config() {
         "{err}"
     );
     let cn = EvalArgs {
-        config: Some("configs/cpu/coop_nav.toml".into()),
+        config: Some(repo("configs/cpu/coop_nav.toml")),
         ..args(EvalPolicy::Planner)
     };
     let err = eval(&be, &cn).unwrap_err().to_string();

@@ -81,7 +81,8 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
     },
-    /// Evaluate a trained run: success rate, reward per agent-step, comm overhead, opening rate.
+    /// Evaluate a trained run (or, with --config, a reference policy on a config's env): success
+    /// rate, reward per agent-step, comm overhead, opening rate.
     Eval {
         /// The run folder (holds config.toml and checkpoint.safetensors).
         #[arg(long, required_unless_present = "config")]
@@ -92,13 +93,13 @@ enum Cmd {
         config: Option<PathBuf>,
         #[arg(long, default_value_t = 20_000)]
         episodes: usize,
-        /// Envs stepped at once (default: the run's).
+        /// Envs stepped at once (default: the run's or the config's).
         #[arg(long)]
         envs: Option<usize>,
         /// Controller threshold T at evaluation (default: the run's).
-        #[arg(long)]
+        #[arg(long, conflicts_with = "config")]
         threshold: Option<f32>,
-        /// Env seed (default: the run's seed + 1000003).
+        /// Env seed (default: the run's or the config's seed + 1000003).
         #[arg(long)]
         seed: Option<u32>,
         #[arg(long, value_enum, default_value = "auto")]

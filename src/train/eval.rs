@@ -28,11 +28,12 @@ pub struct EvalArgs {
     /// checkpoint is read, and `policy` must not be [`EvalPolicy::Actor`].
     pub config: Option<PathBuf>,
     pub episodes: usize,
-    /// Envs stepped at once (default: the run's, at most `episodes`).
+    /// Envs stepped at once (default: the run's or the config's, at most `episodes`).
     pub envs: Option<usize>,
     /// Override the controller threshold T.
     pub threshold: Option<f32>,
-    /// Env seed (default: the run's seed + 1 000 003, so evaluation episodes are not training's).
+    /// Env seed (default: the run's or the config's seed + 1 000 003, so evaluation episodes are
+    /// not training's).
     pub seed: Option<u32>,
     /// Who acts: the run's actor, or a reference policy that ignores it.
     pub policy: EvalPolicy,

@@ -9,8 +9,8 @@
 //! then the lower slot); a car on gas brakes when the cell it would move into is where another
 //! car ends the move, a car that brakes there or one ranked above it moving there. Braking only
 //! ever turns gas into brake, so the passes repeat until nothing changes (at most N + 1 passes). A
-//! car that leaves the grid ends nowhere, and two cars already sharing a cell part as soon as the
-//! one ranked first can move. So the cars' moves never bring two of them into one cell: every
+//! car that leaves the grid ends nowhere, and two cars already sharing a cell stay together only
+//! where both must brake. So the cars' moves never bring two of them into one cell: every
 //! collision under the planner is an arrival landing on an occupied entry cell (or two cars that
 //! shared a cell before the step and could not part), which `planner_moves_never_collide` in
 //! kernels-tests/env_tj.rs checks.
