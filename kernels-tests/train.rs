@@ -10,7 +10,7 @@ use ac2c_gpu::cpu::optim::{clip_coef, AdamConfig};
 use ac2c_gpu::engine::{CpuBackend, GpuBackend};
 use ac2c_gpu::train::checkpoint::Checkpoint;
 use ac2c_gpu::train::config::{Method, RunConfig};
-use ac2c_gpu::train::eval::{eval, EvalArgs, EvalPolicy, EvalResult};
+use ac2c_gpu::train::eval::{eval, EvalArgs, EvalFrom, EvalPolicy, EvalResult};
 use ac2c_gpu::train::metrics::read_jsonl;
 use ac2c_gpu::train::state_file::StateFile;
 use ac2c_gpu::train::{checkpoint_path, replay_path, train, TrainArgs};
@@ -39,8 +39,7 @@ fn evaluate(run: &Path, episodes: usize) -> EvalResult {
     eval(
         &be,
         &EvalArgs {
-            run: run.to_path_buf(),
-            config: None,
+            from: EvalFrom::Run(run.to_path_buf()),
             episodes,
             envs: Some(64),
             threshold: None,
@@ -2012,8 +2011,7 @@ fn eval_zero_is_always_gas() {
     let r = eval(
         &be,
         &EvalArgs {
-            run: run.clone(),
-            config: None,
+            from: EvalFrom::Run(run.clone()),
             episodes: e * rounds,
             envs: Some(e),
             threshold: None,
@@ -2060,8 +2058,7 @@ fn eval_zero_is_always_gas() {
 fn eval_planner_on_a_config() {
     let config = repo("configs/cpu/tj_medium.toml");
     let args = |policy| EvalArgs {
-        run: std::path::PathBuf::new(),
-        config: Some(config.clone()),
+        from: EvalFrom::Config(config.clone()),
         episodes: 128,
         envs: Some(64),
         threshold: None,
@@ -2089,7 +2086,7 @@ fn eval_planner_on_a_config() {
         "{err}"
     );
     let cn = EvalArgs {
-        config: Some(repo("configs/cpu/coop_nav.toml")),
+        from: EvalFrom::Config(repo("configs/cpu/coop_nav.toml")),
         ..args(EvalPolicy::Planner)
     };
     let err = eval(&be, &cn).unwrap_err().to_string();

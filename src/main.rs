@@ -432,8 +432,11 @@ fn run_cli(cli: Cli) -> Result<()> {
             planner,
         } => {
             let args = train::eval::EvalArgs {
-                run: run.unwrap_or_default(),
-                config,
+                from: match (run, config) {
+                    (Some(run), _) => train::eval::EvalFrom::Run(run),
+                    (None, Some(config)) => train::eval::EvalFrom::Config(config),
+                    (None, None) => unreachable!("clap requires --run or --config"),
+                },
                 episodes,
                 envs,
                 threshold,

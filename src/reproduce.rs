@@ -39,7 +39,7 @@ use serde::Deserialize;
 use crate::env::batch::EnvBackend;
 use crate::train::checkpoint::{write_file_atomic, Checkpoint};
 use crate::train::config::{Method, RunConfig};
-use crate::train::eval::{eval, EvalArgs};
+use crate::train::eval::{eval, EvalArgs, EvalFrom};
 use crate::train::{checkpoint_path, checkpoint_state, mean_std, RunState, TrainArgs};
 
 /// A task of the paper's tables.
@@ -887,8 +887,7 @@ fn run_cell<B: EnvBackend>(
     let r = eval(
         be,
         &EvalArgs {
-            run: run.clone(),
-            config: None,
+            from: EvalFrom::Run(run.clone()),
             episodes: budget.eval_episodes,
             envs: None,
             threshold: None,

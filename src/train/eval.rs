@@ -19,14 +19,29 @@ use crate::train::config::RunConfig;
 use crate::train::policy::ActorPolicy;
 use crate::train::{checkpoint_path, mean_std};
 
+/// Where `eval` takes the task (and the actor) from.
+#[derive(Clone, Debug)]
+pub enum EvalFrom {
+    /// A run folder: its config.toml and checkpoint.safetensors.
+    Run(PathBuf),
+    /// A config file: its env and seed only, for a reference policy (no checkpoint is read, and
+    /// the policy must not be [`EvalPolicy::Actor`]).
+    Config(PathBuf),
+}
+
+impl EvalFrom {
+    /// The run folder or the config file.
+    pub fn path(&self) -> &Path {
+        match self {
+            EvalFrom::Run(p) | EvalFrom::Config(p) => p,
+        }
+    }
+}
+
 /// `ac2c-gpu eval` options.
 #[derive(Clone, Debug)]
 pub struct EvalArgs {
-    /// The run folder; ignored where `config` is given.
-    pub run: PathBuf,
-    /// Measure a reference policy on this config's env (and seed) instead of a run's: no
-    /// checkpoint is read, and `policy` must not be [`EvalPolicy::Actor`].
-    pub config: Option<PathBuf>,
+    pub from: EvalFrom,
     pub episodes: usize,
     /// Envs stepped at once (default: the run's or the config's, at most `episodes`).
     pub envs: Option<usize>,
@@ -102,12 +117,12 @@ pub fn load_run(run: &Path) -> Result<(RunConfig, Checkpoint)> {
 }
 
 pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
-    let (cfg, ck) = match &args.config {
-        None => {
-            let (cfg, ck) = load_run(&args.run)?;
-            (cfg, Some(ck))
+    let (cfg, ck) = match &args.from {
+        EvalFrom::Run(run) => {
+            let (cfg, ck) = load_run(run)?;
+            (cfg, Some((run, ck)))
         }
-        Some(path) => {
+        EvalFrom::Config(path) => {
             anyhow::ensure!(
                 args.policy != EvalPolicy::Actor,
                 "eval --config {}: a config has no trained actor to evaluate; give --random, \
@@ -118,7 +133,7 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
             (RunConfig::from_file(path)?, None)
         }
     };
-    let source = args.config.as_ref().unwrap_or(&args.run).display();
+    let source = args.from.path().display();
     let planner_layout = match (&cfg.env, args.policy) {
         (crate::env::batch::EnvConfig::TrafficJunction(c), EvalPolicy::Planner) => {
             Some(crate::env::traffic_junction::TjLayout::new(c.kind, c.dim))
@@ -149,9 +164,9 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
     // The trained actor acts through the same code as `rollout --policy RUN` (greedy, gated,
     // GRU state carried where keep = 1).
     let mut policy = match &ck {
-        Some(ck) if args.policy == EvalPolicy::Actor => Some(ActorPolicy::from_run(
+        Some((run, ck)) if args.policy == EvalPolicy::Actor => Some(ActorPolicy::from_run(
             be,
-            &args.run,
+            run,
             &cfg,
             ck,
             &env_cfg,

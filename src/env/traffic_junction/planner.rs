@@ -41,33 +41,26 @@ pub fn planner_actions(
     );
     let mut order = Vec::with_capacity(n);
     let mut gas = vec![true; n];
+    // Each slot's cell now and the cell it reaches on gas (None: it leaves the grid).
+    let mut cells = vec![(0u32, None::<u32>); n];
     for e in 0..num_envs {
         let field = |f: usize, i: usize| cars[f * stride + e * n + i];
-        // The cell car i reaches on gas (None: it leaves the grid).
-        let ahead = |i: usize| {
-            let r = field(car::ROUTE, i) as usize;
-            let (start, end) = (lay.route_start[r], lay.route_start[r + 1]);
-            let p = start + field(car::PROGRESS, i) + 1;
-            (p < end).then(|| lay.route_cells[p as usize])
-        };
         order.clear();
         order.extend((0..n).filter(|&i| field(car::ACTIVE, i) != 0));
         order.sort_by_key(|&i| (std::cmp::Reverse(field(car::TAU, i)), i));
+        for &i in &order {
+            let route = lay.route(field(car::ROUTE, i));
+            let ahead = route.get(field(car::PROGRESS, i) as usize + 1).copied();
+            cells[i] = (field(car::CELL, i), ahead);
+        }
         gas.fill(true);
-        let ends = |i: usize, gas: &[bool]| {
-            if gas[i] {
-                ahead(i)
-            } else {
-                Some(field(car::CELL, i))
-            }
-        };
+        let ends = |i: usize, gas: &[bool]| if gas[i] { cells[i].1 } else { Some(cells[i].0) };
         loop {
             let mut changed = false;
             for (rank, &i) in order.iter().enumerate() {
-                if !gas[i] {
+                let Some(target) = cells[i].1.filter(|_| gas[i]) else {
                     continue;
-                }
-                let Some(target) = ahead(i) else { continue };
+                };
                 let blocked = order.iter().enumerate().any(|(r, &j)| {
                     j != i && ends(j, &gas) == Some(target) && (!gas[j] || r < rank)
                 });
