@@ -94,28 +94,34 @@ fn no_comm_configs_are_their_base_without_communication() {
     assert!(pairs >= 3, "found {pairs} no_comm configs in configs/cpu");
 }
 
-/// `configs/tj_medium_ic3net.toml` (the README's main command) is `configs/cpu/tj_medium.toml`,
-/// whose results the README reports, at 256 times the envs: 4 times the envs per Adam step (64,
-/// a 64th of an iteration, against all 16), 4 times the env-steps with the curriculum and the
-/// hold of round two stretched alike, and nothing else changed (but where checkpoints fall).
+/// `configs/tj_medium_ic3net.toml` (the README's main command) and `configs/tj_hard_ic3net.toml`
+/// (`reproduce --budget full`) are `configs/cpu/tj_medium.toml` and `configs/cpu/tj_hard.toml`
+/// at 256 times the envs: 4 times the envs per Adam step (64, a 64th of an iteration, against all
+/// 16), 4 times the env-steps with the curriculum and the hold of round two stretched alike, and
+/// nothing else changed (but where checkpoints fall). So they make about as many Adam steps as
+/// the CPU configs, each on 4 times the episodes.
 #[test]
-fn gpu_tj_config_is_the_cpu_recipe_scaled() {
-    let cpu = RunConfig::from_file(&repo("configs/cpu/tj_medium.toml")).unwrap();
-    let gpu = RunConfig::from_file(&repo("configs/tj_medium_ic3net.toml")).unwrap();
-    let mut want = cpu.clone();
-    let t = &mut want.train;
-    t.envs *= 256;
-    t.update_envs *= 4;
-    t.minibatch_envs *= 4;
-    t.total_env_steps *= 4;
-    t.curriculum_start *= 4;
-    t.curriculum_end *= 4;
-    t.gate_open_until *= 4;
-    t.checkpoint_every = gpu.train.checkpoint_every;
-    assert_eq!(gpu, want);
-    // 88 iterations of 64 Adam steps: as many steps as the CPU config's (5 625), of 64 episodes.
-    assert_eq!(gpu.reinforce_plan(), (88, 88 * 64));
-    assert_eq!(cpu.reinforce_plan().1, 5625);
+fn gpu_tj_configs_are_the_cpu_recipes_scaled() {
+    for (task, cpu_steps, plan) in [
+        ("medium", 5625, (88, 88 * 64)),
+        ("hard", 10938, (171, 171 * 64)),
+    ] {
+        let cpu = RunConfig::from_file(&repo(&format!("configs/cpu/tj_{task}.toml"))).unwrap();
+        let gpu = RunConfig::from_file(&repo(&format!("configs/tj_{task}_ic3net.toml"))).unwrap();
+        let mut want = cpu.clone();
+        let t = &mut want.train;
+        t.envs *= 256;
+        t.update_envs *= 4;
+        t.minibatch_envs *= 4;
+        t.total_env_steps *= 4;
+        t.curriculum_start *= 4;
+        t.curriculum_end *= 4;
+        t.gate_open_until *= 4;
+        t.checkpoint_every = gpu.train.checkpoint_every;
+        assert_eq!(gpu, want, "{task}");
+        assert_eq!(gpu.reinforce_plan(), plan, "{task}");
+        assert_eq!(cpu.reinforce_plan().1, cpu_steps, "{task}");
+    }
 }
 
 /// Train a smoke config, then evaluate it and its own initial policy on the same episodes.

@@ -354,8 +354,8 @@ const NO_OVERRIDES: Overrides = Overrides {
 /// | budget | configs | training | eval episodes | meant for |
 /// |---|---|---|---|---|
 /// | `tiny` | `configs/smoke/*.toml` (4 agents / 4 cars, 6 on TJ hard; D = 32; short episodes) | CN, PP 1 280 env-steps (64 DDPG updates), TJ 8 REINFORCE iterations | 64 | CI: `--table all --seeds 1` in ≈ 2 min (dev profile, 2 cores) |
-/// | `cpu` | `configs/cpu/*.toml` (the paper's envs and D = 128, larger lr/clip) | the configs' (CN, PP 400 k; TJ 3 M env-steps) | 2 048 | a CPU: tens of minutes per cell |
-/// | `full` | `configs/*.toml` (the paper's settings) | the configs' (CN, PP 2 M; TJ 20 M env-steps) | 20 000 (the paper's) | a GPU |
+/// | `cpu` | `configs/cpu/*.toml` (the paper's envs but TJ on IC3Net's 14×14 / 18×18 grids, D = 128, larger lr/clip) | the configs' (CN, PP 400 k; TJ medium 3.6 M, hard 14 M env-steps) | 2 048 | a CPU: tens of minutes per cell |
+/// | `full` | `configs/*.toml` (CN, PP: the paper's settings; TJ: `configs/tj_*_ic3net.toml`, IC3Net's grids at 4096 envs) | the configs' (CN, PP 2 M; TJ medium 14.4 M, hard 56 M env-steps) | 20 000 (the paper's) | a GPU |
 pub const BUDGETS: [Budget; 3] = [
     Budget {
         name: "tiny",
@@ -406,9 +406,9 @@ pub const BUDGETS: [Budget; 3] = [
     Budget {
         name: "cpu",
         about: "configs/cpu (the paper's envs and D = 128, larger learning rates and clip 1.0 so \
-                learning shows on 2 cores; TJ medium in IC3Net's 14×14 setting with its arrival \
-                curriculum, AC2C's round two held open for its first 1.2 M env-steps), 2048 eval \
-                episodes",
+                learning shows on 2 cores; TJ in IC3Net's 14×14 medium and 18×18 hard settings \
+                with their arrival curricula, AC2C's round two held open for the first third of \
+                training; TJ hard has not learned yet), 2048 eval episodes",
         configs: [
             (
                 "configs/cpu/coop_nav.toml",
@@ -432,9 +432,10 @@ pub const BUDGETS: [Budget; 3] = [
     },
     Budget {
         name: "full",
-        about:
-            "configs/*.toml (the paper's settings, for a GPU), 20000 eval episodes (the paper's \
-                count)",
+        about: "configs/*.toml for a GPU: CN and PP with the paper's settings, TJ in IC3Net's \
+                grids (14×14 medium, 18×18 hard) at 4096 envs with the CPU recipes scaled \
+                (configs/tj_*_ic3net.toml; DESIGN §6's 6×6 and 9×9 grids are too dense for the \
+                paper's numbers), 20000 eval episodes (the paper's count)",
         configs: [
             (
                 "configs/coop_nav.toml",
@@ -445,12 +446,12 @@ pub const BUDGETS: [Budget; 3] = [
                 include_str!("../configs/predator_prey.toml"),
             ),
             (
-                "configs/tj_medium.toml",
-                include_str!("../configs/tj_medium.toml"),
+                "configs/tj_medium_ic3net.toml",
+                include_str!("../configs/tj_medium_ic3net.toml"),
             ),
             (
-                "configs/tj_hard.toml",
-                include_str!("../configs/tj_hard.toml"),
+                "configs/tj_hard_ic3net.toml",
+                include_str!("../configs/tj_hard_ic3net.toml"),
             ),
         ],
         overrides: [NO_OVERRIDES; 4],
