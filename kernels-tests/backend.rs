@@ -279,3 +279,50 @@ fn backend_trait_methods_match_between_backends() {
         }
     }
 }
+
+/// `Backend::device_memory` (the training log's `perf/device_mib`, `perf/device_mib_peak`):
+/// a buffer counts from its creation, rounded up as the backend stores it, until its last view
+/// drops; views and copies of views add nothing; the peak keeps the most alive at once.
+fn device_memory_meters<B: Backend>(be: &B, unit: u64) {
+    let round = |words: u64| (4 * words).next_multiple_of(unit);
+    let start = be.device_memory();
+    let a = be.zeros(1000, "a");
+    let b = be.upload(&[1.0; 37], "b");
+    let (ra, rb) = (round(1000), round(37));
+    let m = be.device_memory();
+    assert_eq!(m.live, start.live + ra + rb, "two buffers");
+    let view = be.slice(&a, 100, 50);
+    let copy = view.clone();
+    drop(a);
+    assert_eq!(be.device_memory().live, m.live, "a view keeps its buffer");
+    drop((view, copy));
+    let after = be.device_memory();
+    assert_eq!(
+        after.live,
+        start.live + rb,
+        "the last view dropped frees it"
+    );
+    assert_eq!(after.peak, m.peak, "the peak stays");
+    assert!(m.peak >= m.live, "the peak is at least what is alive");
+    let c = be.upload_u32(&[7; 3000], "c");
+    let m = be.device_memory();
+    assert_eq!(m.live, start.live + rb + round(3000));
+    assert_eq!(
+        m.peak,
+        after.peak.max(m.live),
+        "a larger buffer raises the peak"
+    );
+    drop((b, c));
+    assert_eq!(be.device_memory().live, start.live, "all freed");
+}
+
+#[test]
+fn device_memory_counts_buffers_until_their_last_view_drops() {
+    // CPU storage is whole 64-byte lines, metered per thread.
+    device_memory_meters(&CpuBackend::new(), 64);
+    let Some(g) = gpu("device_memory_counts_buffers_until_their_last_view_drops") else {
+        return;
+    };
+    // GPU buffers are rounded up to 16 bytes.
+    device_memory_meters(&GpuBackend::new(g), 16);
+}

@@ -9,7 +9,7 @@
 
 use std::cell::RefCell;
 
-use super::CpuBuf;
+use super::{CpuBuf, DeviceMemory};
 use crate::cpu;
 pub use crate::cpu::activation::Act;
 pub use crate::cpu::attention::AttnOpts;
@@ -50,6 +50,9 @@ pub trait Backend {
     fn device_counters(&self) -> Option<(u64, u64)> {
         None
     }
+    /// The bytes of this backend's buffers, live and peak (see [`DeviceMemory`]): the training
+    /// log's `perf/device_mib` and `perf/device_mib_peak`.
+    fn device_memory(&self) -> DeviceMemory;
 
     // ------------------------------------------------------------------ linear
     /// y [R, O] = x [R, I] · Wᵀ (+ b).
@@ -1134,6 +1137,9 @@ impl Backend for CpuBackend {
 
     fn describe(&self) -> String {
         describe_cpu(self.precision)
+    }
+    fn device_memory(&self) -> DeviceMemory {
+        super::cpu_buf::device_memory()
     }
     fn zeros(&self, len: usize, _label: &str) -> CpuBuf {
         CpuBuf::zeros(len)
@@ -2316,6 +2322,9 @@ impl Backend for GpuBackend {
     fn device_counters(&self) -> Option<(u64, u64)> {
         let c = self.gpu.counters();
         Some((c.dispatches, c.bytes_read_back))
+    }
+    fn device_memory(&self) -> DeviceMemory {
+        self.gpu.device_memory()
     }
     fn sync(&self) {
         self.gpu.wait()

@@ -3,14 +3,16 @@
 //! writable; [`CpuBuf::borrow_set`] checks that no writable view overlaps any other view of the
 //! same call (the rule wgpu enforces for bindings), which is what makes the borrows sound.
 
-use std::cell::UnsafeCell;
+use std::cell::{Cell, UnsafeCell};
 use std::rc::Rc;
+
+use super::DeviceMemory;
 
 /// A view of `len` 32-bit words at word offset `off` in shared storage. u32 data (indices,
 /// counts, actions) lives in the same storage, reinterpreted with `bytemuck`.
 #[derive(Clone)]
 pub struct CpuBuf {
-    data: Rc<[Line]>,
+    data: Rc<Storage>,
     off: usize,
     len: usize,
 }
@@ -27,16 +29,56 @@ impl std::fmt::Debug for CpuBuf {
 #[repr(C, align(64))]
 struct Line([UnsafeCell<u32>; 16]);
 
+thread_local! {
+    /// The CPU backend's buffers live on the thread that made them (`Rc`), so each thread meters
+    /// its own (and tests running side by side do not see each other's).
+    static METER: Cell<DeviceMemory> = const { Cell::new(DeviceMemory { live: 0, peak: 0 }) };
+}
+
+/// This thread's CPU buffers (see [`DeviceMemory`]).
+pub(crate) fn device_memory() -> DeviceMemory {
+    METER.get()
+}
+
+fn meter(f: impl FnOnce(&mut DeviceMemory)) {
+    METER.with(|m| {
+        let mut v = m.get();
+        f(&mut v);
+        m.set(v);
+    });
+}
+
+/// One allocation's lines, metered from creation to drop.
+struct Storage(Box<[Line]>);
+
+impl Storage {
+    fn bytes(&self) -> u64 {
+        std::mem::size_of_val::<[Line]>(&self.0) as u64
+    }
+}
+
+impl Drop for Storage {
+    fn drop(&mut self) {
+        let bytes = self.bytes();
+        meter(|m| m.shrink(bytes));
+    }
+}
+
 /// `len` words, word i = `word(i)` (the padding of the last line 0).
-fn storage(len: usize, word: impl Fn(usize) -> u32) -> Rc<[Line]> {
-    (0..len.div_ceil(16))
-        .map(|l| {
-            Line(std::array::from_fn(|i| {
-                let w = l * 16 + i;
-                UnsafeCell::new(if w < len { word(w) } else { 0 })
-            }))
-        })
-        .collect()
+fn storage(len: usize, word: impl Fn(usize) -> u32) -> Rc<Storage> {
+    let s = Storage(
+        (0..len.div_ceil(16))
+            .map(|l| {
+                Line(std::array::from_fn(|i| {
+                    let w = l * 16 + i;
+                    UnsafeCell::new(if w < len { word(w) } else { 0 })
+                }))
+            })
+            .collect(),
+    );
+    let bytes = s.bytes();
+    meter(|m| m.grow(bytes));
+    Rc::new(s)
 }
 
 impl CpuBuf {
@@ -91,7 +133,7 @@ impl CpuBuf {
     fn ptr(&self) -> *mut f32 {
         // SAFETY: off ≤ storage length (checked by `slice`), so the offset stays in bounds; the
         // lines are plain words (repr(C), no padding between them).
-        unsafe { (self.data.as_ptr() as *mut f32).add(self.off) }
+        unsafe { (self.data.0.as_ptr() as *mut f32).add(self.off) }
     }
 
     fn overlaps(&self, o: &CpuBuf) -> bool {

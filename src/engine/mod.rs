@@ -9,6 +9,29 @@ mod cpu_buf;
 pub use backend::{Act, AdamConfig, AttnOpts, AttnRound, Backend, CpuBackend, GpuBackend};
 pub use cpu_buf::CpuBuf;
 
+/// Bytes of a backend's device buffers: alive now, and the most alive at once since the meter
+/// began (the GPU context was made; on the CPU backend, the thread's first buffer). Rounded up
+/// as the backend stores them (16-byte GPU buffers, 64-byte CPU lines); the GPU's transient
+/// read-back staging buffers and the kernels' uniform ring are not counted.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct DeviceMemory {
+    pub live: u64,
+    pub peak: u64,
+}
+
+impl DeviceMemory {
+    /// Account `bytes` more alive.
+    pub(crate) fn grow(&mut self, bytes: u64) {
+        self.live += bytes;
+        self.peak = self.peak.max(self.live);
+    }
+
+    /// Account `bytes` freed.
+    pub(crate) fn shrink(&mut self, bytes: u64) {
+        self.live -= bytes;
+    }
+}
+
 /// Every tensor in a [`ParamLayout`] starts on a multiple of this many f32 words (256 bytes), the
 /// largest storage-buffer offset alignment wgpu adapters ask for, so a GPU view can bind it.
 pub const PARAM_ALIGN: usize = 64;

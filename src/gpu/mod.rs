@@ -32,10 +32,13 @@ pub mod env_mpe;
 use std::cell::{Cell, RefCell};
 use std::collections::HashMap;
 use std::rc::Rc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 use anyhow::{anyhow, bail, Context, Result};
 use wgpu::util::DeviceExt;
+
+use crate::engine::DeviceMemory;
 
 /// Env var that lets `--device auto` pick a software adapter (llvmpipe, WARP, SwiftShader).
 pub const ALLOW_SOFTWARE_ENV: &str = "AC2C_ALLOW_SOFTWARE_GPU";
@@ -165,9 +168,58 @@ fn software_allowed() -> bool {
 /// alignment; [`crate::engine::ParamLayout`] aligns every tensor to 64 words (256 bytes).
 #[derive(Clone, Debug)]
 pub struct GpuBuf {
-    buffer: Arc<wgpu::Buffer>,
+    buffer: Arc<Metered>,
     offset: u64,
     len: usize,
+}
+
+/// The bytes of a context's storage buffers, live and peak (see [`DeviceMemory`]).
+#[derive(Debug, Default)]
+struct Meter {
+    live: AtomicU64,
+    peak: AtomicU64,
+}
+
+impl Meter {
+    fn get(&self) -> DeviceMemory {
+        DeviceMemory {
+            live: self.live.load(Ordering::Relaxed),
+            peak: self.peak.load(Ordering::Relaxed),
+        }
+    }
+}
+
+/// A storage buffer, counted in its context's meter until the last view of it drops.
+#[derive(Debug)]
+struct Metered {
+    buffer: wgpu::Buffer,
+    meter: Arc<Meter>,
+}
+
+impl Metered {
+    fn new(buffer: wgpu::Buffer, meter: &Arc<Meter>) -> Arc<Metered> {
+        let live = meter.live.fetch_add(buffer.size(), Ordering::Relaxed) + buffer.size();
+        meter.peak.fetch_max(live, Ordering::Relaxed);
+        Arc::new(Metered {
+            buffer,
+            meter: meter.clone(),
+        })
+    }
+}
+
+impl std::ops::Deref for Metered {
+    type Target = wgpu::Buffer;
+    fn deref(&self) -> &wgpu::Buffer {
+        &self.buffer
+    }
+}
+
+impl Drop for Metered {
+    fn drop(&mut self) {
+        self.meter
+            .live
+            .fetch_sub(self.buffer.size(), Ordering::Relaxed);
+    }
 }
 
 impl GpuBuf {
@@ -270,6 +322,7 @@ pub struct Gpu {
     params: wgpu::Buffer,
     param_slot: Cell<u64>,
     counters: Cell<GpuCounters>,
+    meter: Arc<Meter>,
 }
 
 impl Gpu {
@@ -343,6 +396,7 @@ impl Gpu {
             params,
             param_slot: Cell::new(0),
             counters: Cell::new(GpuCounters::default()),
+            meter: Arc::default(),
         })
     }
 
@@ -388,6 +442,11 @@ impl Gpu {
         self.counters.get()
     }
 
+    /// The storage buffers' bytes (see [`DeviceMemory`]).
+    pub fn device_memory(&self) -> DeviceMemory {
+        self.meter.get()
+    }
+
     fn bump(&self, f: impl FnOnce(&mut GpuCounters)) {
         let mut c = self.counters.get();
         f(&mut c);
@@ -410,7 +469,7 @@ impl Gpu {
             mapped_at_creation: false,
         });
         GpuBuf {
-            buffer: Arc::new(buffer),
+            buffer: Metered::new(buffer, &self.meter),
             offset: 0,
             len,
         }
@@ -430,7 +489,7 @@ impl Gpu {
             });
         self.bump(|c| c.bytes_uploaded += bytes.len() as u64);
         GpuBuf {
-            buffer: Arc::new(buffer),
+            buffer: Metered::new(buffer, &self.meter),
             offset: 0,
             len: data.len(),
         }

@@ -29,8 +29,8 @@ use crate::model::critic::{self, Critic, CriticDims};
 use crate::model::init::init_uniform;
 use crate::train::checkpoint::Checkpoint;
 use crate::train::{
-    check_finite, comm_overhead, counts_per, gate_of, method_lists, EmptyLists, Net, RunCtx,
-    RunState, ALIGN,
+    check_finite, comm_overhead, counts_per, gate_of, memory_metrics, method_lists, EmptyLists,
+    Net, RunCtx, RunState, ALIGN,
 };
 
 /// RNG stream of minibatch sampling (key: seed, stream, update, 0).
@@ -861,6 +861,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     ("perf/dispatches_per_update", per_update.0),
                     ("perf/bytes_read_back_per_update", per_update.1),
                 ];
+                row.extend(memory_metrics(be));
                 row.extend(grads);
                 ctx.log(row)?;
                 be.clear(&loss_acc);

@@ -206,6 +206,17 @@ pub fn comm_overhead(method: Method, c: &crate::env::graph::CommCost) -> f64 {
     }
 }
 
+/// The metrics row's memory pair: the backend's buffers now and at most so far, in MiB
+/// ([`Backend::device_memory`]; on the CPU backend, the training thread's buffers).
+pub fn memory_metrics<B: Backend>(be: &B) -> [(&'static str, f64); 2] {
+    let m = be.device_memory();
+    let mib = |b: u64| b as f64 / (1u64 << 20) as f64;
+    [
+        ("perf/device_mib", mib(m.live)),
+        ("perf/device_mib_peak", mib(m.peak)),
+    ]
+}
+
 /// Dispatches and bytes read back per unit (update, step) between two
 /// [`Backend::device_counters`] readings, over `k` units (at least 1); None on the CPU.
 pub fn counts_per(then: Option<(u64, u64)>, now: Option<(u64, u64)>, k: u64) -> Option<(f64, f64)> {

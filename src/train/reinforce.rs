@@ -21,8 +21,8 @@ use crate::model::init::init_uniform;
 use crate::train::checkpoint::Checkpoint;
 use crate::train::config::{divisor_up_to, Method, RunConfig};
 use crate::train::{
-    check_finite, comm_overhead, counts_per, gate_of, method_lists, EmptyLists, Net, RunCtx,
-    RunState, ALIGN,
+    check_finite, comm_overhead, counts_per, gate_of, memory_metrics, method_lists, EmptyLists,
+    Net, RunCtx, RunState, ALIGN,
 };
 
 /// Fewer Adam steps than this in a whole run draw a warning.
@@ -521,6 +521,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             if ppo {
                 row.push(("losses/clip_fraction", la[4] as f64 / la[5] as f64));
             }
+            row.extend(memory_metrics(be));
             row.extend(grads);
             ctx.log(row)?;
             be.clear(&loss_acc);
