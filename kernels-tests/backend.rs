@@ -282,7 +282,8 @@ fn backend_trait_methods_match_between_backends() {
 
 /// `Backend::device_memory` (the training log's `perf/device_mib`, `perf/device_mib_peak`):
 /// a buffer counts from its creation, rounded up as the backend stores it, until its last view
-/// drops; views and copies of views add nothing; the peak keeps the most alive at once.
+/// drops; views and copies of views add nothing; the peak keeps the most alive at once until a
+/// reset (each training run's start).
 fn device_memory_meters<B: Backend>(be: &B, unit: u64) {
     let round = |words: u64| (4 * words).next_multiple_of(unit);
     let start = be.device_memory();
@@ -314,6 +315,12 @@ fn device_memory_meters<B: Backend>(be: &B, unit: u64) {
     );
     drop((b, c));
     assert_eq!(be.device_memory().live, start.live, "all freed");
+    be.reset_device_peak();
+    let m = be.device_memory();
+    assert_eq!(
+        m.peak, m.live,
+        "a reset starts the peak over from what is alive"
+    );
 }
 
 #[test]

@@ -147,6 +147,16 @@ fn learns_on(be: &CpuBackend, config: &str, name: &str) -> (EvalResult, EvalResu
     println!("{name}: trained in {:.1} s", t0.elapsed().as_secs_f64());
     let rows = read_jsonl(&run.join("metrics.jsonl")).unwrap();
     assert!(!rows.is_empty(), "{name}: no metrics written");
+    for r in &rows {
+        let (live, peak) = (
+            r["perf/device_mib"].as_f64(),
+            r["perf/device_mib_peak"].as_f64(),
+        );
+        assert!(
+            matches!((live, peak), (Some(l), Some(p)) if 0.0 < l && l <= p),
+            "{name}: device memory {live:?} MiB alive, {peak:?} at most"
+        );
+    }
     let (before, after) = (evaluate(&start, 512), evaluate(&run, 512));
     println!("{name}: before {before:?}\n{name}: after {after:?}");
     let _ = std::fs::remove_dir_all(&start);

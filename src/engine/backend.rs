@@ -53,6 +53,8 @@ pub trait Backend {
     /// The bytes of this backend's buffers, live and peak (see [`DeviceMemory`]): the training
     /// log's `perf/device_mib` and `perf/device_mib_peak`.
     fn device_memory(&self) -> DeviceMemory;
+    /// Start the peak over from what is alive now (each training run reports its own).
+    fn reset_device_peak(&self);
 
     // ------------------------------------------------------------------ linear
     /// y [R, O] = x [R, I] · Wᵀ (+ b).
@@ -1140,6 +1142,9 @@ impl Backend for CpuBackend {
     }
     fn device_memory(&self) -> DeviceMemory {
         super::cpu_buf::device_memory()
+    }
+    fn reset_device_peak(&self) {
+        super::cpu_buf::reset_device_peak()
     }
     fn zeros(&self, len: usize, _label: &str) -> CpuBuf {
         CpuBuf::zeros(len)
@@ -2325,6 +2330,9 @@ impl Backend for GpuBackend {
     }
     fn device_memory(&self) -> DeviceMemory {
         self.gpu.device_memory()
+    }
+    fn reset_device_peak(&self) {
+        self.gpu.reset_device_peak()
     }
     fn sync(&self) {
         self.gpu.wait()

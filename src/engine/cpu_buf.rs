@@ -40,6 +40,11 @@ pub(crate) fn device_memory() -> DeviceMemory {
     METER.get()
 }
 
+/// Start this thread's peak over from what is alive now.
+pub(crate) fn reset_device_peak() {
+    meter(|m| m.peak = m.live);
+}
+
 fn meter(f: impl FnOnce(&mut DeviceMemory)) {
     METER.with(|m| {
         let mut v = m.get();

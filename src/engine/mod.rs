@@ -10,9 +10,11 @@ pub use backend::{Act, AdamConfig, AttnOpts, AttnRound, Backend, CpuBackend, Gpu
 pub use cpu_buf::CpuBuf;
 
 /// Bytes of a backend's device buffers: alive now, and the most alive at once since the meter
-/// began (the GPU context was made; on the CPU backend, the thread's first buffer). Rounded up
-/// as the backend stores them (16-byte GPU buffers, 64-byte CPU lines); the GPU's transient
-/// read-back staging buffers and the kernels' uniform ring are not counted.
+/// began (the GPU context was made; on the CPU backend, the thread's first buffer) or was last
+/// reset ([`Backend::reset_device_peak`], at the start of every training run). Rounded up as the
+/// backend stores them (16-byte GPU buffers, 64-byte CPU lines). The GPU's transient read-back
+/// staging buffers and the kernels' uniform ring are not counted, nor the CPU backend's scratch
+/// `Vec`s.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct DeviceMemory {
     pub live: u64,

@@ -447,6 +447,13 @@ impl Gpu {
         self.meter.get()
     }
 
+    /// Start the peak over from what is alive now.
+    pub fn reset_device_peak(&self) {
+        let m = &self.meter;
+        m.peak
+            .store(m.live.load(Ordering::Relaxed), Ordering::Relaxed);
+    }
+
     fn bump(&self, f: impl FnOnce(&mut GpuCounters)) {
         let mut c = self.counters.get();
         f(&mut c);

@@ -2,7 +2,8 @@
 //! `metrics.csv`, with stable names (cleanrl's: `charts/episode_reward`, `losses/critic`,
 //! `perf/env_steps_per_s`, ...). The CSV header is fixed by the first row; a later row writes
 //! its values under those columns (a missing value empty), and a name the header lacks (a
-//! diagnostic such as `log_tensor_grad_norms` turned on at a resume) widens the header.
+//! diagnostic such as `log_tensor_grad_norms` turned on at a resume, or a run begun by an older
+//! binary that logged fewer names) widens the header.
 
 use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Write};

@@ -503,6 +503,8 @@ pub fn run_with<B: EnvBackend>(
         stop_at,
         warm_start,
     } = opts;
+    // `perf/device_mib_peak` is this run's (a process may train several: `reproduce`, tests).
+    be.reset_device_peak();
     let mut env: Box<dyn EnvBatch<B>> = be.make_env(&cfg.env, cfg.train.envs, cfg.train.seed)?;
     let bar = if progress {
         let b = indicatif::ProgressBar::new(cfg.train.total_env_steps);
