@@ -42,7 +42,7 @@ pub(crate) fn device_memory() -> DeviceMemory {
 
 /// Start this thread's peak over from what is alive now.
 pub(crate) fn reset_device_peak() {
-    meter(|m| m.peak = m.live);
+    meter(DeviceMemory::reset_peak);
 }
 
 fn meter(f: impl FnOnce(&mut DeviceMemory)) {

@@ -32,6 +32,11 @@ impl DeviceMemory {
     pub(crate) fn shrink(&mut self, bytes: u64) {
         self.live -= bytes;
     }
+
+    /// Start the peak over from what is alive now.
+    pub(crate) fn reset_peak(&mut self) {
+        self.peak = self.live;
+    }
 }
 
 /// Every tensor in a [`ParamLayout`] starts on a multiple of this many f32 words (256 bytes), the

@@ -32,8 +32,7 @@ pub mod env_mpe;
 use std::cell::{Cell, RefCell};
 use std::collections::HashMap;
 use std::rc::Rc;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use anyhow::{anyhow, bail, Context, Result};
 use wgpu::util::DeviceExt;
@@ -173,21 +172,8 @@ pub struct GpuBuf {
     len: usize,
 }
 
-/// The bytes of a context's storage buffers, live and peak (see [`DeviceMemory`]).
-#[derive(Debug, Default)]
-struct Meter {
-    live: AtomicU64,
-    peak: AtomicU64,
-}
-
-impl Meter {
-    fn get(&self) -> DeviceMemory {
-        DeviceMemory {
-            live: self.live.load(Ordering::Relaxed),
-            peak: self.peak.load(Ordering::Relaxed),
-        }
-    }
-}
+/// A context's storage-buffer bytes (see [`DeviceMemory`]), shared with its buffers' drops.
+type Meter = Mutex<DeviceMemory>;
 
 /// A storage buffer, counted in its context's meter until the last view of it drops.
 #[derive(Debug)]
@@ -198,13 +184,17 @@ struct Metered {
 
 impl Metered {
     fn new(buffer: wgpu::Buffer, meter: &Arc<Meter>) -> Arc<Metered> {
-        let live = meter.live.fetch_add(buffer.size(), Ordering::Relaxed) + buffer.size();
-        meter.peak.fetch_max(live, Ordering::Relaxed);
+        lock(meter).grow(buffer.size());
         Arc::new(Metered {
             buffer,
             meter: meter.clone(),
         })
     }
+}
+
+/// The meter, whether or not a thread panicked holding it (its sums stay consistent).
+fn lock(meter: &Meter) -> std::sync::MutexGuard<'_, DeviceMemory> {
+    meter.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 impl std::ops::Deref for Metered {
@@ -216,9 +206,7 @@ impl std::ops::Deref for Metered {
 
 impl Drop for Metered {
     fn drop(&mut self) {
-        self.meter
-            .live
-            .fetch_sub(self.buffer.size(), Ordering::Relaxed);
+        lock(&self.meter).shrink(self.buffer.size());
     }
 }
 
@@ -444,14 +432,12 @@ impl Gpu {
 
     /// The storage buffers' bytes (see [`DeviceMemory`]).
     pub fn device_memory(&self) -> DeviceMemory {
-        self.meter.get()
+        *lock(&self.meter)
     }
 
     /// Start the peak over from what is alive now.
     pub fn reset_device_peak(&self) {
-        let m = &self.meter;
-        m.peak
-            .store(m.live.load(Ordering::Relaxed), Ordering::Relaxed);
+        lock(&self.meter).reset_peak()
     }
 
     fn bump(&self, f: impl FnOnce(&mut GpuCounters)) {
