@@ -545,8 +545,12 @@ fn resume_continues_the_run() {
     // A second train into the same folder without --resume is refused (nothing is overwritten).
     let err = train(&be, &args("configs/smoke/tj_medium.toml", &run, Some(10))).unwrap_err();
     assert!(format!("{err:#}").contains("--resume"), "{err:#}");
-    let mut a = args("configs/smoke/tj_medium.toml", &run, Some(64 * 12 * 6));
-    a.resume = true;
+    let a = TrainArgs {
+        out: Some(run.clone()),
+        total_env_steps: Some(64 * 12 * 6),
+        resume: true,
+        ..Default::default()
+    };
     train(&be, &a).unwrap();
     let ck = Checkpoint::read(&checkpoint_path(&run)).unwrap();
     let state: serde_json::Value = serde_json::from_str(&ck.metadata["state"]).unwrap();
@@ -571,7 +575,8 @@ fn reinforce_resume_equals_an_uninterrupted_run() {
     let per_update = 64 * 12;
     let (whole, split) = (tmp("exact-whole"), tmp("exact-split"));
     let a = |out: &Path, steps: u64, resume: bool| TrainArgs {
-        config: cfg.clone(),
+        // A resumed run reads its own folder's config.
+        config: if resume { PathBuf::new() } else { cfg.clone() },
         out: Some(out.to_path_buf()),
         total_env_steps: Some(steps),
         resume,
@@ -658,12 +663,20 @@ fn nan_stops_training_and_keeps_the_checkpoint() {
     t.2[5] = f32::NAN;
     ck.write_atomic(&checkpoint_path(&run)).unwrap();
     let before = std::fs::read(checkpoint_path(&run)).unwrap();
-    let mut a = args("configs/smoke/tj_medium.toml", &run, Some(64 * 12 * 40));
-    a.resume = true;
+    let a = TrainArgs {
+        out: Some(run.clone()),
+        total_env_steps: Some(64 * 12 * 40),
+        resume: true,
+        ..Default::default()
+    };
     let err = format!("{:#}", train(&be, &a).unwrap_err());
     assert!(
         err.contains("NaN") && err.contains("actor.gru.weight_hh"),
         "{err}"
+    );
+    assert!(
+        err.contains("checkpoint.safetensors itself holds them"),
+        "the resumed checkpoint is named as the bad one: {err}"
     );
     assert_eq!(
         std::fs::read(checkpoint_path(&run)).unwrap(),
@@ -947,7 +960,12 @@ fn ddpg_resume_config(config: &str, tag: &str) -> PathBuf {
 
 fn ddpg_args(cfg: &Path, out: &Path, total: u64, stop_at: Option<u64>, resume: bool) -> TrainArgs {
     TrainArgs {
-        config: cfg.to_path_buf(),
+        // A resumed run reads its own folder's config.
+        config: if resume {
+            PathBuf::new()
+        } else {
+            cfg.to_path_buf()
+        },
         out: Some(out.to_path_buf()),
         total_env_steps: Some(total),
         resume,

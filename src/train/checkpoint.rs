@@ -84,10 +84,18 @@ impl Checkpoint {
     pub fn read(path: &Path) -> Result<Checkpoint> {
         let bytes = std::fs::read(path)
             .with_context(|| format!("reading checkpoint {}", path.display()))?;
-        let (_, meta) = SafeTensors::read_metadata(&bytes)
-            .map_err(|e| anyhow::anyhow!("{}: not a safetensors file: {e:?}", path.display()))?;
-        let st = SafeTensors::deserialize(&bytes)
-            .map_err(|e| anyhow::anyhow!("{}: not a safetensors file: {e:?}", path.display()))?;
+        // Checkpoints are written whole (temp file, fsync, rename), so a file that does not
+        // parse was cut short or changed by something else.
+        let damaged = |e: safetensors::SafeTensorError| {
+            anyhow::anyhow!(
+                "{}: not a complete safetensors file ({e:?}, {} bytes): it is truncated or \
+                 damaged; restore it from a copy, or train the run again",
+                path.display(),
+                bytes.len()
+            )
+        };
+        let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(damaged)?;
+        let st = SafeTensors::deserialize(&bytes).map_err(damaged)?;
         let mut ck = Checkpoint {
             metadata: meta.metadata().clone().unwrap_or_default(),
             ..Default::default()
@@ -125,16 +133,20 @@ pub fn write_stream_atomic(
         Some(e) => format!("{}.tmp", e.to_string_lossy()),
         None => "tmp".into(),
     });
-    {
+    let written = (|| {
         let mut f =
             std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
         fill(&mut f).with_context(|| format!("writing {}", tmp.display()))?;
         f.sync_all()
             .with_context(|| format!("syncing {}", tmp.display()))?;
+        std::fs::rename(&tmp, path)
+            .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+    })();
+    if written.is_err() {
+        // The target is as it was; the half-written temp file is of no use to anyone.
+        let _ = std::fs::remove_file(&tmp);
     }
-    std::fs::rename(&tmp, path)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-    Ok(())
+    written
 }
 
 #[cfg(test)]
@@ -173,6 +185,41 @@ mod tests {
         );
         let err = back.read_flat("target.", &l, "x").unwrap_err().to_string();
         assert!(err.contains("target.m.a.weight"), "{err}");
+        // Cut short, or junk: the error names the file and says it is damaged.
+        let whole = std::fs::read(&p).unwrap();
+        for bad in [
+            &whole[..whole.len() - 3],
+            &whole[..5],
+            b"not a checkpoint".as_slice(),
+        ] {
+            let q = dir.join("bad.safetensors");
+            std::fs::write(&q, bad).unwrap();
+            let err = match Checkpoint::read(&q) {
+                Ok(_) => panic!("{} bytes read as a checkpoint", bad.len()),
+                Err(e) => e.to_string(),
+            };
+            assert!(
+                err.contains("bad.safetensors") && err.contains("truncated or damaged"),
+                "{err}"
+            );
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// A write that fails (here the rename, onto a folder) leaves the target as it was and no
+    /// temp file behind.
+    #[test]
+    fn a_failed_atomic_write_leaves_no_temp_file() {
+        let dir = std::env::temp_dir().join(format!("ac2c-ck-fail-{}", std::process::id()));
+        let target = dir.join("out.safetensors");
+        std::fs::create_dir_all(target.join("inside")).unwrap();
+        let err = write_file_atomic(&target, b"bytes").unwrap_err();
+        assert!(format!("{err:#}").contains("renaming"), "{err:#}");
+        assert!(target.join("inside").is_dir(), "the folder was kept");
+        assert!(!dir.join("out.safetensors.tmp").exists(), "temp file left");
+        let err = write_stream_atomic(&dir.join("x.bin"), |_| anyhow::bail!("no")).unwrap_err();
+        assert!(format!("{err:#}").contains("writing"), "{err:#}");
+        assert!(!dir.join("x.bin.tmp").exists() && !dir.join("x.bin").exists());
         std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -371,8 +371,20 @@ fn table<T: for<'de> Deserialize<'de> + Default>(
 ) -> Result<T> {
     match doc.get(name) {
         None => Ok(T::default()),
-        Some(toml::Value::Table(t)) => T::deserialize(toml::Value::Table(t.clone()))
-            .map_err(|e| anyhow::anyhow!("{file}: [{name}]: {}", e.message())),
+        Some(toml::Value::Table(t)) => {
+            T::deserialize(toml::Value::Table(t.clone())).map_err(|e| {
+                // serde's message for a value of the wrong type names no key: find the key by
+                // reading each alone (every field has a default).
+                let culprit = t.iter().find(|(k, v)| {
+                    let one = toml::Table::from_iter([((*k).clone(), (*v).clone())]);
+                    T::deserialize(toml::Value::Table(one)).is_err()
+                });
+                match culprit {
+                    Some((k, v)) => anyhow::anyhow!("{file}: [{name}] {k} = {v}: {}", e.message()),
+                    None => anyhow::anyhow!("{file}: [{name}]: {}", e.message()),
+                }
+            })
+        }
         Some(_) => bail!("{file}: `{name}` must be a table ([{name}])"),
     }
 }
@@ -718,6 +730,35 @@ mod tests {
         let err =
             RunConfig::parse("[env]\nkind = \"coop_nav\"\n[trian]\n", "bad.toml").unwrap_err();
         assert!(format!("{err:#}").contains("trian"));
+    }
+
+    /// A value of the wrong type names its table, key and value (serde's message alone does not).
+    #[test]
+    fn a_wrong_type_names_its_key() {
+        for (body, want) in [
+            (
+                "[train]\nenvs = 8\nlr_actor = \"3e-3\"\n",
+                "[train] lr_actor = \"3e-3\"",
+            ),
+            ("[train]\nenvs = 64.0\n", "[train] envs = 64.0"),
+            (
+                "[train]\ntotal_env_steps = -5\n",
+                "[train] total_env_steps = -5",
+            ),
+            ("[model]\nhidden = -1\n", "[model] hidden = -1"),
+            (
+                "[model]\nthreshold = \"0.3\"\n",
+                "[model] threshold = \"0.3\"",
+            ),
+            (
+                "[model]\nmethod = \"ac2cc\"\n",
+                "[model] method = \"ac2cc\"",
+            ),
+        ] {
+            let text = format!("[env]\nkind = \"coop_nav\"\n{body}");
+            let msg = format!("{:#}", RunConfig::parse(&text, "bad.toml").unwrap_err());
+            assert!(msg.starts_with("bad.toml: ") && msg.contains(want), "{msg}");
+        }
     }
 
     #[test]

@@ -478,6 +478,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 ("actor parameters", &anet.params, Some(&alay)),
                 ("critic parameters", &cnet.params, Some(&clay)),
             ],
+            &ctx.resumed_nan_advice(),
         )?;
     }
     let actor = Actor::new(be, "actor", adims, &anet.params);
@@ -623,6 +624,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     ("actor parameters", &anet.params, Some(&alay)),
                     ("critic parameters", &cnet.params, Some(&clay)),
                 ],
+                &ctx.nan_advice(),
             )?;
         }
         // Checkpoints at step boundaries (with several updates per step a periodic one comes after
@@ -800,6 +802,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                             None,
                         ),
                     ],
+                    &ctx.nan_advice(),
                 )?;
             }
             if log_now {

@@ -106,17 +106,46 @@ pub struct EvalResult {
 
 /// Load a run's config and its actor parameters.
 pub fn load_run(run: &Path) -> Result<(RunConfig, Checkpoint)> {
+    anyhow::ensure!(
+        run.is_dir(),
+        "{} is not a run folder (no such folder): give the --out of a `train` run",
+        run.display()
+    );
     let cfg = RunConfig::from_file(&run.join("config.toml")).with_context(|| {
         format!(
             "{} is not a run folder (no valid config.toml)",
             run.display()
         )
     })?;
-    let ck = Checkpoint::read(&checkpoint_path(run))?;
+    let ck_path = checkpoint_path(run);
+    anyhow::ensure!(
+        ck_path.exists(),
+        "{} has no checkpoint.safetensors: its run stopped before its first checkpoint \
+         (every {} updates, [train] checkpoint_every). Train it again (delete the folder, or \
+         give another --out); `train --total-env-steps 0` writes the untrained policy's",
+        run.display(),
+        cfg.train.checkpoint_every
+    );
+    let ck = Checkpoint::read(&ck_path)?;
     Ok((cfg, ck))
 }
 
 pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
+    anyhow::ensure!(
+        args.episodes >= 1,
+        "eval --episodes 0: give at least 1 (the default is 20 000)"
+    );
+    anyhow::ensure!(
+        args.envs != Some(0),
+        "eval --envs 0: give at least 1 (the envs stepped at once; the default is the run's)"
+    );
+    if let Some(t) = args.threshold {
+        anyhow::ensure!(
+            t.is_finite() && (0.0..=1.0).contains(&t),
+            "eval --threshold {t}: the gate's threshold must be in [0, 1] (round two opens where \
+             the controller's p > T: 0 opens it for every agent, 1 for none)"
+        );
+    }
     let (cfg, ck) = match &args.from {
         EvalFrom::Run(run) => {
             let (cfg, ck) = load_run(run)?;
@@ -156,8 +185,8 @@ pub fn eval<B: EnvBackend>(be: &B, args: &EvalArgs) -> Result<EvalResult> {
     let threshold = args.threshold.unwrap_or(cfg.model.threshold);
     let method = cfg.model.method;
 
-    let episodes = args.episodes.max(1);
-    let e = args.envs.unwrap_or(cfg.train.envs).clamp(1, episodes);
+    let episodes = args.episodes;
+    let e = args.envs.unwrap_or(cfg.train.envs).min(episodes);
     let seed = args.seed.unwrap_or(cfg.train.seed.wrapping_add(1_000_003));
     let env_cfg = cfg.env_for_new_episodes();
     let mut env: Box<dyn EnvBatch<B>> = be.make_env(&env_cfg, e, seed)?;

@@ -19,7 +19,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::OnceLock;
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 
 use crate::engine::{AdamConfig, Backend, ParamLayout};
 use crate::env::batch::{EnvBackend, EnvBatch};
@@ -249,11 +249,13 @@ impl<B: Backend> EmptyLists<B> {
 }
 
 /// Stop with a message naming the tensor if any of `bufs` (name, buffer, layout or None) holds a
-/// NaN or an Inf. Reads back one word per buffer (and, on failure, the offending buffer).
+/// NaN or an Inf, then `advice` (what is kept and what to do: [`RunCtx::nan_advice`]). Reads back
+/// one word per buffer (and, on failure, the offending buffer).
 pub fn check_finite<B: Backend>(
     be: &B,
     what: &str,
     bufs: &[(&str, &B::Buf, Option<&ParamLayout>)],
+    advice: &str,
 ) -> Result<()> {
     // One 256-byte-aligned word per buffer (GPU views must start on the offset alignment).
     let count = be.zeros(bufs.len() * ALIGN, "nonfinite");
@@ -282,10 +284,7 @@ pub fn check_finite<B: Backend>(
                 .collect();
             detail = format!(" (tensors: {})", bad.join(", "));
         }
-        bail!(
-            "{what}: {c} NaN/Inf values in `{name}`{detail}. Training stopped; the last good \
-             checkpoint is kept. Try a lower learning rate or grad_clip."
-        );
+        bail!("{what}: {c} NaN/Inf values in `{name}`{detail}. {advice}");
     }
     Ok(())
 }
@@ -438,6 +437,45 @@ impl RunCtx {
         ck.write_atomic(&checkpoint_path(&self.dir))
     }
 
+    /// What a NaN stop keeps and what to do next ([`check_finite`]'s advice). Every checkpoint
+    /// is written after a check passed, so the one on disk (if any) is finite.
+    pub fn nan_advice(&self) -> String {
+        let ck = checkpoint_path(&self.dir);
+        let lr = self.lr_keys();
+        if ck.exists() {
+            format!(
+                "Training stopped; the last checkpoint, {}, is kept (it was checked): lower \
+                 {lr} or grad_clip in {} and --resume, or train anew",
+                ck.display(),
+                self.dir.join("config.toml").display()
+            )
+        } else {
+            format!(
+                "Training stopped before its first checkpoint (every {} updates), so there is \
+                 none to keep: train again with a lower {lr} or grad_clip",
+                self.cfg.train.checkpoint_every
+            )
+        }
+    }
+
+    /// [`check_finite`]'s advice when the checkpoint a run resumed from is itself not finite.
+    pub fn resumed_nan_advice(&self) -> String {
+        format!(
+            "{} itself holds them, so the run cannot continue from it: train it again (another \
+             --out), with a lower {} or grad_clip",
+            checkpoint_path(&self.dir).display(),
+            self.lr_keys()
+        )
+    }
+
+    /// The config's learning rates, by name.
+    fn lr_keys(&self) -> &'static str {
+        match self.cfg.algo() {
+            "ddpg" => "lr_actor / lr_critic",
+            _ => "lr_actor",
+        }
+    }
+
     /// Whether the loop should stop (before its next iteration) at `env_steps`: Ctrl-C, or
     /// [`RunCtx::stop_at`] reached.
     pub fn stopped(&self, env_steps: u64) -> bool {
@@ -554,15 +592,59 @@ fn prepare_run(args: &TrainArgs) -> Result<PreparedRun> {
             .clone()
             .context("--resume needs --out runs/NAME (the run folder to continue)")?;
         let cfg_path = dir.join("config.toml");
-        let mut cfg = RunConfig::from_file(&cfg_path)?;
-        if let Some(t) = args.total_env_steps {
-            cfg.train.total_env_steps = t;
+        for (flag, given) in [
+            ("--config", !args.config.as_os_str().is_empty()),
+            ("--envs", args.envs.is_some()),
+            ("--seed", args.seed.is_some()),
+        ] {
+            ensure!(
+                !given,
+                "{flag} cannot be used with --resume: a resumed run continues with its own {} \
+                 (edit that file to change a setting, or start a new run with another --out)",
+                cfg_path.display()
+            );
         }
+        let (mut cfg, ck) = eval::load_run(&dir)?;
         let ck_path = checkpoint_path(&dir);
-        let ck = Checkpoint::read(&ck_path)?;
         let state = checkpoint_state(&ck, &ck_path)?;
+        // Before --total-env-steps, which is a change asked for.
+        if let Some(changes) = config_changes(&ck, &cfg) {
+            eprintln!(
+                "note: {} differs from the config its checkpoint was saved with ({changes}); the \
+                 run continues with {}'s",
+                cfg_path.display(),
+                cfg_path.display()
+            );
+        }
+        let done = state.env_steps;
+        match args.total_env_steps {
+            Some(t) => {
+                ensure!(
+                    t >= done,
+                    "--total-env-steps {t} is below the {done} env-steps {} has already trained: \
+                     give at least {done} (more to train further)",
+                    dir.display()
+                );
+                if t != cfg.train.total_env_steps {
+                    // The folder's config stays the run's: a later --resume keeps this length.
+                    cfg.train.total_env_steps = t;
+                    checkpoint::write_file_atomic(&cfg_path, cfg.to_toml().as_bytes())?;
+                }
+            }
+            None if done >= cfg.train.total_env_steps => eprintln!(
+                "note: {} has trained all its {} env-steps; nothing to do (pass \
+                 --total-env-steps N with N above that to train further)",
+                dir.display(),
+                cfg.train.total_env_steps
+            ),
+            None => {}
+        }
         return Ok((cfg, dir, Some((ck, state))));
     }
+    ensure!(
+        args.envs != Some(0),
+        "--envs 0: give at least 1 (the env copies stepped at once)"
+    );
     let mut cfg = RunConfig::from_file(&args.config)?;
     if let Some(e) = args.envs {
         cfg.train.envs = e;
@@ -595,9 +677,51 @@ fn prepare_run(args: &TrainArgs) -> Result<PreparedRun> {
             dir.display()
         );
     }
+    // A run that stopped before its first checkpoint has nothing to resume, but its metrics are
+    // still someone's: refuse rather than overwrite them.
+    if let Some(f) = ["metrics.jsonl", "metrics.csv", "config.toml"]
+        .iter()
+        .find(|f| dir.join(f).exists())
+    {
+        bail!(
+            "{} holds {f} from an earlier run but no checkpoint, so it cannot be resumed; give \
+             another --out, or delete the folder to train there again",
+            dir.display()
+        );
+    }
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     checkpoint::write_file_atomic(&dir.join("config.toml"), cfg.to_toml().as_bytes())?;
     Ok((cfg, dir, None))
+}
+
+/// The settings in which `cfg` differs from the config `ck` was saved with (its metadata
+/// `config`), as "[train] lr_actor 0.003 → 0.001, ..."; None when they agree or the checkpoint
+/// has none.
+fn config_changes(ck: &Checkpoint, cfg: &RunConfig) -> Option<String> {
+    let saved: serde_json::Value = serde_json::from_str(ck.metadata.get("config")?).ok()?;
+    let now = cfg.to_json();
+    let mut changes = Vec::new();
+    for table in ["env", "model", "train"] {
+        let (a, b) = (&saved[table], &now[table]);
+        let keys: std::collections::BTreeSet<&String> = a
+            .as_object()
+            .into_iter()
+            .chain(b.as_object())
+            .flat_map(|o| o.keys())
+            .collect();
+        for k in keys {
+            if a.get(k) != b.get(k) {
+                let show =
+                    |v: Option<&serde_json::Value>| v.map_or("unset".into(), |v| v.to_string());
+                changes.push(format!(
+                    "[{table}] {k} {} → {}",
+                    show(a.get(k)),
+                    show(b.get(k))
+                ));
+            }
+        }
+    }
+    (!changes.is_empty()).then(|| changes.join(", "))
 }
 
 /// Mean of `v` and its (population) standard deviation.

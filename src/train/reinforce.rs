@@ -86,6 +86,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be,
             "the resumed checkpoint",
             &[("actor parameters", &net.params, Some(&lay))],
+            &ctx.resumed_nan_advice(),
         )?;
     }
     let actor = Actor::new(be, "actor", dims, &net.params);
@@ -469,6 +470,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                         None,
                     ),
                 ],
+                &ctx.nan_advice(),
             )?;
         }
         if log_now {
@@ -539,6 +541,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         be,
         "end of training",
         &[("actor parameters", &net.params, Some(&lay))],
+        &ctx.nan_advice(),
     )?;
     save(be, ctx, &net, st)?;
     Ok(())
