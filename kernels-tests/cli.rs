@@ -21,14 +21,18 @@ pub fn repo(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
 }
 
-/// Run the binary with `args` (no backtraces, one thread).
-pub fn cli(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_ac2c-gpu"))
-        .args(args)
+/// The binary with `args` (no backtraces, one thread), to run.
+pub fn command(args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_ac2c-gpu"));
+    c.args(args)
         .env_remove("RUST_BACKTRACE")
-        .env("RAYON_NUM_THREADS", "1")
-        .output()
-        .unwrap()
+        .env("RAYON_NUM_THREADS", "1");
+    c
+}
+
+/// Run the binary with `args` (as [`command`]).
+pub fn cli(args: &[&str]) -> Output {
+    command(args).output().unwrap()
 }
 
 /// The run failed (exit 1, no panic) and its stderr holds every one of `needles`; returns stderr.
@@ -57,7 +61,8 @@ pub fn succeeds(out: &Output) -> String {
     stderr
 }
 
-fn s(p: &Path) -> &str {
+/// A path as a command-line argument.
+pub fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
@@ -131,6 +136,25 @@ fn train_keeps_an_earlier_runs_metrics() {
         "0",
     ]);
     fails_with(&out, &["--envs 0", "at least 1"]);
+    // --out a file; --config a folder or a binary file.
+    let train = |extra: &[&str]| {
+        let mut a = vec!["train", "--device", "cpu", "--quiet"];
+        a.extend_from_slice(extra);
+        cli(&a)
+    };
+    let file = dir.join("metrics.jsonl");
+    let out = train(&["--config", s(&cfg), "--out", s(&file)]);
+    fails_with(&out, &["that is a file", "give a folder"]);
+    fails_with(
+        &train(&["--config", s(&dir)]),
+        &["is a folder", "config.toml"],
+    );
+    let binary = dir.join("x.safetensors");
+    std::fs::write(&binary, [0xffu8, 0xfe, 0, 1]).unwrap();
+    let out = train(&["--config", s(&binary)]);
+    fails_with(&out, &["x.safetensors is not a text file"]);
+    std::fs::remove_file(&binary).unwrap();
+    assert_eq!(snapshot(&dir), before, "the folder changed");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -478,6 +478,9 @@ fn run_cli(cli: Cli) -> Result<()> {
                 policy.is_none() || config.is_none(),
                 "bench update: give --policy runs/NAME (its own config) or --config, not both"
             );
+            for &b in &batch {
+                train::bench::check_update_args(b, updates)?;
+            }
             let trained = match &policy {
                 Some(run) => Some((run.clone(), train::eval::load_run(run)?)),
                 None => None,
@@ -649,6 +652,8 @@ fn run_cli(cli: Cli) -> Result<()> {
                 policy.is_none() || config.is_empty(),
                 "bench rollout: give --policy runs/NAME (its own config) or --config, not both"
             );
+            at_least_one("rollout", "--envs", &envs, "64,512")?;
+            at_least_one("rollout", "--steps", &[steps], "20")?;
             let trained = match &policy {
                 Some(run) => Some((run.clone(), train::eval::load_run(run)?)),
                 None => None,
@@ -804,6 +809,25 @@ fn rollout_cmd(
         );
         Ok(())
     }
+    anyhow::ensure!(
+        envs >= 1 && steps >= 1,
+        "rollout --envs {envs} --steps {steps}: give at least 1 of each (e.g. --envs 4 --steps 50)"
+    );
+    // Before the rollout runs, not after: the file is written only at the end.
+    anyhow::ensure!(
+        !out.is_dir(),
+        "rollout --out {}: that is a folder; give a file path (e.g. {}/rollout.safetensors)",
+        out.display(),
+        out.display()
+    );
+    if policy != "random" && policy != "zero" {
+        let run = std::path::Path::new(&policy);
+        anyhow::ensure!(
+            run.join("config.toml").is_file() && train::checkpoint_path(run).is_file(),
+            "rollout --policy {policy}: give random, zero or a run folder (one holding \
+             config.toml and checkpoint.safetensors)"
+        );
+    }
     let mut cfg = EnvConfig::from_file(config)?;
     if policy != "random" && policy != "zero" {
         // A trained actor acts on its training run's task (CN: the run's landmark layout).
@@ -851,8 +875,20 @@ fn bench_envs_cmd(
     envs: &[usize],
     only: Option<&str>,
 ) -> Result<()> {
+    let min_time = min_time_arg("envs", min_time)?;
+    at_least_one("envs", "--envs", envs, "64,512")?;
+    let kinds: Vec<&str> = bench_envs::bench_configs()
+        .iter()
+        .map(|c| c.kind())
+        .collect();
+    if let Some(o) = only {
+        anyhow::ensure!(
+            kinds.iter().any(|k| k.contains(o)),
+            "bench envs --only {o}: no env's kind contains it; give one of {} (or a part, e.g. tj)",
+            kinds.join(", ")
+        );
+    }
     let (cpu, gpu) = bench_backends(device)?;
-    let min_time = Duration::from_secs_f64(min_time);
     if !json {
         let on: Vec<String> = [
             cpu.as_ref().map(|c| c.describe()),
@@ -942,11 +978,34 @@ fn bench_kernels(
     rows: &[usize],
     only: Option<&str>,
 ) -> Result<()> {
+    let min_time = min_time_arg("kernels", min_time)?;
+    // The attention cases take whole envs of N = 10 agents (`bench::BENCH_ROWS`' N).
+    if let Some(r) = rows.iter().find(|&&r| r == 0 || r % 10 != 0) {
+        anyhow::bail!(
+            "bench kernels --rows {r}: give agent rows that are a positive multiple of 10 (whole \
+             envs of N = 10 agents), e.g. --rows 640,5120"
+        );
+    }
     let (cpu, gpu) = bench_backends(device)?;
     let targets = bench::Targets {
         cpu: cpu.as_ref(),
         gpu: gpu.as_ref(),
     };
+    let cases = bench::kernel_cases(&targets, rows);
+    if let Some(o) = only {
+        let mut names: Vec<&str> = Vec::new();
+        for c in &cases {
+            if !names.contains(&c.name) {
+                names.push(c.name);
+            }
+        }
+        anyhow::ensure!(
+            names.iter().any(|n| n.contains(o)),
+            "bench kernels --only {o}: no kernel's name contains it; give one of {} (or a part, \
+             e.g. linear)",
+            names.join(", ")
+        );
+    }
     if !json {
         let mut on = Vec::new();
         if let Some(c) = &cpu {
@@ -957,17 +1016,37 @@ fn bench_kernels(
         }
         println!("# kernels on {}", on.join(" and "));
     }
-    for case in bench::kernel_cases(&targets, rows) {
+    for case in cases {
         if only.is_some_and(|o| !case.name.contains(o)) {
             continue;
         }
-        let r = case.measure(Duration::from_secs_f64(min_time));
+        let r = case.measure(min_time);
         if json {
             println!("{}", r.to_json());
         } else {
             println!("{}", r.to_row());
         }
     }
+    Ok(())
+}
+
+/// `bench CMD --min-time S` as a duration: finite and > 0.
+fn min_time_arg(cmd: &str, s: f64) -> Result<Duration> {
+    match Duration::try_from_secs_f64(s) {
+        Ok(d) if !d.is_zero() => Ok(d),
+        _ => anyhow::bail!(
+            "bench {cmd} --min-time {s}: give the seconds of timing per measurement, a number > 0 \
+             (e.g. --min-time 0.5)"
+        ),
+    }
+}
+
+/// `bench CMD FLAG V,...`: every count ≥ 1 (`example` is a value to suggest).
+fn at_least_one(cmd: &str, flag: &str, values: &[usize], example: &str) -> Result<()> {
+    anyhow::ensure!(
+        !values.contains(&0),
+        "bench {cmd} {flag} 0: give counts ≥ 1 (e.g. {flag} {example})"
+    );
     Ok(())
 }
 

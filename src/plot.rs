@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
-use crate::train::metrics::read_jsonl;
+use crate::train::metrics::{read_jsonl_but_a_cut_last_line, JsonRow};
 
 /// What a chart of training curves shows beyond the curves themselves (`plot`, and the curves
 /// `reproduce` writes): the part of training shown, a fixed y range and a smoothing window. The
@@ -153,23 +153,30 @@ pub struct Series {
     pub points: Vec<(f64, f64)>,
 }
 
-/// Read `y` against `global_step` from each run folder (or metrics file) in `runs`.
-pub fn load(runs: &[PathBuf], y: &str) -> Result<Vec<Series>> {
-    let mut out = Vec::new();
-    for r in runs {
+/// One run's `metrics.jsonl` rows, read once for all the names drawn from it.
+struct RunMetrics {
+    file: PathBuf,
+    label: String,
+    rows: Vec<JsonRow>,
+}
+
+impl RunMetrics {
+    /// The rows of run folder (or metrics file) `r`; a last line cut short (a run killed
+    /// mid-write) is left out with a warning.
+    fn read(r: &Path) -> Result<Self> {
         let file = if r.is_dir() {
             r.join("metrics.jsonl")
         } else {
-            r.clone()
+            r.to_path_buf()
         };
-        let rows = read_jsonl(&file)?;
-        let points: Vec<(f64, f64)> = rows
-            .iter()
-            .filter_map(|m| Some((m.get("global_step")?.as_f64()?, m.get(y)?.as_f64()?)))
-            .filter(|(_, v)| v.is_finite())
-            .collect();
-        if points.is_empty() {
-            bail!("{}: no `{y}` values (names: charts/episode_reward, charts/success_rate, comm/opening_rate, losses/actor, ...)", file.display());
+        let (rows, cut) = read_jsonl_but_a_cut_last_line(&file)?;
+        if let Some(line) = cut {
+            eprintln!(
+                "warning: {}: line {line} is cut short (the run was stopped mid-write?); \
+                 plotting the {} rows before it",
+                file.display(),
+                rows.len()
+            );
         }
         let label = if r.is_dir() {
             r
@@ -179,9 +186,51 @@ pub fn load(runs: &[PathBuf], y: &str) -> Result<Vec<Series>> {
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "run".into());
-        out.push(Series { label, points });
+        Ok(RunMetrics { file, label, rows })
     }
-    Ok(out)
+
+    /// `y` against `global_step`; an error says why there is nothing to draw.
+    fn series(&self, y: &str) -> Result<Series> {
+        let points: Vec<(f64, f64)> = self
+            .rows
+            .iter()
+            .filter_map(|m| Some((m.get("global_step")?.as_f64()?, m.get(y)?.as_f64()?)))
+            .filter(|(_, v)| v.is_finite())
+            .collect();
+        if !points.is_empty() {
+            return Ok(Series {
+                label: self.label.clone(),
+                points,
+            });
+        }
+        let file = self.file.display();
+        if self.rows.is_empty() {
+            bail!("{file}: no rows yet (the run has not logged its first metrics row); plot it once it has");
+        }
+        // The names with a finite number in some row, the ones that can be drawn.
+        let names: std::collections::BTreeSet<&str> = self
+            .rows
+            .iter()
+            .flat_map(|m| m.iter())
+            .filter(|(_, v)| v.as_f64().is_some_and(f64::is_finite))
+            .map(|(k, _)| k.as_str())
+            .collect();
+        let names = names.into_iter().collect::<Vec<_>>().join(", ");
+        let values: Vec<&serde_json::Value> = self.rows.iter().filter_map(|m| m.get(y)).collect();
+        if values.is_empty() {
+            bail!("{file}: no `{y}` values; give --y one of the names it holds: {names}");
+        }
+        if let Some(v) = values.iter().find(|v| !v.is_number() && !v.is_null()) {
+            bail!("{file}: `{y}` is not a number (it holds {v}); give --y one of the numeric names: {names}");
+        }
+        if values
+            .iter()
+            .any(|v| v.as_f64().is_some_and(f64::is_finite))
+        {
+            bail!("{file}: no row with both a numeric `global_step` and `{y}`");
+        }
+        bail!("{file}: `{y}` is never finite (null: NaN or Inf was logged); nothing to draw")
+    }
 }
 
 /// "Nice" tick values covering [lo, hi].
@@ -686,24 +735,21 @@ fn shared_name(keys: &[&str]) -> String {
 /// `name` for one run).
 pub fn plot(runs: &[PathBuf], y: &str, title: Option<&str>, view: &View, out: &Path) -> Result<()> {
     let keys = y_keys(y)?;
-    let series = if keys.len() == 1 {
-        load(runs, keys[0])?
-    } else {
-        let mut all = Vec::new();
-        for r in runs {
-            for k in &keys {
-                for mut s in load(std::slice::from_ref(r), k)? {
-                    s.label = if runs.len() == 1 {
-                        k.to_string()
-                    } else {
-                        format!("{} {k}", s.label)
-                    };
-                    all.push(s);
-                }
+    let mut series = Vec::new();
+    for r in runs {
+        let run = RunMetrics::read(r)?;
+        for k in &keys {
+            let mut s = run.series(k)?;
+            if keys.len() > 1 {
+                s.label = if runs.len() == 1 {
+                    k.to_string()
+                } else {
+                    format!("{} {k}", s.label)
+                };
             }
+            series.push(s);
         }
-        all
-    };
+    }
     let series = view.apply(series)?;
     let name = if keys.len() == 1 {
         keys[0].to_string()

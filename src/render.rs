@@ -14,7 +14,7 @@
 use std::fmt::Write;
 use std::path::Path;
 
-use anyhow::{ensure, Result};
+use anyhow::{ensure, Context, Result};
 
 use crate::env::batch::EnvConfig;
 use crate::env::traffic_junction::TjLayout;
@@ -108,8 +108,24 @@ impl Ep {
 
 /// Render `input` to an SVG string.
 pub fn render_file(input: &Path, opts: &RenderOptions) -> Result<String> {
+    ensure!(
+        opts.frames >= 1,
+        "--frames {}: give at least 1 frame for the grid (default 12)",
+        opts.frames
+    );
+    ensure!(
+        opts.cols >= 1,
+        "--cols {}: give at least 1 frame per row (default 4)",
+        opts.cols
+    );
     let f = RolloutFile::open(input)?;
-    let cfg = f.config()?;
+    let cfg = f.config().with_context(|| {
+        format!(
+            "{}: not a rollout file; render draws a file written by `ac2c-gpu rollout --out \
+             F.safetensors`",
+            input.display()
+        )
+    })?;
     let (shape, pos) = f.f32("pos")?;
     ensure!(shape.len() == 4, "pos must be [T, E, N, 2], got {shape:?}");
     let (t, e, n) = (shape[0], shape[1], shape[2]);
@@ -169,7 +185,7 @@ pub fn render_file(input: &Path, opts: &RenderOptions) -> Result<String> {
     let nf = if opts.animate {
         len
     } else {
-        opts.frames.clamp(1, len)
+        opts.frames.min(len)
     };
     let frames: Vec<usize> = (0..nf)
         .map(|i| {
@@ -184,7 +200,7 @@ pub fn render_file(input: &Path, opts: &RenderOptions) -> Result<String> {
     let (cols, rows) = if opts.animate {
         (1, 1)
     } else {
-        let cols = opts.cols.clamp(1, nf);
+        let cols = opts.cols.min(nf);
         (cols, nf.div_ceil(cols))
     };
     // The animation shows its one frame at twice the size.

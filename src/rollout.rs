@@ -223,11 +223,18 @@ impl Rollout {
         let mut tmp = path.as_os_str().to_owned();
         tmp.push(".tmp");
         let tmp = std::path::PathBuf::from(tmp);
-        safetensors::tensor::serialize_to_file(views, Some(self.metadata.clone()), &tmp)
-            .with_context(|| format!("writing {}", tmp.display()))?;
-        std::fs::rename(&tmp, path)
-            .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
-        Ok(())
+        let written =
+            safetensors::tensor::serialize_to_file(views, Some(self.metadata.clone()), &tmp)
+                .with_context(|| format!("writing {}", tmp.display()))
+                .and_then(|()| {
+                    std::fs::rename(&tmp, path).with_context(|| {
+                        format!("renaming {} to {}", tmp.display(), path.display())
+                    })
+                });
+        if written.is_err() {
+            let _ = std::fs::remove_file(&tmp);
+        }
+        written
     }
 }
 
@@ -411,7 +418,7 @@ pub fn config_from_json(v: &serde_json::Value) -> Result<EnvConfig> {
     let kind = v
         .get("kind")
         .and_then(|k| k.as_str())
-        .context("config JSON has no `kind`")?;
+        .context("the `config` metadata has no `kind` (not the env config `rollout` writes)")?;
     let mut rest = v.clone();
     // serde_json writes an infinite range (everybody) as null.
     let mut inf_range = false;

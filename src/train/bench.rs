@@ -9,6 +9,8 @@
 
 use std::time::Instant;
 
+use anyhow::Context;
+
 use crate::env::batch::EnvBackend;
 use crate::model::actor;
 use crate::model::init::init_uniform;
@@ -142,6 +144,28 @@ pub struct UpdateBench {
     pub bytes_read_back_per_update: Option<f64>,
 }
 
+/// `bench update`'s counts: B ≥ 1 env transitions per update and at least one timed update.
+pub fn check_update_args(batch: usize, updates: u64) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        batch >= 1,
+        "bench update --batch {batch}: give B ≥ 1 env transitions per update (e.g. --batch 1024)"
+    );
+    anyhow::ensure!(
+        updates >= 1,
+        "bench update --updates {updates}: give at least 1 timed update (e.g. --updates 20)"
+    );
+    Ok(())
+}
+
+/// A temporary folder, removed when dropped (on an error or a panic too).
+struct TempDir(std::path::PathBuf);
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
 /// Time `updates` DDPG updates of B = `batch` env transitions on `cfg`'s task (CN or PP), inside
 /// a real training run (temporary run folder): target actor and critic, critic step, actor step
 /// through the critic, controller step, Polyak; E = 64 envs feed the replay, one update per step.
@@ -155,6 +179,7 @@ pub fn update<B: EnvBackend>(
     updates: u64,
     trained: Option<(&std::path::Path, &Checkpoint)>,
 ) -> anyhow::Result<UpdateBench> {
+    check_update_args(batch, updates)?;
     anyhow::ensure!(
         cfg.algo() == "ddpg",
         "bench update: {} trains with REINFORCE, not DDPG",
@@ -175,9 +200,11 @@ pub fn update<B: EnvBackend>(
     // The first update comes at the step that fills the warm-up: `updates` updates in all.
     let warm_steps = batch.div_ceil(t.envs) as u64;
     t.total_env_steps = (warm_steps - 1 + updates) * t.envs as u64;
-    let dir = std::env::temp_dir().join(format!("ac2c-bench-update-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir)?;
+    let dir =
+        TempDir(std::env::temp_dir().join(format!("ac2c-bench-update-{}", std::process::id())));
+    let _ = std::fs::remove_dir_all(&dir.0);
+    std::fs::create_dir_all(&dir.0)
+        .with_context(|| format!("bench update: creating {}", dir.0.display()))?;
     let start = match trained {
         Some((run, ck)) => {
             // The run's networks and Adam steps; the counters (noise schedule, logs) from 0.
@@ -196,11 +223,10 @@ pub fn update<B: EnvBackend>(
         stop_at: None,
         warm_start: trained.map(|(run, _)| run.to_path_buf()),
     };
-    // The temporary folder goes whether the run succeeded or not.
-    let ran = crate::train::run_with(be, c.clone(), &dir, start, opts)
-        .and_then(|()| crate::train::metrics::read_jsonl(&dir.join("metrics.jsonl")));
-    let _ = std::fs::remove_dir_all(&dir);
-    let rows = ran?;
+    // The temporary folder goes whether the run succeeded or not (`dir`'s drop).
+    crate::train::run_with(be, c.clone(), &dir.0, start, opts)?;
+    let rows = crate::train::metrics::read_jsonl(&dir.0.join("metrics.jsonl"))?;
+    drop(dir);
     let last = rows
         .last()
         .ok_or_else(|| anyhow::anyhow!("bench update: no metrics row"))?;

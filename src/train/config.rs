@@ -429,8 +429,20 @@ impl RunConfig {
     }
 
     pub fn from_file(path: &Path) -> Result<RunConfig> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading config {}", path.display()))?;
+        ensure!(
+            !path.is_dir(),
+            "config {0} is a folder: give a TOML file (a run folder's is {0}/config.toml)",
+            path.display()
+        );
+        let bytes =
+            std::fs::read(path).with_context(|| format!("reading config {}", path.display()))?;
+        let text = String::from_utf8(bytes).map_err(|_| {
+            anyhow::anyhow!(
+                "config {} is not a text file (a checkpoint?): give a TOML config such as \
+                 configs/coop_nav.toml",
+                path.display()
+            )
+        })?;
         RunConfig::parse(&text, &path.display().to_string())
     }
 

@@ -247,8 +247,12 @@ fn open_log(p: &Path, append: bool) -> Result<BufWriter<File>> {
     Ok(BufWriter::new(f))
 }
 
-/// Read every row of a `metrics.jsonl` (for plots and tests): (name → value) maps in order.
-pub fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Map<String, serde_json::Value>>> {
+/// One `metrics.jsonl` row: name → value.
+pub type JsonRow = serde_json::Map<String, serde_json::Value>;
+
+/// Read every row of a `metrics.jsonl` (for `reproduce`, `bench update` and tests): (name →
+/// value) maps in order.
+pub fn read_jsonl(path: &Path) -> Result<Vec<JsonRow>> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     text.lines()
@@ -259,6 +263,27 @@ pub fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Map<String, serde_json:
             _ => anyhow::bail!("{}: line {} is not a JSON object", path.display(), i + 1),
         })
         .collect()
+}
+
+/// [`read_jsonl`] for `plot`, which may read a run killed mid-write (or still running): a last
+/// line cut short (no newline at its end, not a JSON object) is left out and its line number
+/// returned; a bad line anywhere else is still an error.
+pub fn read_jsonl_but_a_cut_last_line(path: &Path) -> Result<(Vec<JsonRow>, Option<usize>)> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let lines: Vec<&str> = text.lines().collect();
+    let mut rows = Vec::new();
+    for (i, l) in lines.iter().enumerate() {
+        if l.trim().is_empty() {
+            continue;
+        }
+        match serde_json::from_str(l) {
+            Ok(serde_json::Value::Object(m)) => rows.push(m),
+            _ if i + 1 == lines.len() && !text.ends_with('\n') => return Ok((rows, Some(i + 1))),
+            _ => anyhow::bail!("{}: line {} is not a JSON object", path.display(), i + 1),
+        }
+    }
+    Ok((rows, None))
 }
 
 #[cfg(test)]
@@ -329,6 +354,27 @@ mod tests {
             std::fs::read_to_string(dir.join("metrics.csv")).unwrap(),
             "global_step,updates\n10,5\n20,10\n30,16\n"
         );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Plot's reader leaves out a last line cut short, and only that: a bad line before the
+    /// last, or a bad last line that ends with a newline, is an error as in `read_jsonl`.
+    #[test]
+    fn plot_reads_past_a_cut_last_line_only() {
+        let dir = std::env::temp_dir().join(format!("ac2c-metrics-plot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("metrics.jsonl");
+        std::fs::write(&p, "{\"a\":1}\n\n{\"a\":2}\n{\"a\":").unwrap();
+        let (rows, cut) = read_jsonl_but_a_cut_last_line(&p).unwrap();
+        assert_eq!((rows.len(), cut), (2, Some(4)));
+        assert!(read_jsonl(&p).is_err());
+        std::fs::write(&p, "{\"a\":1}\n{\"a\":2}").unwrap();
+        assert_eq!(read_jsonl_but_a_cut_last_line(&p).unwrap().1, None);
+        for bad in ["{\"a\":1}\n{\"a\":\n{\"a\":2}\n", "{\"a\":1}\n{\"a\":\n"] {
+            std::fs::write(&p, bad).unwrap();
+            let e = read_jsonl_but_a_cut_last_line(&p).unwrap_err().to_string();
+            assert!(e.contains("line 2 is not a JSON object"), "{e}");
+        }
         let _ = std::fs::remove_dir_all(&dir);
     }
 

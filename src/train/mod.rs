@@ -671,6 +671,11 @@ fn prepare_run(args: &TrainArgs) -> Result<PreparedRun> {
             PathBuf::from("runs").join(format!("{stem}-s{}-{stamp}", cfg.train.seed))
         }
     };
+    ensure!(
+        !dir.exists() || dir.is_dir(),
+        "--out {}: that is a file; give a folder for the run (it is created)",
+        dir.display()
+    );
     if checkpoint_path(&dir).exists() {
         bail!(
             "{} already holds a run: pass --resume to continue it, or another --out",
