@@ -251,18 +251,13 @@ fn open_log(p: &Path, append: bool) -> Result<BufWriter<File>> {
 pub type JsonRow = serde_json::Map<String, serde_json::Value>;
 
 /// Read every row of a `metrics.jsonl` (for `reproduce`, `bench update` and tests): (name →
-/// value) maps in order.
+/// value) maps in order; any line that is not a JSON object is an error.
 pub fn read_jsonl(path: &Path) -> Result<Vec<JsonRow>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    text.lines()
-        .filter(|l| !l.trim().is_empty())
-        .enumerate()
-        .map(|(i, l)| match serde_json::from_str(l) {
-            Ok(serde_json::Value::Object(m)) => Ok(m),
-            _ => anyhow::bail!("{}: line {} is not a JSON object", path.display(), i + 1),
-        })
-        .collect()
+    let (rows, cut) = read_jsonl_but_a_cut_last_line(path)?;
+    if let Some(line) = cut {
+        anyhow::bail!("{}: line {line} is not a JSON object", path.display());
+    }
+    Ok(rows)
 }
 
 /// [`read_jsonl`] for `plot`, which may read a run killed mid-write (or still running): a last
