@@ -66,7 +66,8 @@ pub fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-/// Every file of a folder with its bytes, to show a refused command changed nothing.
+/// Every file of a folder with its bytes, to show a refused command changed nothing
+/// ([`assert_unchanged`]).
 fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     let mut v: Vec<_> = std::fs::read_dir(dir)
         .unwrap()
@@ -78,6 +79,17 @@ fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
         .collect();
     v.sort();
     v
+}
+
+/// `dir`'s files are `before`'s, byte for byte (the failure names the files, not the bytes).
+#[track_caller]
+fn assert_unchanged(dir: &Path, before: &[(PathBuf, Vec<u8>)], what: &str) {
+    let now = snapshot(dir);
+    let names = |v: &[(PathBuf, Vec<u8>)]| v.iter().map(|(p, _)| p.clone()).collect::<Vec<_>>();
+    assert_eq!(names(&now), names(before), "{what}: the files");
+    for ((p, a), (_, b)) in now.iter().zip(before) {
+        assert!(a == b, "{what}: {} changed", p.display());
+    }
 }
 
 /// The smoke TJ config trained `steps` env-steps (768 per update) into a fresh folder.
@@ -125,7 +137,7 @@ fn train_keeps_an_earlier_runs_metrics() {
         &out,
         &[s(&dir), "metrics.jsonl", "no checkpoint", "another --out"],
     );
-    assert_eq!(snapshot(&dir), before, "the folder changed");
+    assert_unchanged(&dir, &before, "a refused fresh run");
     let out = cli(&[
         "train",
         "--device",
@@ -154,7 +166,7 @@ fn train_keeps_an_earlier_runs_metrics() {
     let out = train(&["--config", s(&binary)]);
     fails_with(&out, &["x.safetensors is not a text file"]);
     std::fs::remove_file(&binary).unwrap();
-    assert_eq!(snapshot(&dir), before, "the folder changed");
+    assert_unchanged(&dir, &before, "refused --out and --config");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -205,16 +217,20 @@ fn resume_keeps_the_runs_config() {
             "at least 1536",
         ],
     );
-    assert_eq!(
-        snapshot(&run),
-        before,
-        "a refused resume changed the folder"
-    );
+    assert_unchanged(&run, &before, "a refused resume");
     let note = succeeds(&resume(&[]));
     assert!(
         note.contains("has trained all its 1536 env-steps"),
         "{note}"
     );
+    // The run's own values may be repeated (a script's one command line).
+    let text = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    let value = |key: &str| {
+        let line = text.lines().find(|l| l.starts_with(key)).unwrap();
+        line.split('=').nth(1).unwrap().trim().to_string()
+    };
+    let (envs, seed) = (value("envs ="), value("seed ="));
+    succeeds(&resume(&["--envs", &envs, "--seed", &seed]));
 
     // An edited config.toml is the run's from then on, and said so.
     let saved = run.join("config.toml");
@@ -243,8 +259,8 @@ fn resume_keeps_the_runs_config() {
     let _ = std::fs::remove_dir_all(&run);
 }
 
-/// A folder that is not a run, or a run with no checkpoint or a damaged one: `eval`, `rollout`
-/// and `train --resume` say which and what to do, and change nothing.
+/// A folder that is not a run, or a run with no checkpoint or a damaged one: `eval` and `train
+/// --resume` say which and what to do, and change nothing.
 #[test]
 fn missing_or_damaged_checkpoints_are_named() {
     let gone = tmp("no-such-run");
@@ -289,13 +305,8 @@ fn missing_or_damaged_checkpoints_are_named() {
             ],
         );
     }
-    assert_eq!(
-        snapshot(&run),
-        before
-            .into_iter()
-            .filter(|(p, _)| *p != ck)
-            .collect::<Vec<_>>()
-    );
+    let before: Vec<_> = before.into_iter().filter(|(p, _)| *p != ck).collect();
+    assert_unchanged(&run, &before, "a refused eval or resume");
     let _ = std::fs::remove_dir_all(&run);
 }
 
@@ -321,8 +332,9 @@ fn eval_rejects_impossible_counts_and_thresholds() {
     let _ = std::fs::remove_dir_all(&run);
 }
 
-/// A NaN before the first checkpoint says there is none to keep; one in the checkpoint a run
-/// resumes from names that file as the bad one.
+/// A NaN before the first checkpoint says there is none to keep; one after it says it is kept
+/// (and it is), and a resume that stops so leaves config.toml's length as it was. (A NaN in the
+/// checkpoint a run resumes from: kernels-tests/train.rs.)
 #[test]
 fn nan_messages_say_what_is_kept() {
     let cfg = tmp("nan-early.toml");
@@ -354,6 +366,65 @@ fn nan_messages_say_what_is_kept() {
         ],
     );
     assert!(!run.join("checkpoint.safetensors").exists());
+    // It logged a row (update 1) before the NaN (update 2): that folder is kept from a retry.
+    assert!(std::fs::metadata(run.join("metrics.jsonl")).unwrap().len() > 0);
+    let retry = [
+        "train",
+        "--device",
+        "cpu",
+        "--quiet",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&run),
+        "--total-env-steps",
+        "0",
+    ];
+    fails_with(&cli(&retry), &["metrics.jsonl rows of an earlier run"]);
+    std::fs::remove_dir_all(&run).unwrap();
+    // A fresh folder: the untrained policy's checkpoint, then a resume that meets the NaN.
+    let out = cli(&[
+        "train",
+        "--device",
+        "cpu",
+        "--quiet",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&run),
+        "--total-env-steps",
+        "0",
+    ]);
+    succeeds(&out);
+    let before = snapshot(&run);
+    let out = cli(&[
+        "train",
+        "--device",
+        "cpu",
+        "--quiet",
+        "--resume",
+        "--out",
+        s(&run),
+        "--total-env-steps",
+        "7680",
+    ]);
+    let ck = run.join("checkpoint.safetensors");
+    fails_with(
+        &out,
+        &[
+            "NaN/Inf",
+            "the last checkpoint",
+            s(&ck),
+            "is kept",
+            "--resume",
+        ],
+    );
+    // It logged update 1 before the NaN at update 2 (metrics.jsonl grew: that row is true);
+    // the checkpoint and config.toml are as they were.
+    for f in ["checkpoint.safetensors", "config.toml"] {
+        let was = &before.iter().find(|(p, _)| p.ends_with(f)).unwrap().1;
+        assert!(std::fs::read(run.join(f)).unwrap() == *was, "{f} changed");
+    }
     let _ = std::fs::remove_file(&cfg);
     let _ = std::fs::remove_dir_all(&run);
 }

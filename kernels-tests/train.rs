@@ -663,6 +663,7 @@ fn nan_stops_training_and_keeps_the_checkpoint() {
     t.2[5] = f32::NAN;
     ck.write_atomic(&checkpoint_path(&run)).unwrap();
     let before = std::fs::read(checkpoint_path(&run)).unwrap();
+    let config_before = std::fs::read(run.join("config.toml")).unwrap();
     let a = TrainArgs {
         out: Some(run.clone()),
         total_env_steps: Some(64 * 12 * 40),
@@ -682,6 +683,11 @@ fn nan_stops_training_and_keeps_the_checkpoint() {
         std::fs::read(checkpoint_path(&run)).unwrap(),
         before,
         "checkpoint was overwritten"
+    );
+    assert_eq!(
+        std::fs::read(run.join("config.toml")).unwrap(),
+        config_before,
+        "a refused resume wrote its --total-env-steps to config.toml"
     );
     let _ = std::fs::remove_dir_all(&run);
 }

@@ -822,8 +822,9 @@ fn rollout_cmd(
     );
     if policy != "random" && policy != "zero" {
         let run = std::path::Path::new(&policy);
+        // A folder that is not a complete run gets `load_run`'s message (what it lacks).
         anyhow::ensure!(
-            run.join("config.toml").is_file() && train::checkpoint_path(run).is_file(),
+            run.is_dir(),
             "rollout --policy {policy}: give random, zero or a run folder (one holding \
              config.toml and checkpoint.safetensors)"
         );
@@ -831,9 +832,8 @@ fn rollout_cmd(
     let mut cfg = EnvConfig::from_file(config)?;
     if policy != "random" && policy != "zero" {
         // A trained actor acts on its training run's task (CN: the run's landmark layout).
-        let run = train::config::RunConfig::from_file(
-            &std::path::Path::new(&policy).join("config.toml"),
-        )?;
+        // (`load_run` says what a folder lacks; the checkpoint is read again to act.)
+        let (run, _) = train::eval::load_run(std::path::Path::new(&policy))?;
         cfg = train::config::RunConfig { env: cfg, ..run }.env_for_new_episodes();
     }
     match engine::resolve(device)? {

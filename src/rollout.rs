@@ -209,7 +209,7 @@ impl Rollout {
             .collect()
     }
 
-    /// Write to `path` atomically (`path.tmp`, then rename).
+    /// Write to `path` atomically (a temp file beside it, fsync, rename).
     pub fn write(&self, path: &Path) -> Result<()> {
         let views: Vec<(String, TensorView<'_>)> = self
             .series
@@ -220,21 +220,9 @@ impl Rollout {
                 Ok((k.clone(), v))
             })
             .collect::<Result<_>>()?;
-        let mut tmp = path.as_os_str().to_owned();
-        tmp.push(".tmp");
-        let tmp = std::path::PathBuf::from(tmp);
-        let written =
-            safetensors::tensor::serialize_to_file(views, Some(self.metadata.clone()), &tmp)
-                .with_context(|| format!("writing {}", tmp.display()))
-                .and_then(|()| {
-                    std::fs::rename(&tmp, path).with_context(|| {
-                        format!("renaming {} to {}", tmp.display(), path.display())
-                    })
-                });
-        if written.is_err() {
-            let _ = std::fs::remove_file(&tmp);
-        }
-        written
+        let bytes = safetensors::serialize(views, Some(self.metadata.clone()))
+            .with_context(|| format!("serialising rollout {}", path.display()))?;
+        crate::train::checkpoint::write_file_atomic(path, &bytes)
     }
 }
 

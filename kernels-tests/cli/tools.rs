@@ -114,7 +114,7 @@ fn bench_only_must_name_a_kernel_or_an_env() {
 }
 
 #[test]
-fn bench_update_checks_its_counts_first_and_leaves_no_run_folder() {
+fn bench_update_checks_its_counts_first() {
     let cn = repo("configs/coop_nav.toml");
     for (flag, v, fix) in [("--batch", "0", "B ≥ 1"), ("--updates", "0", "at least 1")] {
         let (out, pid) = cli_with_pid(&[
@@ -131,6 +131,33 @@ fn bench_update_checks_its_counts_first_and_leaves_no_run_folder() {
         let dir = std::env::temp_dir().join(format!("ac2c-bench-update-{pid}"));
         assert!(!dir.exists(), "{} left behind", dir.display());
     }
+}
+
+/// A `bench update` whose run fails (here a NaN from a huge critic learning rate) removes its
+/// temporary run folder and says so without pointing at it.
+#[test]
+fn bench_update_removes_its_run_folder_when_the_run_fails() {
+    let text = std::fs::read_to_string(repo("configs/smoke/coop_nav.toml")).unwrap();
+    assert!(text.contains("lr_critic = 1e-3"));
+    let cfg = tmp("bench-nan.toml");
+    std::fs::write(&cfg, text.replace("lr_critic = 1e-3", "lr_critic = 1e30")).unwrap();
+    let (out, pid) = cli_with_pid(&[
+        "bench",
+        "update",
+        "--device",
+        "cpu",
+        "--config",
+        s(&cfg),
+        "--batch",
+        "64",
+        "--updates",
+        "5",
+    ]);
+    let dir = std::env::temp_dir().join(format!("ac2c-bench-update-{pid}"));
+    let err = fails_with(&out, &["NaN/Inf", "a benchmark's temporary run"]);
+    assert!(!err.contains(s(&dir)), "{err}");
+    assert!(!dir.exists(), "{} left behind", dir.display());
+    let _ = std::fs::remove_file(&cfg);
 }
 
 #[test]
@@ -345,7 +372,6 @@ fn rollout_checks_its_counts_and_out_first() {
     let folder = dir.join("r.safetensors");
     let out = run(&["--out", s(&folder)]);
     fails_with(&out, &["that is a folder", "give a file path"]);
-    assert!(!dir.join("r.safetensors.tmp").exists(), "temp file left");
     let file = dir.join("f.safetensors");
     for (flag, v) in [("--envs", "0"), ("--steps", "0")] {
         fails_with(&run(&[flag, v, "--out", s(&file)]), &["at least 1 of each"]);

@@ -222,6 +222,7 @@ pub fn update<B: EnvBackend>(
         timing: true,
         stop_at: None,
         warm_start: trained.map(|(run, _)| run.to_path_buf()),
+        rewrite_config: false,
     };
     // The temporary folder goes whether the run succeeded or not (`dir`'s drop).
     crate::train::run_with(be, c.clone(), &dir.0, start, opts)?;

@@ -616,10 +616,16 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
     let mut ck_due = false;
     loop {
         let finished = st.env_steps >= total || ctx.stopped(st.env_steps);
-        if finished {
+        // Every checkpoint is checked first: a periodic one comes up to a step's updates after
+        // the check at its update.
+        if finished || ck_due {
             check_finite(
                 be,
-                "end of training",
+                &if finished {
+                    "end of training".to_string()
+                } else {
+                    format!("checkpoint at update {}", st.updates)
+                },
                 &[
                     ("actor parameters", &anet.params, Some(&alay)),
                     ("critic parameters", &cnet.params, Some(&clay)),

@@ -108,15 +108,21 @@ pub struct EvalResult {
 pub fn load_run(run: &Path) -> Result<(RunConfig, Checkpoint)> {
     anyhow::ensure!(
         run.is_dir(),
-        "{} is not a run folder (no such folder): give the --out of a `train` run",
+        "{} is not a run folder ({}): give the --out of a `train` run",
+        run.display(),
+        if run.exists() {
+            "a file"
+        } else {
+            "no such folder"
+        }
+    );
+    let cfg_path = run.join("config.toml");
+    anyhow::ensure!(
+        cfg_path.exists(),
+        "{} is not a run folder (no config.toml): give the --out of a `train` run",
         run.display()
     );
-    let cfg = RunConfig::from_file(&run.join("config.toml")).with_context(|| {
-        format!(
-            "{} is not a run folder (no valid config.toml)",
-            run.display()
-        )
-    })?;
+    let cfg = RunConfig::from_file(&cfg_path)?;
     let ck_path = checkpoint_path(run);
     anyhow::ensure!(
         ck_path.exists(),

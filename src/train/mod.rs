@@ -334,6 +334,10 @@ pub struct RunCtx {
     /// (`bench update --policy`): the replay fills anew, which is what is meant, so it is not
     /// warned about, and an error loading the networks names that run's checkpoint.
     pub warm_start: Option<PathBuf>,
+    /// `config.toml` is to be written from `cfg` with the first checkpoint: a resume changed
+    /// the run's length (`--total-env-steps`), and a resume refused before it trains (a stale
+    /// replay, a non-finite checkpoint) leaves the file as it was.
+    pub rewrite_config: bool,
 }
 
 impl RunCtx {
@@ -434,7 +438,17 @@ impl RunCtx {
             .insert("config".into(), self.cfg.to_json().to_string());
         ck.metadata
             .insert("state".into(), serde_json::to_string(&state)?);
-        ck.write_atomic(&checkpoint_path(&self.dir))
+        ck.write_atomic(&checkpoint_path(&self.dir))?;
+        self.write_config_if_due()
+    }
+
+    /// Write `config.toml` if [`RunCtx::rewrite_config`] asks for it (once).
+    fn write_config_if_due(&mut self) -> Result<()> {
+        if std::mem::take(&mut self.rewrite_config) {
+            let path = self.dir.join("config.toml");
+            checkpoint::write_file_atomic(&path, self.cfg.to_toml().as_bytes())?;
+        }
+        Ok(())
     }
 
     /// What a NaN stop keeps and what to do next ([`check_finite`]'s advice). Every checkpoint
@@ -442,7 +456,10 @@ impl RunCtx {
     pub fn nan_advice(&self) -> String {
         let ck = checkpoint_path(&self.dir);
         let lr = self.lr_keys();
-        if ck.exists() {
+        if self.timing || self.warm_start.is_some() {
+            // `bench update`: a temporary folder, nothing to keep or resume.
+            format!("Stopped (a benchmark's temporary run): try a lower {lr} or grad_clip in its config")
+        } else if ck.exists() {
             format!(
                 "Training stopped; the last checkpoint, {}, is kept (it was checked): lower \
                  {lr} or grad_clip in {} and --resume, or train anew",
@@ -452,8 +469,10 @@ impl RunCtx {
         } else {
             format!(
                 "Training stopped before its first checkpoint (every {} updates), so there is \
-                 none to keep: train again with a lower {lr} or grad_clip",
-                self.cfg.train.checkpoint_every
+                 none to keep: train again with a lower {lr} or grad_clip (another --out, or \
+                 delete {} first)",
+                self.cfg.train.checkpoint_every,
+                self.dir.display()
             )
         }
     }
@@ -463,7 +482,7 @@ impl RunCtx {
         format!(
             "{} itself holds them, so the run cannot continue from it: train it again (another \
              --out), with a lower {} or grad_clip",
-            checkpoint_path(&self.dir).display(),
+            self.resume_source(),
             self.lr_keys()
         )
     }
@@ -485,12 +504,13 @@ impl RunCtx {
 
 /// Resolve the config and the run folder, then run the algorithm on `be`.
 pub fn train<B: EnvBackend>(be: &B, args: &TrainArgs) -> Result<PathBuf> {
-    let (cfg, dir, resume_from) = prepare_run(args)?;
+    let (cfg, dir, resume_from, rewrite_config) = prepare_run(args)?;
     let opts = RunOptions {
         progress: args.progress,
         timing: false,
         stop_at: args.stop_at_env_steps,
         warm_start: None,
+        rewrite_config,
     };
     run_with(be, cfg, &dir, resume_from, opts)?;
     Ok(dir)
@@ -508,8 +528,7 @@ pub fn run_in<B: EnvBackend>(
     let opts = RunOptions {
         progress,
         timing,
-        stop_at: None,
-        warm_start: None,
+        ..Default::default()
     };
     run_with(be, cfg, dir, resume_from, opts)
 }
@@ -525,6 +544,8 @@ pub struct RunOptions {
     pub stop_at: Option<u64>,
     /// [`RunCtx::warm_start`].
     pub warm_start: Option<PathBuf>,
+    /// [`RunCtx::rewrite_config`].
+    pub rewrite_config: bool,
 }
 
 /// [`run_in`] with all its options.
@@ -540,6 +561,7 @@ pub fn run_with<B: EnvBackend>(
         timing,
         stop_at,
         warm_start,
+        rewrite_config,
     } = opts;
     // `perf/device_mib_peak` is this run's (a process may train several: `reproduce`, tests).
     be.reset_device_peak();
@@ -570,11 +592,14 @@ pub fn run_with<B: EnvBackend>(
         resume_from,
         timing,
         warm_start,
+        rewrite_config,
     };
     match ctx.cfg.algo() {
         "ddpg" => ddpg::run(be, env.as_mut(), &mut ctx)?,
         _ => reinforce::run(be, env.as_mut(), &mut ctx)?,
     }
+    // A resume to exactly the steps done saves nothing, but its new length is still the run's.
+    ctx.write_config_if_due()?;
     // A resumed run that had nothing left to do wrote no row and no checkpoint: its cut now.
     ctx.metrics.settle()?;
     ctx.bar.finish();
@@ -582,8 +607,9 @@ pub fn run_with<B: EnvBackend>(
 }
 
 /// Parse the config, apply the overrides, make (or reopen) the run folder.
-/// A resolved run: its config, its folder, and where a resumed run starts.
-type PreparedRun = (RunConfig, PathBuf, Option<(Checkpoint, RunState)>);
+/// A resolved run: its config, its folder, where a resumed run starts, and whether its
+/// config.toml is to be rewritten ([`RunCtx::rewrite_config`]).
+type PreparedRun = (RunConfig, PathBuf, Option<(Checkpoint, RunState)>, bool);
 
 fn prepare_run(args: &TrainArgs) -> Result<PreparedRun> {
     if args.resume {
@@ -592,19 +618,20 @@ fn prepare_run(args: &TrainArgs) -> Result<PreparedRun> {
             .clone()
             .context("--resume needs --out runs/NAME (the run folder to continue)")?;
         let cfg_path = dir.join("config.toml");
-        for (flag, given) in [
+        let (mut cfg, ck) = eval::load_run(&dir)?;
+        // The run's own values may be repeated (a script's one command line); others not.
+        for (flag, differs) in [
             ("--config", !args.config.as_os_str().is_empty()),
-            ("--envs", args.envs.is_some()),
-            ("--seed", args.seed.is_some()),
+            ("--envs", args.envs.is_some_and(|e| e != cfg.train.envs)),
+            ("--seed", args.seed.is_some_and(|v| v != cfg.train.seed)),
         ] {
             ensure!(
-                !given,
+                !differs,
                 "{flag} cannot be used with --resume: a resumed run continues with its own {} \
                  (edit that file to change a setting, or start a new run with another --out)",
                 cfg_path.display()
             );
         }
-        let (mut cfg, ck) = eval::load_run(&dir)?;
         let ck_path = checkpoint_path(&dir);
         let state = checkpoint_state(&ck, &ck_path)?;
         // Before --total-env-steps, which is a change asked for.
@@ -617,6 +644,7 @@ fn prepare_run(args: &TrainArgs) -> Result<PreparedRun> {
             );
         }
         let done = state.env_steps;
+        let mut rewrite = false;
         match args.total_env_steps {
             Some(t) => {
                 ensure!(
@@ -625,11 +653,9 @@ fn prepare_run(args: &TrainArgs) -> Result<PreparedRun> {
                      give at least {done} (more to train further)",
                     dir.display()
                 );
-                if t != cfg.train.total_env_steps {
-                    // The folder's config stays the run's: a later --resume keeps this length.
-                    cfg.train.total_env_steps = t;
-                    checkpoint::write_file_atomic(&cfg_path, cfg.to_toml().as_bytes())?;
-                }
+                // The folder's config stays the run's: a later --resume keeps this length.
+                rewrite = t != cfg.train.total_env_steps;
+                cfg.train.total_env_steps = t;
             }
             None if done >= cfg.train.total_env_steps => eprintln!(
                 "note: {} has trained all its {} env-steps; nothing to do (pass \
@@ -639,7 +665,7 @@ fn prepare_run(args: &TrainArgs) -> Result<PreparedRun> {
             ),
             None => {}
         }
-        return Ok((cfg, dir, Some((ck, state))));
+        return Ok((cfg, dir, Some((ck, state)), rewrite));
     }
     ensure!(
         args.envs != Some(0),
@@ -682,21 +708,20 @@ fn prepare_run(args: &TrainArgs) -> Result<PreparedRun> {
             dir.display()
         );
     }
-    // A run that stopped before its first checkpoint has nothing to resume, but its metrics are
-    // still someone's: refuse rather than overwrite them.
-    if let Some(f) = ["metrics.jsonl", "metrics.csv", "config.toml"]
-        .iter()
-        .find(|f| dir.join(f).exists())
-    {
+    // A run that stopped before its first checkpoint has nothing to resume, but the rows it
+    // logged are still someone's: refuse rather than overwrite them. (One that failed before
+    // logging a row left only its config and empty metrics files, which a retry may replace.)
+    let metrics = dir.join("metrics.jsonl");
+    if std::fs::metadata(&metrics).is_ok_and(|m| m.len() > 0) {
         bail!(
-            "{} holds {f} from an earlier run but no checkpoint, so it cannot be resumed; give \
-             another --out, or delete the folder to train there again",
+            "{} holds the metrics.jsonl rows of an earlier run but no checkpoint, so it cannot \
+             be resumed; give another --out, or delete the folder to train there again",
             dir.display()
         );
     }
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     checkpoint::write_file_atomic(&dir.join("config.toml"), cfg.to_toml().as_bytes())?;
-    Ok((cfg, dir, None))
+    Ok((cfg, dir, None, false))
 }
 
 /// The settings in which `cfg` differs from the config `ck` was saved with (its metadata
