@@ -92,23 +92,28 @@ fn assert_unchanged(dir: &Path, before: &[(PathBuf, Vec<u8>)], what: &str) {
     }
 }
 
-/// The smoke TJ config trained `steps` env-steps (768 per update) into a fresh folder.
-fn smoke_run(name: &str, steps: u64) -> PathBuf {
-    let run = tmp(name);
-    let cfg = repo("configs/smoke/tj_medium.toml");
-    let steps = steps.to_string();
-    succeeds(&cli(&[
+/// `train --config cfg --out run --total-env-steps steps` on the CPU backend.
+fn train_fresh(cfg: &str, run: &str, steps: &str) -> Output {
+    cli(&[
         "train",
         "--device",
         "cpu",
         "--quiet",
         "--config",
-        s(&cfg),
+        cfg,
         "--out",
-        s(&run),
+        run,
         "--total-env-steps",
-        &steps,
-    ]));
+        steps,
+    ])
+}
+
+/// The smoke TJ config trained `steps` env-steps (768 per update) into a fresh folder.
+fn smoke_run(name: &str, steps: u64) -> PathBuf {
+    let run = tmp(name);
+    let cfg = repo("configs/smoke/tj_medium.toml");
+    let steps = steps.to_string();
+    succeeds(&train_fresh(s(&cfg), s(&run), &steps));
     run
 }
 
@@ -121,18 +126,7 @@ fn train_keeps_an_earlier_runs_metrics() {
     std::fs::write(dir.join("metrics.jsonl"), "{\"global_step\":768}\n").unwrap();
     let before = snapshot(&dir);
     let cfg = repo("configs/smoke/tj_medium.toml");
-    let out = cli(&[
-        "train",
-        "--device",
-        "cpu",
-        "--quiet",
-        "--config",
-        s(&cfg),
-        "--out",
-        s(&dir),
-        "--total-env-steps",
-        "0",
-    ]);
+    let out = train_fresh(s(&cfg), s(&dir), "0");
     fails_with(
         &out,
         &[s(&dir), "metrics.jsonl", "no checkpoint", "another --out"],
@@ -178,24 +172,6 @@ fn resume_keeps_the_runs_config() {
     let run = smoke_run("resume-flags", 768 * 2);
     let cfg = repo("configs/smoke/tj_medium.toml");
     let before = snapshot(&run);
-    for extra in [
-        &["--envs", "16"][..],
-        &["--seed", "7"],
-        &["--config", s(&cfg)],
-    ] {
-        let mut a = vec![
-            "train",
-            "--device",
-            "cpu",
-            "--quiet",
-            "--resume",
-            "--out",
-            s(&run),
-        ];
-        a.extend_from_slice(extra);
-        let flag = format!("{} cannot be used with --resume", extra[0]);
-        fails_with(&cli(&a), &[&flag, "config.toml", "another --out"]);
-    }
     let resume = |extra: &[&str]| {
         let mut a = vec![
             "train",
@@ -209,6 +185,14 @@ fn resume_keeps_the_runs_config() {
         a.extend_from_slice(extra);
         cli(&a)
     };
+    for extra in [
+        &["--envs", "16"][..],
+        &["--seed", "7"],
+        &["--config", s(&cfg)],
+    ] {
+        let flag = format!("{} cannot be used with --resume", extra[0]);
+        fails_with(&resume(extra), &[&flag, "config.toml", "another --out"]);
+    }
     fails_with(
         &resume(&["--total-env-steps", "10"]),
         &[
@@ -344,18 +328,7 @@ fn nan_messages_say_what_is_kept() {
         .replace("log_every = 20", "log_every = 1");
     std::fs::write(&cfg, text).unwrap();
     let run = tmp("nan-early");
-    let out = cli(&[
-        "train",
-        "--device",
-        "cpu",
-        "--quiet",
-        "--config",
-        s(&cfg),
-        "--out",
-        s(&run),
-        "--total-env-steps",
-        "7680",
-    ]);
+    let out = train_fresh(s(&cfg), s(&run), "7680");
     fails_with(
         &out,
         &[
@@ -368,34 +341,13 @@ fn nan_messages_say_what_is_kept() {
     assert!(!run.join("checkpoint.safetensors").exists());
     // It logged a row (update 1) before the NaN (update 2): that folder is kept from a retry.
     assert!(std::fs::metadata(run.join("metrics.jsonl")).unwrap().len() > 0);
-    let retry = [
-        "train",
-        "--device",
-        "cpu",
-        "--quiet",
-        "--config",
-        s(&cfg),
-        "--out",
-        s(&run),
-        "--total-env-steps",
-        "0",
-    ];
-    fails_with(&cli(&retry), &["metrics.jsonl rows of an earlier run"]);
+    fails_with(
+        &train_fresh(s(&cfg), s(&run), "0"),
+        &["metrics.jsonl rows of an earlier run"],
+    );
     std::fs::remove_dir_all(&run).unwrap();
     // A fresh folder: the untrained policy's checkpoint, then a resume that meets the NaN.
-    let out = cli(&[
-        "train",
-        "--device",
-        "cpu",
-        "--quiet",
-        "--config",
-        s(&cfg),
-        "--out",
-        s(&run),
-        "--total-env-steps",
-        "0",
-    ]);
-    succeeds(&out);
+    succeeds(&train_fresh(s(&cfg), s(&run), "0"));
     let before = snapshot(&run);
     let out = cli(&[
         "train",
