@@ -408,7 +408,7 @@ pub const BUDGETS: [Budget; 3] = [
         about: "configs/cpu (the paper's envs and D = 128, larger learning rates and clip 1.0 so \
                 learning shows on 2 cores; TJ in IC3Net's 14×14 medium and 18×18 hard settings \
                 with their arrival curricula, AC2C's round two held open for the first third of \
-                training; TJ hard 89.5 / 67.8 % on seeds 1–2), 2048 eval episodes",
+                training; TJ hard 89.5 / 67.8 / 47.5 % on seeds 1–3), 2048 eval episodes",
         configs: [
             (
                 "configs/cpu/coop_nav.toml",
