@@ -35,6 +35,25 @@ pub fn cli(args: &[&str]) -> Output {
     command(args).output().unwrap()
 }
 
+/// [`cli`] with `args` then `more` (a command's fixed part, then the case's flags).
+pub fn cli_plus(args: &[&str], more: &[&str]) -> Output {
+    cli(&[args, more].concat())
+}
+
+/// `train --resume --out run` on the CPU backend, then `extra`.
+fn resume(run: &Path, extra: &[&str]) -> Output {
+    let args = [
+        "train",
+        "--device",
+        "cpu",
+        "--quiet",
+        "--resume",
+        "--out",
+        s(run),
+    ];
+    cli_plus(&args, extra)
+}
+
 /// The run failed (exit 1, no panic) and its stderr holds every one of `needles`; returns stderr.
 #[track_caller]
 pub fn fails_with(out: &Output, needles: &[&str]) -> String {
@@ -143,11 +162,7 @@ fn train_keeps_an_earlier_runs_metrics() {
     ]);
     fails_with(&out, &["--envs 0", "at least 1"]);
     // --out a file; --config a folder or a binary file.
-    let train = |extra: &[&str]| {
-        let mut a = vec!["train", "--device", "cpu", "--quiet"];
-        a.extend_from_slice(extra);
-        cli(&a)
-    };
+    let train = |extra: &[&str]| cli_plus(&["train", "--device", "cpu", "--quiet"], extra);
     let file = dir.join("metrics.jsonl");
     let out = train(&["--config", s(&cfg), "--out", s(&file)]);
     fails_with(&out, &["that is a file", "give a folder"]);
@@ -172,19 +187,7 @@ fn resume_keeps_the_runs_config() {
     let run = smoke_run("resume-flags", 768 * 2);
     let cfg = repo("configs/smoke/tj_medium.toml");
     let before = snapshot(&run);
-    let resume = |extra: &[&str]| {
-        let mut a = vec![
-            "train",
-            "--device",
-            "cpu",
-            "--quiet",
-            "--resume",
-            "--out",
-            s(&run),
-        ];
-        a.extend_from_slice(extra);
-        cli(&a)
-    };
+    let resume = |extra: &[&str]| resume(&run, extra);
     for extra in [
         &["--envs", "16"][..],
         &["--seed", "7"],
@@ -257,15 +260,6 @@ fn missing_or_damaged_checkpoints_are_named() {
     let whole = std::fs::read(&ck).unwrap();
     std::fs::write(&ck, &whole[..whole.len() / 2]).unwrap();
     let before = snapshot(&run);
-    let resume = [
-        "train",
-        "--device",
-        "cpu",
-        "--quiet",
-        "--resume",
-        "--out",
-        s(&run),
-    ];
     let eval = [
         "eval",
         "--device",
@@ -275,13 +269,13 @@ fn missing_or_damaged_checkpoints_are_named() {
         "--run",
         s(&run),
     ];
-    for a in [&resume[..], &eval] {
-        fails_with(&cli(a), &["checkpoint.safetensors", "truncated or damaged"]);
+    for out in [resume(&run, &[]), cli(&eval)] {
+        fails_with(&out, &["checkpoint.safetensors", "truncated or damaged"]);
     }
     std::fs::remove_file(&ck).unwrap();
-    for a in [&resume[..], &eval] {
+    for out in [resume(&run, &[]), cli(&eval)] {
         fails_with(
-            &cli(a),
+            &out,
             &[
                 "has no checkpoint.safetensors",
                 "before its first checkpoint",
@@ -298,11 +292,7 @@ fn missing_or_damaged_checkpoints_are_named() {
 #[test]
 fn eval_rejects_impossible_counts_and_thresholds() {
     let run = smoke_run("eval-args", 0);
-    let eval = |extra: &[&str]| {
-        let mut a = vec!["eval", "--device", "cpu", "--run", s(&run)];
-        a.extend_from_slice(extra);
-        cli(&a)
-    };
+    let eval = |extra: &[&str]| cli_plus(&["eval", "--device", "cpu", "--run", s(&run)], extra);
     fails_with(&eval(&["--episodes", "0"]), &["--episodes 0", "at least 1"]);
     fails_with(
         &eval(&["--episodes", "4", "--envs", "0"]),
@@ -349,17 +339,7 @@ fn nan_messages_say_what_is_kept() {
     // A fresh folder: the untrained policy's checkpoint, then a resume that meets the NaN.
     succeeds(&train_fresh(s(&cfg), s(&run), "0"));
     let before = snapshot(&run);
-    let out = cli(&[
-        "train",
-        "--device",
-        "cpu",
-        "--quiet",
-        "--resume",
-        "--out",
-        s(&run),
-        "--total-env-steps",
-        "7680",
-    ]);
+    let out = resume(&run, &["--total-env-steps", "7680"]);
     let ck = run.join("checkpoint.safetensors");
     fails_with(
         &out,

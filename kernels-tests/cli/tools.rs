@@ -2,7 +2,13 @@
 
 use std::process::{Output, Stdio};
 
-use super::{cli, command, fails_with, repo, s, tmp};
+use super::{cli, cli_plus, command, fails_with, repo, s, tmp};
+
+/// `rollout --config configs/coop_nav.toml --device cpu`, then `extra`.
+fn rollout_cn(extra: &[&str]) -> Output {
+    let cn = repo("configs/coop_nav.toml");
+    cli_plus(&["rollout", "--config", s(&cn), "--device", "cpu"], extra)
+}
 
 /// [`cli`], also giving the process id (which names `bench update`'s temporary run folder).
 fn cli_with_pid(args: &[&str]) -> (Output, u32) {
@@ -165,17 +171,7 @@ fn rollout_policy_must_be_random_zero_or_a_run_folder() {
     let dir = tmp("rollout-policy");
     std::fs::create_dir_all(&dir).unwrap();
     let out_file = dir.join("r.safetensors");
-    let out = cli(&[
-        "rollout",
-        "--config",
-        s(&repo("configs/coop_nav.toml")),
-        "--policy",
-        "randm",
-        "--device",
-        "cpu",
-        "--out",
-        s(&out_file),
-    ]);
+    let out = rollout_cn(&["--policy", "randm", "--out", s(&out_file)]);
     fails_with(
         &out,
         &[
@@ -193,19 +189,7 @@ fn render_frames_and_cols_must_be_at_least_one() {
     let dir = tmp("render-frames");
     std::fs::create_dir_all(&dir).unwrap();
     let input = dir.join("r.safetensors");
-    let out = cli(&[
-        "rollout",
-        "--config",
-        s(&repo("configs/coop_nav.toml")),
-        "--envs",
-        "1",
-        "--steps",
-        "4",
-        "--device",
-        "cpu",
-        "--out",
-        s(&input),
-    ]);
+    let out = rollout_cn(&["--envs", "1", "--steps", "4", "--out", s(&input)]);
     assert!(
         out.status.success(),
         "{}",
@@ -358,17 +342,7 @@ fn plot_skips_a_cut_last_line_with_a_warning_and_refuses_a_bad_line_before_it() 
 fn rollout_checks_its_counts_and_out_first() {
     let dir = tmp("rollout-out");
     std::fs::create_dir_all(dir.join("r.safetensors")).unwrap();
-    let run = |extra: &[&str]| {
-        let mut a = vec![
-            "rollout",
-            "--config",
-            "configs/smoke/coop_nav.toml",
-            "--device",
-            "cpu",
-        ];
-        a.extend_from_slice(extra);
-        command(&a).current_dir(repo(".")).output().unwrap()
-    };
+    let run = |extra: &[&str]| rollout_cn(extra);
     let folder = dir.join("r.safetensors");
     let out = run(&["--out", s(&folder)]);
     fails_with(&out, &["that is a folder", "give a file path"]);

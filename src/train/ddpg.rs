@@ -478,7 +478,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                 ("actor parameters", &anet.params, Some(&alay)),
                 ("critic parameters", &cnet.params, Some(&clay)),
             ],
-            &ctx.resumed_nan_advice(),
+            || ctx.resumed_nan_advice(),
         )?;
     }
     let actor = Actor::new(be, "actor", adims, &anet.params);
@@ -630,7 +630,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                     ("actor parameters", &anet.params, Some(&alay)),
                     ("critic parameters", &cnet.params, Some(&clay)),
                 ],
-                &ctx.nan_advice(),
+                || ctx.nan_advice(),
             )?;
         }
         // Checkpoints at step boundaries (with several updates per step a periodic one comes after
@@ -808,7 +808,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                             None,
                         ),
                     ],
-                    &ctx.nan_advice(),
+                    || ctx.nan_advice(),
                 )?;
             }
             if log_now {

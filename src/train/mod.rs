@@ -249,13 +249,13 @@ impl<B: Backend> EmptyLists<B> {
 }
 
 /// Stop with a message naming the tensor if any of `bufs` (name, buffer, layout or None) holds a
-/// NaN or an Inf, then `advice` (what is kept and what to do: [`RunCtx::nan_advice`]). Reads back
-/// one word per buffer (and, on failure, the offending buffer).
+/// NaN or an Inf, then `advice()` (what is kept and what to do: [`RunCtx::nan_advice`], formed
+/// only on failure). Reads back one word per buffer (and, on failure, the offending buffer).
 pub fn check_finite<B: Backend>(
     be: &B,
     what: &str,
     bufs: &[(&str, &B::Buf, Option<&ParamLayout>)],
-    advice: &str,
+    advice: impl FnOnce() -> String,
 ) -> Result<()> {
     // One 256-byte-aligned word per buffer (GPU views must start on the offset alignment).
     let count = be.zeros(bufs.len() * ALIGN, "nonfinite");
@@ -284,7 +284,10 @@ pub fn check_finite<B: Backend>(
                 .collect();
             detail = format!(" (tensors: {})", bad.join(", "));
         }
-        bail!("{what}: {c} NaN/Inf values in `{name}`{detail}. {advice}");
+        bail!(
+            "{what}: {c} NaN/Inf values in `{name}`{detail}. {}",
+            advice()
+        );
     }
     Ok(())
 }

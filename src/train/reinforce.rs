@@ -86,7 +86,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
             be,
             "the resumed checkpoint",
             &[("actor parameters", &net.params, Some(&lay))],
-            &ctx.resumed_nan_advice(),
+            || ctx.resumed_nan_advice(),
         )?;
     }
     let actor = Actor::new(be, "actor", dims, &net.params);
@@ -470,7 +470,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
                         None,
                     ),
                 ],
-                &ctx.nan_advice(),
+                || ctx.nan_advice(),
             )?;
         }
         if log_now {
@@ -541,7 +541,7 @@ pub fn run<B: EnvBackend>(be: &B, env: &mut dyn EnvBatch<B>, ctx: &mut RunCtx) -
         be,
         "end of training",
         &[("actor parameters", &net.params, Some(&lay))],
-        &ctx.nan_advice(),
+        || ctx.nan_advice(),
     )?;
     save(be, ctx, &net, st)?;
     Ok(())
